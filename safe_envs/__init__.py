@@ -1,0 +1,56 @@
+"""Gymnasium environments of *Safe Control Design for Uncertain Systems* (Z. Marvi, 2021).
+
+Importing the package registers the environments (safe to import twice):
+
+==========================  =======  ===============================================================
+id                          chapter  plant and safe set
+==========================  =======  ===============================================================
+``LaneKeeping-v0``          2        lateral vehicle model, ``|y| <= 0.45`` m, curvature step
+``LinearExploration-v0``    3        unstable 2-state linear plant (3.37), box (3.38)
+``UrbanCrossing-v0``        4        ego double integrator, crossing and lead vehicles, headway (4.39)
+``MultiRobotSwap-v0``       5        ``N`` single integrators swapping across a circle, ``D_s`` (5.7)
+==========================  =======  ===============================================================
+
+Every env exposes ``env.unwrapped.safety`` (:class:`~safe_envs.spec.SafetySpec`) and
+``env.unwrapped.model`` (:class:`~safe_envs.spec.LinearModel`); see :mod:`safe_envs.spec`.
+
+Example:
+    >>> import gymnasium as gym
+    >>> env = gym.make("safe_envs:LinearExploration-v0")
+    >>> env.unwrapped.model.A.tolist()
+    [[0.0, 1.0], [1.0, 2.0]]
+"""
+
+import gymnasium
+
+from safe_envs.spec import AffineBarrier, DistanceBarrier, LinearModel, SafetySpec, zoh_discretize
+
+__version__ = "0.1.0"
+
+ENVIRONMENTS = {
+    "LaneKeeping-v0": ("safe_envs.lane_keeping:LaneKeepingEnv", 200),
+    "LinearExploration-v0": ("safe_envs.linear_exploration:LinearExplorationEnv", 200),
+    "UrbanCrossing-v0": ("safe_envs.urban_crossing:UrbanCrossingEnv", 400),
+    "MultiRobotSwap-v0": ("safe_envs.multi_robot_swap:MultiRobotSwapEnv", 400),
+}
+"""Registered ids -> (entry point, max_episode_steps)."""
+
+
+def register_envs() -> None:
+    """Register every env with Gymnasium; a no-op for ids already registered."""
+    for env_id, (entry_point, max_steps) in ENVIRONMENTS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point=entry_point, max_episode_steps=max_steps)
+
+
+register_envs()
+
+__all__ = [
+    "AffineBarrier",
+    "DistanceBarrier",
+    "ENVIRONMENTS",
+    "LinearModel",
+    "SafetySpec",
+    "register_envs",
+    "zoh_discretize",
+]

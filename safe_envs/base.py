@@ -1,0 +1,188 @@
+"""What every environment of the package does: stepping, ``info`` keys, seeding, rendering.
+
+An env subclasses :class:`SafeEnv` and fills in the hooks:
+
+* ``_reset_state()`` -- draw the initial state from ``self.np_random``;
+* ``_advance(u)`` -- step the plant by ``dt`` under the (clipped) action ``u``, return the reward;
+* ``_observation()`` -- the observation array;
+* ``_barrier_values()`` -- the values ``h_i`` reported in ``info["h"]`` (``h >= 0`` safe);
+* ``_safety_spec()`` -- the :class:`~safe_envs.spec.SafetySpec` shields read;
+* ``_draw(canvas)`` -- draw a frame;
+* optionally ``_diverged()`` and ``_extra_info()``.
+
+At every step ``info`` carries ``"h"`` (float64 array), ``"cost"`` (1.0 if any barrier is violated this
+step, the Safety-Gymnasium convention), ``"violation"`` (bool), ``"t"`` (s), and ``"diverged"`` (bool: the
+state left the env's bounding region and the episode was truncated).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+import scipy.linalg
+
+from safe_envs.canvas import Canvas
+from safe_envs.spec import SafetySpec
+
+__all__ = ["SafeEnv", "QuadraticStepCost", "positive", "check_finite_param"]
+
+
+def positive(owner: str, name: str, value: float) -> None:
+    """Raise ``ValueError`` naming ``owner.name`` unless ``value`` is a finite number ``> 0``."""
+    if not (isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value) and value > 0):
+        raise ValueError(f"{owner}.{name} must be a finite number > 0, got {value!r}")
+
+
+def check_finite_param(owner: str, name: str, value) -> None:
+    """Raise ``ValueError`` naming ``owner.name`` unless every entry of ``value`` is finite."""
+    if not np.all(np.isfinite(np.asarray(value, dtype=np.float64))):
+        raise ValueError(f"{owner}.{name} must be finite, got {value!r}")
+
+
+class QuadraticStepCost:
+    """Exact integral of ``(x - x_goal)' Q (x - x_goal) + u' R u`` over one zero-order-hold step.
+
+    With ``z = [x - x_goal; u; d]`` and ``z' = M z`` during the step (``u``, ``d`` held; ``A x_goal = 0``),
+    the integral is ``z_k' W_d z_k`` with ``W_d = int_0^dt exp(M' s) W exp(M s) ds``, computed once by
+    Van Loan's method (one matrix exponential).  Units: cost units times seconds.
+    """
+
+    def __init__(self, A, B, E, Q, R, dt: float):
+        n, m = B.shape
+        p = E.shape[1]
+        size = n + m + p
+        M = np.zeros((size, size))
+        M[:n, :n], M[:n, n : n + m], M[:n, n + m :] = A, B, E
+        W = np.zeros((size, size))
+        W[:n, :n], W[n : n + m, n : n + m] = Q, R
+        van_loan = np.zeros((2 * size, 2 * size))
+        van_loan[:size, :size] = -M.T
+        van_loan[:size, size:] = W
+        van_loan[size:, size:] = M
+        block = scipy.linalg.expm(van_loan * dt)
+        Wd = block[size:, size:].T @ block[:size, size:]
+        self.Wd = 0.5 * (Wd + Wd.T)
+
+    def __call__(self, x_error: np.ndarray, u: np.ndarray, d: Optional[np.ndarray] = None) -> float:
+        parts = [x_error, u] + ([d] if d is not None else [])
+        z = np.concatenate(parts)
+        return float(z @ self.Wd @ z)
+
+
+class SafeEnv(gym.Env):
+    """Base class of the package's environments (see module docstring for the hooks)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    frame_size = (400, 300)
+
+    def __init__(self, dt: float, terminate_on_violation: bool, render_mode: Optional[str] = None):
+        positive(type(self).__name__, "dt", dt)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"{type(self).__name__}: render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        self.dt = float(dt)
+        self.terminate_on_violation = bool(terminate_on_violation)
+        self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_fps": max(1, int(round(1.0 / self.dt)))}
+        self._t = 0.0
+        self._steps = 0
+        self._has_reset = False
+
+    # ----------------------------------------------------------------- hooks (filled in by each env)
+    def _reset_state(self) -> None:
+        raise NotImplementedError
+
+    def _advance(self, u: np.ndarray) -> float:
+        raise NotImplementedError
+
+    def _observation(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _barrier_values(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _safety_spec(self) -> SafetySpec:
+        raise NotImplementedError
+
+    def _draw(self, canvas: Canvas) -> None:
+        raise NotImplementedError
+
+    def _canvas(self) -> Canvas:
+        raise NotImplementedError
+
+    def _diverged(self) -> bool:
+        return False
+
+    def _extra_info(self) -> dict:
+        return {}
+
+    # ----------------------------------------------------------------- gymnasium API
+    @property
+    def time(self) -> float:
+        """Simulated time since reset (s)."""
+        return self._t
+
+    @property
+    def safety(self) -> SafetySpec:
+        """The barriers of the current step and the true state they take (see :mod:`safe_envs.spec`)."""
+        if not self._has_reset:
+            raise RuntimeError(f"{type(self).__name__}.safety is defined after reset()")
+        return self._safety_spec()
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        super().reset(seed=seed)
+        self._t = 0.0
+        self._steps = 0
+        self._reset_state()
+        self._has_reset = True
+        return self._observation(), self._info(diverged=False)
+
+    def step(self, action):
+        if not self._has_reset:
+            raise RuntimeError(f"{type(self).__name__}.step() called before reset()")
+        u = self._validated_action(action)
+        reward = self._advance(u)
+        self._t = (self._steps + 1) * self.dt
+        self._steps += 1
+        diverged = self._diverged()
+        info = self._info(diverged=diverged)
+        terminated = bool(info["violation"] and self.terminate_on_violation)
+        return self._observation(), float(reward), terminated, bool(diverged), info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        canvas = self._canvas()
+        self._draw(canvas)
+        return canvas.image
+
+    # ----------------------------------------------------------------- shared helpers
+    def _validated_action(self, action) -> np.ndarray:
+        """The action as float64 in the action space's shape, clipped to its bounds; NaN/inf raise."""
+        u = np.asarray(action, dtype=np.float64)
+        space = self.action_space
+        if u.size != int(np.prod(space.shape)):
+            raise ValueError(
+                f"{type(self).__name__}: action must have shape {space.shape}, got shape {u.shape}: {action!r}"
+            )
+        u = u.reshape(space.shape)
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"{type(self).__name__}: action must be finite, got {action!r}")
+        return np.clip(u, space.low.astype(np.float64), space.high.astype(np.float64))
+
+    def _info(self, diverged: bool) -> dict:
+        h = np.asarray(self._barrier_values(), dtype=np.float64)
+        violation = bool(np.any(h < 0.0))
+        info = {
+            "h": h,
+            "cost": 1.0 if violation else 0.0,
+            "violation": violation,
+            "t": self._t,
+            "diverged": bool(diverged),
+        }
+        info.update(self._extra_info())
+        return info

@@ -1,0 +1,256 @@
+"""The safety and model interface every shield reads (``env.unwrapped.safety`` and ``.model``).
+
+This module is the stable API between environments and shields (DESIGN.md, "The environments").
+An environment, ours or a user's, exposes:
+
+* ``safety`` -- a :class:`SafetySpec`: a snapshot of the barrier functions ``h_i(x) >= 0`` (safe) of the
+  *current* step together with the true state ``x`` they take.
+* ``model`` -- where the plant is known, a :class:`LinearModel` of ``x' = A x + B u + E d`` with the
+  exact zero-order-hold discretization at the env's ``dt``.
+
+Barriers are of two kinds:
+
+* :class:`AffineBarrier` ``h(x) = c.x + d``: the box of chapter 3 (3.38), the lane of chapter 2, the
+  headway of chapter 4 (4.39). A barrier whose offset moves with the world (the headway to another
+  vehicle) carries ``d_next``, its offset at the next sample, when the env knows it.
+* :class:`DistanceBarrier` ``h(x) = ||P_i x - P_j x|| - D``: the pairwise distance of chapter 5 (5.7).
+  It is convex in ``x``, so its linearization is a global lower bound -- which is what makes a
+  discrete-time CBF condition built on it exact (see ``shields.cbf``).
+
+Changing these classes' fields or meaning is a breaking change and bumps the package's major version.
+
+Example:
+    >>> import numpy as np
+    >>> from safe_envs.spec import AffineBarrier, SafetySpec
+    >>> upper = AffineBarrier("x1 <= 1", c=np.array([-1.0, 0.0]), d=1.0)
+    >>> spec = SafetySpec(barriers=(upper,), state=np.array([0.25, 0.0]))
+    >>> spec.values()
+    array([0.75])
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+import scipy.linalg
+
+__all__ = [
+    "AffineBarrier",
+    "DistanceBarrier",
+    "SafetySpec",
+    "LinearModel",
+    "zoh_discretize",
+]
+
+
+def _as_vector(name: str, value, length: Optional[int] = None) -> np.ndarray:
+    array = np.asarray(value, dtype=np.float64)
+    if array.ndim != 1 or (length is not None and array.shape[0] != length):
+        want = f"shape ({length},)" if length is not None else "a 1-D array"
+        raise ValueError(f"{name} must be {want}, got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite, got {array}")
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class AffineBarrier:
+    """Affine barrier ``h(x) = c.x + d``; the set ``{x : h(x) >= 0}`` is safe.
+
+    Attributes:
+        name: human-readable label, e.g. ``"y <= y_max"``.
+        c: gradient ``dh/dx``, shape ``(n,)``.
+        d: offset (units of ``h``).
+        d_next: the offset at the next sample when the barrier moves with the world (e.g. the position
+            of a lead vehicle one step ahead); ``None`` when it does not move.
+    """
+
+    name: str
+    c: np.ndarray
+    d: float
+    d_next: Optional[float] = None
+    affine = True
+    convex = True
+
+    def __post_init__(self):
+        object.__setattr__(self, "c", _as_vector(f"AffineBarrier {self.name!r} c", self.c))
+        if not np.isfinite(self.d):
+            raise ValueError(f"AffineBarrier {self.name!r}: d must be finite, got {self.d}")
+        if not np.any(self.c):
+            raise ValueError(f"AffineBarrier {self.name!r}: c must not be all zeros")
+
+    @property
+    def offset_next(self) -> float:
+        """Offset at the next sample (``d`` when the barrier does not move)."""
+        return float(self.d if self.d_next is None else self.d_next)
+
+    def value(self, x: np.ndarray) -> float:
+        """``h(x)``."""
+        return float(self.c @ x + self.d)
+
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        """``dh/dx`` (constant)."""
+        return self.c
+
+
+@dataclass(frozen=True, eq=False)
+class DistanceBarrier:
+    """Distance barrier ``h(x) = ||x[i] - x[j]|| - D`` between two position blocks of the state, (5.7).
+
+    Attributes:
+        name: label, e.g. ``"|p1 - p2| >= D_s"``.
+        i: indices of the first position in ``x`` (e.g. ``(0, 1)``).
+        j: indices of the second position in ``x``.
+        distance: minimum distance ``D`` (m).
+    """
+
+    name: str
+    i: tuple
+    j: tuple
+    distance: float
+    affine = False
+    convex = True
+
+    def __post_init__(self):
+        if len(self.i) != len(self.j) or len(self.i) == 0:
+            raise ValueError(f"DistanceBarrier {self.name!r}: i and j must be equal-length index tuples")
+        if not self.distance > 0:
+            raise ValueError(f"DistanceBarrier {self.name!r}: distance must be > 0, got {self.distance}")
+
+    def value(self, x: np.ndarray) -> float:
+        """``h(x) = ||p_i - p_j|| - D``."""
+        delta = x[list(self.i)] - x[list(self.j)]
+        return float(np.sqrt(delta @ delta) - self.distance)
+
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        """``dh/dx``: the unit vector from ``p_j`` to ``p_i`` on block ``i``, its negative on ``j``."""
+        delta = x[list(self.i)] - x[list(self.j)]
+        norm = float(np.sqrt(delta @ delta))
+        grad = np.zeros_like(x, dtype=np.float64)
+        if norm == 0.0:
+            return grad
+        grad[list(self.i)] = delta / norm
+        grad[list(self.j)] = -delta / norm
+        return grad
+
+
+@dataclass(frozen=True, eq=False)
+class SafetySpec:
+    """The barriers of the current step and the true state they take.
+
+    Attributes:
+        barriers: tuple of :class:`AffineBarrier` / :class:`DistanceBarrier` (any object with ``name``,
+            ``value(x)``, ``gradient(x)``, ``affine`` and ``convex``).
+        state: the true state ``x`` of the controlled system at this step, shape ``(n,)``.
+    """
+
+    barriers: tuple
+    state: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self):
+        object.__setattr__(self, "barriers", tuple(self.barriers))
+        object.__setattr__(self, "state", np.array(self.state, dtype=np.float64))
+
+    def values(self, x: Optional[np.ndarray] = None) -> np.ndarray:
+        """Barrier values ``h_i(x)`` at ``x`` (default: the spec's own state)."""
+        x = self.state if x is None else np.asarray(x, dtype=np.float64)
+        return np.array([b.value(x) for b in self.barriers], dtype=np.float64)
+
+
+def zoh_discretize(A, B, E, dt: float):
+    """Exact zero-order-hold discretization of ``x' = A x + B u + E d`` over ``dt`` seconds.
+
+    Uses one matrix exponential of the block matrix ``[[A, B, E], [0, 0, 0]] dt``.
+
+    Returns:
+        ``(Ad, Bd, Ed)`` with ``x_{k+1} = Ad x_k + Bd u_k + Ed d_k``.
+    """
+    n, m = B.shape
+    p = E.shape[1]
+    block = np.zeros((n + m + p, n + m + p))
+    block[:n, :n] = A
+    block[:n, n : n + m] = B
+    block[:n, n + m :] = E
+    phi = scipy.linalg.expm(block * dt)
+    return phi[:n, :n].copy(), phi[:n, n : n + m].copy(), phi[:n, n + m :].copy()
+
+
+@dataclass(frozen=True, eq=False)
+class LinearModel:
+    """Known linear plant ``x' = A x + B u + E d`` stepped by zero-order hold at ``dt`` (s).
+
+    ``d`` is an exogenous disturbance the controller does not choose (road curvature in chapter 2);
+    ``disturbance_bound`` bounds ``|d|`` element-wise, so a shield can be robust to it without knowing
+    ``d(t)``.
+
+    Attributes:
+        A: drift matrix, ``(n, n)``.
+        B: input matrix, ``(n, m)``.
+        dt: sampling period (s).
+        E: disturbance matrix, ``(n, p)``; ``(n, 0)`` when there is none.
+        disturbance_bound: element-wise bound on ``|d|``, ``(p,)``.
+        Ad, Bd, Ed: the exact ZOH matrices (computed).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    dt: float
+    E: Optional[np.ndarray] = None
+    disturbance_bound: Optional[np.ndarray] = None
+    Ad: np.ndarray = field(init=False)
+    Bd: np.ndarray = field(init=False)
+    Ed: np.ndarray = field(init=False)
+
+    def __post_init__(self):
+        A = np.atleast_2d(np.asarray(self.A, dtype=np.float64))
+        B = np.asarray(self.B, dtype=np.float64)
+        if B.ndim == 1:
+            B = B.reshape(-1, 1)
+        n = A.shape[0]
+        if A.shape != (n, n):
+            raise ValueError(f"LinearModel: A must be square, got shape {A.shape}")
+        if B.ndim != 2 or B.shape[0] != n:
+            raise ValueError(f"LinearModel: B must have {n} rows, got shape {B.shape}")
+        E = np.zeros((n, 0)) if self.E is None else np.asarray(self.E, dtype=np.float64).reshape(n, -1)
+        bound = (
+            np.zeros(E.shape[1])
+            if self.disturbance_bound is None
+            else _as_vector("LinearModel disturbance_bound", self.disturbance_bound, E.shape[1])
+        )
+        if np.any(bound < 0):
+            raise ValueError(f"LinearModel: disturbance_bound must be >= 0, got {bound}")
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"LinearModel: dt must be a positive number of seconds, got {self.dt}")
+        for name, value in (("A", A), ("B", B), ("E", E)):
+            object.__setattr__(self, name, value)
+            value.setflags(write=False)
+        object.__setattr__(self, "disturbance_bound", bound)
+        Ad, Bd, Ed = zoh_discretize(A, B, E, float(self.dt))
+        for name, value in (("Ad", Ad), ("Bd", Bd), ("Ed", Ed)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @property
+    def state_dim(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def action_dim(self) -> int:
+        return self.B.shape[1]
+
+    def f(self, x: np.ndarray) -> np.ndarray:
+        """Drift ``f(x) = A x``."""
+        return self.A @ x
+
+    def g(self, x: np.ndarray) -> np.ndarray:
+        """Input matrix ``g(x) = B``."""
+        return self.B
+
+    def step(self, x: np.ndarray, u: np.ndarray, d: Optional[np.ndarray] = None) -> np.ndarray:
+        """Exact ZOH step ``Ad x + Bd u + Ed d``."""
+        x_next = self.Ad @ x + self.Bd @ np.atleast_1d(u)
+        if d is not None and self.Ed.shape[1]:
+            x_next = x_next + self.Ed @ np.atleast_1d(d)
+        return x_next
