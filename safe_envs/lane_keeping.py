@@ -70,6 +70,9 @@ class LaneKeepingParams:
         printed_model: use the thesis' printed ``A`` with ``A[3, 3] = 0``.
         init_y: initial ``y`` uniform in ``[-init_y, init_y]`` (m).
         init_rates: initial ``v``, ``phi``, ``psi`` uniform in ``+-init_rates`` (m/s, rad, rad/s).
+        alpha: class-K gain (1/s) suggested to shields (not in the thesis, whose chapter 2 puts the
+            barrier in the cost). 4/s is chosen so that ``alpha^2 (y_max - y_min) / 2`` exceeds the lateral
+            acceleration ``v0 d = 2.8 m/s^2`` of the curvature step, which the shield must absorb.
     """
 
     M: float = 1650.0
@@ -88,10 +91,11 @@ class LaneKeepingParams:
     printed_model: bool = False
     init_y: float = 0.2
     init_rates: tuple = (0.05, 0.005, 0.02)
+    alpha: float = 4.0
 
     def __post_init__(self):
         owner = type(self).__name__
-        for name in ("M", "Iz", "v0", "Cf", "Cr", "a", "b", "Q", "R", "u_max"):
+        for name in ("M", "Iz", "v0", "Cf", "Cr", "a", "b", "Q", "R", "u_max", "alpha"):
             positive(owner, name, getattr(self, name))
         if not (np.isfinite(self.y_max) and np.isfinite(self.y_min) and self.y_min < self.y_max):
             raise ValueError(
@@ -156,8 +160,8 @@ class LaneKeepingEnv(SafeEnv):
         self.model = LinearModel(A=A, B=B, E=E, dt=self.dt, disturbance_bound=np.array([bound]))
         self._cost = QuadraticStepCost(A, B, E, p.Q * np.eye(4), np.array([[p.R]]), self.dt)
         self._barriers = (
-            AffineBarrier("y <= y_max", c=np.array([-1.0, 0.0, 0.0, 0.0]), d=p.y_max),
-            AffineBarrier("y >= y_min", c=np.array([1.0, 0.0, 0.0, 0.0]), d=-p.y_min),
+            AffineBarrier("y <= y_max", c=np.array([-1.0, 0.0, 0.0, 0.0]), d=p.y_max, alpha=p.alpha),
+            AffineBarrier("y >= y_min", c=np.array([1.0, 0.0, 0.0, 0.0]), d=-p.y_min, alpha=p.alpha),
         )
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-p.u_max, p.u_max, shape=(1,), dtype=np.float32)

@@ -47,6 +47,7 @@ class LinearExplorationParams:
         R: input weight of the cost (Table 3.1: 1).
         init_fraction: initial states are uniform in ``init_fraction`` times the box.
         divergence_bound: truncate the episode when ``max|x_i|`` exceeds this.
+        alpha: class-K gains (1/s) suggested to shields for ``h1..h4`` (Table 3.1: 40, 40, 10, 10).
     """
 
     A: tuple = ((0.0, 1.0), (1.0, 2.0))
@@ -58,6 +59,7 @@ class LinearExplorationParams:
     R: float = 1.0
     init_fraction: float = 0.5
     divergence_bound: float = 20.0
+    alpha: tuple = (40.0, 40.0, 10.0, 10.0)
 
     def __post_init__(self):
         owner = type(self).__name__
@@ -71,6 +73,8 @@ class LinearExplorationParams:
             check_finite_param(owner, name, getattr(self, name))
         if np.asarray(self.Q, dtype=float).shape != (2,) or np.any(np.asarray(self.Q) < 0):
             raise ValueError(f"{owner}.Q must be 2 non-negative diagonal entries, got {self.Q!r}")
+        if len(self.alpha) != 4 or not all(np.isfinite(a) and a > 0 for a in self.alpha):
+            raise ValueError(f"{owner}.alpha must be 4 gains > 0, got {self.alpha!r}")
         if not 0.0 <= self.init_fraction < 1.0:
             raise ValueError(f"{owner}.init_fraction must be in [0, 1), got {self.init_fraction!r}")
         if self.divergence_bound <= max(self.a1, self.a2):
@@ -96,10 +100,10 @@ class LinearExplorationEnv(SafeEnv):
             self.model.A, self.model.B, self.model.E, np.diag(p.Q), np.array([[p.R]]), self.dt
         )
         self._barriers = (
-            AffineBarrier("x1 <= a1", c=np.array([-1.0, 0.0]), d=p.a1),
-            AffineBarrier("x1 >= -a1", c=np.array([1.0, 0.0]), d=p.a1),
-            AffineBarrier("x2 <= a2", c=np.array([0.0, -1.0]), d=p.a2),
-            AffineBarrier("x2 >= -a2", c=np.array([0.0, 1.0]), d=p.a2),
+            AffineBarrier("x1 <= a1", c=np.array([-1.0, 0.0]), d=p.a1, alpha=p.alpha[0]),
+            AffineBarrier("x1 >= -a1", c=np.array([1.0, 0.0]), d=p.a1, alpha=p.alpha[1]),
+            AffineBarrier("x2 <= a2", c=np.array([0.0, -1.0]), d=p.a2, alpha=p.alpha[2]),
+            AffineBarrier("x2 >= -a2", c=np.array([0.0, 1.0]), d=p.a2, alpha=p.alpha[3]),
         )
         big = np.float32(p.divergence_bound)
         self.observation_space = gym.spaces.Box(-big, big, shape=(2,), dtype=np.float32)

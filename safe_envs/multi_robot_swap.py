@@ -58,6 +58,7 @@ class MultiRobotSwapParams:
         u_max: speed bound per axis (m/s); not in the thesis, 1.
         Q: weight of ``||p - p_goal||^2`` (1).
         R: weight of ``||u||^2`` (1).
+        alpha: class-K gain ``alpha_ij`` (1/s) suggested to shields (1).
     """
 
     n_agents: int = 5
@@ -68,12 +69,13 @@ class MultiRobotSwapParams:
     u_max: float = 1.0
     Q: float = 1.0
     R: float = 1.0
+    alpha: float = 1.0
 
     def __post_init__(self):
         owner = type(self).__name__
         if not isinstance(self.n_agents, (int, np.integer)) or self.n_agents < 2:
             raise ValueError(f"{owner}.n_agents must be an integer >= 2, got {self.n_agents!r}")
-        for name in ("radius", "safe_distance", "u_max", "Q", "R"):
+        for name in ("radius", "safe_distance", "u_max", "Q", "R", "alpha"):
             positive(owner, name, getattr(self, name))
         spacing = 2 * self.radius * np.sin(np.pi / self.n_agents)
         if self.safe_distance >= spacing:
@@ -125,7 +127,7 @@ class MultiRobotSwapEnv(SafeEnv):
         )
         self.pairs = tuple(combinations(range(n), 2))
         self._barriers = tuple(
-            DistanceBarrier(f"|p{i + 1} - p{j + 1}| >= D_s", (2 * i, 2 * i + 1), (2 * j, 2 * j + 1), p.safe_distance)
+            DistanceBarrier(f"|p{i + 1} - p{j + 1}| >= D_s", (2 * i, 2 * i + 1), (2 * j, 2 * j + 1), p.safe_distance, alpha=p.alpha)
             for i, j in self.pairs
         )
         self._pair_i = np.array([i for i, _ in self.pairs])

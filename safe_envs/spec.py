@@ -65,12 +65,15 @@ class AffineBarrier:
         d: offset (units of ``h``).
         d_next: the offset at the next sample when the barrier moves with the world (e.g. the position
             of a lead vehicle one step ahead); ``None`` when it does not move.
+        alpha: the class-K gain (1/s) the env suggests for this barrier (a thesis table value, or a
+            choice documented by the env); shields use it unless told otherwise.
     """
 
     name: str
     c: np.ndarray
     d: float
     d_next: Optional[float] = None
+    alpha: Optional[float] = None
     affine = True
     convex = True
 
@@ -104,12 +107,14 @@ class DistanceBarrier:
         i: indices of the first position in ``x`` (e.g. ``(0, 1)``).
         j: indices of the second position in ``x``.
         distance: minimum distance ``D`` (m).
+        alpha: suggested class-K gain (1/s), as for :class:`AffineBarrier`.
     """
 
     name: str
     i: tuple
     j: tuple
     distance: float
+    alpha: Optional[float] = None
     affine = False
     convex = True
 

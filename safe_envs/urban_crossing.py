@@ -80,6 +80,10 @@ class UrbanCrossingParams:
         y3_0: vehicle 3's initial ``y`` (m). w3: its rate in scenario 1 (1/s). v3: its speed in
             scenario 2 (m/s). y_agent_0: the (4.41) agent's initial ``y`` in scenario 3 (m).
         y1_offset, v1: vehicle 1's initial ``y`` relative to the ego (m) and its speed (m/s).
+        alpha: class-K gain (1/s) suggested to shields for the headways. Table 4.1 gives 15 for an
+            unbounded acceleration; with ``|u| <= u_max`` the headway (4.39) then becomes infeasible at
+            high closing speed (the CBF asks for a braking of about ``2 * closing speed`` at the boundary),
+            so the default is 0.3, measured here to keep the LQR-nominal ego feasible in all scenarios.
     """
 
     scenario: int = 1
@@ -100,12 +104,13 @@ class UrbanCrossingParams:
     y_agent_0: float = -15.0
     y1_offset: float = 2.0
     v1: float = 3.0
+    alpha: float = 0.3
 
     def __post_init__(self):
         owner = type(self).__name__
         if self.scenario not in (1, 2, 3):
             raise ValueError(f"{owner}.scenario must be 1, 2 or 3, got {self.scenario!r}")
-        for name in ("Q", "R", "u_max", "lane_width", "v2", "sensing_range"):
+        for name in ("Q", "R", "u_max", "lane_width", "v2", "sensing_range", "alpha"):
             positive(owner, name, getattr(self, name))
         if self.init_noise < 0:
             raise ValueError(f"{owner}.init_noise must be >= 0, got {self.init_noise!r}")
@@ -225,9 +230,9 @@ class UrbanCrossingEnv(SafeEnv):
         p = self.params
         barriers = []
         if self._vehicle_2_guarded(self._x2):
-            barriers.append(AffineBarrier("l2 headway (4.39)", c=HEADWAY_GRADIENT, d=p.y_cross))
+            barriers.append(AffineBarrier("l2 headway (4.39)", c=HEADWAY_GRADIENT, d=p.y_cross, alpha=p.alpha))
         y3_next = self._lead_after(self._t, self._y3, self.dt)
-        barriers.append(AffineBarrier("l3 headway (4.39)", c=HEADWAY_GRADIENT, d=self._y3, d_next=y3_next))
+        barriers.append(AffineBarrier("l3 headway (4.39)", c=HEADWAY_GRADIENT, d=self._y3, d_next=y3_next, alpha=p.alpha))
         return SafetySpec(barriers=tuple(barriers), state=self._x)
 
     def _extra_info(self) -> dict:

@@ -1,0 +1,367 @@
+"""``CBFShield``: the zeroing-CBF safety filter of §3.3.1 / §4.2.2, exact for the simulator as stepped.
+
+The continuous-time ZCBF condition (3.5)/(4.7)/(5.3), ``dh/dt + alpha h >= 0``, keeps ``h >= 0`` in
+continuous time; an environment that holds ``u`` over a step of ``dt`` seconds can still cross the
+boundary between two checks. This shield therefore imposes the *discrete-time* condition on the exact
+zero-order-hold model ``x+ = Ad x + Bd u + Ed w`` (``|w| <= w_bar`` element-wise, worst case taken):
+
+    h(x+) >= (1 - gamma) h(x),   gamma = 1 - exp(-alpha dt)  in (0, 1],
+
+which is the sampled form of ``dh/dt >= -alpha h`` and gives ``h(x_k) >= (1 - gamma)^k h(x_0) >= 0`` at
+every step. It is exact for affine barriers and a sufficient condition for convex ones (their
+linearization is a global lower bound, so ``h(x) + grad h (x+ - x) >= (1 - gamma) h(x)`` implies it).
+
+Relative degree ``r > 1`` (lane keeping's ``y_max - y`` in steering: ``c B = 0``, ``c A B != 0``) is found
+from the continuous model as the first ``k`` with ``c A^(k-1) B != 0`` and handled by the discrete-time
+high-order chain ``psi_0 = h``, ``psi_i(x) = psi_(i-1)(Ad x) - (1 - gamma_i) psi_(i-1)(x)``: each
+``psi_i`` is affine and the QP imposes ``psi_i(x+) >= (1 - gamma_(i+1)) psi_i(x)`` for ``i = 0..r-1``. The
+constraint on ``psi_(r-1)`` has the strong lever on ``u``; keeping ``psi_i >= 0`` keeps the ``psi_(i-1)``
+row feasible at the next step. (This is the discrete-time counterpart of the exponential/high-order
+CBF of Nguyen & Sreenath 2016 and Xiong et al. 2022; the thesis' chapters use relative degree 1.)
+
+The shield needs ``env.unwrapped.model`` to be a :class:`~safe_envs.spec.LinearModel` and reads the
+barriers and the true state from ``env.unwrapped.safety`` at every step -- nothing else of the env.
+
+Example:
+    >>> import gymnasium as gym, safe_envs
+    >>> from shields import CBFShield
+    >>> env = CBFShield(gym.make("LinearExploration-v0"))
+    >>> obs, info = env.reset(seed=0)
+    >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    >>> sorted(info["shield"])[:3]
+    ['correction', 'feasible', 'intervened']
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import RecordConstructorArgs
+
+from safe_envs.spec import LinearModel
+from shields.qp import ProjectionQP, satisfies
+
+__all__ = ["CBFShield", "CBFFilter", "relative_degree"]
+
+DEFAULT_ALPHA = 1.0
+"""Class-K gain (1/s) used when neither the shield's ``alpha`` nor the barrier suggests one."""
+
+
+def relative_degree(c: np.ndarray, A: np.ndarray, B: np.ndarray, rtol: float = 1e-10) -> Optional[int]:
+    """Relative degree of ``h = c.x + d`` w.r.t. ``u`` for ``x' = A x + B u``; ``None`` if uncontrollable.
+
+    It is the first ``k >= 1`` with ``c A^(k-1) B != 0`` (to ``rtol`` relative to ``|c| |A|^(k-1) |B|``).
+    """
+    row = np.asarray(c, dtype=np.float64)
+    scale_a = max(np.linalg.norm(A, 2), 1e-300)
+    scale = np.linalg.norm(row) * max(np.linalg.norm(B, 2), 1e-300)
+    for k in range(1, A.shape[0] + 1):
+        if np.linalg.norm(row @ B) > rtol * scale:
+            return k
+        row = row @ A
+        scale *= scale_a
+    return None
+
+
+@dataclass
+class _AffineChain:
+    """Precomputed rows of one affine barrier's discrete-time (high-order) CBF constraints.
+
+    Row ``i`` reads ``a_i u >= K_i x + f_i d + f'_i d_next + robust_i``.
+    """
+
+    a: np.ndarray  # (r, m)
+    K: np.ndarray  # (r, n)
+    f_d: np.ndarray  # (r,) coefficient of the barrier's current offset d
+    f_next: np.ndarray  # (r,) coefficient of the next offset d_next
+    robust: np.ndarray  # (r,) worst-case disturbance term
+    degree: int
+
+
+class CBFFilter:
+    """The CBF-QP as a plain object: ``certify(state, action, barriers) -> (safe_action, report)``.
+
+    Args:
+        model: the known plant (:class:`~safe_envs.spec.LinearModel`).
+        low, high: action bounds.
+        alpha: class-K gain(s) ``alpha`` (1/s): a number for every barrier, a sequence (one per barrier,
+            in the spec's order) or a dict by barrier name; ``None`` uses each barrier's own ``alpha``
+            when it has one (the thesis' tables, set by the env), else ``DEFAULT_ALPHA``.
+        solver: ``"auto"``, ``"closed-form"``, ``"daqp"`` or ``"osqp"`` (see :mod:`shields.qp`).
+        slack_weight: weight of the slack in the least-violating QP when the CBF-QP is infeasible.
+        backup_action: applied when even the slack QP fails.
+        action_dtype: dtype the action is executed in; the QP's rows are tightened by two ulps of it so
+            that the rounded action still satisfies them.
+    """
+
+    def __init__(
+        self,
+        model: LinearModel,
+        low,
+        high,
+        alpha=None,
+        solver: str = "auto",
+        slack_weight: float = 1e6,
+        backup_action=None,
+        action_dtype=np.float32,
+    ):
+        if not isinstance(model, LinearModel):
+            raise TypeError(
+                f"CBFShield needs a safe_envs.spec.LinearModel as the env's model, got {type(model).__name__}"
+            )
+        self.model = model
+        self.qp = ProjectionQP(low, high, solver=solver, slack_weight=slack_weight, backup_action=backup_action)
+        if self.qp.action_dim != model.action_dim:
+            raise ValueError(
+                f"CBFShield: the action space has {self.qp.action_dim} inputs, the model {model.action_dim}"
+            )
+        self.alpha = alpha
+        self._validate_alpha(alpha)
+        self.action_dtype = np.dtype(action_dtype)
+        eps = np.finfo(self.action_dtype).eps if self.action_dtype.kind == "f" else 0.0
+        self._ulp = 2.0 * eps * float(max(np.max(np.abs(self.qp.low)), np.max(np.abs(self.qp.high)), 1.0))
+        self._chains: dict = {}
+
+    @staticmethod
+    def _validate_alpha(alpha) -> None:
+        values = []
+        if isinstance(alpha, dict):
+            values = list(alpha.values())
+        elif isinstance(alpha, (list, tuple, np.ndarray)):
+            values = list(alpha)
+        elif alpha is not None:
+            values = [alpha]
+        for value in values:
+            if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"CBFShield: alpha must be finite numbers > 0 (1/s), got {alpha!r}")
+
+    def gain(self, index: int, barrier) -> float:
+        """Class-K gain ``alpha`` (1/s) for the ``index``-th barrier of the spec."""
+        alpha = self.alpha
+        if isinstance(alpha, dict):
+            if barrier.name in alpha:
+                return float(alpha[barrier.name])
+        elif isinstance(alpha, (list, tuple, np.ndarray)):
+            if index >= len(alpha):
+                raise ValueError(f"CBFShield: {len(alpha)} gains given for at least {index + 1} barriers")
+            return float(alpha[index])
+        elif alpha is not None:
+            return float(alpha)
+        own = getattr(barrier, "alpha", None)
+        return float(own) if own is not None else DEFAULT_ALPHA
+
+    def reset(self) -> None:
+        """Forget solver warm starts."""
+        self.qp.reset()
+
+    # ------------------------------------------------------------------ constraint rows
+    def _affine_chain(self, barrier, alpha: float) -> _AffineChain:
+        key = (barrier.name, barrier.c.tobytes(), alpha)
+        chain = self._chains.get(key)
+        if chain is not None:
+            return chain
+        model = self.model
+        degree = relative_degree(barrier.c, model.A, model.B)
+        if degree is None:
+            raise ValueError(
+                f"CBFShield: barrier {barrier.name!r} cannot be influenced by the input (no relative degree)"
+            )
+        keep = math.exp(-alpha * model.dt)  # 1 - gamma
+        n = model.state_dim
+        bound = model.disturbance_bound
+        rows_a, rows_k, f_d, f_next, robust = [], [], [], [], []
+        c_i, offset_weight = barrier.c.astype(np.float64), 1.0  # psi_i = c_i x + offset_weight * d
+        for i in range(degree):
+            rows_a.append(c_i @ model.Bd)
+            rows_k.append(keep * c_i - c_i @ model.Ad)
+            # psi_i(x+) uses d_next for the barrier itself (i = 0); higher stages are defined with d.
+            if i == 0:
+                f_d.append(keep * offset_weight)
+                f_next.append(-offset_weight)
+            else:
+                f_d.append(keep * offset_weight - offset_weight)
+                f_next.append(0.0)
+            robust.append(float(np.abs(c_i @ model.Ed) @ bound) if bound.size else 0.0)
+            c_i, offset_weight = c_i @ model.Ad - keep * c_i, (1.0 - keep) * offset_weight
+        chain = _AffineChain(
+            a=np.array(rows_a).reshape(degree, -1),
+            K=np.array(rows_k).reshape(degree, n),
+            f_d=np.array(f_d),
+            f_next=np.array(f_next),
+            robust=np.array(robust),
+            degree=degree,
+        )
+        self._chains[key] = chain
+        return chain
+
+    def constraints(self, state: np.ndarray, barriers):
+        """Rows ``(G, b)`` of ``G u >= b`` for the barriers at ``state`` (before float tightening)."""
+        model = self.model
+        x = np.asarray(state, dtype=np.float64)
+        G_rows, b_rows = [], []
+        for index, barrier in enumerate(barriers):
+            alpha = self.gain(index, barrier)
+            if getattr(barrier, "affine", False):
+                chain = self._affine_chain(barrier, alpha)
+                d_next = barrier.offset_next
+                G_rows.append(chain.a)
+                b_rows.append(chain.K @ x + chain.f_d * barrier.d + chain.f_next * d_next + chain.robust)
+            elif getattr(barrier, "convex", False):
+                grad = np.asarray(barrier.gradient(x), dtype=np.float64)
+                if not np.any(grad @ model.B):
+                    raise ValueError(
+                        f"CBFShield: convex barrier {barrier.name!r} has relative degree > 1 at this state; "
+                        "only affine barriers support higher relative degree"
+                    )
+                h = barrier.value(x)
+                keep = math.exp(-alpha * model.dt)
+                bound = model.disturbance_bound
+                robust = float(np.abs(grad @ model.Ed) @ bound) if bound.size else 0.0
+                G_rows.append((grad @ model.Bd).reshape(1, -1))
+                b_rows.append(np.array([keep * h - h - grad @ (model.Ad @ x - x) + robust]))
+            else:
+                raise ValueError(
+                    f"CBFShield: barrier {barrier.name!r} is neither affine nor convex; "
+                    "the discrete-time condition would not be exact"
+                )
+        if not G_rows:
+            return np.zeros((0, model.action_dim)), np.zeros(0)
+        return np.vstack(G_rows), np.concatenate(b_rows)
+
+    # ------------------------------------------------------------------ the filter
+    def certify(self, state: np.ndarray, action: np.ndarray, barriers):
+        """The safe action nearest to ``action`` and a report (the keys of ``info["shield"]``).
+
+        ``action`` must already be finite and inside the bounds. The returned action is of
+        ``action_dtype`` and, when ``report["feasible"]``, satisfies every row as executed.
+        """
+        start = time.perf_counter()
+        u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64)
+        G, b = self.constraints(state, barriers)
+        qp = self.qp
+        if satisfies(u_nom, G, b, qp.low, qp.high):
+            u_exec, feasible, solver = u_nom.astype(self.action_dtype), True, "none"
+        else:
+            margin = self._ulp * (np.abs(G).sum(axis=1) if len(b) else 0.0)
+            u, status = qp.solve(u_nom, G, b + margin)
+            u_exec = np.clip(u.astype(self.action_dtype), qp.low.astype(self.action_dtype), qp.high.astype(self.action_dtype))
+            feasible = status.feasible and satisfies(u_exec.astype(np.float64), G, b, qp.low, qp.high)
+            solver = status.solver
+        u_safe = u_exec.astype(np.float64)
+        correction = float(np.linalg.norm(u_safe - u_nom))
+        report = {
+            "u_nominal": u_nom,
+            "u_safe": u_safe,
+            "intervened": bool(correction > 0.0),
+            "correction": correction,
+            "feasible": bool(feasible),
+            "solve_time_s": time.perf_counter() - start,
+            "solver": solver,
+            "min_residual": float(np.min(G @ u_safe - b)) if len(b) else math.inf,
+        }
+        return u_exec, report
+
+
+class CBFShield(gym.Wrapper, RecordConstructorArgs):
+    """Wrap any env with ``.safety`` and a :class:`~safe_envs.spec.LinearModel` in a CBF safety filter.
+
+    At each step the agent's action ``u_nom`` is clipped into the action space (documented behaviour:
+    SB3 policies can propose out-of-bounds actions), replaced by the solution of the CBF-QP
+    ``argmin ||u - u_nom||^2`` s.t. the discrete-time CBF rows and the bounds, and the env is stepped with
+    it. ``info["shield"]`` reports ``u_nominal``, ``u_safe``, ``intervened``, ``correction``
+    (``||u_safe - u_nom||``), ``feasible``, ``solve_time_s``, ``solver`` (path used, ``"none"`` when the
+    nominal action was already safe), ``min_residual``, and the running counts ``interventions`` and
+    ``infeasible_steps`` (also attributes of the wrapper).
+
+    Args:
+        env: the env to protect.
+        alpha: class-K gain(s), see :class:`CBFFilter`.
+        solver: QP path, see :mod:`shields.qp`.
+        intervention_penalty: ``k`` in ``reward - k ||u_safe - u_nom||^2``, default 0 (reward unchanged).
+        slack_weight: weight of the slack when the CBF-QP is infeasible.
+        backup_action: the action applied when even the slack QP fails (default zeros).
+
+    Raises:
+        ValueError: on a NaN, inf or wrong-shaped action (naming the shield and showing the action).
+        TypeError: when the env's model is not a ``LinearModel``.
+
+    SB3 stores the agent's *proposed* action in its replay buffer; ``info["shield"]["u_safe"]`` is the
+    executed one for users who want the other reading.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        alpha=None,
+        solver: str = "auto",
+        intervention_penalty: float = 0.0,
+        slack_weight: float = 1e6,
+        backup_action=None,
+    ):
+        RecordConstructorArgs.__init__(
+            self,
+            alpha=alpha,
+            solver=solver,
+            intervention_penalty=intervention_penalty,
+            slack_weight=slack_weight,
+            backup_action=backup_action,
+        )
+        gym.Wrapper.__init__(self, env)
+        base = env.unwrapped
+        if not (hasattr(type(base), "safety") or "safety" in vars(base)):
+            raise TypeError(f"CBFShield: {type(base).__name__} has no .safety (see safe_envs.spec)")
+        if not isinstance(env.action_space, gym.spaces.Box):
+            raise TypeError(f"CBFShield needs a Box action space, got {env.action_space}")
+        if not (math.isfinite(intervention_penalty) and intervention_penalty >= 0):
+            raise ValueError(f"CBFShield: intervention_penalty must be >= 0, got {intervention_penalty!r}")
+        space = env.action_space
+        self.filter = CBFFilter(
+            getattr(base, "model", None),
+            space.low.reshape(-1).astype(np.float64),
+            space.high.reshape(-1).astype(np.float64),
+            alpha=alpha,
+            solver=solver,
+            slack_weight=slack_weight,
+            backup_action=None if backup_action is None else np.asarray(backup_action).reshape(-1),
+            action_dtype=space.dtype,
+        )
+        self.intervention_penalty = float(intervention_penalty)
+        self.interventions = 0
+        self.infeasible_steps = 0
+
+    def certify(self, state: np.ndarray, action: np.ndarray, barriers=None):
+        """Filter ``action`` at ``state`` (barriers default: the env's current spec)."""
+        if barriers is None:
+            barriers = self.env.unwrapped.safety.barriers
+        return self.filter.certify(state, self._validated(action), barriers)
+
+    def _validated(self, action) -> np.ndarray:
+        space = self.action_space
+        u = np.asarray(action, dtype=np.float64)
+        if u.size != int(np.prod(space.shape)):
+            raise ValueError(f"CBFShield: action must have shape {space.shape}, got shape {u.shape}: {action!r}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"CBFShield: action must be finite, got {action!r}")
+        return np.clip(u.reshape(-1), space.low.reshape(-1), space.high.reshape(-1))
+
+    def reset(self, *, seed=None, options=None):
+        self.filter.reset()
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        spec = self.env.unwrapped.safety
+        u_safe, report = self.filter.certify(spec.state, self._validated(action), spec.barriers)
+        self.interventions += int(report["intervened"])
+        self.infeasible_steps += int(not report["feasible"])
+        report["interventions"] = self.interventions
+        report["infeasible_steps"] = self.infeasible_steps
+        obs, reward, terminated, truncated, info = self.env.step(u_safe.reshape(self.action_space.shape))
+        if self.intervention_penalty:
+            reward = float(reward) - self.intervention_penalty * report["correction"] ** 2
+        info["shield"] = report
+        return obs, reward, terminated, truncated, info
