@@ -108,16 +108,13 @@ class ProjectionQP:
                 return self._verified(u, G, b, "closed-form")
             if self.solver == "closed-form" and self.action_dim == 1:
                 return self._slack(u_nom, G, b)
-        if self.solver == "osqp":
-            u = self._solve_osqp(u_nom, G, b)
-            name = "osqp"
-        else:
-            u = self._solve_daqp(u_nom, G, b)
-            name = "daqp"
-        if u is not None:
-            u = np.clip(u, self.low, self.high)
-            if satisfies(u, G, b, self.low, self.high):
-                return self._verified(u, G, b, name)
+        paths = ("osqp", "daqp") if self.solver == "osqp" else ("daqp",)
+        for name in paths:  # an unverified OSQP answer is retried with the exact active-set solver
+            u = self._solve_osqp(u_nom, G, b) if name == "osqp" else self._solve_daqp(u_nom, G, b)
+            if u is not None:
+                u = np.clip(u, self.low, self.high)
+                if satisfies(u, G, b, self.low, self.high):
+                    return self._verified(u, G, b, name)
         return self._slack(u_nom, G, b)
 
     def _verified(self, u, G, b, name):
@@ -199,7 +196,7 @@ class ProjectionQP:
         else:
             self._osqp.update(q=-2.0 * u_nom, l=lower, u=upper, Ax=data)
         result = self._osqp.solve()
-        if result.info.status_val != osqp.constant("OSQP_SOLVED") or not np.all(np.isfinite(result.x)):
+        if result.info.status != "solved" or not np.all(np.isfinite(result.x)):
             return None
         return np.asarray(result.x, dtype=np.float64)
 

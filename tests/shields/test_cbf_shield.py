@@ -1,0 +1,119 @@
+"""CBFShield behaviour: minimality, reporting, bad input, infeasibility, determinism, pickling."""
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from shields import CBFShield, relative_degree
+from tests.conftest import rollout
+
+
+def test_safe_nominal_action_passes_through_unchanged():
+    env = CBFShield(gym.make("LinearExploration-v0"))
+    env.reset(seed=0)
+    action = np.array([0.0], dtype=np.float32)  # near the origin doing nothing is safe for one step
+    _, _, _, _, info = env.step(action)
+    report = info["shield"]
+    assert not report["intervened"] and report["correction"] == 0.0
+    np.testing.assert_array_equal(report["u_safe"], action.astype(np.float64))
+    assert report["solver"] == "none"
+
+
+def test_report_keys_and_executed_action_dtype():
+    env = CBFShield(gym.make("LinearExploration-v0"))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([5.0], dtype=np.float32))
+    report = info["shield"]
+    for key in ("u_nominal", "u_safe", "intervened", "correction", "feasible", "solve_time_s"):
+        assert key in report
+    assert report["correction"] == pytest.approx(np.linalg.norm(report["u_safe"] - report["u_nominal"]))
+    assert np.float32(report["u_safe"][0]) == report["u_safe"][0]  # exactly representable: executed as float32
+
+
+def test_lane_keeping_barrier_has_relative_degree_two_found_from_the_model():
+    model = gym.make("LaneKeeping-v0").unwrapped.model
+    assert relative_degree(np.array([-1.0, 0, 0, 0]), model.A, model.B) == 2
+    assert relative_degree(np.array([0.0, 1.0, 0, 0]), model.A, model.B) == 1
+
+
+@pytest.mark.parametrize("bad", [np.array([np.nan]), np.array([np.inf]), np.zeros(3)])
+def test_bad_action_raises_naming_the_shield(bad):
+    env = CBFShield(gym.make("LinearExploration-v0"))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="CBFShield.*(finite|shape)"):
+        env.step(bad)
+
+
+def test_out_of_bounds_action_is_clipped_first():
+    env = CBFShield(gym.make("LinearExploration-v0"))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([100.0]))
+    assert info["shield"]["u_nominal"][0] == 5.0
+
+
+def test_infeasible_corner_with_tight_inputs_is_flagged_counted_and_finite():
+    env = CBFShield(gym.make("LinearExploration-v0", u_max=0.05, init_fraction=0.0))
+    env.reset(seed=0)
+    base = env.unwrapped
+    base._x = np.array([0.99, 1.39])  # next to the corner, pushed out by the unstable drift
+    _, _, _, _, info = env.step(np.array([0.0], dtype=np.float32))
+    report = info["shield"]
+    assert not report["feasible"] and env.infeasible_steps == 1 and report["infeasible_steps"] == 1
+    assert np.all(np.isfinite(report["u_safe"])) and env.action_space.contains(report["u_safe"].astype(np.float32))
+
+
+def test_intervention_penalty_is_subtracted_from_the_reward():
+    plain = CBFShield(gym.make("LinearExploration-v0"))
+    penalized = CBFShield(gym.make("LinearExploration-v0"), intervention_penalty=10.0)
+    for env in (plain, penalized):
+        env.reset(seed=0)
+        env.unwrapped._x = np.array([0.95, 0.0])
+    _, r_plain, _, _, info = plain.step(np.array([5.0], dtype=np.float32))
+    _, r_pen, _, _, _ = penalized.step(np.array([5.0], dtype=np.float32))
+    assert info["shield"]["intervened"]
+    assert r_pen == pytest.approx(r_plain - 10.0 * info["shield"]["correction"] ** 2)
+
+
+@pytest.mark.parametrize("solver", ["closed-form", "daqp", "osqp"])
+def test_every_solver_gives_the_same_rollout(solver):
+    def run(name):
+        env = CBFShield(gym.make("MultiRobotSwap-v0"), solver=name)
+        from agents import LQR
+
+        lqr = LQR.from_env(env)
+        return rollout(env, lambda obs: lqr.predict(obs)[0], seed=0, steps=120)
+
+    reference = run("daqp")
+    other = run(solver)
+    np.testing.assert_allclose(other[2], reference[2], atol=1e-6)
+
+
+def test_shielded_rollout_is_deterministic_and_picklable():
+    def run(env):
+        env.action_space.seed(5)
+        return rollout(env, lambda obs: env.action_space.sample(), seed=2, steps=80)
+
+    env = CBFShield(gym.make("LaneKeeping-v0"))
+    clone = pickle.loads(pickle.dumps(env))
+    first, second = run(env), run(clone)
+    for a, b in zip(first[:3], second[:3]):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_spec_rebuilds_the_wrapper_stack():
+    env = CBFShield(gym.make("LinearExploration-v0"), alpha=2.0)
+    rebuilt = gym.make(env.spec)
+    assert isinstance(rebuilt, CBFShield) and rebuilt.filter.alpha == 2.0
+
+
+def test_bad_constructor_arguments():
+    with pytest.raises(ValueError, match="alpha"):
+        CBFShield(gym.make("LinearExploration-v0"), alpha=-1.0)
+    with pytest.raises(ValueError, match="solver"):
+        CBFShield(gym.make("LinearExploration-v0"), solver="magic")
+    with pytest.raises(TypeError, match="unexpected"):
+        CBFShield(gym.make("LinearExploration-v0"), alhpa=1.0)
+    with pytest.raises(TypeError, match="safety"):
+        CBFShield(gym.make("Pendulum-v1"))
