@@ -6,7 +6,6 @@
 """
 
 from shields.barrier_cost import BarrierCost, barrier_cost
-from shields.callbacks import ShieldLoggerCallback
 from shields.cbf import CBFFilter, CBFShield, relative_degree
 from shields.qp import ProjectionQP
 
@@ -19,3 +18,12 @@ __all__ = [
     "barrier_cost",
     "relative_degree",
 ]
+
+
+def __getattr__(name):
+    """Import ``ShieldLoggerCallback`` lazily: it needs stable-baselines3, the shields do not."""
+    if name == "ShieldLoggerCallback":
+        from shields.callbacks import ShieldLoggerCallback
+
+        return ShieldLoggerCallback
+    raise AttributeError(f"module 'shields' has no attribute {name!r}")
