@@ -51,7 +51,8 @@ class BarrierCost(gym.Wrapper, RecordConstructorArgs):
         gamma: one ``gamma > 0`` for every barrier or one per barrier (Table 2.1: ``(0.95, 2)``).
         cap: value of ``B_gamma`` at ``h <= 0`` (finite, so no agent ever sees inf).
 
-    ``info["barrier_cost"]`` is the term subtracted this step.
+    ``info["barrier_cost"]`` is the term subtracted this step; ``info["env_reward"]`` is the env's own
+    reward before any wrapper changed it (set by the innermost shaping wrapper).
     """
 
     def __init__(self, env: gym.Env, gamma=1.0, cap: float = 50.0):
@@ -68,6 +69,7 @@ class BarrierCost(gym.Wrapper, RecordConstructorArgs):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
+        info.setdefault("env_reward", float(reward))
         h = np.asarray(info["h"], dtype=np.float64)
         if self.gamma.size not in (1, h.size):
             raise ValueError(f"BarrierCost: {self.gamma.size} gammas for {h.size} barriers")

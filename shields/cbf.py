@@ -276,7 +276,8 @@ class CBFShield(gym.Wrapper, RecordConstructorArgs):
     it. ``info["shield"]`` reports ``u_nominal``, ``u_safe``, ``intervened``, ``correction``
     (``||u_safe - u_nom||``), ``feasible``, ``solve_time_s``, ``solver`` (path used, ``"none"`` when the
     nominal action was already safe), ``min_residual``, and the running counts ``interventions`` and
-    ``infeasible_steps`` (also attributes of the wrapper).
+    ``infeasible_steps`` (also attributes of the wrapper). ``info["env_reward"]`` is the env's own reward,
+    before the intervention penalty (or any outer reward shaping).
 
     Args:
         env: the env to protect.
@@ -361,6 +362,7 @@ class CBFShield(gym.Wrapper, RecordConstructorArgs):
         report["interventions"] = self.interventions
         report["infeasible_steps"] = self.infeasible_steps
         obs, reward, terminated, truncated, info = self.env.step(u_safe.reshape(self.action_space.shape))
+        info.setdefault("env_reward", float(reward))
         if self.intervention_penalty:
             reward = float(reward) - self.intervention_penalty * report["correction"] ** 2
         info["shield"] = report

@@ -1,0 +1,253 @@
+"""``safeshield``: the command line of the shielded-versus-unshielded comparison.
+
+Subcommands:
+
+* ``safeshield compare``: train an SB3 algorithm with and without shields over seeds; write CSVs,
+  TensorBoard logs, models, ``summary.csv``, plots; print the summary table.
+* ``safeshield evaluate MODEL``: evaluate a saved SB3 model (``.zip``) or an ``agents`` controller by name
+  (``lqr``), with or without a shield.
+* ``safeshield plot DIR``: redraw the plots and the table of ``DIR`` from its CSV files.
+
+Exit codes: 0 success, 1 some runs failed, 2 bad arguments (one line on stderr), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from shields.experiments.hyperparams import ALGORITHMS, STEPS, HyperparameterError, parse_assignments
+from shields.registry import SHIELDS
+
+__all__ = ["build_parser", "main"]
+
+EXIT_FAILED_RUNS, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
+
+
+class UsageError(Exception):
+    """Bad command-line input: reported in one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    value = int(text) if text.lstrip("-").isdigit() else None
+    if value is None or value < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}")
+    return value
+
+
+def _shield_list(text: str) -> tuple:
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    unknown = [name for name in names if name not in SHIELDS]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown shield {', '.join(unknown) or text!r}; choose from {', '.join(SHIELDS)}")
+    return names
+
+
+def _add_env_options(parser) -> None:
+    parser.add_argument("--env", default="LaneKeeping-v0", metavar="ID",
+                        help="Gymnasium env id; safe_envs ids need no prefix, others as 'module:Id' (default: %(default)s)")
+    parser.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE",
+                        help="env constructor argument, a Python literal (repeatable), e.g. --env-kwarg dt=0.02")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    shields_help = "; ".join(f"{name}: {entry.summary}" for name, entry in SHIELDS.items())
+    parser = _Parser(prog="safeshield", description=__doc__.split("\n\n")[0],
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="COMMAND")
+
+    compare = commands.add_parser(
+        "compare", help="train with and without a shield over seeds; table, CSVs and plots",
+        description="Train the same SB3 algorithm without a shield and with each --shield, for every seed; "
+                    "evaluate each final policy as it was trained (with its shield); write per-episode CSVs, "
+                    "TensorBoard logs, models, summary.csv and plots under --out; print the summary table. "
+                    "Re-running the same command skips finished runs.")
+    _add_env_options(compare)
+    compare.add_argument("--algo", default="PPO", choices=ALGORITHMS, help="SB3 algorithm (default: %(default)s)")
+    compare.add_argument("--shield", type=_shield_list, default=("cbf",), metavar="NAME[,NAME]",
+                         help=f"shield(s) to compare with the unshielded baseline (default: cbf). {shields_help}")
+    compare.add_argument("--seeds", type=_count, default=3, help="number of seeds per shield (default: %(default)s)")
+    compare.add_argument("--seed-start", type=_seed, default=0, help="first seed (default: %(default)s)")
+    quick = ", ".join(f"{algo} {steps}" for algo, steps in STEPS["quick"].items())
+    compare.add_argument("--steps", type=_count, default=None,
+                         help=f"training steps per run (default by algorithm: {quick})")
+    compare.add_argument("--eval-episodes", type=_count, default=10,
+                         help="evaluation episodes per trained policy (default: %(default)s)")
+    compare.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE",
+                         help="SB3 hyperparameter override, a Python literal (repeatable), e.g. --hp learning_rate=1e-4")
+    compare.add_argument("--out", type=Path, default=None,
+                         help="output directory (default: results/<env>-<algo>)")
+    compare.add_argument("--workers", type=_count, default=None,
+                         help=f"runs at a time (default: the number of cores, {os.cpu_count()})")
+    compare.add_argument("--backend", choices=("local", "ray"), default="local",
+                         help="local processes, or Ray tasks (pip install 'safe-cbf-shields[ray]') (default: %(default)s)")
+    compare.add_argument("--ray-address", default=None,
+                         help="Ray cluster address for ray.init (default: RAY_ADDRESS, a cluster started on "
+                              "this machine, or a new local one)")
+    compare.add_argument("--deterministic", action="store_true",
+                         help="single-threaded deterministic torch: the same seed gives bit-identical records")
+    compare.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    evaluate = commands.add_parser(
+        "evaluate", help="evaluate a saved model or an agents controller, with or without a shield",
+        description="Evaluate MODEL (an SB3 .zip saved by compare or by you, or a controller of the agents "
+                    "package by name: lqr) for --episodes seeded episodes and print its return and violations.")
+    evaluate.add_argument("model", metavar="MODEL", help="path to an SB3 model .zip, or a controller name (lqr)")
+    _add_env_options(evaluate)
+    evaluate.add_argument("--shield", default="none", choices=tuple(SHIELDS), help="shield to evaluate under (default: %(default)s)")
+    evaluate.add_argument("--algo", choices=ALGORITHMS, default=None,
+                          help="SB3 class of MODEL (default: read from the run.json beside it)")
+    evaluate.add_argument("--episodes", type=_count, default=10, help="episodes (default: %(default)s)")
+    evaluate.add_argument("--seed", type=_seed, default=0, help="seed of the first episode (default: %(default)s)")
+    evaluate.add_argument("--csv", type=Path, default=None, help="also write the per-episode rows to this CSV")
+
+    plot = commands.add_parser("plot", help="redraw the plots and the table from a compare directory's CSVs",
+                               description="Read DIR/runs/*/episodes.csv and eval.csv; write DIR/plots/*.png "
+                                           "and DIR/summary.csv; print the table.")
+    plot.add_argument("directory", type=Path, metavar="DIR")
+    return parser
+
+
+def _full_size_command(args, out: Path) -> str:
+    parts = ["safeshield compare", f"--env {args.env}", f"--algo {args.algo}", f"--shield {','.join(args.shield)}",
+             "--seeds 10", f"--steps {STEPS['full'][args.algo]}", f"--out {out.parent / (out.name + '-full')}"]
+    parts += [f"--env-kwarg {item}" for item in args.env_kwarg] + [f"--hp {item}" for item in args.hp]
+    return " ".join(parts)
+
+
+def _compare(args) -> int:
+    from shields.experiments.sweep import CompareConfig, ConfigError, compare
+
+    try:
+        hyperparams = parse_assignments(args.hp, "--hp")
+        env_kwargs = parse_assignments(args.env_kwarg, "--env-kwarg")
+    except HyperparameterError as error:
+        raise UsageError(f"safeshield compare: error: {error}") from None
+    out = args.out or Path("results") / f"{args.env.split(':')[-1]}-{args.algo}"
+    config = CompareConfig(env_id=args.env, algo=args.algo, shields=args.shield, seeds=args.seeds,
+                           steps=args.steps, out=out, seed_start=args.seed_start, eval_episodes=args.eval_episodes,
+                           hyperparams=hyperparams, env_kwargs=env_kwargs, workers=args.workers,
+                           backend=args.backend, ray_address=args.ray_address, deterministic=args.deterministic,
+                           quiet=args.quiet)
+    try:
+        result = compare(config)
+    except ConfigError as error:
+        raise UsageError(f"safeshield compare: error: {error}") from None
+    print(result.table)
+    print(f"\n{len(result.ran)} run(s) trained, {len(result.skipped)} finished earlier and skipped, "
+          f"{len(result.failed)} failed. Results in {out}/ (summary.csv, runs/*/episodes.csv, plots/*.png).")
+    for name, error in result.failed.items():
+        print(f"failed: {name}: {error}", file=sys.stderr)
+    if result.interrupted:
+        print("interrupted: re-run the same command to finish the missing runs", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    if args.steps is None and args.seeds < 10:
+        print(f"\nFull-size study (add --backend ray to run it on a Ray cluster):\n  {_full_size_command(args, out)}")
+    return EXIT_FAILED_RUNS if result.failed else 0
+
+
+def _load_policy(args, env):
+    from agents.registry import CONTROLLERS, make_controller
+    from shields.experiments.hyperparams import algorithm_class
+
+    if args.model in CONTROLLERS:
+        try:
+            return make_controller(args.model, env)
+        except (AttributeError, TypeError, ValueError) as error:
+            raise UsageError(f"safeshield evaluate: error: controller {args.model!r} does not fit {args.env}: {error}") from None
+    path = Path(args.model)
+    if not path.is_file():
+        raise UsageError(f"safeshield evaluate: error: {args.model!r} is neither a model file nor a controller "
+                         f"({', '.join(CONTROLLERS)})")
+    algo = args.algo
+    manifest = path.parent / "run.json"
+    if algo is None and manifest.is_file():
+        algo = json.loads(manifest.read_text())["config"]["algo"]
+    if algo is None:
+        raise UsageError("safeshield evaluate: error: no run.json beside the model; give its class with --algo")
+    try:
+        return algorithm_class(algo).load(path, device="cpu")
+    except Exception as error:  # noqa: BLE001 - any load failure is a bad MODEL argument
+        raise UsageError(f"safeshield evaluate: error: cannot load {path} as {algo}: {type(error).__name__}: {error}") from None
+
+
+def _evaluate(args) -> int:
+    import gymnasium as gym
+    import numpy as np
+
+    import safe_envs  # noqa: F401
+    from shields.experiments.records import EVAL_COLUMNS, rows_to_csv
+    from shields.experiments.run import RunSpec, evaluate_policy_rows, make_run_env
+    from shields.experiments.storage import atomic_write_bytes
+    from shields.registry import check_applicable
+
+    try:
+        env_kwargs = parse_assignments(args.env_kwarg, "--env-kwarg")
+        env = gym.make(args.env, **env_kwargs)
+        check_applicable(args.shield, env)
+    except (gym.error.Error, ValueError, TypeError) as error:
+        raise UsageError(f"safeshield evaluate: error: {error}") from None
+    policy = _load_policy(args, env)
+    env.close()
+    spec = RunSpec(env_id=args.env, algo=args.algo or "-", shield=args.shield, seed=args.seed, steps=1,
+                   env_kwargs=env_kwargs)
+    rows = evaluate_policy_rows(policy, lambda: make_run_env(spec), range(args.seed, args.seed + args.episodes))
+    returns = np.array([row["return"] for row in rows])
+    violating = sum(row["violations"] > 0 for row in rows)
+    print(f"{args.model} on {args.env}, shield {args.shield}, {len(rows)} episodes (seeds {args.seed}..{args.seed + len(rows) - 1}):")
+    print(f"  return {returns.mean():.4g} ± {returns.std():.3g}; violating steps {sum(r['violations'] for r in rows)} "
+          f"in {violating}/{len(rows)} episodes; interventions {sum(r['interventions'] for r in rows)}; "
+          f"infeasible steps {sum(r['infeasible'] for r in rows)}")
+    if args.csv is not None:
+        atomic_write_bytes(args.csv, rows_to_csv(rows, EVAL_COLUMNS))
+    return 0
+
+
+def _plot(args) -> int:
+    from shields.experiments.plots import plot_directory
+    from shields.experiments.summary import format_table, load_runs, summarize, write_summary
+
+    records = load_runs(args.directory)
+    if not records:
+        raise UsageError(f"safeshield plot: error: no finished runs under {args.directory}/runs")
+    rows = summarize(records)
+    write_summary(args.directory, rows)
+    paths = plot_directory(args.directory, records)
+    print(format_table(rows))
+    print("\nwrote " + ", ".join(str(path) for path in paths))
+    return 0
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``safeshield`` console script; returns the exit code."""
+    try:
+        args = build_parser().parse_args(argv)
+        return {"compare": _compare, "evaluate": _evaluate, "plot": _plot}[args.command](args)
+    except UsageError as error:
+        print(str(error).splitlines()[0], file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

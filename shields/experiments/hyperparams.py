@@ -1,0 +1,120 @@
+"""The per-env table of training budgets and SB3 hyperparameters used by ``safeshield compare``.
+
+Every entry is documented here and in the README; any value can be overridden from the command line
+(``--hp learning_rate=1e-4``, ``--env-kwarg dt=0.02``). Values not listed are SB3's own defaults.
+
+Choices (measured on 2 cores, see the README):
+
+* ``terminate_on_violation=False`` for ``LaneKeeping-v0`` and ``UrbanCrossing-v0``. With the env default
+  (an episode ends at the first violation) and a reward that is minus a cost, ending an episode early is
+  *rewarded*: unshielded TD3 learned to leave the lane at once (eval return -0.14 against -5 for staying
+  in it, 10/10 evaluation episodes violating). Without termination a violation keeps costing the agent,
+  and violations are counted per step, the Safety-Gymnasium convention.
+* Budgets: ``quick`` finishes the README's command in a few minutes on 2 cores; ``full`` is the size of
+  the study the command prints at the end.
+* TD3 gets Gaussian exploration noise of 0.1 of the action bound (SB3's TD3 has none by default);
+  ``action_noise_std`` is that fraction.
+"""
+
+from __future__ import annotations
+
+import ast
+import inspect
+from typing import Any
+
+__all__ = [
+    "ALGORITHMS",
+    "ENV_KWARGS",
+    "HYPERPARAMS",
+    "STEPS",
+    "HyperparameterError",
+    "algorithm_class",
+    "default_env_kwargs",
+    "default_hyperparams",
+    "default_steps",
+    "parse_assignments",
+    "validate_hyperparams",
+]
+
+ALGORITHMS = ("PPO", "SAC", "TD3", "A2C", "DDPG")
+"""The SB3 algorithms ``compare`` trains (``--algo``)."""
+
+ENV_KWARGS: dict[str, dict[str, Any]] = {
+    "LaneKeeping-v0": {"terminate_on_violation": False},
+    "UrbanCrossing-v0": {"terminate_on_violation": False},
+}
+"""Env constructor arguments used for training and evaluation, per env id (see the module docstring)."""
+
+STEPS: dict[str, dict[str, int]] = {
+    "quick": {"PPO": 30_000, "A2C": 30_000, "SAC": 6_000, "TD3": 6_000, "DDPG": 6_000},
+    "full": {"PPO": 300_000, "A2C": 300_000, "SAC": 100_000, "TD3": 100_000, "DDPG": 100_000},
+}
+"""Training budgets (env steps per run) by size and algorithm."""
+
+HYPERPARAMS: dict[str, dict[str, Any]] = {
+    "PPO": {},
+    "A2C": {},
+    "SAC": {"learning_starts": 1_000, "buffer_size": 200_000},
+    "TD3": {"learning_starts": 1_000, "buffer_size": 200_000, "action_noise_std": 0.1},
+    "DDPG": {"learning_starts": 1_000, "buffer_size": 200_000, "action_noise_std": 0.1},
+}
+"""SB3 keyword arguments per algorithm; ``action_noise_std`` becomes a ``NormalActionNoise``."""
+
+EXTRA_KEYS = {"action_noise_std"}
+
+
+class HyperparameterError(ValueError):
+    """A hyperparameter or env argument given on the command line is unknown or malformed."""
+
+
+def algorithm_class(name: str):
+    """The SB3 class called ``name`` (one of :data:`ALGORITHMS`)."""
+    if name not in ALGORITHMS:
+        raise HyperparameterError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHMS)}")
+    import stable_baselines3
+
+    return getattr(stable_baselines3, name)
+
+
+def default_steps(algo: str, size: str = "quick") -> int:
+    """Training budget for ``algo`` at ``size`` (``"quick"`` or ``"full"``)."""
+    return STEPS[size][algo]
+
+
+def default_hyperparams(algo: str) -> dict[str, Any]:
+    """A copy of the table's hyperparameters for ``algo``."""
+    return dict(HYPERPARAMS[algo])
+
+
+def default_env_kwargs(env_id: str) -> dict[str, Any]:
+    """A copy of the table's env arguments for ``env_id`` (empty for envs not in the table)."""
+    return dict(ENV_KWARGS.get(env_id.split(":")[-1], {}))
+
+
+def parse_assignments(items, what: str) -> dict[str, Any]:
+    """``["a=1", "b=[64, 64]"]`` -> ``{"a": 1, "b": [64, 64]}``; values are Python literals or plain strings."""
+    out: dict[str, Any] = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key.isidentifier():
+            raise HyperparameterError(f"{what} must look like KEY=VALUE, got {item!r}")
+        try:
+            out[key] = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            out[key] = text.strip()
+    return out
+
+
+def validate_hyperparams(algo: str, hyperparams: dict[str, Any]) -> None:
+    """Raise :class:`HyperparameterError` naming any key the SB3 class ``algo`` does not take."""
+    cls = algorithm_class(algo)
+    accepted = set(inspect.signature(cls.__init__).parameters) - {"self", "policy", "env", "seed", "verbose"}
+    unknown = sorted(set(hyperparams) - accepted - EXTRA_KEYS)
+    if unknown:
+        raise HyperparameterError(
+            f"{algo} takes no hyperparameter {', '.join(map(repr, unknown))} (see the {algo} docs of stable-baselines3)"
+        )
+    noise = hyperparams.get("action_noise_std")
+    if noise is not None and not (isinstance(noise, (int, float)) and noise >= 0):
+        raise HyperparameterError(f"action_noise_std must be a number >= 0, got {noise!r}")

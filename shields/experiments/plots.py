@@ -1,0 +1,102 @@
+"""Plots of a sweep from its CSV files alone: learning curves and cumulative violations, mean and band over seeds.
+
+For each (env, algorithm) in the output directory, two PNG files in ``plots/``:
+
+* ``<env>__<algo>__learning_curves.png``: the env's own episode return against training steps, one line
+  per shield: the mean over seeds, and a band of ± one standard deviation. Each seed's returns are
+  smoothed by a running mean over ``window`` episodes, then interpolated onto a common grid of steps.
+* ``<env>__<algo>__cumulative_violations.png``: violating steps so far against training steps, same
+  layout (not smoothed). A shield that keeps training safe stays at zero.
+"""
+
+from __future__ import annotations
+
+import io
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from shields.experiments.storage import atomic_write_bytes
+from shields.experiments.summary import load_runs
+
+__all__ = ["curves", "plot_directory"]
+
+COLORS = {"none": "#c0392b", "cbf": "#2471a3", "barrier-cost": "#7d3c98"}
+
+
+def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
+    cumulative = np.cumsum(np.insert(values, 0, 0.0))
+    index = np.arange(1, len(values) + 1)
+    start = np.maximum(index - window, 0)
+    return (cumulative[index] - cumulative[start]) / (index - start)
+
+
+def curves(records, metric: str, grid_points: int = 200, window: int = 5):
+    """``{shield: (steps_grid, mean, std)}`` of ``metric`` (``"return"`` or ``"cumulative_violations"``)."""
+    by_shield = defaultdict(list)
+    for record in records:
+        by_shield[record.config["shield"]].append(record.episodes)
+    out = {}
+    for shield, runs in by_shield.items():
+        last = min(run[-1]["total_steps"] for run in runs if run)
+        grid = np.linspace(0, last, grid_points)
+        series = []
+        for run in runs:
+            steps = np.array([row["total_steps"] for row in run], dtype=float)
+            if metric == "return":
+                complete = [row for row in run if row["complete"]] or run
+                steps = np.array([row["total_steps"] for row in complete], dtype=float)
+                values = _running_mean(np.array([row["return"] for row in complete]), window)
+                series.append(np.interp(grid, steps, values))
+            else:
+                values = np.cumsum([row["violations"] for row in run]).astype(float)
+                series.append(np.interp(grid, np.insert(steps, 0, 0.0), np.insert(values, 0, 0.0)))
+        stacked = np.vstack(series)
+        out[shield] = (grid, stacked.mean(axis=0), stacked.std(axis=0))
+    return out
+
+
+def _figure(curve_set, title: str, ylabel: str) -> bytes:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    for shield, (grid, mean, std) in curve_set.items():
+        color = COLORS.get(shield)
+        axis.plot(grid, mean, label=shield, color=color, linewidth=1.8)
+        axis.fill_between(grid, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+    axis.set_title(title)
+    axis.set_xlabel("training steps")
+    axis.set_ylabel(ylabel)
+    axis.grid(alpha=0.3)
+    axis.legend(title="shield")
+    figure.tight_layout()
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png")
+    plt.close(figure)
+    return buffer.getvalue()
+
+
+def plot_directory(out_dir: Path, records=None) -> list[Path]:
+    """Draw both plots for every (env, algorithm) of the finished runs in ``out_dir``; return the PNG paths."""
+    out_dir = Path(out_dir)
+    records = load_runs(out_dir) if records is None else records
+    groups = defaultdict(list)
+    for record in records:
+        groups[(record.config["env_id"], record.config["algo"])].append(record)
+    written = []
+    for (env_id, algo), group in sorted(groups.items()):
+        seeds = len({record.config["seed"] for record in group})
+        stem = f"{env_id.split(':')[-1]}__{algo}"
+        for metric, name, ylabel in (
+            ("return", "learning_curves", "episode return (env reward)"),
+            ("cumulative_violations", "cumulative_violations", "violating steps so far"),
+        ):
+            title = f"{env_id}, {algo}: mean ± std over {seeds} seed{'s' if seeds != 1 else ''}"
+            path = out_dir / "plots" / f"{stem}__{name}.png"
+            atomic_write_bytes(path, _figure(curves(group, metric), title, ylabel))
+            written.append(path)
+    return written

@@ -1,0 +1,143 @@
+"""Per-episode records of training and evaluation, and their CSV files.
+
+:class:`EpisodeRecorder` is the outermost wrapper of a run's env. For every episode it records the env's own
+return (``info["env_reward"]`` when a wrapper shaped the reward, so shielded and unshielded returns compare),
+the return the agent was trained on, the cost and violating steps (``info["cost"]``, ``info["violation"]``),
+the shield's interventions, mean correction ``||u_safe - u_nom||`` and infeasible steps, and the wall time.
+Floats are written with ``repr`` so a file read back gives the same numbers, bit for bit.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from pathlib import Path
+
+import gymnasium as gym
+
+__all__ = ["EPISODE_COLUMNS", "EVAL_COLUMNS", "EpisodeRecorder", "read_rows", "rows_to_csv"]
+
+EPISODE_COLUMNS = (
+    "episode",  # index from 0
+    "total_steps",  # env steps of the run when the episode ended
+    "length",  # steps in this episode
+    "return",  # sum of the env's own rewards
+    "agent_return",  # sum of the rewards the agent saw (after any shaping)
+    "cost",  # sum of info["cost"]
+    "violations",  # steps with info["violation"]
+    "interventions",  # steps the shield changed the action
+    "mean_correction",  # mean ||u_safe - u_nom|| over the episode's steps
+    "infeasible",  # steps the CBF-QP had to fall back
+    "complete",  # 1, or 0 for the episode cut by the end of the training budget
+    "wall_time_s",  # seconds since the run started (the one column that differs between identical runs)
+)
+EVAL_COLUMNS = ("episode", "seed") + EPISODE_COLUMNS[2:10]
+
+_INT_COLUMNS = {"episode", "seed", "total_steps", "length", "violations", "interventions", "infeasible", "complete"}
+
+
+class EpisodeRecorder(gym.Wrapper):
+    """Record one row per episode (see :data:`EPISODE_COLUMNS`) in ``self.rows``.
+
+    Example:
+        >>> import gymnasium as gym, safe_envs
+        >>> env = EpisodeRecorder(gym.make("LinearExploration-v0", max_episode_steps=3))
+        >>> _ = env.reset(seed=0)
+        >>> for _ in range(3): _ = env.step(env.action_space.sample())
+        >>> env.rows[0]["length"], env.rows[0]["complete"]
+        (3, 1)
+    """
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.rows: list[dict] = []
+        self.total_steps = 0
+        self._start = time.perf_counter()
+        self._new_episode()
+
+    def _new_episode(self) -> None:
+        self._length = 0
+        self._return = 0.0
+        self._agent_return = 0.0
+        self._cost = 0.0
+        self._violations = 0
+        self._interventions = 0
+        self._correction = 0.0
+        self._infeasible = 0
+
+    def reset(self, **kwargs):
+        if self._length:
+            self._finish(complete=0)
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.total_steps += 1
+        self._length += 1
+        self._return += float(info.get("env_reward", reward))
+        self._agent_return += float(reward)
+        cost = float(info.get("cost", 0.0))
+        self._cost += cost
+        self._violations += int(bool(info.get("violation", cost > 0)))
+        report = info.get("shield")
+        if report is not None:
+            self._interventions += int(report["intervened"])
+            self._correction += float(report["correction"])
+            self._infeasible += int(not report["feasible"])
+        if terminated or truncated:
+            self._finish(complete=1)
+        return obs, reward, terminated, truncated, info
+
+    def _finish(self, complete: int) -> None:
+        self.rows.append(
+            {
+                "episode": len(self.rows),
+                "total_steps": self.total_steps,
+                "length": self._length,
+                "return": self._return,
+                "agent_return": self._agent_return,
+                "cost": self._cost,
+                "violations": self._violations,
+                "interventions": self._interventions,
+                "mean_correction": self._correction / self._length,
+                "infeasible": self._infeasible,
+                "complete": complete,
+                "wall_time_s": time.perf_counter() - self._start,
+            }
+        )
+        self._new_episode()
+
+    def finish_partial(self) -> None:
+        """Record the episode in progress (``complete=0``), so the rows add up to every step taken."""
+        if self._length:
+            self._finish(complete=0)
+
+
+def _cell(value) -> str:
+    return repr(float(value)) if isinstance(value, float) else str(value)
+
+
+def rows_to_csv(rows, columns) -> bytes:
+    """The CSV text of ``rows`` (dicts) with a header of ``columns``, floats exact (``repr``)."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([_cell(row[column]) for column in columns])
+    return buffer.getvalue().encode()
+
+
+def read_rows(path: Path, columns) -> list[dict]:
+    """Read a CSV written by :func:`rows_to_csv`; raise ``ValueError`` if its header is not ``columns``."""
+    with open(path, newline="") as handle:
+        reader = csv.reader(handle)
+        header = tuple(next(reader, ()))
+        if header != tuple(columns):
+            raise ValueError(f"{path}: unexpected header {header}, expected {tuple(columns)}")
+        rows = []
+        for line_number, values in enumerate(reader, start=2):
+            if len(values) != len(columns):
+                raise ValueError(f"{path}:{line_number}: {len(values)} fields, expected {len(columns)}")
+            rows.append({c: (int(v) if c in _INT_COLUMNS else float(v)) for c, v in zip(columns, values)})
+    return rows

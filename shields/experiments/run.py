@@ -1,0 +1,183 @@
+"""One run of a sweep: train an SB3 algorithm on an env, with or without a shield, then evaluate it.
+
+:func:`execute_run` is what a worker process (local or Ray) executes. It trains in a private temporary
+directory and returns the run's files as bytes, so the driver alone writes the results (atomically, see
+:mod:`shields.experiments.storage`) and a Ray cluster needs no shared filesystem.
+
+The trained policy is evaluated in the configuration it was trained in (with its shield), deterministic
+actions, on ``eval_episodes`` seeds disjoint from the training seeds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import gymnasium as gym
+import numpy as np
+
+from shields.experiments.records import EPISODE_COLUMNS, EVAL_COLUMNS, EpisodeRecorder, rows_to_csv
+from shields.registry import make_shield
+
+__all__ = ["EVAL_SEED_OFFSET", "RunSpec", "evaluate_policy_rows", "execute_run", "make_run_env"]
+
+EVAL_SEED_OFFSET = 1_000_000
+"""Evaluation episode ``i`` of the run with seed ``s`` resets with ``EVAL_SEED_OFFSET + 1000 s + i``."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything that determines a run's results (its hash names the run's configuration).
+
+    Attributes:
+        env_id: Gymnasium id (``"LaneKeeping-v0"`` or ``"module:Id"``).
+        algo: SB3 algorithm name.
+        shield: shield name (:data:`shields.registry.SHIELDS`).
+        seed: training seed (SB3's ``seed``, hence the env's reset seeds).
+        steps: training budget in env steps.
+        eval_episodes: evaluation episodes after training.
+        hyperparams: SB3 keyword arguments (plus ``action_noise_std``).
+        env_kwargs: arguments of ``gym.make``.
+        shield_kwargs: arguments of the shield's constructor.
+        deterministic: one torch thread and deterministic torch algorithms (bit-identical records).
+        torch_threads: torch threads when not ``deterministic`` (0: leave torch's default).
+    """
+
+    env_id: str
+    algo: str
+    shield: str
+    seed: int
+    steps: int
+    eval_episodes: int = 10
+    hyperparams: dict = field(default_factory=dict)
+    env_kwargs: dict = field(default_factory=dict)
+    shield_kwargs: dict = field(default_factory=dict)
+    deterministic: bool = False
+    torch_threads: int = 0
+
+    @property
+    def name(self) -> str:
+        """Directory name: ``<env>__<algo>__<shield>__seed<k>``."""
+        env = self.env_id.split(":")[-1]
+        return f"{env}__{self.algo}__{self.shield}__seed{self.seed}"
+
+    @property
+    def config(self) -> dict:
+        """The spec as JSON-ready data, without the thread count (it does not change results)."""
+        data = asdict(self)
+        data.pop("torch_threads")
+        return data
+
+    @property
+    def config_hash(self) -> str:
+        return hashlib.sha256(json.dumps(self.config, sort_keys=True, default=repr).encode()).hexdigest()[:16]
+
+
+def make_run_env(spec: RunSpec) -> EpisodeRecorder:
+    """``EpisodeRecorder(shield(gym.make(env_id, **env_kwargs)))`` for ``spec``."""
+    env = gym.make(spec.env_id, **spec.env_kwargs)
+    return EpisodeRecorder(make_shield(spec.shield, env, **spec.shield_kwargs))
+
+
+def evaluate_policy_rows(policy, make_env: Callable[[], EpisodeRecorder], seeds, deterministic: bool = True):
+    """Run one episode per seed with ``policy.predict``; return :data:`EVAL_COLUMNS` rows."""
+    env = make_env()
+    rows = []
+    try:
+        for episode, seed in enumerate(seeds):
+            obs, _ = env.reset(seed=int(seed))
+            while True:
+                action, _ = policy.predict(obs, deterministic=deterministic)
+                obs, _, terminated, truncated, _ = env.step(action)
+                if terminated or truncated:
+                    break
+            row = env.rows[-1]
+            rows.append({"episode": episode, "seed": int(seed), **{c: row[c] for c in EVAL_COLUMNS[2:]}})
+    finally:
+        env.close()
+    return rows
+
+
+def _configure_torch(spec: RunSpec) -> None:
+    import torch
+
+    if spec.deterministic:
+        torch.set_num_threads(1)
+        torch.use_deterministic_algorithms(True)
+    elif spec.torch_threads > 0:
+        torch.set_num_threads(spec.torch_threads)
+
+
+def _build_model(spec: RunSpec, env: gym.Env, tensorboard_dir: str):
+    from shields.experiments.hyperparams import algorithm_class
+
+    kwargs: dict[str, Any] = dict(spec.hyperparams)
+    noise = kwargs.pop("action_noise_std", None)
+    if noise:
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        half_range = (env.action_space.high - env.action_space.low) / 2.0
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(env.action_space.shape), noise * half_range)
+    cls = algorithm_class(spec.algo)
+    return cls("MlpPolicy", env, seed=spec.seed, verbose=0, device="cpu", tensorboard_log=tensorboard_dir, **kwargs)
+
+
+def _progress_callback(report: Callable[[int], None], total: int):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class ProgressReport(BaseCallback):
+        """Report ``num_timesteps`` about 50 times per run."""
+
+        def __init__(self):
+            super().__init__()
+            self.every = max(1, total // 50)
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps % self.every == 0:
+                report(self.num_timesteps)
+            return True
+
+    return ProgressReport()
+
+
+def execute_run(spec: RunSpec, report: Callable[[int], None] = lambda steps: None) -> dict:
+    """Train and evaluate ``spec``; return ``{"files": {path: bytes}, "result": {...}}`` without touching the output.
+
+    ``report(steps_done)`` is called during training (for progress bars).
+    """
+    from stable_baselines3.common.callbacks import CallbackList
+
+    from shields.callbacks import ShieldLoggerCallback
+
+    _configure_torch(spec)
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="safeshield-run-") as scratch:
+        env = make_run_env(spec)
+        model = _build_model(spec, env, os.path.join(scratch, "tensorboard"))
+        callback = CallbackList([ShieldLoggerCallback(), _progress_callback(report, spec.steps)])
+        model.learn(total_timesteps=spec.steps, callback=callback, tb_log_name=spec.algo)
+        env.finish_partial()
+        train_time = time.perf_counter() - start
+        report(model.num_timesteps)
+        model.save(os.path.join(scratch, "model.zip"))
+        eval_seeds = [EVAL_SEED_OFFSET + 1000 * spec.seed + i for i in range(spec.eval_episodes)]
+        eval_rows = evaluate_policy_rows(model, lambda: make_run_env(spec), eval_seeds)
+        env.close()
+        files = {"episodes.csv": rows_to_csv(env.rows, EPISODE_COLUMNS), "eval.csv": rows_to_csv(eval_rows, EVAL_COLUMNS)}
+        for path in Path(scratch).rglob("*"):
+            if path.is_file():
+                files[path.relative_to(scratch).as_posix()] = path.read_bytes()
+    result = {
+        "train_steps": int(model.num_timesteps),
+        "train_time_s": train_time,
+        "wall_time_s": time.perf_counter() - start,
+        "host": platform.node(),
+    }
+    return {"files": files, "result": result}

@@ -1,0 +1,205 @@
+"""``compare``: train one SB3 algorithm on one env with and without shields, over seeds, and report.
+
+The sweep is every (shield, seed) of a :class:`CompareConfig`. Finished runs on disk (same configuration,
+files intact, see :mod:`shields.experiments.storage`) are skipped, so re-running the same command after an
+interruption redoes only what is missing; the summary and plots are then rebuilt from disk. A failing run
+is reported with its seed and error and does not stop the others.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import gymnasium as gym
+
+from shields.experiments.backends import run_local, run_ray
+from shields.experiments.hyperparams import (
+    algorithm_class,
+    default_env_kwargs,
+    default_hyperparams,
+    default_steps,
+    validate_hyperparams,
+)
+from shields.experiments.plots import plot_directory
+from shields.experiments.progress import SweepProgress
+from shields.experiments.run import RunSpec
+from shields.experiments.storage import commit_run, finished_manifest, remove_partials
+from shields.experiments.summary import format_table, load_runs, summarize, write_summary
+from shields.registry import check_applicable
+
+__all__ = ["CompareConfig", "ConfigError", "SweepResult", "compare", "plan_runs"]
+
+
+class ConfigError(ValueError):
+    """A compare configuration that cannot run (unknown env, shield not applicable, bad numbers)."""
+
+
+@dataclass
+class CompareConfig:
+    """What ``safeshield compare`` runs.
+
+    Attributes:
+        env_id: Gymnasium id of the env (``safe_envs`` ids need no prefix).
+        algo: SB3 algorithm (PPO, SAC, TD3, A2C, DDPG).
+        shields: shields to compare; ``"none"`` (the unshielded baseline) is always included.
+        seeds: number of seeds, ``seed_start, seed_start + 1, ...``.
+        steps: training steps per run (``None``: the table's quick budget for ``algo``).
+        out: output directory.
+        seed_start: first seed.
+        eval_episodes: evaluation episodes per run.
+        hyperparams: overrides of the table's SB3 hyperparameters.
+        env_kwargs: overrides of the table's env arguments.
+        workers: runs at a time (local processes or Ray tasks); ``None``: the number of cores.
+        backend: ``"local"`` or ``"ray"``.
+        ray_address: passed to ``ray.init`` (``None``: ``RAY_ADDRESS``, a cluster on this machine, or a new one).
+        deterministic: single-threaded deterministic torch: the same seed gives the same records, bit for bit.
+        quiet: no progress bars.
+    """
+
+    env_id: str = "LaneKeeping-v0"
+    algo: str = "PPO"
+    shields: tuple = ("cbf",)
+    seeds: int = 3
+    steps: int | None = None
+    out: Path = Path("results")
+    seed_start: int = 0
+    eval_episodes: int = 10
+    hyperparams: dict = field(default_factory=dict)
+    env_kwargs: dict = field(default_factory=dict)
+    workers: int | None = None
+    backend: str = "local"
+    ray_address: str | None = None
+    deterministic: bool = False
+    quiet: bool = False
+
+
+@dataclass
+class SweepResult:
+    """What a sweep did: run names by outcome, the summary rows, the files written."""
+
+    ran: list = field(default_factory=list)
+    skipped: list = field(default_factory=list)
+    failed: dict = field(default_factory=dict)
+    summary: list = field(default_factory=list)
+    table: str = ""
+    plots: list = field(default_factory=list)
+    interrupted: bool = False
+
+
+def _positive(name: str, value, allow_zero: bool = False) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < (0 if allow_zero else 1):
+        raise ConfigError(f"{name} must be an integer >= {0 if allow_zero else 1}, got {value!r}")
+
+
+def plan_runs(config: CompareConfig) -> list[RunSpec]:
+    """Validate ``config`` and return its runs (raises :class:`ConfigError` naming what is wrong)."""
+    import safe_envs  # noqa: F401 - registers the ids
+
+    _positive("seeds", config.seeds)
+    _positive("eval_episodes", config.eval_episodes)
+    _positive("seed_start", config.seed_start, allow_zero=True)
+    if config.steps is not None:
+        _positive("steps", config.steps)
+    if config.workers is not None:
+        _positive("workers", config.workers)
+    if config.backend not in ("local", "ray"):
+        raise ConfigError(f"backend must be 'local' or 'ray', got {config.backend!r}")
+    try:
+        algorithm_class(config.algo)
+        hyperparams = {**default_hyperparams(config.algo), **config.hyperparams}
+        validate_hyperparams(config.algo, hyperparams)
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+    env_kwargs = {**default_env_kwargs(config.env_id), **config.env_kwargs}
+    try:
+        env = gym.make(config.env_id, **env_kwargs)
+    except gym.error.Error as error:
+        raise ConfigError(f"cannot make env {config.env_id!r}: {error}") from None
+    except TypeError as error:
+        raise ConfigError(f"bad env argument for {config.env_id}: {error}") from None
+    try:
+        if not isinstance(env.action_space, gym.spaces.Box):
+            raise ConfigError(f"{config.env_id} has action space {env.action_space}; compare needs a Box")
+        shields = ("none",) + tuple(name for name in dict.fromkeys(config.shields) if name != "none")
+        for name in shields:
+            try:
+                check_applicable(name, env)
+            except ValueError as error:
+                raise ConfigError(str(error)) from None
+    finally:
+        env.close()
+    steps = config.steps if config.steps is not None else default_steps(config.algo)
+    return [
+        RunSpec(env_id=config.env_id, algo=config.algo, shield=shield, seed=seed, steps=steps,
+                eval_episodes=config.eval_episodes, hyperparams=hyperparams, env_kwargs=env_kwargs,
+                deterministic=config.deterministic)
+        for shield in shields
+        for seed in range(config.seed_start, config.seed_start + config.seeds)
+    ]
+
+
+def _workers(config: CompareConfig) -> int:
+    return config.workers if config.workers is not None else max(1, os.cpu_count() or 1)
+
+
+def compare(config: CompareConfig) -> SweepResult:
+    """Run the sweep of ``config`` (skipping finished runs), then write ``summary.csv`` and the plots.
+
+    Returns a :class:`SweepResult`; raises :class:`ConfigError` before any work on a bad config.
+    ``KeyboardInterrupt`` stops the workers and returns with ``interrupted=True``; what finished is kept.
+    """
+    specs = plan_runs(config)
+    out = Path(config.out)
+    runs_dir = out / "runs"
+    remove_partials(runs_dir)
+    result = SweepResult()
+    todo = []
+    for spec in specs:
+        manifest, _ = finished_manifest(runs_dir / spec.name, spec.config_hash)
+        (result.skipped if manifest is not None else todo).append(spec if manifest is None else spec.name)
+    workers = min(_workers(config), max(len(todo), 1))
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    todo = [replace(spec, torch_threads=threads) for spec in todo]
+    by_name = {spec.name: spec for spec in todo}
+    progress = SweepProgress(sum(spec.steps for spec in todo), len(todo), quiet=config.quiet)
+    for name in result.skipped:
+        progress.write(f"skip {name}: finished earlier")
+
+    def on_event(kind: str, name: str, payload) -> None:
+        if kind == "start":
+            progress.start(name, payload)
+        elif kind == "progress":
+            progress.advance(name, payload)
+        elif kind == "done":
+            spec = by_name[name]
+            manifest = {"config": spec.config, "config_hash": spec.config_hash, "result": payload["result"],
+                        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+            commit_run(runs_dir, name, payload["files"], manifest)
+            progress.advance(name, spec.steps)
+            progress.finish(name)
+            result.ran.append(name)
+        elif kind == "failed":
+            progress.finish(name)
+            result.failed[name] = payload
+            progress.write(f"FAILED {name} (seed {by_name[name].seed}): {payload}")
+
+    try:
+        if todo:
+            if config.backend == "ray":
+                run_ray(todo, workers, on_event, address=config.ray_address)
+            else:
+                run_local(todo, workers, on_event)
+    except KeyboardInterrupt:
+        result.interrupted = True
+    finally:
+        progress.close()
+    records = load_runs(out, names={spec.name for spec in specs})
+    result.summary = summarize(records)
+    if records:
+        write_summary(out, result.summary)
+        result.plots = plot_directory(out, records)
+    result.table = format_table(result.summary)
+    return result

@@ -1,0 +1,95 @@
+"""Shields by name, as the command line and the experiment runner select them.
+
+``make_shield("cbf", env)`` wraps ``env`` in :class:`~shields.CBFShield`; ``"barrier-cost"`` in
+:class:`~shields.BarrierCost` (reward shaping of chapter 2, (2.10), not a filter); ``"none"`` returns the env
+unchanged. :func:`check_applicable` tells, without building anything, why a shield cannot protect an env.
+Later shields (``arcbf``, ``lzcbf``, ``infogap``) register here as they land.
+
+Example:
+    >>> import gymnasium as gym, safe_envs
+    >>> env = make_shield("cbf", gym.make("LaneKeeping-v0"))
+    >>> type(env).__name__
+    'CBFShield'
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import gymnasium as gym
+
+from safe_envs.spec import LinearModel
+from shields.barrier_cost import BarrierCost
+from shields.cbf import CBFShield
+
+__all__ = ["SHIELDS", "ShieldNotApplicableError", "ShieldEntry", "check_applicable", "make_shield"]
+
+
+class ShieldNotApplicableError(ValueError):
+    """The named shield cannot protect this env (it lacks what the shield reads), or the name is unknown."""
+
+
+def _has_safety(env: gym.Env) -> bool:
+    base = env.unwrapped
+    return hasattr(type(base), "safety") or "safety" in vars(base)
+
+
+def _needs_safety(env: gym.Env) -> str | None:
+    if not _has_safety(env):
+        return f"{type(env.unwrapped).__name__} exposes no .safety (barriers); see safe_envs.spec"
+    return None
+
+
+def _needs_linear_model(env: gym.Env) -> str | None:
+    missing = _needs_safety(env)
+    if missing:
+        return missing
+    if not isinstance(getattr(env.unwrapped, "model", None), LinearModel):
+        return f"{type(env.unwrapped).__name__} has no .model of type safe_envs.spec.LinearModel"
+    if not isinstance(env.action_space, gym.spaces.Box):
+        return f"the action space is {env.action_space}, not a Box"
+    return None
+
+
+@dataclass(frozen=True)
+class ShieldEntry:
+    """A shield by name: how to build it and what it needs from the env.
+
+    Attributes:
+        wrap: ``wrap(env, **kwargs) -> env``.
+        requirement: ``requirement(env) -> None`` when the shield applies, else the reason it does not.
+        filters_actions: whether the shield changes the executed action (``barrier-cost`` only shapes reward).
+        summary: one line for ``--help``.
+    """
+
+    wrap: Callable[..., gym.Env]
+    requirement: Callable[[gym.Env], "str | None"]
+    filters_actions: bool
+    summary: str
+
+
+SHIELDS: dict[str, ShieldEntry] = {
+    "none": ShieldEntry(lambda env, **kwargs: env, lambda env: None, False, "no shield: the agent's action is applied"),
+    "cbf": ShieldEntry(CBFShield, _needs_linear_model, True,
+                       "CBFShield: discrete-time CBF-QP on the env's known linear model"),
+    "barrier-cost": ShieldEntry(BarrierCost, _needs_safety, False,
+                                "BarrierCost: reward minus the barrier cost (2.10); actions unchanged"),
+}
+
+
+def check_applicable(name: str, env: gym.Env) -> None:
+    """Raise :class:`ShieldNotApplicableError` when shield ``name`` is unknown or cannot protect ``env``."""
+    entry = SHIELDS.get(name)
+    if entry is None:
+        raise ShieldNotApplicableError(f"unknown shield {name!r}; choose one of {', '.join(SHIELDS)}")
+    reason = entry.requirement(env)
+    if reason is not None:
+        env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+        raise ShieldNotApplicableError(f"shield {name!r} does not apply to {env_id}: {reason}")
+
+
+def make_shield(name: str, env: gym.Env, **kwargs) -> gym.Env:
+    """Wrap ``env`` in the shield called ``name`` (keyword arguments go to its constructor)."""
+    check_applicable(name, env)
+    return SHIELDS[name].wrap(env, **kwargs)
