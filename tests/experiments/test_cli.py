@@ -1,0 +1,105 @@
+"""The ``safeshield`` command line: one-line errors with exit code 2, evaluate, plot, Ctrl-C and resume."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from shields.experiments.cli import main
+from tests.experiments.test_compare import read_csv
+
+TINY_ARGS = ["--steps", "400", "--hp", "n_steps=200", "--hp", "batch_size=100", "--hp", "n_epochs=1",
+             "--eval-episodes", "1", "--quiet"]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["compare", "--env", "NoSuchEnv-v0"], "cannot make env 'NoSuchEnv-v0'"),
+        (["compare", "--env", "Pendulum-v1", "--shield", "cbf"], "shield 'cbf' does not apply to Pendulum-v1"),
+        (["compare", "--env", "Pendulum-v1", "--shield", "barrier-cost"], "shield 'barrier-cost' does not apply"),
+        (["compare", "--steps", "-5"], "--steps: must be >= 1, got -5"),
+        (["compare", "--steps", "ten"], "--steps: expected a whole number, got 'ten'"),
+        (["compare", "--seeds", "0"], "--seeds: must be >= 1, got 0"),
+        (["compare", "--shield", "magic"], "unknown shield 'magic'"),
+        (["compare", "--algo", "DQN"], "invalid choice: 'DQN'"),
+        (["compare", "--hp", "learning_rat=1e-3"], "PPO takes no hyperparameter 'learning_rat'"),
+        (["compare", "--hp", "oops"], "--hp must look like KEY=VALUE"),
+        (["compare", "--env-kwarg", "no_such_param=1"], "bad env argument for LaneKeeping-v0"),
+        (["evaluate", "no/such/model.zip", "--env", "LaneKeeping-v0"], "neither a model file nor a controller"),
+        (["evaluate", "lqr", "--env", "Pendulum-v1", "--shield", "cbf"], "does not apply to Pendulum-v1"),
+        (["plot", "/nonexistent/dir"], "no finished runs under /nonexistent/dir/runs"),
+        (["frobnicate"], "invalid choice: 'frobnicate'"),
+    ],
+)
+def test_bad_arguments_give_one_line_and_exit_code_2(argv, message, capsys, tmp_path):
+    assert main(argv + (["--out", str(tmp_path)] if argv[0] == "compare" else [])) == 2
+    captured = capsys.readouterr()
+    assert message in captured.err
+    assert captured.err.count("\n") == 1 and captured.out == ""
+    assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_evaluate_a_controller_with_and_without_the_shield(capsys, tmp_path):
+    assert main(["evaluate", "lqr", "--env", "UrbanCrossing-v0", "--episodes", "3", "--csv", str(tmp_path / "a.csv")]) == 0
+    unshielded = read_csv(tmp_path / "a.csv")
+    assert main(["evaluate", "lqr", "--env", "UrbanCrossing-v0", "--shield", "cbf", "--episodes", "3",
+                 "--csv", str(tmp_path / "b.csv")]) == 0
+    shielded = read_csv(tmp_path / "b.csv")
+    assert all(int(row["violations"]) > 0 for row in unshielded)  # the LQR crashes (thesis Fig. 4.5b)
+    assert all(int(row["violations"]) == 0 for row in shielded)
+    assert "violating steps 0 in 0/3 episodes" in capsys.readouterr().out
+
+
+def test_compare_then_evaluate_its_model_then_plot(tmp_path, capsys):
+    out = tmp_path / "study"
+    assert main(["compare", "--seeds", "1", "--workers", "1", "--out", str(out)] + TINY_ARGS) == 0
+    printed = capsys.readouterr().out
+    assert "Full-size study" not in printed  # --steps was given: this is no quick default run
+    assert "2 run(s) trained, 0 finished earlier and skipped, 0 failed" in printed
+    model = out / "runs" / "LaneKeeping-v0__PPO__cbf__seed0" / "model.zip"
+    assert main(["evaluate", str(model), "--env", "LaneKeeping-v0", "--env-kwarg", "terminate_on_violation=False",
+                 "--shield", "cbf", "--episodes", "2"]) == 0
+    assert "violating steps 0 in 0/2 episodes" in capsys.readouterr().out
+
+    summary = (out / "summary.csv").read_bytes()
+    shutil.rmtree(out / "plots")
+    (out / "summary.csv").unlink()
+    assert main(["plot", str(out)]) == 0
+    assert (out / "summary.csv").read_bytes() == summary
+    assert sorted(p.name for p in (out / "plots").iterdir()) == [
+        "LaneKeeping-v0__PPO__cumulative_violations.png", "LaneKeeping-v0__PPO__learning_curves.png"]
+
+
+def _finished(out: Path):
+    runs = out / "runs"
+    return sorted(p.name for p in runs.glob("*") if (p / "run.json").is_file()) if runs.is_dir() else []
+
+
+def test_ctrl_c_then_the_same_command_resumes(tmp_path):
+    out = tmp_path / "study"
+    command = [sys.executable, "-m", "shields.experiments.cli", "compare", "--seeds", "2", "--workers", "2",
+               "--out", str(out)] + TINY_ARGS
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not _finished(out) and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.1)
+    assert _finished(out), "no run finished in time"
+    os.killpg(process.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group, workers included
+    _, err = process.communicate(timeout=60)
+    first = _finished(out)
+    assert process.returncode == 130, err
+    assert "re-run the same command" in err
+    assert 1 <= len(first) < 4
+    assert not [p for p in (out / "runs").iterdir() if p.name.startswith(".")]
+
+    resumed = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"{4 - len(first)} run(s) trained, {len(first)} finished earlier and skipped" in resumed.stdout
+    assert len(_finished(out)) == 4

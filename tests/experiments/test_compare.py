@@ -1,0 +1,152 @@
+"""``safeshield compare`` end to end on tiny budgets: files, summary = CSVs, resume, failures, determinism.
+
+The sweeps here train PPO for 400 steps (two 200-step rollouts) on ``LaneKeeping-v0``: far too little to
+learn, enough for the unshielded agent to leave the lane and for the shielded one to be kept in it.
+"""
+
+import csv
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from shields.experiments import CompareConfig, compare, load_runs
+from shields.experiments.records import EPISODE_COLUMNS
+
+TINY = {"n_steps": 200, "batch_size": 100, "n_epochs": 1}
+
+
+def tiny_config(out, **overrides):
+    options = dict(env_id="LaneKeeping-v0", algo="PPO", shields=("cbf",), seeds=2, steps=400, out=out,
+                   eval_episodes=2, hyperparams=TINY, workers=2, quiet=True)
+    options.update(overrides)
+    return CompareConfig(**options)
+
+
+def read_csv(path):
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("compare")
+    result = compare(tiny_config(out, shields=("cbf", "barrier-cost"), deterministic=True))
+    return out, result
+
+
+def test_sweep_writes_every_file(sweep):
+    out, result = sweep
+    assert not result.failed and not result.interrupted
+    assert len(result.ran) == 6 and not result.skipped
+    for name in result.ran:
+        run = out / "runs" / name
+        for file in ("episodes.csv", "eval.csv", "model.zip", "run.json"):
+            assert (run / file).is_file(), f"{name} lacks {file}"
+        assert list((run / "tensorboard").rglob("events.out.tfevents.*")), f"{name} has no TensorBoard log"
+        episodes = read_csv(run / "episodes.csv")
+        assert tuple(episodes[0]) == EPISODE_COLUMNS
+        assert sum(int(row["length"]) for row in episodes) == json.loads((run / "run.json").read_text())["result"]["train_steps"]
+    for plot in result.plots:
+        assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert {p.name for p in result.plots} == {"LaneKeeping-v0__PPO__learning_curves.png",
+                                               "LaneKeeping-v0__PPO__cumulative_violations.png"}
+    assert "LaneKeeping-v0" in result.table and "cbf" in result.table
+
+
+def test_unshielded_training_violates_and_shielded_does_not(sweep):
+    out, result = sweep
+    by_shield = {row["shield"]: row for row in result.summary}
+    assert by_shield["none"]["train_violations_mean"] > 0
+    assert by_shield["barrier-cost"]["train_violations_mean"] > 0  # reward shaping does not filter actions
+    assert by_shield["cbf"]["train_violations_mean"] == 0
+    assert by_shield["cbf"]["eval_violations_mean"] == 0
+    assert by_shield["cbf"]["interventions_mean"] > 0
+
+
+def test_summary_equals_what_the_csvs_say(sweep):
+    out, result = sweep
+    summary = {row["shield"]: row for row in read_csv(out / "summary.csv")}
+    for shield in ("none", "cbf", "barrier-cost"):
+        per_seed = {"eval_return": [], "train_violations": [], "violations_per_1k_steps": [], "eval_violations": [],
+                    "interventions": []}
+        for seed in (0, 1):
+            run = out / "runs" / f"LaneKeeping-v0__PPO__{shield}__seed{seed}"
+            episodes, evaluation = read_csv(run / "episodes.csv"), read_csv(run / "eval.csv")
+            violations = sum(int(row["violations"]) for row in episodes)
+            steps = sum(int(row["length"]) for row in episodes)
+            per_seed["eval_return"].append(np.mean([float(row["return"]) for row in evaluation]))
+            per_seed["train_violations"].append(violations)
+            per_seed["violations_per_1k_steps"].append(1000 * violations / steps)
+            per_seed["eval_violations"].append(sum(int(row["violations"]) for row in evaluation))
+            per_seed["interventions"].append(sum(int(row["interventions"]) for row in episodes))
+        assert int(summary[shield]["seeds"]) == 2
+        for metric, values in per_seed.items():
+            assert float(summary[shield][f"{metric}_mean"]) == pytest.approx(np.mean(values), rel=1e-12, abs=1e-12)
+            assert float(summary[shield][f"{metric}_std"]) == pytest.approx(np.std(values), rel=1e-12, abs=1e-12)
+
+
+def test_rerun_skips_finished_and_redoes_damaged_runs(sweep, tmp_path):
+    source, _ = sweep
+    out = tmp_path / "copy"
+    shutil.copytree(source, out)
+    config = tiny_config(out, shields=("cbf", "barrier-cost"), deterministic=True)
+    again = compare(config)
+    assert again.ran == [] and len(again.skipped) == 6
+
+    runs = out / "runs"
+    truncated = runs / "LaneKeeping-v0__PPO__cbf__seed0" / "episodes.csv"
+    truncated.write_bytes(truncated.read_bytes()[:-20])  # a half-written file
+    (runs / "LaneKeeping-v0__PPO__none__seed1" / "run.json").unlink()  # killed before its manifest
+    stale = runs / ".LaneKeeping-v0__PPO__none__seed0.partial-999999"  # staging dir of a killed driver
+    stale.mkdir()
+    (stale / "episodes.csv").write_text("episode\n")
+    untouched = runs / "LaneKeeping-v0__PPO__barrier-cost__seed0" / "model.zip"
+    before = untouched.stat().st_mtime_ns
+
+    redone = compare(config)
+    assert sorted(redone.ran) == ["LaneKeeping-v0__PPO__cbf__seed0", "LaneKeeping-v0__PPO__none__seed1"]
+    assert len(redone.skipped) == 4 and not stale.exists()
+    assert untouched.stat().st_mtime_ns == before
+    # deterministic: the redone runs reproduce the original records (all but the wall-clock column)
+    for name in redone.ran:
+        original = read_csv(source / "runs" / name / "episodes.csv")
+        rerun = read_csv(runs / name / "episodes.csv")
+        strip = lambda rows: [{k: v for k, v in row.items() if k != "wall_time_s"} for row in rows]  # noqa: E731
+        assert strip(rerun) == strip(original)
+        assert (runs / name / "eval.csv").read_bytes() == (source / "runs" / name / "eval.csv").read_bytes()
+
+
+def test_changed_config_is_not_mistaken_for_a_finished_run(sweep, tmp_path):
+    source, _ = sweep
+    out = tmp_path / "copy"
+    shutil.copytree(source, out)
+    result = compare(tiny_config(out, shields=("cbf",), seeds=1, eval_episodes=1, deterministic=True))
+    assert sorted(result.ran) == ["LaneKeeping-v0__PPO__cbf__seed0", "LaneKeeping-v0__PPO__none__seed0"]
+    assert len(load_runs(out)) == 6  # the other runs are still there, and still finished
+
+
+def test_failing_runs_are_reported_and_do_not_stop_the_sweep(tmp_path):
+    result = compare(CompareConfig(env_id="tests.experiments.faulty_env:Faulty-v0", algo="PPO", shields=("none",),
+                                   seeds=3, steps=64, out=tmp_path, eval_episodes=1,
+                                   hyperparams={"n_steps": 32, "batch_size": 32, "n_epochs": 1}, workers=2, quiet=True))
+    assert result.ran == ["Faulty-v0__PPO__none__seed0"]
+    assert "exited with code 3" in result.failed["Faulty-v0__PPO__none__seed1"]
+    assert "RuntimeError: FaultyEnv refuses seed 2" in result.failed["Faulty-v0__PPO__none__seed2"]
+    assert [row["seeds"] for row in result.summary] == [1]
+    assert not [p for p in (tmp_path / "runs").iterdir() if p.name.startswith(".")]
+
+
+def test_ray_backend_runs_the_same_sweep(sweep, tmp_path):
+    pytest.importorskip("ray")
+    result = compare(tiny_config(tmp_path, seeds=1, backend="ray", deterministic=True))
+    assert not result.failed, result.failed
+    assert sorted(result.ran) == ["LaneKeeping-v0__PPO__cbf__seed0", "LaneKeeping-v0__PPO__none__seed0"]
+    by_shield = {row["shield"]: row for row in result.summary}
+    assert by_shield["none"]["train_violations_mean"] > 0 and by_shield["cbf"]["train_violations_mean"] == 0
+    assert os.path.isfile(tmp_path / "summary.csv")
+    # same config, same seed, other backend: the same records
+    for name in result.ran:
+        assert (tmp_path / "runs" / name / "eval.csv").read_bytes() == (sweep[0] / "runs" / name / "eval.csv").read_bytes()
