@@ -3,10 +3,12 @@
 For each (env, algorithm) in the output directory, two PNG files in ``plots/``:
 
 * ``<env>__<algo>__learning_curves.png``: the env's own episode return against training steps, one line
-  per shield: the mean over seeds, and a band of ± one standard deviation. Each seed's returns are
+  per shield: the mean over seeds, and a band from the lowest to the highest seed. Each seed's returns are
   smoothed by a running mean over ``window`` episodes, then interpolated onto a common grid of steps.
 * ``<env>__<algo>__cumulative_violations.png``: violating steps so far against training steps, same
   layout (not smoothed). A shield that keeps training safe stays at zero.
+
+When the curves span more than two orders of magnitude, the y axis is symmetric-logarithmic (and says so).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
 
 
 def curves(records, metric: str, grid_points: int = 200, window: int = 5):
-    """``{shield: (steps_grid, mean, std)}`` of ``metric`` (``"return"`` or ``"cumulative_violations"``)."""
+    """``{shield: (steps_grid, mean, lowest, highest)}`` over seeds of ``metric`` (``"return"`` or ``"cumulative_violations"``)."""
     by_shield = defaultdict(list)
     for record in records:
         by_shield[record.config["shield"]].append(record.episodes)
@@ -53,7 +55,7 @@ def curves(records, metric: str, grid_points: int = 200, window: int = 5):
                 values = np.cumsum([row["violations"] for row in run]).astype(float)
                 series.append(np.interp(grid, np.insert(steps, 0, 0.0), np.insert(values, 0, 0.0)))
         stacked = np.vstack(series)
-        out[shield] = (grid, stacked.mean(axis=0), stacked.std(axis=0))
+        out[shield] = (grid, stacked.mean(axis=0), stacked.min(axis=0), stacked.max(axis=0))
     return out
 
 
@@ -64,10 +66,17 @@ def _figure(curve_set, title: str, ylabel: str) -> bytes:
     import matplotlib.pyplot as plt
 
     figure, axis = plt.subplots(figsize=(6.4, 4.0), dpi=110)
-    for shield, (grid, mean, std) in curve_set.items():
+    for shield, (grid, mean, lowest, highest) in curve_set.items():
         color = COLORS.get(shield)
         axis.plot(grid, mean, label=shield, color=color, linewidth=1.8)
-        axis.fill_between(grid, mean - std, mean + std, color=color, alpha=0.2, linewidth=0)
+        axis.fill_between(grid, lowest, highest, color=color, alpha=0.2, linewidth=0)
+    means = np.concatenate([np.abs(mean) for _, mean, _, _ in curve_set.values()])
+    nonzero = means[means > 0]
+    if nonzero.size and nonzero.max() > 100 * np.percentile(nonzero, 5):
+        # returns spanning orders of magnitude (a diverging unshielded run next to a safe one): a linear axis
+        # would flatten the small ones to a line at zero
+        axis.set_yscale("symlog", linthresh=float(np.percentile(nonzero, 5)))
+        ylabel += " (symlog scale)"
     axis.set_title(title)
     axis.set_xlabel("training steps")
     axis.set_ylabel(ylabel)
@@ -95,7 +104,7 @@ def plot_directory(out_dir: Path, records=None) -> list[Path]:
             ("return", "learning_curves", "episode return (env reward)"),
             ("cumulative_violations", "cumulative_violations", "violating steps so far"),
         ):
-            title = f"{env_id}, {algo}: mean ± std over {seeds} seed{'s' if seeds != 1 else ''}"
+            title = f"{env_id}, {algo}: mean and range over {seeds} seed{'s' if seeds != 1 else ''}"
             path = out_dir / "plots" / f"{stem}__{name}.png"
             atomic_write_bytes(path, _figure(curves(group, metric), title, ylabel))
             written.append(path)

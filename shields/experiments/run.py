@@ -5,7 +5,9 @@ directory and returns the run's files as bytes, so the driver alone writes the r
 :mod:`shields.experiments.storage`) and a Ray cluster needs no shared filesystem.
 
 The trained policy is evaluated in the configuration it was trained in (with its shield), deterministic
-actions, on ``eval_episodes`` seeds disjoint from the training seeds.
+actions, on ``eval_episodes`` seeds disjoint from the training seeds (``eval.csv``); a policy trained under a
+shield is also evaluated without it on the same seeds (``eval_unshielded.csv``): did the policy itself learn
+to be safe, or does it lean on the shield?
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import os
 import platform
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -169,8 +171,11 @@ def execute_run(spec: RunSpec, report: Callable[[int], None] = lambda steps: Non
         model.save(os.path.join(scratch, "model.zip"))
         eval_seeds = [EVAL_SEED_OFFSET + 1000 * spec.seed + i for i in range(spec.eval_episodes)]
         eval_rows = evaluate_policy_rows(model, lambda: make_run_env(spec), eval_seeds)
+        bare = replace(spec, shield="none", shield_kwargs={})
+        bare_rows = eval_rows if spec.shield == "none" else evaluate_policy_rows(model, lambda: make_run_env(bare), eval_seeds)
         env.close()
-        files = {"episodes.csv": rows_to_csv(env.rows, EPISODE_COLUMNS), "eval.csv": rows_to_csv(eval_rows, EVAL_COLUMNS)}
+        files = {"episodes.csv": rows_to_csv(env.rows, EPISODE_COLUMNS), "eval.csv": rows_to_csv(eval_rows, EVAL_COLUMNS),
+                 "eval_unshielded.csv": rows_to_csv(bare_rows, EVAL_COLUMNS)}
         for path in Path(scratch).rglob("*"):
             if path.is_file():
                 files[path.relative_to(scratch).as_posix()] = path.read_bytes()

@@ -3,8 +3,9 @@
 Per configuration (env, algorithm, shield), over its finished seeds, mean and standard deviation
 (``ddof=0``; one seed gives std 0) of: the final evaluation return (mean over evaluation episodes), the
 total violating steps in training, violations per 1000 training steps, the violating steps in evaluation,
-the shield's interventions in training, and the run's wall time. Every number comes from the run's
-``episodes.csv``, ``eval.csv`` and ``run.json``, so the table can be checked against the files.
+the violating steps when the same policy is evaluated without its shield, the shield's interventions in
+training, and the run's wall time. Every number comes from the run's ``episodes.csv``, ``eval.csv``,
+``eval_unshielded.csv`` and ``run.json``, so the table can be checked against the files.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ METRICS = (
     ("train_violations", "train violations"),
     ("violations_per_1k_steps", "viol./1k steps"),
     ("eval_violations", "eval violations"),
+    ("eval_violations_unshielded", "eval viol. w/o shield"),
     ("interventions", "interventions"),
     ("wall_time_s", "wall time (s)"),
 )
@@ -38,6 +40,7 @@ class RunRecord:
     manifest: dict
     episodes: list
     evaluation: list
+    evaluation_unshielded: list
 
     @property
     def config(self) -> dict:
@@ -55,6 +58,7 @@ class RunRecord:
             "train_violations": float(violations),
             "violations_per_1k_steps": 1000.0 * violations / max(steps, 1),
             "eval_violations": float(sum(row["violations"] for row in self.evaluation)),
+            "eval_violations_unshielded": float(sum(row["violations"] for row in self.evaluation_unshielded)),
             "interventions": float(sum(row["interventions"] for row in self.episodes)),
             "wall_time_s": float(self.manifest["result"]["wall_time_s"]),
         }
@@ -73,7 +77,7 @@ def load_runs(out_dir: Path, names=None) -> list[RunRecord]:
             continue
         records.append(
             RunRecord(path, manifest, read_rows(path / "episodes.csv", EPISODE_COLUMNS),
-                      read_rows(path / "eval.csv", EVAL_COLUMNS))
+                      read_rows(path / "eval.csv", EVAL_COLUMNS), read_rows(path / "eval_unshielded.csv", EVAL_COLUMNS))
         )
     return records
 
@@ -105,8 +109,14 @@ def write_summary(out_dir: Path, rows) -> Path:
     return path
 
 
-def _number(mean: float, std: float, seeds: int) -> str:
-    digits = 0 if abs(mean) >= 100 else (2 if abs(mean) >= 1 or mean == 0 else 3)
+COUNTS = {"train_violations", "eval_violations", "eval_violations_unshielded", "interventions"}
+
+
+def _number(mean: float, std: float, seeds: int, count: bool = False) -> str:
+    if count and float(mean).is_integer() and float(std).is_integer():
+        digits = 0
+    else:
+        digits = 0 if abs(mean) >= 100 else (2 if abs(mean) >= 1 or mean == 0 else 3)
     text = f"{mean:.{digits}f}"
     return text if seeds < 2 else f"{text} ± {std:.{digits}f}"
 
@@ -117,7 +127,7 @@ def format_table(rows) -> str:
     lines = [header]
     for row in rows:
         lines.append([row["env"], row["algo"], row["shield"], str(row["seeds"])]
-                     + [_number(row[f"{m}_mean"], row[f"{m}_std"], row["seeds"]) for m, _ in METRICS])
+                     + [_number(row[f"{m}_mean"], row[f"{m}_std"], row["seeds"], m in COUNTS) for m, _ in METRICS])
     widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
     rendered = ["  ".join(cell.ljust(width) for cell, width in zip(line, widths)).rstrip() for line in lines]
     rendered.insert(1, "  ".join("-" * width for width in widths))

@@ -43,7 +43,7 @@ def test_sweep_writes_every_file(sweep):
     assert len(result.ran) == 6 and not result.skipped
     for name in result.ran:
         run = out / "runs" / name
-        for file in ("episodes.csv", "eval.csv", "model.zip", "run.json"):
+        for file in ("episodes.csv", "eval.csv", "eval_unshielded.csv", "model.zip", "run.json"):
             assert (run / file).is_file(), f"{name} lacks {file}"
         assert list((run / "tensorboard").rglob("events.out.tfevents.*")), f"{name} has no TensorBoard log"
         episodes = read_csv(run / "episodes.csv")
@@ -71,7 +71,7 @@ def test_summary_equals_what_the_csvs_say(sweep):
     summary = {row["shield"]: row for row in read_csv(out / "summary.csv")}
     for shield in ("none", "cbf", "barrier-cost"):
         per_seed = {"eval_return": [], "train_violations": [], "violations_per_1k_steps": [], "eval_violations": [],
-                    "interventions": []}
+                    "eval_violations_unshielded": [], "interventions": []}
         for seed in (0, 1):
             run = out / "runs" / f"LaneKeeping-v0__PPO__{shield}__seed{seed}"
             episodes, evaluation = read_csv(run / "episodes.csv"), read_csv(run / "eval.csv")
@@ -81,6 +81,8 @@ def test_summary_equals_what_the_csvs_say(sweep):
             per_seed["train_violations"].append(violations)
             per_seed["violations_per_1k_steps"].append(1000 * violations / steps)
             per_seed["eval_violations"].append(sum(int(row["violations"]) for row in evaluation))
+            bare = read_csv(run / "eval_unshielded.csv")
+            per_seed["eval_violations_unshielded"].append(sum(int(row["violations"]) for row in bare))
             per_seed["interventions"].append(sum(int(row["interventions"]) for row in episodes))
         assert int(summary[shield]["seeds"]) == 2
         for metric, values in per_seed.items():
