@@ -1,4 +1,4 @@
-"""``safeshield``: the command line of the shielded-versus-unshielded comparison.
+"""safeshield: the command line of the shielded-versus-unshielded comparison.
 
 Subcommands:
 
@@ -109,7 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = commands.add_parser(
         "evaluate", help="evaluate a saved model or an agents controller, with or without a shield",
         description="Evaluate MODEL (an SB3 .zip saved by compare or by you, or a controller of the agents "
-                    "package by name: lqr) for --episodes seeded episodes and print its return and violations.")
+                    "package by name: lqr) for --episodes seeded episodes and print its return and violations. "
+                    "The env is made with the same table arguments as in compare (e.g. LaneKeeping-v0 with "
+                    "terminate_on_violation=False), then --env-kwarg.")
     evaluate.add_argument("model", metavar="MODEL", help="path to an SB3 model .zip, or a controller name (lqr)")
     _add_env_options(evaluate)
     evaluate.add_argument("--shield", default="none", choices=tuple(SHIELDS), help="shield to evaluate under (default: %(default)s)")
@@ -199,8 +201,10 @@ def _evaluate(args) -> int:
     from shields.experiments.storage import atomic_write_bytes
     from shields.registry import check_applicable
 
+    from shields.experiments.hyperparams import default_env_kwargs
+
     try:
-        env_kwargs = parse_assignments(args.env_kwarg, "--env-kwarg")
+        env_kwargs = {**default_env_kwargs(args.env), **parse_assignments(args.env_kwarg, "--env-kwarg")}
         env = gym.make(args.env, **env_kwargs)
         check_applicable(args.shield, env)
     except (gym.error.Error, ValueError, TypeError) as error:

@@ -20,6 +20,9 @@ __all__ = ["MANIFEST", "atomic_write_bytes", "commit_run", "finished_manifest", 
 
 MANIFEST = "run.json"
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
 
 def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
@@ -35,6 +38,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             stream.write(data)
             stream.flush()
             os.fsync(stream.fileno())
+        os.chmod(temporary, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; give the usual permissions
         os.replace(temporary, path)
     except BaseException:
         if os.path.exists(temporary):
