@@ -1,15 +1,21 @@
 """The ``agents`` controllers by name, for ``safeshield evaluate lqr ...`` and for baselines.
 
-Each entry builds a controller from an env: ``CONTROLLERS["lqr"](env)`` is ``LQR.from_env(env)``.
+Each entry builds a controller from an env: ``CONTROLLERS["lqr"](env)`` is ``LQR.from_env(env)``;
+``CONTROLLERS["safe-off-policy"](env)`` runs Algorithm 1 (:func:`agents.safe_off_policy.train_safe_off_policy`).
 """
 
 from __future__ import annotations
 
 from agents.lqr import LQR
+from agents.safe_off_policy import train_safe_off_policy
 
 __all__ = ["CONTROLLERS", "make_controller"]
 
-CONTROLLERS = {"lqr": LQR.from_env}
+CONTROLLERS = {
+    "lqr": LQR.from_env,
+    # Algorithm 1 trained on the spot (about a second): safe data, policy iteration, the learned policy
+    "safe-off-policy": train_safe_off_policy,
+}
 
 
 def make_controller(name: str, env):
