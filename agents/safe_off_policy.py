@@ -205,6 +205,7 @@ class SafeOffPolicyRL:
         if self.P.shape != (self.m, self.l_psi):
             raise ValueError(f"SafeOffPolicyRL: initial_actor must have shape {(self.m, self.l_psi)}, got {self.P.shape}")
         self.W = np.zeros(self.l_phi)
+        self.fit_result: Optional[FitResult] = None  # the last fit's weight history
         self._barrier_origin = (0.0, np.zeros(self.n))
 
     def _read_barriers(self, env) -> None:
@@ -410,6 +411,7 @@ class SafeOffPolicyRL:
                 result,
             )
         self.W, self.P = result.critic_history[-1], result.actor_history[-1]
+        self.fit_result = result
         return result
 
     # ----------------------------------------------------------------------------------- acting

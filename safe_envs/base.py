@@ -99,6 +99,15 @@ class SafeEnv(gym.Env):
     def _advance(self, u: np.ndarray) -> float:
         raise NotImplementedError
 
+    def _set_state(self, x: np.ndarray) -> None:
+        """Start from state ``x`` (``reset(options={"state": x})``); envs with a plain state vector override it."""
+        raise ValueError(f"{type(self).__name__}.reset does not accept options['state']")
+
+    def _set_vector_state(self, x: np.ndarray, size: int) -> None:
+        if x.shape != (size,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"{type(self).__name__}.reset: options['state'] must be {size} finite numbers, got {x!r}")
+        self._x = x.copy()
+
     def _observation(self) -> np.ndarray:
         raise NotImplementedError
 
@@ -134,10 +143,16 @@ class SafeEnv(gym.Env):
         return self._safety_spec()
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        """Start an episode; ``options={"state": x0}`` starts from ``x0`` where the env supports it."""
+        unknown = set(options or {}) - {"state"}
+        if unknown:
+            raise ValueError(f"{type(self).__name__}.reset: unknown options {sorted(unknown)}; known: ['state']")
         super().reset(seed=seed)
         self._t = 0.0
         self._steps = 0
         self._reset_state()
+        if options and options.get("state") is not None:
+            self._set_state(np.asarray(options["state"], dtype=np.float64))
         self._has_reset = True
         return self._observation(), self._info(diverged=False)
 

@@ -177,6 +177,9 @@ class LaneKeepingEnv(SafeEnv):
         spread = np.array([p.init_y, *p.init_rates])
         self._x = self.np_random.uniform(-spread, spread)
 
+    def _set_state(self, x: np.ndarray) -> None:
+        self._set_vector_state(x, 4)
+
     def _advance(self, u: np.ndarray) -> float:
         d = np.array([self.disturbance])
         reward = -self._cost(self._x, u, d)

@@ -115,6 +115,9 @@ class LinearExplorationEnv(SafeEnv):
         half = p.init_fraction * np.array([p.a1, p.a2])
         self._x = self.np_random.uniform(-half, half)
 
+    def _set_state(self, x: np.ndarray) -> None:
+        self._set_vector_state(x, 2)
+
     def _advance(self, u: np.ndarray) -> float:
         reward = -self._cost(self._x, u)
         self._x = self.model.step(self._x, u)

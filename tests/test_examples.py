@@ -17,3 +17,17 @@ def test_shield_demo_main():
 def test_shield_demo_rejects_bad_args():
     with pytest.raises(ValueError, match="unknown env"):
         main(Args(envs=("NoSuchEnv-v0",)))
+
+
+def test_chapter2_figures(tmp_path):
+    from examples.chapter2_figures import Args as FigureArgs
+    from examples.chapter2_figures import main as figures
+
+    numbers = figures(FigureArgs(out=tmp_path))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "fig2_1_lateral_displacement.png", "fig2_2_states.png", "fig2_3_actor_weights.png", "fig2_4_critic_weights.png"]
+    assert numbers["max_abs_y_with_barrier"] < 0.45 < numbers["max_abs_y_without"]
+    assert numbers["iterations"] <= 10
+    # Fig. 2.2: the states settle at the equilibrium of the curvature d = 0.1, not at the origin
+    assert numbers["final_state"] == pytest.approx(numbers["equilibrium"], abs=1e-3)
+    assert abs(numbers["equilibrium"][0]) > 0.1

@@ -1,8 +1,10 @@
 """Algorithm 1 (``SafeOffPolicyRL``): LQR recovered without the barrier, safety with it, data checks.
 
 Data: ``LaneKeeping-v0`` at dt = 0.005 s on a straight road, 400 intervals of 10 steps (20 s of driving)
-under ``SafeBehaviour.lane_keeping`` with half the LQR gain; closed loop: the default env (dt 0.05 s,
-curvature step at 3 s) with ``terminate_on_violation=False`` so every step is checked.
+under ``SafeBehaviour.lane_keeping`` with half the LQR gain. Closed loop: the default curvature schedule
+(step to 0.1 rad/s at 3 s), 10 s simulated at dt = 0.005 s (the learned policy is continuous-time; at the
+env's 0.05 s its fast mode is not resolved and the sampled loop chatters), ``terminate_on_violation=False``
+so every step is checked.
 """
 
 import gymnasium as gym
@@ -14,9 +16,9 @@ import safe_envs  # noqa: F401
 from agents import InsufficientDataError, NotConvergedError, SafeBehaviour, SafeOffPolicyRL
 
 
-def data_env():
+def data_env(printed_model=False):
     return gym.make("LaneKeeping-v0", dt=0.005, disturbance_schedule=((0.0, 0.0),), terminate_on_violation=False,
-                    max_episode_steps=1000)
+                    max_episode_steps=1000, printed_model=printed_model)
 
 
 class ModelHidden(gym.Wrapper):
@@ -42,16 +44,17 @@ def behaviour_for(env):
     return behaviour
 
 
-def learn(seed, gamma, **kwargs):
-    env = data_env()
+def learn(seed, gamma, printed_model=False, **kwargs):
+    env = data_env(printed_model)
     behaviour = behaviour_for(env)
     learner = SafeOffPolicyRL(ModelHidden(env), gamma=gamma, **kwargs)
     result = learner.fit(learner.collect(behaviour, intervals=400, seed=seed, episode_intervals=100))
     return learner, result
 
 
-def worst_lateral_displacement(policy, episodes=5):
-    env = gym.make("LaneKeeping-v0", terminate_on_violation=False)
+def worst_lateral_displacement(policy, printed_model=False, episodes=5):
+    env = gym.make("LaneKeeping-v0", dt=0.005, max_episode_steps=2000, terminate_on_violation=False,
+                   printed_model=printed_model)
     worst = 0.0
     for seed in range(episodes):
         obs, _ = env.reset(seed=1000 + seed)
@@ -79,12 +82,19 @@ def test_without_barrier_it_recovers_the_lqr_gain():
 
 
 def test_with_barrier_the_learned_policy_stays_in_the_lane_and_without_it_does_not():
+    """Fig. 2.1 on the thesis' printed model: 6 data seeds x 5 closed-loop episodes each way."""
     seeds = range(6)
-    with_barrier = [worst_lateral_displacement(learn(seed, (0.95, 2.0))[0]) for seed in seeds]
-    plain = [worst_lateral_displacement(learn(seed, None)[0]) for seed in seeds]
-    # 6 data seeds x 5 closed-loop episodes of 200 steps each way, under the curvature step of Table 2.1
+    with_barrier = [worst_lateral_displacement(learn(seed, (0.95, 2.0), True)[0], True) for seed in seeds]
+    plain = [worst_lateral_displacement(learn(seed, None, True)[0], True) for seed in seeds]
     assert max(with_barrier) < 0.45, with_barrier
     assert min(plain) > 0.45, plain
+
+
+def test_on_the_reference_model_the_barrier_halves_the_excursion():
+    """With yaw damping the plain policy stays inside too (max |y| 0.42 m measured); the barrier's is smaller."""
+    with_barrier = max(worst_lateral_displacement(learn(seed, (0.95, 2.0))[0]) for seed in range(3))
+    plain = min(worst_lateral_displacement(learn(seed, None)[0]) for seed in range(3))
+    assert with_barrier < 0.6 * plain and plain < 0.45
 
 
 def test_learner_and_behaviour_keep_the_data_safe():

@@ -44,3 +44,17 @@ def test_table_defaults():
     swap = gym.make("MultiRobotSwap-v0").unwrapped.params
     assert (swap.n_agents, swap.radius, swap.safe_distance) == (5, 3.0, 0.3)
     assert tuple(swap.errors) == (0.01, 0.01, 0.2, 0.1, 0.01)
+
+
+def test_reset_from_a_given_state():
+    import gymnasium as gym
+
+    env = gym.make("LaneKeeping-v0")
+    obs, _ = env.reset(seed=0, options={"state": [0.3, 0.0, 0.01, 0.0]})
+    assert obs.tolist() == pytest.approx([0.3, 0.0, 0.01, 0.0])
+    with pytest.raises(ValueError, match=r"options\['state'\] must be 4 finite numbers"):
+        env.reset(options={"state": [0.3, 0.0]})
+    with pytest.raises(ValueError, match=r"unknown options \['start'\]"):
+        env.reset(options={"start": [0.0] * 4})
+    with pytest.raises(ValueError, match="does not accept options"):
+        gym.make("MultiRobotSwap-v0").reset(options={"state": [0.0] * 10})
