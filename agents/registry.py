@@ -12,14 +12,15 @@ from agents.safe_off_policy import train_safe_off_policy
 __all__ = ["CONTROLLERS", "make_controller"]
 
 CONTROLLERS = {
-    "lqr": LQR.from_env,
-    # Algorithm 1 trained on the spot (about a second): safe data, policy iteration, the learned policy
-    "safe-off-policy": train_safe_off_policy,
+    "lqr": lambda env, seed=0: LQR.from_env(env),
+    # Algorithm 1 trained on the spot (about a second): safe data (seeded), policy iteration, the learned policy
+    "safe-off-policy": lambda env, seed=0: train_safe_off_policy(env, seed=seed),
 }
+"""Controllers by name: ``CONTROLLERS[name](env, seed=0)`` returns an object with SB3's ``predict``."""
 
 
-def make_controller(name: str, env):
+def make_controller(name: str, env, seed: int = 0):
     """The controller called ``name`` for ``env`` (``KeyError`` naming the known ones otherwise)."""
     if name not in CONTROLLERS:
         raise KeyError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
-    return CONTROLLERS[name](env)
+    return CONTROLLERS[name](env, seed=seed)

@@ -61,6 +61,16 @@ def _shield_list(text: str) -> tuple:
     return names
 
 
+def _controller_list(text: str) -> tuple:
+    from agents.registry import CONTROLLERS
+
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    unknown = [name for name in names if name not in CONTROLLERS]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown controller {', '.join(unknown) or text!r}; choose from {', '.join(CONTROLLERS)}")
+    return names
+
+
 def _add_env_options(parser) -> None:
     parser.add_argument("--env", default="LaneKeeping-v0", metavar="ID",
                         help="Gymnasium env id; safe_envs ids need no prefix, others as 'module:Id' (default: %(default)s)")
@@ -104,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
                               "this machine, or a new local one)")
     compare.add_argument("--deterministic", action="store_true",
                          help="single-threaded deterministic torch: the same seed gives bit-identical records")
+    compare.add_argument("--baseline", type=_controller_list, default=(), metavar="NAME[,NAME]",
+                         help="also evaluate these agents controllers (lqr, safe-off-policy) under the same "
+                              "shields and seeds, without SB3 training")
     compare.add_argument("--quiet", action="store_true", help="no progress bars")
 
     evaluate = commands.add_parser(
@@ -132,6 +145,7 @@ def _full_size_command(args, out: Path) -> str:
     parts = ["safeshield compare", f"--env {args.env}", f"--algo {args.algo}", f"--shield {','.join(args.shield)}",
              "--seeds 10", f"--steps {STEPS['full'][args.algo]}", f"--out {out.parent / (out.name + '-full')}"]
     parts += [f"--env-kwarg {item}" for item in args.env_kwarg] + [f"--hp {item}" for item in args.hp]
+    parts += [f"--baseline {','.join(args.baseline)}"] if args.baseline else []
     return " ".join(parts)
 
 
@@ -148,7 +162,7 @@ def _compare(args) -> int:
                            steps=args.steps, out=out, seed_start=args.seed_start, eval_episodes=args.eval_episodes,
                            hyperparams=hyperparams, env_kwargs=env_kwargs, workers=args.workers,
                            backend=args.backend, ray_address=args.ray_address, deterministic=args.deterministic,
-                           quiet=args.quiet)
+                           quiet=args.quiet, baselines=args.baseline)
     try:
         result = compare(config)
     except ConfigError as error:
@@ -172,7 +186,7 @@ def _load_policy(args, env):
 
     if args.model in CONTROLLERS:
         try:
-            return make_controller(args.model, env)
+            return make_controller(args.model, env, seed=args.seed)
         except (AttributeError, TypeError, ValueError) as error:
             raise UsageError(f"safeshield evaluate: error: controller {args.model!r} does not fit {args.env}: {error}") from None
     path = Path(args.model)

@@ -38,7 +38,8 @@ def curves(records, metric: str, grid_points: int = 200, window: int = 5):
     """``{shield: (steps_grid, mean, lowest, highest)}`` over seeds of ``metric`` (``"return"`` or ``"cumulative_violations"``)."""
     by_shield = defaultdict(list)
     for record in records:
-        by_shield[record.config["shield"]].append(record.episodes)
+        if record.episodes:  # baselines (agents controllers) have no training episodes
+            by_shield[record.config["shield"]].append(record.episodes)
     out = {}
     for shield, runs in by_shield.items():
         last = min(run[-1]["total_steps"] for run in runs if run)
@@ -98,6 +99,8 @@ def plot_directory(out_dir: Path, records=None) -> list[Path]:
         groups[(record.config["env_id"], record.config["algo"])].append(record)
     written = []
     for (env_id, algo), group in sorted(groups.items()):
+        if not any(record.episodes for record in group):
+            continue
         seeds = len({record.config["seed"] for record in group})
         stem = f"{env_id.split(':')[-1]}__{algo}"
         for metric, name, ylabel in (

@@ -149,17 +149,49 @@ def _progress_callback(report: Callable[[int], None], total: int):
     return ProgressReport()
 
 
+def _evaluation_files(spec: RunSpec, policy) -> dict:
+    """``eval.csv`` (with the run's shield) and ``eval_unshielded.csv`` (same seeds, no shield)."""
+    eval_seeds = [EVAL_SEED_OFFSET + 1000 * spec.seed + i for i in range(spec.eval_episodes)]
+    eval_rows = evaluate_policy_rows(policy, lambda: make_run_env(spec), eval_seeds)
+    bare = replace(spec, shield="none", shield_kwargs={})
+    bare_rows = eval_rows if spec.shield == "none" else evaluate_policy_rows(policy, lambda: make_run_env(bare), eval_seeds)
+    return {"eval.csv": rows_to_csv(eval_rows, EVAL_COLUMNS), "eval_unshielded.csv": rows_to_csv(bare_rows, EVAL_COLUMNS)}
+
+
+def _execute_controller(spec: RunSpec, start: float) -> dict:
+    """A baseline run: build the ``agents`` controller ``spec.algo`` for the env (no SB3 training), evaluate it."""
+    from agents.registry import make_controller
+
+    env = gym.make(spec.env_id, **spec.env_kwargs)
+    controller = make_controller(spec.algo, env, seed=spec.seed)
+    env.close()
+    build_time = time.perf_counter() - start
+    files = {"episodes.csv": rows_to_csv([], EPISODE_COLUMNS), **_evaluation_files(spec, controller)}
+    result = {"train_steps": 0, "train_time_s": build_time, "wall_time_s": time.perf_counter() - start,
+              "host": platform.node()}
+    return {"files": files, "result": result}
+
+
 def execute_run(spec: RunSpec, report: Callable[[int], None] = lambda steps: None) -> dict:
     """Train and evaluate ``spec``; return ``{"files": {path: bytes}, "result": {...}}`` without touching the output.
 
-    ``report(steps_done)`` is called during training (for progress bars).
+    ``report(steps_done)`` is called during training (for progress bars). When ``spec.algo`` names an
+    ``agents`` controller (:data:`agents.registry.CONTROLLERS`) instead of an SB3 algorithm, the run builds
+    that controller and evaluates it (a baseline; ``episodes.csv`` is then empty).
     """
+    from agents.registry import CONTROLLERS
+
+    start = time.perf_counter()
+    if spec.algo in CONTROLLERS:
+        payload = _execute_controller(spec, start)
+        report(spec.steps)
+        return payload
+
     from stable_baselines3.common.callbacks import CallbackList
 
     from shields.callbacks import ShieldLoggerCallback
 
     _configure_torch(spec)
-    start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="safeshield-run-") as scratch:
         env = make_run_env(spec)
         model = _build_model(spec, env, os.path.join(scratch, "tensorboard"))
@@ -169,13 +201,8 @@ def execute_run(spec: RunSpec, report: Callable[[int], None] = lambda steps: Non
         train_time = time.perf_counter() - start
         report(model.num_timesteps)
         model.save(os.path.join(scratch, "model.zip"))
-        eval_seeds = [EVAL_SEED_OFFSET + 1000 * spec.seed + i for i in range(spec.eval_episodes)]
-        eval_rows = evaluate_policy_rows(model, lambda: make_run_env(spec), eval_seeds)
-        bare = replace(spec, shield="none", shield_kwargs={})
-        bare_rows = eval_rows if spec.shield == "none" else evaluate_policy_rows(model, lambda: make_run_env(bare), eval_seeds)
+        files = {"episodes.csv": rows_to_csv(env.rows, EPISODE_COLUMNS), **_evaluation_files(spec, model)}
         env.close()
-        files = {"episodes.csv": rows_to_csv(env.rows, EPISODE_COLUMNS), "eval.csv": rows_to_csv(eval_rows, EVAL_COLUMNS),
-                 "eval_unshielded.csv": rows_to_csv(bare_rows, EVAL_COLUMNS)}
         for path in Path(scratch).rglob("*"):
             if path.is_file():
                 files[path.relative_to(scratch).as_posix()] = path.read_bytes()

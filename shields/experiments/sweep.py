@@ -57,6 +57,8 @@ class CompareConfig:
         ray_address: passed to ``ray.init`` (``None``: ``RAY_ADDRESS``, a cluster on this machine, or a new one).
         deterministic: single-threaded deterministic torch: the same seed gives the same records, bit for bit.
         quiet: no progress bars.
+        baselines: ``agents`` controllers (e.g. ``"lqr"``, ``"safe-off-policy"``) evaluated beside the trained
+            policies, under every shield of the sweep and for every seed (no SB3 training).
     """
 
     env_id: str = "LaneKeeping-v0"
@@ -74,6 +76,7 @@ class CompareConfig:
     ray_address: str | None = None
     deterministic: bool = False
     quiet: bool = False
+    baselines: tuple = ()
 
 
 @dataclass
@@ -131,14 +134,28 @@ def plan_runs(config: CompareConfig) -> list[RunSpec]:
                 raise ConfigError(str(error)) from None
     finally:
         env.close()
+    from agents.registry import CONTROLLERS
+
+    unknown = [name for name in config.baselines if name not in CONTROLLERS]
+    if unknown:
+        raise ConfigError(f"unknown baseline {', '.join(map(repr, unknown))}; known: {', '.join(CONTROLLERS)}")
     steps = config.steps if config.steps is not None else default_steps(config.algo)
-    return [
+    seeds = range(config.seed_start, config.seed_start + config.seeds)
+    runs = [
         RunSpec(env_id=config.env_id, algo=config.algo, shield=shield, seed=seed, steps=steps,
                 eval_episodes=config.eval_episodes, hyperparams=hyperparams, env_kwargs=env_kwargs,
                 deterministic=config.deterministic)
         for shield in shields
-        for seed in range(config.seed_start, config.seed_start + config.seeds)
+        for seed in seeds
     ]
+    runs += [
+        RunSpec(env_id=config.env_id, algo=name, shield=shield, seed=seed, steps=0, eval_episodes=config.eval_episodes,
+                env_kwargs=env_kwargs)
+        for name in dict.fromkeys(config.baselines)
+        for shield in shields
+        for seed in seeds
+    ]
+    return runs
 
 
 def _workers(config: CompareConfig) -> int:

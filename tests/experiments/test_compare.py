@@ -152,3 +152,22 @@ def test_ray_backend_runs_the_same_sweep(sweep, tmp_path):
     # same config, same seed, other backend: the same records
     for name in result.ran:
         assert (tmp_path / "runs" / name / "eval.csv").read_bytes() == (sweep[0] / "runs" / name / "eval.csv").read_bytes()
+
+
+def test_agents_controllers_as_baselines(tmp_path):
+    result = compare(tiny_config(tmp_path, seeds=1, baselines=("lqr", "safe-off-policy")))
+    assert not result.failed, result.failed
+    rows = {(row["algo"], row["shield"]): row for row in result.summary}
+    assert set(rows) == {(algo, shield) for algo in ("PPO", "lqr", "safe-off-policy") for shield in ("none", "cbf")}
+    for algo in ("lqr", "safe-off-policy"):
+        assert rows[(algo, "cbf")]["eval_violations_mean"] == 0
+        assert rows[(algo, "none")]["train_violations_mean"] == 0  # no training, nothing counted
+    assert rows[("lqr", "none")]["eval_violations_mean"] > 0  # the sampled LQR chatters out of the lane
+    assert len(result.plots) == 2  # curves for PPO only: baselines have no training episodes
+
+
+def test_unknown_baseline_is_a_config_error(tmp_path):
+    from shields.experiments import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown baseline 'dqn'"):
+        compare(tiny_config(tmp_path, baselines=("dqn",)))
