@@ -1,6 +1,8 @@
 """Safety shields: wrappers that minimally modify any agent's action so the env stays safe.
 
 * :class:`CBFShield` -- the discrete-time (high-order) ZCBF-QP on a known linear model (§3.3.1, §4.2.2).
+* :class:`VecCBFShield`, :class:`VectorCBFShield` -- the same for SB3 / gymnasium vector envs, certifying all
+  sub-envs in one vectorized call (:class:`BatchCBFFilter`).
 * :class:`BarrierCost` -- the barrier-augmented reward of chapter 2, (2.10).
 * :class:`ShieldLoggerCallback` -- logs interventions, infeasibility and violations to SB3's logger.
 """
@@ -8,22 +10,30 @@
 from shields.barrier_cost import BarrierCost, barrier_cost
 from shields.cbf import CBFFilter, CBFShield, relative_degree
 from shields.qp import ProjectionQP
+from shields.vec_cbf import BatchCBFFilter, VectorCBFShield
 
 __all__ = [
     "BarrierCost",
+    "BatchCBFFilter",
     "CBFFilter",
     "CBFShield",
     "ProjectionQP",
     "ShieldLoggerCallback",
+    "VecCBFShield",
+    "VectorCBFShield",
     "barrier_cost",
     "relative_degree",
 ]
 
 
 def __getattr__(name):
-    """Import ``ShieldLoggerCallback`` lazily: it needs stable-baselines3, the shields do not."""
+    """Import the SB3 parts lazily: they need stable-baselines3 (and torch), the shields do not."""
     if name == "ShieldLoggerCallback":
         from shields.callbacks import ShieldLoggerCallback
 
         return ShieldLoggerCallback
+    if name == "VecCBFShield":
+        from shields.vec_sb3 import VecCBFShield
+
+        return VecCBFShield
     raise AttributeError(f"module 'shields' has no attribute {name!r}")

@@ -1,0 +1,74 @@
+"""``VecCBFShield``: the batched CBF shield (:mod:`shields.vec_cbf`) for SB3 vector envs. Needs stable-baselines3.
+
+Example:
+    >>> from stable_baselines3.common.env_util import make_vec_env
+    >>> import safe_envs
+    >>> venv = VecCBFShield(make_vec_env("LaneKeeping-v0", n_envs=4))
+    >>> obs = venv.reset()
+    >>> obs, rewards, dones, infos = venv.step(venv.action_space.sample()[None].repeat(4, axis=0))
+    >>> sorted(infos[0]["shield"])[:3]
+    ['correction', 'feasible', 'infeasible_steps']
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+try:
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+except ImportError as error:  # pragma: no cover - exercised only without the sb3 extra
+    raise ImportError("VecCBFShield needs stable-baselines3: pip install 'safe-cbf-shields[sb3]'") from error
+
+from shields.vec_cbf import batch_filter, clip_actions
+
+__all__ = ["VecCBFShield"]
+
+
+class VecCBFShield(VecEnvWrapper):
+    """The CBF shield for an SB3 ``VecEnv``: same arguments and ``info["shield"]`` keys as :class:`~shields.CBFShield`.
+
+    Args:
+        venv: the vector env (every sub-env exposing ``safety`` and a shared linear ``model``).
+        alpha, solver, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
+    """
+
+    def __init__(self, venv, alpha=None, solver: str = "auto", slack_weight: float = 1e6, backup_action=None):
+        super().__init__(venv)
+        if not isinstance(venv.action_space, gym.spaces.Box):
+            raise TypeError(f"VecCBFShield needs a Box action space, got {venv.action_space}")
+        self.batch = batch_filter(venv.get_attr("model"), venv.action_space, alpha, solver, slack_weight, backup_action)
+        self.interventions = np.zeros(venv.num_envs, dtype=np.int64)
+        self.infeasible_steps = np.zeros(venv.num_envs, dtype=np.int64)
+        self._reports = None
+
+    def reset(self):
+        self.batch.reset()
+        return self.venv.reset()
+
+    def step_async(self, actions) -> None:
+        specs = self.venv.get_attr("safety")
+        states = np.stack([spec.state for spec in specs])
+        u_safe, report = self.batch.certify_batch(states, clip_actions(actions, self.action_space, "VecCBFShield"),
+                                                  [spec.barriers for spec in specs])
+        self.interventions += report["intervened"]
+        self.infeasible_steps += ~report["feasible"]
+        self._reports = report
+        self.venv.step_async(u_safe.reshape((len(u_safe),) + self.action_space.shape))
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        report = self._reports
+        for e, info in enumerate(infos):
+            info["shield"] = {
+                "u_nominal": report["u_nominal"][e],
+                "u_safe": report["u_safe"][e],
+                "intervened": bool(report["intervened"][e]),
+                "correction": float(report["correction"][e]),
+                "feasible": bool(report["feasible"][e]),
+                "solver": report["solver"][e],
+                "solve_time_s": float(report["solve_time_s"][e]),
+                "interventions": int(self.interventions[e]),
+                "infeasible_steps": int(self.infeasible_steps[e]),
+            }
+        return obs, rewards, dones, infos

@@ -1,0 +1,118 @@
+"""The batched shields give the per-env shield's actions, keep every sub-env safe, and reject bad input."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import safe_envs  # noqa: F401
+from agents import LQR
+from safe_envs.spec import AffineBarrier
+from shields import BatchCBFFilter, CBFShield, VectorCBFShield
+from shields.cbf import CBFFilter
+
+CASES = [("LaneKeeping-v0", {}, 60), ("LinearExploration-v0", {}, 60), ("UrbanCrossing-v0", {"scenario": 3}, 300),
+         ("MultiRobotSwap-v0", {}, 60)]
+
+
+def policy(rng, space, count, kind, forward=False):
+    low = np.zeros_like(space.low) if forward else space.low  # forward: the urban ego drives into the traffic
+    if kind == "uniform":
+        return rng.uniform(low, space.high, size=(count,) + space.shape)
+    return np.where(rng.random((count,) + space.shape) < 0.5, low, space.high)
+
+
+@pytest.mark.parametrize("kind", ["uniform", "bang-bang"])
+@pytest.mark.parametrize("env_id, kwargs, steps", CASES)
+def test_sb3_vec_shield_equals_the_per_env_shield(env_id, kwargs, steps, kind):
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from shields import VecCBFShield
+
+    count = 6
+    singles = [CBFShield(gym.make(env_id, **kwargs)) for _ in range(count)]
+    venv = VecCBFShield(DummyVecEnv([lambda: gym.make(env_id, **kwargs) for _ in range(count)]))
+    venv.seed(10)
+    obs = venv.reset()
+    for i, env in enumerate(singles):
+        env.reset(seed=10 + i)
+    rng = np.random.default_rng(0)
+    space = singles[0].action_space
+    lqr = LQR.from_env(singles[0])
+    compared = interventions = 0
+    for _ in range(steps):
+        actions = policy(rng, space, count, kind, forward=env_id.startswith("Urban"))
+        if env_id.startswith("MultiRobot"):  # the robots meet only if they head for their goals
+            actions = np.clip(lqr.predict(obs)[0] + 0.3 * actions, space.low, space.high)
+        actions = actions.astype(np.float32)
+        obs, _, dones, infos = venv.step(actions)
+        for i, env in enumerate(singles):
+            _, _, terminated, truncated, info = env.step(actions[i])
+            np.testing.assert_allclose(infos[i]["shield"]["u_safe"], info["shield"]["u_safe"], rtol=0, atol=1e-9)
+            assert infos[i]["shield"]["feasible"] == info["shield"]["feasible"]
+            compared += 1
+            interventions += info["shield"]["intervened"]
+            assert bool(dones[i]) == (terminated or truncated)
+            if terminated or truncated:
+                env.reset()
+    assert compared == count * steps and interventions > 0  # the comparison covered corrected actions
+
+
+def test_gymnasium_vector_shield_keeps_every_sub_env_safe_and_the_bare_one_does_not():
+    count, steps = 16, 100
+    make = lambda: gym.make("LinearExploration-v0")  # noqa: E731
+    shielded = VectorCBFShield(gym.vector.SyncVectorEnv([make] * count))
+    bare = gym.vector.SyncVectorEnv([make] * count)
+    violations = {}
+    for name, env in (("shielded", shielded), ("bare", bare)):
+        env.reset(seed=0)
+        rng = np.random.default_rng(1)
+        total = 0
+        for _ in range(steps):
+            actions = policy(rng, env.single_action_space, count, "bang-bang").astype(np.float32)
+            _, _, _, _, info = env.step(actions)
+            total += int(np.sum(info["violation"]))
+        violations[name] = total
+    # 16 sub-envs x 100 steps each way
+    assert violations["shielded"] == 0 and violations["bare"] > 0, violations
+
+
+def test_infeasible_rows_fall_back_to_the_per_env_slack_qp():
+    env = gym.make("LinearExploration-v0")
+    env.reset(seed=0)
+    model = env.unwrapped.model
+    space = env.action_space
+    per_env = CBFFilter(model, space.low.astype(float), space.high.astype(float))
+    batch = BatchCBFFilter(CBFFilter(model, space.low.astype(float), space.high.astype(float)))
+    impossible = (AffineBarrier("far", c=np.array([0.0, 1.0]), d=-1e3),)  # h < 0 and no input can fix it
+    states = np.array([[0.1, 0.2], [0.0, 0.0]])
+    actions = np.array([[0.5], [-0.5]])
+    u, report = batch.certify_batch(states, actions, [impossible, env.unwrapped.safety.barriers])
+    expected, expected_report = per_env.certify(states[0], actions[0], impossible)
+    np.testing.assert_array_equal(u[0], expected)
+    assert not report["feasible"][0] and not expected_report["feasible"]
+    assert report["feasible"][1]
+
+
+def test_bad_actions_and_mismatched_models_are_rejected():
+    env = VectorCBFShield(gym.vector.SyncVectorEnv([lambda: gym.make("LaneKeeping-v0")] * 2))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="actions must be finite"):
+        env.step(np.array([[np.nan], [0.0]], dtype=np.float32))
+    with pytest.raises(ValueError, match=r"actions must have shape \(n_envs, 1\)"):
+        env.step(np.zeros((2, 3), dtype=np.float32))
+    with pytest.raises(ValueError, match="share one model"):
+        VectorCBFShield(gym.vector.SyncVectorEnv([lambda: gym.make("LaneKeeping-v0"),
+                                                  lambda: gym.make("LaneKeeping-v0", printed_model=True)]))
+
+
+def test_sb3_trains_on_the_vec_shield_without_violations():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from shields import ShieldLoggerCallback, VecCBFShield
+
+    venv = VecCBFShield(make_vec_env("LaneKeeping-v0", n_envs=4, seed=0,
+                                     env_kwargs={"terminate_on_violation": False}))
+    callback = ShieldLoggerCallback()
+    PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu").learn(512, callback=callback)
+    assert callback.total_violations == 0 and callback.total_interventions > 0
