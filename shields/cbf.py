@@ -44,7 +44,7 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import LinearModel
-from shields.qp import ProjectionQP, satisfies
+from shields.qp import FEASIBILITY_TOL, ProjectionQP, satisfies
 
 __all__ = ["CBFShield", "CBFFilter", "relative_degree"]
 
@@ -66,6 +66,22 @@ def relative_degree(c: np.ndarray, A: np.ndarray, B: np.ndarray, rtol: float = 1
         row = row @ A
         scale *= scale_a
     return None
+
+
+@dataclass
+class _StackedRows:
+    """The chains of a whole set of affine barriers, stacked: row ``i`` belongs to barrier ``owner[i]``.
+
+    ``b = K x + f_d * d[owner] + f_next * d_next[owner] + robust`` and the rows read ``a u >= b``.
+    """
+
+    a: np.ndarray  # (M, m)
+    K: np.ndarray  # (M, n)
+    f_d: np.ndarray  # (M,)
+    f_next: np.ndarray  # (M,)
+    robust: np.ndarray  # (M,)
+    owner: np.ndarray  # (M,) index of the barrier of each row
+    a_scalar: list  # a[:, 0] as floats when m == 1 (the closed-form fast path)
 
 
 @dataclass
@@ -124,8 +140,14 @@ class CBFFilter:
         self._validate_alpha(alpha)
         self.action_dtype = np.dtype(action_dtype)
         eps = np.finfo(self.action_dtype).eps if self.action_dtype.kind == "f" else 0.0
-        self._ulp = 2.0 * eps * float(max(np.max(np.abs(self.qp.low)), np.max(np.abs(self.qp.high)), 1.0))
+        self._ulp = 2.0 * float(eps) * float(max(np.max(np.abs(self.qp.low)), np.max(np.abs(self.qp.high)), 1.0))
         self._chains: dict = {}
+        self._stacks: dict = {}
+        self._scalar_path = self.qp.action_dim == 1 and self.qp.solver in ("auto", "closed-form")
+        self._low_scalar = float(self.qp.low[0])
+        self._high_scalar = float(self.qp.high[0])
+        self._low_exec = float(self.qp.low.astype(self.action_dtype)[0])
+        self._high_exec = float(self.qp.high.astype(self.action_dtype)[0])
 
     @staticmethod
     def _validate_alpha(alpha) -> None:
@@ -199,10 +221,50 @@ class CBFFilter:
         self._chains[key] = chain
         return chain
 
+    def stacked(self, barriers) -> Optional[_StackedRows]:
+        """The stacked rows of a set of affine barriers (cached by names, normals and gains), else ``None``."""
+        key = tuple((b.name, b.c.tobytes()) if getattr(b, "affine", False) else None for b in barriers)
+        stack = self._stacks.get(key)
+        if stack is not None or None in key:
+            return stack
+        chains = [self._affine_chain(b, self.gain(i, b)) for i, b in enumerate(barriers)]
+        m, n = self.model.action_dim, self.model.state_dim
+        stack = _StackedRows(
+            a=np.vstack([c.a for c in chains]) if chains else np.zeros((0, m)),
+            K=np.vstack([c.K for c in chains]) if chains else np.zeros((0, n)),
+            f_d=np.concatenate([c.f_d for c in chains]) if chains else np.zeros(0),
+            f_next=np.concatenate([c.f_next for c in chains]) if chains else np.zeros(0),
+            robust=np.concatenate([c.robust for c in chains]) if chains else np.zeros(0),
+            owner=np.concatenate([np.full(c.degree, i) for i, c in enumerate(chains)]).astype(int) if chains else np.zeros(0, int),
+            a_scalar=[],
+        )
+        if m == 1:
+            stack.a_scalar = stack.a[:, 0].tolist()
+        self._stacks[key] = stack
+        return stack
+
+    @staticmethod
+    def stacked_offsets(stack: _StackedRows, states: np.ndarray, d: np.ndarray, d_next: np.ndarray) -> np.ndarray:
+        """``b`` of the stacked rows for states ``(n,)`` or ``(E, n)`` and offsets ``(nb,)`` or ``(E, nb)``.
+
+        ``K x`` is accumulated column by column with elementwise operations, not a matrix product, so that
+        one state and a batch of states give bit-identical rows (BLAS sums in a shape-dependent order).
+        """
+        x = states[..., None]
+        Kx = x[..., 0, :] * stack.K[:, 0]
+        for k in range(1, stack.K.shape[1]):
+            Kx = Kx + x[..., k, :] * stack.K[:, k]
+        return Kx + stack.f_d * d[..., stack.owner] + stack.f_next * d_next[..., stack.owner] + stack.robust
+
     def constraints(self, state: np.ndarray, barriers):
         """Rows ``(G, b)`` of ``G u >= b`` for the barriers at ``state`` (before float tightening)."""
         model = self.model
         x = np.asarray(state, dtype=np.float64)
+        stack = self.stacked(barriers)
+        if stack is not None:
+            d = np.array([b.d for b in barriers], dtype=np.float64)
+            d_next = np.array([b.offset_next for b in barriers], dtype=np.float64)
+            return stack.a, self.stacked_offsets(stack, x, d, d_next)
         G_rows, b_rows = [], []
         for index, barrier in enumerate(barriers):
             alpha = self.gain(index, barrier)
@@ -241,6 +303,10 @@ class CBFFilter:
         ``action_dtype`` and, when ``report["feasible"]``, satisfies every row as executed.
         """
         start = time.perf_counter()
+        if self._scalar_path:
+            fast = self._certify_scalar(state, action, barriers, start)
+            if fast is not None:
+                return fast
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64)
         G, b = self.constraints(state, barriers)
         qp = self.qp
@@ -265,6 +331,52 @@ class CBFFilter:
             "min_residual": float(np.min(G @ u_safe - b)) if len(b) else math.inf,
         }
         return u_exec, report
+
+
+    def _certify_scalar(self, state, action, barriers, start):
+        """One input, affine barriers: the same interval clip as the QP path, in plain floats.
+
+        Returns ``None`` whenever the general path is needed (a zero row, an empty interval, an executed action
+        that does not verify), so the result is always the one :meth:`certify`'s general path would give.
+        """
+        G, b = self.constraints(state, barriers)
+        stack = self.stacked(barriers)
+        if stack is None:
+            return None
+        u0 = float(np.asarray(action, dtype=self.action_dtype).reshape(-1)[0])
+        rows = list(zip(stack.a_scalar, b.tolist()))
+        tol = FEASIBILITY_TOL
+        if self._low_scalar <= u0 <= self._high_scalar and all(a * u0 - bi >= -tol * (1.0 + abs(bi)) for a, bi in rows):
+            u_exec, solver = u0, "none"
+        else:
+            lo, hi, ulp = self._low_scalar, self._high_scalar, self._ulp
+            for a, bi in rows:
+                bt = bi + ulp * abs(a)
+                if a > 0.0:
+                    lo = max(lo, bt / a)
+                elif a < 0.0:
+                    hi = min(hi, bt / a)
+                elif bt > tol * (1.0 + abs(bt)):
+                    return None
+            if lo > hi:
+                return None
+            executed = float(np.asarray(min(max(u0, lo), hi), dtype=self.action_dtype))
+            u_exec = min(max(executed, self._low_exec), self._high_exec)
+            if not all(a * u_exec - bi >= -tol * (1.0 + abs(bi)) for a, bi in rows):
+                return None
+            solver = "closed-form"
+        correction = abs(u_exec - u0)
+        report = {
+            "u_nominal": np.array([u0]),
+            "u_safe": np.array([u_exec]),
+            "intervened": correction > 0.0,
+            "correction": correction,
+            "feasible": True,
+            "solve_time_s": time.perf_counter() - start,
+            "solver": solver,
+            "min_residual": min((a * u_exec - bi for a, bi in rows), default=math.inf),
+        }
+        return np.array([u_exec], dtype=self.action_dtype), report
 
 
 class CBFShield(gym.Wrapper, RecordConstructorArgs):

@@ -1,8 +1,8 @@
 """Batched CBF shields for vector envs: one vectorized certification for all sub-envs per step.
 
 :class:`BatchCBFFilter` certifies ``E`` actions at once and returns exactly what ``E`` calls of
-:meth:`CBFFilter.certify <shields.cbf.CBFFilter.certify>` would (tested to 1e-9; for one input the
-arithmetic is the same, so the actions are bit-identical):
+:meth:`CBFFilter.certify <shields.cbf.CBFFilter.certify>` would (tested to 1e-9 on every env; the rows come from the same
+stacked chains, so the actions differ at most by the rounding of a batched matrix product):
 
 * the constraint rows of affine barriers are built for all sub-envs in one matrix product (the chains of
   :class:`~shields.cbf.CBFFilter` are shared); convex barriers (robot distances) are built per sub-env;
@@ -64,21 +64,15 @@ class BatchCBFFilter:
         return np.stack([G for G, _ in rows]), np.stack([b for _, b in rows])
 
     def _affine_rows(self, states, barrier_sets):
-        filter = self.filter
-        E, m = len(states), filter.model.action_dim
-        G_blocks, b_blocks = [], []
-        for index, barrier in enumerate(barrier_sets[0]):
-            if any(not np.array_equal(barriers[index].c, barrier.c) for barriers in barrier_sets):
-                G, b = zip(*(filter.constraints(x, barriers) for x, barriers in zip(states, barrier_sets)))
+        stack = self.filter.stacked(barrier_sets[0])
+        for barriers in barrier_sets[1:]:
+            if any(not np.array_equal(mine.c, first.c) for mine, first in zip(barriers, barrier_sets[0])):
+                G, b = zip(*(self.filter.constraints(x, barriers) for x, barriers in zip(states, barrier_sets)))
                 return np.stack(G), np.stack(b)
-            chain = filter._affine_chain(barrier, filter.gain(index, barrier))
-            d = np.array([barriers[index].d for barriers in barrier_sets])
-            d_next = np.array([barriers[index].offset_next for barriers in barrier_sets])
-            G_blocks.append(np.broadcast_to(chain.a, (E,) + chain.a.shape))
-            b_blocks.append(states @ chain.K.T + np.outer(d, chain.f_d) + np.outer(d_next, chain.f_next) + chain.robust)
-        if not G_blocks:
-            return np.zeros((E, 0, m)), np.zeros((E, 0))
-        return np.concatenate(G_blocks, axis=1), np.concatenate(b_blocks, axis=1)
+        d = np.array([[barrier.d for barrier in barriers] for barriers in barrier_sets], dtype=np.float64)
+        d_next = np.array([[barrier.offset_next for barrier in barriers] for barriers in barrier_sets], dtype=np.float64)
+        b = self.filter.stacked_offsets(stack, states, d, d_next)
+        return np.broadcast_to(stack.a, (len(states),) + stack.a.shape), b
 
     def _satisfied(self, u, G, b) -> np.ndarray:
         inside = np.all((u >= self.low) & (u <= self.high), axis=1)

@@ -1,0 +1,307 @@
+"""Benchmarks of the shields: per-step overhead, the QP against a numpy floor and cvxpy, SB3 throughput,
+multi-robot scaling, the chapter 2 learner, and the batched shield.
+
+Run ``python benchmarks/run.py`` (``--quick`` for a short run, ``--out FILE`` for the CSV, default
+``benchmarks/results.csv``). Every figure is a *ratio taken in the same run* against a reference measured
+alongside it (these machines are noisy; absolute times do not carry): each repeat times the reference and
+the subject back to back, the ratio is taken per repeat, and the table gives the median ratio and its
+spread (the interquartile range over repeats). Absolute medians are printed too, for orientation only.
+``cvxpy`` rows need ``pip install cvxpy`` (the ``bench`` extra) and are skipped without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import safe_envs  # noqa: E402,F401
+from shields import BarrierCost, BatchCBFFilter, CBFShield  # noqa: E402
+from shields.cbf import CBFFilter  # noqa: E402
+from shields.experiments.storage import atomic_write_bytes  # noqa: E402
+from shields.qp import ProjectionQP  # noqa: E402
+
+ENVS = (("LaneKeeping-v0", {"terminate_on_violation": False}), ("LinearExploration-v0", {}),
+        ("UrbanCrossing-v0", {"scenario": 3, "terminate_on_violation": False}), ("MultiRobotSwap-v0", {}))
+
+
+@dataclass
+class Row:
+    section: str
+    case: str
+    subject: str
+    reference: str
+    subject_us: float
+    reference_us: float
+    ratio: float
+    spread: float
+    repeats: int
+
+
+def compare_timings(subject, reference, repeats: int, inner: int):
+    """Median ratio (and IQR) of ``subject`` to ``reference`` seconds, each timed ``inner`` calls, per repeat."""
+    ratios, subject_times, reference_times = [], [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            reference()
+        t1 = time.perf_counter()
+        for _ in range(inner):
+            subject()
+        t2 = time.perf_counter()
+        reference_times.append((t1 - t0) / inner)
+        subject_times.append((t2 - t1) / inner)
+        ratios.append(subject_times[-1] / reference_times[-1])
+    q1, median, q3 = np.percentile(ratios, [25, 50, 75])
+    return float(np.median(subject_times)) * 1e6, float(np.median(reference_times)) * 1e6, float(median), float(q3 - q1)
+
+
+def stepper(env, actions):
+    """A callable doing one env step per call over a fixed action sequence (resetting at episode ends)."""
+    state = {"k": 0}
+    env.reset(seed=0)
+
+    def step():
+        k = state["k"] % len(actions)
+        state["k"] += 1
+        _, _, terminated, truncated, _ = env.step(actions[k])
+        if terminated or truncated:
+            env.reset()
+
+    return step
+
+
+def bench_step_overhead(rows, repeats, inner):
+    for env_id, kwargs in ENVS:
+        space = gym.make(env_id, **kwargs).action_space
+        rng = np.random.default_rng(0)
+        actions = rng.uniform(space.low, space.high, size=(997,) + space.shape).astype(space.dtype)
+        bare = stepper(gym.make(env_id, **kwargs), actions)
+        subjects = {
+            "cbf (auto)": CBFShield(gym.make(env_id, **kwargs)),
+            "cbf (osqp)": CBFShield(gym.make(env_id, **kwargs), solver="osqp"),
+            "barrier-cost": BarrierCost(gym.make(env_id, **kwargs)),
+        }
+        for name, env in subjects.items():
+            result = compare_timings(stepper(env, actions), bare, repeats, inner)
+            rows.append(Row("1 step overhead", env_id, f"shielded step, {name}", "bare env step", *result, repeats))
+
+
+def _lane_rows():
+    """The lane-keeping rows at a state where steering hard is corrected (found by steering hard)."""
+    env = CBFShield(gym.make("LaneKeeping-v0", terminate_on_violation=False))
+    env.reset(seed=0)
+    u_nom = env.action_space.high.astype(np.float64)
+    for _ in range(200):
+        spec = env.unwrapped.safety
+        G, b = env.filter.constraints(spec.state, spec.barriers)
+        _, _, _, _, info = env.step(u_nom.astype(np.float32))
+        if info["shield"]["intervened"]:
+            return env, G, b, u_nom
+    raise RuntimeError("the lane-keeping shield never intervened")
+
+
+def _robot_rows():
+    env = CBFShield(gym.make("MultiRobotSwap-v0"))
+    env.reset(seed=0)
+    from agents import LQR
+
+    lqr = LQR.from_env(env)
+    obs, _ = env.reset(seed=0)
+    for _ in range(60):  # drive towards the centre until the distance rows bind
+        obs, *_ = env.step(lqr.predict(obs)[0])
+    spec = env.unwrapped.safety
+    G, b = env.filter.constraints(spec.state, spec.barriers)
+    return env, G, b, lqr.predict(obs)[0].astype(np.float64)
+
+
+def _cvxpy_solver(G, b, low, high):
+    import cvxpy as cp
+
+    m = G.shape[1]
+    u, u_nom, rhs = cp.Variable(m), cp.Parameter(m), cp.Parameter(len(b))
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(u - u_nom)), [G @ u >= rhs, u >= low, u <= high])
+
+    def solve(nominal, rows_b):
+        u_nom.value, rhs.value = nominal, rows_b
+        problem.solve(solver=cp.OSQP, eps_abs=1e-9, eps_rel=1e-9, warm_start=True)
+        return u.value
+
+    return solve
+
+
+def bench_qp(rows, repeats, inner):
+    for case, (env, G, b, u_nom) in (("lane keeping, 1 input, %d rows", _lane_rows()),
+                                     ("5 robots, 10 inputs, %d rows", _robot_rows())):
+        case = case % len(b)
+        low, high = env.filter.qp.low, env.filter.qp.high
+        floor = lambda: G @ u_nom - b  # noqa: E731 - the rows' residual: the least any QP path must compute
+        solvers = {name: ProjectionQP(low, high, solver=name) for name in ("closed-form", "daqp", "osqp")}
+        if G.shape[1] > 1:
+            solvers.pop("closed-form")
+        answers = {}
+        for name, qp in solvers.items():
+            qp.solve(u_nom, G, b)
+            answers[name] = qp.solve(u_nom, G, b)[0]
+            result = compare_timings(lambda qp=qp: qp.solve(u_nom, G, b), floor, repeats, inner)
+            rows.append(Row("2 QP", case, f"ProjectionQP {name}", "numpy G @ u - b", *result, repeats))
+        try:
+            solve = _cvxpy_solver(G, b, low, high)
+        except ImportError:
+            print("cvxpy is not installed: its rows are skipped (pip install cvxpy)", file=sys.stderr)
+            continue
+        solve(u_nom, b)
+        fastest = min(answers, key=lambda name: compare_timings(lambda: solvers[name].solve(u_nom, G, b), floor, 3, inner)[0])
+        result = compare_timings(lambda: solve(u_nom, b), lambda: solvers[fastest].solve(u_nom, G, b), repeats,
+                                 max(1, inner // 20))
+        rows.append(Row("2 QP", case, "cvxpy re-solved (OSQP, eps 1e-9)", f"ProjectionQP {fastest}", *result, repeats))
+        rows[-1].case += f" |u_cvxpy - u| = {np.abs(solve(u_nom, b) - answers[fastest]).max():.1e}"
+
+
+def bench_sb3(rows, repeats, quick):
+    import torch
+    from stable_baselines3 import PPO, SAC
+
+    torch.set_num_threads(1)
+    budgets = {"PPO": 2048 if quick else 4096, "SAC": 300 if quick else 1000}
+    for env_id in ("LaneKeeping-v0", "LinearExploration-v0"):
+        kwargs = {"terminate_on_violation": False} if env_id.startswith("Lane") else {}
+        for algo, cls in (("PPO", PPO), ("SAC", SAC)):
+            steps = budgets[algo]
+            extra = {"learning_starts": 100} if algo == "SAC" else {}
+
+            def train(shielded, cls=cls, steps=steps, extra=extra):
+                env = gym.make(env_id, **kwargs)
+                env = CBFShield(env) if shielded else env
+                model = cls("MlpPolicy", env, seed=0, device="cpu", verbose=0, **extra)
+                model.learn(steps)
+
+            result = compare_timings(lambda: train(True), lambda: train(False), max(2, repeats // 3), 1)
+            # per-call times are whole runs: turn them into steps/s ratios (throughput = 1 / time)
+            subject_us, reference_us, ratio, spread = result
+            rows.append(Row("3 SB3 throughput", f"{env_id} {algo} {steps} steps", "train with CBF shield",
+                            "train without", subject_us / steps, reference_us / steps, ratio, spread, max(2, repeats // 3)))
+
+
+def bench_robot_scaling(rows, repeats, inner, sizes):
+    base_time = None
+    for n in sizes:
+        radius = max(3.0, 0.5 * n / np.pi)
+        env = CBFShield(gym.make("MultiRobotSwap-v0", n_agents=n, radius=radius))
+        space = env.action_space
+        actions = np.random.default_rng(0).uniform(space.low, space.high, size=(97,) + space.shape).astype(space.dtype)
+        bare = stepper(gym.make("MultiRobotSwap-v0", n_agents=n, radius=radius), actions)
+        pairs = n * (n - 1) // 2
+        result = compare_timings(stepper(env, actions), bare, repeats, max(5, inner // n))
+        rows.append(Row("4 robot scaling", f"N = {n}, {pairs} pairs", "shielded step", "bare env step", *result, repeats))
+        per_pair = (result[0] - result[1]) / pairs
+        base_time = base_time or per_pair
+        rows[-1].case += f", shield us/pair {per_pair:.1f}"
+
+
+def bench_learner(rows, repeats):
+    from agents.safe_off_policy import SafeBehaviour, SafeOffPolicyRL
+
+    for env_id, kwargs in (("LinearExploration-v0", {}), ("LaneKeeping-v0", {"disturbance_schedule": ((0.0, 0.0),)})):
+        env = gym.make(env_id, dt=0.005, terminate_on_violation=False, max_episode_steps=1000, **kwargs)
+        behaviour = SafeBehaviour.lane_keeping(env) if env_id.startswith("Lane") else SafeBehaviour(env, noise=1.0)
+        behaviour.K = 0.5 * behaviour.K
+        learner = SafeOffPolicyRL(env)
+        data = learner.collect(behaviour, intervals=400, seed=0, episode_intervals=100)
+        n = env.observation_space.shape[0]
+
+        def fit():
+            SafeOffPolicyRL(env).fit(data)
+
+        collect = lambda: learner.collect(behaviour, intervals=400, seed=0, episode_intervals=100)  # noqa: E731
+        result = compare_timings(fit, collect, max(2, repeats // 2), 1)
+        rows.append(Row("5 learner", f"Algorithm 1, {env_id} (n = {n}), 400 intervals, "
+                        f"{SafeOffPolicyRL(env).fit(data).iterations} iterations", "fit (policy iteration)",
+                        "collect the data (4000 shielded env steps)", *result, max(2, repeats // 2)))
+
+
+def bench_batched(rows, repeats, inner, counts):
+    env = gym.make("LaneKeeping-v0")
+    env.reset(seed=0)
+    model, space = env.unwrapped.model, env.action_space
+    per_env = CBFFilter(model, space.low.astype(float), space.high.astype(float))
+    batch = BatchCBFFilter(CBFFilter(model, space.low.astype(float), space.high.astype(float)))
+    barriers = env.unwrapped.safety.barriers
+    K = batch.filter._affine_chain(barriers[0], batch.filter.gain(0, barriers[0])).K
+    for count in counts:
+        rng = np.random.default_rng(count)
+        states = rng.uniform(-1, 1, size=(count, 4)) * np.array([0.4, 0.05, 0.02, 0.05])
+        actions = rng.uniform(space.low, space.high, size=(count, 1))
+        sets = [barriers] * count
+        floor = lambda: states @ K.T  # noqa: E731 - one matrix product over the batch
+        result = compare_timings(lambda: batch.certify_batch(states, actions, sets), floor, repeats,
+                                 max(1, inner // max(1, count // 8)))
+        u_batch, report = batch.certify_batch(states, actions, sets)
+        corrected = int(report["intervened"].sum())
+        rows.append(Row("6 batched shield", f"{count} envs ({corrected} corrected), us/env-step "
+                        f"{result[0] / count:.3f}", "BatchCBFFilter.certify_batch", "numpy states @ K.T", *result, repeats))
+        loop = lambda: [per_env.certify(states[e], actions[e], barriers) for e in range(count)]  # noqa: E731
+        looped = compare_timings(lambda: batch.certify_batch(states, actions, sets), loop, max(3, repeats // 3),
+                                 max(1, inner // max(1, count)))
+        rows.append(Row("6 batched shield", f"{count} envs", "BatchCBFFilter.certify_batch",
+                        "per-env CBFFilter.certify loop", *looped, max(3, repeats // 3)))
+
+
+def render(rows) -> str:
+    header = ["section", "case", "subject", "reference", "subject (us)", "reference (us)", "ratio", "IQR"]
+    table = [header] + [[r.section, r.case, r.subject, r.reference, f"{r.subject_us:.2f}", f"{r.reference_us:.2f}",
+                         f"{r.ratio:.3f}", f"{r.spread:.3f}"] for r in rows]
+    widths = [max(len(line[i]) for line in table) for i in range(len(header))]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(line, widths)).rstrip() for line in table]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> list:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes (about a minute)")
+    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results.csv")
+    parser.add_argument("--only", default="", help="comma-separated sections to run: step,qp,sb3,robots,learner,batched")
+    args = parser.parse_args(argv)
+    repeats, inner = (7, 200) if args.quick else (21, 500)
+    only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched"}
+    rows: list = []
+    if "step" in only:
+        bench_step_overhead(rows, repeats, inner)
+    if "qp" in only:
+        bench_qp(rows, repeats, inner)
+    if "sb3" in only:
+        bench_sb3(rows, repeats, args.quick)
+    if "robots" in only:
+        bench_robot_scaling(rows, repeats, inner // 5, (5, 10, 20) if args.quick else (5, 10, 20, 50))
+    if "learner" in only:
+        bench_learner(rows, repeats)
+    if "batched" in only:
+        bench_batched(rows, repeats, inner, (1, 8, 64, 1024))
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+          f"numpy {np.__version__}")
+    print(render(rows))
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["section", "case", "subject", "reference", "subject_us", "reference_us", "ratio", "iqr", "repeats"])
+    for r in rows:
+        writer.writerow([r.section, r.case, r.subject, r.reference, repr(r.subject_us), repr(r.reference_us),
+                         repr(r.ratio), repr(r.spread), r.repeats])
+    atomic_write_bytes(args.out, buffer.getvalue().encode())
+    print(f"\nwrote {args.out}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
