@@ -82,6 +82,7 @@ class _StackedRows:
     robust: np.ndarray  # (M,)
     owner: np.ndarray  # (M,) index of the barrier of each row
     a_scalar: list  # a[:, 0] as floats when m == 1 (the closed-form fast path)
+    rows_scalar: list  # per row (K row, f_d, f_next, robust, owner) as floats, for the fast path
 
 
 @dataclass
@@ -237,9 +238,15 @@ class CBFFilter:
             robust=np.concatenate([c.robust for c in chains]) if chains else np.zeros(0),
             owner=np.concatenate([np.full(c.degree, i) for i, c in enumerate(chains)]).astype(int) if chains else np.zeros(0, int),
             a_scalar=[],
+            rows_scalar=[],
         )
         if m == 1:
             stack.a_scalar = stack.a[:, 0].tolist()
+            stack.rows_scalar = [
+                (K_row, f_d, f_next, robust, int(owner))
+                for K_row, f_d, f_next, robust, owner in zip(stack.K.tolist(), stack.f_d.tolist(),
+                                                             stack.f_next.tolist(), stack.robust.tolist(), stack.owner)
+            ]
         self._stacks[key] = stack
         return stack
 
@@ -339,12 +346,21 @@ class CBFFilter:
         Returns ``None`` whenever the general path is needed (a zero row, an empty interval, an executed action
         that does not verify), so the result is always the one :meth:`certify`'s general path would give.
         """
-        G, b = self.constraints(state, barriers)
         stack = self.stacked(barriers)
         if stack is None:
             return None
+        x = np.asarray(state, dtype=np.float64).tolist()
+        d = [barrier.d for barrier in barriers]
+        d_next = [barrier.offset_next for barrier in barriers]
+        b = []
+        for K_row, f_d, f_next, robust, owner in stack.rows_scalar:
+            # the same operations, in the same order, as stacked_offsets: bit-identical rows
+            Kx = x[0] * K_row[0]
+            for x_k, K_k in zip(x[1:], K_row[1:]):
+                Kx = Kx + x_k * K_k
+            b.append(Kx + f_d * d[owner] + f_next * d_next[owner] + robust)
         u0 = float(np.asarray(action, dtype=self.action_dtype).reshape(-1)[0])
-        rows = list(zip(stack.a_scalar, b.tolist()))
+        rows = list(zip(stack.a_scalar, b))
         tol = FEASIBILITY_TOL
         if self._low_scalar <= u0 <= self._high_scalar and all(a * u0 - bi >= -tol * (1.0 + abs(bi)) for a, bi in rows):
             u_exec, solver = u0, "none"
@@ -444,6 +460,9 @@ class CBFShield(gym.Wrapper, RecordConstructorArgs):
             action_dtype=space.dtype,
         )
         self.intervention_penalty = float(intervention_penalty)
+        self._scalar_action = int(np.prod(space.shape)) == 1
+        self._action_low = float(space.low.reshape(-1)[0])
+        self._action_high = float(space.high.reshape(-1)[0])
         self.interventions = 0
         self.infeasible_steps = 0
 
@@ -455,6 +474,11 @@ class CBFShield(gym.Wrapper, RecordConstructorArgs):
 
     def _validated(self, action) -> np.ndarray:
         space = self.action_space
+        if self._scalar_action and isinstance(action, np.ndarray) and action.size == 1:
+            value = float(action.reshape(-1)[0])
+            if not math.isfinite(value):
+                raise ValueError(f"CBFShield: action must be finite, got {action!r}")
+            return np.array([min(max(value, self._action_low), self._action_high)])
         u = np.asarray(action, dtype=np.float64)
         if u.size != int(np.prod(space.shape)):
             raise ValueError(f"CBFShield: action must have shape {space.shape}, got shape {u.shape}: {action!r}")
