@@ -213,21 +213,22 @@ def bench_robot_scaling(rows, repeats, inner, sizes):
 def bench_learner(rows, repeats):
     from agents.safe_off_policy import SafeBehaviour, SafeOffPolicyRL
 
-    for env_id, kwargs in (("LinearExploration-v0", {}), ("LaneKeeping-v0", {"disturbance_schedule": ((0.0, 0.0),)})):
+    cases = (("LinearExploration-v0", {}, 1.0), ("LaneKeeping-v0", {"disturbance_schedule": ((0.0, 0.0),)}, (0.95, 2.0)))
+    for env_id, kwargs, gamma in cases:
         env = gym.make(env_id, dt=0.005, terminate_on_violation=False, max_episode_steps=1000, **kwargs)
         behaviour = SafeBehaviour.lane_keeping(env) if env_id.startswith("Lane") else SafeBehaviour(env, noise=1.0)
         behaviour.K = 0.5 * behaviour.K
-        learner = SafeOffPolicyRL(env)
+        learner = SafeOffPolicyRL(env, gamma=gamma)
         data = learner.collect(behaviour, intervals=400, seed=0, episode_intervals=100)
         n = env.observation_space.shape[0]
 
-        def fit():
-            SafeOffPolicyRL(env).fit(data)
+        def fit(gamma=gamma):
+            SafeOffPolicyRL(env, gamma=gamma, initial_actor=-behaviour.K).fit(data)
 
         collect = lambda: learner.collect(behaviour, intervals=400, seed=0, episode_intervals=100)  # noqa: E731
         result = compare_timings(fit, collect, max(2, repeats // 2), 1)
         rows.append(Row("5 learner", f"Algorithm 1, {env_id} (n = {n}), 400 intervals, "
-                        f"{SafeOffPolicyRL(env).fit(data).iterations} iterations", "fit (policy iteration)",
+                        f"{SafeOffPolicyRL(env, gamma=gamma, initial_actor=-behaviour.K).fit(data).iterations} iterations", "fit (policy iteration)",
                         "collect the data (4000 shielded env steps)", *result, max(2, repeats // 2)))
 
 

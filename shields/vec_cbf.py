@@ -37,8 +37,15 @@ from shields.qp import FEASIBILITY_TOL
 __all__ = ["BatchCBFFilter", "VectorCBFShield", "batch_filter", "clip_actions"]
 
 
+SMALL_BATCH = 2
+"""Up to this many sub-envs, the per-env filter is called in a loop (numpy's per-call cost dominates)."""
+
+
 class BatchCBFFilter:
     """``certify_batch(states, actions, barrier_sets)``: :class:`~shields.cbf.CBFFilter` for ``E`` sub-envs at once.
+
+    The work splits in two: :meth:`gather` reads the sub-envs' barrier objects into arrays (Python, linear in
+    ``E``), and :meth:`certify_affine` certifies from arrays alone (numpy over the batch). Benchmarks time both.
 
     Args:
         filter: the per-env filter whose rules (model, bounds, gains, solver, fallbacks) are applied.
@@ -52,60 +59,75 @@ class BatchCBFFilter:
     def reset(self) -> None:
         self.filter.reset()
 
-    def constraints_batch(self, states: np.ndarray, barrier_sets):
-        """``(G, b)`` of shapes ``(E, M, m)``, ``(E, M)``, or ``None`` when the sub-envs' rows differ in number."""
-        structure = [tuple((b.name, bool(getattr(b, "affine", False))) for b in barriers) for barriers in barrier_sets]
-        same = all(s == structure[0] for s in structure)
-        if same and all(affine for _, affine in structure[0]):
-            return self._affine_rows(states, barrier_sets)
-        rows = [self.filter.constraints(x, barriers) for x, barriers in zip(states, barrier_sets)]
-        if any(len(b) != len(rows[0][1]) for _, b in rows):
+    # ------------------------------------------------------------------ reading the barriers
+    def gather(self, barrier_sets):
+        """``(stack, d, d_next)`` when every sub-env has the same affine barriers (names and normals), else ``None``.
+
+        ``d``, ``d_next``: the barriers' current and next offsets, ``(E, n_barriers)``.
+        """
+        first = barrier_sets[0]
+        stack = self.filter.stacked(first)
+        if stack is None:
             return None
-        return np.stack([G for G, _ in rows]), np.stack([b for _, b in rows])
+        names = [b.name for b in first]
+        normals = np.array([b.c for b in first])
+        count = len(first)
+        flat = [b for barriers in barrier_sets for b in barriers]
+        if len(flat) != count * len(barrier_sets) or [b.name for b in flat] != names * len(barrier_sets):
+            return None
+        if not np.array_equal(np.array([b.c for b in flat]).reshape((len(barrier_sets),) + normals.shape),
+                              np.broadcast_to(normals, (len(barrier_sets),) + normals.shape)):
+            return None
+        d = np.array([b.d for b in flat], dtype=np.float64).reshape(len(barrier_sets), count)
+        d_next = np.array([b.offset_next for b in flat], dtype=np.float64).reshape(len(barrier_sets), count)
+        return stack, d, d_next
 
-    def _affine_rows(self, states, barrier_sets):
-        stack = self.filter.stacked(barrier_sets[0])
-        for barriers in barrier_sets[1:]:
-            if any(not np.array_equal(mine.c, first.c) for mine, first in zip(barriers, barrier_sets[0])):
-                G, b = zip(*(self.filter.constraints(x, barriers) for x, barriers in zip(states, barrier_sets)))
-                return np.stack(G), np.stack(b)
-        d = np.array([[barrier.d for barrier in barriers] for barriers in barrier_sets], dtype=np.float64)
-        d_next = np.array([[barrier.offset_next for barrier in barriers] for barriers in barrier_sets], dtype=np.float64)
-        b = self.filter.stacked_offsets(stack, states, d, d_next)
-        return np.broadcast_to(stack.a, (len(states),) + stack.a.shape), b
-
-    def _satisfied(self, u, G, b) -> np.ndarray:
-        inside = np.all((u >= self.low) & (u <= self.high), axis=1)
-        if G.shape[1] == 0:
-            return inside
-        residual = np.einsum("emk,ek->em", G, u) - b
-        return inside & np.all(residual >= -FEASIBILITY_TOL * (1.0 + np.abs(b)), axis=1)
-
+    # ------------------------------------------------------------------ certifying
     def certify_batch(self, states, actions, barrier_sets):
         """Safe actions ``(E, m)`` of the filter's dtype and a report of arrays (keys of ``info["shield"]``).
 
         ``actions`` must already be finite and inside the bounds (the wrappers clip them, as ``CBFShield``).
         """
         start = time.perf_counter()
+        states = np.asarray(states, dtype=np.float64)
+        actions = np.asarray(actions, dtype=np.float64)
+        gathered = None if len(actions) <= SMALL_BATCH else self.gather(barrier_sets)
+        if gathered is None:
+            return self._per_env(states, actions, barrier_sets, np.arange(len(actions)), start)
+        return self.certify_affine(states, actions, *gathered, barrier_sets=barrier_sets, start=start)
+
+    def certify_affine(self, states, actions, stack, d, d_next, barrier_sets=None, start=None):
+        """Certify from arrays: states ``(E, n)``, actions ``(E, m)``, the stacked rows and the offsets ``(E, nb)``.
+
+        Sub-envs the vectorized path cannot certify go to the per-env filter, which needs ``barrier_sets``.
+        """
+        start = time.perf_counter() if start is None else start
         filter = self.filter
         dtype = filter.action_dtype
-        states = np.asarray(states, dtype=np.float64)
         u_nom = np.asarray(actions, dtype=dtype).astype(np.float64)
-        E = len(u_nom)
+        b = filter.stacked_offsets(stack, states, d, d_next)
+        a = stack.a
+        tolerance = FEASIBILITY_TOL * (1.0 + np.abs(b))
         u_exec = u_nom.astype(dtype)
-        feasible = np.ones(E, dtype=bool)
-        solver = np.full(E, "none", dtype=object)
-        rows = self.constraints_batch(states, barrier_sets)
-        if rows is None:
-            pending = np.arange(E)
-        else:
-            G, b = rows
-            pending = np.flatnonzero(~self._satisfied(u_nom, G, b))
-            if filter.model.action_dim == 1 and filter.qp.solver in ("auto", "closed-form") and len(pending):
-                done = self._interval_clip(pending, u_nom, G, b, u_exec)
-                solver[pending[done]] = "closed-form"
-                pending = pending[~done]
-        for e in pending:  # what the vectorized paths could not certify: the per-env filter, fallbacks included
+        solver = np.full(len(u_nom), "none", dtype=object)
+        inside = np.all((u_nom >= self.low) & (u_nom <= self.high), axis=1)
+        passing = inside & np.all(u_nom @ a.T - b >= -tolerance, axis=1)
+        pending = np.flatnonzero(~passing)
+        if a.shape[1] == 1 and filter.qp.solver in ("auto", "closed-form") and len(pending):
+            done = self._interval_clip(pending, u_nom, a[:, 0], b, tolerance, u_exec)
+            solver[pending[done]] = "closed-form"
+            pending = pending[~done]
+        if len(pending) and barrier_sets is None:
+            raise ValueError("certify_affine: some sub-envs need the per-env filter; pass barrier_sets")
+        return self._per_env(states, u_nom, barrier_sets, pending, start, u_exec, solver)
+
+    def _per_env(self, states, u_nom, barrier_sets, pending, start, u_exec=None, solver=None):
+        filter = self.filter
+        u_nom = np.asarray(u_nom, dtype=filter.action_dtype).astype(np.float64)
+        u_exec = u_nom.astype(filter.action_dtype) if u_exec is None else u_exec
+        solver = np.full(len(u_nom), "none", dtype=object) if solver is None else solver
+        feasible = np.ones(len(u_nom), dtype=bool)
+        for e in pending:  # the per-env filter, fallbacks included: nothing passes unverified
             u, report = filter.certify(states[e], u_nom[e], barrier_sets[e])
             u_exec[e] = u
             feasible[e] = report["feasible"]
@@ -119,26 +141,34 @@ class BatchCBFFilter:
             "correction": correction,
             "feasible": feasible,
             "solver": solver,
-            "solve_time_s": np.full(E, (time.perf_counter() - start) / max(E, 1)),
+            "solve_time_s": np.full(len(u_nom), (time.perf_counter() - start) / max(len(u_nom), 1)),
         }
         return u_exec, report
 
-    def _interval_clip(self, pending, u_nom, G, b, u_exec) -> np.ndarray:
-        """One input, sub-envs ``pending``: ``u = clip(u_nom, lo, hi)`` of the tightened rows; which were certified."""
+    def _interval_clip(self, pending, u_nom, a, b, tolerance, u_exec) -> np.ndarray:
+        """One input, sub-envs ``pending``: ``u = clip(u_nom, lo, hi)`` of the tightened rows; which were certified.
+
+        The same operations as the per-env filter's closed form (two-ulp tightening, division ``b / a``, the
+        check of the executed float action), so the actions are bit-identical.
+        """
         filter, dtype = self.filter, self.filter.action_dtype
-        a = G[pending, :, 0]
-        bt = b[pending] + filter._ulp * np.abs(a)  # the per-env filter's two-ulp tightening
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = bt / a
-        lo = np.max(np.where(a > 0, ratio, -np.inf), axis=1, initial=-np.inf)
-        hi = np.min(np.where(a < 0, ratio, np.inf), axis=1, initial=np.inf)
-        lo = np.maximum(lo, self.low[0])
-        hi = np.minimum(hi, self.high[0])
-        impossible = np.any((a == 0) & (bt > FEASIBILITY_TOL * (1.0 + np.abs(bt))), axis=1)
-        candidate = np.minimum(np.maximum(u_nom[pending, 0], lo), hi)[:, None]
-        executed = np.clip(candidate.astype(dtype), self.low.astype(dtype), self.high.astype(dtype))
-        ok = ~impossible & (lo <= hi) & self._satisfied(executed.astype(np.float64), G[pending], b[pending])
-        u_exec[pending[ok]] = executed[ok]
+        b, tolerance = b[pending], tolerance[pending]
+        bt = b + filter._ulp * np.abs(a)
+        positive, negative, zero = a > 0, a < 0, a == 0
+        lo = np.full(len(pending), self.low[0])
+        hi = np.full(len(pending), self.high[0])
+        if positive.any():
+            lo = np.maximum(lo, np.max(bt[:, positive] / a[positive], axis=1))
+        if negative.any():
+            hi = np.minimum(hi, np.min(bt[:, negative] / a[negative], axis=1))
+        impossible = np.zeros(len(pending), dtype=bool)
+        if zero.any():
+            impossible = np.any(bt[:, zero] > FEASIBILITY_TOL * (1.0 + np.abs(bt[:, zero])), axis=1)
+        candidate = np.minimum(np.maximum(u_nom[pending, 0], lo), hi)
+        executed = np.clip(candidate.astype(dtype), self.low.astype(dtype)[0], self.high.astype(dtype)[0])
+        verified = np.all(executed.astype(np.float64)[:, None] * a - b >= -tolerance, axis=1)
+        ok = ~impossible & (lo <= hi) & verified
+        u_exec[pending[ok], 0] = executed[ok]
         return ok
 
 
