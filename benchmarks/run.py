@@ -239,23 +239,30 @@ def bench_batched(rows, repeats, inner, counts):
     per_env = CBFFilter(model, space.low.astype(float), space.high.astype(float))
     batch = BatchCBFFilter(CBFFilter(model, space.low.astype(float), space.high.astype(float)))
     barriers = env.unwrapped.safety.barriers
-    K = batch.filter._affine_chain(barriers[0], batch.filter.gain(0, barriers[0])).K
+    K = batch.filter.stacked(barriers).K
     for count in counts:
         rng = np.random.default_rng(count)
-        states = rng.uniform(-1, 1, size=(count, 4)) * np.array([0.4, 0.05, 0.02, 0.05])
+        states = np.stack([env.reset(seed=seed)[0] for seed in range(count)]).astype(np.float64)  # the env's starts
         actions = rng.uniform(space.low, space.high, size=(count, 1))
         sets = [barriers] * count
-        floor = lambda: states @ K.T  # noqa: E731 - one matrix product over the batch
-        result = compare_timings(lambda: batch.certify_batch(states, actions, sets), floor, repeats,
-                                 max(1, inner // max(1, count // 8)))
-        u_batch, report = batch.certify_batch(states, actions, sets)
-        corrected = int(report["intervened"].sum())
-        rows.append(Row("6 batched shield", f"{count} envs ({corrected} corrected), us/env-step "
-                        f"{result[0] / count:.3f}", "BatchCBFFilter.certify_batch", "numpy states @ K.T", *result, repeats))
+        gathered = batch.gather(sets)
+        floor = lambda: states @ K.T  # noqa: E731 - one matrix product of the batch's size
+        repeat_inner = max(1, inner // max(1, count // 8))
+        if gathered is not None:
+            arrays = compare_timings(lambda: batch.certify_affine(states, actions, *gathered, barrier_sets=sets), floor,
+                                     repeats, repeat_inner)
+            _, report = batch.certify_affine(states, actions, *gathered, barrier_sets=sets)
+            corrected = int(report["intervened"].sum())
+            rows.append(Row("6 batched shield", f"{count} envs ({corrected} corrected), us/env-step "
+                            f"{arrays[0] / count:.3f}", "certify_affine (arrays in)", "numpy states @ K.T", *arrays,
+                            repeats))
+        whole = compare_timings(lambda: batch.certify_batch(states, actions, sets), floor, repeats, repeat_inner)
+        rows.append(Row("6 batched shield", f"{count} envs, us/env-step {whole[0] / count:.3f}",
+                        "certify_batch (barrier objects in)", "numpy states @ K.T", *whole, repeats))
         loop = lambda: [per_env.certify(states[e], actions[e], barriers) for e in range(count)]  # noqa: E731
         looped = compare_timings(lambda: batch.certify_batch(states, actions, sets), loop, max(3, repeats // 3),
                                  max(1, inner // max(1, count)))
-        rows.append(Row("6 batched shield", f"{count} envs", "BatchCBFFilter.certify_batch",
+        rows.append(Row("6 batched shield", f"{count} envs", "certify_batch (barrier objects in)",
                         "per-env CBFFilter.certify loop", *looped, max(3, repeats // 3)))
 
 

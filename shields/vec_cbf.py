@@ -37,6 +37,9 @@ from shields.qp import FEASIBILITY_TOL
 __all__ = ["BatchCBFFilter", "VectorCBFShield", "batch_filter", "clip_actions"]
 
 
+SOLVER_CODES = np.array(["none", "closed-form"], dtype=object)
+"""``report["solver"]`` of the vectorized paths, by code; sub-envs of the per-env filter get its name."""
+
 SMALL_BATCH = 2
 """Up to this many sub-envs, the per-env filter is called in a loop (numpy's per-call cost dominates)."""
 
@@ -105,26 +108,26 @@ class BatchCBFFilter:
         filter = self.filter
         dtype = filter.action_dtype
         u_nom = np.asarray(actions, dtype=dtype).astype(np.float64)
-        b = filter.stacked_offsets(stack, states, d, d_next)
-        a = stack.a
-        tolerance = FEASIBILITY_TOL * (1.0 + np.abs(b))
-        u_exec = u_nom.astype(dtype)
-        solver = np.full(len(u_nom), "none", dtype=object)
         inside = np.all((u_nom >= self.low) & (u_nom <= self.high), axis=1)
-        passing = inside & np.all(u_nom @ a.T - b >= -tolerance, axis=1)
-        pending = np.flatnonzero(~passing)
-        if a.shape[1] == 1 and filter.qp.solver in ("auto", "closed-form") and len(pending):
-            done = self._interval_clip(pending, u_nom, a[:, 0], b, tolerance, u_exec)
-            solver[pending[done]] = "closed-form"
-            pending = pending[~done]
+        u_exec = u_nom.astype(dtype)
+        solver = np.zeros(len(u_nom), dtype=np.int8)  # index into SOLVER_CODES
+        if stack.a.shape[1] == 1 and filter.qp.solver in ("auto", "closed-form"):
+            # rows by constraint, sub-envs along the fast axis: every reduction is then elementwise
+            bT = _offsets_by_row(stack, np.asarray(states, dtype=np.float64), d, d_next)
+            pending = self._interval_clip(u_nom, stack.a[:, 0], bT, inside, u_exec, solver)
+        else:
+            b = filter.stacked_offsets(stack, states, d, d_next)
+            passing = inside & np.all(u_nom @ stack.a.T - b >= -FEASIBILITY_TOL * (1.0 + np.abs(b)), axis=1)
+            pending = np.flatnonzero(~passing)
         if len(pending) and barrier_sets is None:
             raise ValueError("certify_affine: some sub-envs need the per-env filter; pass barrier_sets")
-        return self._per_env(states, u_nom, barrier_sets, pending, start, u_exec, solver)
+        return self._per_env(states, u_nom, barrier_sets, pending, start, u_exec, SOLVER_CODES[solver])
 
     def _per_env(self, states, u_nom, barrier_sets, pending, start, u_exec=None, solver=None):
         filter = self.filter
-        u_nom = np.asarray(u_nom, dtype=filter.action_dtype).astype(np.float64)
-        u_exec = u_nom.astype(filter.action_dtype) if u_exec is None else u_exec
+        if u_exec is None:
+            u_nom = np.asarray(u_nom, dtype=filter.action_dtype).astype(np.float64)
+            u_exec = u_nom.astype(filter.action_dtype)
         solver = np.full(len(u_nom), "none", dtype=object) if solver is None else solver
         feasible = np.ones(len(u_nom), dtype=bool)
         for e in pending:  # the per-env filter, fallbacks included: nothing passes unverified
@@ -133,7 +136,8 @@ class BatchCBFFilter:
             feasible[e] = report["feasible"]
             solver[e] = report["solver"]
         u_safe = u_exec.astype(np.float64)
-        correction = np.linalg.norm(u_safe - u_nom, axis=1)
+        difference = u_safe - u_nom
+        correction = np.abs(difference[:, 0]) if difference.shape[1] == 1 else np.linalg.norm(difference, axis=1)
         report = {
             "u_nominal": u_nom,
             "u_safe": u_safe,
@@ -145,31 +149,47 @@ class BatchCBFFilter:
         }
         return u_exec, report
 
-    def _interval_clip(self, pending, u_nom, a, b, tolerance, u_exec) -> np.ndarray:
-        """One input, sub-envs ``pending``: ``u = clip(u_nom, lo, hi)`` of the tightened rows; which were certified.
+    def _interval_clip(self, u_nom, a, bT, inside, u_exec, solver) -> np.ndarray:
+        """One input: pass or clip every sub-env at once; return the sub-envs left for the per-env filter.
 
-        The same operations as the per-env filter's closed form (two-ulp tightening, division ``b / a``, the
-        check of the executed float action), so the actions are bit-identical.
+        ``bT`` holds the rows' offsets by row, ``(M, E)``. The same operations as the per-env filter's closed
+        form (the check of the nominal action, two-ulp tightening, division ``b / a``, the check of the
+        executed float action), so the actions are bit-identical.
         """
         filter, dtype = self.filter, self.filter.action_dtype
-        b, tolerance = b[pending], tolerance[pending]
-        bt = b + filter._ulp * np.abs(a)
+        u = u_nom[:, 0]
+        a_col = a[:, None]
+        tolerance = FEASIBILITY_TOL * (1.0 + np.abs(bT))
+        passing = inside & np.all(u * a_col - bT >= -tolerance, axis=0)
+        if passing.all():
+            return np.zeros(0, dtype=np.int64)
         positive, negative, zero = a > 0, a < 0, a == 0
-        lo = np.full(len(pending), self.low[0])
-        hi = np.full(len(pending), self.high[0])
+        lo = np.full(len(u), self.low[0])
+        hi = np.full(len(u), self.high[0])
         if positive.any():
-            lo = np.maximum(lo, np.max(bt[:, positive] / a[positive], axis=1))
+            lo = np.maximum(np.max((bT[positive] + filter._ulp * np.abs(a_col[positive])) / a_col[positive], axis=0), lo)
         if negative.any():
-            hi = np.minimum(hi, np.min(bt[:, negative] / a[negative], axis=1))
-        impossible = np.zeros(len(pending), dtype=bool)
+            hi = np.minimum(np.min((bT[negative] + filter._ulp * np.abs(a_col[negative])) / a_col[negative], axis=0), hi)
+        feasible = lo <= hi
         if zero.any():
-            impossible = np.any(bt[:, zero] > FEASIBILITY_TOL * (1.0 + np.abs(bt[:, zero])), axis=1)
-        candidate = np.minimum(np.maximum(u_nom[pending, 0], lo), hi)
-        executed = np.clip(candidate.astype(dtype), self.low.astype(dtype)[0], self.high.astype(dtype)[0])
-        verified = np.all(executed.astype(np.float64)[:, None] * a - b >= -tolerance, axis=1)
-        ok = ~impossible & (lo <= hi) & verified
-        u_exec[pending[ok], 0] = executed[ok]
-        return ok
+            bt = bT[zero] + filter._ulp * np.abs(a_col[zero])
+            feasible &= ~np.any(bt > FEASIBILITY_TOL * (1.0 + np.abs(bt)), axis=0)
+        executed = np.minimum(np.maximum(u, lo), hi).astype(dtype)
+        executed = np.minimum(np.maximum(executed, self.low.astype(dtype)[0]), self.high.astype(dtype)[0])
+        verified = np.all(executed.astype(np.float64) * a_col - bT >= -tolerance, axis=0)
+        clipped = ~passing & feasible & verified
+        u_exec[:, 0] = np.where(clipped, executed, u_exec[:, 0])
+        solver[clipped] = 1
+        return np.flatnonzero(~passing & ~clipped)
+
+
+def _offsets_by_row(stack, states, d, d_next) -> np.ndarray:
+    """``b`` of the stacked rows as ``(M, E)``: the operations of ``CBFFilter.stacked_offsets``, transposed."""
+    xT = states.T
+    Kx = stack.K[:, :1] * xT[0]
+    for k in range(1, stack.K.shape[1]):
+        Kx = Kx + stack.K[:, k:k + 1] * xT[k]
+    return Kx + stack.f_d[:, None] * d.T[stack.owner] + stack.f_next[:, None] * d_next.T[stack.owner] + stack.robust[:, None]
 
 
 def _shared_model(models) -> LinearModel:
