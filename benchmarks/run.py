@@ -174,7 +174,7 @@ def bench_sb3(rows, repeats, quick):
     from stable_baselines3 import PPO, SAC
 
     torch.set_num_threads(1)
-    budgets = {"PPO": 2048 if quick else 4096, "SAC": 300 if quick else 1000}
+    budgets = {"PPO": 2048 if quick else 4096, "SAC": 300 if quick else 600}
     for env_id in ("LaneKeeping-v0", "LinearExploration-v0"):
         kwargs = {"terminate_on_violation": False} if env_id.startswith("Lane") else {}
         for algo, cls in (("PPO", PPO), ("SAC", SAC)):
@@ -187,11 +187,12 @@ def bench_sb3(rows, repeats, quick):
                 model = cls("MlpPolicy", env, seed=0, device="cpu", verbose=0, **extra)
                 model.learn(steps)
 
-            result = compare_timings(lambda: train(True), lambda: train(False), max(2, repeats // 3), 1)
-            # per-call times are whole runs: turn them into steps/s ratios (throughput = 1 / time)
-            subject_us, reference_us, ratio, spread = result
-            rows.append(Row("3 SB3 throughput", f"{env_id} {algo} {steps} steps", "train with CBF shield",
-                            "train without", subject_us / steps, reference_us / steps, ratio, spread, max(2, repeats // 3)))
+            runs = 2 if quick else 3
+            # timing the bare run as the subject gives bare time / shielded time = the throughput ratio
+            bare_us, shielded_us, ratio, spread = compare_timings(lambda: train(False), lambda: train(True), runs, 1)
+            rows.append(Row("3 SB3 throughput", f"{env_id} {algo} {steps} steps (ratio: steps/s with / without)",
+                            "train with CBF shield", "train without", shielded_us / steps, bare_us / steps, ratio,
+                            spread, runs))
 
 
 def bench_robot_scaling(rows, repeats, inner, sizes):
