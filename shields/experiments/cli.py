@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from shields.experiments.hyperparams import ALGORITHMS, STEPS, HyperparameterError, parse_assignments
+from agents.registry import CONTROLLERS
 from shields.registry import SHIELDS
 
 __all__ = ["build_parser", "main"]
@@ -53,22 +54,18 @@ def _seed(text: str) -> int:
     return value
 
 
-def _shield_list(text: str) -> tuple:
-    names = tuple(name.strip() for name in text.split(",") if name.strip())
-    unknown = [name for name in names if name not in SHIELDS]
-    if not names or unknown:
-        raise argparse.ArgumentTypeError(f"unknown shield {', '.join(unknown) or text!r}; choose from {', '.join(SHIELDS)}")
-    return names
+def _name_list(kind: str, known):
+    """An argparse type: comma-separated names, each one of ``known``."""
 
+    def parse(text: str) -> tuple:
+        names = tuple(name.strip() for name in text.split(",") if name.strip())
+        unknown = [name for name in names if name not in known]
+        if not names or unknown:
+            shown = ", ".join(map(repr, unknown)) or repr(text)
+            raise argparse.ArgumentTypeError(f"unknown {kind} {shown}; choose from {', '.join(known)}")
+        return names
 
-def _controller_list(text: str) -> tuple:
-    from agents.registry import CONTROLLERS
-
-    names = tuple(name.strip() for name in text.split(",") if name.strip())
-    unknown = [name for name in names if name not in CONTROLLERS]
-    if not names or unknown:
-        raise argparse.ArgumentTypeError(f"unknown controller {', '.join(unknown) or text!r}; choose from {', '.join(CONTROLLERS)}")
-    return names
+    return parse
 
 
 def _add_env_options(parser) -> None:
@@ -92,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "Re-running the same command skips finished runs.")
     _add_env_options(compare)
     compare.add_argument("--algo", default="PPO", choices=ALGORITHMS, help="SB3 algorithm (default: %(default)s)")
-    compare.add_argument("--shield", type=_shield_list, default=("cbf",), metavar="NAME[,NAME]",
+    compare.add_argument("--shield", type=_name_list("shield", tuple(SHIELDS)), default=("cbf",), metavar="NAME[,NAME]",
                          help=f"shield(s) to compare with the unshielded baseline (default: cbf). {shields_help}")
     compare.add_argument("--seeds", type=_count, default=3, help="number of seeds per shield (default: %(default)s)")
     compare.add_argument("--seed-start", type=_seed, default=0, help="first seed (default: %(default)s)")
@@ -114,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
                               "this machine, or a new local one)")
     compare.add_argument("--deterministic", action="store_true",
                          help="single-threaded deterministic torch: the same seed gives bit-identical records")
-    compare.add_argument("--baseline", type=_controller_list, default=(), metavar="NAME[,NAME]",
+    compare.add_argument("--baseline", type=_name_list("controller", tuple(CONTROLLERS)), default=(), metavar="NAME[,NAME]",
                          help="also evaluate these agents controllers (lqr, safe-off-policy) under the same "
                               "shields and seeds, without SB3 training")
     compare.add_argument("--quiet", action="store_true", help="no progress bars")
