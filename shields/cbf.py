@@ -43,7 +43,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
-from safe_envs.spec import LinearModel
+from safe_envs.spec import DistanceBarrier, LinearModel
 from shields.qp import FEASIBILITY_TOL, ProjectionQP, satisfies
 
 __all__ = ["CBFShield", "CBFFilter", "relative_degree"]
@@ -272,6 +272,8 @@ class CBFFilter:
             d = np.array([b.d for b in barriers], dtype=np.float64)
             d_next = np.array([b.offset_next for b in barriers], dtype=np.float64)
             return stack.a, self.stacked_offsets(stack, x, d, d_next)
+        if barriers and all(isinstance(b, DistanceBarrier) for b in barriers):
+            return self._distance_rows(x, barriers)
         G_rows, b_rows = [], []
         for index, barrier in enumerate(barriers):
             alpha = self.gain(index, barrier)
@@ -301,6 +303,41 @@ class CBFFilter:
         if not G_rows:
             return np.zeros((0, model.action_dim)), np.zeros(0)
         return np.vstack(G_rows), np.concatenate(b_rows)
+
+    def _distance_rows(self, x: np.ndarray, barriers):
+        """All-pairs distance barriers (5.7) at once: the convex rows of :meth:`constraints`, vectorized.
+
+        Row ``k``: ``grad_k Bd u >= keep_k h_k - h_k - grad_k (Ad x - x) + robust_k`` with ``grad_k`` the unit
+        vector of pair ``k`` on its two position blocks (the same linearization as the per-barrier code).
+        """
+        model = self.model
+        key = tuple((b.name, b.i, b.j) for b in barriers)
+        layout = self._stacks.get(("distance",) + key)
+        if layout is None:
+            i = np.array([b.i for b in barriers])
+            j = np.array([b.j for b in barriers])
+            keep = np.array([math.exp(-self.gain(k, b) * model.dt) for k, b in enumerate(barriers)])
+            layout = (i, j, keep, np.array([b.distance for b in barriers]))
+            self._stacks[("distance",) + key] = layout
+        i, j, keep, distance = layout
+        delta = x[i] - x[j]  # (P, dim)
+        norm = np.sqrt(np.einsum("pk,pk->p", delta, delta))
+        unit = np.divide(delta, norm[:, None], out=np.zeros_like(delta), where=norm[:, None] > 0)
+        grad = np.zeros((len(barriers), model.state_dim))
+        rows = np.arange(len(barriers))[:, None]
+        grad[rows, i] = unit
+        grad[rows, j] = -unit
+        if not np.all(np.any(grad @ model.B, axis=1)):
+            bad = barriers[int(np.flatnonzero(~np.any(grad @ model.B, axis=1))[0])]
+            raise ValueError(
+                f"CBFShield: convex barrier {bad.name!r} has relative degree > 1 at this state; "
+                "only affine barriers support higher relative degree"
+            )
+        h = norm - distance
+        bound = model.disturbance_bound
+        robust = np.abs(grad @ model.Ed) @ bound if bound.size else np.zeros(len(barriers))
+        drift = model.Ad @ x - x
+        return grad @ model.Bd, keep * h - h - grad @ drift + robust
 
     # ------------------------------------------------------------------ the filter
     def certify(self, state: np.ndarray, action: np.ndarray, barriers):

@@ -117,3 +117,25 @@ def test_bad_constructor_arguments():
         CBFShield(gym.make("LinearExploration-v0"), alhpa=1.0)
     with pytest.raises(TypeError, match="safety"):
         CBFShield(gym.make("Pendulum-v1"))
+
+
+def test_vectorized_distance_rows_equal_the_per_barrier_linearization():
+    import math
+
+    from agents import LQR
+
+    env = CBFShield(gym.make("MultiRobotSwap-v0"))
+    obs, _ = env.reset(seed=0)
+    lqr = LQR.from_env(env)
+    model = env.filter.model
+    for _ in range(80):  # from the start circle to the crowded centre
+        spec = env.unwrapped.safety
+        G, b = env.filter.constraints(spec.state, spec.barriers)
+        for k, barrier in enumerate(spec.barriers):
+            grad, h = barrier.gradient(spec.state), barrier.value(spec.state)
+            keep = math.exp(-env.filter.gain(k, barrier) * model.dt)
+            robust = float(np.abs(grad @ model.Ed) @ model.disturbance_bound) if model.disturbance_bound.size else 0.0
+            np.testing.assert_allclose(G[k], grad @ model.Bd, rtol=0, atol=1e-12)
+            expected = keep * h - h - grad @ (model.Ad @ spec.state - spec.state) + robust
+            assert b[k] == pytest.approx(expected, abs=1e-12)
+        obs, *_ = env.step(lqr.predict(obs)[0])
