@@ -50,15 +50,13 @@ class QPStatus:
     min_residual: float
 
 
-def _tolerance(b: np.ndarray) -> np.ndarray:
-    return FEASIBILITY_TOL * (1.0 + np.abs(b))
-
-
 def satisfies(u: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
     """Whether ``u`` satisfies ``G u >= b`` (to :data:`FEASIBILITY_TOL`) and lies in the bounds exactly."""
-    if np.any(u < low) or np.any(u > high):
+    if (u < low).any() or (u > high).any():
         return False
-    return bool(np.all(G @ u - b >= -_tolerance(b))) if len(b) else True
+    if not len(b):
+        return True
+    return bool((G @ u - b >= -FEASIBILITY_TOL * (1.0 + np.abs(b))).all())
 
 
 class ProjectionQP:
@@ -88,6 +86,8 @@ class ProjectionQP:
         self.slack_weight = float(slack_weight)
         self._osqp = None
         self._osqp_rows = -1
+        self._identity = np.eye(self.low.shape[0])
+        self._daqp_buffers: dict = {}  # rows -> (upper, lower, sense), reused every step
 
     @property
     def action_dim(self) -> int:
@@ -129,10 +129,12 @@ class ProjectionQP:
             return self._interval(float(u_nom[0]), G[:, 0], b)
         residual = G @ u_nom - b
         violated = np.flatnonzero(residual < 0)
-        inside = np.all(u_nom >= self.low) and np.all(u_nom <= self.high)
+        if len(violated) > 1:
+            return None
+        inside = bool((u_nom >= self.low).all() and (u_nom <= self.high).all())
         if len(violated) == 0 and inside:
             return u_nom.copy()
-        if len(violated) != 1 or not inside:
+        if not inside:
             return None
         row = G[violated[0]]
         norm2 = float(row @ row)
@@ -159,10 +161,15 @@ class ProjectionQP:
         m = self.action_dim
         rows = len(b)
         A = np.ascontiguousarray(G, dtype=np.float64) if rows else np.zeros((0, m))
-        upper = np.concatenate([self.high, np.full(rows, 1e30)])
-        lower = np.concatenate([self.low, b])
-        sense = np.zeros(m + rows, dtype=np.int32)
-        x, _, exitflag, _ = daqp.solve(np.eye(m), -u_nom, A, upper, lower, sense)
+        buffers = self._daqp_buffers.get(rows)
+        if buffers is None:
+            upper = np.concatenate([self.high, np.full(rows, 1e30)])
+            lower = np.concatenate([self.low, np.zeros(rows)])
+            buffers = self._daqp_buffers[rows] = (upper, lower, np.zeros(m + rows, dtype=np.int32))
+        upper, lower, sense = buffers
+        lower[m:] = b
+        sense[:] = 0  # daqp marks active constraints in sense; start every solve cold (no history)
+        x, _, exitflag, _ = daqp.solve(self._identity, -u_nom, A, upper, lower, sense)
         if exitflag != 1 or not np.all(np.isfinite(x)):
             return None
         return np.asarray(x, dtype=np.float64)
