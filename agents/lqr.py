@@ -2,7 +2,10 @@
 
 ``u = -K (x - x_goal)`` with ``K = R^-1 B' P`` and ``P`` the solution of the continuous-time algebraic
 Riccati equation (3.7), ``A'P + PA + Q - P B R^-1 B' P = 0`` (``scipy.linalg.solve_continuous_are``),
-clipped to the action bounds. For ``MultiRobotSwap-v0`` the joint model is block diagonal with
+clipped to the action bounds. With ``sample_time`` (``from_env(env, sampled=True)``) it is instead the
+discrete-time LQR of the zero-order-hold model at that sample time, with weights ``Q dt``, ``R dt`` (the
+first-order discretization of the cost): the right design when the env's ``dt`` does not resolve the
+continuous closed loop. For ``MultiRobotSwap-v0`` the joint model is block diagonal with
 ``Q = R = I``, so the joint LQR *is* one LQR per agent (``K = I`` for each single integrator).
 
 The controller reads the state from the first ``n`` entries of the observation -- true for every env of
@@ -29,6 +32,15 @@ import scipy.linalg
 __all__ = ["LQR"]
 
 
+def _zero_order_hold(A: np.ndarray, B: np.ndarray, dt: float):
+    """``(Ad, Bd)`` of ``x' = A x + B u`` with ``u`` held over ``dt`` (one matrix exponential)."""
+    n, m = B.shape
+    block = np.zeros((n + m, n + m))
+    block[:n, :n], block[:n, n:] = A, B
+    exponential = scipy.linalg.expm(block * dt)
+    return exponential[:n, :n], exponential[:n, n:]
+
+
 class LQR:
     """Continuous-time LQR toward ``goal`` with SB3's ``predict`` signature.
 
@@ -38,9 +50,11 @@ class LQR:
         goal: target state (``A goal = 0`` so it is an equilibrium), default the origin.
         action_low, action_high: bounds the action is clipped to; default no clipping.
         dtype: dtype of the returned action (the env's action dtype, float32 for :mod:`safe_envs`).
+        sample_time: design a discrete-time LQR for this sample time (s) instead (see the module notes).
     """
 
-    def __init__(self, A, B, Q, R, goal=None, action_low=None, action_high=None, dtype=np.float32):
+    def __init__(self, A, B, Q, R, goal=None, action_low=None, action_high=None, dtype=np.float32,
+                 sample_time: Optional[float] = None):
         A = np.atleast_2d(np.asarray(A, dtype=np.float64))
         B = np.asarray(B, dtype=np.float64).reshape(A.shape[0], -1)
         Q = np.atleast_2d(np.asarray(Q, dtype=np.float64))
@@ -51,10 +65,19 @@ class LQR:
         if np.any(np.linalg.eigvalsh(0.5 * (R + R.T)) <= 0):
             raise ValueError(f"LQR: R must be positive definite, got {R.tolist()}")
         try:
-            self.P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+            if sample_time is None:
+                self.P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+                self.K = np.linalg.solve(R, B.T @ self.P)
+            else:
+                if not (np.isfinite(sample_time) and sample_time > 0):
+                    raise ValueError(f"sample_time must be > 0 (s), got {sample_time!r}")
+                Ad, Bd = _zero_order_hold(A, B, float(sample_time))
+                Qd, Rd = Q * sample_time, R * sample_time
+                self.P = scipy.linalg.solve_discrete_are(Ad, Bd, Qd, Rd)
+                self.K = np.linalg.solve(Rd + Bd.T @ self.P @ Bd, Bd.T @ self.P @ Ad)
         except (np.linalg.LinAlgError, ValueError) as error:
             raise ValueError(f"LQR: no stabilizing Riccati solution for this (A, B, Q, R): {error}") from error
-        self.K = np.linalg.solve(R, B.T @ self.P)
+        self.sample_time = sample_time
         self.goal = np.zeros(n) if goal is None else np.asarray(goal, dtype=np.float64).reshape(n)
         self.action_low = None if action_low is None else np.asarray(action_low, dtype=np.float64)
         self.action_high = None if action_high is None else np.asarray(action_high, dtype=np.float64)
@@ -62,8 +85,13 @@ class LQR:
         self.state_dim = n
 
     @classmethod
-    def from_env(cls, env, Q=None, R=None) -> "LQR":
-        """LQR on an env's known ``model`` with its reward weights (``params.Q``, ``params.R``) by default."""
+    def from_env(cls, env, Q=None, R=None, sampled: bool = False) -> "LQR":
+        """LQR on an env's known ``model`` with its reward weights (``params.Q``, ``params.R``) by default.
+
+        ``sampled=True`` designs for the env as stepped (discrete-time LQR on its ZOH model at its ``dt``):
+        use it where the continuous-time gain is too fast for ``dt``, as on ``LaneKeeping-v0`` at 0.05 s,
+        where the continuous gain's sampled loop has spectral radius 7 and chatters against the bounds.
+        """
         base = env.unwrapped
         model = base.model
         n, m = model.B.shape
@@ -76,7 +104,7 @@ class LQR:
         goal = getattr(base, "goal", None)
         space = base.action_space
         return cls(model.A, model.B, Q, R, goal=goal, action_low=space.low, action_high=space.high,
-                   dtype=space.dtype)
+                   dtype=space.dtype, sample_time=float(base.dt) if sampled else None)
 
     def action(self, state: np.ndarray) -> np.ndarray:
         """``-K (x - goal)`` clipped to the bounds, for one state."""

@@ -13,6 +13,8 @@ __all__ = ["CONTROLLERS", "make_controller"]
 
 CONTROLLERS = {
     "lqr": lambda env, seed=0: LQR.from_env(env),
+    # the discrete-time LQR for the env's dt (LaneKeeping-v0's continuous gain chatters at 0.05 s)
+    "lqr-sampled": lambda env, seed=0: LQR.from_env(env, sampled=True),
     # Algorithm 1 trained on the spot (about a second): safe data (seeded), policy iteration, the learned policy
     "safe-off-policy": lambda env, seed=0: train_safe_off_policy(env, seed=seed),
 }

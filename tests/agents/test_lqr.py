@@ -46,3 +46,23 @@ def test_bad_weights_raise():
         LQR(np.zeros((1, 1)), np.ones((1, 1)), np.eye(1), -np.eye(1))
     with pytest.raises(ValueError, match="Q"):
         LQR(np.zeros((2, 2)), np.ones((2, 1)), np.eye(3), np.eye(1))
+
+
+def test_sampled_lqr_is_stable_where_the_continuous_gain_is_not():
+    import scipy.linalg
+
+    env = gym.make("LaneKeeping-v0")  # dt = 0.05 s
+    model = env.unwrapped.model
+    radius = {}
+    for sampled in (False, True):
+        K = LQR.from_env(env, sampled=sampled).K
+        radius[sampled] = max(abs(np.linalg.eigvals(model.Ad - model.Bd @ K)))
+    assert radius[False] > 1 > radius[True], radius  # the continuous gain's sampled loop is unstable
+    sampled = LQR.from_env(env, sampled=True)
+    A, B = model.A, model.B
+    Ad, Bd = model.Ad, model.Bd
+    dt = env.unwrapped.dt
+    P = scipy.linalg.solve_discrete_are(Ad, Bd, 2.0 * dt * np.eye(4), dt * np.eye(1))
+    np.testing.assert_allclose(sampled.P, P, rtol=1e-9)
+    with pytest.raises(ValueError, match="sample_time must be > 0"):
+        LQR(A, B, np.eye(4), np.eye(1), sample_time=-1.0)
