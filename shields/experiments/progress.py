@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import sys
 
 __all__ = ["SweepProgress"]
@@ -53,9 +54,9 @@ class SweepProgress:
         self._free_positions.sort()
 
     def write(self, message: str) -> None:
-        """A line above the bars (or on stderr when quiet)."""
+        """A line above the bars; when quiet, a log record (the CLI prints failures at the end anyway)."""
         if self.quiet:
-            print(message, file=sys.stderr)
+            logging.getLogger("safeshield").info(message)
         else:
             self._tqdm.write(message, file=sys.stderr)
 
