@@ -110,6 +110,11 @@ def plan_runs(config: CompareConfig) -> list[RunSpec]:
         _positive("workers", config.workers)
     if config.backend not in ("local", "ray"):
         raise ConfigError(f"backend must be 'local' or 'ray', got {config.backend!r}")
+    import importlib.util
+
+    for module in ("stable_baselines3", "tensorboard", "matplotlib"):
+        if importlib.util.find_spec(module) is None:
+            raise ConfigError(f"compare needs {module}: pip install 'safe-cbf-shields[compare]'")
     try:
         algorithm_class(config.algo)
         hyperparams = {**default_hyperparams(config.algo), **config.hyperparams}
