@@ -44,7 +44,7 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import DistanceBarrier, LinearModel
-from shields.qp import FEASIBILITY_TOL, ProjectionQP, satisfies
+from shields.qp import FEASIBILITY_TOL, ProjectionQP, clip_to_interval, satisfies
 
 __all__ = ["CBFShield", "CBFFilter", "relative_degree"]
 
@@ -402,18 +402,12 @@ class CBFFilter:
         if self._low_scalar <= u0 <= self._high_scalar and all(a * u0 - bi >= -tol * (1.0 + abs(bi)) for a, bi in rows):
             u_exec, solver = u0, "none"
         else:
-            lo, hi, ulp = self._low_scalar, self._high_scalar, self._ulp
-            for a, bi in rows:
-                bt = bi + ulp * abs(a)
-                if a > 0.0:
-                    lo = max(lo, bt / a)
-                elif a < 0.0:
-                    hi = min(hi, bt / a)
-                elif bt > tol * (1.0 + abs(bt)):
-                    return None
-            if lo > hi:
+            ulp = self._ulp
+            clipped = clip_to_interval(u0, stack.a_scalar, [bi + ulp * abs(a) for a, bi in rows],
+                                       self._low_scalar, self._high_scalar)
+            if clipped is None:
                 return None
-            executed = float(np.asarray(min(max(u0, lo), hi), dtype=self.action_dtype))
+            executed = float(np.asarray(clipped, dtype=self.action_dtype))
             u_exec = min(max(executed, self._low_exec), self._high_exec)
             if not all(a * u_exec - bi >= -tol * (1.0 + abs(bi)) for a, bi in rows):
                 return None

@@ -34,7 +34,7 @@ import numpy as np
 import osqp
 import scipy.sparse
 
-__all__ = ["ProjectionQP", "QPStatus", "SOLVERS"]
+__all__ = ["ProjectionQP", "QPStatus", "SOLVERS", "clip_to_interval"]
 
 SOLVERS = ("auto", "closed-form", "daqp", "osqp")
 FEASIBILITY_TOL = 1e-9
@@ -57,6 +57,24 @@ def satisfies(u: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.ndarray, high
     if not len(b):
         return True
     return bool((G @ u - b >= -FEASIBILITY_TOL * (1.0 + np.abs(b))).all())
+
+
+def clip_to_interval(u_nom: float, a: list, b: list, low: float, high: float):
+    """The one-input QP's solution: ``u_nom`` clipped into ``{u : a_i u >= b_i, low <= u <= high}``, or ``None``.
+
+    ``None`` when the interval is empty or a row reads ``0 u >= b_i > 0``. Plain floats: numpy is slower here.
+    """
+    lo, hi = low, high
+    for a_i, b_i in zip(a, b):
+        if a_i > 0.0:
+            lo = max(lo, b_i / a_i)
+        elif a_i < 0.0:
+            hi = min(hi, b_i / a_i)
+        elif b_i > FEASIBILITY_TOL * (1.0 + abs(b_i)):
+            return None
+    if lo > hi:
+        return None
+    return min(max(u_nom, lo), hi)
 
 
 class ProjectionQP:
@@ -144,18 +162,9 @@ class ProjectionQP:
         return u if satisfies(u, G, b, self.low, self.high) else None
 
     def _interval(self, u_nom: float, a: np.ndarray, b: np.ndarray):
-        """One input: ``a_i u >= b_i`` for all rows is an interval; plain floats (numpy is slower here)."""
-        lo, hi = float(self.low[0]), float(self.high[0])
-        for a_i, b_i in zip(a.tolist(), b.tolist()):
-            if a_i > 0.0:
-                lo = max(lo, b_i / a_i)
-            elif a_i < 0.0:
-                hi = min(hi, b_i / a_i)
-            elif b_i > FEASIBILITY_TOL * (1.0 + abs(b_i)):
-                return None
-        if lo > hi:
-            return None
-        return np.array([min(max(u_nom, lo), hi)])
+        """One input: ``a_i u >= b_i`` for all rows is an interval; the clip of ``u_nom`` into it."""
+        u = clip_to_interval(u_nom, a.tolist(), b.tolist(), float(self.low[0]), float(self.high[0]))
+        return None if u is None else np.array([u])
 
     def _solve_daqp(self, u_nom, G, b):
         m = self.action_dim
