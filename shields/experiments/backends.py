@@ -1,7 +1,7 @@
 """Where a sweep's runs execute: local worker processes or a Ray cluster.
 
 Both backends call ``on_event(kind, name, payload)`` in the driver, with ``kind`` one of
-``"start"`` (payload: the run's step budget), ``"progress"`` (steps done), ``"done"`` (what
+``"start"`` (payload: the env steps the run will take), ``"progress"`` (steps done), ``"done"`` (what
 :func:`~shields.experiments.run.execute_run` returned) and ``"failed"`` (a one-line error). A run that raises,
 or whose process dies, is reported ``"failed"``; the others go on.
 
@@ -20,7 +20,7 @@ import queue as queue_module
 import traceback
 from typing import Callable, Sequence
 
-from shields.experiments.run import RunSpec, execute_run
+from shields.experiments.run import RunSpec, execute_run, expected_steps
 
 __all__ = ["BACKENDS", "run_local", "run_ray"]
 
@@ -37,7 +37,7 @@ def _local_worker(spec: RunSpec, events) -> None:
     """Body of a local worker process: run ``spec`` and put its events on ``events``."""
     name = spec.name
     try:
-        events.put(("start", name, spec.steps))
+        events.put(("start", name, expected_steps(spec)))
         payload = execute_run(spec, report=lambda steps: events.put(("progress", name, steps)))
         events.put(("done", name, payload))
     except KeyboardInterrupt:
@@ -94,7 +94,7 @@ def run_local(specs: Sequence[RunSpec], workers: int, on_event: Event) -> None:
 
 
 def _ray_task(spec: RunSpec, events):
-    events.put(("start", spec.name, spec.steps))
+    events.put(("start", spec.name, expected_steps(spec)))
     return execute_run(spec, report=lambda steps: events.put(("progress", spec.name, steps)))
 
 

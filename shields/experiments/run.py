@@ -13,6 +13,7 @@ to be safe, or does it lean on the shield?
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import os
 import platform
@@ -28,7 +29,7 @@ import numpy as np
 from shields.experiments.records import EPISODE_COLUMNS, EVAL_COLUMNS, EpisodeRecorder, rows_to_csv
 from shields.registry import make_shield
 
-__all__ = ["EVAL_SEED_OFFSET", "RunSpec", "evaluate_policy_rows", "execute_run", "make_run_env"]
+__all__ = ["EVAL_SEED_OFFSET", "RunSpec", "evaluate_policy_rows", "execute_run", "expected_steps", "make_run_env"]
 
 EVAL_SEED_OFFSET = 1_000_000
 """Evaluation episode ``i`` of the run with seed ``s`` resets with ``EVAL_SEED_OFFSET + 1000 s + i``."""
@@ -80,6 +81,21 @@ class RunSpec:
     @property
     def config_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.config, sort_keys=True, default=repr).encode()).hexdigest()[:16]
+
+
+def expected_steps(spec: RunSpec) -> int:
+    """The env steps the run will take: on-policy algorithms finish their last rollout of ``n_steps``."""
+    from agents.registry import CONTROLLERS
+
+    if spec.algo in CONTROLLERS:
+        return 0
+    from shields.experiments.hyperparams import algorithm_class
+
+    parameter = inspect.signature(algorithm_class(spec.algo).__init__).parameters.get("n_steps")
+    if parameter is None:
+        return spec.steps
+    rollout = int(spec.hyperparams.get("n_steps", parameter.default))
+    return -(-spec.steps // rollout) * rollout
 
 
 def make_run_env(spec: RunSpec) -> EpisodeRecorder:

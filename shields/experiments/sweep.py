@@ -25,7 +25,7 @@ from shields.experiments.hyperparams import (
 )
 from shields.experiments.plots import plot_directory
 from shields.experiments.progress import SweepProgress
-from shields.experiments.run import RunSpec
+from shields.experiments.run import RunSpec, expected_steps
 from shields.experiments.storage import commit_run, finished_manifest, remove_partials
 from shields.experiments.summary import format_table, load_runs, summarize, write_summary
 from shields.registry import check_applicable
@@ -186,7 +186,7 @@ def compare(config: CompareConfig) -> SweepResult:
     threads = max(1, (os.cpu_count() or 1) // workers)
     todo = [replace(spec, torch_threads=threads) for spec in todo]
     by_name = {spec.name: spec for spec in todo}
-    progress = SweepProgress(sum(spec.steps for spec in todo), len(todo), quiet=config.quiet)
+    progress = SweepProgress(sum(expected_steps(spec) for spec in todo), len(todo), quiet=config.quiet)
     for name in result.skipped:
         progress.write(f"skip {name}: finished earlier")
 
@@ -200,7 +200,7 @@ def compare(config: CompareConfig) -> SweepResult:
             manifest = {"config": spec.config, "config_hash": spec.config_hash, "result": payload["result"],
                         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
             commit_run(runs_dir, name, payload["files"], manifest)
-            progress.advance(name, spec.steps)
+            progress.advance(name, expected_steps(spec))
             progress.finish(name)
             result.ran.append(name)
         elif kind == "failed":
