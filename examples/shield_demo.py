@@ -18,6 +18,7 @@ import numpy as np
 import safe_envs
 from agents import LQR
 from shields import CBFShield
+from shields.experiments.records import EpisodeRecorder
 
 CASES = (
     ("LaneKeeping-v0", {}),
@@ -43,33 +44,30 @@ class Args:
 
 
 def run_episodes(env_id, kwargs, agent_name, shielded, episodes):
-    totals = {"return": [], "violating_episodes": 0, "violating_steps": 0, "steps": 0, "interventions": 0,
-              "correction": 0.0}
+    """Seeded episodes of one (env, agent, shield); the per-episode counts come from ``EpisodeRecorder``."""
+    rows = []
     for seed in range(episodes):
-        env = gym.make(env_id, **kwargs)
-        env = CBFShield(env) if shielded else env
+        env = EpisodeRecorder(CBFShield(gym.make(env_id, **kwargs)) if shielded else gym.make(env_id, **kwargs))
         rng = np.random.default_rng(seed)
         lqr = LQR.from_env(env)
         obs, _ = env.reset(seed=seed)
-        episode_return, violated = 0.0, False
         while True:
             if agent_name == "random":
                 action = rng.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
             else:
                 action = lqr.predict(obs)[0]
-            obs, reward, terminated, truncated, info = env.step(action)
-            episode_return += reward
-            totals["steps"] += 1
-            totals["violating_steps"] += int(info["violation"])
-            violated |= info["violation"]
-            if shielded:
-                totals["interventions"] += int(info["shield"]["intervened"])
-                totals["correction"] += info["shield"]["correction"]
+            obs, _, terminated, truncated, _ = env.step(action)
             if terminated or truncated:
                 break
-        totals["return"].append(episode_return)
-        totals["violating_episodes"] += int(violated)
-    return totals
+        rows.append(env.rows[-1])
+    return {
+        "return": [row["return"] for row in rows],
+        "violating_episodes": sum(row["violations"] > 0 for row in rows),
+        "violating_steps": sum(row["violations"] for row in rows),
+        "steps": sum(row["length"] for row in rows),
+        "interventions": sum(row["interventions"] for row in rows),
+        "correction": sum(row["mean_correction"] * row["length"] for row in rows),
+    }
 
 
 def main(args: Args) -> list:
