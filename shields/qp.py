@@ -9,7 +9,7 @@ Every shield solves
 * ``"closed-form"`` -- one input: the rows reduce to an interval and ``u*`` is a clip; several inputs with
   a single violated row: the half-space projection, accepted only if it satisfies every other row and
   the bounds (then it is the QP's minimizer by the KKT conditions);
-* ``"daqp"`` -- the dual active-set solver DAQP for small dense QPs (exact to machine precision);
+* ``"daqp"`` -- the dual active-set solver DAQP for small dense QPs, at a primal tolerance of 1e-11;
 * ``"osqp"`` -- OSQP, set up once per constraint shape, updated and warm-started each step, at tight
   tolerances (1e-9) with polishing off (OSQP 1.x prints from C when polishing finds no active set).
 
@@ -39,6 +39,9 @@ __all__ = ["ProjectionQP", "QPStatus", "SOLVERS", "clip_to_interval"]
 SOLVERS = ("auto", "closed-form", "daqp", "osqp")
 FEASIBILITY_TOL = 1e-9
 """Rows may be violated by at most this (plus 1e-9 relative) for a solution to count as verified."""
+DAQP_PRIMAL_TOL = 1e-11
+"""DAQP's primal feasibility tolerance; its default (1e-6) returns "solved" answers that fail the 1e-9 check
+(seen on the five-robot swap: a 6e-7 violation, then the slack QP and a 2e-5 m breach of ``D_s``)."""
 
 
 @dataclass
@@ -178,7 +181,7 @@ class ProjectionQP:
         upper, lower, sense = buffers
         lower[m:] = b
         sense[:] = 0  # daqp marks active constraints in sense; start every solve cold (no history)
-        x, _, exitflag, _ = daqp.solve(self._identity, -u_nom, A, upper, lower, sense)
+        x, _, exitflag, _ = daqp.solve(self._identity, -u_nom, A, upper, lower, sense, primal_tol=DAQP_PRIMAL_TOL)
         if exitflag != 1 or not np.all(np.isfinite(x)):
             return None
         return np.asarray(x, dtype=np.float64)
@@ -226,7 +229,7 @@ class ProjectionQP:
         upper = np.concatenate([self.high, [1e30], np.full(rows, 1e30)])
         lower = np.concatenate([self.low, [0.0], b])
         sense = np.zeros(m + 1 + rows, dtype=np.int32)
-        x, _, exitflag, _ = daqp.solve(H, f, A, upper, lower, sense)
+        x, _, exitflag, _ = daqp.solve(H, f, A, upper, lower, sense, primal_tol=DAQP_PRIMAL_TOL)
         if exitflag == 1 and np.all(np.isfinite(x)):
             u = np.clip(np.asarray(x[:m], dtype=np.float64), self.low, self.high)
             solver = "slack"

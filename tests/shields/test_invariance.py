@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from shields import CBFShield
+from tests.conftest import rollout
 
 EPISODES = 30
 
@@ -97,3 +98,26 @@ def test_lqr_nominal_crashes_alone_and_not_under_the_oracle_shield():
                         break
                 crashed += int(info["violation"])
             assert (crashed == 5) if expect_crash else (crashed == 0), (scenario, shielded, crashed)
+
+
+def test_lqr_swap_under_the_shield_never_breaches_the_safe_distance():
+    """The five robots head straight through the centre (10 episodes of 400 steps each way).
+
+    Regression: with DAQP's default primal tolerance (1e-6) a 'solved' answer failed the 1e-9 check once per
+    episode, the slack QP took over and the robots came 2e-5 m inside D_s.
+    """
+    from agents import LQR
+
+    outcome = {}
+    for shielded in (False, True):
+        violations = infeasible = 0
+        for seed in range(10):
+            env = gym.make("MultiRobotSwap-v0")
+            env = CBFShield(env) if shielded else env
+            lqr = LQR.from_env(env)
+            _, _, _, infos = rollout(env, lambda obs: lqr.predict(obs)[0], seed=seed)
+            violations += sum(info["violation"] for info in infos[1:])
+            infeasible += env.infeasible_steps if shielded else 0
+        outcome[shielded] = (violations, infeasible)
+    assert outcome[False][0] > 0
+    assert outcome[True] == (0, 0), outcome
