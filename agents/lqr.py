@@ -97,7 +97,8 @@ class LQR:
         n, m = model.B.shape
         params = getattr(base, "params", None)
         if Q is None:
-            q = np.asarray(getattr(params, "Q", 1.0), dtype=np.float64)
+            q = getattr(params, "Q", None)
+            q = np.asarray(1.0 if q is None else q, dtype=np.float64)
             Q = np.diag(q) if q.ndim == 1 else q * np.eye(n)
         if R is None:
             R = float(getattr(params, "R", 1.0)) * np.eye(m)

@@ -179,7 +179,8 @@ class SafeOffPolicyRL:
         self.m = self.action_low.size
         self.n = int(np.prod(env.observation_space.shape))
         params = getattr(base, "params", None)
-        self.Q = self._weight("Q", getattr(params, "Q", 1.0) if Q is None else Q, self.n)
+        default_q = getattr(params, "Q", None)
+        self.Q = self._weight("Q", (1.0 if default_q is None else default_q) if Q is None else Q, self.n)
         self.R = self._weight("R", getattr(params, "R", 1.0) if R is None else R, self.m)
         if not np.all(np.linalg.eigvalsh(self.R) > 0):
             raise ValueError(f"SafeOffPolicyRL: R must be positive definite, got {self.R.tolist()}")

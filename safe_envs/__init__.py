@@ -23,7 +23,7 @@ Example:
 
 import gymnasium
 
-from safe_envs.spec import AffineBarrier, DistanceBarrier, LinearModel, SafetySpec, zoh_discretize
+from safe_envs.spec import AffineBarrier, DistanceBarrier, LinearModel, ModelPrior, SafetySpec, zoh_discretize
 
 __version__ = "0.1.0"
 
@@ -50,6 +50,7 @@ __all__ = [
     "DistanceBarrier",
     "ENVIRONMENTS",
     "LinearModel",
+    "ModelPrior",
     "SafetySpec",
     "register_envs",
     "zoh_discretize",

@@ -41,6 +41,7 @@ __all__ = [
     "DistanceBarrier",
     "SafetySpec",
     "LinearModel",
+    "ModelPrior",
     "zoh_discretize",
 ]
 
@@ -259,3 +260,39 @@ class LinearModel:
         if d is not None and self.Ed.shape[1]:
             x_next = x_next + self.Ed @ np.atleast_1d(d)
         return x_next
+
+
+@dataclass(frozen=True, eq=False)
+class ModelPrior:
+    """What a user knows of an unknown linear plant before any data: a guess and a bound on its error.
+
+    The learning shields (:class:`shields.ARCBFShield`) start from it. An env that offers one exposes it as
+    ``env.unwrapped.model_prior``; it is *not* the plant (that is ``.model``, which those shields never read).
+
+    Attributes:
+        A: guess ``A0`` of the drift matrix, ``(n, n)``; with ``B`` it must be stabilizable (Assumption 3.1).
+        B: guess ``B0`` of the input matrix, ``(n, m)``.
+        bound: element-wise bound on ``|[A - A0, B - B0]|``, ``(n, n + m)`` (a number is broadcast): the
+            ``w_bar_i`` of Table 3.1 at ``t = 0``. Safety from the first step holds only if it is true.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    bound: np.ndarray
+
+    def __post_init__(self):
+        A = np.atleast_2d(np.asarray(self.A, dtype=np.float64))
+        n = A.shape[0]
+        B = np.asarray(self.B, dtype=np.float64)
+        B = B.reshape(n, -1) if B.ndim == 1 and B.size == n else B
+        if A.shape != (n, n) or B.ndim != 2 or B.shape[0] != n:
+            raise ValueError(f"ModelPrior: need A (n, n) and B (n, m), got {A.shape} and {B.shape}")
+        bound = np.broadcast_to(np.asarray(self.bound, dtype=np.float64), (n, n + B.shape[1])).copy()
+        for name, value in (("A", A), ("B", B), ("bound", bound)):
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"ModelPrior: {name} must be finite, got {value.tolist()}")
+        if np.any(bound < 0):
+            raise ValueError(f"ModelPrior: bound must be >= 0, got {bound.tolist()}")
+        for name, value in (("A", A), ("B", B), ("bound", bound)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
