@@ -46,10 +46,40 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import DistanceBarrier, LinearModel
 from shields.qp import FEASIBILITY_TOL, ProjectionQP, clip_to_interval, satisfies
 
-__all__ = ["CBFShield", "CBFFilter", "relative_degree"]
+__all__ = ["CBFShield", "CBFFilter", "ShieldWrapper", "barrier_gain", "relative_degree", "validate_alpha"]
 
 DEFAULT_ALPHA = 1.0
 """Class-K gain (1/s) used when neither the shield's ``alpha`` nor the barrier suggests one."""
+
+
+def validate_alpha(alpha) -> None:
+    """Raise ``ValueError`` unless ``alpha`` is ``None``, a gain, a sequence or a dict of gains, all finite ``> 0``."""
+    values = []
+    if isinstance(alpha, dict):
+        values = list(alpha.values())
+    elif isinstance(alpha, (list, tuple, np.ndarray)):
+        values = list(alpha)
+    elif alpha is not None:
+        values = [alpha]
+    for value in values:
+        if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"CBFShield: alpha must be finite numbers > 0 (1/s), got {alpha!r}")
+
+
+def barrier_gain(alpha, index: int, barrier) -> float:
+    """Class-K gain (1/s) of the ``index``-th barrier: from ``alpha`` (number, sequence or dict by name), else
+    the barrier's own ``alpha``, else :data:`DEFAULT_ALPHA`."""
+    if isinstance(alpha, dict):
+        if barrier.name in alpha:
+            return float(alpha[barrier.name])
+    elif isinstance(alpha, (list, tuple, np.ndarray)):
+        if index >= len(alpha):
+            raise ValueError(f"CBFShield: {len(alpha)} gains given for at least {index + 1} barriers")
+        return float(alpha[index])
+    elif alpha is not None:
+        return float(alpha)
+    own = getattr(barrier, "alpha", None)
+    return float(own) if own is not None else DEFAULT_ALPHA
 
 
 def relative_degree(c: np.ndarray, A: np.ndarray, B: np.ndarray, rtol: float = 1e-10) -> Optional[int]:
@@ -152,31 +182,11 @@ class CBFFilter:
 
     @staticmethod
     def _validate_alpha(alpha) -> None:
-        values = []
-        if isinstance(alpha, dict):
-            values = list(alpha.values())
-        elif isinstance(alpha, (list, tuple, np.ndarray)):
-            values = list(alpha)
-        elif alpha is not None:
-            values = [alpha]
-        for value in values:
-            if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"CBFShield: alpha must be finite numbers > 0 (1/s), got {alpha!r}")
+        validate_alpha(alpha)
 
     def gain(self, index: int, barrier) -> float:
         """Class-K gain ``alpha`` (1/s) for the ``index``-th barrier of the spec."""
-        alpha = self.alpha
-        if isinstance(alpha, dict):
-            if barrier.name in alpha:
-                return float(alpha[barrier.name])
-        elif isinstance(alpha, (list, tuple, np.ndarray)):
-            if index >= len(alpha):
-                raise ValueError(f"CBFShield: {len(alpha)} gains given for at least {index + 1} barriers")
-            return float(alpha[index])
-        elif alpha is not None:
-            return float(alpha)
-        own = getattr(barrier, "alpha", None)
-        return float(own) if own is not None else DEFAULT_ALPHA
+        return barrier_gain(self.alpha, index, barrier)
 
     def reset(self) -> None:
         """Forget solver warm starts."""
@@ -426,7 +436,80 @@ class CBFFilter:
         return np.array([u_exec], dtype=self.action_dtype), report
 
 
-class CBFShield(gym.Wrapper, RecordConstructorArgs):
+class ShieldWrapper(gym.Wrapper):
+    """What every action shield does around its filter: check the action, count, step, report.
+
+    A subclass sets ``self.filter`` (an object with ``certify(state, action, barriers)`` and ``reset()``) and
+    may override :meth:`_after_step` to learn from the transition. The action is validated (NaN, inf or a wrong
+    shape raise ``ValueError`` naming the shield and the action), clipped into the action space, certified,
+    and the env is stepped with the executed action; ``info["shield"]`` carries the filter's report with the
+    running counts ``interventions`` and ``infeasible_steps``, ``info["env_reward"]`` the env's own reward.
+    """
+
+    def __init__(self, env: gym.Env, intervention_penalty: float = 0.0):
+        gym.Wrapper.__init__(self, env)
+        name = type(self).__name__
+        base = env.unwrapped
+        if not (hasattr(type(base), "safety") or "safety" in vars(base)):
+            raise TypeError(f"{name}: {type(base).__name__} has no .safety (see safe_envs.spec)")
+        if not isinstance(env.action_space, gym.spaces.Box):
+            raise TypeError(f"{name} needs a Box action space, got {env.action_space}")
+        if not (isinstance(intervention_penalty, (int, float)) and math.isfinite(intervention_penalty)
+                and intervention_penalty >= 0):
+            raise ValueError(f"{name}: intervention_penalty must be >= 0, got {intervention_penalty!r}")
+        space = env.action_space
+        self.intervention_penalty = float(intervention_penalty)
+        self._scalar_action = int(np.prod(space.shape)) == 1
+        self._action_low = float(space.low.reshape(-1)[0])
+        self._action_high = float(space.high.reshape(-1)[0])
+        self.interventions = 0
+        self.infeasible_steps = 0
+
+    def certify(self, state: np.ndarray, action: np.ndarray, barriers=None):
+        """Filter ``action`` at ``state`` (barriers default: the env's current spec)."""
+        if barriers is None:
+            barriers = self.env.unwrapped.safety.barriers
+        return self.filter.certify(state, self._validated(action), barriers)
+
+    def _validated(self, action) -> np.ndarray:
+        space = self.action_space
+        name = type(self).__name__
+        if self._scalar_action and isinstance(action, np.ndarray) and action.size == 1:
+            value = float(action.reshape(-1)[0])
+            if not math.isfinite(value):
+                raise ValueError(f"{name}: action must be finite, got {action!r}")
+            return np.array([min(max(value, self._action_low), self._action_high)])
+        u = np.asarray(action, dtype=np.float64)
+        if u.size != int(np.prod(space.shape)):
+            raise ValueError(f"{name}: action must have shape {space.shape}, got shape {u.shape}: {action!r}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"{name}: action must be finite, got {action!r}")
+        return np.clip(u.reshape(-1), space.low.reshape(-1), space.high.reshape(-1))
+
+    def reset(self, *, seed=None, options=None):
+        self.filter.reset()
+        return self.env.reset(seed=seed, options=options)
+
+    def _after_step(self, state: np.ndarray, u_safe: np.ndarray, report: dict) -> None:
+        """Hook after the env stepped (learning shields update their model here)."""
+
+    def step(self, action):
+        spec = self.env.unwrapped.safety
+        u_safe, report = self.filter.certify(spec.state, self._validated(action), spec.barriers)
+        self.interventions += int(report["intervened"])
+        self.infeasible_steps += int(not report["feasible"])
+        report["interventions"] = self.interventions
+        report["infeasible_steps"] = self.infeasible_steps
+        obs, reward, terminated, truncated, info = self.env.step(u_safe.reshape(self.action_space.shape))
+        self._after_step(spec.state, u_safe, report)
+        info.setdefault("env_reward", float(reward))
+        if self.intervention_penalty:
+            reward = float(reward) - self.intervention_penalty * report["correction"] ** 2
+        info["shield"] = report
+        return obs, reward, terminated, truncated, info
+
+
+class CBFShield(ShieldWrapper, RecordConstructorArgs):
     """Wrap any env with ``.safety`` and a :class:`~safe_envs.spec.LinearModel` in a CBF safety filter.
 
     At each step the agent's action ``u_nom`` is clipped into the action space (documented behaviour:
@@ -471,14 +554,8 @@ class CBFShield(gym.Wrapper, RecordConstructorArgs):
             slack_weight=slack_weight,
             backup_action=backup_action,
         )
-        gym.Wrapper.__init__(self, env)
+        ShieldWrapper.__init__(self, env, intervention_penalty)
         base = env.unwrapped
-        if not (hasattr(type(base), "safety") or "safety" in vars(base)):
-            raise TypeError(f"CBFShield: {type(base).__name__} has no .safety (see safe_envs.spec)")
-        if not isinstance(env.action_space, gym.spaces.Box):
-            raise TypeError(f"CBFShield needs a Box action space, got {env.action_space}")
-        if not (math.isfinite(intervention_penalty) and intervention_penalty >= 0):
-            raise ValueError(f"CBFShield: intervention_penalty must be >= 0, got {intervention_penalty!r}")
         space = env.action_space
         self.filter = CBFFilter(
             getattr(base, "model", None),
@@ -490,47 +567,3 @@ class CBFShield(gym.Wrapper, RecordConstructorArgs):
             backup_action=None if backup_action is None else np.asarray(backup_action).reshape(-1),
             action_dtype=space.dtype,
         )
-        self.intervention_penalty = float(intervention_penalty)
-        self._scalar_action = int(np.prod(space.shape)) == 1
-        self._action_low = float(space.low.reshape(-1)[0])
-        self._action_high = float(space.high.reshape(-1)[0])
-        self.interventions = 0
-        self.infeasible_steps = 0
-
-    def certify(self, state: np.ndarray, action: np.ndarray, barriers=None):
-        """Filter ``action`` at ``state`` (barriers default: the env's current spec)."""
-        if barriers is None:
-            barriers = self.env.unwrapped.safety.barriers
-        return self.filter.certify(state, self._validated(action), barriers)
-
-    def _validated(self, action) -> np.ndarray:
-        space = self.action_space
-        if self._scalar_action and isinstance(action, np.ndarray) and action.size == 1:
-            value = float(action.reshape(-1)[0])
-            if not math.isfinite(value):
-                raise ValueError(f"CBFShield: action must be finite, got {action!r}")
-            return np.array([min(max(value, self._action_low), self._action_high)])
-        u = np.asarray(action, dtype=np.float64)
-        if u.size != int(np.prod(space.shape)):
-            raise ValueError(f"CBFShield: action must have shape {space.shape}, got shape {u.shape}: {action!r}")
-        if not np.all(np.isfinite(u)):
-            raise ValueError(f"CBFShield: action must be finite, got {action!r}")
-        return np.clip(u.reshape(-1), space.low.reshape(-1), space.high.reshape(-1))
-
-    def reset(self, *, seed=None, options=None):
-        self.filter.reset()
-        return self.env.reset(seed=seed, options=options)
-
-    def step(self, action):
-        spec = self.env.unwrapped.safety
-        u_safe, report = self.filter.certify(spec.state, self._validated(action), spec.barriers)
-        self.interventions += int(report["intervened"])
-        self.infeasible_steps += int(not report["feasible"])
-        report["interventions"] = self.interventions
-        report["infeasible_steps"] = self.infeasible_steps
-        obs, reward, terminated, truncated, info = self.env.step(u_safe.reshape(self.action_space.shape))
-        info.setdefault("env_reward", float(reward))
-        if self.intervention_penalty:
-            reward = float(reward) - self.intervention_penalty * report["correction"] ** 2
-        info["shield"] = report
-        return obs, reward, terminated, truncated, info
