@@ -55,8 +55,8 @@ class LinearExplorationParams:
             ``x1 <= a1, x1 >= -a1, x2 <= a2, ...`` (Table 3.1: 40, 40, 10, 10).
         prior_A, prior_B, prior_bound: what a user knows before any data (``env.unwrapped.model_prior``,
             read by :class:`shields.ARCBFShield`; never the plant itself). Default for the thesis' plant:
-            the guess ``A0 = [[0.5, 0.5], [0.5, 1.5]]``, ``B0 = [0.5, 1.25]'`` (each entry 0.25-0.5 off the
-            truth; ``(A0, B0)`` controllable) with Table 3.1's initial bounds ``w_bar = 1.8`` on the four
+            the guess ``A0 = [[0.5, 0.5], [0.5, 1.5]]``, ``B0 = [1.5, 1.25]'`` (each entry 0.25-0.5 off the
+            truth; its LQR gain stabilizes the true plant, as Algorithm 2 needs of K_0) with Table 3.1's initial bounds ``w_bar = 1.8`` on the four
             entries of ``A``, 1 on ``B1`` and 0.5 on ``B2``. For another plant the default is no prior.
     """
 
@@ -140,7 +140,7 @@ class LinearExplorationParams:
             return ModelPrior(A=self.prior_A, B=self.prior_B, bound=self.prior_bound)
         thesis = LinearExplorationParams.__dataclass_fields__
         if self.A == thesis["A"].default and self.B == thesis["B"].default:
-            return ModelPrior(A=((0.5, 0.5), (0.5, 1.5)), B=(0.5, 1.25),
+            return ModelPrior(A=((0.5, 0.5), (0.5, 1.5)), B=(1.5, 1.25),
                               bound=((1.8, 1.8, 1.0), (1.8, 1.8, 0.5)))
         return None
 

@@ -1,24 +1,32 @@
 """Safety shields: wrappers that minimally modify any agent's action so the env stays safe.
 
 * :class:`CBFShield` -- the discrete-time (high-order) ZCBF-QP on a known linear model (§3.3.1, §4.2.2).
+* :class:`ARCBFShield` -- the adaptive robustified CBF of §3.4: safe while it learns an unknown linear plant
+  with :class:`ExperienceReplayIdentifier` (3.15)-(3.27).
 * :class:`VecCBFShield`, :class:`VectorCBFShield` -- the same for SB3 / gymnasium vector envs, certifying all
   sub-envs in one vectorized call (:class:`BatchCBFFilter`).
 * :class:`BarrierCost` -- the barrier-augmented reward of chapter 2, (2.10).
 * :class:`ShieldLoggerCallback` -- logs interventions, infeasibility and violations to SB3's logger.
 """
 
+from shields.arcbf import ARCBFFilter, ARCBFShield
 from shields.barrier_cost import BarrierCost, barrier_cost
-from shields.cbf import CBFFilter, CBFShield, relative_degree
+from shields.cbf import CBFFilter, CBFShield, ShieldWrapper, relative_degree
+from shields.identifier import ExperienceReplayIdentifier
 from shields.qp import ProjectionQP
 from shields.vec_cbf import BatchCBFFilter, VectorCBFShield
 
 __all__ = [
+    "ARCBFFilter",
+    "ARCBFShield",
     "BarrierCost",
     "BatchCBFFilter",
     "CBFFilter",
     "CBFShield",
+    "ExperienceReplayIdentifier",
     "ProjectionQP",
     "ShieldLoggerCallback",
+    "ShieldWrapper",
     "VecCBFShield",
     "VectorCBFShield",
     "barrier_cost",

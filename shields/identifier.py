@@ -70,6 +70,8 @@ class IdentifierSample:
     sigma: np.ndarray
     omega: np.ndarray
     delta_bound: float
+    gram: np.ndarray  # omega' omega
+    moment: np.ndarray  # omega' sigma
 
 
 class ExperienceReplayIdentifier:
@@ -131,11 +133,14 @@ class ExperienceReplayIdentifier:
         self.psi = self.W0.reshape(-1, order="F").copy()
         self.stack: list = []
         self._gram = np.zeros((self.N, self.N))
+        self._gram_floor = 0.0  # smallest eigenvalue of the stack's Gram matrix
+        self._moment = np.zeros(self.N)  # sum of omega_i' sigma_i over the stack
         self._pinv: Optional[np.ndarray] = None
         self.sigma_min = 0.0
         self.rank = 0
         self.steps = 0
         self.bound = prior.copy()
+        self._eye = np.eye(n)
         self.restart()
 
     # ------------------------------------------------------------------ estimates
@@ -190,8 +195,12 @@ class ExperienceReplayIdentifier:
         else:
             self._eps = math.inf
         sigma = x_next - self._start_weight * self._x_start - self.beta * self._x_s[:n]
-        omega = np.kron(self._x_s.reshape(1, -1), np.eye(n))
-        sample = IdentifierSample(sigma=sigma, omega=omega, delta_bound=(self.beta + self.a_bar) * self._eps)
+        omega = np.zeros((n, self.N))  # x_s' (x) I_n
+        for j, value in enumerate(self._x_s):
+            omega[:, j * n:(j + 1) * n] = value * self._eye
+        gram = np.kron(np.outer(self._x_s, self._x_s), self._eye)
+        sample = IdentifierSample(sigma=sigma, omega=omega, delta_bound=(self.beta + self.a_bar) * self._eps,
+                                  gram=gram, moment=omega.T @ sigma)
         self._remember(sample)
         self._step_estimate(sigma, omega)
         self._update_bound()
@@ -201,26 +210,26 @@ class ExperienceReplayIdentifier:
         """Add the sample to the stack, or swap it in where that raises the stack's smallest singular value."""
         if not math.isfinite(sample.delta_bound) or not np.any(sample.omega):
             return
-        gram_new = sample.omega.T @ sample.omega
         if len(self.stack) < self.stack_size:
             self.stack.append(sample)
-            self._gram = self._gram + gram_new
+            self._gram = self._gram + sample.gram
+            self._moment = self._moment + sample.moment
         else:
-            candidates = np.stack([self._gram - s.omega.T @ s.omega + gram_new for s in self.stack])
+            candidates = self._gram[None] - np.stack([s.gram for s in self.stack]) + sample.gram[None]
             smallest = np.linalg.eigvalsh(candidates)[:, 0]
             best = int(np.argmax(smallest))
-            if smallest[best] <= np.linalg.eigvalsh(self._gram)[0]:
+            if smallest[best] <= self._gram_floor:
                 return
             self._gram = candidates[best]
+            self._moment = self._moment - self.stack[best].moment + sample.moment
             self.stack[best] = sample
+        self._gram_floor = float(np.linalg.eigvalsh(self._gram)[0])
         self._pinv = None
 
     def _step_estimate(self, sigma: np.ndarray, omega: np.ndarray) -> None:
         """Exact step of (3.26) over ``dt`` with its data held: ``psi' = g - H psi``."""
         H = self.beta_psi1 * omega.T @ omega + self.beta_psi2 * self._gram
-        g = self.beta_psi1 * omega.T @ sigma
-        if self.stack:
-            g = g + self.beta_psi2 * sum(s.omega.T @ s.sigma for s in self.stack)
+        g = self.beta_psi1 * omega.T @ sigma + self.beta_psi2 * self._moment
         eigenvalues, vectors = np.linalg.eigh(0.5 * (H + H.T))
         eigenvalues = np.maximum(eigenvalues, 0.0)
         scaled = eigenvalues * self.dt
