@@ -28,8 +28,12 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-import safe_envs  # noqa: F401
-from agents.safe_off_policy import train_safe_off_policy
+if __package__ in (None, ""):  # run as a script: make the repository root importable for examples.*
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import safe_envs  # noqa: E402, F401
+from agents.safe_off_policy import train_safe_off_policy  # noqa: E402
+from examples.figure_files import headless_pyplot, save  # noqa: E402
 
 STATE_LABELS = ("y (m)", "v (m/s)", "phi (rad)", "psi (rad/s)")
 
@@ -68,21 +72,9 @@ def simulate(policy, initial_state, duration, printed_model):
             return np.array(times), np.array(states), env.unwrapped.model
 
 
-def _save(figure, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.tight_layout()
-    figure.savefig(path)
-    plt.close(figure)
-
-
 def main(args: Args) -> dict:
     """Learn, simulate, plot; return the numbers the figures show."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = headless_pyplot()
 
     env = gym.make("LaneKeeping-v0", printed_model=args.printed_model)
     safe = train_safe_off_policy(env, gamma=(0.95, 2.0), seed=args.seed)
@@ -99,7 +91,7 @@ def main(args: Args) -> dict:
     axis.axvline(3.0, color="grey", linewidth=0.6, linestyle=":")
     axis.set(xlabel="t (s)", ylabel="lateral displacement y (m)", title="Fig. 2.1: curvature step at t = 3 s")
     axis.legend(loc="center right")
-    _save(figure, args.out / "fig2_1_lateral_displacement.png")
+    save(figure, args.out / "fig2_1_lateral_displacement.png")
 
     d = 0.1
     equilibrium = np.linalg.solve(model.A + model.B @ safe.P, -model.E.ravel() * d)
@@ -111,7 +103,7 @@ def main(args: Args) -> dict:
     for axis in axes[1]:
         axis.set(xlabel="t (s)")
     figure.suptitle("Fig. 2.2: states under the learned safe policy (dotted: equilibrium for d = 0.1)")
-    _save(figure, args.out / "fig2_2_states.png")
+    save(figure, args.out / "fig2_2_states.png")
 
     actor = np.array([P.ravel() for P in safe.fit_result.actor_history])
     figure, axis = plt.subplots(figsize=(6.4, 3.6), dpi=110)
@@ -119,7 +111,7 @@ def main(args: Args) -> dict:
         axis.plot(range(1, len(actor) + 1), actor[:, k], marker="o", label=f"P{k + 1}")
     axis.set(xlabel="iteration", ylabel="actor weight", title="Fig. 2.3: actor weights")
     axis.legend(ncol=4)
-    _save(figure, args.out / "fig2_3_actor_weights.png")
+    save(figure, args.out / "fig2_3_actor_weights.png")
 
     critic = np.array(safe.fit_result.critic_history)
     large = np.abs(critic[-1]) >= 1.0
@@ -131,7 +123,7 @@ def main(args: Args) -> dict:
         axis.legend(fontsize=7, ncol=2)
     axes[0].set(ylabel="critic weight")
     figure.suptitle("Fig. 2.4: critic weights")
-    _save(figure, args.out / "fig2_4_critic_weights.png")
+    save(figure, args.out / "fig2_4_critic_weights.png")
 
     return {
         "max_abs_y_with_barrier": float(np.abs(safe_states[:, 0]).max()),
