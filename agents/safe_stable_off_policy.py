@@ -359,7 +359,7 @@ class SafeStableOffPolicyRL:
             log["t"].append(t), log["nominal"].append(u_nom), log["applied"].append(applied)
             log["phase"].append(phase), log["states"].append(new_state)
             if self.shielded:
-                log["W"].append(self.identifier.W.copy()), log["bound"].append(self.env.filter.element_bound().copy())
+                log["W"].append(self.identifier.W.copy()), log["bound"].append(self.identifier.bound.copy())
             state = new_state
             if info.get("diverged", False):
                 diverged = True

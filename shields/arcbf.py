@@ -6,7 +6,8 @@ it applies. It never reads ``env.unwrapped.model``.
 
 The constraint. (3.32)/(3.34) is the continuous-time condition ``dh/dx (G psi_hat) - ||dh/dx G|| a + alpha h
 >= 0``; like :class:`~shields.CBFShield`, this shield imposes its sampled form on the env as stepped. With
-``M = [[A, B], [0, 0]]``, its estimate ``M_hat`` and the identifier's element-wise bound ``|M - M_hat| <= E``,
+``M = [[A, B], [0, 0]]``, its estimate ``M_hat`` and an element-wise bound ``|M - M_hat| <= E`` (by default
+the centre and half-width of the box of models both the prior and the identifier's data allow),
 the ZOH matrices satisfy, element-wise,
 
     |expm(M dt) - expm(M_hat dt)| <= expm((|M_hat| + E) dt) - expm(|M_hat| dt) =: [Dx, Du]
@@ -136,21 +137,30 @@ class ARCBFFilter:
         """Nothing is warm-started; kept for the shield interface."""
 
     # ------------------------------------------------------------------ the rows
-    def element_bound(self) -> np.ndarray:
-        """The element-wise bound on ``|[A - A_hat, B - B_hat]|`` in use (n, n + m)."""
+    def model_set(self):
+        """``(W_c, r)``: the estimate the rows use and the element-wise bound of its error.
+
+        ``"data"``: the identifier's :meth:`~shields.identifier.ExperienceReplayIdentifier.model_set` (prior box
+        intersected with the data box). ``"schedule"``: ``W_hat`` with ``w_bar(0) e^{-rate t}``.
+        """
         ident = self.identifier
         if self.bound == "schedule":
-            return ident.prior_bound * math.exp(-self.schedule_rate * ident.steps * ident.dt)
-        return ident.bound
+            return ident.W, ident.prior_bound * math.exp(-self.schedule_rate * ident.steps * ident.dt)
+        return ident.model_set()
+
+    def element_bound(self) -> np.ndarray:
+        """The element-wise bound on ``|[A, B] - W_c|`` in use (n, n + m)."""
+        return self.model_set()[1]
 
     def discrete_model(self):
         """``(Ad_hat, Bd_hat, Dx, Du)``: the estimate's ZOH matrices and their element-wise error bounds."""
         ident = self.identifier
         n, m = ident.n, ident.m
+        centre, radius = self.model_set()
         M = np.zeros((n + m, n + m))
-        M[:n] = ident.W
+        M[:n] = centre
         E = np.zeros_like(M)
-        E[:n] = self.element_bound()
+        E[:n] = radius
         dt = ident.dt
         exact = scipy.linalg.expm(M * dt)
         spread = scipy.linalg.expm((np.abs(M) + E) * dt) - scipy.linalg.expm(np.abs(M) * dt)
@@ -245,8 +255,7 @@ class ARCBFFilter:
             "bound": self.bound,
         }
         report.update(self.identifier.report())
-        if self.bound == "schedule":
-            report["error_bound"] = float(np.linalg.norm(self.element_bound()))
+        report["error_bound"] = float(np.linalg.norm(self.element_bound()))
         return u_exec, report
 
     def _solve(self, u_nom, a, b_t, r, clf):

@@ -109,7 +109,11 @@ class ExperienceReplayIdentifier:
         for name, value in (("dt", dt), ("beta", beta), ("beta_psi1", beta_psi1), ("beta_psi2", beta_psi2)):
             if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"ExperienceReplayIdentifier: {name} must be a finite number > 0, got {value!r}")
-        prior = np.broadcast_to(np.asarray(prior_bound, dtype=np.float64), (n, n + m)).copy()
+        try:
+            prior = np.broadcast_to(np.asarray(prior_bound, dtype=np.float64), (n, n + m)).copy()
+        except ValueError as error:
+            raise ValueError(f"ExperienceReplayIdentifier: prior_bound must be a number or ({n}, {n + m}) for "
+                             f"A0 {A0.shape} and B0 {B0.shape}, got shape {np.shape(prior_bound)}") from error
         if not np.all(np.isfinite(prior)) or np.any(prior < 0):
             raise ValueError(f"ExperienceReplayIdentifier: prior_bound must be finite and >= 0, got {prior_bound!r}")
         if not (np.all(np.isfinite(A0)) and np.all(np.isfinite(B0))):
@@ -256,6 +260,17 @@ class ExperienceReplayIdentifier:
         residual = self._stack_sigma - self._stack_s @ self.psi
         data = np.abs(self._pinv @ residual) + self._row_norms * self._delta_norm
         self.bound = np.minimum(prior_now, data.reshape(self.n, self.n + self.m, order="F"))
+
+    def model_set(self):
+        """``(W_c, r)``: the element-wise box ``|W_true - W_c| <= r`` of models both the prior and the data allow.
+
+        It is the intersection of the prior's box ``W0 +- prior_bound`` with the data's ``W_hat +- bound``; its
+        centre ``W_c`` is the estimate a robust shield should use (it equals ``W0`` before the data say more).
+        """
+        low = np.maximum(self.W0 - self.prior_bound, self.W - self.bound)
+        high = np.minimum(self.W0 + self.prior_bound, self.W + self.bound)
+        high = np.maximum(high, low)  # empty only if the prior was false: keep a degenerate box, never NaN
+        return 0.5 * (low + high), 0.5 * (high - low)
 
     def report(self) -> dict:
         """Status for ``info["shield"]``: rank, stack size, smallest singular value, the bound."""
