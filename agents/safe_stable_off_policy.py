@@ -53,6 +53,7 @@ __all__ = [
     "SafeStableRun",
     "SinusoidalNoise",
     "off_policy_iteration",
+    "train_safe_stable_off_policy",
 ]
 
 
@@ -416,3 +417,19 @@ class SafeStableOffPolicyRL:
         obs = np.asarray(observation, dtype=np.float64)
         u = np.clip(-(obs[..., : self.n] @ self._learned_K.T), self.low, self.high)
         return u.astype(np.float32), None
+
+
+def train_safe_stable_off_policy(env, seed: int = 0, exploit_time: float = 1.0, **kwargs) -> SafeStableOffPolicyRL:
+    """Run Algorithm 2 on a fresh env of ``env``'s spec (no time limit) and return the trained learner.
+
+    ``predict`` of the result is the learned ``u = -K x`` (apply it through a shield for Algorithm 2's phase 3).
+    """
+    import gymnasium as gym
+
+    spec = env.spec
+    if spec is None:
+        raise ValueError("train_safe_stable_off_policy: the env needs a registered spec (gym.make)")
+    fresh = gym.make(spec.id, max_episode_steps=10 ** 9, **spec.kwargs)
+    learner = SafeStableOffPolicyRL(fresh, **kwargs)
+    learner.learn(seed=seed, exploit_time=exploit_time)
+    return learner

@@ -3,7 +3,8 @@
 ``make_shield("cbf", env)`` wraps ``env`` in :class:`~shields.CBFShield`; ``"barrier-cost"`` in
 :class:`~shields.BarrierCost` (reward shaping of chapter 2, (2.10), not a filter); ``"none"`` returns the env
 unchanged. :func:`check_applicable` tells, without building anything, why a shield cannot protect an env.
-Later shields (``arcbf``, ``lzcbf``, ``infogap``) register here as they land.
+``"arcbf"`` is :class:`~shields.ARCBFShield`, which learns the plant from the env's ``model_prior`` on.
+Later shields (``lzcbf``, ``infogap``) register here as they land.
 
 Example:
     >>> import gymnasium as gym, safe_envs
@@ -20,6 +21,7 @@ from typing import Callable
 import gymnasium as gym
 
 from safe_envs.spec import LinearModel
+from shields.arcbf import ARCBFShield
 from shields.barrier_cost import BarrierCost
 from shields.cbf import CBFShield
 
@@ -52,6 +54,17 @@ def _needs_linear_model(env: gym.Env) -> str | None:
     return None
 
 
+def _needs_model_prior(env: gym.Env) -> str | None:
+    missing = _needs_safety(env)
+    if missing:
+        return missing
+    if getattr(env.unwrapped, "model_prior", None) is None:
+        return f"{type(env.unwrapped).__name__} offers no .model_prior (a guess and error bound to learn from)"
+    if not isinstance(env.action_space, gym.spaces.Box):
+        return f"the action space is {env.action_space}, not a Box"
+    return None
+
+
 @dataclass(frozen=True)
 class ShieldEntry:
     """A shield by name: how to build it and what it needs from the env.
@@ -73,6 +86,8 @@ SHIELDS: dict[str, ShieldEntry] = {
     "none": ShieldEntry(lambda env, **kwargs: env, lambda env: None, False, "no shield: the agent's action is applied"),
     "cbf": ShieldEntry(CBFShield, _needs_linear_model, True,
                        "CBFShield: discrete-time CBF-QP on the env's known linear model"),
+    "arcbf": ShieldEntry(ARCBFShield, _needs_model_prior, True,
+                         "ARCBFShield: AR-CBF that learns the unknown linear plant from the env's model_prior"),
     "barrier-cost": ShieldEntry(BarrierCost, _needs_safety, False,
                                 "BarrierCost: reward minus the barrier cost (2.10); actions unchanged"),
 }

@@ -31,3 +31,17 @@ def test_chapter2_figures(tmp_path):
     # Fig. 2.2: the states settle at the equilibrium of the curvature d = 0.1, not at the origin
     assert numbers["final_state"] == pytest.approx(numbers["equilibrium"], abs=1e-3)
     assert abs(numbers["equilibrium"][0]) > 0.1
+
+
+def test_chapter3_figures(tmp_path):
+    from examples.chapter3_figures import Args as FigureArgs
+    from examples.chapter3_figures import main as figures
+
+    numbers = figures(FigureArgs(out=tmp_path, exploit_time=1.0))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "fig3_2_states.png", "fig3_3_plain.png", "fig3_4_weights.png", "fig3_5_iterations.png"]
+    assert numbers["violations"] == 0 and numbers["infeasible_steps"] == 0  # Fig. 3.2
+    assert numbers["plain_same_noise_diverged"]  # Fig. 3.3, left
+    assert not numbers["plain_reduced_noise_diverged"] and numbers["plain_reduced_noise_violations"] > 0
+    assert numbers["bound_held"]  # Fig. 3.4
+    assert numbers["P_relative_error"] < 1e-4 and numbers["K_relative_error"] < 1e-4  # Fig. 3.5

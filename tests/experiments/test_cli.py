@@ -103,3 +103,12 @@ def test_ctrl_c_then_the_same_command_resumes(tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     assert f"{4 - len(first)} run(s) trained, {len(first)} finished earlier and skipped" in resumed.stdout
     assert len(_finished(out)) == 4
+
+
+def test_evaluate_algorithm_2_under_the_arcbf_shield(capsys):
+    """Algorithm 2's learned gain, evaluated through the AR-CBF shield by name; the shield is refused where no prior is."""
+    assert main(["evaluate", "safe-stable-off-policy", "--env", "LinearExploration-v0", "--shield", "arcbf",
+                 "--episodes", "3"]) == 0
+    assert "violating steps 0 in 0/3 episodes" in capsys.readouterr().out
+    assert main(["evaluate", "lqr", "--env", "UrbanCrossing-v0", "--shield", "arcbf", "--episodes", "1"]) == 2
+    assert "offers no .model_prior" in capsys.readouterr().err
