@@ -23,9 +23,9 @@ The three phases of Algorithm 2, as :meth:`SafeStableOffPolicyRL.learn` runs the
 ``shield=False`` is the plain off-policy learner (Fig. 3.3): the same behaviour with the fixed initial gain
 ``K_0`` and no shield.
 
-The integrals are composite trapezoids over the env's samples with ``u`` held over each step, so their error
-is ``O(dt^2)``: at the env's default 0.05 s the learned ``P`` is off by about 1e-3 relative, at 0.005 s by
-about 1e-5 (measured in the tests).
+The integrals are composite trapezoids over the env's samples with ``u`` held over each step, error ``O(dt^2)``
+(``P`` off by 2e-2 relative at 0.05 s, 7e-4 at 0.01 s, on exact data); with the identifier's estimate the
+end correction of :class:`OffPolicyIntervals` brings that to 2e-4 and 1e-6 (measured in the tests).
 
 Example:
     >>> import gymnasium as gym, safe_envs

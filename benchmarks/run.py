@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import safe_envs  # noqa: E402,F401
-from shields import BarrierCost, BatchCBFFilter, CBFShield  # noqa: E402
+from shields import ARCBFShield, BarrierCost, BatchCBFFilter, CBFShield  # noqa: E402
 from shields.cbf import CBFFilter  # noqa: E402
 from shields.experiments.storage import atomic_write_bytes  # noqa: E402
 from shields.qp import ProjectionQP  # noqa: E402
@@ -93,6 +93,8 @@ def bench_step_overhead(rows, repeats, inner):
             "cbf (osqp)": CBFShield(gym.make(env_id, **kwargs), solver="osqp"),
             "barrier-cost": BarrierCost(gym.make(env_id, **kwargs)),
         }
+        if getattr(gym.make(env_id, **kwargs).unwrapped, "model_prior", None) is not None:
+            subjects["arcbf (learning)"] = ARCBFShield(gym.make(env_id, **kwargs))
         for name, env in subjects.items():
             result = compare_timings(stepper(env, actions), bare, repeats, inner)
             rows.append(Row("1 step overhead", env_id, f"shielded step, {name}", "bare env step", *result, repeats))

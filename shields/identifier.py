@@ -242,23 +242,29 @@ class ExperienceReplayIdentifier:
         self.psi = self.psi + vectors @ (gain * (vectors.T @ (g - H @ self.psi)))
 
     def _update_bound(self) -> None:
-        """Element-wise error bound from the stack (module docstring), capped by the prior's."""
+        """Element-wise error bound from the stack (module docstring), capped by the prior's.
+
+        With ``G = S'S`` (the stack's Gram matrix) ``S^+ r = G^-1 sum_i Omega_i' sigma_i - psi_hat`` and
+        ``||row_j(S^+)||^2 = (G^-1)_jj``, so no SVD of the tall ``S`` is needed.
+        """
         prior_now = self.prior_bound + np.abs(self.W - self.W0)
         if self._pinv is None and self.stack:
-            S = np.vstack([s.omega for s in self.stack])
-            singular = np.linalg.svd(S, compute_uv=False)
-            self.rank = int(np.sum(singular > self.rank_tol * singular[0])) if singular[0] > 0 else 0
-            self.sigma_min = float(singular[-1]) if len(singular) == self.N else 0.0
-            self._pinv = np.linalg.pinv(S) if self.rank == self.N else np.zeros((self.N, 0))
-            self._stack_sigma = np.concatenate([s.sigma for s in self.stack])
-            self._stack_s = S
-            self._delta_norm = math.sqrt(sum(s.delta_bound ** 2 for s in self.stack))
-            self._row_norms = np.linalg.norm(self._pinv, axis=1)
+            eigenvalues, vectors = np.linalg.eigh(self._gram)
+            top = max(float(eigenvalues[-1]), 0.0)
+            self.rank = int(np.sum(eigenvalues > (self.rank_tol ** 2) * top)) if top > 0 else 0
+            self.sigma_min = math.sqrt(max(float(eigenvalues[0]), 0.0)) if self.rank == self.N else 0.0
+            if self.rank == self.N:
+                inverse = (vectors / eigenvalues) @ vectors.T
+                self._pinv = inverse  # G^-1
+                self._centre = inverse @ self._moment  # the least-squares fit of the stack
+                self._row_norms = np.sqrt(np.maximum(np.diag(inverse), 0.0))
+                self._delta_norm = math.sqrt(sum(s.delta_bound ** 2 for s in self.stack))
+            else:
+                self._pinv = np.zeros((0, 0))
         if not self.rank_ok:
             self.bound = prior_now
             return
-        residual = self._stack_sigma - self._stack_s @ self.psi
-        data = np.abs(self._pinv @ residual) + self._row_norms * self._delta_norm
+        data = np.abs(self._centre - self.psi) + self._row_norms * self._delta_norm
         self.bound = np.minimum(prior_now, data.reshape(self.n, self.n + self.m, order="F"))
 
     def model_set(self):
