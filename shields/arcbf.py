@@ -56,7 +56,7 @@ import numpy as np
 import scipy.linalg
 from gymnasium.utils import RecordConstructorArgs
 
-from shields.cbf import ShieldWrapper, barrier_gain, validate_alpha
+from shields.cbf import ShieldWrapper, barrier_gain, shield_report, validate_alpha
 from shields.identifier import ExperienceReplayIdentifier
 from shields.qp import DAQP_PRIMAL_TOL, FEASIBILITY_TOL
 
@@ -240,20 +240,9 @@ class ARCBFFilter:
         u_exec = np.clip(u.astype(self.action_dtype), self.low.astype(self.action_dtype),
                          self.high.astype(self.action_dtype))
         u_safe = u_exec.astype(np.float64)
-        feasible = self._ok(u_safe, a, b_t, r)
-        correction = float(np.linalg.norm(u_safe - u_nom))
-        report = {
-            "u_nominal": u_nom,
-            "u_safe": u_safe,
-            "intervened": bool(correction > 0.0),
-            "correction": correction,
-            "feasible": bool(feasible),
-            "solve_time_s": time.perf_counter() - start,
-            "solver": solver,
-            "min_residual": float(np.min(self.residuals(u_safe, a, b_t, r))) if len(r) else math.inf,
-            "clf_relaxation": float(rho),
-            "bound": self.bound,
-        }
+        residual = float(np.min(self.residuals(u_safe, a, b_t, r))) if len(r) else math.inf
+        report = shield_report(u_nom, u_safe, self._ok(u_safe, a, b_t, r), start, solver, residual)
+        report["clf_relaxation"], report["bound"] = float(rho), self.bound
         report.update(self.identifier.report())
         report["error_bound"] = float(np.linalg.norm(self.element_bound()))
         return u_exec, report

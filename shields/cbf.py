@@ -46,7 +46,7 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import DistanceBarrier, LinearModel
 from shields.qp import FEASIBILITY_TOL, ProjectionQP, clip_to_interval, satisfies
 
-__all__ = ["CBFShield", "CBFFilter", "ShieldWrapper", "barrier_gain", "relative_degree", "validate_alpha"]
+__all__ = ["CBFShield", "CBFFilter", "ShieldWrapper", "shield_report", "barrier_gain", "relative_degree", "validate_alpha"]
 
 DEFAULT_ALPHA = 1.0
 """Class-K gain (1/s) used when neither the shield's ``alpha`` nor the barrier suggests one."""
@@ -80,6 +80,22 @@ def barrier_gain(alpha, index: int, barrier) -> float:
         return float(alpha)
     own = getattr(barrier, "alpha", None)
     return float(own) if own is not None else DEFAULT_ALPHA
+
+
+def shield_report(u_nom: np.ndarray, u_safe: np.ndarray, feasible: bool, start: float, solver: str,
+                  min_residual: float) -> dict:
+    """The keys every shield puts in ``info["shield"]`` (``start`` is the ``perf_counter`` at the call)."""
+    correction = float(np.linalg.norm(u_safe - u_nom))
+    return {
+        "u_nominal": u_nom,
+        "u_safe": u_safe,
+        "intervened": bool(correction > 0.0),
+        "correction": correction,
+        "feasible": bool(feasible),
+        "solve_time_s": time.perf_counter() - start,
+        "solver": solver,
+        "min_residual": min_residual,
+    }
 
 
 def relative_degree(c: np.ndarray, A: np.ndarray, B: np.ndarray, rtol: float = 1e-10) -> Optional[int]:
@@ -373,18 +389,8 @@ class CBFFilter:
             feasible = status.feasible and satisfies(u_exec.astype(np.float64), G, b, qp.low, qp.high)
             solver = status.solver
         u_safe = u_exec.astype(np.float64)
-        correction = float(np.linalg.norm(u_safe - u_nom))
-        report = {
-            "u_nominal": u_nom,
-            "u_safe": u_safe,
-            "intervened": bool(correction > 0.0),
-            "correction": correction,
-            "feasible": bool(feasible),
-            "solve_time_s": time.perf_counter() - start,
-            "solver": solver,
-            "min_residual": float(np.min(G @ u_safe - b)) if len(b) else math.inf,
-        }
-        return u_exec, report
+        residual = float(np.min(G @ u_safe - b)) if len(b) else math.inf
+        return u_exec, shield_report(u_nom, u_safe, feasible, start, solver, residual)
 
 
     def _certify_scalar(self, state, action, barriers, start):
