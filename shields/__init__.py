@@ -3,6 +3,7 @@
 * :class:`CBFShield` -- the discrete-time (high-order) ZCBF-QP on a known linear model (§3.3.1, §4.2.2).
 * :class:`ARCBFShield` -- the adaptive robustified CBF of §3.4: safe while it learns an unknown linear plant
   with :class:`ExperienceReplayIdentifier` (3.15)-(3.27).
+* :class:`InfoGapCBFShield` -- the distributed multi-agent ZCBF of §5.3 with the info-gap split (5.27).
 * :class:`VecCBFShield`, :class:`VectorCBFShield` -- the same for SB3 / gymnasium vector envs, certifying all
   sub-envs in one vectorized call (:class:`BatchCBFFilter`).
 * :class:`BarrierCost` -- the barrier-augmented reward of chapter 2, (2.10).
@@ -13,6 +14,7 @@ from shields.arcbf import ARCBFFilter, ARCBFShield
 from shields.barrier_cost import BarrierCost, barrier_cost
 from shields.cbf import CBFFilter, CBFShield, ShieldWrapper, relative_degree
 from shields.identifier import ExperienceReplayIdentifier
+from shields.infogap import InfoGapCBFShield
 from shields.qp import ProjectionQP
 from shields.vec_cbf import BatchCBFFilter, VectorCBFShield
 
@@ -24,6 +26,7 @@ __all__ = [
     "CBFFilter",
     "CBFShield",
     "ExperienceReplayIdentifier",
+    "InfoGapCBFShield",
     "ProjectionQP",
     "ShieldLoggerCallback",
     "ShieldWrapper",

@@ -378,9 +378,9 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         self.identifier.restart()
         return super().reset(seed=seed, options=options)
 
-    def _after_step(self, state: np.ndarray, u_safe: np.ndarray, report: dict) -> None:
+    def _after_step(self, u_safe: np.ndarray, report: dict, info: dict) -> None:
         if not self.learn:
             return
         x_next = self.env.unwrapped.safety.state
         if np.all(np.isfinite(x_next)):
-            self.identifier.update(state, u_safe, x_next)
+            self.identifier.update(self._state_before, u_safe, x_next)

@@ -496,18 +496,23 @@ class ShieldWrapper(gym.Wrapper):
         self.filter.reset()
         return self.env.reset(seed=seed, options=options)
 
-    def _after_step(self, state: np.ndarray, u_safe: np.ndarray, report: dict) -> None:
+    def _certify_step(self, action):
+        """Certify ``action`` at the env's current state (subclasses with other inputs override this)."""
+        spec = self.env.unwrapped.safety
+        self._state_before = spec.state
+        return self.filter.certify(spec.state, self._validated(action), spec.barriers)
+
+    def _after_step(self, u_safe: np.ndarray, report: dict, info: dict) -> None:
         """Hook after the env stepped (learning shields update their model here)."""
 
     def step(self, action):
-        spec = self.env.unwrapped.safety
-        u_safe, report = self.filter.certify(spec.state, self._validated(action), spec.barriers)
+        u_safe, report = self._certify_step(action)
         self.interventions += int(report["intervened"])
         self.infeasible_steps += int(not report["feasible"])
         report["interventions"] = self.interventions
         report["infeasible_steps"] = self.infeasible_steps
         obs, reward, terminated, truncated, info = self.env.step(u_safe.reshape(self.action_space.shape))
-        self._after_step(spec.state, u_safe, report)
+        self._after_step(u_safe, report, info)
         info.setdefault("env_reward", float(reward))
         if self.intervention_penalty:
             reward = float(reward) - self.intervention_penalty * report["correction"] ** 2

@@ -1,0 +1,331 @@
+"""``InfoGapCBFShield``: the distributed ZCBF of chapter 5 with the info-gap split of ``alpha_ij`` (§5.3, Alg. 4).
+
+Each agent ``i`` solves its own QP (5.28), ``min ||u_i - u_hat_i||^2`` subject to one row per neighbour ``j``
+(5.17), built from *its own* measurement ``dp_i = p_i - p_j + e_i`` (5.14) only -- no agent reads another's
+true position. As :class:`~shields.CBFShield` does, the rows are the sampled form of the ZCBF, so that the
+sum of two agents' rows implies the pair's discrete-time condition on the env as stepped:
+
+    n_i' u_i dt + gamma_i h_i >= 0,    n_i = dp_i / ||dp_i||,  h_i = ||dp_i|| - D_s,
+    gamma_i = (alpha_i / alpha_ij) (1 - exp(-alpha_ij dt)).
+
+With exact measurements the two rows add up to ``n'(u_i - u_j) dt + gamma h >= 0``, which keeps
+``h(x+) >= (1 - gamma) h(x)`` (the distance is convex: its linearization is a lower bound).
+
+The split of ``alpha_ij = alpha_i + alpha_j`` (5.13), by ``allocation``:
+
+* ``"info-gap"`` (5.27): ``alpha_i = alpha_ij phi_j / (phi_i + phi_j)`` with ``1/phi_i`` agent ``i``'s
+  confidence, so ``alpha_i phi_i = alpha_j phi_j`` (5.26): the more confident agent takes the larger share. A
+  failing sensor (confidence 0, ``phi_i = inf``) gives its whole share to the neighbour (Remark 5.2).
+* ``"equal"``: ``alpha_i = alpha_j = alpha_ij / 2``, the distributed baseline (5.11)-(5.13).
+* ``"worst-case"``: the equal split on ``h_i - e_bar_i``, each agent subtracting a known bound ``e_bar_i`` of
+  its error (Remark 5.6's robust baseline; default bound: the env's ``info["measurement_errors"]``).
+
+Shares are event-triggered (§5.3.3): a pair's shares are recomputed only when one of its confidences changes
+or the pair enters the neighbour graph (measured distance within ``sensing_radius``); ``info["shield"]``
+counts these re-negotiations.
+
+The info-gap horizon (5.24)-(5.25), in this sampled form. For radial errors (the thesis' ``cos theta ~ 1``)
+with ``||e_i|| <= phi_i s``, the pair's true condition is at least ``v - (gamma_i phi_i + gamma_j phi_j) s``, where
+``v`` is the sum of the two rows' slacks at the applied actions. So the pair is certified for every error
+within the horizon ``s* = v / (gamma_i phi_i + gamma_j phi_j)``; the info-gap split makes it uniform,
+``s_i* = s_j*``. (The thesis' (5.21) takes the measured distance *smaller* than the true one; the harmful
+direction, used here, is larger.) Where rows are active ``v = 0`` and nothing is certified: the split
+maximizes the tolerable horizon, it does not guarantee safety for every error. Under a steady error the
+pair can settle ``(gamma_i phi_i + gamma_j phi_j) s / gamma`` below ``D_s`` (:func:`steady_dip`).
+
+Example:
+    >>> import gymnasium as gym, safe_envs
+    >>> env = InfoGapCBFShield(gym.make("MultiRobotSwap-v0"))
+    >>> obs, info = env.reset(seed=0)
+    >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    >>> info["shield"]["renegotiations"], info["shield"]["neighbour_pairs"]
+    (10, 10)
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import RecordConstructorArgs
+
+from shields.cbf import ShieldWrapper, shield_report
+from shields.qp import FEASIBILITY_TOL, ProjectionQP
+
+__all__ = ["ALLOCATIONS", "InfoGapCBFShield", "InfoGapFilter", "share", "steady_dip"]
+
+ALLOCATIONS = ("info-gap", "equal", "worst-case")
+
+
+def share(alpha_ij: float, confidence_i: float, confidence_j: float, allocation: str = "info-gap"):
+    """``(alpha_i, alpha_j)`` with ``alpha_i + alpha_j = alpha_ij`` (5.13) for the pair's confidences ``1/phi``.
+
+    ``"info-gap"`` is (5.27): ``alpha_i = alpha_ij c_i / (c_i + c_j)`` (``c = 1/phi``), so ``alpha_i phi_i =
+    alpha_j phi_j``; a zero confidence hands the whole share over (both zero: equal). Other allocations split
+    equally.
+    """
+    if allocation != "info-gap":
+        return 0.5 * alpha_ij, 0.5 * alpha_ij
+    total = confidence_i + confidence_j
+    if not total > 0 or not math.isfinite(total):
+        if math.isinf(confidence_i) and math.isinf(confidence_j) or total == 0:
+            return 0.5 * alpha_ij, 0.5 * alpha_ij
+        return (alpha_ij, 0.0) if math.isinf(confidence_i) else (0.0, alpha_ij)
+    return alpha_ij * confidence_i / total, alpha_ij * confidence_j / total
+
+
+def steady_dip(alpha_ij: float, dt: float, errors, allocation: str = "info-gap") -> float:
+    """Largest settle-below-``D_s`` (m) of any pair under steady harmful errors ``errors`` (m) and active rows.
+
+    From ``h_(k+1) = (1 - gamma) h_k - (gamma_i e_i + gamma_j e_j)``: the fixed point is
+    ``-(gamma_i e_i + gamma_j e_j) / gamma``. ``"worst-case"`` subtracts the errors, so its dip is 0.
+    """
+    if allocation == "worst-case":
+        return 0.0
+    worst, errors = 0.0, list(errors)
+    for i, e_i in enumerate(errors):
+        for e_j in errors[i + 1:]:
+            a_i, a_j = share(alpha_ij, 1.0 / e_i if e_i > 0 else math.inf, 1.0 / e_j if e_j > 0 else math.inf,
+                             allocation)
+            worst = max(worst, (a_i * e_i + a_j * e_j) / alpha_ij)
+    return worst
+
+
+class InfoGapFilter:
+    """The per-agent QPs as a plain object: ``certify(measurements, confidence, action) -> (u, report)``.
+
+    Args:
+        n_agents, dim: number of agents and the dimension of each one's position (2 in the plane).
+        safe_distance: ``D_s`` (m).
+        dt: the env's sampling period (s).
+        low, high: bounds of the joint action ``(n_agents * dim,)``.
+        alpha: ``alpha_ij`` (1/s), the same for every pair (thesis: a design parameter).
+        allocation: one of :data:`ALLOCATIONS`.
+        sensing_radius: neighbours are agents measured within this distance (m); ``None``: all agents. Must
+            exceed ``D_s`` plus the largest distance a pair can close in one step.
+        error_bounds: ``"worst-case"`` only: each agent's known error bound (m), ``(n_agents,)``.
+        slack_weight, backup_action: as for :class:`~shields.CBFFilter`.
+        action_dtype: dtype the action is executed in.
+    """
+
+    def __init__(self, n_agents: int, dim: int, safe_distance: float, dt: float, low, high, alpha: float = 1.0,
+                 allocation: str = "info-gap", sensing_radius: Optional[float] = None, error_bounds=None,
+                 slack_weight: float = 1e6, backup_action=None, action_dtype=np.float32):
+        if allocation not in ALLOCATIONS:
+            raise ValueError(f"InfoGapCBFShield: allocation must be one of {ALLOCATIONS}, got {allocation!r}")
+        for name, value in (("safe_distance", safe_distance), ("dt", dt), ("alpha", alpha)):
+            if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"InfoGapCBFShield: {name} must be a finite number > 0, got {value!r}")
+        self.n, self.dim = int(n_agents), int(dim)
+        self.low = np.asarray(low, dtype=np.float64).reshape(self.n, self.dim)
+        self.high = np.asarray(high, dtype=np.float64).reshape(self.n, self.dim)
+        self.safe_distance, self.dt, self.alpha = float(safe_distance), float(dt), float(alpha)
+        self.allocation = allocation
+        closing = 2.0 * float(np.max(np.linalg.norm(np.maximum(np.abs(self.low), np.abs(self.high)), axis=1))) * dt
+        if sensing_radius is not None:
+            if not (math.isfinite(sensing_radius) and sensing_radius > self.safe_distance + closing):
+                raise ValueError(
+                    f"InfoGapCBFShield: sensing_radius must exceed D_s + {closing:.3g} m (one step of closing), "
+                    f"got {sensing_radius!r}")
+        self.sensing_radius = None if sensing_radius is None else float(sensing_radius)
+        if error_bounds is not None:
+            error_bounds = np.asarray(error_bounds, dtype=np.float64).reshape(-1)
+            if error_bounds.shape != (self.n,) or np.any(error_bounds < 0) or not np.all(np.isfinite(error_bounds)):
+                raise ValueError(f"InfoGapCBFShield: error_bounds must be {self.n} numbers >= 0, got {error_bounds!r}")
+        self.error_bounds = error_bounds
+        backup = None if backup_action is None else np.asarray(backup_action, dtype=np.float64).reshape(self.n, self.dim)
+        self.qps = [ProjectionQP(self.low[i], self.high[i], slack_weight=slack_weight,
+                                 backup_action=None if backup is None else backup[i]) for i in range(self.n)]
+        self.action_dtype = np.dtype(action_dtype)
+        eps = float(np.finfo(self.action_dtype).eps) if self.action_dtype.kind == "f" else 0.0
+        self._ulp = 2.0 * eps * float(max(np.max(np.abs(self.low)), np.max(np.abs(self.high)), 1.0))
+        self._gamma = -math.expm1(-self.alpha * self.dt)  # 1 - exp(-alpha_ij dt)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the negotiated shares (a new episode: the agents communicate again)."""
+        self.shares: dict = {}  # (i, j) -> (confidence_i, confidence_j, alpha_i, alpha_j)
+        self.renegotiations = 0
+        for qp in self.qps:
+            qp.reset()
+
+    def neighbours(self, measurements: np.ndarray) -> list:
+        """Pairs ``(i, j)``, ``i < j``, that sense each other (either one's measurement within the radius)."""
+        distance = np.linalg.norm(measurements, axis=2)
+        close = np.ones_like(distance, dtype=bool) if self.sensing_radius is None else distance <= self.sensing_radius
+        close = close | close.T
+        np.fill_diagonal(close, False)
+        i, j = np.nonzero(np.triu(close, 1))
+        return list(zip(i.tolist(), j.tolist()))
+
+    def _negotiate(self, pairs, confidence: np.ndarray) -> None:
+        """Recompute the shares of pairs whose confidences changed or that just met (§5.3.3)."""
+        current = {}
+        for i, j in pairs:
+            known = self.shares.get((i, j))
+            c_i, c_j = float(confidence[i]), float(confidence[j])
+            if known is None or known[0] != c_i or known[1] != c_j:
+                a_i, a_j = share(self.alpha, c_i, c_j, self.allocation)
+                known = (c_i, c_j, a_i, a_j)
+                self.renegotiations += 1
+            current[(i, j)] = known
+        self.shares = current  # pairs that left the graph drop their shares
+
+    def rows(self, agent: int, measurements: np.ndarray, pairs) -> tuple:
+        """Agent ``agent``'s rows ``G u_i >= b`` (5.17) from its own measurements, and the neighbour of each row."""
+        G, b, others = [], [], []
+        for i, j in pairs:
+            if agent not in (i, j):
+                continue
+            other = j if agent == i else i
+            a_agent = self.shares[(i, j)][2] if agent == i else self.shares[(i, j)][3]
+            measured = measurements[agent, other]
+            distance = float(np.linalg.norm(measured))
+            if distance == 0.0:
+                continue  # no direction: the pair is handled by the other agent's row
+            h = distance - self.safe_distance
+            if self.allocation == "worst-case":
+                h -= float(self.error_bounds[agent])
+            gamma_agent = self._gamma * a_agent / self.alpha
+            G.append(measured / distance)
+            b.append(-gamma_agent * h / self.dt)
+            others.append(other)
+        if not G:
+            return np.zeros((0, self.dim)), np.zeros(0), others
+        return np.array(G), np.array(b), others
+
+    def certify(self, measurements: np.ndarray, confidence: np.ndarray, action: np.ndarray):
+        """Every agent's safe velocity from its own QP; ``action`` is the joint nominal ``(n * dim,)``."""
+        start = time.perf_counter()
+        measurements = np.asarray(measurements, dtype=np.float64)
+        confidence = np.asarray(confidence, dtype=np.float64).reshape(-1)
+        if measurements.shape != (self.n, self.n, self.dim) or confidence.shape != (self.n,):
+            raise ValueError(f"InfoGapCBFShield: need measurements ({self.n}, {self.n}, {self.dim}) and "
+                             f"confidences ({self.n},), got {measurements.shape} and {confidence.shape}")
+        if np.any(confidence < 0) or np.any(np.isnan(confidence)) or not np.all(np.isfinite(measurements)):
+            raise ValueError("InfoGapCBFShield: measurements must be finite and confidences >= 0")
+        u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(self.n, self.dim)
+        pairs = self.neighbours(measurements)
+        self._negotiate(pairs, confidence)
+        u_safe = np.empty_like(u_nom)
+        feasible, worst, slacks = True, math.inf, {}
+        for agent in range(self.n):
+            G, b, others = self.rows(agent, measurements, pairs)
+            qp = self.qps[agent]
+            u, status = qp.solve(u_nom[agent], G, b + self._ulp * np.abs(G).sum(axis=1))
+            executed = np.clip(u.astype(self.action_dtype), qp.low.astype(self.action_dtype),
+                               qp.high.astype(self.action_dtype)).astype(np.float64)
+            residual = G @ executed - b if len(b) else np.zeros(0)
+            ok = status.feasible and bool(np.all(residual >= -FEASIBILITY_TOL * (1.0 + np.abs(b))))
+            feasible &= ok
+            if len(b):
+                worst = min(worst, float(residual.min()))
+            for other, slack in zip(others, residual):
+                slacks[(agent, other)] = float(slack) * self.dt  # in units of h: n'u dt + gamma_i h
+            u_safe[agent] = executed
+        flat_nominal, flat_safe = u_nom.reshape(-1), u_safe.reshape(-1)
+        report = shield_report(flat_nominal, flat_safe, feasible, start, "per-agent", worst)
+        report["renegotiations"] = self.renegotiations
+        report["neighbour_pairs"] = len(pairs)
+        report["horizon"] = self.horizon(pairs, slacks, confidence)
+        return flat_safe.astype(self.action_dtype), report
+
+    def horizon(self, pairs, slacks: dict, confidence: np.ndarray) -> float:
+        """Smallest info-gap horizon ``s*`` (5.24)-(5.25) over the neighbour pairs (module docstring), ``inf`` if none."""
+        smallest = math.inf
+        for i, j in pairs:
+            if (i, j) not in slacks or (j, i) not in slacks:
+                continue
+            _, _, a_i, a_j = self.shares[(i, j)]
+            phi_i = 1.0 / confidence[i] if confidence[i] > 0 else math.inf
+            phi_j = 1.0 / confidence[j] if confidence[j] > 0 else math.inf
+            weight = self._gamma / self.alpha * (a_i * phi_i + a_j * phi_j)
+            v = slacks[(i, j)] + slacks[(j, i)]
+            smallest = min(smallest, v / weight if weight > 0 else math.inf)
+        return smallest
+
+
+class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
+    """Wrap a multi-agent env in the info-gap distributed CBF (see module docstring).
+
+    The env must put in ``info`` (at reset and every step) ``"relative_measurements"`` ``(N, N, d)`` (entry
+    ``[i, j]`` is agent ``i``'s measurement of ``p_i - p_j``) and ``"confidence"`` ``(N,)`` (``1/phi_i``); its
+    action is the agents' velocities ``(N d,)`` (single integrators (5.6)) and ``.safety`` lists its distance
+    barriers, from which ``D_s`` and ``alpha_ij`` are read. ``MultiRobotSwap-v0`` does all of this.
+
+    Args:
+        env: the multi-agent env.
+        allocation: ``"info-gap"`` (5.27, default), ``"equal"`` or ``"worst-case"``.
+        alpha: ``alpha_ij`` (1/s); default the barriers' own (1 for ``MultiRobotSwap-v0``).
+        sensing_radius: neighbour radius (m), default all agents.
+        error_bounds: the known error bounds of ``"worst-case"``; default ``info["measurement_errors"]``.
+        intervention_penalty, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
+
+    ``info["shield"]`` has :class:`~shields.CBFShield`'s keys (``feasible``: every agent's QP verified) plus
+    ``renegotiations`` (share recomputations so far this episode), ``neighbour_pairs`` and ``horizon``
+    (the smallest info-gap horizon ``s*`` of the step).
+    """
+
+    def __init__(self, env: gym.Env, allocation: str = "info-gap", alpha: Optional[float] = None,
+                 sensing_radius: Optional[float] = None, error_bounds=None, intervention_penalty: float = 0.0,
+                 slack_weight: float = 1e6, backup_action=None):
+        RecordConstructorArgs.__init__(self, allocation=allocation, alpha=alpha, sensing_radius=sensing_radius,
+                                       error_bounds=error_bounds, intervention_penalty=intervention_penalty,
+                                       slack_weight=slack_weight, backup_action=backup_action)
+        ShieldWrapper.__init__(self, env, intervention_penalty)
+        base = env.unwrapped
+        barriers = [b for b in self._spec_barriers(base) if hasattr(b, "distance")]
+        if not barriers:
+            raise TypeError(f"InfoGapCBFShield: {type(base).__name__} has no distance barriers in .safety")
+        distances = {float(b.distance) for b in barriers}
+        if len(distances) != 1:
+            raise ValueError(f"InfoGapCBFShield: the distance barriers disagree on D_s: {sorted(distances)}")
+        dim = len(barriers[0].i)
+        size = int(np.prod(env.action_space.shape))
+        if size % dim:
+            raise ValueError(f"InfoGapCBFShield: the action ({size} entries) is not {dim}-D velocities per agent")
+        if alpha is None:
+            alpha = float(barriers[0].alpha) if barriers[0].alpha is not None else 1.0
+        if allocation == "worst-case" and error_bounds is None:
+            params = getattr(base, "params", None)
+            error_bounds = getattr(params, "errors", None)
+            if error_bounds is None:
+                raise TypeError("InfoGapCBFShield: allocation='worst-case' needs error_bounds")
+        space = env.action_space
+        self.filter = InfoGapFilter(size // dim, dim, distances.pop(), float(base.dt), space.low, space.high,
+                                    alpha=alpha, allocation=allocation, sensing_radius=sensing_radius,
+                                    error_bounds=error_bounds, slack_weight=slack_weight,
+                                    backup_action=backup_action, action_dtype=space.dtype)
+        self._last_info: Optional[dict] = None
+
+    @staticmethod
+    def _spec_barriers(base):
+        spec_type = type(base)
+        if isinstance(getattr(spec_type, "safety", None), property):
+            try:
+                return base.safety.barriers
+            except RuntimeError:  # defined after reset: build one to read the barriers
+                return getattr(base, "_barriers", ())
+        return base.safety.barriers
+
+    def certify(self, state=None, action=None, barriers=None):
+        """Filter the joint ``action`` with the measurements of the last step (``state``, ``barriers`` unused)."""
+        if self._last_info is None:
+            raise RuntimeError("InfoGapCBFShield: reset() the env before certifying")
+        info = self._last_info
+        return self.filter.certify(info["relative_measurements"], info["confidence"], self._validated(action))
+
+    def reset(self, *, seed=None, options=None):
+        self.filter.reset()
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._last_info = info
+        return obs, info
+
+    def _certify_step(self, action):
+        return self.certify(action=action)
+
+    def _after_step(self, u_safe: np.ndarray, report: dict, info: dict) -> None:
+        self._last_info = info
