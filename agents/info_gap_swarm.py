@@ -66,15 +66,15 @@ class InfoGapSwarmController:
             ``(N, d)`` on the unwrapped env); wrapped in the shield unless it already is one.
         allocation, alpha, sensing_radius: passed to the shield.
         symmetry_breaking: ``"right-hand"`` (default) or ``None`` (the plain LQR nominal).
-        turn: the right-hand rule's clockwise turn (rad), default 0.3.
+        turn: the right-hand rule's clockwise turn (rad), default 0.5.
         yield_distance: the rule acts when the nearest measured neighbour is closer than this (m); default
-            ``2 D_s + 0.2``.
+            ``D_s + 1.2`` (about a second of travel at the speed bound 1 m/s, plus D_s).
         goal_tolerance: an agent has reached its goal within this distance (m).
     """
 
     def __init__(self, env, allocation: str = "info-gap", alpha: Optional[float] = None,
                  sensing_radius: Optional[float] = None, symmetry_breaking: Optional[str] = "right-hand",
-                 turn: float = 0.3, yield_distance: Optional[float] = None, goal_tolerance: float = 0.05,
+                 turn: float = 0.5, yield_distance: Optional[float] = None, goal_tolerance: float = 0.05,
                  shield_kwargs: Optional[dict] = None):
         from shields.infogap import InfoGapCBFShield  # agents -> shields, imported where used
 
@@ -92,7 +92,7 @@ class InfoGapSwarmController:
         self.goals = np.asarray(base.goals, dtype=np.float64)
         self.n, self.dim = self.goals.shape
         self.safe_distance = self.env.filter.safe_distance
-        self.yield_distance = 2.0 * self.safe_distance + 0.2 if yield_distance is None else float(yield_distance)
+        self.yield_distance = self.safe_distance + 1.2 if yield_distance is None else float(yield_distance)
         self.symmetry_breaking = symmetry_breaking
         self.goal_tolerance = float(goal_tolerance)
         c, s = math.cos(turn), math.sin(turn)

@@ -1,7 +1,7 @@
 """Chapter 5's figures: the info-gap distributed CBF (Algorithm 4) on the five-robot swap, Figs. 5.2-5.6.
 
 Run ``python examples/chapter5_figures.py`` (``--help`` for options). On ``MultiRobotSwap-v0`` at dt = 0.01 s
-(``alpha_ij = 1``, LQR nominal, the right-hand rule of :mod:`agents.info_gap_swarm`) it writes:
+(``alpha_ij = 1``, LQR nominal, the right-hand rule of :mod:`agents.info_gap_swarm` at close range) it writes:
 
 * ``fig5_2_no_error.png``: trajectories and pairwise distances without measurement error (equal split).
 * ``fig5_3_equal_split.png``: with §5.4's errors (0.01, 0.01, 0.2, 0.1, 0.01 m, the harmful direction) and the
@@ -47,12 +47,17 @@ class Args:
         dt: the env's sampling period (s).
         max_time: longest simulated episode (s).
         sweep: whether to run the ``D_s`` sweep (24 episodes, about 15 s).
+        turn, yield_margin: the right-hand rule acting at close range (turn 0.3 rad within ``2 D_s + 0.2`` m),
+            so that the agents meet near the centre as in the thesis' figures (which use no rule); the
+            controller's wider default (0.5 rad within ``D_s + 1.2`` m) keeps five agents apart altogether.
     """
 
     out: Path = Path("docs/images/chapter5")
     dt: float = 0.01
     max_time: float = 40.0
     sweep: bool = True
+    turn: float = 0.3
+    yield_margin: float = 0.2
 
 
 def run(args: Args, allocation: str, safe_distance: float = 0.3, errors=None, direction: str = "harmful"):
@@ -60,7 +65,8 @@ def run(args: Args, allocation: str, safe_distance: float = 0.3, errors=None, di
                   max_episode_steps=int(round(args.max_time / args.dt)))
     if errors is not None:
         kwargs["measurement_errors"] = errors
-    controller = InfoGapSwarmController(gym.make("MultiRobotSwap-v0", **kwargs), allocation=allocation)
+    controller = InfoGapSwarmController(gym.make("MultiRobotSwap-v0", **kwargs), allocation=allocation,
+                                        turn=args.turn, yield_distance=2.0 * safe_distance + args.yield_margin)
     return controller.rollout(seed=0)
 
 
