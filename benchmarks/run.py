@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import safe_envs  # noqa: E402,F401
-from shields import ARCBFShield, BarrierCost, BatchCBFFilter, CBFShield  # noqa: E402
+from shields import ARCBFShield, BarrierCost, BatchCBFFilter, CBFShield, InfoGapCBFShield  # noqa: E402
 from shields.cbf import CBFFilter  # noqa: E402
 from shields.experiments.storage import atomic_write_bytes  # noqa: E402
 from shields.qp import ProjectionQP  # noqa: E402
@@ -213,6 +213,22 @@ def bench_robot_scaling(rows, repeats, inner, sizes):
         rows[-1].case += f", shield us/pair {per_pair:.1f}"
 
 
+def bench_infogap_scaling(rows, repeats, inner, sizes):
+    """Info-gap shield (one QP per agent, 5.28) with a 1.5 m sensing radius, agents 1 m apart on the circle."""
+    for n in sizes:
+        radius = max(3.0, 0.5 * n / np.pi)
+        make = lambda: gym.make("MultiRobotSwap-v0", n_agents=n, radius=radius)  # noqa: E731
+        env = InfoGapCBFShield(make(), sensing_radius=1.5)
+        space = env.action_space
+        actions = np.random.default_rng(0).uniform(space.low, space.high, size=(97,) + space.shape).astype(space.dtype)
+        env.reset(seed=0)
+        pairs = env.step(actions[0])[4]["shield"]["neighbour_pairs"]
+        result = compare_timings(stepper(env, actions), stepper(make(), actions), repeats, max(5, inner // n))
+        rows.append(Row("7 info-gap scaling", f"N = {n}, {pairs} sensed pairs", "shielded step", "bare env step",
+                        *result, repeats))
+        rows[-1].case += f", shield us/agent {(result[0] - result[1]) / n:.1f}"
+
+
 def bench_learner(rows, repeats):
     from agents.safe_off_policy import SafeBehaviour, SafeOffPolicyRL
 
@@ -283,10 +299,11 @@ def main(argv=None) -> list:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes (about a minute)")
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results.csv")
-    parser.add_argument("--only", default="", help="comma-separated sections to run: step,qp,sb3,robots,learner,batched")
+    parser.add_argument("--only", default="",
+                        help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap")
     args = parser.parse_args(argv)
     repeats, inner = (7, 200) if args.quick else (21, 500)
-    only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched"}
+    only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched", "infogap"}
     rows: list = []
     if "step" in only:
         bench_step_overhead(rows, repeats, inner)
@@ -300,6 +317,8 @@ def main(argv=None) -> list:
         bench_learner(rows, repeats)
     if "batched" in only:
         bench_batched(rows, repeats, inner, (1, 8, 64, 1024))
+    if "infogap" in only:
+        bench_infogap_scaling(rows, repeats, inner // 5, (5, 20) if args.quick else (5, 10, 20, 50))
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"numpy {np.__version__}")
     print(render(rows))

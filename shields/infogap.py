@@ -174,14 +174,13 @@ class InfoGapFilter:
             current[(i, j)] = known
         self.shares = current  # pairs that left the graph drop their shares
 
-    def rows(self, agent: int, measurements: np.ndarray, pairs) -> tuple:
-        """Agent ``agent``'s rows ``G u_i >= b`` (5.17) from its own measurements, and the neighbour of each row."""
+    def rows(self, agent: int, measurements: np.ndarray, neighbours) -> tuple:
+        """Agent ``agent``'s rows ``G u_i >= b`` (5.17) from its own measurements, and the neighbour of each row.
+
+        ``neighbours``: ``(other, alpha_agent)`` for each sensed neighbour (see :meth:`adjacency`).
+        """
         G, b, others = [], [], []
-        for i, j in pairs:
-            if agent not in (i, j):
-                continue
-            other = j if agent == i else i
-            a_agent = self.shares[(i, j)][2] if agent == i else self.shares[(i, j)][3]
+        for other, a_agent in neighbours:
             measured = measurements[agent, other]
             distance = float(np.linalg.norm(measured))
             if distance == 0.0:
@@ -196,6 +195,15 @@ class InfoGapFilter:
         if not G:
             return np.zeros((0, self.dim)), np.zeros(0), others
         return np.array(G), np.array(b), others
+
+    def adjacency(self, pairs) -> list:
+        """Per agent, ``(other, own share alpha_i)`` of each sensed pair (after :meth:`_negotiate`)."""
+        table = [[] for _ in range(self.n)]
+        for i, j in pairs:
+            _, _, a_i, a_j = self.shares[(i, j)]
+            table[i].append((j, a_i))
+            table[j].append((i, a_j))
+        return table
 
     def certify(self, measurements: np.ndarray, confidence: np.ndarray, action: np.ndarray):
         """Every agent's safe velocity from its own QP; ``action`` is the joint nominal ``(n * dim,)``."""
@@ -212,9 +220,13 @@ class InfoGapFilter:
         self._negotiate(pairs, confidence)
         u_safe = np.empty_like(u_nom)
         feasible, worst, slacks = True, math.inf, {}
+        table = self.adjacency(pairs)
         for agent in range(self.n):
-            G, b, others = self.rows(agent, measurements, pairs)
             qp = self.qps[agent]
+            if not table[agent]:  # nobody sensed: the nominal, in the bounds
+                u_safe[agent] = np.clip(u_nom[agent], qp.low, qp.high)
+                continue
+            G, b, others = self.rows(agent, measurements, table[agent])
             u, status = qp.solve(u_nom[agent], G, b + self._ulp * np.abs(G).sum(axis=1))
             executed = np.clip(u.astype(self.action_dtype), qp.low.astype(self.action_dtype),
                                qp.high.astype(self.action_dtype)).astype(np.float64)

@@ -3,8 +3,9 @@
 ``make_shield("cbf", env)`` wraps ``env`` in :class:`~shields.CBFShield`; ``"barrier-cost"`` in
 :class:`~shields.BarrierCost` (reward shaping of chapter 2, (2.10), not a filter); ``"none"`` returns the env
 unchanged. :func:`check_applicable` tells, without building anything, why a shield cannot protect an env.
-``"arcbf"`` is :class:`~shields.ARCBFShield`, which learns the plant from the env's ``model_prior`` on.
-Later shields (``lzcbf``, ``infogap``) register here as they land.
+``"arcbf"`` is :class:`~shields.ARCBFShield`, which learns the plant from the env's ``model_prior`` on;
+``"infogap"`` is :class:`~shields.InfoGapCBFShield` (multi-agent envs with distance barriers and measurements).
+The chapter 4 shield (``lzcbf``) registers here when it lands.
 
 Example:
     >>> import gymnasium as gym, safe_envs
@@ -24,6 +25,7 @@ from safe_envs.spec import LinearModel
 from shields.arcbf import ARCBFShield
 from shields.barrier_cost import BarrierCost
 from shields.cbf import CBFShield
+from shields.infogap import InfoGapCBFShield
 
 __all__ = ["SHIELDS", "ShieldNotApplicableError", "ShieldEntry", "check_applicable", "make_shield"]
 
@@ -65,6 +67,15 @@ def _needs_model_prior(env: gym.Env) -> str | None:
     return None
 
 
+def _needs_distance_barriers(env: gym.Env) -> str | None:
+    missing = _needs_safety(env)
+    if missing:
+        return missing
+    if not any(hasattr(b, "distance") for b in InfoGapCBFShield._spec_barriers(env.unwrapped)):
+        return f"{type(env.unwrapped).__name__} has no pairwise distance barriers (a multi-agent env)"
+    return None
+
+
 @dataclass(frozen=True)
 class ShieldEntry:
     """A shield by name: how to build it and what it needs from the env.
@@ -88,6 +99,8 @@ SHIELDS: dict[str, ShieldEntry] = {
                        "CBFShield: discrete-time CBF-QP on the env's known linear model"),
     "arcbf": ShieldEntry(ARCBFShield, _needs_model_prior, True,
                          "ARCBFShield: AR-CBF that learns the unknown linear plant from the env's model_prior"),
+    "infogap": ShieldEntry(InfoGapCBFShield, _needs_distance_barriers, True,
+                           "InfoGapCBFShield: distributed multi-agent CBF, info-gap split of alpha_ij (5.27)"),
     "barrier-cost": ShieldEntry(BarrierCost, _needs_safety, False,
                                 "BarrierCost: reward minus the barrier cost (2.10); actions unchanged"),
 }

@@ -45,3 +45,16 @@ def test_chapter3_figures(tmp_path):
     assert not numbers["plain_reduced_noise_diverged"] and numbers["plain_reduced_noise_violations"] > 0
     assert numbers["bound_held"]  # Fig. 3.4
     assert numbers["P_relative_error"] < 1e-4 and numbers["K_relative_error"] < 1e-4  # Fig. 3.5
+
+
+def test_chapter5_figures(tmp_path):
+    from examples.chapter5_figures import Args as FigureArgs
+    from examples.chapter5_figures import main as figures
+
+    numbers = figures(FigureArgs(out=tmp_path, sweep=False))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "fig5_2_no_error.png", "fig5_3_equal_split.png", "fig5_4_info_gap.png", "fig5_6_time_lapse.png"]
+    assert numbers["no_error"][0] >= 0.3  # Fig. 5.2
+    assert numbers["equal"][0] < 0.3  # Fig. 5.3: the equal split violates D_s
+    assert numbers["info-gap"][0] >= 0.3 and numbers["worst-case"][0] >= 0.3  # Fig. 5.4 and the robust baseline
+    assert all(reach < 40.0 for _, reach in (numbers[k] for k in ("no_error", "equal", "info-gap", "worst-case")))

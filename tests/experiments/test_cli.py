@@ -112,3 +112,13 @@ def test_evaluate_algorithm_2_under_the_arcbf_shield(capsys):
     assert "violating steps 0 in 0/3 episodes" in capsys.readouterr().out
     assert main(["evaluate", "lqr", "--env", "UrbanCrossing-v0", "--shield", "arcbf", "--episodes", "1"]) == 2
     assert "offers no .model_prior" in capsys.readouterr().err
+
+
+def test_evaluate_the_swarm_under_the_info_gap_shield(capsys):
+    """Exact measurements: no violation. (With §5.4's errors the plain-LQR swap deadlocks at the centre and
+    the measured pairs sit up to 1 cm inside D_s, within the 0.133 m steady-dip bound: see the README.)"""
+    assert main(["evaluate", "lqr", "--env", "MultiRobotSwap-v0", "--env-kwarg", "measurement_errors=(0,0,0,0,0)",
+                 "--shield", "infogap", "--episodes", "1"]) == 0
+    assert "violating steps 0 in 0/1 episodes" in capsys.readouterr().out
+    assert main(["evaluate", "lqr", "--env", "LinearExploration-v0", "--shield", "infogap", "--episodes", "1"]) == 2
+    assert "no pairwise distance barriers" in capsys.readouterr().err
