@@ -39,6 +39,7 @@ import scipy.linalg
 __all__ = [
     "AffineBarrier",
     "DistanceBarrier",
+    "ExternalAgent",
     "SafetySpec",
     "LinearModel",
     "ModelPrior",
@@ -143,6 +144,43 @@ class DistanceBarrier:
 
 
 @dataclass(frozen=True, eq=False)
+class ExternalAgent:
+    """Another agent as the ego senses it at this step (chapter 4): no model, only its current state.
+
+    Its barrier is affine in the ego state ``x`` and in the agent's coordinate ``z``, (4.39):
+    ``l(x, z) = c.x + b z + d`` (the headway ``y_other - y_e - v_e / 2``: ``c = [-1, -1/2]``, ``b = 1``,
+    ``d = 0``). :class:`shields.LZCBFShield` learns ``z' = W Phi(z)`` for each risky agent from these.
+
+    Attributes:
+        agent_id: identity, stable while the agent stays in view.
+        z: the agent's coordinate that enters the barrier (m), e.g. its position along the ego's path.
+        lateral: its lateral distance to the ego's path (m), for the initial safety assessment (§4.5.2).
+        ahead: whether it is ahead of the ego along the path (an agent behind cannot be headed into).
+        c, b, d: the barrier ``l(x, z) = c.x + b z + d``.
+        alpha: the class-K gain (1/s) the env suggests.
+    """
+
+    agent_id: object
+    z: float
+    lateral: float
+    ahead: bool
+    c: np.ndarray
+    b: float = 1.0
+    d: float = 0.0
+    alpha: Optional[float] = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "c", _as_vector(f"ExternalAgent {self.agent_id!r} c", self.c))
+        for name in ("z", "lateral", "b", "d"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"ExternalAgent {self.agent_id!r}: {name} must be finite, got {getattr(self, name)}")
+
+    def barrier(self, x: np.ndarray, z: Optional[float] = None) -> float:
+        """``l(x, z)`` at the ego state ``x`` (and the agent coordinate ``z``, default the sensed one)."""
+        return float(self.c @ x + self.b * (self.z if z is None else z) + self.d)
+
+
+@dataclass(frozen=True, eq=False)
 class SafetySpec:
     """The barriers of the current step and the true state they take.
 
@@ -150,14 +188,18 @@ class SafetySpec:
         barriers: tuple of :class:`AffineBarrier` / :class:`DistanceBarrier` (any object with ``name``,
             ``value(x)``, ``gradient(x)``, ``affine`` and ``convex``).
         state: the true state ``x`` of the controlled system at this step, shape ``(n,)``.
+        agents: the external agents sensed this step (:class:`ExternalAgent`), for shields that learn them;
+            empty for envs without any.
     """
 
     barriers: tuple
     state: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    agents: tuple = ()
 
     def __post_init__(self):
         object.__setattr__(self, "barriers", tuple(self.barriers))
         object.__setattr__(self, "state", np.array(self.state, dtype=np.float64))
+        object.__setattr__(self, "agents", tuple(self.agents))
 
     def values(self, x: Optional[np.ndarray] = None) -> np.ndarray:
         """Barrier values ``h_i(x)`` at ``x`` (default: the spec's own state)."""

@@ -24,6 +24,9 @@ other agents, and each barrier carries the other agent's position one step ahead
 true dynamics. Following the conservative option of Remark 4.12, vehicle 2's headway is listed from the
 moment vehicle 2 is observed until it has left the ego's lane, so that a shield can stop in time.
 ``env.unwrapped.model`` is the ego's double integrator only; the other agents' dynamics are not in it.
+``env.unwrapped.safety.agents`` is the *sensed* view used by ``LZCBFShield``: each visible agent's id, its
+coordinate ``z`` along the ego's road, its lateral distance and the headway barrier's form -- nothing ahead
+in time.
 
 Spaces (float32): observation ``[y_e, v_e]`` followed by ``[x, y, x', y', visible]`` for vehicles 1, 2, 3
 (zeros when not visible), shape ``(17,)``; action ``u`` (1,) in ``[-u_max, u_max]``.
@@ -48,7 +51,7 @@ import numpy as np
 
 from safe_envs.base import QuadraticStepCost, SafeEnv, positive
 from safe_envs.canvas import BLUE, DARK, GREY, ORANGE, RED, WHITE, Canvas
-from safe_envs.spec import AffineBarrier, LinearModel, SafetySpec
+from safe_envs.spec import AffineBarrier, ExternalAgent, LinearModel, SafetySpec
 
 __all__ = ["UrbanCrossingParams", "UrbanCrossingEnv", "agent_441_velocity"]
 
@@ -233,7 +236,18 @@ class UrbanCrossingEnv(SafeEnv):
             barriers.append(AffineBarrier("l2 headway (4.39)", c=HEADWAY_GRADIENT, d=p.y_cross, alpha=p.alpha))
         y3_next = self._lead_after(self._t, self._y3, self.dt)
         barriers.append(AffineBarrier("l3 headway (4.39)", c=HEADWAY_GRADIENT, d=self._y3, d_next=y3_next, alpha=p.alpha))
-        return SafetySpec(barriers=tuple(barriers), state=self._x)
+        return SafetySpec(barriers=tuple(barriers), state=self._x, agents=self._sensed_agents())
+
+    def _sensed_agents(self) -> tuple:
+        """What the ego senses of the others (no future, no model): for the learning shield of §4.3."""
+        p, y_e = self.params, self._x[0]
+        agent = lambda i, z, lateral: ExternalAgent(i, z=float(z), lateral=float(lateral), ahead=bool(z > y_e),  # noqa: E731
+                                                    c=HEADWAY_GRADIENT, alpha=p.alpha)
+        sensed = [agent(1, self._y1, p.lane_width)]
+        if self._vehicle_2_visible() and self._x2 < self.x_min:  # in view and not yet past the ego's lane
+            sensed.append(agent(2, p.y_cross, abs(self._x2)))
+        sensed.append(agent(3, self._y3, 0.0))
+        return tuple(sensed)
 
     def _extra_info(self) -> dict:
         return {

@@ -3,6 +3,8 @@
 * :class:`CBFShield` -- the discrete-time (high-order) ZCBF-QP on a known linear model (§3.3.1, §4.2.2).
 * :class:`ARCBFShield` -- the adaptive robustified CBF of §3.4: safe while it learns an unknown linear plant
   with :class:`ExperienceReplayIdentifier` (3.15)-(3.27).
+* :class:`LZCBFShield` -- the learning-enabled ZCBF of §4.3 for other agents of unknown behaviour, with one
+  :class:`SafetyAwareIdentifier` (4.22)-(4.31) per risky agent.
 * :class:`InfoGapCBFShield` -- the distributed multi-agent ZCBF of §5.3 with the info-gap split (5.27).
 * :class:`VecCBFShield`, :class:`VectorCBFShield` -- the same for SB3 / gymnasium vector envs, certifying all
   sub-envs in one vectorized call (:class:`BatchCBFFilter`).
@@ -15,6 +17,7 @@ from shields.barrier_cost import BarrierCost, barrier_cost
 from shields.cbf import CBFFilter, CBFShield, ShieldWrapper, relative_degree
 from shields.identifier import ExperienceReplayIdentifier
 from shields.infogap import InfoGapCBFShield
+from shields.lzcbf import LZCBFShield, SafetyAwareIdentifier
 from shields.qp import ProjectionQP
 from shields.vec_cbf import BatchCBFFilter, VectorCBFShield
 
@@ -27,7 +30,9 @@ __all__ = [
     "CBFShield",
     "ExperienceReplayIdentifier",
     "InfoGapCBFShield",
+    "LZCBFShield",
     "ProjectionQP",
+    "SafetyAwareIdentifier",
     "ShieldLoggerCallback",
     "ShieldWrapper",
     "VecCBFShield",

@@ -1,0 +1,362 @@
+"""``LZCBFShield``: the learning-enabled ZCBF of chapter 4 for other agents of unknown behaviour (§4.3, Alg. 3).
+
+The shield knows the ego's model (``env.unwrapped.model``) and, for every external agent the env senses
+(``env.unwrapped.safety.agents``, :class:`~safe_envs.spec.ExternalAgent`), the form of its barrier
+``l(x, z) = c.x + b z + d`` (4.39) and the agent's *current* coordinate ``z`` -- never its future. It learns
+each risky agent's dynamics ``z' = W Phi(z)`` with a :class:`SafetyAwareIdentifier`.
+
+The identifier (§4.3.2). Filters (4.22) ``h' = -a h + Phi(z)``, ``d' = -a d + z`` from the agent's first sight,
+the estimate (4.23) ``z_hat = W_hat h + a d + e^{-a t} z(0)`` (the last term is the known part of ``epsilon``
+in (4.22): with it ``z_hat(0) = z(0)``, a safe initial estimate, Assumption 4.2), and the update (4.29)
+
+    W_hat' = -Gamma [e (h K)' + sum_k e_k (h_k K)'],   e = l(x, z_hat) - l(x, z) = K (z_hat - z)   (4.25)
+
+over a bounded stack of samples, with the rank condition (4.31) on the stacked ``h``. For a barrier affine
+in ``z``, ``K = dl/dz = b`` exactly (the Taylor series of (4.25) stops at the first term). ``safety_aware=False``
+is the plain state-error law (``K = I``); ``replay=False`` drops the stack (the comparison of Fig. 4.7).
+Discretization: ``z`` interpolated linearly inside a step for the filters (exact exponential weights), the
+update law stepped exactly with its data held over the step.
+
+The constraint (4.14), in sampled form on the env as stepped: with ``z_hat^+ = z_hat + dt (W_hat Phi(z) -
+a (z_hat - z))`` (the estimator's own motion, (4.23) differentiated),
+
+    l(x^+, z_hat^+) - l(x, z_hat) >= -gamma min(l(x, z), l(x, z_hat)),   gamma = 1 - exp(-alpha dt),
+
+so the invariant set is ``C n C_hat`` (Lemma 4.2). Like the thesis' Theorem 4.2, this certifies the true
+barrier only as far as ``z_hat^+`` does not run ahead of the agent; the tests count crashes over many seeds.
+
+Algorithm 3's bookkeeping, per step:
+
+* the initial safety assessment (§4.5.2): an agent is *risky* when it is ahead and its lateral distance is below
+  ``x_min``; it is *approaching* when its lateral distance is shrinking;
+* a risky or approaching agent seen for the first time gets an identifier (initial weights ``W0``, by agent id
+  or one for all, Table 4.1) -- Remark 4.12: vehicle 2's identifier starts when it is observed;
+* its constraint enters the QP when it is risky (Remark 4.12), or already while approaching when
+  ``conservative=True`` (the default here: at dt = 0.1 s and ``|u| <= 4`` the ego cannot always stop once a
+  crossing vehicle is in its lane; measured in the tests);
+* agents that vanish, fall behind or move away drop their identifier and constraint.
+
+The QP is Remark 4.11's form of (4.38): the nominal (e.g. LQR) plus the least correction, by
+:class:`~shields.qp.ProjectionQP`.
+
+Example:
+    >>> import gymnasium as gym, safe_envs
+    >>> env = LZCBFShield(gym.make("UrbanCrossing-v0"), W0={2: -0.2, 3: 0.1})
+    >>> obs, info = env.reset(seed=0)
+    >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    >>> sorted(info["shield"]["agents"])
+    [3]
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, Optional
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import RecordConstructorArgs
+
+from safe_envs.spec import LinearModel
+from shields.cbf import ShieldWrapper, shield_report
+from shields.qp import ProjectionQP, satisfies
+
+__all__ = ["LZCBFShield", "SafetyAwareIdentifier", "polynomial_basis"]
+
+
+def polynomial_basis(z) -> np.ndarray:
+    """``Phi(z) = z``: the single-layer perceptron of (4.40) (``y_hat' = W_hat y``)."""
+    return np.atleast_1d(np.asarray(z, dtype=np.float64))
+
+
+def _exact_step(w: np.ndarray, H: np.ndarray, f: np.ndarray, rate: float, dt: float) -> np.ndarray:
+    """``w`` after ``dt`` of ``w' = -rate (H w + f)`` with ``H`` symmetric PSD held (one eigendecomposition)."""
+    eigenvalues, vectors = np.linalg.eigh(0.5 * (H + H.T))
+    eigenvalues = np.maximum(eigenvalues, 0.0) * rate
+    gain = np.where(eigenvalues * dt > 1e-12, -np.expm1(-eigenvalues * dt) / np.where(eigenvalues > 0, eigenvalues, 1.0), dt)
+    return w - vectors @ (gain * (vectors.T @ (rate * (H @ w + f))))
+
+
+class SafetyAwareIdentifier:
+    """One external agent's ``z' = W Phi(z)``, learned to shrink the *set* error (§4.3.2, (4.22)-(4.31)).
+
+    Args:
+        W0: initial weights ``(j, o)`` (a number for a scalar agent), Table 4.1.
+        dt: sampling period (s).
+        a: filter gain ``a`` (1/s) of (4.20)-(4.22), Table 4.1: 0.7.
+        learning_rate: ``Gamma`` of (4.29), a positive scalar. Table 4.1 does not give it; 0.01 makes
+            ``Gamma h^2`` of order 1/s for agents some 10 m away (``h`` is about ``z`` seconds), so the weights
+            settle within seconds, as in Fig. 4.6.
+        basis: ``Phi``, default :func:`polynomial_basis` (4.40).
+        safety_aware: weight errors by ``K = dl/dz`` (4.25), or use the plain state error (``False``).
+        replay: use the stored samples in (4.29) (experience replay) or only the current one.
+        stack_size: most samples kept; a new sample replaces one when that raises the smallest eigenvalue of
+            ``Z Z'`` (4.30).
+
+    Attributes:
+        W: the weights ``(j, o)``; ``z_hat`` the current estimate (4.23); ``set_error`` the last ``e`` (4.25).
+    """
+
+    def __init__(self, W0, dt: float, a: float = 0.7, learning_rate: float = 0.01,
+                 basis: Callable = polynomial_basis, safety_aware: bool = True, replay: bool = True,
+                 stack_size: int = 20):
+        W0 = np.atleast_2d(np.asarray(W0, dtype=np.float64))
+        for name, value in (("dt", dt), ("a", a), ("learning_rate", learning_rate)):
+            if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"SafetyAwareIdentifier: {name} must be a finite number > 0, got {value!r}")
+        if not np.all(np.isfinite(W0)):
+            raise ValueError(f"SafetyAwareIdentifier: W0 must be finite, got {W0.tolist()}")
+        if int(stack_size) < 1:
+            raise ValueError(f"SafetyAwareIdentifier: stack_size must be >= 1, got {stack_size!r}")
+        self.W = W0.copy()
+        self.j, self.o = W0.shape
+        self.dt, self.a, self.rate = float(dt), float(a), float(learning_rate)
+        self.basis, self.safety_aware, self.replay = basis, bool(safety_aware), bool(replay)
+        self.stack_size = int(stack_size)
+        decay = math.exp(-self.a * self.dt)
+        c0 = (1.0 - decay) / self.a
+        w1 = c0 - (1.0 - decay * (1.0 + self.a * self.dt)) / (self.a ** 2 * self.dt)
+        self._decay, self._w0, self._w1 = decay, c0 - w1, w1
+        self._h: Optional[np.ndarray] = None
+        self.stack: list = []  # (h_k, offset_k = a d_k + e^{-a t_k} z0, z_k)
+        self._gram = np.zeros((self.o, self.o))
+        self._stack_sums = None  # (projection key, sum of H_k, sum of f_k) over the stack
+        self.set_error = 0.0
+        self.steps = 0
+
+    def _phi(self, z: np.ndarray) -> np.ndarray:
+        phi = np.asarray(self.basis(z), dtype=np.float64).reshape(-1)
+        if phi.shape != (self.o,):
+            raise ValueError(f"SafetyAwareIdentifier: basis returned {phi.shape}, W has {self.o} columns")
+        return phi
+
+    @property
+    def started(self) -> bool:
+        return self._h is not None
+
+    def start(self, z) -> None:
+        """First sight of the agent at ``z``: ``h = d = 0`` (4.22), ``z_hat = z``."""
+        z = np.atleast_1d(np.asarray(z, dtype=np.float64))
+        if z.shape != (self.j,) or not np.all(np.isfinite(z)):
+            raise ValueError(f"SafetyAwareIdentifier: z must be {self.j} finite numbers, got {z}")
+        self._h, self._d, self._z0, self._weight, self._z = np.zeros(self.o), np.zeros(self.j), z.copy(), 1.0, z.copy()
+
+    @property
+    def z_hat(self) -> np.ndarray:
+        """(4.23) with the known transient: ``W_hat h + a d + e^{-a t} z(0)``."""
+        return self.W @ self._h + self.a * self._d + self._weight * self._z0
+
+    def predicted(self, z) -> np.ndarray:
+        """``z_hat`` one step ahead, from the estimator's motion ``W_hat Phi(z) - a (z_hat - z)``."""
+        z = np.atleast_1d(np.asarray(z, dtype=np.float64))
+        return self.z_hat + self.dt * (self.W @ self._phi(z) - self.a * (self.z_hat - z))
+
+    def update(self, z_next, K=None) -> None:
+        """The agent's next sensed coordinate; ``K = dl/dz`` at the current state (default ones)."""
+        z_next = np.atleast_1d(np.asarray(z_next, dtype=np.float64))
+        if not self.started:
+            self.start(z_next)
+            return
+        if z_next.shape != (self.j,) or not np.all(np.isfinite(z_next)):
+            raise ValueError(f"SafetyAwareIdentifier: z must be {self.j} finite numbers, got {z_next}")
+        K = np.ones(self.j) if K is None else np.atleast_1d(np.asarray(K, dtype=np.float64))
+        self._h = self._decay * self._h + self._w0 * self._phi(self._z) + self._w1 * self._phi(z_next)
+        self._d = self._decay * self._d + self._w0 * self._z + self._w1 * z_next
+        self._weight *= self._decay
+        self._z = z_next
+        sample = (self._h.copy(), self.a * self._d + self._weight * self._z0, z_next.copy())
+        self._remember(sample)
+        projection = np.outer(K, K) if self.safety_aware else np.eye(self.j)
+        H, f = self._normal_equations(sample, projection)
+        if self.replay:
+            key = projection.tobytes()
+            if self._stack_sums is None or self._stack_sums[0] != key:
+                sums = [self._normal_equations(s, projection) for s in self.stack]
+                self._stack_sums = (key, sum(h for h, _ in sums), sum(g for _, g in sums))
+            H, f = H + self._stack_sums[1], f + self._stack_sums[2]
+        w = _exact_step(self.W.reshape(-1, order="F"), H, f, self.rate, self.dt)
+        self.W = w.reshape(self.j, self.o, order="F")
+        self.set_error = float(K @ (self.z_hat - z_next))
+        self.steps += 1
+
+    @staticmethod
+    def _normal_equations(sample, projection):
+        """One sample's ``(H_k, f_k)`` of ``W' = -Gamma (H w + f)`` in ``w = vec(W)``."""
+        h, offset, z = sample
+        return np.kron(np.outer(h, h), projection), np.kron(h, projection @ (offset - z))
+
+    def _remember(self, sample) -> None:
+        h = sample[0]
+        if not np.any(h):
+            return
+        if len(self.stack) < self.stack_size:
+            self.stack.append(sample)
+            self._gram = self._gram + np.outer(h, h)
+            self._stack_sums = None
+            return
+        outer = np.stack([np.outer(s[0], s[0]) for s in self.stack])
+        candidates = self._gram[None] - outer + np.outer(h, h)[None]
+        smallest = np.linalg.eigvalsh(candidates)[:, 0]
+        best = int(np.argmax(smallest))
+        if smallest[best] > float(np.linalg.eigvalsh(self._gram)[0]):
+            self._gram = candidates[best]
+            self.stack[best] = sample
+            self._stack_sums = None
+
+    @property
+    def rank_ok(self) -> bool:
+        """(4.31): the stored ``h`` span ``R^o``."""
+        if not self.stack:
+            return False
+        Z = np.array([s[0] for s in self.stack])
+        return int(np.linalg.matrix_rank(Z)) == self.o
+
+
+class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
+    """Wrap an env with sensed external agents in the L-ZCBF safety filter (module docstring).
+
+    Args:
+        env: the env (``.model`` the ego's :class:`~safe_envs.spec.LinearModel`, ``.safety.agents`` the sensed agents).
+        W0: initial identifier weights: a number for every agent or a dict by agent id (Table 4.1: vehicle 2
+            -0.2, vehicle 3 0.1); default 0.
+        x_min: the lateral distance below which an agent is risky (m); default the env's ``x_min`` attribute.
+        conservative: constrain approaching agents before they are risky (Remark 4.12's conservative option).
+        alpha: class-K gain (1/s); default the agents' own.
+        a, learning_rate, basis, safety_aware, replay, stack_size: each identifier's, see :class:`SafetyAwareIdentifier`.
+        intervention_penalty, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
+
+    ``info["shield"]`` has :class:`~shields.CBFShield`'s keys plus ``agents``: per constrained agent id its
+    ``W``, ``z_hat``, ``set_error`` and ``rank_ok``; and ``watched`` (ids with an identifier).
+    """
+
+    def __init__(self, env: gym.Env, W0=0.0, x_min: Optional[float] = None, conservative: bool = True,
+                 alpha: Optional[float] = None, a: float = 0.7, learning_rate: float = 0.01,
+                 basis: Callable = polynomial_basis, safety_aware: bool = True, replay: bool = True,
+                 stack_size: int = 20, intervention_penalty: float = 0.0, slack_weight: float = 1e6,
+                 backup_action=None):
+        RecordConstructorArgs.__init__(self, W0=W0, x_min=x_min, conservative=conservative, alpha=alpha, a=a,
+                                       learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
+                                       replay=replay, stack_size=stack_size,
+                                       intervention_penalty=intervention_penalty, slack_weight=slack_weight,
+                                       backup_action=backup_action)
+        ShieldWrapper.__init__(self, env, intervention_penalty)
+        base = env.unwrapped
+        model = getattr(base, "model", None)
+        if not isinstance(model, LinearModel):
+            raise TypeError(f"LZCBFShield needs the ego's safe_envs.spec.LinearModel as the env's model, "
+                            f"got {type(model).__name__}")
+        x_min = getattr(base, "x_min", None) if x_min is None else x_min
+        if x_min is None or not (math.isfinite(x_min) and x_min > 0):
+            raise ValueError(f"LZCBFShield: x_min must be a lateral distance > 0 (m), got {x_min!r}")
+        if alpha is not None and not (math.isfinite(alpha) and alpha > 0):
+            raise ValueError(f"LZCBFShield: alpha must be > 0 (1/s), got {alpha!r}")
+        self.model, self.x_min, self.conservative, self.alpha = model, float(x_min), bool(conservative), alpha
+        self._W0 = W0
+        self._identifier_kwargs = dict(a=a, learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
+                                       replay=replay, stack_size=stack_size)
+        space = env.action_space
+        self.qp = ProjectionQP(space.low.reshape(-1).astype(np.float64), space.high.reshape(-1).astype(np.float64),
+                               slack_weight=slack_weight,
+                               backup_action=None if backup_action is None else np.asarray(backup_action).reshape(-1))
+        self.action_dtype = np.dtype(space.dtype)
+        eps = float(np.finfo(self.action_dtype).eps) if self.action_dtype.kind == "f" else 0.0
+        self._ulp = 2.0 * eps * float(max(np.max(np.abs(space.low)), np.max(np.abs(space.high)), 1.0))
+        self.identifiers: dict = {}
+        self._lateral: dict = {}
+        self._agents_before: dict = {}
+
+    # ------------------------------------------------------------------ Algorithm 3 bookkeeping
+    def _initial_weight(self, agent_id):
+        if isinstance(self._W0, dict):
+            return self._W0.get(agent_id, 0.0)
+        return self._W0
+
+    def _assess(self, agents) -> dict:
+        """Risky / approaching per sensed agent (§4.5.2); drops identifiers of agents gone, behind or leaving."""
+        status = {}
+        for agent in agents:
+            previous = self._lateral.get(agent.agent_id)
+            approaching = previous is not None and agent.lateral < previous
+            risky = agent.ahead and agent.lateral < self.x_min
+            watched = agent.ahead and (risky or approaching or agent.agent_id in self.identifiers and agent.lateral <= previous)
+            status[agent.agent_id] = (risky, watched)
+        self._lateral = {agent.agent_id: agent.lateral for agent in agents}
+        for agent_id in list(self.identifiers):
+            if agent_id not in status or not status[agent_id][1]:
+                del self.identifiers[agent_id]  # vanished, behind or moving away: no identifier, no constraint
+        for agent in agents:
+            risky, watched = status[agent.agent_id]
+            if watched and agent.agent_id not in self.identifiers:
+                identifier = SafetyAwareIdentifier(self._initial_weight(agent.agent_id), float(self.model.dt),
+                                                   **self._identifier_kwargs)
+                identifier.start(agent.z)
+                self.identifiers[agent.agent_id] = identifier
+        return status
+
+    def reset(self, *, seed=None, options=None):
+        self.identifiers, self._lateral, self._agents_before = {}, {}, {}
+        self.qp.reset()
+        return self.env.reset(seed=seed, options=options)
+
+    # ------------------------------------------------------------------ the filter
+    def rows(self, x: np.ndarray, agents, status):
+        """``(G, b, ids)`` of the rows ``G u >= b`` of (4.14) for the constrained agents."""
+        model = self.model
+        G, b, ids = [], [], []
+        for agent in agents:
+            risky, watched = status[agent.agent_id]
+            if not (risky or (self.conservative and watched)) or agent.agent_id not in self.identifiers:
+                continue
+            identifier = self.identifiers[agent.agent_id]
+            alpha = self.alpha if self.alpha is not None else (agent.alpha if agent.alpha is not None else 1.0)
+            gamma = -math.expm1(-alpha * model.dt)
+            z_hat, z_next = float(identifier.z_hat[0]), float(identifier.predicted(agent.z)[0])
+            l_true, l_hat = agent.barrier(x), agent.barrier(x, z_hat)
+            # c (Ad x + Bd u) + b z_hat^+ + d - l_hat >= -gamma min(l, l_hat)
+            G.append(agent.c @ model.Bd)
+            b.append(l_hat - gamma * min(l_true, l_hat) - agent.c @ (model.Ad @ x) - agent.b * z_next - agent.d)
+            ids.append(agent.agent_id)
+        if not G:
+            return np.zeros((0, model.action_dim)), np.zeros(0), ids
+        return np.array(G).reshape(len(G), -1), np.array(b), ids
+
+    def certify(self, state, action, barriers=None, agents=None):
+        """The safe action nearest to ``action`` at the ego ``state`` given the sensed ``agents``."""
+        start = time.perf_counter()
+        if agents is None:
+            agents = self.env.unwrapped.safety.agents
+        x = np.asarray(state, dtype=np.float64)
+        u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
+        status = self._assess(agents)
+        G, b, ids = self.rows(x, agents, status)
+        qp = self.qp
+        if satisfies(u_nom, G, b, qp.low, qp.high):
+            u_exec, feasible, solver = u_nom.astype(self.action_dtype), True, "none"
+        else:
+            u, result = qp.solve(u_nom, G, b + self._ulp * np.abs(G).sum(axis=1))
+            u_exec = np.clip(u.astype(self.action_dtype), qp.low.astype(self.action_dtype), qp.high.astype(self.action_dtype))
+            feasible = result.feasible and satisfies(u_exec.astype(np.float64), G, b, qp.low, qp.high)
+            solver = result.solver
+        u_safe = u_exec.astype(np.float64)
+        residual = float(np.min(G @ u_safe - b)) if len(b) else math.inf
+        report = shield_report(u_nom, u_safe, feasible, start, solver, residual)
+        report["agents"] = {
+            agent_id: {"W": self.identifiers[agent_id].W.copy(), "z_hat": float(self.identifiers[agent_id].z_hat[0]),
+                       "set_error": self.identifiers[agent_id].set_error, "rank_ok": self.identifiers[agent_id].rank_ok}
+            for agent_id in ids
+        }
+        report["watched"] = sorted(self.identifiers, key=str)
+        self._agents_before = {agent.agent_id: agent for agent in agents}
+        return u_exec, report
+
+    def _certify_step(self, action):
+        spec = self.env.unwrapped.safety
+        return self.certify(spec.state, self._validated(action), agents=spec.agents)
+
+    def _after_step(self, u_safe: np.ndarray, report: dict, info: dict) -> None:
+        """Feed each identifier its agent's new sensed coordinate (Algorithm 3, line 18)."""
+        agents = {agent.agent_id: agent for agent in self.env.unwrapped.safety.agents}
+        for agent_id, identifier in self.identifiers.items():
+            if agent_id in agents:
+                identifier.update(agents[agent_id].z, K=[agents[agent_id].b])
