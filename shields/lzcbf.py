@@ -23,7 +23,11 @@ a (z_hat - z))`` (the estimator's own motion, (4.23) differentiated),
     l(x^+, z_hat^+) - l(x, z_hat) >= -gamma min(l(x, z), l(x, z_hat)),   gamma = 1 - exp(-alpha dt),
 
 so the invariant set is ``C n C_hat`` (Lemma 4.2). Like the thesis' Theorem 4.2, this certifies the true
-barrier only as far as ``z_hat^+`` does not run ahead of the agent; the tests count crashes over many seeds.
+barrier only as far as ``z_hat^+`` does not run ahead of the agent. A second row per agent guards the true
+barrier: ``l(x^+, z_pred - miss) >= 0`` at the next sample, with ``z_pred`` the agent's next coordinate predicted
+from its *sensed* one by the learned model, and ``miss`` the largest one-step over-prediction ``b (z_pred - z^+)``
+seen for that agent in the last :data:`MISS_WINDOW` steps (0 while the prediction errs on the safe side). Without it, the identifier's O(dt^2) filter bias (W_3 = -0.100005 for -0.1) let the headway
+cross 0 by 4 micrometres after 41 s. The tests count crashes over many seeds.
 
 Algorithm 3's bookkeeping, per step:
 
@@ -62,7 +66,10 @@ from safe_envs.spec import LinearModel
 from shields.cbf import ShieldWrapper, shield_report
 from shields.qp import ProjectionQP, satisfies
 
-__all__ = ["LZCBFShield", "SafetyAwareIdentifier", "polynomial_basis"]
+__all__ = ["LZCBFShield", "MISS_WINDOW", "SafetyAwareIdentifier", "polynomial_basis"]
+
+MISS_WINDOW = 20
+"""Steps over which the largest one-step over-prediction of an agent is kept as the row's margin."""
 
 
 def polynomial_basis(z) -> np.ndarray:
@@ -151,6 +158,16 @@ class SafetyAwareIdentifier:
         """``z_hat`` one step ahead, from the estimator's motion ``W_hat Phi(z) - a (z_hat - z)``."""
         z = np.atleast_1d(np.asarray(z, dtype=np.float64))
         return self.z_hat + self.dt * (self.W @ self._phi(z) - self.a * (self.z_hat - z))
+
+    def step_ahead(self, z) -> np.ndarray:
+        """The agent's coordinate one step after ``z`` under the learned model (RK4 over ``dt``)."""
+        z = np.atleast_1d(np.asarray(z, dtype=np.float64))
+        rate = lambda y: self.W @ self._phi(y)  # noqa: E731
+        k1 = rate(z)
+        k2 = rate(z + 0.5 * self.dt * k1)
+        k3 = rate(z + 0.5 * self.dt * k2)
+        k4 = rate(z + self.dt * k3)
+        return z + self.dt * (k1 + 2 * k2 + 2 * k3 + k4) / 6.0
 
     def update(self, z_next, K=None) -> None:
         """The agent's next sensed coordinate; ``K = dl/dz`` at the current state (default ones)."""
@@ -265,6 +282,8 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
         self.identifiers: dict = {}
         self._lateral: dict = {}
         self._agents_before: dict = {}
+        self._predictions: dict = {}  # agent id -> b z_hat^+ used in this step's row
+        self._misses: dict = {}  # agent id -> the last MISS_WINDOW one-step over-predictions b (z_hat^+ - z^+) >= 0
 
     # ------------------------------------------------------------------ Algorithm 3 bookkeeping
     def _initial_weight(self, agent_id):
@@ -295,7 +314,7 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
         return status
 
     def reset(self, *, seed=None, options=None):
-        self.identifiers, self._lateral, self._agents_before = {}, {}, {}
+        self.identifiers, self._lateral, self._agents_before, self._predictions, self._misses = {}, {}, {}, {}, {}
         self.qp.reset()
         return self.env.reset(seed=seed, options=options)
 
@@ -313,9 +332,18 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
             gamma = -math.expm1(-alpha * model.dt)
             z_hat, z_next = float(identifier.z_hat[0]), float(identifier.predicted(agent.z)[0])
             l_true, l_hat = agent.barrier(x), agent.barrier(x, z_hat)
-            # c (Ad x + Bd u) + b z_hat^+ + d - l_hat >= -gamma min(l, l_hat)
+            free = agent.c @ (model.Ad @ x) + agent.d  # l(x^+, .) without the input and the agent
+            # (4.14): l(x^+, z_hat^+) - l(x, z_hat) >= -gamma min(l, l_hat)
             G.append(agent.c @ model.Bd)
-            b.append(l_hat - gamma * min(l_true, l_hat) - agent.c @ (model.Ad @ x) - agent.b * z_next - agent.d)
+            b.append(l_hat - gamma * min(l_true, l_hat) - free - agent.b * z_next)
+            ids.append(agent.agent_id)
+            # the guard on the true barrier: the agent's next coordinate predicted from its sensed one by the
+            # learned model, less the largest recent over-prediction: l(x^+, z_pred - miss) >= 0 at the next sample
+            z_pred = float(identifier.step_ahead(agent.z)[0])
+            miss = max(self._misses.get(agent.agent_id, [0.0]))
+            self._predictions[agent.agent_id] = agent.b * z_pred
+            G.append(agent.c @ model.Bd)
+            b.append(miss - free - agent.b * z_pred)
             ids.append(agent.agent_id)
         if not G:
             return np.zeros((0, model.action_dim)), np.zeros(0), ids
@@ -360,3 +388,10 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
         for agent_id, identifier in self.identifiers.items():
             if agent_id in agents:
                 identifier.update(agents[agent_id].z, K=[agents[agent_id].b])
+                if agent_id in self._predictions:  # how far the row's prediction ran ahead of the agent
+                    miss = max(0.0, self._predictions[agent_id] - agents[agent_id].b * agents[agent_id].z)
+                    self._misses[agent_id] = (self._misses.get(agent_id, []) + [miss])[-MISS_WINDOW:]
+        self._predictions = {}
+        for agent_id in list(self._misses):
+            if agent_id not in self.identifiers:
+                del self._misses[agent_id]

@@ -5,7 +5,7 @@
 unchanged. :func:`check_applicable` tells, without building anything, why a shield cannot protect an env.
 ``"arcbf"`` is :class:`~shields.ARCBFShield`, which learns the plant from the env's ``model_prior`` on;
 ``"infogap"`` is :class:`~shields.InfoGapCBFShield` (multi-agent envs with distance barriers and measurements).
-The chapter 4 shield (``lzcbf``) registers here when it lands.
+``"lzcbf"`` is :class:`~shields.LZCBFShield` (envs that sense external agents, ``.safety.agents``).
 
 Example:
     >>> import gymnasium as gym, safe_envs
@@ -26,6 +26,7 @@ from shields.arcbf import ARCBFShield
 from shields.barrier_cost import BarrierCost
 from shields.cbf import CBFShield
 from shields.infogap import InfoGapCBFShield
+from shields.lzcbf import LZCBFShield
 
 __all__ = ["SHIELDS", "ShieldNotApplicableError", "ShieldEntry", "check_applicable", "make_shield"]
 
@@ -76,6 +77,15 @@ def _needs_distance_barriers(env: gym.Env) -> str | None:
     return None
 
 
+def _needs_sensed_agents(env: gym.Env) -> str | None:
+    missing = _needs_linear_model(env)
+    if missing:
+        return missing
+    if getattr(env.unwrapped, "x_min", None) is None:
+        return f"{type(env.unwrapped).__name__} senses no external agents (no .x_min, no .safety.agents)"
+    return None
+
+
 @dataclass(frozen=True)
 class ShieldEntry:
     """A shield by name: how to build it and what it needs from the env.
@@ -99,6 +109,8 @@ SHIELDS: dict[str, ShieldEntry] = {
                        "CBFShield: discrete-time CBF-QP on the env's known linear model"),
     "arcbf": ShieldEntry(ARCBFShield, _needs_model_prior, True,
                          "ARCBFShield: AR-CBF that learns the unknown linear plant from the env's model_prior"),
+    "lzcbf": ShieldEntry(LZCBFShield, _needs_sensed_agents, True,
+                         "LZCBFShield: L-ZCBF that learns the other agents' dynamics from what the ego senses"),
     "infogap": ShieldEntry(InfoGapCBFShield, _needs_distance_barriers, True,
                            "InfoGapCBFShield: distributed multi-agent CBF, info-gap split of alpha_ij (5.27)"),
     "barrier-cost": ShieldEntry(BarrierCost, _needs_safety, False,

@@ -58,3 +58,17 @@ def test_chapter5_figures(tmp_path):
     assert numbers["equal"][0] < 0.3  # Fig. 5.3: the equal split violates D_s
     assert numbers["info-gap"][0] >= 0.3 and numbers["worst-case"][0] >= 0.3  # Fig. 5.4 and the robust baseline
     assert all(reach < 40.0 for _, reach in (numbers[k] for k in ("no_error", "equal", "info-gap", "worst-case")))
+
+
+def test_chapter4_figures(tmp_path):
+    from examples.chapter4_figures import Args as FigureArgs
+    from examples.chapter4_figures import main as figures
+
+    numbers = figures(FigureArgs(out=tmp_path))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "fig4_4_positions.png", "fig4_5_lqr_alone.png", "fig4_6_weights.png", "fig4_7_replay.png",
+        "fig4_8_scenario2.png", "fig4_9_scenario3.png"]
+    assert not any(numbers["crashed"].values()) and numbers["lqr_alone_crashed"]  # Figs. 4.4, 4.5b, 4.8-4.10
+    assert numbers["W3_final"] == pytest.approx(-0.1, abs=1e-4)  # Fig. 4.6
+    assert numbers["settle_time_replay"] < numbers["settle_time_no_replay"]  # Fig. 4.7
+    assert numbers["min_speed_before_cross"] < 2.0 and numbers["ego_final"][0] < 0  # slows, stops short
