@@ -9,6 +9,7 @@ id                          chapter  plant and safe set
 ``LinearExploration-v0``    3        unstable 2-state linear plant (3.37), box (3.38)
 ``UrbanCrossing-v0``        4        ego double integrator, crossing and lead vehicles, headway (4.39)
 ``MultiRobotSwap-v0``       5        ``N`` single integrators swapping across a circle, ``D_s`` (5.7)
+``HighwayIntersection-v0``  4        highway-env's intersection, ego acceleration, headways (4.39)
 ==========================  =======  ===============================================================
 
 Every env exposes ``env.unwrapped.safety`` (:class:`~safe_envs.spec.SafetySpec`) and
@@ -32,6 +33,7 @@ ENVIRONMENTS = {
     "LinearExploration-v0": ("safe_envs.linear_exploration:LinearExplorationEnv", 200),
     "UrbanCrossing-v0": ("safe_envs.urban_crossing:UrbanCrossingEnv", 400),
     "MultiRobotSwap-v0": ("safe_envs.multi_robot_swap:MultiRobotSwapEnv", 400),
+    "HighwayIntersection-v0": ("safe_envs.highway_intersection:HighwayIntersectionEnv", 65),
 }
 """Registered ids -> (entry point, max_episode_steps)."""
 

@@ -9,8 +9,9 @@ import safe_envs
 from tests.conftest import ENV_IDS, rollout
 
 
-def test_all_four_envs_registered():
-    assert set(ENV_IDS) == {"LaneKeeping-v0", "LinearExploration-v0", "UrbanCrossing-v0", "MultiRobotSwap-v0"}
+def test_all_five_envs_registered():
+    assert set(ENV_IDS) == {"LaneKeeping-v0", "LinearExploration-v0", "UrbanCrossing-v0", "MultiRobotSwap-v0",
+                            "HighwayIntersection-v0"}
     safe_envs.register_envs()  # registering twice is a no-op
     for env_id in ENV_IDS:
         assert gym.spec(env_id).max_episode_steps > 0
