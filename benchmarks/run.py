@@ -229,6 +229,35 @@ def bench_infogap_scaling(rows, repeats, inner, sizes):
         rows[-1].case += f", shield us/agent {(result[0] - result[1]) / n:.1f}"
 
 
+def bench_highway_counts(rows, episodes):
+    """Not a timing: crashes in ``episodes`` seeded HighwayIntersection-v0 episodes, bare and under LZCBFShield.
+
+    The row's subject / reference columns hold the crash counts (shielded / bare) and the ratio their quotient;
+    the wall time of the shielded episodes per bare one is in the case text.
+    """
+    from shields import LZCBFShield
+
+    for policy in ("random", "full throttle"):
+        counts, times = {}, {}
+        for shielded in (False, True):
+            start, crashes = time.perf_counter(), 0
+            for seed in range(episodes):
+                env = gym.make("HighwayIntersection-v0")
+                env = LZCBFShield(env) if shielded else env
+                env.reset(seed=seed)
+                rng = np.random.default_rng(seed)
+                while True:
+                    action = rng.uniform(-5, 5, 1) if policy == "random" else np.array([5.0])
+                    _, _, terminated, truncated, info = env.step(action.astype(np.float32))
+                    if info["crashed"] or terminated or truncated:
+                        crashes += int(info["crashed"])
+                        break
+            counts[shielded], times[shielded] = crashes, time.perf_counter() - start
+        rows.append(Row("8 highway crashes", f"{policy}, {episodes} episodes, time x{times[True] / times[False]:.1f}",
+                        "crashes with LZCBFShield", "crashes bare", float(counts[True]), float(counts[False]),
+                        counts[True] / max(counts[False], 1), 0.0, 1))
+
+
 def bench_learner(rows, repeats):
     from agents.safe_off_policy import SafeBehaviour, SafeOffPolicyRL
 
@@ -300,10 +329,11 @@ def main(argv=None) -> list:
     parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes (about a minute)")
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results.csv")
     parser.add_argument("--only", default="",
-                        help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap")
+                        help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap,highway")
     args = parser.parse_args(argv)
     repeats, inner = (7, 200) if args.quick else (21, 500)
-    only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched", "infogap"}
+    only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched", "infogap",
+                                                       "highway"}
     rows: list = []
     if "step" in only:
         bench_step_overhead(rows, repeats, inner)
@@ -319,6 +349,8 @@ def main(argv=None) -> list:
         bench_batched(rows, repeats, inner, (1, 8, 64, 1024))
     if "infogap" in only:
         bench_infogap_scaling(rows, repeats, inner // 5, (5, 20) if args.quick else (5, 10, 20, 50))
+    if "highway" in only:
+        bench_highway_counts(rows, 5 if args.quick else 20)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"numpy {np.__version__}")
     print(render(rows))

@@ -72,3 +72,13 @@ def test_chapter4_figures(tmp_path):
     assert numbers["W3_final"] == pytest.approx(-0.1, abs=1e-4)  # Fig. 4.6
     assert numbers["settle_time_replay"] < numbers["settle_time_no_replay"]  # Fig. 4.7
     assert numbers["min_speed_before_cross"] < 2.0 and numbers["ego_final"][0] < 0  # slows, stops short
+
+
+def test_highway_gif(tmp_path):
+    pytest.importorskip("highway_env")
+    from examples.highway_gif import Args as GifArgs
+    from examples.highway_gif import main as gif
+
+    numbers = gif(GifArgs(out=tmp_path / "intersection.gif"))
+    assert numbers["bare_crashed"] and not numbers["shielded_crashed"]
+    assert (tmp_path / "intersection.gif").stat().st_size > 10_000
