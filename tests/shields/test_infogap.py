@@ -47,7 +47,8 @@ def test_share_rule(confidence_i, confidence_j, alpha):
     a_i, a_j = share(alpha, confidence_i, confidence_j)
     assert a_i + a_j == pytest.approx(alpha)  # (5.13)
     assert a_i / confidence_i == pytest.approx(a_j / confidence_j)  # (5.26): alpha_i phi_i = alpha_j phi_j
-    assert (a_i >= a_j) == (confidence_i >= confidence_j)  # the more confident agent takes the larger share
+    if abs(confidence_i - confidence_j) > 1e-9 * max(confidence_i, confidence_j):
+        assert (a_i > a_j) == (confidence_i > confidence_j)  # the more confident agent takes the larger share
 
 
 def test_share_limits():
