@@ -60,6 +60,8 @@ from typing import Optional
 
 import numpy as np
 
+from shields.replay import best_swap, exact_step, filter_weights
+
 __all__ = ["ExperienceReplayIdentifier", "IdentifierSample"]
 
 
@@ -130,10 +132,7 @@ class ExperienceReplayIdentifier:
         self.prior_bound = prior
         # an upper bound of ||A||_2 from the prior: ||A0||_2 + ||bound_A||_F
         self.a_bar = float(np.linalg.norm(A0, 2) + np.linalg.norm(prior[:, :n]))
-        decay = math.exp(-self.beta * self.dt)
-        c0 = (1.0 - decay) / self.beta  # int_0^dt e^{-beta (dt - tau)} dtau
-        w1 = c0 - (1.0 - decay * (1.0 + self.beta * self.dt)) / (self.beta ** 2 * self.dt)
-        self._decay, self._c0, self._w0, self._w1 = decay, c0, c0 - w1, w1
+        self._decay, self._c0, self._w0, self._w1 = filter_weights(self.beta, self.dt)
         self.psi = self.W0.reshape(-1, order="F").copy()
         self.stack: list = []
         self._gram = np.zeros((self.N, self.N))
@@ -219,12 +218,10 @@ class ExperienceReplayIdentifier:
             self._gram = self._gram + sample.gram
             self._moment = self._moment + sample.moment
         else:
-            candidates = self._gram[None] - np.stack([s.gram for s in self.stack]) + sample.gram[None]
-            smallest = np.linalg.eigvalsh(candidates)[:, 0]
-            best = int(np.argmax(smallest))
-            if smallest[best] <= self._gram_floor:
+            best = best_swap(self._gram, np.stack([s.gram for s in self.stack]), sample.gram, self._gram_floor)
+            if best is None:
                 return
-            self._gram = candidates[best]
+            self._gram = self._gram - self.stack[best].gram + sample.gram
             self._moment = self._moment - self.stack[best].moment + sample.moment
             self.stack[best] = sample
         self._gram_floor = float(np.linalg.eigvalsh(self._gram)[0])
@@ -234,12 +231,7 @@ class ExperienceReplayIdentifier:
         """Exact step of (3.26) over ``dt`` with its data held: ``psi' = g - H psi``."""
         H = self.beta_psi1 * omega.T @ omega + self.beta_psi2 * self._gram
         g = self.beta_psi1 * omega.T @ sigma + self.beta_psi2 * self._moment
-        eigenvalues, vectors = np.linalg.eigh(0.5 * (H + H.T))
-        eigenvalues = np.maximum(eigenvalues, 0.0)
-        scaled = eigenvalues * self.dt
-        # (1 - e^{-lambda dt}) / lambda, -> dt as lambda -> 0
-        gain = np.where(scaled > 1e-12, -np.expm1(-scaled) / np.where(scaled > 1e-12, eigenvalues, 1.0), self.dt)
-        self.psi = self.psi + vectors @ (gain * (vectors.T @ (g - H @ self.psi)))
+        self.psi = exact_step(self.psi, H, g, self.dt)
 
     def _update_bound(self) -> None:
         """Element-wise error bound from the stack (module docstring), capped by the prior's.

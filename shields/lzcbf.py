@@ -65,6 +65,7 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import LinearModel
 from shields.cbf import ShieldWrapper, shield_report
 from shields.qp import ProjectionQP, satisfies
+from shields.replay import best_swap, exact_step, filter_weights
 
 __all__ = ["LZCBFShield", "MISS_WINDOW", "SafetyAwareIdentifier", "polynomial_basis"]
 
@@ -75,14 +76,6 @@ MISS_WINDOW = 20
 def polynomial_basis(z) -> np.ndarray:
     """``Phi(z) = z``: the single-layer perceptron of (4.40) (``y_hat' = W_hat y``)."""
     return np.atleast_1d(np.asarray(z, dtype=np.float64))
-
-
-def _exact_step(w: np.ndarray, H: np.ndarray, f: np.ndarray, rate: float, dt: float) -> np.ndarray:
-    """``w`` after ``dt`` of ``w' = -rate (H w + f)`` with ``H`` symmetric PSD held (one eigendecomposition)."""
-    eigenvalues, vectors = np.linalg.eigh(0.5 * (H + H.T))
-    eigenvalues = np.maximum(eigenvalues, 0.0) * rate
-    gain = np.where(eigenvalues * dt > 1e-12, -np.expm1(-eigenvalues * dt) / np.where(eigenvalues > 0, eigenvalues, 1.0), dt)
-    return w - vectors @ (gain * (vectors.T @ (rate * (H @ w + f))))
 
 
 class SafetyAwareIdentifier:
@@ -121,10 +114,7 @@ class SafetyAwareIdentifier:
         self.dt, self.a, self.rate = float(dt), float(a), float(learning_rate)
         self.basis, self.safety_aware, self.replay = basis, bool(safety_aware), bool(replay)
         self.stack_size = int(stack_size)
-        decay = math.exp(-self.a * self.dt)
-        c0 = (1.0 - decay) / self.a
-        w1 = c0 - (1.0 - decay * (1.0 + self.a * self.dt)) / (self.a ** 2 * self.dt)
-        self._decay, self._w0, self._w1 = decay, c0 - w1, w1
+        self._decay, _, self._w0, self._w1 = filter_weights(self.a, self.dt)
         self._h: Optional[np.ndarray] = None
         self.stack: list = []  # (h_k, offset_k = a d_k + e^{-a t_k} z0, z_k)
         self._gram = np.zeros((self.o, self.o))
@@ -192,7 +182,7 @@ class SafetyAwareIdentifier:
                 sums = [self._normal_equations(s, projection) for s in self.stack]
                 self._stack_sums = (key, sum(h for h, _ in sums), sum(g for _, g in sums))
             H, f = H + self._stack_sums[1], f + self._stack_sums[2]
-        w = _exact_step(self.W.reshape(-1, order="F"), H, f, self.rate, self.dt)
+        w = exact_step(self.W.reshape(-1, order="F"), self.rate * H, -self.rate * f, self.dt)
         self.W = w.reshape(self.j, self.o, order="F")
         self.set_error = float(K @ (self.z_hat - z_next))
         self.steps += 1
@@ -212,12 +202,10 @@ class SafetyAwareIdentifier:
             self._gram = self._gram + np.outer(h, h)
             self._stack_sums = None
             return
-        outer = np.stack([np.outer(s[0], s[0]) for s in self.stack])
-        candidates = self._gram[None] - outer + np.outer(h, h)[None]
-        smallest = np.linalg.eigvalsh(candidates)[:, 0]
-        best = int(np.argmax(smallest))
-        if smallest[best] > float(np.linalg.eigvalsh(self._gram)[0]):
-            self._gram = candidates[best]
+        stored = np.stack([np.outer(s[0], s[0]) for s in self.stack])
+        best = best_swap(self._gram, stored, np.outer(h, h), float(np.linalg.eigvalsh(self._gram)[0]))
+        if best is not None:
+            self._gram = self._gram - stored[best] + np.outer(h, h)
             self.stack[best] = sample
             self._stack_sums = None
 

@@ -213,8 +213,9 @@ def test_pickles_and_copies_with_its_learned_state():
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.floats(-5, 5), st.floats(0, 5), st.floats(-5, 5))
+@given(st.floats(-5, 5), st.one_of(st.just(0.0), st.floats(1e-6, 5)), st.floats(-5, 5))
 def test_robust_interval_is_the_superlevel_set(a, b, r):
+    # (b is 0 or normal-sized: a subnormal b underflows in the grid's own b |u| and the grid, not the interval, errs)
     grid = np.linspace(-20, 20, 4001)
     inside = grid[a * grid - b * np.abs(grid) >= r]
     interval = robust_interval(a, b, r)
