@@ -212,10 +212,14 @@ def test_pickles_and_copies_with_its_learned_state():
         assert len(clone.identifier.stack) == len(env.identifier.stack)
 
 
+NORMAL_SIZED = st.one_of(st.just(0.0), st.floats(-5, -1e-6), st.floats(1e-6, 5))
+"""0 or normal-sized: a subnormal coefficient underflows in the grid's own products, and the grid, not the
+interval, errs."""
+
+
 @settings(max_examples=300, deadline=None)
-@given(st.floats(-5, 5), st.one_of(st.just(0.0), st.floats(1e-6, 5)), st.floats(-5, 5))
+@given(NORMAL_SIZED, NORMAL_SIZED.map(abs), NORMAL_SIZED)
 def test_robust_interval_is_the_superlevel_set(a, b, r):
-    # (b is 0 or normal-sized: a subnormal b underflows in the grid's own b |u| and the grid, not the interval, errs)
     grid = np.linspace(-20, 20, 4001)
     inside = grid[a * grid - b * np.abs(grid) >= r]
     interval = robust_interval(a, b, r)
