@@ -138,7 +138,7 @@ class ExperienceReplayIdentifier:
         self._gram = np.zeros((self.N, self.N))
         self._gram_floor = 0.0  # smallest eigenvalue of the stack's Gram matrix
         self._moment = np.zeros(self.N)  # sum of omega_i' sigma_i over the stack
-        self._pinv: Optional[np.ndarray] = None
+        self._gram_inverse: Optional[np.ndarray] = None
         self.sigma_min = 0.0
         self.rank = 0
         self.steps = 0
@@ -225,7 +225,7 @@ class ExperienceReplayIdentifier:
             self._moment = self._moment - self.stack[best].moment + sample.moment
             self.stack[best] = sample
         self._gram_floor = float(np.linalg.eigvalsh(self._gram)[0])
-        self._pinv = None
+        self._gram_inverse = None
 
     def _step_estimate(self, sigma: np.ndarray, omega: np.ndarray) -> None:
         """Exact step of (3.26) over ``dt`` with its data held: ``psi' = g - H psi``."""
@@ -240,19 +240,19 @@ class ExperienceReplayIdentifier:
         ``||row_j(S^+)||^2 = (G^-1)_jj``, so no SVD of the tall ``S`` is needed.
         """
         prior_now = self.prior_bound + np.abs(self.W - self.W0)
-        if self._pinv is None and self.stack:
+        if self._gram_inverse is None and self.stack:
             eigenvalues, vectors = np.linalg.eigh(self._gram)
             top = max(float(eigenvalues[-1]), 0.0)
             self.rank = int(np.sum(eigenvalues > (self.rank_tol ** 2) * top)) if top > 0 else 0
             self.sigma_min = math.sqrt(max(float(eigenvalues[0]), 0.0)) if self.rank == self.N else 0.0
             if self.rank == self.N:
                 inverse = (vectors / eigenvalues) @ vectors.T
-                self._pinv = inverse  # G^-1
+                self._gram_inverse = inverse
                 self._centre = inverse @ self._moment  # the least-squares fit of the stack
                 self._row_norms = np.sqrt(np.maximum(np.diag(inverse), 0.0))
                 self._delta_norm = math.sqrt(sum(s.delta_bound ** 2 for s in self.stack))
             else:
-                self._pinv = np.zeros((0, 0))
+                self._gram_inverse = np.zeros((0, 0))
         if not self.rank_ok:
             self.bound = prior_now
             return

@@ -269,7 +269,6 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
         self._ulp = 2.0 * eps * float(max(np.max(np.abs(space.low)), np.max(np.abs(space.high)), 1.0))
         self.identifiers: dict = {}
         self._lateral: dict = {}
-        self._agents_before: dict = {}
         self._predictions: dict = {}  # agent id -> b z_hat^+ used in this step's row
         self._misses: dict = {}  # agent id -> the last MISS_WINDOW one-step over-predictions b (z_hat^+ - z^+) >= 0
 
@@ -302,7 +301,7 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
         return status
 
     def reset(self, *, seed=None, options=None):
-        self.identifiers, self._lateral, self._agents_before, self._predictions, self._misses = {}, {}, {}, {}, {}
+        self.identifiers, self._lateral, self._predictions, self._misses = {}, {}, {}, {}
         self.qp.reset()
         return self.env.reset(seed=seed, options=options)
 
@@ -363,7 +362,6 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
             for agent_id in ids
         }
         report["watched"] = sorted(self.identifiers, key=str)
-        self._agents_before = {agent.agent_id: agent for agent in agents}
         return u_exec, report
 
     def _certify_step(self, action):
