@@ -53,20 +53,24 @@ def commit_run(runs_dir: Path, name: str, files: dict[str, bytes], manifest: dic
     staging = runs_dir / f".{name}.partial-{os.getpid()}"
     if staging.exists():
         shutil.rmtree(staging)
-    hashes = {}
-    for relative, data in sorted(files.items()):
-        target = staging / relative
-        if staging.resolve() not in target.resolve().parents:
-            raise ValueError(f"run file {relative!r} would be written outside its run directory")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_bytes(data)
-        hashes[relative] = sha256(data)
-    manifest = {**manifest, "files": hashes}
-    atomic_write_bytes(staging / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True).encode())
-    final = runs_dir / name
-    if final.exists():
-        shutil.rmtree(final)
-    os.rename(staging, final)
+    try:
+        hashes = {}
+        for relative, data in sorted(files.items()):
+            target = staging / relative
+            if staging.resolve() not in target.resolve().parents:
+                raise ValueError(f"run file {relative!r} would be written outside its run directory")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(data)
+            hashes[relative] = sha256(data)
+        manifest = {**manifest, "files": hashes}
+        atomic_write_bytes(staging / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True).encode())
+        final = runs_dir / name
+        if final.exists():
+            shutil.rmtree(final)
+        os.rename(staging, final)
+    except BaseException:  # Ctrl-C mid-commit included: leave no staging directory behind
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     return final
 
 

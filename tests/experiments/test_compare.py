@@ -171,3 +171,21 @@ def test_unknown_baseline_is_a_config_error(tmp_path):
 
     with pytest.raises(ConfigError, match="unknown baseline 'dqn'"):
         compare(tiny_config(tmp_path, baselines=("dqn",)))
+
+
+def test_ctrl_c_in_the_middle_of_a_commit_leaves_no_staging_directory(tmp_path, monkeypatch):
+    """Found by the Ctrl-C test on a busy machine: a SIGINT while the parent wrote a run left .partial-* behind."""
+    from shields.experiments import storage
+
+    calls = []
+
+    def interrupted_hash(data):
+        calls.append(data)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return "hash"
+
+    monkeypatch.setattr(storage, "sha256", interrupted_hash)
+    with pytest.raises(KeyboardInterrupt):
+        storage.commit_run(tmp_path, "run", {"a.csv": b"1", "b.csv": b"2"}, {})
+    assert list(tmp_path.iterdir()) == []
