@@ -28,6 +28,9 @@ from typing import Optional
 
 import numpy as np
 
+from safe_envs.spec import read_contract
+from shields.infogap import InfoGapCBFShield
+
 __all__ = ["InfoGapSwarmController", "SwarmRollout"]
 
 
@@ -62,8 +65,9 @@ class InfoGapSwarmController:
     """Algorithm 4: LQR nominal per agent, the info-gap shield as the inner loop, a right-hand rule.
 
     Args:
-        env: ``MultiRobotSwap-v0`` (or any env :class:`shields.InfoGapCBFShield` accepts, with ``goals``
-            ``(N, d)`` on the unwrapped env); wrapped in the shield unless it already is one.
+        env: ``MultiRobotSwap-v0`` (or any env :class:`shields.InfoGapCBFShield` accepts, whose ``cost``
+            has the agents' goals, ``(N d,)``); wrapped in the shield unless it already is one. Reads
+            ``cost`` and ``dt`` besides what the shield reads.
         allocation, alpha, sensing_radius: passed to the shield.
         symmetry_breaking: ``"right-hand"`` (default) or ``None`` (the plain LQR nominal).
         turn: the right-hand rule's clockwise turn (rad), default 0.5.
@@ -76,8 +80,6 @@ class InfoGapSwarmController:
                  sensing_radius: Optional[float] = None, symmetry_breaking: Optional[str] = "right-hand",
                  turn: float = 0.5, yield_distance: Optional[float] = None, goal_tolerance: float = 0.05,
                  shield_kwargs: Optional[dict] = None):
-        from shields.infogap import InfoGapCBFShield  # agents -> shields, imported where used
-
         if symmetry_breaking not in ("right-hand", None):
             raise ValueError(f"InfoGapSwarmController: symmetry_breaking must be 'right-hand' or None, "
                              f"got {symmetry_breaking!r}")
@@ -88,9 +90,10 @@ class InfoGapSwarmController:
         else:
             self.env = InfoGapCBFShield(env, allocation=allocation, alpha=alpha, sensing_radius=sensing_radius,
                                         **(shield_kwargs or {}))
-        base = self.env.unwrapped
-        self.goals = np.asarray(base.goals, dtype=np.float64)
-        self.n, self.dim = self.goals.shape
+        self.n, self.dim = self.env.filter.n, self.env.filter.dim
+        self.goals = np.asarray(read_contract(self.env, "cost", "InfoGapSwarmController").goal,
+                                dtype=np.float64).reshape(self.n, self.dim)
+        self.dt = float(read_contract(self.env, "dt", "InfoGapSwarmController"))
         self.safe_distance = self.env.filter.safe_distance
         self.yield_distance = self.safe_distance + 1.2 if yield_distance is None else float(yield_distance)
         self.symmetry_breaking = symmetry_breaking
@@ -113,14 +116,17 @@ class InfoGapSwarmController:
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """SB3-style ``predict``: the nominal from the positions and the shield's latest measurements."""
-        info = self.env._last_info
-        measurements = None if info is None else info.get("relative_measurements")
+        try:
+            spec = self.env.safety_spec
+        except RuntimeError:  # before reset: no measurement yet, the plain nominal
+            return self.nominal(observation, None), None
+        measurements = None if spec.measurements is None else spec.measurements.relative
         return self.nominal(observation, measurements), None
 
     def rollout(self, seed: int = 0, max_steps: Optional[int] = None) -> SwarmRollout:
         """One episode through the shield; stops when every agent is at its goal or the episode ends."""
         obs, info = self.env.reset(seed=seed)
-        dt = float(self.env.unwrapped.dt)
+        dt = self.dt
         positions, times, closest, horizons = [info["positions"].copy()], [0.0], [self._closest(info)], []
         reach = np.full(self.n, np.inf)
         steps = 0

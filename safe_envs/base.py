@@ -25,18 +25,19 @@ import scipy.linalg
 
 from safe_envs.canvas import Canvas
 from safe_envs.spec import SafetySpec
+from safe_envs.validation import ActionCheck, is_positive
 
 __all__ = ["SafeEnv", "QuadraticStepCost", "positive", "check_finite_param"]
 
 
 def positive(owner: str, name: str, value: float) -> None:
-    """Raise ``ValueError`` naming ``owner.name`` unless ``value`` is a finite number ``> 0``."""
-    if not (isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value) and value > 0):
+    """Raise ``ValueError`` naming the parameter ``owner.name`` unless ``value`` is a finite number ``> 0``."""
+    if not is_positive(value):
         raise ValueError(f"{owner}.{name} must be a finite number > 0, got {value!r}")
 
 
 def check_finite_param(owner: str, name: str, value) -> None:
-    """Raise ``ValueError`` naming ``owner.name`` unless every entry of ``value`` is finite."""
+    """Raise ``ValueError`` naming the parameter ``owner.name`` unless every entry of ``value`` is finite."""
     if not np.all(np.isfinite(np.asarray(value, dtype=np.float64))):
         raise ValueError(f"{owner}.{name} must be finite, got {value!r}")
 
@@ -178,16 +179,11 @@ class SafeEnv(gym.Env):
     # ----------------------------------------------------------------- shared helpers
     def _validated_action(self, action) -> np.ndarray:
         """The action as float64 in the action space's shape, clipped to its bounds; NaN/inf raise."""
-        u = np.asarray(action, dtype=np.float64)
         space = self.action_space
-        if u.size != int(np.prod(space.shape)):
-            raise ValueError(
-                f"{type(self).__name__}: action must have shape {space.shape}, got shape {u.shape}: {action!r}"
-            )
-        u = u.reshape(space.shape)
-        if not np.all(np.isfinite(u)):
-            raise ValueError(f"{type(self).__name__}: action must be finite, got {action!r}")
-        return np.clip(u, space.low.astype(np.float64), space.high.astype(np.float64))
+        check = self.__dict__.get("_action_check")
+        if check is None or check[0] is not space:
+            check = self._action_check = (space, ActionCheck(type(self).__name__, space))  # type: ignore[arg-type]
+        return check[1](action).reshape(space.shape)
 
     def _info(self, diverged: bool) -> dict:
         h = np.asarray(self._barrier_values(), dtype=np.float64)

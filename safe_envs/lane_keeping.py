@@ -44,7 +44,7 @@ import numpy as np
 
 from safe_envs.base import QuadraticStepCost, SafeEnv, positive
 from safe_envs.canvas import BLUE, DARK, GREY, RED, WHITE, Canvas
-from safe_envs.spec import AffineBarrier, LinearModel, SafetySpec
+from safe_envs.spec import AffineBarrier, LinearModel, QuadraticCost, SafetySpec
 
 __all__ = ["LaneKeepingParams", "LaneKeepingEnv", "lane_keeping_matrices"]
 
@@ -158,7 +158,8 @@ class LaneKeepingEnv(SafeEnv):
         A, B, E = lane_keeping_matrices(p)
         bound = max(abs(d) for _, d in p.disturbance_schedule)
         self.model = LinearModel(A=A, B=B, E=E, dt=self.dt, disturbance_bound=np.array([bound]))
-        self._cost = QuadraticStepCost(A, B, E, p.Q * np.eye(4), np.array([[p.R]]), self.dt)
+        self.cost = QuadraticCost(Q=p.Q * np.eye(4), R=np.array([[p.R]]), goal=np.zeros(4))
+        self._cost = QuadraticStepCost(A, B, E, self.cost.Q, self.cost.R, self.dt)
         self._barriers = (
             AffineBarrier("y <= y_max", c=np.array([-1.0, 0.0, 0.0, 0.0]), d=p.y_max, alpha=p.alpha),
             AffineBarrier("y >= y_min", c=np.array([1.0, 0.0, 0.0, 0.0]), d=-p.y_min, alpha=p.alpha),
@@ -191,6 +192,11 @@ class LaneKeepingEnv(SafeEnv):
 
     def _barrier_values(self) -> np.ndarray:
         return np.array([b.value(self._x) for b in self._barriers])
+
+    @property
+    def barriers(self) -> tuple:
+        """The lane's two barriers (static: readable before ``reset``)."""
+        return self._barriers
 
     def _safety_spec(self) -> SafetySpec:
         return SafetySpec(barriers=self._barriers, state=self._x)

@@ -27,7 +27,7 @@ import numpy as np
 
 from safe_envs.base import QuadraticStepCost, SafeEnv, check_finite_param, positive
 from safe_envs.canvas import BLUE, DARK, GREY, RED, Canvas
-from safe_envs.spec import AffineBarrier, LinearModel, ModelPrior, SafetySpec
+from safe_envs.spec import AffineBarrier, LinearModel, ModelPrior, QuadraticCost, SafetySpec
 
 __all__ = ["LinearExplorationParams", "LinearExplorationEnv"]
 
@@ -161,9 +161,8 @@ class LinearExplorationEnv(SafeEnv):
         n, m = B.shape
         self.model = LinearModel(A=A, B=B, dt=self.dt)
         self.model_prior = p.prior
-        self._cost = QuadraticStepCost(
-            self.model.A, self.model.B, self.model.E, np.diag(p.state_weights), p.R * np.eye(m), self.dt
-        )
+        self.cost = QuadraticCost(Q=np.diag(p.state_weights), R=p.R * np.eye(m), goal=np.zeros(n))
+        self._cost = QuadraticStepCost(self.model.A, self.model.B, self.model.E, self.cost.Q, self.cost.R, self.dt)
         barriers = []
         for i, half in enumerate(p.half_widths):
             unit = np.eye(n)[i]
@@ -194,6 +193,11 @@ class LinearExplorationEnv(SafeEnv):
 
     def _barrier_values(self) -> np.ndarray:
         return np.array([b.value(self._x) for b in self._barriers])
+
+    @property
+    def barriers(self) -> tuple:
+        """The box's barriers (static: readable before ``reset``)."""
+        return self._barriers
 
     def _safety_spec(self) -> SafetySpec:
         return SafetySpec(barriers=self._barriers, state=self._x)

@@ -36,7 +36,7 @@ import numpy as np
 
 from safe_envs.base import QuadraticStepCost, SafeEnv, positive
 from safe_envs.canvas import BLUE, GREEN, GREY, ORANGE, RED, Canvas
-from safe_envs.spec import DistanceBarrier, LinearModel, SafetySpec
+from safe_envs.spec import DistanceBarrier, LinearModel, QuadraticCost, RelativeMeasurements, SafetySpec
 
 __all__ = ["MultiRobotSwapParams", "MultiRobotSwapEnv", "THESIS_MEASUREMENT_ERRORS"]
 
@@ -122,9 +122,8 @@ class MultiRobotSwapEnv(SafeEnv):
         self.goals = -self.start
         self.goal = self.goals.reshape(-1)
         self.model = LinearModel(A=np.zeros((2 * n, 2 * n)), B=np.eye(2 * n), dt=self.dt)
-        self._cost = QuadraticStepCost(
-            self.model.A, self.model.B, self.model.E, p.Q * np.eye(2 * n), p.R * np.eye(2 * n), self.dt
-        )
+        self.cost = QuadraticCost(Q=p.Q * np.eye(2 * n), R=p.R * np.eye(2 * n), goal=self.goal)
+        self._cost = QuadraticStepCost(self.model.A, self.model.B, self.model.E, self.cost.Q, self.cost.R, self.dt)
         self.pairs = tuple(combinations(range(n), 2))
         self._barriers = tuple(
             DistanceBarrier(f"|p{i + 1} - p{j + 1}| >= D_s", (2 * i, 2 * i + 1), (2 * j, 2 * j + 1), p.safe_distance, alpha=p.alpha)
@@ -136,6 +135,18 @@ class MultiRobotSwapEnv(SafeEnv):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2 * n,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-p.u_max, p.u_max, shape=(2 * n,), dtype=np.float32)
         self._p = self.start.copy()
+        self._measured = np.zeros((n, n, 2))
+        self._measured_confidence = self.confidence.copy()
+
+    @property
+    def barriers(self) -> tuple:
+        """The pairwise distance barriers (5.7) (static: readable before ``reset``)."""
+        return self._barriers
+
+    @property
+    def measurement_error_bounds(self) -> np.ndarray:
+        """``eps_i`` (m): each agent's measurement error bound, known to the ``"worst-case"`` allocation."""
+        return self.params.errors.copy()
 
     def _reset_state(self) -> None:
         self._p = self.start.copy()
@@ -154,7 +165,8 @@ class MultiRobotSwapEnv(SafeEnv):
         return np.linalg.norm(delta, axis=1) - self.params.safe_distance
 
     def _safety_spec(self) -> SafetySpec:
-        return SafetySpec(barriers=self._barriers, state=self._p.reshape(-1))
+        return SafetySpec(barriers=self._barriers, state=self._p.reshape(-1),
+                          measurements=RelativeMeasurements(self._measured, self._measured_confidence))
 
     def relative_measurements(self) -> np.ndarray:
         """``(N, N, 2)``: entry ``[i, j]`` is agent ``i``'s noisy measurement of ``p_i - p_j`` (5.14)."""
@@ -172,9 +184,11 @@ class MultiRobotSwapEnv(SafeEnv):
         return measured
 
     def _extra_info(self) -> dict:
+        # this step's draw and confidences: the spec (what shields read) and info carry the same
+        self._measured, self._measured_confidence = self.relative_measurements(), self.confidence.copy()
         return {
             "positions": self._p.copy(),
-            "relative_measurements": self.relative_measurements(),
+            "relative_measurements": self._measured.copy(),
             "confidence": self.confidence.copy(),
             "measurement_errors": self.params.errors.copy(),
         }

@@ -1,12 +1,32 @@
-"""The safety and model interface every shield reads (``env.unwrapped.safety`` and ``.model``).
+"""The env contract: everything a shield or an agent reads of an environment, and nothing else.
 
 This module is the stable API between environments and shields (DESIGN.md, "The environments").
-An environment, ours or a user's, exposes:
+An environment, ours or a user's, exposes the attributes of :data:`CONTRACT`, each declared by a
+``typing.Protocol`` below (a shield needs only the ones its docstring lists):
 
-* ``safety`` -- a :class:`SafetySpec`: a snapshot of the barrier functions ``h_i(x) >= 0`` (safe) of the
-  *current* step together with the true state ``x`` they take.
-* ``model`` -- where the plant is known, a :class:`LinearModel` of ``x' = A x + B u + E d`` with the
-  exact zero-order-hold discretization at the env's ``dt``.
+==========================  =========================  ========================================================
+attribute                   protocol                   what it is
+==========================  =========================  ========================================================
+``safety``                  :class:`HasSafety`         :class:`SafetySpec` of the *current* step: the barriers
+                                                       ``h_i(x) >= 0`` (safe), the true state ``x`` they take,
+                                                       the sensed agents and the agents' measurements
+``model``                   :class:`HasModel`          the known plant, a :class:`LinearModel`
+``model_prior``             :class:`HasModelPrior`     a guess of an unknown plant and its error bound
+``dt``                      :class:`HasStepPeriod`     the step period (s)
+``barriers``                :class:`HasStaticBarriers` the barriers, readable before ``reset`` (envs whose
+                                                       safe set does not move)
+``x_min``                   :class:`SensesAgents`      lateral distance (m) below which a sensed agent is risky
+``measurement_error_bounds``  :class:`MeasuresAgents`  each agent's known measurement error bound (m)
+``cost``                    :class:`HasCost`           the quadratic running cost the reward integrates
+==========================  =========================  ========================================================
+
+The action bounds are the env's ``action_space`` (a ``gymnasium.spaces.Box``).
+
+Shields find these attributes with :func:`contract_provider`: the outermost layer of the wrapper stack that
+defines the name, the order of gymnasium's ``get_wrapper_attr``, so that a user's wrapper can supply
+``.safety`` and ``.model`` for an env the user does not own. Unlike ``get_wrapper_attr`` it never evaluates a
+property to find it (``safety`` is defined only after ``reset``). A missing attribute raises
+:class:`EnvContractError` naming it.
 
 Barriers are of two kinds:
 
@@ -31,18 +51,33 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Any, Optional, Protocol
 
 import numpy as np
 import scipy.linalg
 
 __all__ = [
     "AffineBarrier",
+    "CONTRACT",
     "DistanceBarrier",
+    "EnvContractError",
     "ExternalAgent",
-    "SafetySpec",
+    "HasCost",
+    "HasModel",
+    "HasModelPrior",
+    "HasSafety",
+    "HasStaticBarriers",
+    "HasStepPeriod",
     "LinearModel",
+    "MeasuresAgents",
     "ModelPrior",
+    "QuadraticCost",
+    "RelativeMeasurements",
+    "SafetySpec",
+    "SensesAgents",
+    "contract_provider",
+    "has_contract",
+    "read_contract",
     "zoh_discretize",
 ]
 
@@ -181,6 +216,19 @@ class ExternalAgent:
 
 
 @dataclass(frozen=True, eq=False)
+class RelativeMeasurements:
+    """What the agents of a multi-agent env measure of each other this step (chapter 5, (5.14)).
+
+    Attributes:
+        relative: ``(N, N, d)``; entry ``[i, j]`` is agent ``i``'s noisy measurement of ``p_i - p_j`` (m).
+        confidence: ``(N,)``, agent ``i``'s confidence ``1/phi_i`` in its own measurements (1/m).
+    """
+
+    relative: np.ndarray
+    confidence: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
 class SafetySpec:
     """The barriers of the current step and the true state they take.
 
@@ -190,11 +238,14 @@ class SafetySpec:
         state: the true state ``x`` of the controlled system at this step, shape ``(n,)``.
         agents: the external agents sensed this step (:class:`ExternalAgent`), for shields that learn them;
             empty for envs without any.
+        measurements: the agents' measurements of each other (:class:`RelativeMeasurements`), for the
+            distributed shield of chapter 5; ``None`` for envs without them.
     """
 
     barriers: tuple
     state: np.ndarray = field(default_factory=lambda: np.zeros(0))
     agents: tuple = ()
+    measurements: Optional[RelativeMeasurements] = None
 
     def __post_init__(self):
         object.__setattr__(self, "barriers", tuple(self.barriers))
@@ -338,3 +389,164 @@ class ModelPrior:
         for name, value in (("A", A), ("B", B), ("bound", bound)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
+
+
+@dataclass(frozen=True, eq=False)
+class QuadraticCost:
+    """The running cost ``(x - goal)' Q (x - goal) + u' R u`` whose integral over a step is minus the reward.
+
+    Attributes:
+        Q: state weight ``(n, n)``.
+        R: input weight ``(m, m)``.
+        goal: the state the cost is measured from, ``(n,)`` (the origin for most envs).
+    """
+
+    Q: np.ndarray
+    R: np.ndarray
+    goal: np.ndarray
+
+    def __post_init__(self):
+        Q = np.atleast_2d(np.asarray(self.Q, dtype=np.float64))
+        R = np.atleast_2d(np.asarray(self.R, dtype=np.float64))
+        goal = _as_vector("QuadraticCost goal", self.goal, Q.shape[0])
+        if Q.shape != (goal.size, goal.size) or R.shape[0] != R.shape[1]:
+            raise ValueError(f"QuadraticCost: need Q (n, n) for a goal of {goal.size} and a square R, "
+                             f"got {Q.shape} and {R.shape}")
+        for name, value in (("Q", Q), ("R", R), ("goal", goal)):
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"QuadraticCost: {name} must be finite, got {value.tolist()}")
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+
+# ---------------------------------------------------------------------------------------------- the contract
+class HasSafety(Protocol):
+    """``safety``: the :class:`SafetySpec` of the current step (defined after ``reset``)."""
+
+    @property
+    def safety(self) -> SafetySpec: ...
+
+
+class HasModel(Protocol):
+    """``model``: the known plant."""
+
+    @property
+    def model(self) -> LinearModel: ...
+
+
+class HasModelPrior(Protocol):
+    """``model_prior``: what is known of an unknown linear plant before any data."""
+
+    @property
+    def model_prior(self) -> ModelPrior: ...
+
+
+class HasStepPeriod(Protocol):
+    """``dt``: the period (s) at which the env is stepped, the action held in between."""
+
+    @property
+    def dt(self) -> float: ...
+
+
+class HasStaticBarriers(Protocol):
+    """``barriers``: the env's barriers, readable before ``reset`` (for envs whose safe set does not move)."""
+
+    @property
+    def barriers(self) -> tuple: ...
+
+
+class SensesAgents(Protocol):
+    """``x_min``: the lateral distance (m) below which an agent of ``safety.agents`` is risky (§4.5.2)."""
+
+    @property
+    def x_min(self) -> float: ...
+
+
+class MeasuresAgents(Protocol):
+    """``measurement_error_bounds``: ``(N,)`` known bounds (m) of each agent's measurement error (5.14)."""
+
+    @property
+    def measurement_error_bounds(self) -> np.ndarray: ...
+
+
+class HasCost(Protocol):
+    """``cost``: the :class:`QuadraticCost` the env's reward integrates."""
+
+    @property
+    def cost(self) -> QuadraticCost: ...
+
+
+CONTRACT: dict = {
+    "safety": (HasSafety, "the barriers and the true state of the current step, a SafetySpec"),
+    "model": (HasModel, "the known plant, a LinearModel"),
+    "model_prior": (HasModelPrior, "a guess of the plant and its error bound, a ModelPrior"),
+    "dt": (HasStepPeriod, "the step period in seconds"),
+    "barriers": (HasStaticBarriers, "the barriers, readable before reset"),
+    "x_min": (SensesAgents, "the lateral distance below which a sensed agent is risky, in m"),
+    "measurement_error_bounds": (MeasuresAgents, "each agent's measurement error bound, in m"),
+    "cost": (HasCost, "the quadratic running cost of the reward, a QuadraticCost"),
+}
+"""The attributes an env may offer a shield or an agent: name -> (protocol, meaning)."""
+
+
+class EnvContractError(TypeError):
+    """An env (with its wrappers) lacks an attribute of :data:`CONTRACT` that a shield or an agent reads."""
+
+
+def _defines(layer: Any, name: str) -> bool:
+    return name in vars(layer) or hasattr(type(layer), name)
+
+
+def contract_provider(env: Any, name: str, reader: str) -> Any:
+    """The outermost layer of ``env``'s wrapper stack that defines contract attribute ``name``.
+
+    ``reader`` names the shield or agent for the error. Raises :class:`EnvContractError` when no layer does.
+
+    Example:
+        >>> import gymnasium as gym, safe_envs
+        >>> env = gym.make("LinearExploration-v0")
+        >>> contract_provider(env, "model", "CBFShield") is env.unwrapped
+        True
+    """
+    if name not in CONTRACT:
+        raise KeyError(f"{name!r} is not an attribute of the env contract; known: {sorted(CONTRACT)}")
+    layer = env
+    while True:
+        if _defines(layer, name):
+            return layer
+        inner = vars(layer).get("env")
+        if inner is None or inner is layer:
+            break
+        layer = inner
+    base = getattr(env, "unwrapped", env)
+    raise EnvContractError(
+        f"{reader}: {type(base).__name__} has no .{name} ({CONTRACT[name][1]}); see safe_envs.spec"
+    )
+
+
+def read_contract(env: Any, name: str, reader: str, required: bool = True) -> Any:
+    """The value of contract attribute ``name`` (see :func:`contract_provider`).
+
+    With ``required`` a missing attribute or a ``None`` value raises :class:`EnvContractError`; without it
+    both give ``None``, for a caller that raises its own, more specific error.
+    """
+    base = getattr(env, "unwrapped", env)
+    try:
+        value = getattr(contract_provider(env, name, reader), name)
+    except (EnvContractError, AttributeError) as error:  # absent, or a property that says it is absent
+        if not required:
+            return None
+        raise EnvContractError(f"{reader}: {type(base).__name__} has no .{name} ({CONTRACT[name][1]}): "
+                               f"{error}") from error
+    if value is None and required:
+        raise EnvContractError(f"{reader}: {type(base).__name__}.{name} is None ({CONTRACT[name][1]})")
+    return value
+
+
+def has_contract(env: Any, name: str) -> bool:
+    """Whether some layer of ``env`` defines ``name`` (without evaluating it)."""
+    try:
+        contract_provider(env, name, "")
+    except EnvContractError:
+        return False
+    return True

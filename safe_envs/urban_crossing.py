@@ -51,7 +51,7 @@ import numpy as np
 
 from safe_envs.base import QuadraticStepCost, SafeEnv, positive
 from safe_envs.canvas import BLUE, DARK, GREY, ORANGE, RED, WHITE, Canvas
-from safe_envs.spec import AffineBarrier, ExternalAgent, LinearModel, SafetySpec
+from safe_envs.spec import AffineBarrier, ExternalAgent, LinearModel, QuadraticCost, SafetySpec
 
 __all__ = ["UrbanCrossingParams", "UrbanCrossingEnv", "agent_441_velocity"]
 
@@ -144,10 +144,9 @@ class UrbanCrossingEnv(SafeEnv):
         super().__init__(dt=dt, terminate_on_violation=terminate_on_violation, render_mode=render_mode)
         self.params = p = UrbanCrossingParams(**params)
         self.model = LinearModel(A=np.array([[0.0, 1.0], [0.0, 0.0]]), B=np.array([[0.0], [1.0]]), dt=self.dt)
-        self._cost = QuadraticStepCost(
-            self.model.A, self.model.B, self.model.E, p.Q * np.eye(2), np.array([[p.R]]), self.dt
-        )
         self.goal = np.zeros(2)
+        self.cost = QuadraticCost(Q=p.Q * np.eye(2), R=np.array([[p.R]]), goal=self.goal)
+        self._cost = QuadraticStepCost(self.model.A, self.model.B, self.model.E, self.cost.Q, self.cost.R, self.dt)
         self.x_min = p.lane_width
         self.has_vehicle_2 = p.scenario != 3
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(17,), dtype=np.float32)

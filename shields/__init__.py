@@ -10,30 +10,41 @@
   sub-envs in one vectorized call (:class:`BatchCBFFilter`).
 * :class:`BarrierCost` -- the barrier-augmented reward of chapter 2, (2.10).
 * :class:`ShieldLoggerCallback` -- logs interventions, infeasibility and violations to SB3's logger.
+
+Every shield is :class:`ShieldWrapper` around an :class:`ActionFilter` (:mod:`shields.base`) and reports a
+:class:`ShieldReport` in ``info["shield"]``; what each reads of an env is declared in :mod:`safe_envs.spec`.
 """
 
 from shields.arcbf import ARCBFFilter, ARCBFShield
 from shields.barrier_cost import BarrierCost, barrier_cost
-from shields.cbf import CBFFilter, CBFShield, ShieldWrapper, relative_degree
+from shields.base import REPORT_KEYS, ActionFilter, ShieldReport, ShieldWrapper
+from shields.cbf import CBFFilter, CBFShield
 from shields.identifier import ExperienceReplayIdentifier
-from shields.infogap import InfoGapCBFShield
-from shields.lzcbf import LZCBFShield, SafetyAwareIdentifier
+from shields.infogap import InfoGapCBFShield, InfoGapFilter
+from shields.lzcbf import LZCBFFilter, LZCBFShield, SafetyAwareIdentifier
 from shields.qp import ProjectionQP
+from shields.rows import CBFRows, relative_degree
 from shields.vec_cbf import BatchCBFFilter, VectorCBFShield
 
 __all__ = [
+    "REPORT_KEYS",
     "ARCBFFilter",
+    "ActionFilter",
     "ARCBFShield",
     "BarrierCost",
     "BatchCBFFilter",
     "CBFFilter",
+    "CBFRows",
     "CBFShield",
     "ExperienceReplayIdentifier",
     "InfoGapCBFShield",
+    "InfoGapFilter",
+    "LZCBFFilter",
     "LZCBFShield",
     "ProjectionQP",
     "SafetyAwareIdentifier",
     "ShieldLoggerCallback",
+    "ShieldReport",
     "ShieldWrapper",
     "VecCBFShield",
     "VectorCBFShield",

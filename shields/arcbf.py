@@ -56,7 +56,10 @@ import numpy as np
 import scipy.linalg
 from gymnasium.utils import RecordConstructorArgs
 
-from shields.cbf import ShieldWrapper, barrier_gain, shield_report, validate_alpha
+from safe_envs.spec import SafetySpec, read_contract
+from safe_envs.validation import require_positive
+from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
+from shields.gains import barrier_gain, validate_alpha
 from shields.identifier import ExperienceReplayIdentifier
 from shields.qp import DAQP_PRIMAL_TOL, FEASIBILITY_TOL
 
@@ -71,21 +74,33 @@ LIFT_WEIGHT = 1e-9
 def robust_interval(a: float, b: float, r: float):
     """``{u : a u - b |u| >= r}`` (``b >= 0``) as ``(lo, hi)``, or ``None`` when empty.
 
-    ``a u - b |u|`` is concave and zero at 0 with slopes ``a + b`` left and ``a - b`` right of it.
+    ``a u - b |u|`` is concave and zero at 0 with slopes ``a + b`` left and ``a - b`` right of it. A finite
+    end ``r / slope`` is computed with the slope made smaller in magnitude by ``8 eps (|a| + b)``, so that the
+    interval is exact to rounding: evaluated in floats, ``a u - b |u|`` has an error of about
+    ``|u| eps (|a| + b)``, which near a nearly flat slope (``|u|`` large) exceeds the row's tolerance; the
+    shrunk slope keeps the end inside by more than that error. A slope within that amount of zero cannot
+    reach ``r > 0`` reliably, and the interval is empty.
     """
+    tiny = 8.0 * _EPS * (abs(a) + b)
+    right, left = a - b, a + b
     if r <= 0.0:
-        hi = math.inf if a - b >= 0.0 else r / (a - b)
-        lo = -math.inf if a + b <= 0.0 else r / (a + b)
+        hi = math.inf if right >= 0.0 else r / (right - tiny)
+        lo = -math.inf if left <= 0.0 else r / (left + tiny)
         return lo, hi
-    if a - b > 0.0:
-        return r / (a - b), math.inf
-    if a + b < 0.0:
-        return -math.inf, r / (a + b)
+    if right > tiny:
+        return r / (right - tiny), math.inf
+    if left < -tiny:
+        return -math.inf, r / (left + tiny)
     return None
 
 
+_EPS = float(np.finfo(np.float64).eps)
+
+
 class ARCBFFilter:
-    """The AR-CBF QP as a plain object: ``certify(state, action, barriers) -> (safe_action, report)``.
+    """The AR-CBF QP as a plain object: ``certify(state, action, spec) -> (safe_action, report)``.
+
+    ``observe(state, action, next_spec)`` feeds the identifier the transition (unless ``learn`` is false).
 
     Args:
         identifier: the model learner (its ``W`` and ``bound`` are read at every call).
@@ -99,18 +114,21 @@ class ARCBFFilter:
         slack_weight: weight of the slack when the AR-CBF rows are infeasible.
         backup_action: applied when even the slack QP fails (default zeros).
         action_dtype: dtype the action is executed in (rows are tightened by two of its ulps).
+        learn: update the identifier from every observed step; ``False`` freezes the model.
     """
+
+    learns = True
 
     def __init__(self, identifier: ExperienceReplayIdentifier, low, high, alpha=None, bound: str = "data",
                  schedule_rate: float = 0.5, clf: bool = False, clf_weight: float = 10.0, Q=None, R=None,
-                 slack_weight: float = 1e6, backup_action=None, action_dtype=np.float32):
+                 slack_weight: float = 1e6, backup_action=None, action_dtype=np.float32, learn: bool = True):
         if bound not in BOUNDS:
             raise ValueError(f"ARCBFShield: bound must be one of {BOUNDS}, got {bound!r}")
         for name, value in (("schedule_rate", schedule_rate), ("clf_weight", clf_weight),
                             ("slack_weight", slack_weight)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"ARCBFShield: {name} must be a finite number > 0, got {value!r}")
+            require_positive("ARCBFShield", name, value)
         validate_alpha(alpha)
+        self.learn = bool(learn)
         self.identifier = identifier
         n, m = identifier.n, identifier.m
         self.low = np.asarray(low, dtype=np.float64).reshape(-1)
@@ -128,13 +146,21 @@ class ARCBFFilter:
         if self.Q.shape != (n, n) or self.R.shape != (m, m):
             raise ValueError(f"ARCBFShield: need Q ({n}, {n}) and R ({m}, {m}), got {self.Q.shape}, {self.R.shape}")
         self.action_dtype = np.dtype(action_dtype)
-        eps = float(np.finfo(self.action_dtype).eps) if self.action_dtype.kind == "f" else 0.0
-        self._ulp = 2.0 * eps * float(max(np.max(np.abs(self.low)), np.max(np.abs(self.high)), 1.0))
+        self._ulp = float_margin(self.action_dtype, self.low, self.high)
         self._lambda_q = float(np.min(np.linalg.eigvalsh(self.Q)))
         self._rows_cache: dict = {}
 
     def reset(self) -> None:
-        """Nothing is warm-started; kept for the shield interface."""
+        """A new episode: the identifier's filters restart (its stack and estimate are kept)."""
+        self.identifier.restart()
+
+    def observe(self, state: np.ndarray, action: np.ndarray, next_spec: SafetySpec) -> None:
+        """One transition for the identifier (skipped when ``learn`` is false or the next state is not finite)."""
+        if not self.learn:
+            return
+        x_next = next_spec.state
+        if np.all(np.isfinite(x_next)):
+            self.identifier.update(state, action, x_next)
 
     # ------------------------------------------------------------------ the rows
     def model_set(self):
@@ -223,9 +249,10 @@ class ARCBFFilter:
         return bool(np.all(self.residuals(u, a, b_t, r) >= -FEASIBILITY_TOL * (1.0 + np.abs(r))))
 
     # ------------------------------------------------------------------ the filter
-    def certify(self, state: np.ndarray, action: np.ndarray, barriers):
+    def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest to ``action`` under the AR-CBF rows (and the CLF row), and a report."""
         start = time.perf_counter()
+        barriers = spec.barriers
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
         a, b_t, r = self.rows(state, barriers)
         clf = self.clf_row(state) if self.clf else None
@@ -237,13 +264,12 @@ class ARCBFFilter:
             u, rho, solver = self._solve(u_nom, a, b_t, tight, clf)
             if u is None or not self._ok(u, a, b_t, r):
                 u, solver = self._least_violating(u_nom, a, b_t, tight), "slack"
-        u_exec = np.clip(u.astype(self.action_dtype), self.low.astype(self.action_dtype),
-                         self.high.astype(self.action_dtype))
+        u_exec = execute(u, self.low, self.high, self.action_dtype)
         u_safe = u_exec.astype(np.float64)
         residual = float(np.min(self.residuals(u_safe, a, b_t, r))) if len(r) else math.inf
-        report = shield_report(u_nom, u_safe, self._ok(u_safe, a, b_t, r), start, solver, residual)
+        report = make_report(u_nom, u_safe, self._ok(u_safe, a, b_t, r), start, solver, residual)
         report["clf_relaxation"], report["bound"] = float(rho), self.bound
-        report.update(self.identifier.report())
+        report.update(self.identifier.report())  # type: ignore[typeddict-item]
         report["error_bound"] = float(np.linalg.norm(self.element_bound()))
         return u_exec, report
 
@@ -316,7 +342,9 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
     """Wrap an env of an *unknown* linear plant in the AR-CBF safety filter, learning the plant as it goes.
 
     Args:
-        env: the env (``.safety`` with affine barriers and the true state; ``dt``). ``.model`` is never read.
+        env: the env. Reads: ``model_prior`` (unless ``A0``, ``B0`` and ``prior_bound`` are all given) and
+            ``dt`` at construction, ``safety`` (affine barriers, true state) every step, the action space.
+            ``.model`` is never read.
         A0, B0, prior_bound: initial guess and element-wise bound on its error (module docstring); default
             ``env.unwrapped.model_prior`` (``LinearExploration-v0``: Table 3.1's bounds around a documented
             guess). Safety from the first step holds when the prior bound is true.
@@ -348,20 +376,18 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
             stack_size=stack_size, learn=learn, intervention_penalty=intervention_penalty,
             slack_weight=slack_weight, backup_action=backup_action,
         )
-        ShieldWrapper.__init__(self, env, intervention_penalty)
-        base = env.unwrapped
+        name = type(self).__name__
+        ShieldWrapper.check_env(env, name)
         if A0 is None or B0 is None or prior_bound is None:
-            prior = getattr(base, "model_prior", None)
+            prior = read_contract(env, "model_prior", name, required=False)
             if prior is None:
                 raise TypeError(
-                    f"ARCBFShield: {type(base).__name__} offers no model_prior; pass A0, B0 and prior_bound"
+                    f"ARCBFShield: {type(env.unwrapped).__name__} offers no model_prior; pass A0, B0 and prior_bound"
                 )
             A0 = prior.A if A0 is None else A0
             B0 = prior.B if B0 is None else B0
             prior_bound = prior.bound if prior_bound is None else prior_bound
-        dt = getattr(base, "dt", None)
-        if dt is None:
-            raise TypeError(f"ARCBFShield: {type(base).__name__} has no dt")
+        dt = read_contract(env, "dt", name)
         self.identifier = ExperienceReplayIdentifier(A0, B0, dt=float(dt), prior_bound=prior_bound, beta=beta,
                                                      beta_psi1=beta_psi1, beta_psi2=beta_psi2,
                                                      stack_size=stack_size)
@@ -369,18 +395,17 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         if int(np.prod(space.shape)) != self.identifier.m:
             raise ValueError(f"ARCBFShield: the action space has {int(np.prod(space.shape))} inputs, "
                              f"B0 has {self.identifier.m} columns")
-        self.filter = ARCBFFilter(self.identifier, space.low, space.high, alpha=alpha, bound=bound,
-                                  schedule_rate=schedule_rate, clf=clf, clf_weight=clf_weight, Q=Q, R=R,
-                                  slack_weight=slack_weight, backup_action=backup_action, action_dtype=space.dtype)
-        self.learn = bool(learn)
+        filter = ARCBFFilter(self.identifier, space.low, space.high, alpha=alpha, bound=bound,
+                             schedule_rate=schedule_rate, clf=clf, clf_weight=clf_weight, Q=Q, R=R,
+                             slack_weight=slack_weight, backup_action=backup_action, action_dtype=space.dtype,
+                             learn=learn)
+        ShieldWrapper.__init__(self, env, filter, intervention_penalty)
 
-    def reset(self, *, seed=None, options=None):
-        self.identifier.restart()
-        return super().reset(seed=seed, options=options)
+    @property
+    def learn(self) -> bool:
+        """Whether the identifier learns from every step (``False`` freezes the model)."""
+        return self.filter.learn
 
-    def _after_step(self, u_safe: np.ndarray, report: dict, info: dict) -> None:
-        if not self.learn:
-            return
-        x_next = self.env.unwrapped.safety.state
-        if np.all(np.isfinite(x_next)):
-            self.identifier.update(self._state_before, u_safe, x_next)
+    @learn.setter
+    def learn(self, value: bool) -> None:
+        self.filter.learn = bool(value)

@@ -28,6 +28,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
+from safe_envs.spec import read_contract
+
 __all__ = ["BarrierCost", "barrier_cost"]
 
 
@@ -47,7 +49,8 @@ class BarrierCost(gym.Wrapper, RecordConstructorArgs):
     """Reward wrapper ``r - dt * sum_i B_gamma_i(h_i)`` over the env's barriers ``info["h"]`` (2.10).
 
     Args:
-        env: an env reporting ``info["h"]`` (every env of :mod:`safe_envs`).
+        env: an env reporting ``info["h"]`` (every env of :mod:`safe_envs`) with a step period ``dt``
+            (read at construction; an env without one is an error, :class:`~safe_envs.spec.EnvContractError`).
         gamma: one ``gamma > 0`` for every barrier or one per barrier (Table 2.1: ``(0.95, 2)``).
         cap: value of ``B_gamma`` at ``h <= 0`` (finite, so no agent ever sees inf).
 
@@ -65,7 +68,7 @@ class BarrierCost(gym.Wrapper, RecordConstructorArgs):
             raise ValueError(f"BarrierCost: cap must be a finite number > 0, got {cap!r}")
         self.gamma = gamma_array
         self.cap = float(cap)
-        self.dt = float(getattr(env.unwrapped, "dt", 1.0))
+        self.dt = float(read_contract(env, "dt", "BarrierCost"))
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)

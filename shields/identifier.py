@@ -60,6 +60,8 @@ from typing import Optional
 
 import numpy as np
 
+from safe_envs.validation import require_positive
+
 from shields.replay import best_swap, exact_step, filter_weights
 
 __all__ = ["ExperienceReplayIdentifier", "IdentifierSample"]
@@ -109,8 +111,7 @@ class ExperienceReplayIdentifier:
             raise ValueError(f"ExperienceReplayIdentifier: need A0 (n, n), B0 (n, m); got {A0.shape}, {B0.shape}")
         m = B0.shape[1]
         for name, value in (("dt", dt), ("beta", beta), ("beta_psi1", beta_psi1), ("beta_psi2", beta_psi2)):
-            if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"ExperienceReplayIdentifier: {name} must be a finite number > 0, got {value!r}")
+            require_positive("ExperienceReplayIdentifier", name, value)
         try:
             prior = np.broadcast_to(np.asarray(prior_bound, dtype=np.float64), (n, n + m)).copy()
         except ValueError as error:

@@ -52,7 +52,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
-from shields.cbf import ShieldWrapper, shield_report
+from safe_envs.spec import SafetySpec, read_contract
+from safe_envs.validation import is_positive, require_positive
+from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
 from shields.qp import FEASIBILITY_TOL, ProjectionQP
 
 __all__ = ["ALLOCATIONS", "InfoGapCBFShield", "InfoGapFilter", "share", "steady_dip"]
@@ -95,7 +97,10 @@ def steady_dip(alpha_ij: float, dt: float, errors, allocation: str = "info-gap")
 
 
 class InfoGapFilter:
-    """The per-agent QPs as a plain object: ``certify(measurements, confidence, action) -> (u, report)``.
+    """The per-agent QPs as a plain object: ``certify(state, action, spec) -> (u, report)``.
+
+    It reads only ``spec.measurements`` (:class:`~safe_envs.spec.RelativeMeasurements`: each agent's own
+    noisy measurements and confidence); ``state``, the true positions, is never read.
 
     Args:
         n_agents, dim: number of agents and the dimension of each one's position (2 in the plane).
@@ -111,14 +116,15 @@ class InfoGapFilter:
         action_dtype: dtype the action is executed in.
     """
 
+    learns = False
+
     def __init__(self, n_agents: int, dim: int, safe_distance: float, dt: float, low, high, alpha: float = 1.0,
                  allocation: str = "info-gap", sensing_radius: Optional[float] = None, error_bounds=None,
                  slack_weight: float = 1e6, backup_action=None, action_dtype=np.float32):
         if allocation not in ALLOCATIONS:
             raise ValueError(f"InfoGapCBFShield: allocation must be one of {ALLOCATIONS}, got {allocation!r}")
         for name, value in (("safe_distance", safe_distance), ("dt", dt), ("alpha", alpha)):
-            if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"InfoGapCBFShield: {name} must be a finite number > 0, got {value!r}")
+            require_positive("InfoGapCBFShield", name, value)
         self.n, self.dim = int(n_agents), int(dim)
         self.low = np.asarray(low, dtype=np.float64).reshape(self.n, self.dim)
         self.high = np.asarray(high, dtype=np.float64).reshape(self.n, self.dim)
@@ -126,7 +132,7 @@ class InfoGapFilter:
         self.allocation = allocation
         closing = 2.0 * float(np.max(np.linalg.norm(np.maximum(np.abs(self.low), np.abs(self.high)), axis=1))) * dt
         if sensing_radius is not None:
-            if not (math.isfinite(sensing_radius) and sensing_radius > self.safe_distance + closing):
+            if not (is_positive(sensing_radius) and sensing_radius > self.safe_distance + closing):
                 raise ValueError(
                     f"InfoGapCBFShield: sensing_radius must exceed D_s + {closing:.3g} m (one step of closing), "
                     f"got {sensing_radius!r}")
@@ -140,8 +146,7 @@ class InfoGapFilter:
         self.qps = [ProjectionQP(self.low[i], self.high[i], slack_weight=slack_weight,
                                  backup_action=None if backup is None else backup[i]) for i in range(self.n)]
         self.action_dtype = np.dtype(action_dtype)
-        eps = float(np.finfo(self.action_dtype).eps) if self.action_dtype.kind == "f" else 0.0
-        self._ulp = 2.0 * eps * float(max(np.max(np.abs(self.low)), np.max(np.abs(self.high)), 1.0))
+        self._ulp = float_margin(self.action_dtype, self.low, self.high)
         self._gamma = -math.expm1(-self.alpha * self.dt)  # 1 - exp(-alpha_ij dt)
         self.reset()
 
@@ -205,11 +210,19 @@ class InfoGapFilter:
             table[j].append((i, a_j))
         return table
 
-    def certify(self, measurements: np.ndarray, confidence: np.ndarray, action: np.ndarray):
-        """Every agent's safe velocity from its own QP; ``action`` is the joint nominal ``(n * dim,)``."""
+    def observe(self, state, action: np.ndarray, next_spec: SafetySpec) -> None:
+        """Nothing to learn: the shares follow the confidences of each step's measurements."""
+
+    def certify(self, state, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
+        """Every agent's safe velocity from its own QP; ``action`` is the joint nominal ``(n * dim,)``.
+
+        ``spec.measurements`` holds the agents' measurements; ``state`` is not read.
+        """
         start = time.perf_counter()
-        measurements = np.asarray(measurements, dtype=np.float64)
-        confidence = np.asarray(confidence, dtype=np.float64).reshape(-1)
+        if spec.measurements is None:
+            raise ValueError("InfoGapCBFShield: the safety spec carries no measurements (SafetySpec.measurements)")
+        measurements = np.asarray(spec.measurements.relative, dtype=np.float64)
+        confidence = np.asarray(spec.measurements.confidence, dtype=np.float64).reshape(-1)
         if measurements.shape != (self.n, self.n, self.dim) or confidence.shape != (self.n,):
             raise ValueError(f"InfoGapCBFShield: need measurements ({self.n}, {self.n}, {self.dim}) and "
                              f"confidences ({self.n},), got {measurements.shape} and {confidence.shape}")
@@ -228,8 +241,7 @@ class InfoGapFilter:
                 continue
             G, b, others = self.rows(agent, measurements, table[agent])
             u, status = qp.solve(u_nom[agent], G, b + self._ulp * np.abs(G).sum(axis=1))
-            executed = np.clip(u.astype(self.action_dtype), qp.low.astype(self.action_dtype),
-                               qp.high.astype(self.action_dtype)).astype(np.float64)
+            executed = execute(u, qp.low, qp.high, self.action_dtype).astype(np.float64)
             residual = G @ executed - b if len(b) else np.zeros(0)
             ok = status.feasible and bool(np.all(residual >= -FEASIBILITY_TOL * (1.0 + np.abs(b))))
             feasible &= ok
@@ -239,7 +251,7 @@ class InfoGapFilter:
                 slacks[(agent, other)] = float(slack) * self.dt  # in units of h: n'u dt + gamma_i h
             u_safe[agent] = executed
         flat_nominal, flat_safe = u_nom.reshape(-1), u_safe.reshape(-1)
-        report = shield_report(flat_nominal, flat_safe, feasible, start, "per-agent", worst)
+        report = make_report(flat_nominal, flat_safe, feasible, start, "per-agent", worst)
         report["renegotiations"] = self.renegotiations
         report["neighbour_pairs"] = len(pairs)
         report["horizon"] = self.horizon(pairs, slacks, confidence)
@@ -263,17 +275,19 @@ class InfoGapFilter:
 class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
     """Wrap a multi-agent env in the info-gap distributed CBF (see module docstring).
 
-    The env must put in ``info`` (at reset and every step) ``"relative_measurements"`` ``(N, N, d)`` (entry
-    ``[i, j]`` is agent ``i``'s measurement of ``p_i - p_j``) and ``"confidence"`` ``(N,)`` (``1/phi_i``); its
-    action is the agents' velocities ``(N d,)`` (single integrators (5.6)) and ``.safety`` lists its distance
-    barriers, from which ``D_s`` and ``alpha_ij`` are read. ``MultiRobotSwap-v0`` does all of this.
+    The env's action is the agents' velocities ``(N d,)`` (single integrators (5.6)). Reads of the env:
+    ``barriers`` (its pairwise :class:`~safe_envs.spec.DistanceBarrier`, before reset: ``D_s`` and
+    ``alpha_ij``), ``dt``, ``measurement_error_bounds`` (``"worst-case"`` only, unless ``error_bounds`` is
+    given), at construction; ``safety.measurements`` (each agent's own noisy relative measurements and
+    confidence, :class:`~safe_envs.spec.RelativeMeasurements`) every step; the action space.
+    ``MultiRobotSwap-v0`` provides all of these.
 
     Args:
         env: the multi-agent env.
         allocation: ``"info-gap"`` (5.27, default), ``"equal"`` or ``"worst-case"``.
         alpha: ``alpha_ij`` (1/s); default the barriers' own (1 for ``MultiRobotSwap-v0``).
         sensing_radius: neighbour radius (m), default all agents.
-        error_bounds: the known error bounds of ``"worst-case"``; default ``info["measurement_errors"]``.
+        error_bounds: the known error bounds of ``"worst-case"``; default the env's ``measurement_error_bounds``.
         intervention_penalty, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
 
     ``info["shield"]`` has :class:`~shields.CBFShield`'s keys (``feasible``: every agent's QP verified) plus
@@ -287,11 +301,13 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
         RecordConstructorArgs.__init__(self, allocation=allocation, alpha=alpha, sensing_radius=sensing_radius,
                                        error_bounds=error_bounds, intervention_penalty=intervention_penalty,
                                        slack_weight=slack_weight, backup_action=backup_action)
-        ShieldWrapper.__init__(self, env, intervention_penalty)
-        base = env.unwrapped
-        barriers = [b for b in self._spec_barriers(base) if hasattr(b, "distance")]
+        name = type(self).__name__
+        ShieldWrapper.check_env(env, name)
+        base_name = type(env.unwrapped).__name__
+        static = read_contract(env, "barriers", name, required=False) or ()
+        barriers = [b for b in static if hasattr(b, "distance")]
         if not barriers:
-            raise TypeError(f"InfoGapCBFShield: {type(base).__name__} has no distance barriers in .safety")
+            raise TypeError(f"InfoGapCBFShield: {base_name} has no distance barriers in .barriers")
         distances = {float(b.distance) for b in barriers}
         if len(distances) != 1:
             raise ValueError(f"InfoGapCBFShield: the distance barriers disagree on D_s: {sorted(distances)}")
@@ -302,42 +318,12 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
         if alpha is None:
             alpha = float(barriers[0].alpha) if barriers[0].alpha is not None else 1.0
         if allocation == "worst-case" and error_bounds is None:
-            params = getattr(base, "params", None)
-            error_bounds = getattr(params, "errors", None)
+            error_bounds = read_contract(env, "measurement_error_bounds", name, required=False)
             if error_bounds is None:
                 raise TypeError("InfoGapCBFShield: allocation='worst-case' needs error_bounds")
         space = env.action_space
-        self.filter = InfoGapFilter(size // dim, dim, distances.pop(), float(base.dt), space.low, space.high,
-                                    alpha=alpha, allocation=allocation, sensing_radius=sensing_radius,
-                                    error_bounds=error_bounds, slack_weight=slack_weight,
-                                    backup_action=backup_action, action_dtype=space.dtype)
-        self._last_info: Optional[dict] = None
-
-    @staticmethod
-    def _spec_barriers(base):
-        spec_type = type(base)
-        if isinstance(getattr(spec_type, "safety", None), property):
-            try:
-                return base.safety.barriers
-            except RuntimeError:  # defined after reset: build one to read the barriers
-                return getattr(base, "_barriers", ())
-        return base.safety.barriers
-
-    def certify(self, state=None, action=None, barriers=None):
-        """Filter the joint ``action`` with the measurements of the last step (``state``, ``barriers`` unused)."""
-        if self._last_info is None:
-            raise RuntimeError("InfoGapCBFShield: reset() the env before certifying")
-        info = self._last_info
-        return self.filter.certify(info["relative_measurements"], info["confidence"], self._validated(action))
-
-    def reset(self, *, seed=None, options=None):
-        self.filter.reset()
-        obs, info = self.env.reset(seed=seed, options=options)
-        self._last_info = info
-        return obs, info
-
-    def _certify_step(self, action):
-        return self.certify(action=action)
-
-    def _after_step(self, u_safe: np.ndarray, report: dict, info: dict) -> None:
-        self._last_info = info
+        filter = InfoGapFilter(size // dim, dim, distances.pop(), float(read_contract(env, "dt", name)),
+                               space.low, space.high, alpha=alpha, allocation=allocation,
+                               sensing_radius=sensing_radius, error_bounds=error_bounds,
+                               slack_weight=slack_weight, backup_action=backup_action, action_dtype=space.dtype)
+        ShieldWrapper.__init__(self, env, filter, intervention_penalty)

@@ -62,12 +62,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
-from safe_envs.spec import LinearModel
-from shields.cbf import ShieldWrapper, shield_report
-from shields.qp import ProjectionQP, satisfies
+from safe_envs.spec import LinearModel, SafetySpec, read_contract
+from safe_envs.validation import is_positive, require_positive
+from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
+from shields.qp import ProjectionQP
 from shields.replay import best_swap, exact_step, filter_weights
 
-__all__ = ["LZCBFShield", "MISS_WINDOW", "SafetyAwareIdentifier", "polynomial_basis"]
+__all__ = ["LZCBFFilter", "LZCBFShield", "MISS_WINDOW", "SafetyAwareIdentifier", "polynomial_basis"]
 
 MISS_WINDOW = 20
 """Steps over which the largest one-step over-prediction of an agent is kept as the row's margin."""
@@ -103,8 +104,7 @@ class SafetyAwareIdentifier:
                  stack_size: int = 20):
         W0 = np.atleast_2d(np.asarray(W0, dtype=np.float64))
         for name, value in (("dt", dt), ("a", a), ("learning_rate", learning_rate)):
-            if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"SafetyAwareIdentifier: {name} must be a finite number > 0, got {value!r}")
+            require_positive("SafetyAwareIdentifier", name, value)
         if not np.all(np.isfinite(W0)):
             raise ValueError(f"SafetyAwareIdentifier: W0 must be finite, got {W0.tolist()}")
         if int(stack_size) < 1:
@@ -218,59 +218,55 @@ class SafetyAwareIdentifier:
         return int(np.linalg.matrix_rank(Z)) == self.o
 
 
-class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
-    """Wrap an env with sensed external agents in the L-ZCBF safety filter (module docstring).
+class LZCBFFilter:
+    """The L-ZCBF of (4.14) with Algorithm 3's bookkeeping as a plain object (module docstring).
+
+    ``certify(state, action, spec)`` reads the ego ``state`` and ``spec.agents`` (the sensed
+    :class:`~safe_envs.spec.ExternalAgent`); ``observe(state, action, next_spec)`` feeds every identifier its
+    agent's next sensed coordinate (Algorithm 3, line 18).
 
     Args:
-        env: the env (``.model`` the ego's :class:`~safe_envs.spec.LinearModel`, ``.safety.agents`` the sensed agents).
-        W0: initial identifier weights: a number for every agent or a dict by agent id (Table 4.1: vehicle 2
-            -0.2, vehicle 3 0.1); default 0.
-        x_min: the lateral distance below which an agent is risky (m); default the env's ``x_min`` attribute.
-        conservative: constrain approaching agents before they are risky (Remark 4.12's conservative option).
-        alpha: class-K gain (1/s); default the agents' own.
-        a, learning_rate, basis, safety_aware, replay, stack_size: each identifier's, see :class:`SafetyAwareIdentifier`.
-        intervention_penalty, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
-
-    ``info["shield"]`` has :class:`~shields.CBFShield`'s keys plus ``agents``: per constrained agent id its
-    ``W``, ``z_hat``, ``set_error`` and ``rank_ok``; and ``watched`` (ids with an identifier).
+        model: the ego's :class:`~safe_envs.spec.LinearModel`.
+        low, high: action bounds.
+        x_min: the lateral distance below which an agent is risky (m).
+        W0, conservative, alpha, a, learning_rate, basis, safety_aware, replay, stack_size: see
+            :class:`LZCBFShield`.
+        slack_weight, backup_action: as for :class:`~shields.CBFFilter`.
+        action_dtype: dtype the action is executed in.
     """
 
-    def __init__(self, env: gym.Env, W0=0.0, x_min: Optional[float] = None, conservative: bool = True,
+    learns = True
+
+    def __init__(self, model: LinearModel, low, high, x_min: float, W0=0.0, conservative: bool = True,
                  alpha: Optional[float] = None, a: float = 0.7, learning_rate: float = 0.01,
                  basis: Callable = polynomial_basis, safety_aware: bool = True, replay: bool = True,
-                 stack_size: int = 20, intervention_penalty: float = 0.0, slack_weight: float = 1e6,
-                 backup_action=None):
-        RecordConstructorArgs.__init__(self, W0=W0, x_min=x_min, conservative=conservative, alpha=alpha, a=a,
-                                       learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
-                                       replay=replay, stack_size=stack_size,
-                                       intervention_penalty=intervention_penalty, slack_weight=slack_weight,
-                                       backup_action=backup_action)
-        ShieldWrapper.__init__(self, env, intervention_penalty)
-        base = env.unwrapped
-        model = getattr(base, "model", None)
+                 stack_size: int = 20, slack_weight: float = 1e6, backup_action=None, action_dtype=np.float32):
         if not isinstance(model, LinearModel):
             raise TypeError(f"LZCBFShield needs the ego's safe_envs.spec.LinearModel as the env's model, "
                             f"got {type(model).__name__}")
-        x_min = getattr(base, "x_min", None) if x_min is None else x_min
-        if x_min is None or not (math.isfinite(x_min) and x_min > 0):
+        if not is_positive(x_min):
             raise ValueError(f"LZCBFShield: x_min must be a lateral distance > 0 (m), got {x_min!r}")
-        if alpha is not None and not (math.isfinite(alpha) and alpha > 0):
+        if alpha is not None and not is_positive(alpha):
             raise ValueError(f"LZCBFShield: alpha must be > 0 (1/s), got {alpha!r}")
         self.model, self.x_min, self.conservative, self.alpha = model, float(x_min), bool(conservative), alpha
         self._W0 = W0
         self._identifier_kwargs = dict(a=a, learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
                                        replay=replay, stack_size=stack_size)
-        space = env.action_space
-        self.qp = ProjectionQP(space.low.reshape(-1).astype(np.float64), space.high.reshape(-1).astype(np.float64),
-                               slack_weight=slack_weight,
+        low = np.asarray(low, dtype=np.float64).reshape(-1)
+        high = np.asarray(high, dtype=np.float64).reshape(-1)
+        self.qp = ProjectionQP(low, high, slack_weight=slack_weight,
                                backup_action=None if backup_action is None else np.asarray(backup_action).reshape(-1))
-        self.action_dtype = np.dtype(space.dtype)
-        eps = float(np.finfo(self.action_dtype).eps) if self.action_dtype.kind == "f" else 0.0
-        self._ulp = 2.0 * eps * float(max(np.max(np.abs(space.low)), np.max(np.abs(space.high)), 1.0))
+        self.action_dtype = np.dtype(action_dtype)
+        self._ulp = float_margin(self.action_dtype, low, high)
+        self.reset()
+
+    def reset(self) -> None:
+        """A new episode: no identifier, no remembered agent, no warm start."""
         self.identifiers: dict = {}
         self._lateral: dict = {}
         self._predictions: dict = {}  # agent id -> b z_hat^+ used in this step's row
         self._misses: dict = {}  # agent id -> the last MISS_WINDOW one-step over-predictions b (z_hat^+ - z^+) >= 0
+        self.qp.reset()
 
     # ------------------------------------------------------------------ Algorithm 3 bookkeeping
     def _initial_weight(self, agent_id):
@@ -299,11 +295,6 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
                 identifier.start(agent.z)
                 self.identifiers[agent.agent_id] = identifier
         return status
-
-    def reset(self, *, seed=None, options=None):
-        self.identifiers, self._lateral, self._predictions, self._misses = {}, {}, {}, {}
-        self.qp.reset()
-        return self.env.reset(seed=seed, options=options)
 
     # ------------------------------------------------------------------ the filter
     def rows(self, x: np.ndarray, agents, status):
@@ -336,26 +327,18 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
             return np.zeros((0, model.action_dim)), np.zeros(0), ids
         return np.array(G).reshape(len(G), -1), np.array(b), ids
 
-    def certify(self, state, action, barriers=None, agents=None):
-        """The safe action nearest to ``action`` at the ego ``state`` given the sensed ``agents``."""
+    def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
+        """The safe action nearest to ``action`` at the ego ``state`` given the agents ``spec.agents`` senses."""
         start = time.perf_counter()
-        if agents is None:
-            agents = self.env.unwrapped.safety.agents
+        agents = spec.agents
         x = np.asarray(state, dtype=np.float64)
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
         status = self._assess(agents)
         G, b, ids = self.rows(x, agents, status)
-        qp = self.qp
-        if satisfies(u_nom, G, b, qp.low, qp.high):
-            u_exec, feasible, solver = u_nom.astype(self.action_dtype), True, "none"
-        else:
-            u, result = qp.solve(u_nom, G, b + self._ulp * np.abs(G).sum(axis=1))
-            u_exec = np.clip(u.astype(self.action_dtype), qp.low.astype(self.action_dtype), qp.high.astype(self.action_dtype))
-            feasible = result.feasible and satisfies(u_exec.astype(np.float64), G, b, qp.low, qp.high)
-            solver = result.solver
+        u_exec, feasible, solver = verified_action(self.qp, u_nom, G, b, self._ulp, self.action_dtype)
         u_safe = u_exec.astype(np.float64)
         residual = float(np.min(G @ u_safe - b)) if len(b) else math.inf
-        report = shield_report(u_nom, u_safe, feasible, start, solver, residual)
+        report = make_report(u_nom, u_safe, feasible, start, solver, residual)
         report["agents"] = {
             agent_id: {"W": self.identifiers[agent_id].W.copy(), "z_hat": float(self.identifiers[agent_id].z_hat[0]),
                        "set_error": self.identifiers[agent_id].set_error, "rank_ok": self.identifiers[agent_id].rank_ok}
@@ -364,13 +347,9 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
         report["watched"] = sorted(self.identifiers, key=str)
         return u_exec, report
 
-    def _certify_step(self, action):
-        spec = self.env.unwrapped.safety
-        return self.certify(spec.state, self._validated(action), agents=spec.agents)
-
-    def _after_step(self, u_safe: np.ndarray, report: dict, info: dict) -> None:
+    def observe(self, state: np.ndarray, action: np.ndarray, next_spec: SafetySpec) -> None:
         """Feed each identifier its agent's new sensed coordinate (Algorithm 3, line 18)."""
-        agents = {agent.agent_id: agent for agent in self.env.unwrapped.safety.agents}
+        agents = {agent.agent_id: agent for agent in next_spec.agents}
         for agent_id, identifier in self.identifiers.items():
             if agent_id in agents:
                 identifier.update(agents[agent_id].z, K=[agents[agent_id].b])
@@ -381,3 +360,51 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
         for agent_id in list(self._misses):
             if agent_id not in self.identifiers:
                 del self._misses[agent_id]
+
+
+class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
+    """Wrap an env with sensed external agents in the L-ZCBF safety filter (module docstring).
+
+    Args:
+        env: the env (``.model`` the ego's :class:`~safe_envs.spec.LinearModel`, ``.safety.agents`` the sensed agents).
+        W0: initial identifier weights: a number for every agent or a dict by agent id (Table 4.1: vehicle 2
+            -0.2, vehicle 3 0.1); default 0.
+        x_min: the lateral distance below which an agent is risky (m); default the env's ``x_min``.
+        conservative: constrain approaching agents before they are risky (Remark 4.12's conservative option).
+        alpha: class-K gain (1/s); default the agents' own.
+        a, learning_rate, basis, safety_aware, replay, stack_size: each identifier's, see :class:`SafetyAwareIdentifier`.
+        intervention_penalty, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
+
+    Reads of the env: ``model`` and ``x_min`` (at construction; ``x_min`` unless given), ``safety`` (the ego
+    state and ``agents``, every step), the action space.
+
+    ``info["shield"]`` has :class:`~shields.CBFShield`'s keys plus ``agents``: per constrained agent id its
+    ``W``, ``z_hat``, ``set_error`` and ``rank_ok``; and ``watched`` (ids with an identifier).
+    """
+
+    def __init__(self, env: gym.Env, W0=0.0, x_min: Optional[float] = None, conservative: bool = True,
+                 alpha: Optional[float] = None, a: float = 0.7, learning_rate: float = 0.01,
+                 basis: Callable = polynomial_basis, safety_aware: bool = True, replay: bool = True,
+                 stack_size: int = 20, intervention_penalty: float = 0.0, slack_weight: float = 1e6,
+                 backup_action=None):
+        RecordConstructorArgs.__init__(self, W0=W0, x_min=x_min, conservative=conservative, alpha=alpha, a=a,
+                                       learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
+                                       replay=replay, stack_size=stack_size,
+                                       intervention_penalty=intervention_penalty, slack_weight=slack_weight,
+                                       backup_action=backup_action)
+        name = type(self).__name__
+        ShieldWrapper.check_env(env, name)
+        model = read_contract(env, "model", name, required=False)
+        if x_min is None:
+            x_min = read_contract(env, "x_min", name, required=False)
+        space = env.action_space
+        filter = LZCBFFilter(model, space.low, space.high, x_min, W0=W0, conservative=conservative, alpha=alpha,
+                             a=a, learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
+                             replay=replay, stack_size=stack_size, slack_weight=slack_weight,
+                             backup_action=backup_action, action_dtype=space.dtype)
+        ShieldWrapper.__init__(self, env, filter, intervention_penalty)
+
+    @property
+    def identifiers(self) -> dict:
+        """The identifiers of the agents being watched, by agent id."""
+        return self.filter.identifiers

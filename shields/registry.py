@@ -21,7 +21,7 @@ from typing import Callable
 
 import gymnasium as gym
 
-from safe_envs.spec import LinearModel
+from safe_envs.spec import LinearModel, has_contract, read_contract
 from shields.arcbf import ARCBFShield
 from shields.barrier_cost import BarrierCost
 from shields.cbf import CBFShield
@@ -35,13 +35,8 @@ class ShieldNotApplicableError(ValueError):
     """The named shield cannot protect this env (it lacks what the shield reads), or the name is unknown."""
 
 
-def _has_safety(env: gym.Env) -> bool:
-    base = env.unwrapped
-    return hasattr(type(base), "safety") or "safety" in vars(base)
-
-
 def _needs_safety(env: gym.Env) -> str | None:
-    if not _has_safety(env):
+    if not has_contract(env, "safety"):
         return f"{type(env.unwrapped).__name__} exposes no .safety (barriers); see safe_envs.spec"
     return None
 
@@ -50,7 +45,7 @@ def _needs_linear_model(env: gym.Env) -> str | None:
     missing = _needs_safety(env)
     if missing:
         return missing
-    if not isinstance(getattr(env.unwrapped, "model", None), LinearModel):
+    if not isinstance(read_contract(env, "model", "", required=False), LinearModel):
         return f"{type(env.unwrapped).__name__} has no .model of type safe_envs.spec.LinearModel"
     if not isinstance(env.action_space, gym.spaces.Box):
         return f"the action space is {env.action_space}, not a Box"
@@ -61,7 +56,7 @@ def _needs_model_prior(env: gym.Env) -> str | None:
     missing = _needs_safety(env)
     if missing:
         return missing
-    if getattr(env.unwrapped, "model_prior", None) is None:
+    if read_contract(env, "model_prior", "", required=False) is None:
         return f"{type(env.unwrapped).__name__} offers no .model_prior (a guess and error bound to learn from)"
     if not isinstance(env.action_space, gym.spaces.Box):
         return f"the action space is {env.action_space}, not a Box"
@@ -72,7 +67,7 @@ def _needs_distance_barriers(env: gym.Env) -> str | None:
     missing = _needs_safety(env)
     if missing:
         return missing
-    if not any(hasattr(b, "distance") for b in InfoGapCBFShield._spec_barriers(env.unwrapped)):
+    if not any(hasattr(b, "distance") for b in read_contract(env, "barriers", "", required=False) or ()):
         return f"{type(env.unwrapped).__name__} has no pairwise distance barriers (a multi-agent env)"
     return None
 
@@ -81,7 +76,7 @@ def _needs_sensed_agents(env: gym.Env) -> str | None:
     missing = _needs_linear_model(env)
     if missing:
         return missing
-    if getattr(env.unwrapped, "x_min", None) is None:
+    if read_contract(env, "x_min", "", required=False) is None:
         return f"{type(env.unwrapped).__name__} senses no external agents (no .x_min, no .safety.agents)"
     return None
 

@@ -4,8 +4,8 @@
 :meth:`CBFFilter.certify <shields.cbf.CBFFilter.certify>` would (tested to 1e-9 on every env; the rows come from the same
 stacked chains, so the actions differ at most by the rounding of a batched matrix product):
 
-* the constraint rows of affine barriers are built for all sub-envs in one matrix product (the chains of
-  :class:`~shields.cbf.CBFFilter` are shared); convex barriers (robot distances) are built per sub-env;
+* the constraint rows of affine barriers are built for all sub-envs in one pass (the chains of
+  :class:`~shields.rows.CBFRows` are shared); convex barriers (robot distances) are built per sub-env;
 * sub-envs whose nominal action already satisfies every row pass through unchanged (one vectorized check);
 * one input: the rows reduce to an interval per sub-env and the QP's solution is a clip -- vectorized over
   all sub-envs, with the same two-ulp tightening and the same check of the executed (rounded) action;
@@ -14,9 +14,10 @@ stacked chains, so the actions differ at most by the rounding of a batched matri
   unverified. With several inputs only the sub-envs that need a correction pay for a QP.
 
 :class:`~shields.vec_sb3.VecCBFShield` wraps an SB3 ``VecEnv`` (``DummyVecEnv`` or ``SubprocVecEnv``), :class:`VectorCBFShield`
-a ``gymnasium.vector`` env. Both read each sub-env's ``safety`` (barriers and true state) with one
-``get_attr`` call per step and put the per-env report in ``infos[i]["shield"]`` (SB3) or ``info["shield"]``
-as arrays (gymnasium). Every sub-env must share one :class:`~safe_envs.spec.LinearModel`.
+a ``gymnasium.vector`` env. Both read each sub-env's ``model`` (at construction) and ``safety`` (barriers
+and true state, one ``get_attr`` call per step), and put the report (:class:`~shields.base.ShieldReport`'s
+keys) in ``infos[i]["shield"]`` (SB3) or ``info["shield"]`` as arrays (gymnasium). Every sub-env must share
+one :class:`~safe_envs.spec.LinearModel`.
 
 Example:
     >>> from stable_baselines3.common.env_util import make_vec_env  # doctest: +SKIP
@@ -30,11 +31,14 @@ import time
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.spec import LinearModel
+from safe_envs.spec import LinearModel, SafetySpec, read_contract
+from safe_envs.validation import ActionCheck
+from shields.base import BatchShieldReport
 from shields.cbf import CBFFilter
 from shields.qp import FEASIBILITY_TOL
+from shields.rows import CBFRows
 
-__all__ = ["BatchCBFFilter", "VectorCBFShield", "batch_filter", "clip_actions"]
+__all__ = ["BatchCBFFilter", "VectorCBFShield", "batch_filter"]
 
 
 SOLVER_CODES = np.array(["none", "closed-form"], dtype=object)
@@ -58,6 +62,7 @@ class BatchCBFFilter:
         self.filter = filter
         self.low = filter.qp.low
         self.high = filter.qp.high
+        self.action_check: ActionCheck | None = None  # set by the vector wrappers
 
     def reset(self) -> None:
         self.filter.reset()
@@ -106,6 +111,7 @@ class BatchCBFFilter:
         """
         start = time.perf_counter() if start is None else start
         filter = self.filter
+        rows = filter.rows
         dtype = filter.action_dtype
         u_nom = np.asarray(actions, dtype=dtype).astype(np.float64)
         inside = np.all((u_nom >= self.low) & (u_nom <= self.high), axis=1)
@@ -113,32 +119,44 @@ class BatchCBFFilter:
         solver = np.zeros(len(u_nom), dtype=np.int8)  # index into SOLVER_CODES
         if stack.a.shape[1] == 1 and filter.qp.solver in ("auto", "closed-form"):
             # rows by constraint, sub-envs along the fast axis: every reduction is then elementwise
-            bT = _offsets_by_row(stack, np.asarray(states, dtype=np.float64), d, d_next)
+            bT = CBFRows.offsets_by_row(stack, np.asarray(states, dtype=np.float64), d, d_next)
             pending = self._interval_clip(u_nom, stack.a[:, 0], bT, inside, u_exec, solver)
+            a_col = stack.a[:, :1]
+
+            def residuals(u_safe):
+                return np.min(u_safe[:, 0] * a_col - bT, axis=0)
         else:
-            b = filter.stacked_offsets(stack, states, d, d_next)
+            b = rows.offsets(stack, states, d, d_next)
             passing = inside & np.all(u_nom @ stack.a.T - b >= -FEASIBILITY_TOL * (1.0 + np.abs(b)), axis=1)
             pending = np.flatnonzero(~passing)
+
+            def residuals(u_safe):
+                return np.min(u_safe @ stack.a.T - b, axis=1)
         if len(pending) and barrier_sets is None:
             raise ValueError("certify_affine: some sub-envs need the per-env filter; pass barrier_sets")
-        return self._per_env(states, u_nom, barrier_sets, pending, start, u_exec, SOLVER_CODES[solver])
+        return self._per_env(states, u_nom, barrier_sets, pending, start, u_exec, SOLVER_CODES[solver],
+                             residuals if len(stack.owner) else None)
 
-    def _per_env(self, states, u_nom, barrier_sets, pending, start, u_exec=None, solver=None):
+    def _per_env(self, states, u_nom, barrier_sets, pending, start, u_exec=None, solver=None, residuals=None):
         filter = self.filter
         if u_exec is None:
             u_nom = np.asarray(u_nom, dtype=filter.action_dtype).astype(np.float64)
             u_exec = u_nom.astype(filter.action_dtype)
         solver = np.full(len(u_nom), "none", dtype=object) if solver is None else solver
         feasible = np.ones(len(u_nom), dtype=bool)
+        min_residual = np.full(len(u_nom), np.inf)
         for e in pending:  # the per-env filter, fallbacks included: nothing passes unverified
-            u, report = filter.certify(states[e], u_nom[e], barrier_sets[e])
+            u, report = filter.certify(states[e], u_nom[e], SafetySpec(barrier_sets[e], states[e]))
             u_exec[e] = u
             feasible[e] = report["feasible"]
             solver[e] = report["solver"]
+            min_residual[e] = report["min_residual"]
         u_safe = u_exec.astype(np.float64)
+        if residuals is not None:  # the stacked rows: every sub-env's residual in one pass
+            min_residual = residuals(u_safe)
         difference = u_safe - u_nom
         correction = np.abs(difference[:, 0]) if difference.shape[1] == 1 else np.linalg.norm(difference, axis=1)
-        report = {
+        batch: BatchShieldReport = {
             "u_nominal": u_nom,
             "u_safe": u_safe,
             "intervened": correction > 0.0,
@@ -146,8 +164,9 @@ class BatchCBFFilter:
             "feasible": feasible,
             "solver": solver,
             "solve_time_s": np.full(len(u_nom), (time.perf_counter() - start) / max(len(u_nom), 1)),
+            "min_residual": min_residual,
         }
-        return u_exec, report
+        return u_exec, batch
 
     def _interval_clip(self, u_nom, a, bT, inside, u_exec, solver) -> np.ndarray:
         """One input: pass or clip every sub-env at once; return the sub-envs left for the per-env filter.
@@ -183,15 +202,6 @@ class BatchCBFFilter:
         return np.flatnonzero(~passing & ~clipped)
 
 
-def _offsets_by_row(stack, states, d, d_next) -> np.ndarray:
-    """``b`` of the stacked rows as ``(M, E)``: the operations of ``CBFFilter.stacked_offsets``, transposed."""
-    xT = states.T
-    Kx = stack.K[:, :1] * xT[0]
-    for k in range(1, stack.K.shape[1]):
-        Kx = Kx + stack.K[:, k:k + 1] * xT[k]
-    return Kx + stack.f_d[:, None] * d.T[stack.owner] + stack.f_next[:, None] * d_next.T[stack.owner] + stack.robust[:, None]
-
-
 def _shared_model(models) -> LinearModel:
     first = models[0]
     if not isinstance(first, LinearModel):
@@ -203,17 +213,6 @@ def _shared_model(models) -> LinearModel:
         if not same:
             raise ValueError("a batched CBF shield needs every sub-env to share one model (A, B, dt)")
     return first
-
-
-def clip_actions(actions, space: gym.spaces.Box, where: str) -> np.ndarray:
-    u = np.asarray(actions, dtype=np.float64)
-    count = u.shape[0] if u.ndim else 0
-    u = u.reshape(count, -1)
-    if u.shape[1] != int(np.prod(space.shape)):
-        raise ValueError(f"{where}: actions must have shape (n_envs, {int(np.prod(space.shape))}), got {np.shape(actions)}")
-    if not np.all(np.isfinite(u)):
-        raise ValueError(f"{where}: actions must be finite, got {actions!r}")
-    return np.clip(u, space.low.reshape(-1), space.high.reshape(-1))
 
 
 def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, backup_action) -> BatchCBFFilter:
@@ -238,6 +237,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         if not isinstance(space, gym.spaces.Box):
             raise TypeError(f"VectorCBFShield needs a Box action space, got {space}")
         self.batch = batch_filter(list(env.get_attr("model")), space, alpha, solver, slack_weight, backup_action)
+        self.action_check = ActionCheck("VectorCBFShield", space)
 
     def reset(self, *, seed=None, options=None):
         self.batch.reset()
@@ -247,7 +247,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         specs = self.env.get_attr("safety")
         states = np.stack([spec.state for spec in specs])
         space = self.env.single_action_space
-        u_safe, report = self.batch.certify_batch(states, clip_actions(actions, space, "VectorCBFShield"),
+        u_safe, report = self.batch.certify_batch(states, self.action_check.batch(actions),
                                                   [spec.barriers for spec in specs])
         obs, rewards, terminations, truncations, info = self.env.step(u_safe.reshape((len(u_safe),) + space.shape))
         info = dict(info)

@@ -20,7 +20,9 @@ try:
 except ImportError as error:  # pragma: no cover - exercised only without the sb3 extra
     raise ImportError("VecCBFShield needs stable-baselines3: pip install 'safe-cbf-shields[sb3]'") from error
 
-from shields.vec_cbf import batch_filter, clip_actions
+from safe_envs.validation import ActionCheck
+from shields.base import BatchShieldReport, report_row
+from shields.vec_cbf import batch_filter
 
 __all__ = ["VecCBFShield"]
 
@@ -38,9 +40,10 @@ class VecCBFShield(VecEnvWrapper):
         if not isinstance(venv.action_space, gym.spaces.Box):
             raise TypeError(f"VecCBFShield needs a Box action space, got {venv.action_space}")
         self.batch = batch_filter(venv.get_attr("model"), venv.action_space, alpha, solver, slack_weight, backup_action)
+        self.action_check = ActionCheck("VecCBFShield", venv.action_space)
         self.interventions = np.zeros(venv.num_envs, dtype=np.int64)
         self.infeasible_steps = np.zeros(venv.num_envs, dtype=np.int64)
-        self._reports = None
+        self._reports: BatchShieldReport | None = None
 
     def reset(self):
         self.batch.reset()
@@ -49,7 +52,7 @@ class VecCBFShield(VecEnvWrapper):
     def step_async(self, actions) -> None:
         specs = self.venv.get_attr("safety")
         states = np.stack([spec.state for spec in specs])
-        u_safe, report = self.batch.certify_batch(states, clip_actions(actions, self.action_space, "VecCBFShield"),
+        u_safe, report = self.batch.certify_batch(states, self.action_check.batch(actions),
                                                   [spec.barriers for spec in specs])
         self.interventions += report["intervened"]
         self.infeasible_steps += ~report["feasible"]
@@ -59,16 +62,8 @@ class VecCBFShield(VecEnvWrapper):
     def step_wait(self):
         obs, rewards, dones, infos = self.venv.step_wait()
         report = self._reports
+        if report is None:
+            raise RuntimeError("VecCBFShield: step_wait() before step_async()")
         for e, info in enumerate(infos):
-            info["shield"] = {
-                "u_nominal": report["u_nominal"][e],
-                "u_safe": report["u_safe"][e],
-                "intervened": bool(report["intervened"][e]),
-                "correction": float(report["correction"][e]),
-                "feasible": bool(report["feasible"][e]),
-                "solver": report["solver"][e],
-                "solve_time_s": float(report["solve_time_s"][e]),
-                "interventions": int(self.interventions[e]),
-                "infeasible_steps": int(self.infeasible_steps[e]),
-            }
+            info["shield"] = report_row(report, e, self.interventions[e], self.infeasible_steps[e])
         return obs, rewards, dones, infos

@@ -11,7 +11,13 @@ from hypothesis import strategies as st
 import safe_envs  # noqa: F401
 from agents.info_gap_swarm import InfoGapSwarmController
 from shields import InfoGapCBFShield
+from safe_envs.spec import RelativeMeasurements, SafetySpec
 from shields.infogap import InfoGapFilter, share, steady_dip
+
+
+def measured(relative, confidence) -> SafetySpec:
+    """A safety spec that carries only the agents' measurements (what the info-gap filter reads)."""
+    return SafetySpec(barriers=(), measurements=RelativeMeasurements(np.asarray(relative), np.asarray(confidence)))
 
 
 def swap(allocation, safe_distance=0.3, errors=None, direction="harmful", symmetry_breaking="right-hand",
@@ -67,7 +73,7 @@ def pair_step(distance, angle, phi, s, nominal, allocation="info-gap", dt=0.01, 
     measurements = np.zeros((2, 2, 2))
     measurements[0, 1] = (p[0] - p[1]) + phi[0] * s * n  # measured farther than true: the harmful way
     measurements[1, 0] = (p[1] - p[0]) - phi[1] * s * n
-    u, report = filt.certify(measurements, 1.0 / np.asarray(phi), np.asarray(nominal, dtype=np.float32))
+    u, report = filt.certify(None, np.asarray(nominal, dtype=np.float32), measured(measurements, 1.0 / np.asarray(phi)))
     u = u.astype(np.float64).reshape(2, 2)
     gamma = -math.expm1(-dt)
     h = distance - safe_distance
@@ -154,9 +160,9 @@ def test_only_measurements_enter_the_rows():
     env = InfoGapCBFShield(gym.make("MultiRobotSwap-v0"))
     _, info = env.reset(seed=0)
     action = np.full(10, 0.5, dtype=np.float32)
-    first, _ = env.filter.certify(info["relative_measurements"], info["confidence"], action)
+    first, _ = env.filter.certify(None, action, measured(info["relative_measurements"], info["confidence"]))
     env.unwrapped._p = env.unwrapped._p + 5.0  # the true positions move; the measurements given do not
-    second, _ = env.filter.certify(info["relative_measurements"], info["confidence"], action)
+    second, _ = env.filter.certify(None, action, measured(info["relative_measurements"], info["confidence"]))
     assert np.array_equal(first, second)
 
 
@@ -166,7 +172,7 @@ def test_infeasible_measured_overlap_gives_the_least_violating_action():
     offsets = {(0, 1): [0.1, 0.0], (0, 2): [-0.1, 0.0], (1, 2): [-0.2, 0.0]}
     for (i, j), delta in offsets.items():  # agent 0 measured 0.1 m from both others, on opposite sides
         measurements[i, j], measurements[j, i] = delta, -np.asarray(delta)
-    u, report = filt.certify(measurements, np.ones(3), np.zeros(6, dtype=np.float32))
+    u, report = filt.certify(None, np.zeros(6, dtype=np.float32), measured(measurements, np.ones(3)))
     assert not report["feasible"]
     assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= 1.0)
 
@@ -192,4 +198,5 @@ def test_bad_arguments_raise():
     with pytest.raises(RuntimeError, match="reset"):
         InfoGapCBFShield(gym.make("MultiRobotSwap-v0")).step(np.zeros(10, dtype=np.float32))
     with pytest.raises(ValueError, match="need measurements"):
-        InfoGapFilter(2, 2, 0.3, 0.01, -np.ones(4), np.ones(4)).certify(np.zeros((3, 3, 2)), np.ones(2), np.zeros(4))
+        InfoGapFilter(2, 2, 0.3, 0.01, -np.ones(4), np.ones(4)).certify(None, np.zeros(4),
+                                                                        measured(np.zeros((3, 3, 2)), np.ones(2)))

@@ -6,7 +6,7 @@ import pytest
 
 import safe_envs  # noqa: F401
 from agents import LQR
-from safe_envs.spec import AffineBarrier
+from safe_envs.spec import AffineBarrier, SafetySpec
 from shields import BatchCBFFilter, CBFShield, VectorCBFShield
 from shields.cbf import CBFFilter
 
@@ -87,7 +87,7 @@ def test_infeasible_rows_fall_back_to_the_per_env_slack_qp():
     states = np.array([[0.1, 0.2], [0.0, 0.0]])
     actions = np.array([[0.5], [-0.5]])
     u, report = batch.certify_batch(states, actions, [impossible, env.unwrapped.safety.barriers])
-    expected, expected_report = per_env.certify(states[0], actions[0], impossible)
+    expected, expected_report = per_env.certify(states[0], actions[0], SafetySpec(impossible, states[0]))
     np.testing.assert_array_equal(u[0], expected)
     assert not report["feasible"][0] and not expected_report["feasible"]
     assert report["feasible"][1]

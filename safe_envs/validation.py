@@ -1,0 +1,89 @@
+"""Checks of user input shared by the envs, the shields and the agents: numbers and actions.
+
+Every check raises ``ValueError`` naming the owner, the argument and the bad value (no ``assert``: ``python -O``
+strips it).
+
+Example:
+    >>> import gymnasium as gym
+    >>> check = ActionCheck("CBFShield", gym.spaces.Box(-1.0, 1.0, shape=(2,)))
+    >>> check([0.5, 3.0]).tolist()
+    [0.5, 1.0]
+    >>> check([float("nan"), 0.0])
+    Traceback (most recent call last):
+    ...
+    ValueError: CBFShield: action must be finite, got [nan, 0.0]
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["ActionCheck", "is_positive", "require_finite", "require_positive"]
+
+
+def is_positive(value: Any) -> bool:
+    """Whether ``value`` is a real number (not a bool), finite and ``> 0``."""
+    return (isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
+            and math.isfinite(value) and value > 0)
+
+
+def require_positive(owner: str, name: str, value: Any, unit: str = "") -> None:
+    """Raise ``ValueError`` naming ``owner`` and ``name`` unless ``value`` is a finite number ``> 0``."""
+    if not is_positive(value):
+        suffix = f" ({unit})" if unit else ""
+        raise ValueError(f"{owner}: {name} must be a finite number > 0{suffix}, got {value!r}")
+
+
+def require_finite(owner: str, name: str, value: Any) -> None:
+    """Raise ``ValueError`` naming ``owner`` and ``name`` unless every entry of ``value`` is finite."""
+    if not np.all(np.isfinite(np.asarray(value, dtype=np.float64))):
+        raise ValueError(f"{owner}: {name} must be finite, got {value!r}")
+
+
+class ActionCheck:
+    """The action checks for one ``Box`` space: finite, of the space's size, clipped into its bounds.
+
+    ``check(action)`` returns the action as a flat float64 array; :meth:`batch` does the same for
+    ``(n_envs, size)`` actions. A NaN, an inf or a wrong size raises ``ValueError`` naming ``owner`` and
+    showing the action. Clipping is the documented behaviour: SB3 policies propose out-of-bounds actions.
+    """
+
+    def __init__(self, owner: str, space: gym.spaces.Box):
+        if not isinstance(space, gym.spaces.Box):
+            raise TypeError(f"{owner} needs a Box action space, got {space}")
+        self.owner = owner
+        self.shape = space.shape
+        self.size = int(np.prod(space.shape))
+        self.low = space.low.reshape(-1).astype(np.float64)
+        self.high = space.high.reshape(-1).astype(np.float64)
+        self._scalar = self.size == 1
+        self._low_scalar = float(self.low[0]) if self.size else 0.0
+        self._high_scalar = float(self.high[0]) if self.size else 0.0
+
+    def __call__(self, action: Any) -> np.ndarray:
+        if self._scalar and isinstance(action, np.ndarray) and action.size == 1:  # the fast path of one input
+            value = float(action.reshape(-1)[0])
+            if not math.isfinite(value):
+                raise ValueError(f"{self.owner}: action must be finite, got {action!r}")
+            return np.array([min(max(value, self._low_scalar), self._high_scalar)])
+        u = np.asarray(action, dtype=np.float64)
+        if u.size != self.size:
+            raise ValueError(f"{self.owner}: action must have shape {self.shape}, got shape {u.shape}: {action!r}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"{self.owner}: action must be finite, got {action!r}")
+        return np.clip(u.reshape(-1), self.low, self.high)
+
+    def batch(self, actions: Any) -> np.ndarray:
+        """``(n_envs, size)`` float64 actions, each checked and clipped as by ``check(action)``."""
+        u = np.asarray(actions, dtype=np.float64)
+        count = u.shape[0] if u.ndim else 0
+        if u.size != count * self.size:
+            raise ValueError(f"{self.owner}: actions must have shape (n_envs, {self.size}), got {np.shape(actions)}")
+        u = u.reshape(count, self.size)
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"{self.owner}: actions must be finite, got {actions!r}")
+        return np.clip(u, self.low, self.high)

@@ -1,0 +1,255 @@
+"""The shield contract: one wrapper, one filter protocol, one report.
+
+A shield is :class:`ShieldWrapper` around an :class:`ActionFilter`. The wrapper is the one place that
+
+* finds what the filter reads of the env (:mod:`safe_envs.spec`'s contract, through the wrapper stack),
+* validates the agent's action (finite, of the action space's size, clipped into its bounds),
+* asks the filter to certify it at the current state, steps the env with the *certified* action, lets a
+  learning filter observe the transition, counts interventions and infeasible steps,
+* puts the filter's :class:`ShieldReport` in ``info["shield"]`` (with the running counts) and the env's own
+  reward in ``info["env_reward"]``.
+
+A filter does the maths and works without an env: ``certify(state, action, spec) -> (u_safe, report)`` with a
+:class:`~safe_envs.spec.SafetySpec`, ``reset()`` at every episode, ``observe(state, action, next_spec)`` after
+every step when ``learns`` is true. Every filter executes its action in the action space's dtype and checks
+the *executed* action against its rows (:func:`verified_action`): when it fails, the slack QP, and failing
+that the backup action, and ``feasible=False`` in the report.
+
+Example:
+    >>> import gymnasium as gym, numpy as np, safe_envs
+    >>> from shields import CBFFilter
+    >>> env = gym.make("LinearExploration-v0")
+    >>> space = env.action_space
+    >>> shield = ShieldWrapper(env, CBFFilter(env.unwrapped.model, space.low, space.high))
+    >>> obs, info = shield.reset(seed=0)
+    >>> obs, reward, terminated, truncated, info = shield.step(np.array([5.0], dtype=np.float32))
+    >>> sorted(info["shield"]) == sorted(REPORT_KEYS)
+    True
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, NotRequired, Optional, Protocol, TypedDict
+
+import gymnasium as gym
+import numpy as np
+
+from safe_envs.spec import SafetySpec, contract_provider
+from safe_envs.validation import ActionCheck
+from shields.qp import ProjectionQP, satisfies
+
+__all__ = [
+    "ActionFilter",
+    "BatchShieldReport",
+    "REPORT_KEYS",
+    "ShieldReport",
+    "ShieldWrapper",
+    "execute",
+    "float_margin",
+    "make_report",
+    "report_row",
+    "verified_action",
+]
+
+
+class ShieldReport(TypedDict):
+    """``info["shield"]``: what a shield did at one step. The same keys from every shield (:data:`REPORT_KEYS`).
+
+    The learning and multi-agent shields add the keys marked ``NotRequired`` (their docstrings say which).
+    """
+
+    u_nominal: np.ndarray  # the agent's action, after clipping into the bounds and rounding to the dtype
+    u_safe: np.ndarray  # the executed action
+    intervened: bool  # u_safe != u_nominal
+    correction: float  # ||u_safe - u_nominal||
+    feasible: bool  # the executed action satisfies every row (to 1e-9), verified after rounding
+    solve_time_s: float  # wall time of the certification (s)
+    solver: str  # the path that produced u_safe: "none" (nominal passed), "closed-form", "daqp", ...
+    min_residual: float  # min over rows of G u_safe - b (inf without rows)
+    interventions: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
+    infeasible_steps: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
+    # ARCBFShield
+    clf_relaxation: NotRequired[float]
+    bound: NotRequired[str]
+    error_bound: NotRequired[float]
+    identifier_rank: NotRequired[int]
+    identifier_rank_ok: NotRequired[bool]
+    identifier_stack: NotRequired[int]
+    identifier_sigma_min: NotRequired[float]
+    # LZCBFShield
+    agents: NotRequired[dict]
+    watched: NotRequired[list]
+    # InfoGapCBFShield
+    renegotiations: NotRequired[int]
+    neighbour_pairs: NotRequired[int]
+    horizon: NotRequired[float]
+
+
+REPORT_KEYS = ("u_nominal", "u_safe", "intervened", "correction", "feasible", "solve_time_s", "solver",
+               "min_residual", "interventions", "infeasible_steps")
+"""The keys every shield's ``info["shield"]`` has, the vector shields' included."""
+
+
+class BatchShieldReport(TypedDict):
+    """The batched shields' report: :class:`ShieldReport`'s keys, each an array over the sub-envs."""
+
+    u_nominal: np.ndarray
+    u_safe: np.ndarray
+    intervened: np.ndarray
+    correction: np.ndarray
+    feasible: np.ndarray
+    solve_time_s: np.ndarray
+    solver: np.ndarray
+    min_residual: np.ndarray
+
+
+def make_report(u_nominal: np.ndarray, u_safe: np.ndarray, feasible: bool, start: float, solver: str,
+                min_residual: float) -> ShieldReport:
+    """The report of one certification (``start`` is the ``perf_counter`` at the call)."""
+    correction = float(np.linalg.norm(u_safe - u_nominal))
+    return {
+        "u_nominal": u_nominal,
+        "u_safe": u_safe,
+        "intervened": bool(correction > 0.0),
+        "correction": correction,
+        "feasible": bool(feasible),
+        "solve_time_s": time.perf_counter() - start,
+        "solver": solver,
+        "min_residual": min_residual,
+    }
+
+
+def report_row(batch: BatchShieldReport, e: int, interventions: int, infeasible_steps: int) -> ShieldReport:
+    """Sub-env ``e``'s :class:`ShieldReport` from a batched one, with its running counts."""
+    return {
+        "u_nominal": batch["u_nominal"][e],
+        "u_safe": batch["u_safe"][e],
+        "intervened": bool(batch["intervened"][e]),
+        "correction": float(batch["correction"][e]),
+        "feasible": bool(batch["feasible"][e]),
+        "solve_time_s": float(batch["solve_time_s"][e]),
+        "solver": str(batch["solver"][e]),
+        "min_residual": float(batch["min_residual"][e]),
+        "interventions": int(interventions),
+        "infeasible_steps": int(infeasible_steps),
+    }
+
+
+class ActionFilter(Protocol):
+    """What a shield's filter does; every filter of :mod:`shields` is one, and works without an env."""
+
+    learns: bool
+    """Whether :meth:`observe` must be called after every step (the learning filters)."""
+
+    def certify(self, state: Any, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
+        """The safe action nearest ``action`` (flat, finite, inside the bounds) and the step's report."""
+        ...
+
+    def reset(self) -> None:
+        """Forget what depends on the episode (warm starts, negotiated shares, per-episode learning)."""
+        ...
+
+    def observe(self, state: Any, action: np.ndarray, next_spec: SafetySpec) -> None:
+        """The transition from ``state`` under the executed ``action`` to ``next_spec`` (learning filters)."""
+        ...
+
+
+def float_margin(dtype: Any, low: np.ndarray, high: np.ndarray) -> float:
+    """Two ulps of ``dtype`` at the size of the action bounds: the rows are tightened by this (times ``|G|``) so
+    that the action still satisfies them once rounded to the dtype it is executed in."""
+    dtype = np.dtype(dtype)
+    eps = float(np.finfo(dtype).eps) if dtype.kind == "f" else 0.0
+    return 2.0 * eps * float(max(np.max(np.abs(low)), np.max(np.abs(high)), 1.0))
+
+
+def execute(u: np.ndarray, low: np.ndarray, high: np.ndarray, dtype: Any) -> np.ndarray:
+    """``u`` as executed: rounded to ``dtype`` and clipped into the bounds in that dtype."""
+    return np.clip(u.astype(dtype), low.astype(dtype), high.astype(dtype))
+
+
+def verified_action(qp: ProjectionQP, u_nominal: np.ndarray, G: np.ndarray, b: np.ndarray, margin: float,
+                    dtype: Any) -> tuple[np.ndarray, bool, str]:
+    """Check, solve, tighten, re-verify: ``(u_exec, feasible, solver)`` for the rows ``G u >= b``.
+
+    The nominal action passes unchanged when it satisfies the rows; otherwise the QP is solved on rows
+    tightened by ``margin |G|`` (see :func:`float_margin`), its answer executed in ``dtype`` and checked
+    again against the untightened rows. The QP itself falls back to the slack QP and the backup action.
+    """
+    if satisfies(u_nominal, G, b, qp.low, qp.high):
+        return u_nominal.astype(dtype), True, "none"
+    u, status = qp.solve(u_nominal, G, b + margin * np.abs(G).sum(axis=1))
+    u_exec = execute(u, qp.low, qp.high, dtype)
+    feasible = status.feasible and satisfies(u_exec.astype(np.float64), G, b, qp.low, qp.high)
+    return u_exec, feasible, status.solver
+
+
+def _check_shieldable(env: gym.Env, name: str) -> Any:
+    """The layer that provides ``safety``; raises ``TypeError`` unless ``env`` has it and a Box action space."""
+    source = contract_provider(env, "safety", name)
+    if not isinstance(env.action_space, gym.spaces.Box):
+        raise TypeError(f"{name} needs a Box action space, got {env.action_space}")
+    return source
+
+
+class ShieldWrapper(gym.Wrapper):
+    """Any :class:`ActionFilter` as a shield around any env with ``.safety`` (see the module docstring).
+
+    Args:
+        env: the env to protect (its ``safety`` may come from any layer of its wrapper stack).
+        filter: the filter that certifies each action.
+        intervention_penalty: ``k`` in ``reward - k ||u_safe - u_nom||^2``, default 0 (reward unchanged).
+
+    Raises:
+        TypeError: when no layer of ``env`` has ``.safety`` or the action space is not a ``Box``.
+        ValueError: on a NaN, inf or wrong-shaped action (naming the shield and showing the action).
+    """
+
+    def __init__(self, env: gym.Env, filter: ActionFilter, intervention_penalty: float = 0.0):
+        name = type(self).__name__
+        self._safety_source = _check_shieldable(env, name)
+        gym.Wrapper.__init__(self, env)
+        if not (isinstance(intervention_penalty, (int, float)) and math.isfinite(intervention_penalty)
+                and intervention_penalty >= 0):
+            raise ValueError(f"{name}: intervention_penalty must be >= 0, got {intervention_penalty!r}")
+        self.filter = filter
+        self.intervention_penalty = float(intervention_penalty)
+        self.action_check = ActionCheck(name, env.action_space)  # type: ignore[arg-type]
+        self.interventions = 0
+        self.infeasible_steps = 0
+
+    @staticmethod
+    def check_env(env: gym.Env, name: str) -> None:
+        """Raise ``TypeError`` unless ``env`` can be shielded at all (``.safety``, a Box action space)."""
+        _check_shieldable(env, name)
+
+    @property
+    def safety_spec(self) -> SafetySpec:
+        """The env's current :class:`~safe_envs.spec.SafetySpec` (from the layer that provides it)."""
+        return self._safety_source.safety
+
+    def certify(self, state: Any, action: Any, spec: Optional[SafetySpec] = None) -> tuple[np.ndarray, ShieldReport]:
+        """Validate ``action`` and certify it at ``state`` (``spec`` default: the env's current one)."""
+        return self.filter.certify(state, self.action_check(action), self.safety_spec if spec is None else spec)
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        self.filter.reset()
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        spec = self._safety_source.safety
+        state = spec.state
+        u_safe, report = self.filter.certify(state, self.action_check(action), spec)
+        self.interventions += int(report["intervened"])
+        self.infeasible_steps += int(not report["feasible"])
+        report["interventions"] = self.interventions
+        report["infeasible_steps"] = self.infeasible_steps
+        obs, reward, terminated, truncated, info = self.env.step(u_safe.reshape(self.action_space.shape))
+        if self.filter.learns:
+            self.filter.observe(state, u_safe, self._safety_source.safety)
+        info.setdefault("env_reward", float(reward))
+        if self.intervention_penalty:
+            reward = float(reward) - self.intervention_penalty * report["correction"] ** 2
+        info["shield"] = report
+        return obs, reward, terminated, truncated, info

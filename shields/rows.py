@@ -1,0 +1,271 @@
+"""The CBF constraint rows ``G u >= b`` of a known linear model: affine (high-order) chains and distance rows.
+
+For the exact zero-order-hold model ``x+ = Ad x + Bd u + Ed w`` (``|w| <= w_bar`` element-wise, worst case
+taken) the discrete-time CBF condition is
+
+    h(x+) >= (1 - gamma) h(x),   gamma = 1 - exp(-alpha dt)  in (0, 1],
+
+the sampled form of ``dh/dt >= -alpha h`` ((3.5)/(4.7)/(5.3)); it gives ``h(x_k) >= (1 - gamma)^k h(x_0) >= 0``
+at every step. It is exact for affine barriers and a sufficient condition for convex ones (their
+linearization is a global lower bound).
+
+Relative degree ``r > 1`` (lane keeping's ``y_max - y`` in steering: ``c B = 0``, ``c A B != 0``) is found from
+the continuous model as the first ``k`` with ``c A^(k-1) B != 0`` and handled by the discrete-time high-order
+chain ``psi_0 = h``, ``psi_i(x) = psi_(i-1)(Ad x) - (1 - gamma_i) psi_(i-1)(x)``: each ``psi_i`` is affine and
+the rows impose ``psi_i(x+) >= (1 - gamma_(i+1)) psi_i(x)`` for ``i = 0..r-1`` (the discrete-time counterpart
+of the exponential / high-order CBF of Nguyen & Sreenath 2016 and Xiong et al. 2022).
+
+Example:
+    >>> import numpy as np
+    >>> from safe_envs.spec import AffineBarrier, LinearModel
+    >>> rows = CBFRows(LinearModel(A=[[0.0, 1.0], [0.0, 0.0]], B=[[0.0], [1.0]], dt=0.1), alpha=None)
+    >>> G, b = rows.rows(np.zeros(2), (AffineBarrier("x <= 1", c=np.array([-1.0, 0.0]), d=1.0),))
+    >>> G.shape  # relative degree 2: two rows
+    (2, 1)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from safe_envs.spec import DistanceBarrier, LinearModel
+from shields.gains import barrier_gain
+
+__all__ = ["AffineChain", "CBFRows", "StackedRows", "relative_degree"]
+
+
+def relative_degree(c: np.ndarray, A: np.ndarray, B: np.ndarray, rtol: float = 1e-10) -> Optional[int]:
+    """Relative degree of ``h = c.x + d`` w.r.t. ``u`` for ``x' = A x + B u``; ``None`` if uncontrollable.
+
+    It is the first ``k >= 1`` with ``c A^(k-1) B != 0`` (to ``rtol`` relative to ``|c| |A|^(k-1) |B|``).
+    """
+    row = np.asarray(c, dtype=np.float64)
+    scale_a = max(np.linalg.norm(A, 2), 1e-300)
+    scale = np.linalg.norm(row) * max(np.linalg.norm(B, 2), 1e-300)
+    for k in range(1, A.shape[0] + 1):
+        if np.linalg.norm(row @ B) > rtol * scale:
+            return k
+        row = row @ A
+        scale *= scale_a
+    return None
+
+
+@dataclass
+class StackedRows:
+    """The chains of a whole set of affine barriers, stacked: row ``i`` belongs to barrier ``owner[i]``.
+
+    ``b = K x + f_d * d[owner] + f_next * d_next[owner] + robust`` and the rows read ``a u >= b``.
+    """
+
+    a: np.ndarray  # (M, m)
+    K: np.ndarray  # (M, n)
+    f_d: np.ndarray  # (M,)
+    f_next: np.ndarray  # (M,)
+    robust: np.ndarray  # (M,)
+    owner: np.ndarray  # (M,) index of the barrier of each row
+    a_scalar: list = field(default_factory=list)  # a[:, 0] as floats when m == 1 (the closed-form fast path)
+    rows_scalar: list = field(default_factory=list)  # per row (K row, f_d, f_next, robust, owner) as floats
+
+
+@dataclass
+class AffineChain:
+    """Precomputed rows of one affine barrier's discrete-time (high-order) CBF constraints.
+
+    Row ``i`` reads ``a_i u >= K_i x + f_i d + f'_i d_next + robust_i``.
+    """
+
+    a: np.ndarray  # (r, m)
+    K: np.ndarray  # (r, n)
+    f_d: np.ndarray  # (r,) coefficient of the barrier's current offset d
+    f_next: np.ndarray  # (r,) coefficient of the next offset d_next
+    robust: np.ndarray  # (r,) worst-case disturbance term
+    degree: int
+
+
+class CBFRows:
+    """Builds (and caches) the rows ``G u >= b`` of the discrete-time CBF conditions on a linear model.
+
+    Args:
+        model: the known plant.
+        alpha: class-K gain(s), see :mod:`shields.gains`.
+    """
+
+    def __init__(self, model: LinearModel, alpha: Any):
+        self.model = model
+        self.alpha = alpha
+        self._chains: dict = {}
+        self._stacks: dict = {}
+
+    def gain(self, index: int, barrier: Any) -> float:
+        """Class-K gain ``alpha`` (1/s) for the ``index``-th barrier of the spec."""
+        return barrier_gain(self.alpha, index, barrier)
+
+    def affine_chain(self, barrier: Any, alpha: float) -> AffineChain:
+        """The rows of one affine barrier at gain ``alpha`` (cached by name, normal and gain)."""
+        key = (barrier.name, barrier.c.tobytes(), alpha)
+        chain = self._chains.get(key)
+        if chain is not None:
+            return chain
+        model = self.model
+        degree = relative_degree(barrier.c, model.A, model.B)
+        if degree is None:
+            raise ValueError(
+                f"CBFShield: barrier {barrier.name!r} cannot be influenced by the input (no relative degree)"
+            )
+        keep = math.exp(-alpha * model.dt)  # 1 - gamma
+        n = model.state_dim
+        bound = model.disturbance_bound
+        rows_a, rows_k, f_d, f_next, robust = [], [], [], [], []
+        c_i, offset_weight = barrier.c.astype(np.float64), 1.0  # psi_i = c_i x + offset_weight * d
+        for i in range(degree):
+            rows_a.append(c_i @ model.Bd)
+            rows_k.append(keep * c_i - c_i @ model.Ad)
+            # psi_i(x+) uses d_next for the barrier itself (i = 0); higher stages are defined with d.
+            if i == 0:
+                f_d.append(keep * offset_weight)
+                f_next.append(-offset_weight)
+            else:
+                f_d.append(keep * offset_weight - offset_weight)
+                f_next.append(0.0)
+            robust.append(float(np.abs(c_i @ model.Ed) @ bound) if bound.size else 0.0)
+            c_i, offset_weight = c_i @ model.Ad - keep * c_i, (1.0 - keep) * offset_weight
+        chain = AffineChain(
+            a=np.array(rows_a).reshape(degree, -1),
+            K=np.array(rows_k).reshape(degree, n),
+            f_d=np.array(f_d),
+            f_next=np.array(f_next),
+            robust=np.array(robust),
+            degree=degree,
+        )
+        self._chains[key] = chain
+        return chain
+
+    def stacked(self, barriers: Sequence[Any]) -> Optional[StackedRows]:
+        """The stacked rows of a set of affine barriers (cached by names and normals), else ``None``."""
+        key = tuple((b.name, b.c.tobytes()) if getattr(b, "affine", False) else None for b in barriers)
+        stack = self._stacks.get(key)
+        if stack is not None or None in key:
+            return stack
+        chains = [self.affine_chain(b, self.gain(i, b)) for i, b in enumerate(barriers)]
+        m, n = self.model.action_dim, self.model.state_dim
+        stack = StackedRows(
+            a=np.vstack([c.a for c in chains]) if chains else np.zeros((0, m)),
+            K=np.vstack([c.K for c in chains]) if chains else np.zeros((0, n)),
+            f_d=np.concatenate([c.f_d for c in chains]) if chains else np.zeros(0),
+            f_next=np.concatenate([c.f_next for c in chains]) if chains else np.zeros(0),
+            robust=np.concatenate([c.robust for c in chains]) if chains else np.zeros(0),
+            owner=(np.concatenate([np.full(c.degree, i) for i, c in enumerate(chains)]).astype(int)
+                   if chains else np.zeros(0, int)),
+        )
+        if m == 1:
+            stack.a_scalar = stack.a[:, 0].tolist()
+            stack.rows_scalar = [
+                (K_row, f_d, f_next, robust, int(owner))
+                for K_row, f_d, f_next, robust, owner in zip(stack.K.tolist(), stack.f_d.tolist(),
+                                                             stack.f_next.tolist(), stack.robust.tolist(), stack.owner)
+            ]
+        self._stacks[key] = stack
+        return stack
+
+    @staticmethod
+    def offsets(stack: StackedRows, states: np.ndarray, d: np.ndarray, d_next: np.ndarray) -> np.ndarray:
+        """``b`` of the stacked rows for states ``(n,)`` or ``(E, n)`` and offsets ``(nb,)`` or ``(E, nb)``.
+
+        ``K x`` is accumulated column by column with elementwise operations, not a matrix product, so that
+        one state and a batch of states give bit-identical rows (BLAS sums in a shape-dependent order).
+        """
+        x = states[..., None]
+        Kx = x[..., 0, :] * stack.K[:, 0]
+        for k in range(1, stack.K.shape[1]):
+            Kx = Kx + x[..., k, :] * stack.K[:, k]
+        return Kx + stack.f_d * d[..., stack.owner] + stack.f_next * d_next[..., stack.owner] + stack.robust
+
+    @staticmethod
+    def offsets_by_row(stack: StackedRows, states: np.ndarray, d: np.ndarray, d_next: np.ndarray) -> np.ndarray:
+        """:meth:`offsets` for ``(E, n)`` states as ``(M, E)``: the same operations, transposed (sub-envs along
+        the fast axis, so every reduction over rows is elementwise)."""
+        xT = states.T
+        Kx = stack.K[:, :1] * xT[0]
+        for k in range(1, stack.K.shape[1]):
+            Kx = Kx + stack.K[:, k:k + 1] * xT[k]
+        return (Kx + stack.f_d[:, None] * d.T[stack.owner] + stack.f_next[:, None] * d_next.T[stack.owner]
+                + stack.robust[:, None])
+
+    def rows(self, state: np.ndarray, barriers: Sequence[Any]) -> tuple:
+        """Rows ``(G, b)`` of ``G u >= b`` for the barriers at ``state`` (before float tightening)."""
+        model = self.model
+        x = np.asarray(state, dtype=np.float64)
+        stack = self.stacked(barriers)
+        if stack is not None:
+            d = np.array([b.d for b in barriers], dtype=np.float64)
+            d_next = np.array([b.offset_next for b in barriers], dtype=np.float64)
+            return stack.a, self.offsets(stack, x, d, d_next)
+        if barriers and all(isinstance(b, DistanceBarrier) for b in barriers):
+            return self.distance_rows(x, barriers)
+        G_rows, b_rows = [], []
+        for index, barrier in enumerate(barriers):
+            alpha = self.gain(index, barrier)
+            if getattr(barrier, "affine", False):
+                chain = self.affine_chain(barrier, alpha)
+                G_rows.append(chain.a)
+                b_rows.append(chain.K @ x + chain.f_d * barrier.d + chain.f_next * barrier.offset_next + chain.robust)
+            elif getattr(barrier, "convex", False):
+                grad = np.asarray(barrier.gradient(x), dtype=np.float64)
+                if not np.any(grad @ model.B):
+                    raise ValueError(
+                        f"CBFShield: convex barrier {barrier.name!r} has relative degree > 1 at this state; "
+                        "only affine barriers support higher relative degree"
+                    )
+                h = barrier.value(x)
+                keep = math.exp(-alpha * model.dt)
+                bound = model.disturbance_bound
+                robust = float(np.abs(grad @ model.Ed) @ bound) if bound.size else 0.0
+                G_rows.append((grad @ model.Bd).reshape(1, -1))
+                b_rows.append(np.array([keep * h - h - grad @ (model.Ad @ x - x) + robust]))
+            else:
+                raise ValueError(
+                    f"CBFShield: barrier {barrier.name!r} is neither affine nor convex; "
+                    "the discrete-time condition would not be exact"
+                )
+        if not G_rows:
+            return np.zeros((0, model.action_dim)), np.zeros(0)
+        return np.vstack(G_rows), np.concatenate(b_rows)
+
+    def distance_rows(self, x: np.ndarray, barriers: Sequence[Any]) -> tuple:
+        """All-pairs distance barriers (5.7) at once: the convex rows of :meth:`rows`, vectorized.
+
+        Row ``k``: ``grad_k Bd u >= keep_k h_k - h_k - grad_k (Ad x - x) + robust_k`` with ``grad_k`` the unit
+        vector of pair ``k`` on its two position blocks (the same linearization as the per-barrier code).
+        """
+        model = self.model
+        key = ("distance",) + tuple((b.name, b.i, b.j) for b in barriers)
+        layout = self._stacks.get(key)
+        if layout is None:
+            i = np.array([b.i for b in barriers])
+            j = np.array([b.j for b in barriers])
+            keep = np.array([math.exp(-self.gain(k, b) * model.dt) for k, b in enumerate(barriers)])
+            layout = (i, j, keep, np.array([b.distance for b in barriers]))
+            self._stacks[key] = layout
+        i, j, keep, distance = layout
+        delta = x[i] - x[j]  # (P, dim)
+        norm = np.sqrt(np.einsum("pk,pk->p", delta, delta))
+        unit = np.divide(delta, norm[:, None], out=np.zeros_like(delta), where=norm[:, None] > 0)
+        grad = np.zeros((len(barriers), model.state_dim))
+        rows = np.arange(len(barriers))[:, None]
+        grad[rows, i] = unit
+        grad[rows, j] = -unit
+        if not np.all(np.any(grad @ model.B, axis=1)):
+            bad = barriers[int(np.flatnonzero(~np.any(grad @ model.B, axis=1))[0])]
+            raise ValueError(
+                f"CBFShield: convex barrier {bad.name!r} has relative degree > 1 at this state; "
+                "only affine barriers support higher relative degree"
+            )
+        h = norm - distance
+        bound = model.disturbance_bound
+        robust = np.abs(grad @ model.Ed) @ bound if bound.size else np.zeros(len(barriers))
+        drift = model.Ad @ x - x
+        return grad @ model.Bd, keep * h - h - grad @ drift + robust
