@@ -21,6 +21,8 @@ from typing import Optional
 import numpy as np
 
 from agents.lqr import LQR
+from safe_envs.spec import contract_provider
+from shields.lzcbf import LZCBFShield
 
 __all__ = ["BarrierCertifiedController", "CrossingRun", "TABLE_4_1_WEIGHTS"]
 
@@ -58,8 +60,6 @@ class BarrierCertifiedController:
     """
 
     def __init__(self, env, W0=None, shield: bool = True, shield_kwargs: Optional[dict] = None):
-        from shields.lzcbf import LZCBFShield  # agents -> shields, imported where used
-
         self.lqr = LQR.from_env(env)
         self.shielded = bool(shield)
         if shield and not isinstance(env, LZCBFShield):
@@ -73,13 +73,13 @@ class BarrierCertifiedController:
     def rollout(self, seed: int = 0) -> CrossingRun:
         """One episode through the shield (or without it); stops on a crash or at the time limit."""
         obs, info = self.env.reset(seed=seed)
-        base = self.env.unwrapped
-        t, ego, others, headways = [0.0], [base.safety.state.copy()], [info["agent_states"]], [info["h"]]
+        source = contract_provider(self.env, "safety", "BarrierCertifiedController")
+        t, ego, others, headways = [0.0], [source.safety.state.copy()], [info["agent_states"]], [info["h"]]
         weights, errors, crashed = {}, {}, False
         while True:
             action, _ = self.predict(obs)
             obs, _, terminated, truncated, info = self.env.step(action)
-            t.append(info["t"]), ego.append(base.safety.state.copy()), others.append(info["agent_states"])
+            t.append(info["t"]), ego.append(source.safety.state.copy()), others.append(info["agent_states"])
             headways.append(info["h"])
             for agent_id, report in info.get("shield", {}).get("agents", {}).items():
                 weights.setdefault(agent_id, []).append((info["t"], float(report["W"].ravel()[0])))
@@ -90,4 +90,4 @@ class BarrierCertifiedController:
         return CrossingRun(t=np.array(t), ego=np.array(ego), agents=np.array(others), headways=np.array(headways),
                            weights={k: np.array(v) for k, v in weights.items()},
                            set_errors={k: np.array(v) for k, v in errors.items()}, crashed=crashed,
-                           infeasible_steps=getattr(self.env, "infeasible_steps", 0))
+                           infeasible_steps=self.env.infeasible_steps if isinstance(self.env, LZCBFShield) else 0)

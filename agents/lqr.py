@@ -29,6 +29,8 @@ from typing import Optional
 import numpy as np
 import scipy.linalg
 
+from safe_envs.spec import read_contract
+
 __all__ = ["LQR"]
 
 
@@ -86,26 +88,23 @@ class LQR:
 
     @classmethod
     def from_env(cls, env, Q=None, R=None, sampled: bool = False) -> "LQR":
-        """LQR on an env's known ``model`` with its reward weights (``params.Q``, ``params.R``) by default.
+        """LQR on an env's known ``model`` toward its ``cost``'s goal, with the cost's ``Q`` and ``R`` by default.
+
+        Reads of the env: ``model``, ``cost`` (required unless both ``Q`` and ``R`` are given; without it the
+        goal is the origin), ``dt`` (``sampled=True`` only), the action space.
 
         ``sampled=True`` designs for the env as stepped (discrete-time LQR on its ZOH model at its ``dt``):
         use it where the continuous-time gain is too fast for ``dt``, as on ``LaneKeeping-v0`` at 0.05 s,
         where the continuous gain's sampled loop has spectral radius 7 and chatters against the bounds.
         """
-        base = env.unwrapped
-        model = base.model
-        n, m = model.B.shape
-        params = getattr(base, "params", None)
-        if Q is None:
-            q = getattr(params, "Q", None)
-            q = np.asarray(1.0 if q is None else q, dtype=np.float64)
-            Q = np.diag(q) if q.ndim == 1 else q * np.eye(n)
-        if R is None:
-            R = float(getattr(params, "R", 1.0)) * np.eye(m)
-        goal = getattr(base, "goal", None)
-        space = base.action_space
+        model = read_contract(env, "model", "LQR")
+        cost = read_contract(env, "cost", "LQR", required=Q is None or R is None)
+        Q = cost.Q if Q is None else Q
+        R = cost.R if R is None else R
+        goal = None if cost is None else cost.goal
+        space = env.unwrapped.action_space
         return cls(model.A, model.B, Q, R, goal=goal, action_low=space.low, action_high=space.high,
-                   dtype=space.dtype, sample_time=float(base.dt) if sampled else None)
+                   dtype=space.dtype, sample_time=float(read_contract(env, "dt", "LQR")) if sampled else None)
 
     def action(self, state: np.ndarray) -> np.ndarray:
         """``-K (x - goal)`` clipped to the bounds, for one state."""

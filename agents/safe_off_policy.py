@@ -8,8 +8,8 @@ term ``B`` of (2.10), by off-policy policy iteration on the integral Bellman equ
 with the critic ``J^i = W' Phi(x)`` (2.36) and the actor ``u^{i+1} = P Psi(x)`` (2.37), solved for ``[W, P]`` by
 least squares over ``N`` intervals of collected data, (2.38)-(2.43). The data come from a *behaviour* policy
 ``u`` (safe, noisy, Remark 2.12); the target policies ``u^i`` are never applied. The learner reads only the
-observed states, the applied actions, ``dt``, the barriers of ``env.unwrapped.safety`` and the cost weights:
-never ``A`` or ``B`` (it does not touch ``env.unwrapped.model``).
+observed states, the applied actions, ``dt``, the barriers of ``safety`` (and ``barriers``, to choose the critic
+basis) and ``cost``'s weights (see :mod:`safe_envs.spec`): never ``A`` or ``B`` (it does not touch ``.model``).
 
 Choices where the thesis is silent or garbled (stated here, measured in the tests):
 
@@ -47,7 +47,9 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from safe_envs.spec import AffineBarrier
+from agents.lqr import LQR
+from safe_envs.spec import AffineBarrier, read_contract
+from shields.cbf import CBFShield
 
 __all__ = [
     "FitResult",
@@ -83,6 +85,15 @@ def lane_keeping_critic_basis(y_max: float = 0.45) -> Callable[[np.ndarray], np.
                          x3 * x4, x1 - y_max, x1 ** 4])
 
     return phi
+
+
+def upper_bound_of_first_state(barriers) -> Optional[float]:
+    """``y_max`` of an affine barrier ``x[0] <= y_max`` (``c = -k e_0``, ``k > 0``) among ``barriers``, else ``None``."""
+    for barrier in barriers:
+        c = getattr(barrier, "c", None)
+        if isinstance(barrier, AffineBarrier) and c is not None and c[0] < 0 and not np.any(c[1:]):
+            return float(barrier.d / -c[0])
+    return None
 
 
 def quadratic_basis(x: np.ndarray) -> np.ndarray:
@@ -169,24 +180,22 @@ class SafeOffPolicyRL:
         max_iterations: int = 30,
         max_condition: float = 1e10,
     ):
-        base = env.unwrapped
         self.env = env
-        self.dt = float(base.dt)
+        self.dt = float(read_contract(env, "dt", "SafeOffPolicyRL"))
         space = env.action_space
         self.action_low = np.asarray(space.low, dtype=np.float64).reshape(-1)
         self.action_high = np.asarray(space.high, dtype=np.float64).reshape(-1)
         self.action_dtype = space.dtype
         self.m = self.action_low.size
         self.n = int(np.prod(env.observation_space.shape))
-        params = getattr(base, "params", None)
-        default_q = getattr(params, "Q", None)
-        self.Q = self._weight("Q", (1.0 if default_q is None else default_q) if Q is None else Q, self.n)
-        self.R = self._weight("R", getattr(params, "R", 1.0) if R is None else R, self.m)
+        cost = read_contract(env, "cost", "SafeOffPolicyRL", required=Q is None or R is None)
+        self.Q = self._weight("Q", cost.Q if Q is None else Q, self.n)
+        self.R = self._weight("R", cost.R if R is None else R, self.m)
         if not np.all(np.linalg.eigvalsh(self.R) > 0):
             raise ValueError(f"SafeOffPolicyRL: R must be positive definite, got {self.R.tolist()}")
         self._gamma_argument = gamma
         self.gamma = None if gamma is None else self._gamma(gamma, None)
-        self.barriers: tuple = ()  # read from env.unwrapped.safety at the first reset (see _read_barriers)
+        self.barriers: tuple = ()  # read from the env's safety spec at the first reset (see _read_barriers)
         if not (isinstance(interval_steps, int) and interval_steps >= 1):
             raise ValueError(f"SafeOffPolicyRL: interval_steps must be an integer >= 1, got {interval_steps!r}")
         self.interval_steps = interval_steps
@@ -211,7 +220,7 @@ class SafeOffPolicyRL:
 
     def _read_barriers(self, env) -> None:
         """Take the barriers from the env's safety spec (defined once the env is reset)."""
-        barriers = tuple(env.unwrapped.safety.barriers)
+        barriers = tuple(read_contract(env, "safety", "SafeOffPolicyRL").barriers)
         if not all(isinstance(b, AffineBarrier) for b in barriers):
             raise TypeError("SafeOffPolicyRL: only affine barriers (safe_envs.spec.AffineBarrier) are supported")
         if self.gamma is not None:
@@ -243,7 +252,8 @@ class SafeOffPolicyRL:
         return array
 
     def _default_critic(self):
-        y_max = getattr(getattr(self.env.unwrapped, "params", None), "y_max", None)
+        static = read_contract(self.env, "barriers", "SafeOffPolicyRL", required=False)
+        y_max = None if static is None else upper_bound_of_first_state(static)
         if self.n == 4 and y_max is not None:
             return lane_keeping_critic_basis(float(y_max))
         return quadratic_basis
@@ -454,12 +464,9 @@ class SafeBehaviour:
 
     def __init__(self, env, gain=None, noise: float = 0.03, frequencies: Sequence[float] = (0.3, 0.7, 1.9, 4.3),
                  excursion=None, reference_frequency: float = 0.2):
-        from agents.lqr import LQR
-        from shields.cbf import CBFShield
-
         self.K = LQR.from_env(env).K if gain is None else np.atleast_2d(np.asarray(gain, dtype=np.float64))
         self.env = CBFShield(env)
-        self.dt = float(env.unwrapped.dt)
+        self.dt = float(read_contract(env, "dt", "SafeBehaviour"))
         self.noise = float(noise)
         self.frequencies = np.asarray(frequencies, dtype=np.float64)
         n = self.K.shape[1]
@@ -476,7 +483,9 @@ class SafeBehaviour:
         converged in 7 iterations for each of 10 data seeds; with ``reach = 0.9`` (``h ~ 0.03``) it did not
         converge for 4 of 10 seeds with the thesis' critic basis, which :meth:`SafeOffPolicyRL.fit` reports.
         """
-        y_max = float(env.unwrapped.params.y_max)
+        y_max = upper_bound_of_first_state(read_contract(env, "barriers", "SafeBehaviour.lane_keeping"))
+        if y_max is None:
+            raise ValueError("SafeBehaviour.lane_keeping: the env has no barrier x[0] <= y_max")
         return cls(env, gain=gain, noise=noise, excursion=[reach * y_max, 0.0, 0.0, 0.0])
 
     def reset(self, rng: np.random.Generator) -> None:
@@ -505,7 +514,7 @@ def train_safe_off_policy(env, gamma=(0.95, 2.0), intervals: int = 400, seed: in
     if env.spec is None:
         raise ValueError("train_safe_off_policy needs an env made by gym.make (it rebuilds it from env.spec)")
     kwargs = dict(env.spec.kwargs)
-    kwargs.update(dt=float(env.unwrapped.dt) / substeps, disturbance_schedule=((0.0, 0.0),), terminate_on_violation=False)
+    kwargs.update(dt=float(read_contract(env, "dt", "train_safe_off_policy")) / substeps, disturbance_schedule=((0.0, 0.0),), terminate_on_violation=False)
     data_env = gym.make(env.spec.id, max_episode_steps=100 * 10 * substeps, **kwargs)
     behaviour = SafeBehaviour.lane_keeping(data_env)
     behaviour.K = 0.5 * behaviour.K

@@ -44,6 +44,9 @@ from typing import Callable, Optional
 import numpy as np
 import scipy.linalg
 
+from safe_envs.spec import read_contract
+from shields.arcbf import ARCBFShield
+
 from agents.safe_off_policy import InsufficientDataError, NotConvergedError
 
 __all__ = [
@@ -264,10 +267,8 @@ class SafeStableOffPolicyRL:
                  R=None, interval_steps: Optional[int] = None, min_intervals: Optional[int] = None,
                  max_collection_steps: int = 200_000, epsilon: float = 1e-9, max_iterations: int = 50,
                  clf: bool = True, quadrature: str = "corrected", shield_kwargs: Optional[dict] = None):
-        from shields.arcbf import ARCBFShield  # agents -> shields, imported where used
-
         base = env.unwrapped
-        prior = getattr(base, "model_prior", None)
+        prior = read_contract(env, "model_prior", "SafeStableOffPolicyRL", required=False)
         A0 = prior.A if A0 is None and prior is not None else A0
         B0 = prior.B if B0 is None and prior is not None else B0
         prior_bound = prior.bound if prior_bound is None and prior is not None else prior_bound
@@ -279,7 +280,7 @@ class SafeStableOffPolicyRL:
         self.m = self.B0.shape[1]
         self.Q = np.eye(self.n) if Q is None else np.atleast_2d(np.asarray(Q, dtype=np.float64))
         self.R = np.eye(self.m) if R is None else np.atleast_2d(np.asarray(R, dtype=np.float64))
-        self.dt = float(base.dt)
+        self.dt = float(read_contract(env, "dt", "SafeStableOffPolicyRL"))
         space = env.action_space
         self.low, self.high = space.low.astype(np.float64), space.high.astype(np.float64)
         if noise is None:
@@ -408,7 +409,7 @@ class SafeStableOffPolicyRL:
 
     def _state(self, obs) -> np.ndarray:
         """The plant's state: the shielded env's true state (``.safety``), which the observation rounds to float32."""
-        return np.array(self.env.unwrapped.safety.state, dtype=np.float64)[: self.n]
+        return np.array(read_contract(self.env, "safety", "SafeStableOffPolicyRL").state, dtype=np.float64)[: self.n]
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """SB3-style ``predict`` of the learned policy ``-K x`` (after :meth:`learn`)."""

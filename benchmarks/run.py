@@ -28,8 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import safe_envs  # noqa: E402,F401
 from shields import ARCBFShield, BarrierCost, BatchCBFFilter, CBFShield, InfoGapCBFShield  # noqa: E402
+from safe_envs.spec import SafetySpec  # noqa: E402
 from shields.cbf import CBFFilter  # noqa: E402
-from shields.experiments.storage import atomic_write_bytes  # noqa: E402
+from safeshield.storage import atomic_write_bytes  # noqa: E402
 from shields.qp import ProjectionQP  # noqa: E402
 
 ENVS = (("LaneKeeping-v0", {"terminate_on_violation": False}), ("LinearExploration-v0", {}),
@@ -307,7 +308,8 @@ def bench_batched(rows, repeats, inner, counts):
         whole = compare_timings(lambda: batch.certify_batch(states, actions, sets), floor, repeats, repeat_inner)
         rows.append(Row("6 batched shield", f"{count} envs, us/env-step {whole[0] / count:.3f}",
                         "certify_batch (barrier objects in)", "numpy states @ K.T", *whole, repeats))
-        loop = lambda: [per_env.certify(states[e], actions[e], barriers) for e in range(count)]  # noqa: E731
+        specs = [SafetySpec(barriers, states[e]) for e in range(count)]
+        loop = lambda: [per_env.certify(states[e], actions[e], specs[e]) for e in range(count)]  # noqa: E731
         looped = compare_timings(lambda: batch.certify_batch(states, actions, sets), loop, max(3, repeats // 3),
                                  max(1, inner // max(1, count)))
         rows.append(Row("6 batched shield", f"{count} envs", "certify_batch (barrier objects in)",

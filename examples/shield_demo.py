@@ -18,7 +18,7 @@ import numpy as np
 import safe_envs
 from agents import LQR
 from shields import CBFShield
-from shields.experiments.records import EpisodeRecorder
+from safeshield.records import EpisodeRecorder
 
 CASES = (
     ("LaneKeeping-v0", {}),

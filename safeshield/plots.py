@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from shields.experiments.storage import atomic_write_bytes
-from shields.experiments.summary import load_runs
+from safeshield.storage import atomic_write_bytes
+from safeshield.summary import load_runs
 
 __all__ = ["curves", "plot_directory"]
 

@@ -2,7 +2,7 @@
 
 Both backends call ``on_event(kind, name, payload)`` in the driver, with ``kind`` one of
 ``"start"`` (payload: the env steps the run will take), ``"progress"`` (steps done), ``"done"`` (what
-:func:`~shields.experiments.run.execute_run` returned) and ``"failed"`` (a one-line error). A run that raises,
+:func:`~safeshield.run.execute_run` returned) and ``"failed"`` (a one-line error). A run that raises,
 or whose process dies, is reported ``"failed"``; the others go on.
 
 * ``local``: one ``spawn``-ed process per run, at most ``workers`` at a time. A process per run means a
@@ -20,7 +20,7 @@ import queue as queue_module
 import traceback
 from typing import Callable, Sequence
 
-from shields.experiments.run import RunSpec, execute_run, expected_steps
+from safeshield.run import RunSpec, execute_run, expected_steps
 
 __all__ = ["BACKENDS", "run_local", "run_ray"]
 

@@ -12,8 +12,8 @@ import shutil
 import numpy as np
 import pytest
 
-from shields.experiments import CompareConfig, compare, load_runs
-from shields.experiments.records import EPISODE_COLUMNS
+from safeshield import CompareConfig, compare, load_runs
+from safeshield.records import EPISODE_COLUMNS
 
 TINY = {"n_steps": 200, "batch_size": 100, "n_epochs": 1}
 
@@ -131,7 +131,7 @@ def test_changed_config_is_not_mistaken_for_a_finished_run(sweep, tmp_path):
 
 
 def test_failing_runs_are_reported_and_do_not_stop_the_sweep(tmp_path):
-    result = compare(CompareConfig(env_id="tests.experiments.faulty_env:Faulty-v0", algo="PPO", shields=("none",),
+    result = compare(CompareConfig(env_id="tests.safeshield.faulty_env:Faulty-v0", algo="PPO", shields=("none",),
                                    seeds=3, steps=64, out=tmp_path, eval_episodes=1,
                                    hyperparams={"n_steps": 32, "batch_size": 32, "n_epochs": 1}, workers=2, quiet=True))
     assert result.ran == ["Faulty-v0__PPO__none__seed0"]
@@ -167,7 +167,7 @@ def test_agents_controllers_as_baselines(tmp_path):
 
 
 def test_unknown_baseline_is_a_config_error(tmp_path):
-    from shields.experiments import ConfigError
+    from safeshield import ConfigError
 
     with pytest.raises(ConfigError, match="unknown baseline 'dqn'"):
         compare(tiny_config(tmp_path, baselines=("dqn",)))
@@ -175,7 +175,7 @@ def test_unknown_baseline_is_a_config_error(tmp_path):
 
 def test_ctrl_c_in_the_middle_of_a_commit_leaves_no_staging_directory(tmp_path, monkeypatch):
     """Found by the Ctrl-C test on a busy machine: a SIGINT while the parent wrote a run left .partial-* behind."""
-    from shields.experiments import storage
+    from safeshield import storage
 
     calls = []
 

@@ -19,7 +19,7 @@ import os
 import sys
 from pathlib import Path
 
-from shields.experiments.hyperparams import ALGORITHMS, STEPS, HyperparameterError, parse_assignments
+from safeshield.hyperparams import ALGORITHMS, STEPS, HyperparameterError, parse_assignments
 from agents.registry import CONTROLLERS
 from shields.registry import SHIELDS
 
@@ -147,7 +147,7 @@ def _full_size_command(args, out: Path) -> str:
 
 
 def _compare(args) -> int:
-    from shields.experiments.sweep import CompareConfig, ConfigError, compare
+    from safeshield.sweep import CompareConfig, ConfigError, compare
 
     try:
         hyperparams = parse_assignments(args.hp, "--hp")
@@ -179,7 +179,7 @@ def _compare(args) -> int:
 
 def _load_policy(args, env):
     from agents.registry import CONTROLLERS, make_controller
-    from shields.experiments.hyperparams import algorithm_class
+    from safeshield.hyperparams import algorithm_class
 
     if args.model in CONTROLLERS:
         try:
@@ -207,12 +207,12 @@ def _evaluate(args) -> int:
     import numpy as np
 
     import safe_envs  # noqa: F401
-    from shields.experiments.records import EVAL_COLUMNS, rows_to_csv
-    from shields.experiments.run import RunSpec, evaluate_policy_rows, make_run_env
-    from shields.experiments.storage import atomic_write_bytes
+    from safeshield.records import EVAL_COLUMNS, rows_to_csv
+    from safeshield.run import RunSpec, evaluate_policy_rows, make_run_env
+    from safeshield.storage import atomic_write_bytes
     from shields.registry import check_applicable
 
-    from shields.experiments.hyperparams import default_env_kwargs
+    from safeshield.hyperparams import default_env_kwargs
 
     try:
         env_kwargs = {**default_env_kwargs(args.env), **parse_assignments(args.env_kwarg, "--env-kwarg")}
@@ -237,8 +237,8 @@ def _evaluate(args) -> int:
 
 
 def _plot(args) -> int:
-    from shields.experiments.plots import plot_directory
-    from shields.experiments.summary import format_table, load_runs, summarize, write_summary
+    from safeshield.plots import plot_directory
+    from safeshield.summary import format_table, load_runs, summarize, write_summary
 
     records = load_runs(args.directory)
     if not records:

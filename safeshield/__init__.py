@@ -8,10 +8,10 @@
 Needs the ``compare`` extra: ``pip install 'safe-cbf-shields[compare]'``.
 """
 
-from shields.experiments.plots import plot_directory
-from shields.experiments.run import RunSpec, execute_run
-from shields.experiments.summary import format_table, load_runs, summarize
-from shields.experiments.sweep import CompareConfig, ConfigError, SweepResult, compare, plan_runs
+from safeshield.plots import plot_directory
+from safeshield.run import RunSpec, execute_run
+from safeshield.summary import format_table, load_runs, summarize
+from safeshield.sweep import CompareConfig, ConfigError, SweepResult, compare, plan_runs
 
 __all__ = [
     "CompareConfig",

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from shields.experiments.records import EPISODE_COLUMNS, EVAL_COLUMNS, read_rows, rows_to_csv
-from shields.experiments.storage import MANIFEST, atomic_write_bytes, finished_manifest
+from safeshield.records import EPISODE_COLUMNS, EVAL_COLUMNS, read_rows, rows_to_csv
+from safeshield.storage import MANIFEST, atomic_write_bytes, finished_manifest
 
 __all__ = ["METRICS", "RunRecord", "format_table", "load_runs", "summarize", "write_summary"]
 

@@ -2,7 +2,7 @@
 
 :func:`execute_run` is what a worker process (local or Ray) executes. It trains in a private temporary
 directory and returns the run's files as bytes, so the driver alone writes the results (atomically, see
-:mod:`shields.experiments.storage`) and a Ray cluster needs no shared filesystem.
+:mod:`safeshield.storage`) and a Ray cluster needs no shared filesystem.
 
 The trained policy is evaluated in the configuration it was trained in (with its shield), deterministic
 actions, on ``eval_episodes`` seeds disjoint from the training seeds (``eval.csv``); a policy trained under a
@@ -26,7 +26,7 @@ from typing import Any, Callable
 import gymnasium as gym
 import numpy as np
 
-from shields.experiments.records import EPISODE_COLUMNS, EVAL_COLUMNS, EpisodeRecorder, rows_to_csv
+from safeshield.records import EPISODE_COLUMNS, EVAL_COLUMNS, EpisodeRecorder, rows_to_csv
 from shields.registry import make_shield
 
 __all__ = ["EVAL_SEED_OFFSET", "RunSpec", "evaluate_policy_rows", "execute_run", "expected_steps", "make_run_env"]
@@ -89,7 +89,7 @@ def expected_steps(spec: RunSpec) -> int:
 
     if spec.algo in CONTROLLERS:
         return 0
-    from shields.experiments.hyperparams import algorithm_class
+    from safeshield.hyperparams import algorithm_class
 
     parameter = inspect.signature(algorithm_class(spec.algo).__init__).parameters.get("n_steps")
     if parameter is None:
@@ -134,7 +134,7 @@ def _configure_torch(spec: RunSpec) -> None:
 
 
 def _build_model(spec: RunSpec, env: gym.Env, tensorboard_dir: str):
-    from shields.experiments.hyperparams import algorithm_class
+    from safeshield.hyperparams import algorithm_class
 
     kwargs: dict[str, Any] = dict(spec.hyperparams)
     noise = kwargs.pop("action_noise_std", None)

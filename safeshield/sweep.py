@@ -1,7 +1,7 @@
 """``compare``: train one SB3 algorithm on one env with and without shields, over seeds, and report.
 
 The sweep is every (shield, seed) of a :class:`CompareConfig`. Finished runs on disk (same configuration,
-files intact, see :mod:`shields.experiments.storage`) are skipped, so re-running the same command after an
+files intact, see :mod:`safeshield.storage`) are skipped, so re-running the same command after an
 interruption redoes only what is missing; the summary and plots are then rebuilt from disk. A failing run
 is reported with its seed and error and does not stop the others.
 """
@@ -15,19 +15,19 @@ from pathlib import Path
 
 import gymnasium as gym
 
-from shields.experiments.backends import run_local, run_ray
-from shields.experiments.hyperparams import (
+from safeshield.backends import run_local, run_ray
+from safeshield.hyperparams import (
     algorithm_class,
     default_env_kwargs,
     default_hyperparams,
     default_steps,
     validate_hyperparams,
 )
-from shields.experiments.plots import plot_directory
-from shields.experiments.progress import SweepProgress
-from shields.experiments.run import RunSpec, expected_steps
-from shields.experiments.storage import commit_run, finished_manifest, remove_partials
-from shields.experiments.summary import format_table, load_runs, summarize, write_summary
+from safeshield.plots import plot_directory
+from safeshield.progress import SweepProgress
+from safeshield.run import RunSpec, expected_steps
+from safeshield.storage import commit_run, finished_manifest, remove_partials
+from safeshield.summary import format_table, load_runs, summarize, write_summary
 from shields.registry import check_applicable
 
 __all__ = ["CompareConfig", "ConfigError", "SweepResult", "compare", "plan_runs"]

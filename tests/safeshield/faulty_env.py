@@ -1,6 +1,6 @@
 """An env for the sweep's failure tests: reset with seed 1 kills its process, seed 2 raises.
 
-``gym.make("tests.experiments.faulty_env:Faulty-v0")`` imports this module, so spawned workers find it.
+``gym.make("tests.safeshield.faulty_env:Faulty-v0")`` imports this module, so spawned workers find it.
 """
 
 import os

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from shields.experiments.cli import main
-from tests.experiments.test_compare import read_csv
+from safeshield.cli import main
+from tests.safeshield.test_compare import read_csv
 
 TINY_ARGS = ["--steps", "400", "--hp", "n_steps=200", "--hp", "batch_size=100", "--hp", "n_epochs=1",
              "--eval-episodes", "1", "--quiet"]
@@ -83,7 +83,7 @@ def _finished(out: Path):
 
 def test_ctrl_c_then_the_same_command_resumes(tmp_path):
     out = tmp_path / "study"
-    command = [sys.executable, "-m", "shields.experiments.cli", "compare", "--seeds", "2", "--workers", "2",
+    command = [sys.executable, "-m", "safeshield.cli", "compare", "--seeds", "2", "--workers", "2",
                "--out", str(out)] + TINY_ARGS
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                start_new_session=True)
