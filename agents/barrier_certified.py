@@ -16,7 +16,6 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
@@ -59,7 +58,7 @@ class BarrierCertifiedController:
         shield_kwargs: more keyword arguments for the shield.
     """
 
-    def __init__(self, env, W0=None, shield: bool = True, shield_kwargs: Optional[dict] = None):
+    def __init__(self, env, W0=None, shield: bool = True, shield_kwargs: dict | None = None):
         self.lqr = LQR.from_env(env)
         self.shielded = bool(shield)
         if shield and not isinstance(env, LZCBFShield):
@@ -75,11 +74,15 @@ class BarrierCertifiedController:
         obs, info = self.env.reset(seed=seed)
         source = contract_provider(self.env, "safety", "BarrierCertifiedController")
         t, ego, others, headways = [0.0], [source.safety.state.copy()], [info["agent_states"]], [info["h"]]
-        weights, errors, crashed = {}, {}, False
+        weights: dict = {}
+        errors: dict = {}
+        crashed = False
         while True:
             action, _ = self.predict(obs)
             obs, _, terminated, truncated, info = self.env.step(action)
-            t.append(info["t"]), ego.append(source.safety.state.copy()), others.append(info["agent_states"])
+            t.append(info["t"])
+            ego.append(source.safety.state.copy())
+            others.append(info["agent_states"])
             headways.append(info["h"])
             for agent_id, report in info.get("shield", {}).get("agents", {}).items():
                 weights.setdefault(agent_id, []).append((info["t"], float(report["W"].ravel()[0])))

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
@@ -76,10 +75,10 @@ class InfoGapSwarmController:
         goal_tolerance: an agent has reached its goal within this distance (m).
     """
 
-    def __init__(self, env, allocation: str = "info-gap", alpha: Optional[float] = None,
-                 sensing_radius: Optional[float] = None, symmetry_breaking: Optional[str] = "right-hand",
-                 turn: float = 0.5, yield_distance: Optional[float] = None, goal_tolerance: float = 0.05,
-                 shield_kwargs: Optional[dict] = None):
+    def __init__(self, env, allocation: str = "info-gap", alpha: float | None = None,
+                 sensing_radius: float | None = None, symmetry_breaking: str | None = "right-hand",
+                 turn: float = 0.5, yield_distance: float | None = None, goal_tolerance: float = 0.05,
+                 shield_kwargs: dict | None = None):
         if symmetry_breaking not in ("right-hand", None):
             raise ValueError(f"InfoGapSwarmController: symmetry_breaking must be 'right-hand' or None, "
                              f"got {symmetry_breaking!r}")
@@ -101,9 +100,9 @@ class InfoGapSwarmController:
         c, s = math.cos(turn), math.sin(turn)
         self._clockwise = np.array([[c, s], [-s, c]])
         space = self.env.action_space
-        self.low, self.high = space.low.reshape(self.n, self.dim), space.high.reshape(self.n, self.dim)
+        self.low, self.high = space.low.reshape(self.n, self.dim), space.high.reshape(self.n, self.dim)  # type: ignore[attr-defined]
 
-    def nominal(self, positions: np.ndarray, measurements: Optional[np.ndarray] = None) -> np.ndarray:
+    def nominal(self, positions: np.ndarray, measurements: np.ndarray | None = None) -> np.ndarray:
         """The joint nominal ``(N d,)``: LQR toward the goals, turned by the right-hand rule near neighbours."""
         p = np.asarray(positions, dtype=np.float64).reshape(self.n, self.dim)
         u = -(p - self.goals)
@@ -123,7 +122,7 @@ class InfoGapSwarmController:
         measurements = None if spec.measurements is None else spec.measurements.relative
         return self.nominal(observation, measurements), None
 
-    def rollout(self, seed: int = 0, max_steps: Optional[int] = None) -> SwarmRollout:
+    def rollout(self, seed: int = 0, max_steps: int | None = None) -> SwarmRollout:
         """One episode through the shield; stops when every agent is at its goal or the episode ends."""
         obs, info = self.env.reset(seed=seed)
         dt = self.dt
@@ -135,7 +134,9 @@ class InfoGapSwarmController:
             obs, _, terminated, truncated, info = self.env.step(action)
             steps += 1
             p = info["positions"]
-            positions.append(p.copy()), times.append(steps * dt), closest.append(self._closest(info))
+            positions.append(p.copy())
+            times.append(steps * dt)
+            closest.append(self._closest(info))
             horizons.append(info["shield"]["horizon"])
             arrived = np.linalg.norm(p - self.goals, axis=1) <= self.goal_tolerance
             reach = np.where(arrived & ~np.isfinite(reach), steps * dt, reach)

@@ -24,8 +24,6 @@ Example:
 
 from __future__ import annotations
 
-from typing import Optional
-
 import numpy as np
 import scipy.linalg
 
@@ -56,7 +54,7 @@ class LQR:
     """
 
     def __init__(self, A, B, Q, R, goal=None, action_low=None, action_high=None, dtype=np.float32,
-                 sample_time: Optional[float] = None):
+                 sample_time: float | None = None):
         A = np.atleast_2d(np.asarray(A, dtype=np.float64))
         B = np.asarray(B, dtype=np.float64).reshape(A.shape[0], -1)
         Q = np.atleast_2d(np.asarray(Q, dtype=np.float64))
@@ -87,7 +85,7 @@ class LQR:
         self.state_dim = n
 
     @classmethod
-    def from_env(cls, env, Q=None, R=None, sampled: bool = False) -> "LQR":
+    def from_env(cls, env, Q=None, R=None, sampled: bool = False) -> LQR:
         """LQR on an env's known ``model`` toward its ``cost``'s goal, with the cost's ``Q`` and ``R`` by default.
 
         Reads of the env: ``model``, ``cost`` (required unless both ``Q`` and ``R`` are given; without it the

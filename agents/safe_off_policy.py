@@ -42,8 +42,9 @@ Example:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -71,7 +72,7 @@ class InsufficientDataError(ValueError):
 class NotConvergedError(RuntimeError):
     """Policy iteration did not meet its stopping criterion; ``.result`` holds the weights it went through."""
 
-    def __init__(self, message: str, result: "FitResult"):
+    def __init__(self, message: str, result: Any):
         super().__init__(message)
         self.result = result
 
@@ -87,7 +88,7 @@ def lane_keeping_critic_basis(y_max: float = 0.45) -> Callable[[np.ndarray], np.
     return phi
 
 
-def upper_bound_of_first_state(barriers) -> Optional[float]:
+def upper_bound_of_first_state(barriers) -> float | None:
     """``y_max`` of an affine barrier ``x[0] <= y_max`` (``c = -k e_0``, ``k > 0``) among ``barriers``, else ``None``."""
     for barrier in barriers:
         c = getattr(barrier, "c", None)
@@ -171,8 +172,8 @@ class SafeOffPolicyRL:
         gamma=(0.95, 2.0),
         Q=None,
         R=None,
-        critic_basis: Optional[Callable] = None,
-        actor_basis: Optional[Callable] = None,
+        critic_basis: Callable | None = None,
+        actor_basis: Callable | None = None,
         interval_steps: int = 10,
         initial_actor=None,
         cap: float = 50.0,
@@ -215,7 +216,7 @@ class SafeOffPolicyRL:
         if self.P.shape != (self.m, self.l_psi):
             raise ValueError(f"SafeOffPolicyRL: initial_actor must have shape {(self.m, self.l_psi)}, got {self.P.shape}")
         self.W = np.zeros(self.l_phi)
-        self.fit_result: Optional[FitResult] = None  # the last fit's weight history
+        self.fit_result: FitResult | None = None  # the last fit's weight history
         self._barrier_origin = (0.0, np.zeros(self.n))
 
     def _read_barriers(self, env) -> None:
@@ -288,7 +289,7 @@ class SafeOffPolicyRL:
         return float(x @ self.Q @ x) + self.barrier_term(x)
 
     # ----------------------------------------------------------------------------------- data (Alg. 1, 2-4)
-    def collect(self, behaviour: Callable, intervals: int, seed: int = 0, episode_intervals: Optional[int] = None):
+    def collect(self, behaviour: Callable, intervals: int, seed: int = 0, episode_intervals: int | None = None):
         """Run ``behaviour(obs, rng) -> action`` for ``intervals`` Bellman intervals; return :class:`IntervalData`.
 
         The env stepped is ``behaviour.env`` if the behaviour has one (e.g. :class:`SafeBehaviour`'s shielded
@@ -304,7 +305,7 @@ class SafeOffPolicyRL:
         if not self._initial_actor_given and gain is not None and self.actor_basis is linear_actor_basis:
             self.P = -np.asarray(gain, dtype=np.float64).reshape(self.m, self.l_psi)
         rng = np.random.default_rng(seed)
-        rows = {"delta_phi": [], "state_cost": [], "psi_psi": [], "psi_u": []}
+        rows: dict = {"delta_phi": [], "state_cost": [], "psi_psi": [], "psi_u": []}
         states, min_h, episode = [], math.inf, 0
         obs, _ = env.reset(seed=seed)
         self._read_barriers(self.env)

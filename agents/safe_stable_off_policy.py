@@ -38,16 +38,15 @@ Example:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Optional
 
 import numpy as np
 import scipy.linalg
 
+from agents.safe_off_policy import InsufficientDataError, NotConvergedError
 from safe_envs.spec import read_contract
 from shields.arcbf import ARCBFShield
-
-from agents.safe_off_policy import InsufficientDataError, NotConvergedError
 
 __all__ = [
     "OffPolicyIntervals",
@@ -101,7 +100,8 @@ class OffPolicyIntervals:
 
     def matrices(self, A_hat=None, B_hat=None):
         """``(delta_xx, I_xx, I_xu)``; the end correction when ``A_hat``, ``B_hat`` are given."""
-        dt, rows = self.dt, ([], [], [])
+        dt = self.dt
+        rows: tuple = ([], [], [])
         for states, actions in self.intervals:
             start, end = states[:-1], states[1:]
             xx = lambda a, b: np.einsum("ki,kj->kij", a, b).reshape(len(a), -1)  # noqa: E731
@@ -169,7 +169,7 @@ def off_policy_iteration(data: OffPolicyIntervals, K0: np.ndarray, Q: np.ndarray
         K = solution[n * (n + 1) // 2:].reshape(n, m).T
         Ps.append(P)
         Ks.append(K.copy())
-        if len(Ps) > 1 and np.linalg.norm(Ps[-1] - Ps[-2]) < epsilon * max(1.0, np.linalg.norm(P)):
+        if len(Ps) > 1 and np.linalg.norm(Ps[-1] - Ps[-2]) < epsilon * max(1.0, float(np.linalg.norm(P))):
             return PolicyIterationResult(P=Ps, K=Ks, converged=True)
     result = PolicyIterationResult(P=Ps, K=Ks, converged=False)
     raise NotConvergedError(f"off-policy iteration did not converge in {max_iterations} iterations", result)
@@ -217,7 +217,7 @@ class SafeStableRun:
     phase: np.ndarray
     W_hat: np.ndarray
     bound: np.ndarray
-    iteration: Optional[PolicyIterationResult]
+    iteration: PolicyIterationResult | None
     violations: int
     diverged: bool
     collection_steps: int
@@ -227,12 +227,12 @@ class SafeStableRun:
         return self.iteration is not None and self.iteration.converged
 
     @property
-    def K(self) -> Optional[np.ndarray]:
+    def K(self) -> np.ndarray | None:
         """The learned gain (``u = -K x``)."""
         return None if self.iteration is None else self.iteration.K[-1]
 
     @property
-    def P(self) -> Optional[np.ndarray]:
+    def P(self) -> np.ndarray | None:
         return None if self.iteration is None else self.iteration.P[-1]
 
 
@@ -262,11 +262,11 @@ class SafeStableOffPolicyRL:
         shield_kwargs: more keyword arguments for :class:`shields.ARCBFShield`.
     """
 
-    def __init__(self, env, shield: bool = True, noise: Optional[Callable] = None,
-                 noise_amplitude: Optional[float] = None, A0=None, B0=None, prior_bound=None, K0=None, Q=None,
-                 R=None, interval_steps: Optional[int] = None, min_intervals: Optional[int] = None,
+    def __init__(self, env, shield: bool = True, noise: Callable | None = None,
+                 noise_amplitude: float | None = None, A0=None, B0=None, prior_bound=None, K0=None, Q=None,
+                 R=None, interval_steps: int | None = None, min_intervals: int | None = None,
                  max_collection_steps: int = 200_000, epsilon: float = 1e-9, max_iterations: int = 50,
-                 clf: bool = True, quadrature: str = "corrected", shield_kwargs: Optional[dict] = None):
+                 clf: bool = True, quadrature: str = "corrected", shield_kwargs: dict | None = None):
         base = env.unwrapped
         prior = read_contract(env, "model_prior", "SafeStableOffPolicyRL", required=False)
         A0 = prior.A if A0 is None and prior is not None else A0
@@ -287,9 +287,10 @@ class SafeStableOffPolicyRL:
             amplitude = 1.6 * float(np.max(self.high)) if noise_amplitude is None else float(noise_amplitude)
             noise = SinusoidalNoise(amplitude, inputs=self.m)
         self.noise = noise
-        self.K0 = self._lqr_gain(self.A0, self.B0) if K0 is None else np.asarray(K0, dtype=np.float64).reshape(self.m, self.n)
-        if self.K0 is None:
+        K_start = self._lqr_gain(self.A0, self.B0) if K0 is None else np.asarray(K0, dtype=np.float64).reshape(self.m, self.n)
+        if K_start is None:
             raise ValueError("SafeStableOffPolicyRL: (A0, B0) is not stabilizable; pass a stabilizing K0")
+        self.K0: np.ndarray = K_start
         unknowns = self.n * (self.n + 1) // 2 + self.n * self.m
         self.interval_steps = max(1, int(round(0.1 / self.dt))) if interval_steps is None else int(interval_steps)
         self.min_intervals = 10 * unknowns if min_intervals is None else int(min_intervals)
@@ -301,7 +302,7 @@ class SafeStableOffPolicyRL:
         if quadrature not in ("corrected", "trapezoid"):
             raise ValueError(f"SafeStableOffPolicyRL: quadrature must be 'corrected' or 'trapezoid', got {quadrature!r}")
         self.corrected = quadrature == "corrected" and self.shielded
-        self._learned_K: Optional[np.ndarray] = None
+        self._learned_K: np.ndarray | None = None
         if shield:
             kwargs = dict(A0=self.A0, B0=self.B0, prior_bound=prior_bound, clf=clf, Q=self.Q, R=self.R)
             kwargs.update(shield_kwargs or {})
@@ -309,7 +310,7 @@ class SafeStableOffPolicyRL:
         else:
             self.env = env
 
-    def _lqr_gain(self, A, B) -> Optional[np.ndarray]:
+    def _lqr_gain(self, A, B) -> np.ndarray | None:
         try:
             P = scipy.linalg.solve_continuous_are(A, B, self.Q, self.R)
         except (np.linalg.LinAlgError, ValueError):
@@ -335,7 +336,7 @@ class SafeStableOffPolicyRL:
             InsufficientDataError: no full-rank data within ``max_collection_steps`` (or the state diverged
                 first: then the run is returned through ``error.run``).
         """
-        log = {"t": [], "states": [], "nominal": [], "applied": [], "phase": [], "W": [], "bound": []}
+        log: dict = {"t": [], "states": [], "nominal": [], "applied": [], "phase": [], "W": [], "bound": []}
         obs, _ = self.env.reset(seed=seed)
         state = self._state(obs)
         log["states"].append(state)
@@ -343,14 +344,14 @@ class SafeStableOffPolicyRL:
         violations, diverged, t = 0, False, 0.0
         interval_x, interval_u = [state], []
         K_behaviour = self.behaviour_gain()
-        iteration = None
+        iteration: PolicyIterationResult | None = None
         exploit_steps = int(round(exploit_time / self.dt))
         phase, steps, exploit_done = 1, 0, 0
         while True:
             if phase == 1:
                 u_nom = -K_behaviour @ state + self.noise(t)
             else:
-                u_nom = -iteration.K[-1] @ state
+                u_nom = -iteration.K[-1] @ state  # type: ignore[union-attr]  # phase 2 starts once it ran
             u_nom = np.clip(u_nom, self.low, self.high)
             obs, _, terminated, truncated, info = self.env.step(u_nom.astype(self.env.action_space.dtype))
             applied = info["shield"]["u_safe"] if self.shielded else u_nom.astype(np.float32).astype(np.float64)
@@ -358,16 +359,19 @@ class SafeStableOffPolicyRL:
             violations += int(info["violation"])
             steps += 1
             t += self.dt
-            log["t"].append(t), log["nominal"].append(u_nom), log["applied"].append(applied)
-            log["phase"].append(phase), log["states"].append(new_state)
+            for key, value in (("t", t), ("nominal", u_nom), ("applied", applied), ("phase", phase),
+                               ("states", new_state)):
+                log[key].append(value)
             if self.shielded:
-                log["W"].append(self.identifier.W.copy()), log["bound"].append(self.identifier.bound.copy())
+                log["W"].append(self.identifier.W.copy())
+                log["bound"].append(self.identifier.bound.copy())
             state = new_state
             if info.get("diverged", False):
                 diverged = True
                 break
             if phase == 1:
-                interval_x.append(state), interval_u.append(applied)
+                interval_x.append(state)
+                interval_u.append(applied)
                 if terminated or truncated:
                     obs, _ = self.env.reset()
                     state = self._state(obs)

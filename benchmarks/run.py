@@ -27,10 +27,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import safe_envs  # noqa: E402,F401
-from shields import ARCBFShield, BarrierCost, BatchCBFFilter, CBFShield, InfoGapCBFShield  # noqa: E402
 from safe_envs.spec import SafetySpec  # noqa: E402
-from shields.cbf import CBFFilter  # noqa: E402
 from safeshield.storage import atomic_write_bytes  # noqa: E402
+from shields import ARCBFShield, BarrierCost, BatchCBFFilter, CBFShield, InfoGapCBFShield  # noqa: E402
+from shields.cbf import CBFFilter  # noqa: E402
 from shields.qp import ProjectionQP  # noqa: E402
 
 ENVS = (("LaneKeeping-v0", {"terminate_on_violation": False}), ("LinearExploration-v0", {}),

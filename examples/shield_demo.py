@@ -17,8 +17,8 @@ import numpy as np
 
 import safe_envs
 from agents import LQR
-from shields import CBFShield
 from safeshield.records import EpisodeRecorder
+from shields import CBFShield
 
 CASES = (
     ("LaneKeeping-v0", {}),

@@ -17,8 +17,6 @@ state left the env's bounding region and the episode was truncated).
 
 from __future__ import annotations
 
-from typing import Optional
-
 import gymnasium as gym
 import numpy as np
 import scipy.linalg
@@ -66,7 +64,7 @@ class QuadraticStepCost:
         Wd = block[size:, size:].T @ block[:size, size:]
         self.Wd = 0.5 * (Wd + Wd.T)
 
-    def __call__(self, x_error: np.ndarray, u: np.ndarray, d: Optional[np.ndarray] = None) -> float:
+    def __call__(self, x_error: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> float:
         parts = [x_error, u] + ([d] if d is not None else [])
         z = np.concatenate(parts)
         return float(z @ self.Wd @ z)
@@ -78,7 +76,7 @@ class SafeEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
     frame_size = (400, 300)
 
-    def __init__(self, dt: float, terminate_on_violation: bool, render_mode: Optional[str] = None):
+    def __init__(self, dt: float, terminate_on_violation: bool, render_mode: str | None = None):
         positive(type(self).__name__, "dt", dt)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
@@ -143,7 +141,7 @@ class SafeEnv(gym.Env):
             raise RuntimeError(f"{type(self).__name__}.safety is defined after reset()")
         return self._safety_spec()
 
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode; ``options={"state": x0}`` starts from ``x0`` where the env supports it."""
         unknown = set(options or {}) - {"state"}
         if unknown:

@@ -37,7 +37,6 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import gymnasium as gym
 import numpy as np
@@ -81,7 +80,7 @@ class HighwayIntersectionParams:
     initial_vehicle_count: int = 10
     spawn_probability: float = 0.6
     gap: float = 5.0
-    sensing_range: Optional[float] = None
+    sensing_range: float | None = None
     observed: int = 5
     v_ref: float = 9.0
     crash_penalty: float = 5.0
@@ -129,7 +128,7 @@ class HighwayIntersectionEnv(SafeEnv):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
 
-    def __init__(self, render_mode: Optional[str] = None, terminate_on_violation: bool = True, **params):
+    def __init__(self, render_mode: str | None = None, terminate_on_violation: bool = True, **params):
         try:
             import highway_env  # noqa: F401
             from highway_env.envs.intersection_env import IntersectionEnv
@@ -156,7 +155,7 @@ class HighwayIntersectionEnv(SafeEnv):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-p.a_max, p.a_max, shape=(1,), dtype=np.float32)
         self._x = np.zeros(2)
-        self._route = []
+        self._route: list = []
         self._crashed = False
 
     # ------------------------------------------------------------------ the route
@@ -223,7 +222,7 @@ class HighwayIntersectionEnv(SafeEnv):
                 for vehicle, s, lateral in self._others() if s > self._x[0]]
 
     def _observation(self) -> np.ndarray:
-        obs = np.zeros(self.observation_space.shape[0])
+        obs = np.zeros(int(np.prod(self.observation_space.shape)))  # type: ignore[arg-type]
         obs[:2] = self._x
         ahead = sorted(self._headways(), key=lambda item: item[1])[: self.params.observed]
         for k, (vehicle, s, lateral, _) in enumerate(ahead):

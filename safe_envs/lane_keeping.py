@@ -37,7 +37,6 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import gymnasium as gym
 import numpy as np
@@ -148,7 +147,7 @@ class LaneKeepingEnv(SafeEnv):
 
     def __init__(
         self,
-        render_mode: Optional[str] = None,
+        render_mode: str | None = None,
         dt: float = 0.05,
         terminate_on_violation: bool = True,
         **params,

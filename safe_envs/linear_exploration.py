@@ -20,7 +20,6 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import gymnasium as gym
 import numpy as np
@@ -64,16 +63,16 @@ class LinearExplorationParams:
     B: tuple = (1.0, 1.5)
     a1: float = 1.0
     a2: float = 1.4
-    box: Optional[tuple] = None
+    box: tuple | None = None
     u_max: float = 5.0
-    Q: Optional[tuple] = None
+    Q: tuple | None = None
     R: float = 1.0
     init_fraction: float = 0.5
     divergence_bound: float = 20.0
-    alpha: Optional[tuple] = None
-    prior_A: Optional[tuple] = None
-    prior_B: Optional[tuple] = None
-    prior_bound: Optional[tuple] = None
+    alpha: tuple | None = None
+    prior_A: tuple | None = None
+    prior_B: tuple | None = None
+    prior_bound: tuple | None = None
 
     def __post_init__(self):
         owner = type(self).__name__
@@ -134,7 +133,7 @@ class LinearExplorationParams:
         return (40.0, 40.0, 10.0, 10.0) if len(self.A) == 2 else (10.0,) * (2 * len(self.A))
 
     @property
-    def prior(self) -> Optional[ModelPrior]:
+    def prior(self) -> ModelPrior | None:
         """The user's prior (see the attributes), or ``None``."""
         if self.prior_A is not None:
             return ModelPrior(A=self.prior_A, B=self.prior_B, bound=self.prior_bound)
@@ -150,7 +149,7 @@ class LinearExplorationEnv(SafeEnv):
 
     def __init__(
         self,
-        render_mode: Optional[str] = None,
+        render_mode: str | None = None,
         dt: float = 0.05,
         terminate_on_violation: bool = False,
         **params,

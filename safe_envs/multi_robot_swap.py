@@ -29,7 +29,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from itertools import combinations
-from typing import Optional
 
 import gymnasium as gym
 import numpy as np
@@ -64,7 +63,7 @@ class MultiRobotSwapParams:
     n_agents: int = 5
     radius: float = 3.0
     safe_distance: float = 0.3
-    measurement_errors: Optional[tuple] = None
+    measurement_errors: tuple | None = None
     error_direction: str = "harmful"
     u_max: float = 1.0
     Q: float = 1.0
@@ -109,7 +108,7 @@ class MultiRobotSwapEnv(SafeEnv):
 
     def __init__(
         self,
-        render_mode: Optional[str] = None,
+        render_mode: str | None = None,
         dt: float = 0.05,
         terminate_on_violation: bool = False,
         **params,
@@ -202,7 +201,7 @@ class MultiRobotSwapEnv(SafeEnv):
         p = self.params
         for goal in self.goals:
             canvas.circle(goal[0], goal[1], 0.06, GREEN)
-        unsafe = set()
+        unsafe: set = set()
         for (i, j), h in zip(self.pairs, self._barrier_values()):
             if h < 0:
                 unsafe.update((i, j))

@@ -51,7 +51,7 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Optional, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.linalg
@@ -82,7 +82,7 @@ __all__ = [
 ]
 
 
-def _as_vector(name: str, value, length: Optional[int] = None) -> np.ndarray:
+def _as_vector(name: str, value, length: int | None = None) -> np.ndarray:
     array = np.asarray(value, dtype=np.float64)
     if array.ndim != 1 or (length is not None and array.shape[0] != length):
         want = f"shape ({length},)" if length is not None else "a 1-D array"
@@ -109,8 +109,8 @@ class AffineBarrier:
     name: str
     c: np.ndarray
     d: float
-    d_next: Optional[float] = None
-    alpha: Optional[float] = None
+    d_next: float | None = None
+    alpha: float | None = None
     affine = True
     convex = True
 
@@ -151,7 +151,7 @@ class DistanceBarrier:
     i: tuple
     j: tuple
     distance: float
-    alpha: Optional[float] = None
+    alpha: float | None = None
     affine = False
     convex = True
 
@@ -202,7 +202,7 @@ class ExternalAgent:
     c: np.ndarray
     b: float = 1.0
     d: float = 0.0
-    alpha: Optional[float] = None
+    alpha: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "c", _as_vector(f"ExternalAgent {self.agent_id!r} c", self.c))
@@ -210,7 +210,7 @@ class ExternalAgent:
             if not np.isfinite(getattr(self, name)):
                 raise ValueError(f"ExternalAgent {self.agent_id!r}: {name} must be finite, got {getattr(self, name)}")
 
-    def barrier(self, x: np.ndarray, z: Optional[float] = None) -> float:
+    def barrier(self, x: np.ndarray, z: float | None = None) -> float:
         """``l(x, z)`` at the ego state ``x`` (and the agent coordinate ``z``, default the sensed one)."""
         return float(self.c @ x + self.b * (self.z if z is None else z) + self.d)
 
@@ -245,14 +245,14 @@ class SafetySpec:
     barriers: tuple
     state: np.ndarray = field(default_factory=lambda: np.zeros(0))
     agents: tuple = ()
-    measurements: Optional[RelativeMeasurements] = None
+    measurements: RelativeMeasurements | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "barriers", tuple(self.barriers))
         object.__setattr__(self, "state", np.array(self.state, dtype=np.float64))
         object.__setattr__(self, "agents", tuple(self.agents))
 
-    def values(self, x: Optional[np.ndarray] = None) -> np.ndarray:
+    def values(self, x: np.ndarray | None = None) -> np.ndarray:
         """Barrier values ``h_i(x)`` at ``x`` (default: the spec's own state)."""
         x = self.state if x is None else np.asarray(x, dtype=np.float64)
         return np.array([b.value(x) for b in self.barriers], dtype=np.float64)
@@ -296,8 +296,8 @@ class LinearModel:
     A: np.ndarray
     B: np.ndarray
     dt: float
-    E: Optional[np.ndarray] = None
-    disturbance_bound: Optional[np.ndarray] = None
+    E: np.ndarray | None = None
+    disturbance_bound: np.ndarray | None = None
     Ad: np.ndarray = field(init=False)
     Bd: np.ndarray = field(init=False)
     Ed: np.ndarray = field(init=False)
@@ -347,7 +347,7 @@ class LinearModel:
         """Input matrix ``g(x) = B``."""
         return self.B
 
-    def step(self, x: np.ndarray, u: np.ndarray, d: Optional[np.ndarray] = None) -> np.ndarray:
+    def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """Exact ZOH step ``Ad x + Bd u + Ed d``."""
         x_next = self.Ad @ x + self.Bd @ np.atleast_1d(u)
         if d is not None and self.Ed.shape[1]:
@@ -369,9 +369,9 @@ class ModelPrior:
             ``w_bar_i`` of Table 3.1 at ``t = 0``. Safety from the first step holds only if it is true.
     """
 
-    A: np.ndarray
-    B: np.ndarray
-    bound: np.ndarray
+    A: Any  # array-like in, np.ndarray (n, n) after construction
+    B: Any  # array-like in, np.ndarray (n, m)
+    bound: Any  # a number or array-like in, np.ndarray (n, n + m)
 
     def __post_init__(self):
         A = np.atleast_2d(np.asarray(self.A, dtype=np.float64))

@@ -44,7 +44,6 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import gymnasium as gym
 import numpy as np
@@ -136,7 +135,7 @@ class UrbanCrossingEnv(SafeEnv):
 
     def __init__(
         self,
-        render_mode: Optional[str] = None,
+        render_mode: str | None = None,
         dt: float = 0.1,
         terminate_on_violation: bool = True,
         **params,

@@ -27,8 +27,8 @@ __all__ = ["ActionCheck", "is_positive", "require_finite", "require_positive"]
 
 def is_positive(value: Any) -> bool:
     """Whether ``value`` is a real number (not a bool), finite and ``> 0``."""
-    return (isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
-            and math.isfinite(value) and value > 0)
+    return bool(isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
+                and math.isfinite(value) and value > 0)
 
 
 def require_positive(owner: str, name: str, value: Any, unit: str = "") -> None:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import multiprocessing
 import queue as queue_module
 import traceback
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from safeshield.run import RunSpec, execute_run, expected_steps
 
@@ -51,7 +51,7 @@ def run_local(specs: Sequence[RunSpec], workers: int, on_event: Event) -> None:
     context = multiprocessing.get_context("spawn")
     events = context.Queue()
     pending = list(specs)
-    active: dict[str, multiprocessing.Process] = {}
+    active: dict = {}  # run name -> its worker process
     ended: set[str] = set()
 
     def handle(event) -> None:
@@ -64,9 +64,9 @@ def run_local(specs: Sequence[RunSpec], workers: int, on_event: Event) -> None:
         while pending or active:
             while pending and len(active) < workers:
                 spec = pending.pop(0)
-                process = context.Process(target=_local_worker, args=(spec, events), name=spec.name, daemon=True)
-                process.start()
-                active[spec.name] = process
+                worker = context.Process(target=_local_worker, args=(spec, events), name=spec.name, daemon=True)
+                worker.start()
+                active[spec.name] = worker
             try:
                 handle(events.get(timeout=0.2))
             except queue_module.Empty:
@@ -87,10 +87,10 @@ def run_local(specs: Sequence[RunSpec], workers: int, on_event: Event) -> None:
             except queue_module.Empty:
                 break
     finally:
-        for process in active.values():
-            process.terminate()
-        for process in active.values():
-            process.join(timeout=5)
+        for running in active.values():
+            running.terminate()
+        for running in active.values():
+            running.join(timeout=5)
 
 
 def _ray_task(spec: RunSpec, events):

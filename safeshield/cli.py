@@ -19,8 +19,8 @@ import os
 import sys
 from pathlib import Path
 
-from safeshield.hyperparams import ALGORITHMS, STEPS, HyperparameterError, parse_assignments
 from agents.registry import CONTROLLERS
+from safeshield.hyperparams import ALGORITHMS, STEPS, HyperparameterError, parse_assignments
 from shields.registry import SHIELDS
 
 __all__ = ["build_parser", "main"]
@@ -167,8 +167,8 @@ def _compare(args) -> int:
     print(result.table)
     print(f"\n{len(result.ran)} run(s) trained, {len(result.skipped)} finished earlier and skipped, "
           f"{len(result.failed)} failed. Results in {out}/ (summary.csv, runs/*/episodes.csv, plots/*.png).")
-    for name, error in result.failed.items():
-        print(f"failed: {name}: {error}", file=sys.stderr)
+    for name, failure in result.failed.items():
+        print(f"failed: {name}: {failure}", file=sys.stderr)
     if result.interrupted:
         print("interrupted: re-run the same command to finish the missing runs", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -207,12 +207,11 @@ def _evaluate(args) -> int:
     import numpy as np
 
     import safe_envs  # noqa: F401
+    from safeshield.hyperparams import default_env_kwargs
     from safeshield.records import EVAL_COLUMNS, rows_to_csv
     from safeshield.run import RunSpec, evaluate_policy_rows, make_run_env
     from safeshield.storage import atomic_write_bytes
     from shields.registry import check_applicable
-
-    from safeshield.hyperparams import default_env_kwargs
 
     try:
         env_kwargs = {**default_env_kwargs(args.env), **parse_assignments(args.env_kwarg, "--env-kwarg")}

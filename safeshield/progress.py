@@ -40,7 +40,8 @@ class SweepProgress:
         self._done[name] = steps_done
         if self.quiet:
             return
-        self._total.update(steps_done - previous)
+        if self._total is not None:
+            self._total.update(steps_done - previous)
         if name in self._bars:
             bar, _ = self._bars[name]
             bar.update(steps_done - previous)

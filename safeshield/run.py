@@ -19,9 +19,10 @@ import os
 import platform
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -141,8 +142,9 @@ def _build_model(spec: RunSpec, env: gym.Env, tensorboard_dir: str):
     if noise:
         from stable_baselines3.common.noise import NormalActionNoise
 
-        half_range = (env.action_space.high - env.action_space.low) / 2.0
-        kwargs["action_noise"] = NormalActionNoise(np.zeros(env.action_space.shape), noise * half_range)
+        space = env.action_space
+        half_range = (space.high - space.low) / 2.0  # type: ignore[attr-defined]
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(space.shape), noise * half_range)  # type: ignore[type-var]
     cls = algorithm_class(spec.algo)
     return cls("MlpPolicy", env, seed=spec.seed, verbose=0, device="cpu", tensorboard_log=tensorboard_dir, **kwargs)
 

@@ -178,7 +178,7 @@ def compare(config: CompareConfig) -> SweepResult:
     runs_dir = out / "runs"
     remove_partials(runs_dir)
     result = SweepResult()
-    todo = []
+    todo: list = []
     for spec in specs:
         manifest, _ = finished_manifest(runs_dir / spec.name, spec.config_hash)
         (result.skipped if manifest is not None else todo).append(spec if manifest is None else spec.name)

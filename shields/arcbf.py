@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Optional
+from typing import cast
 
 import daqp
 import gymnasium as gym
@@ -304,18 +304,24 @@ class ARCBFFilter:
             row[:m], row[m:2 * m] = a[i], -b_t[i]
             if slack:
                 row[slack_index] = 1.0
-            A_rows.append(row), lower.append(r[i]), upper.append(1e30)
+            A_rows.append(row)
+            lower.append(r[i])
+            upper.append(1e30)
         for j in range(m):  # t - u >= 0, t + u >= 0
             for sign in (-1.0, 1.0):
                 row = np.zeros(size)
                 row[m + j], row[j] = 1.0, sign
-                A_rows.append(row), lower.append(0.0), upper.append(1e30)
+                A_rows.append(row)
+                lower.append(0.0)
+                upper.append(1e30)
         if clf is not None:  # -g u + rho >= -q
             rho_index = 2 * m
             H[rho_index] = self.clf_weight
             row = np.zeros(size)
             row[:m], row[rho_index] = -clf[0], 1.0
-            A_rows.append(row), lower.append(-clf[1]), upper.append(1e30)
+            A_rows.append(row)
+            lower.append(-clf[1])
+            upper.append(1e30)
         if slack:
             H[slack_index] = self.slack_weight
         bound_low = np.concatenate([self.low, np.zeros(m), np.zeros(extra)])
@@ -365,10 +371,12 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         ValueError: on bad arguments, and on a NaN, inf or wrong-shaped action (naming the shield).
     """
 
+    filter: ARCBFFilter
+
     def __init__(self, env: gym.Env, A0=None, B0=None, prior_bound=None, alpha=None, bound: str = "data",
                  schedule_rate: float = 0.5, clf: bool = False, clf_weight: float = 10.0, Q=None, R=None,
                  beta: float = 1.0, beta_psi1: float = 10.0, beta_psi2: float = 10.0,
-                 stack_size: Optional[int] = None, learn: bool = True, intervention_penalty: float = 0.0,
+                 stack_size: int | None = None, learn: bool = True, intervention_penalty: float = 0.0,
                  slack_weight: float = 1e6, backup_action=None):
         RecordConstructorArgs.__init__(
             self, A0=A0, B0=B0, prior_bound=prior_bound, alpha=alpha, bound=bound, schedule_rate=schedule_rate,
@@ -391,7 +399,7 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         self.identifier = ExperienceReplayIdentifier(A0, B0, dt=float(dt), prior_bound=prior_bound, beta=beta,
                                                      beta_psi1=beta_psi1, beta_psi2=beta_psi2,
                                                      stack_size=stack_size)
-        space = env.action_space
+        space = cast(gym.spaces.Box, env.action_space)
         if int(np.prod(space.shape)) != self.identifier.m:
             raise ValueError(f"ARCBFShield: the action space has {int(np.prod(space.shape))} inputs, "
                              f"B0 has {self.identifier.m} columns")

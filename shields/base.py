@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, NotRequired, Optional, Protocol, TypedDict
+from typing import Any, NotRequired, Protocol, TypedDict
 
 import gymnasium as gym
 import numpy as np
@@ -229,11 +229,11 @@ class ShieldWrapper(gym.Wrapper):
         """The env's current :class:`~safe_envs.spec.SafetySpec` (from the layer that provides it)."""
         return self._safety_source.safety
 
-    def certify(self, state: Any, action: Any, spec: Optional[SafetySpec] = None) -> tuple[np.ndarray, ShieldReport]:
+    def certify(self, state: Any, action: Any, spec: SafetySpec | None = None) -> tuple[np.ndarray, ShieldReport]:
         """Validate ``action`` and certify it at ``state`` (``spec`` default: the env's current one)."""
         return self.filter.certify(state, self.action_check(action), self.safety_spec if spec is None else spec)
 
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
         self.filter.reset()
         return self.env.reset(seed=seed, options=options)
 

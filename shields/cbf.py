@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -208,6 +208,8 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
     Reads of the env: ``model`` (at construction), ``safety`` (every step), the action space.
     """
 
+    filter: CBFFilter
+
     def __init__(
         self,
         env: gym.Env,
@@ -226,7 +228,7 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
             backup_action=backup_action,
         )
         ShieldWrapper.check_env(env, type(self).__name__)
-        space = env.action_space
+        space = cast(gym.spaces.Box, env.action_space)
         model = read_contract(env, "model", type(self).__name__, required=False)
         filter = CBFFilter(
             model,

@@ -56,12 +56,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
 from safe_envs.validation import require_positive
-
 from shields.replay import best_swap, exact_step, filter_weights
 
 __all__ = ["ExperienceReplayIdentifier", "IdentifierSample"]
@@ -102,7 +100,7 @@ class ExperienceReplayIdentifier:
     """
 
     def __init__(self, A0, B0, dt: float, prior_bound, beta: float = 1.0, beta_psi1: float = 10.0,
-                 beta_psi2: float = 10.0, stack_size: Optional[int] = None, rank_tol: float = 1e-6):
+                 beta_psi2: float = 10.0, stack_size: int | None = None, rank_tol: float = 1e-6):
         A0 = np.atleast_2d(np.asarray(A0, dtype=np.float64))
         n = A0.shape[0]
         B0 = np.asarray(B0, dtype=np.float64)
@@ -139,7 +137,7 @@ class ExperienceReplayIdentifier:
         self._gram = np.zeros((self.N, self.N))
         self._gram_floor = 0.0  # smallest eigenvalue of the stack's Gram matrix
         self._moment = np.zeros(self.N)  # sum of omega_i' sigma_i over the stack
-        self._gram_inverse: Optional[np.ndarray] = None
+        self._gram_inverse: np.ndarray | None = None
         self.sigma_min = 0.0
         self.rank = 0
         self.steps = 0
@@ -175,7 +173,7 @@ class ExperienceReplayIdentifier:
     def restart(self) -> None:
         """Restart the filters (a new episode: the state jumps). The stack and the estimate are kept."""
         self._x_s = np.zeros(self.n + self.m)
-        self._x_start: Optional[np.ndarray] = None
+        self._x_start: np.ndarray | None = None
         self._start_weight = 1.0  # e^{-beta t}
         self._eps = 0.0  # bound on the interpolation error accumulated in x_s[:n]
 

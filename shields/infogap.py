@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Optional
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -119,7 +119,7 @@ class InfoGapFilter:
     learns = False
 
     def __init__(self, n_agents: int, dim: int, safe_distance: float, dt: float, low, high, alpha: float = 1.0,
-                 allocation: str = "info-gap", sensing_radius: Optional[float] = None, error_bounds=None,
+                 allocation: str = "info-gap", sensing_radius: float | None = None, error_bounds=None,
                  slack_weight: float = 1e6, backup_action=None, action_dtype=np.float32):
         if allocation not in ALLOCATIONS:
             raise ValueError(f"InfoGapCBFShield: allocation must be one of {ALLOCATIONS}, got {allocation!r}")
@@ -203,7 +203,7 @@ class InfoGapFilter:
 
     def adjacency(self, pairs) -> list:
         """Per agent, ``(other, own share alpha_i)`` of each sensed pair (after :meth:`_negotiate`)."""
-        table = [[] for _ in range(self.n)]
+        table: list = [[] for _ in range(self.n)]
         for i, j in pairs:
             _, _, a_i, a_j = self.shares[(i, j)]
             table[i].append((j, a_i))
@@ -295,8 +295,10 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
     (the smallest info-gap horizon ``s*`` of the step).
     """
 
-    def __init__(self, env: gym.Env, allocation: str = "info-gap", alpha: Optional[float] = None,
-                 sensing_radius: Optional[float] = None, error_bounds=None, intervention_penalty: float = 0.0,
+    filter: InfoGapFilter
+
+    def __init__(self, env: gym.Env, allocation: str = "info-gap", alpha: float | None = None,
+                 sensing_radius: float | None = None, error_bounds=None, intervention_penalty: float = 0.0,
                  slack_weight: float = 1e6, backup_action=None):
         RecordConstructorArgs.__init__(self, allocation=allocation, alpha=alpha, sensing_radius=sensing_radius,
                                        error_bounds=error_bounds, intervention_penalty=intervention_penalty,
@@ -312,7 +314,8 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
         if len(distances) != 1:
             raise ValueError(f"InfoGapCBFShield: the distance barriers disagree on D_s: {sorted(distances)}")
         dim = len(barriers[0].i)
-        size = int(np.prod(env.action_space.shape))
+        space = cast(gym.spaces.Box, env.action_space)
+        size = int(np.prod(space.shape))
         if size % dim:
             raise ValueError(f"InfoGapCBFShield: the action ({size} entries) is not {dim}-D velocities per agent")
         if alpha is None:
@@ -321,7 +324,6 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
             error_bounds = read_contract(env, "measurement_error_bounds", name, required=False)
             if error_bounds is None:
                 raise TypeError("InfoGapCBFShield: allocation='worst-case' needs error_bounds")
-        space = env.action_space
         filter = InfoGapFilter(size // dim, dim, distances.pop(), float(read_contract(env, "dt", name)),
                                space.low, space.high, alpha=alpha, allocation=allocation,
                                sensing_radius=sensing_radius, error_bounds=error_bounds,

@@ -56,7 +56,8 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Callable, Optional
+from collections.abc import Callable
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -115,10 +116,10 @@ class SafetyAwareIdentifier:
         self.basis, self.safety_aware, self.replay = basis, bool(safety_aware), bool(replay)
         self.stack_size = int(stack_size)
         self._decay, _, self._w0, self._w1 = filter_weights(self.a, self.dt)
-        self._h: Optional[np.ndarray] = None
+        self._h: np.ndarray | None = None
         self.stack: list = []  # (h_k, offset_k = a d_k + e^{-a t_k} z0, z_k)
         self._gram = np.zeros((self.o, self.o))
-        self._stack_sums = None  # (projection key, sum of H_k, sum of f_k) over the stack
+        self._stack_sums: tuple | None = None  # (projection key, sum of H_k, sum of f_k) over the stack
         self.set_error = 0.0
         self.steps = 0
 
@@ -238,7 +239,7 @@ class LZCBFFilter:
     learns = True
 
     def __init__(self, model: LinearModel, low, high, x_min: float, W0=0.0, conservative: bool = True,
-                 alpha: Optional[float] = None, a: float = 0.7, learning_rate: float = 0.01,
+                 alpha: float | None = None, a: float = 0.7, learning_rate: float = 0.01,
                  basis: Callable = polynomial_basis, safety_aware: bool = True, replay: bool = True,
                  stack_size: int = 20, slack_weight: float = 1e6, backup_action=None, action_dtype=np.float32):
         if not isinstance(model, LinearModel):
@@ -250,8 +251,8 @@ class LZCBFFilter:
             raise ValueError(f"LZCBFShield: alpha must be > 0 (1/s), got {alpha!r}")
         self.model, self.x_min, self.conservative, self.alpha = model, float(x_min), bool(conservative), alpha
         self._W0 = W0
-        self._identifier_kwargs = dict(a=a, learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
-                                       replay=replay, stack_size=stack_size)
+        self._identifier_kwargs: dict = dict(a=a, learning_rate=learning_rate, basis=basis,
+                                             safety_aware=safety_aware, replay=replay, stack_size=stack_size)
         low = np.asarray(low, dtype=np.float64).reshape(-1)
         high = np.asarray(high, dtype=np.float64).reshape(-1)
         self.qp = ProjectionQP(low, high, slack_weight=slack_weight,
@@ -382,8 +383,10 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
     ``W``, ``z_hat``, ``set_error`` and ``rank_ok``; and ``watched`` (ids with an identifier).
     """
 
-    def __init__(self, env: gym.Env, W0=0.0, x_min: Optional[float] = None, conservative: bool = True,
-                 alpha: Optional[float] = None, a: float = 0.7, learning_rate: float = 0.01,
+    filter: LZCBFFilter
+
+    def __init__(self, env: gym.Env, W0=0.0, x_min: float | None = None, conservative: bool = True,
+                 alpha: float | None = None, a: float = 0.7, learning_rate: float = 0.01,
                  basis: Callable = polynomial_basis, safety_aware: bool = True, replay: bool = True,
                  stack_size: int = 20, intervention_penalty: float = 0.0, slack_weight: float = 1e6,
                  backup_action=None):
@@ -397,7 +400,7 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
         model = read_contract(env, "model", name, required=False)
         if x_min is None:
             x_min = read_contract(env, "x_min", name, required=False)
-        space = env.action_space
+        space = cast(gym.spaces.Box, env.action_space)
         filter = LZCBFFilter(model, space.low, space.high, x_min, W0=W0, conservative=conservative, alpha=alpha,
                              a=a, learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
                              replay=replay, stack_size=stack_size, slack_weight=slack_weight,

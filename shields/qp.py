@@ -28,6 +28,7 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import daqp
 import numpy as np
@@ -105,7 +106,7 @@ class ProjectionQP:
             raise ValueError(f"ProjectionQP: backup_action must be finite of shape {self.low.shape}, got {backup_action!r}")
         self.backup_action = np.clip(backup, self.low, self.high)
         self.slack_weight = float(slack_weight)
-        self._osqp = None
+        self._osqp: Any | None = None  # osqp.OSQP once set up
         self._osqp_rows = -1
         self._identity = np.eye(self.low.shape[0])
         self._daqp_buffers: dict = {}  # rows -> (upper, lower, sense), reused every step

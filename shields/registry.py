@@ -16,8 +16,8 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import gymnasium as gym
 
@@ -93,7 +93,7 @@ class ShieldEntry:
     """
 
     wrap: Callable[..., gym.Env]
-    requirement: Callable[[gym.Env], "str | None"]
+    requirement: Callable[[gym.Env], str | None]
     filters_actions: bool
     summary: str
 

@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import math
-from typing import Optional
 
 import numpy as np
 
@@ -37,7 +36,7 @@ def exact_step(w: np.ndarray, H: np.ndarray, g: np.ndarray, dt: float) -> np.nda
     return w + vectors @ (gain * (vectors.T @ (g - H @ w)))
 
 
-def best_swap(gram: np.ndarray, stored: np.ndarray, new: np.ndarray, floor: float) -> Optional[int]:
+def best_swap(gram: np.ndarray, stored: np.ndarray, new: np.ndarray, floor: float) -> int | None:
     """Index of the stored sample whose replacement by ``new`` most raises the smallest eigenvalue of ``gram``.
 
     ``stored`` are the stored samples' Gram contributions ``(p, N, N)``, ``new`` the new one's, ``floor`` the

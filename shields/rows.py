@@ -27,8 +27,9 @@ Example:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -38,14 +39,14 @@ from shields.gains import barrier_gain
 __all__ = ["AffineChain", "CBFRows", "StackedRows", "relative_degree"]
 
 
-def relative_degree(c: np.ndarray, A: np.ndarray, B: np.ndarray, rtol: float = 1e-10) -> Optional[int]:
+def relative_degree(c: np.ndarray, A: np.ndarray, B: np.ndarray, rtol: float = 1e-10) -> int | None:
     """Relative degree of ``h = c.x + d`` w.r.t. ``u`` for ``x' = A x + B u``; ``None`` if uncontrollable.
 
     It is the first ``k >= 1`` with ``c A^(k-1) B != 0`` (to ``rtol`` relative to ``|c| |A|^(k-1) |B|``).
     """
     row = np.asarray(c, dtype=np.float64)
-    scale_a = max(np.linalg.norm(A, 2), 1e-300)
-    scale = np.linalg.norm(row) * max(np.linalg.norm(B, 2), 1e-300)
+    scale_a = max(float(np.linalg.norm(A, 2)), 1e-300)
+    scale = float(np.linalg.norm(row)) * max(float(np.linalg.norm(B, 2)), 1e-300)
     for k in range(1, A.shape[0] + 1):
         if np.linalg.norm(row @ B) > rtol * scale:
             return k
@@ -118,7 +119,7 @@ class CBFRows:
             )
         keep = math.exp(-alpha * model.dt)  # 1 - gamma
         n = model.state_dim
-        bound = model.disturbance_bound
+        bound = np.asarray(model.disturbance_bound)
         rows_a, rows_k, f_d, f_next, robust = [], [], [], [], []
         c_i, offset_weight = barrier.c.astype(np.float64), 1.0  # psi_i = c_i x + offset_weight * d
         for i in range(degree):
@@ -144,7 +145,7 @@ class CBFRows:
         self._chains[key] = chain
         return chain
 
-    def stacked(self, barriers: Sequence[Any]) -> Optional[StackedRows]:
+    def stacked(self, barriers: Sequence[Any]) -> StackedRows | None:
         """The stacked rows of a set of affine barriers (cached by names and normals), else ``None``."""
         key = tuple((b.name, b.c.tobytes()) if getattr(b, "affine", False) else None for b in barriers)
         stack = self._stacks.get(key)
@@ -222,7 +223,7 @@ class CBFRows:
                     )
                 h = barrier.value(x)
                 keep = math.exp(-alpha * model.dt)
-                bound = model.disturbance_bound
+                bound = np.asarray(model.disturbance_bound)
                 robust = float(np.abs(grad @ model.Ed) @ bound) if bound.size else 0.0
                 G_rows.append((grad @ model.Bd).reshape(1, -1))
                 b_rows.append(np.array([keep * h - h - grad @ (model.Ad @ x - x) + robust]))
@@ -265,7 +266,7 @@ class CBFRows:
                 "only affine barriers support higher relative degree"
             )
         h = norm - distance
-        bound = model.disturbance_bound
+        bound = np.asarray(model.disturbance_bound)
         robust = np.abs(grad @ model.Ed) @ bound if bound.size else np.zeros(len(barriers))
         drift = model.Ad @ x - x
         return grad @ model.Bd, keep * h - h - grad @ drift + robust

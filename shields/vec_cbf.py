@@ -27,11 +27,12 @@ Example:
 from __future__ import annotations
 
 import time
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.spec import LinearModel, SafetySpec, read_contract
+from safe_envs.spec import LinearModel, SafetySpec
 from safe_envs.validation import ActionCheck
 from shields.base import BatchShieldReport
 from shields.cbf import CBFFilter
@@ -102,7 +103,8 @@ class BatchCBFFilter:
         gathered = None if len(actions) <= SMALL_BATCH else self.gather(barrier_sets)
         if gathered is None:
             return self._per_env(states, actions, barrier_sets, np.arange(len(actions)), start)
-        return self.certify_affine(states, actions, *gathered, barrier_sets=barrier_sets, start=start)
+        stack, d, d_next = gathered
+        return self.certify_affine(states, actions, stack, d, d_next, barrier_sets=barrier_sets, start=start)
 
     def certify_affine(self, states, actions, stack, d, d_next, barrier_sets=None, start=None):
         """Certify from arrays: states ``(E, n)``, actions ``(E, m)``, the stacked rows and the offsets ``(E, nb)``.
@@ -238,18 +240,23 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             raise TypeError(f"VectorCBFShield needs a Box action space, got {space}")
         self.batch = batch_filter(list(env.get_attr("model")), space, alpha, solver, slack_weight, backup_action)
         self.action_check = ActionCheck("VectorCBFShield", space)
+        self.interventions = np.zeros(env.num_envs, dtype=np.int64)
+        self.infeasible_steps = np.zeros(env.num_envs, dtype=np.int64)
 
     def reset(self, *, seed=None, options=None):
         self.batch.reset()
         return self.env.reset(seed=seed, options=options)
 
     def step(self, actions):
-        specs = self.env.get_attr("safety")
+        specs = self.env.get_attr("safety")  # type: ignore[attr-defined]
         states = np.stack([spec.state for spec in specs])
-        space = self.env.single_action_space
+        space = cast(gym.spaces.Box, self.env.single_action_space)
         u_safe, report = self.batch.certify_batch(states, self.action_check.batch(actions),
                                                   [spec.barriers for spec in specs])
-        obs, rewards, terminations, truncations, info = self.env.step(u_safe.reshape((len(u_safe),) + space.shape))
+        obs, rewards, terminations, truncations, info = self.env.step(u_safe.reshape((len(u_safe), *space.shape)))
+        self.interventions += report["intervened"]
+        self.infeasible_steps += ~report["feasible"]
         info = dict(info)
-        info["shield"] = report
+        info["shield"] = {**report, "interventions": self.interventions.copy(),
+                          "infeasible_steps": self.infeasible_steps.copy()}
         return obs, rewards, terminations, truncations, info

@@ -7,8 +7,12 @@ import scipy.linalg
 
 import safe_envs  # noqa: F401
 from agents.safe_off_policy import InsufficientDataError
-from agents.safe_stable_off_policy import (OffPolicyIntervals, SafeStableOffPolicyRL, SinusoidalNoise,
-                                           off_policy_iteration)
+from agents.safe_stable_off_policy import (
+    OffPolicyIntervals,
+    SafeStableOffPolicyRL,
+    SinusoidalNoise,
+    off_policy_iteration,
+)
 from safe_envs.spec import zoh_discretize
 
 

@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 
 import safe_envs  # noqa: F401
 from agents.info_gap_swarm import InfoGapSwarmController
-from shields import InfoGapCBFShield
 from safe_envs.spec import RelativeMeasurements, SafetySpec
+from shields import InfoGapCBFShield
 from shields.infogap import InfoGapFilter, share, steady_dip
 
 
@@ -140,7 +140,7 @@ def test_renegotiates_only_on_events():
     assert counts[-1] == counts[41]
     failed_pairs = {pair: shares for pair, shares in env.filter.shares.items() if 2 in pair}
     assert failed_pairs
-    for (i, j), (_, _, alpha_i, alpha_j) in failed_pairs.items():  # the neighbour takes the whole alpha_ij = 1
+    for (i, _j), (_, _, alpha_i, alpha_j) in failed_pairs.items():  # the neighbour takes the whole alpha_ij = 1
         assert (alpha_i, alpha_j) == ((0.0, 1.0) if i == 2 else (1.0, 0.0))
 
 

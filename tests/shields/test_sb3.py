@@ -40,7 +40,7 @@ def test_subproc_vec_env():
     try:
         model = PPO("MlpPolicy", vec, n_steps=64, batch_size=64, seed=0, device="cpu")
         model.learn(total_timesteps=128)
-        obs = vec.reset()
+        vec.reset()
         _, _, _, infos = vec.step(np.zeros((2, 1), dtype=np.float32))
         assert all("shield" in info for info in infos)
     finally:
