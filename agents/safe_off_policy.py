@@ -50,6 +50,7 @@ import numpy as np
 
 from agents.lqr import LQR
 from safe_envs.spec import AffineBarrier, read_contract
+from safe_envs.validation import require_positive
 from shields.cbf import CBFShield
 
 __all__ = [
@@ -200,8 +201,7 @@ class SafeOffPolicyRL:
         if not (isinstance(interval_steps, int) and interval_steps >= 1):
             raise ValueError(f"SafeOffPolicyRL: interval_steps must be an integer >= 1, got {interval_steps!r}")
         self.interval_steps = interval_steps
-        if not (math.isfinite(cap) and cap > 0):
-            raise ValueError(f"SafeOffPolicyRL: cap must be a finite number > 0, got {cap!r}")
+        require_positive("SafeOffPolicyRL", "cap", cap)
         self.cap = float(cap)
         self.tolerance = float(tolerance)
         self.max_iterations = int(max_iterations)

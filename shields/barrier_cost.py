@@ -22,13 +22,12 @@ Example:
 
 from __future__ import annotations
 
-import math
-
 import gymnasium as gym
 import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import read_contract
+from safe_envs.validation import require_positive
 
 __all__ = ["BarrierCost", "barrier_cost"]
 
@@ -64,8 +63,7 @@ class BarrierCost(gym.Wrapper, RecordConstructorArgs):
         gamma_array = np.atleast_1d(np.asarray(gamma, dtype=np.float64))
         if gamma_array.ndim != 1 or not np.all(np.isfinite(gamma_array)) or np.any(gamma_array <= 0):
             raise ValueError(f"BarrierCost: gamma must be numbers > 0, got {gamma!r}")
-        if not (math.isfinite(cap) and cap > 0):
-            raise ValueError(f"BarrierCost: cap must be a finite number > 0, got {cap!r}")
+        require_positive("BarrierCost", "cap", cap)
         self.gamma = gamma_array
         self.cap = float(cap)
         self.dt = float(read_contract(env, "dt", "BarrierCost"))
