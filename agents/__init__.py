@@ -13,5 +13,5 @@ from agents.lqr import LQR
 from agents.safe_off_policy import InsufficientDataError, NotConvergedError, SafeBehaviour, SafeOffPolicyRL
 from agents.safe_stable_off_policy import SafeStableOffPolicyRL
 
-__all__ = ["BarrierCertifiedController", "InfoGapSwarmController", "LQR", "InsufficientDataError", "NotConvergedError", "SafeBehaviour", "SafeOffPolicyRL",
-           "SafeStableOffPolicyRL"]
+__all__ = ["BarrierCertifiedController", "InfoGapSwarmController", "LQR", "InsufficientDataError", "NotConvergedError",
+           "SafeBehaviour", "SafeOffPolicyRL", "SafeStableOffPolicyRL"]

@@ -90,7 +90,7 @@ def lane_keeping_critic_basis(y_max: float = 0.45) -> Callable[[np.ndarray], np.
 
 
 def upper_bound_of_first_state(barriers) -> float | None:
-    """``y_max`` of an affine barrier ``x[0] <= y_max`` (``c = -k e_0``, ``k > 0``) among ``barriers``, else ``None``."""
+    """``y_max`` of an affine barrier ``x[0] <= y_max`` (``c = -k e_0``, ``k > 0``) in ``barriers``, else ``None``."""
     for barrier in barriers:
         c = getattr(barrier, "c", None)
         if isinstance(barrier, AffineBarrier) and c is not None and c[0] < 0 and not np.any(c[1:]):
@@ -214,7 +214,8 @@ class SafeOffPolicyRL:
         self._initial_actor_given = initial_actor is not None
         self.P = np.zeros((self.m, self.l_psi)) if initial_actor is None else np.array(initial_actor, dtype=np.float64)
         if self.P.shape != (self.m, self.l_psi):
-            raise ValueError(f"SafeOffPolicyRL: initial_actor must have shape {(self.m, self.l_psi)}, got {self.P.shape}")
+            raise ValueError(f"SafeOffPolicyRL: initial_actor must have shape {(self.m, self.l_psi)}, "
+                             f"got {self.P.shape}")
         self.W = np.zeros(self.l_phi)
         self.fit_result: FitResult | None = None  # the last fit's weight history
         self._barrier_origin = (0.0, np.zeros(self.n))
@@ -293,8 +294,9 @@ class SafeOffPolicyRL:
         """Run ``behaviour(obs, rng) -> action`` for ``intervals`` Bellman intervals; return :class:`IntervalData`.
 
         The env stepped is ``behaviour.env`` if the behaviour has one (e.g. :class:`SafeBehaviour`'s shielded
-        env, which must wrap the learner's env), else the learner's env. The action recorded is the one applied: ``info["shield"]["u_safe"]``
-        when a shield changed it. Episodes restart (seeds ``seed, seed + 1, ...``) when the env ends one or
+        env, which must wrap the learner's env), else the learner's env. The action recorded is the one applied:
+        ``info["shield"]["u_safe"]`` when a shield changed it. Episodes restart (seeds ``seed, seed + 1, ...``) when
+        the env ends one or
         after ``episode_intervals``; ``behaviour.reset(rng)`` is called at each start if it exists.
         """
         if not (isinstance(intervals, int) and intervals >= 1):
@@ -315,7 +317,8 @@ class SafeOffPolicyRL:
         while len(rows["state_cost"]) < intervals:
             xs, us, ended = [x], [], False
             for _ in range(self.interval_steps):
-                u = np.clip(np.asarray(behaviour(obs, rng), dtype=np.float64).reshape(-1), self.action_low, self.action_high)
+                proposed = np.asarray(behaviour(obs, rng), dtype=np.float64).reshape(-1)
+                u = np.clip(proposed, self.action_low, self.action_high)
                 obs, _, terminated, truncated, info = env.step(u.astype(self.action_dtype))
                 if "shield" in info:
                     u = np.asarray(info["shield"]["u_safe"], dtype=np.float64).reshape(-1)
@@ -450,7 +453,8 @@ class SafeBehaviour:
     ``e(t) = noise * sum_k sin(2 pi f_k t + phase_k)`` with random phases per episode excites every mode;
     the reference ``x_ref(t) = reach * sin(2 pi f_ref t + phase) * excursion`` sweeps the state towards both
     sides of the safe set so that the data cover the region near the boundary where the barrier term
-    matters; the CBF shield keeps it safe. :meth:`lane_keeping` gives the defaults used for ``LaneKeeping-v0``. The shield uses the env's model: that is the
+    matters; the CBF shield keeps it safe. :meth:`lane_keeping` gives the defaults used for ``LaneKeeping-v0``.
+    The shield uses the env's model: that is the
     "partial knowledge of the dynamics" Remark 2.13 allows the *behaviour* policy; the learner never reads it,
     and records the action the shield applied (``info["shield"]["u_safe"]``), not the proposed one.
 
@@ -515,7 +519,8 @@ def train_safe_off_policy(env, gamma=(0.95, 2.0), intervals: int = 400, seed: in
     if env.spec is None:
         raise ValueError("train_safe_off_policy needs an env made by gym.make (it rebuilds it from env.spec)")
     kwargs = dict(env.spec.kwargs)
-    kwargs.update(dt=float(read_contract(env, "dt", "train_safe_off_policy")) / substeps, disturbance_schedule=((0.0, 0.0),), terminate_on_violation=False)
+    kwargs.update(dt=float(read_contract(env, "dt", "train_safe_off_policy")) / substeps,
+                  disturbance_schedule=((0.0, 0.0),), terminate_on_violation=False)
     data_env = gym.make(env.spec.id, max_episode_steps=100 * 10 * substeps, **kwargs)
     behaviour = SafeBehaviour.lane_keeping(data_env)
     behaviour.K = 0.5 * behaviour.K

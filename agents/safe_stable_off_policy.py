@@ -9,7 +9,8 @@ Off-policy policy iteration (3.9)-(3.12) in the matrix form (3.36): for a stabil
 with ``Q_k = Q + K_k' R K_k``, ``delta_xx`` the differences of ``x_bar`` (the ``n (n + 1) / 2`` monomials) over
 each interval, ``I_xx = int x (x) x``, ``I_xu = int x (x) u`` (Kleinman's iteration without ``A``, ``B``;
 Jiang & Jiang 2012). The thesis' (3.36) prints ``+K`` where its (3.4) uses ``u = -K x``; the row solved here is
-the one derived from (3.12) for ``u = -K x``: ``x'P_k x |_{t_i}^{t_(i+1)} = -int x' Q_k x + 2 int (u + K_k x)' R K_(k+1) x``.
+the one derived from (3.12) for ``u = -K x``:
+``x'P_k x |_{t_i}^{t_(i+1)} = -int x' Q_k x + 2 int (u + K_k x)' R K_(k+1) x``.
 
 The three phases of Algorithm 2, as :meth:`SafeStableOffPolicyRL.learn` runs them:
 
@@ -176,7 +177,8 @@ def off_policy_iteration(data: OffPolicyIntervals, K0: np.ndarray, Q: np.ndarray
 
 
 class SinusoidalNoise:
-    """Exploration noise ``e(t) = amplitude sqrt(2 / terms) sum_i sin(omega_i t + phi_i)`` per input (RMS ``amplitude``).
+    """Exploration noise ``e(t) = amplitude sqrt(2 / terms) sum_i sin(omega_i t + phi_i)`` per input (RMS
+    ``amplitude``).
 
     Frequencies are drawn uniformly in ``[0.5, 10]`` rad/s and phases in ``[0, 2 pi)`` from ``seed``; a sum of
     sinusoids is the usual persistently exciting probe of off-policy RL (Jiang & Jiang 2012). The thesis does
@@ -287,7 +289,8 @@ class SafeStableOffPolicyRL:
             amplitude = 1.6 * float(np.max(self.high)) if noise_amplitude is None else float(noise_amplitude)
             noise = SinusoidalNoise(amplitude, inputs=self.m)
         self.noise = noise
-        K_start = self._lqr_gain(self.A0, self.B0) if K0 is None else np.asarray(K0, dtype=np.float64).reshape(self.m, self.n)
+        K_start = (self._lqr_gain(self.A0, self.B0) if K0 is None
+                   else np.asarray(K0, dtype=np.float64).reshape(self.m, self.n))
         if K_start is None:
             raise ValueError("SafeStableOffPolicyRL: (A0, B0) is not stabilizable; pass a stabilizing K0")
         self.K0: np.ndarray = K_start
@@ -300,7 +303,8 @@ class SafeStableOffPolicyRL:
         self.epsilon, self.max_iterations = float(epsilon), int(max_iterations)
         self.shielded = bool(shield)
         if quadrature not in ("corrected", "trapezoid"):
-            raise ValueError(f"SafeStableOffPolicyRL: quadrature must be 'corrected' or 'trapezoid', got {quadrature!r}")
+            raise ValueError(f"SafeStableOffPolicyRL: quadrature must be 'corrected' or 'trapezoid', "
+                             f"got {quadrature!r}")
         self.corrected = quadrature == "corrected" and self.shielded
         self._learned_K: np.ndarray | None = None
         if shield:

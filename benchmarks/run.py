@@ -165,7 +165,10 @@ def bench_qp(rows, repeats, inner):
             print("cvxpy is not installed: its rows are skipped (pip install cvxpy)", file=sys.stderr)
             continue
         solve(u_nom, b)
-        fastest = min(answers, key=lambda name: compare_timings(lambda: solvers[name].solve(u_nom, G, b), floor, 3, inner)[0])
+        def solve_time(name):
+            return compare_timings(lambda: solvers[name].solve(u_nom, G, b), floor, 3, inner)[0]
+
+        fastest = min(answers, key=solve_time)
         result = compare_timings(lambda: solve(u_nom, b), lambda: solvers[fastest].solve(u_nom, G, b), repeats,
                                  max(1, inner // 20))
         rows.append(Row("2 QP", case, "cvxpy re-solved (OSQP, eps 1e-9)", f"ProjectionQP {fastest}", *result, repeats))
@@ -208,7 +211,8 @@ def bench_robot_scaling(rows, repeats, inner, sizes):
         bare = stepper(gym.make("MultiRobotSwap-v0", n_agents=n, radius=radius), actions)
         pairs = n * (n - 1) // 2
         result = compare_timings(stepper(env, actions), bare, repeats, max(5, inner // n))
-        rows.append(Row("4 robot scaling", f"N = {n}, {pairs} pairs", "shielded step", "bare env step", *result, repeats))
+        rows.append(Row("4 robot scaling", f"N = {n}, {pairs} pairs", "shielded step", "bare env step", *result,
+                        repeats))
         per_pair = (result[0] - result[1]) / pairs
         base_time = base_time or per_pair
         rows[-1].case += f", shield us/pair {per_pair:.1f}"
@@ -262,7 +266,8 @@ def bench_highway_counts(rows, episodes):
 def bench_learner(rows, repeats):
     from agents.safe_off_policy import SafeBehaviour, SafeOffPolicyRL
 
-    cases = (("LinearExploration-v0", {}, 1.0), ("LaneKeeping-v0", {"disturbance_schedule": ((0.0, 0.0),)}, (0.95, 2.0)))
+    cases = (("LinearExploration-v0", {}, 1.0),
+             ("LaneKeeping-v0", {"disturbance_schedule": ((0.0, 0.0),)}, (0.95, 2.0)))
     for env_id, kwargs, gamma in cases:
         env = gym.make(env_id, dt=0.005, terminate_on_violation=False, max_episode_steps=1000, **kwargs)
         behaviour = SafeBehaviour.lane_keeping(env) if env_id.startswith("Lane") else SafeBehaviour(env, noise=1.0)
@@ -276,8 +281,9 @@ def bench_learner(rows, repeats):
 
         collect = lambda: learner.collect(behaviour, intervals=400, seed=0, episode_intervals=100)  # noqa: E731
         result = compare_timings(fit, collect, max(2, repeats // 2), 1)
-        rows.append(Row("5 learner", f"Algorithm 1, {env_id} (n = {n}), 400 intervals, "
-                        f"{SafeOffPolicyRL(env, gamma=gamma, initial_actor=-behaviour.K).fit(data).iterations} iterations", "fit (policy iteration)",
+        iterations = SafeOffPolicyRL(env, gamma=gamma, initial_actor=-behaviour.K).fit(data).iterations
+        rows.append(Row("5 learner", f"Algorithm 1, {env_id} (n = {n}), 400 intervals, {iterations} iterations",
+                        "fit (policy iteration)",
                         "collect the data (4000 shielded env steps)", *result, max(2, repeats // 2)))
 
 
@@ -358,7 +364,8 @@ def main(argv=None) -> list:
     print(render(rows))
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["section", "case", "subject", "reference", "subject_us", "reference_us", "ratio", "iqr", "repeats"])
+    writer.writerow(["section", "case", "subject", "reference", "subject_us", "reference_us", "ratio", "iqr",
+                     "repeats"])
     for r in rows:
         writer.writerow([r.section, r.case, r.subject, r.reference, repr(r.subject_us), repr(r.reference_us),
                          repr(r.ratio), repr(r.spread), r.repeats])

@@ -139,13 +139,15 @@ def parse(argv=None) -> Args:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Args.out, help="output directory (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=Args.seed, help="data seed (default: %(default)s)")
-    parser.add_argument("--duration", type=float, default=Args.duration, help="simulated seconds (default: %(default)s)")
+    parser.add_argument("--duration", type=float, default=Args.duration,
+                        help="simulated seconds (default: %(default)s)")
     parser.add_argument("--reference-model", action="store_true",
                         help="the env's default model (with yaw damping) instead of the thesis' printed one")
     options = parser.parse_args(argv)
     if options.duration <= 3.0:
         parser.error(f"--duration must exceed the curvature step at 3 s, got {options.duration}")
-    return Args(out=options.out, seed=options.seed, duration=options.duration, printed_model=not options.reference_model)
+    return Args(out=options.out, seed=options.seed, duration=options.duration,
+                printed_model=not options.reference_model)
 
 
 if __name__ == "__main__":

@@ -170,5 +170,6 @@ if __name__ == "__main__":
     print(f"identifier: bound >= error at every step: {numbers['bound_held']}; final max error "
           f"{numbers['final_error']:.1e}, bound {numbers['final_bound']:.1e}")
     print(f"plain learner: same noise diverged: {numbers['plain_same_noise_diverged']}; reduced noise diverged: "
-          f"{numbers['plain_reduced_noise_diverged']}, {numbers['plain_reduced_noise_violations']} steps outside the box")
+          f"{numbers['plain_reduced_noise_diverged']}, {numbers['plain_reduced_noise_violations']} steps outside "
+          "the box")
     sys.exit(0)

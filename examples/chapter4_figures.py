@@ -103,8 +103,9 @@ def main(args: Args) -> dict:
     axis.legend()
     save(figure, args.out / "fig4_7_replay.png")
 
-    for result, name, title, vehicle_2 in ((second, "fig4_8_scenario2.png", "Fig. 4.8: scenario 2 (model cannot fit)", True),
-                                           (third, "fig4_9_scenario3.png", "Figs. 4.9-4.10: scenario 3 (agent (4.41))", False)):
+    scenes = ((second, "fig4_8_scenario2.png", "Fig. 4.8: scenario 2 (model cannot fit)", True),
+              (third, "fig4_9_scenario3.png", "Figs. 4.9-4.10: scenario 3 (agent (4.41))", False))
+    for result, name, title, vehicle_2 in scenes:
         figure, (left, right) = plt.subplots(1, 2, figsize=(9.6, 3.6), dpi=110)
         t, w = result.weights[3].T
         left.plot(t, w, color="#c0392b")
@@ -138,9 +139,13 @@ if __name__ == "__main__":
     numbers = main(parse())
     print(f"crashes with the L-ZCBF: {numbers['crashed']}; LQR alone crashed: {numbers['lqr_alone_crashed']}")
     print(f"smallest headway (m): {', '.join(f'scenario {k}: {v:.3f}' for k, v in numbers['min_headway'].items())}")
-    print(f"scenario 1 weights: W_2 -> {numbers['W2_final']:.4f} (true 0), W_3 -> {numbers['W3_final']:.4f} (true -0.1); "
-          f"|W_3 + 0.1| < 1e-3 from t = {numbers['settle_time_replay']:.1f} s with replay, "
-          f"{numbers['settle_time_no_replay']:.1f} s without")
-    print(f"ego: slowest {numbers['min_speed_before_cross']:.2f} m/s before the cross street, ends at "
-          f"y = {numbers['ego_final'][0]:.2f} m, v = {numbers['ego_final'][1]:.2f} m/s")
+    print(
+        f"scenario 1 weights: W_2 -> {numbers['W2_final']:.4f} (true 0), W_3 -> {numbers['W3_final']:.4f} (true -0.1); "
+        f"|W_3 + 0.1| < 1e-3 from t = {numbers['settle_time_replay']:.1f} s with replay, "
+        f"{numbers['settle_time_no_replay']:.1f} s without"
+    )
+    print(
+        f"ego: slowest {numbers['min_speed_before_cross']:.2f} m/s before the cross street, ends at "
+        f"y = {numbers['ego_final'][0]:.2f} m, v = {numbers['ego_final'][1]:.2f} m/s"
+    )
     sys.exit(0)

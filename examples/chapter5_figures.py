@@ -86,7 +86,8 @@ def swap_figure(plt, rollout, title: str, safe_distance: float, path: Path) -> N
         left.plot(*track[0], marker="^", color=colour, markersize=8)
         left.plot(*track[-1], marker="*", color=colour, markersize=10)
         left.plot(*track[snapshot], marker="o", color=colour, markersize=7, label=f"agent {k + 1}")
-    left.set(aspect="equal", xlabel="x (m)", ylabel="y (m)", title=f"(a) trajectories, dots at t = {rollout.t[snapshot]:.1f} s")
+    left.set(aspect="equal", xlabel="x (m)", ylabel="y (m)",
+             title=f"(a) trajectories, dots at t = {rollout.t[snapshot]:.1f} s")
     left.legend(fontsize=7, loc="upper right")
     distances = pairwise(rollout.positions)
     right.plot(rollout.t, distances, linewidth=0.8)

@@ -8,7 +8,8 @@ given to anyone.
 
 The ego's state is ``x = [s_e, v_e]``: its arc length along the route (m) and its speed (m/s), modelled as the
 double integrator of §4.5.2 (``env.unwrapped.model``). Braking stops the ego at ``v = 0``: it does not reverse
-(highway-env's kinematics would, and the headway (4.39) would then reward backing into the car behind). Every other vehicle is projected onto the ego's route:
+(highway-env's kinematics would, and the headway (4.39) would then reward backing into the car behind). Every
+other vehicle is projected onto the ego's route:
 ``z`` its arc length there, ``lateral`` its distance from the route. Vehicles on the route or about to enter it
 are *risky* in the sense of §4.5.2 (lateral distance below ``x_min`` = one lane width). The barrier is (4.39)
 with the cars' length: ``l = z - s_e - v_e / 2 - gap``, ``gap`` = one car length (5 m) so that ``l >= 0``
@@ -133,7 +134,8 @@ class HighwayIntersectionEnv(SafeEnv):
             import highway_env  # noqa: F401
             from highway_env.envs.intersection_env import IntersectionEnv
         except ImportError as error:  # pragma: no cover - exercised without the extra
-            raise ImportError("HighwayIntersection-v0 needs highway-env: pip install 'safe-cbf-shields[highway]'") from error
+            raise ImportError(
+                "HighwayIntersection-v0 needs highway-env: pip install 'safe-cbf-shields[highway]'") from error
         p = HighwayIntersectionParams(**params)
         # a negative headway is a violation but only a crash ends the episode: handled in step()
         super().__init__(dt=1.0 / p.policy_frequency, terminate_on_violation=False, render_mode=render_mode)
@@ -244,7 +246,8 @@ class HighwayIntersectionEnv(SafeEnv):
             agents.append(ExternalAgent(key, z=s, lateral=lateral, ahead=True, c=HEADWAY_GRADIENT, d=-p.gap,
                                         alpha=p.alpha))
             if lateral < self.x_min:
-                barriers.append(AffineBarrier(f"headway to vehicle {key}", c=HEADWAY_GRADIENT, d=s - p.gap, alpha=p.alpha))
+                barriers.append(AffineBarrier(f"headway to vehicle {key}", c=HEADWAY_GRADIENT, d=s - p.gap,
+                                              alpha=p.alpha))
         return SafetySpec(barriers=tuple(barriers), state=self._x, agents=tuple(agents))
 
     def _diverged(self) -> bool:

@@ -55,8 +55,9 @@ class LinearExplorationParams:
         prior_A, prior_B, prior_bound: what a user knows before any data (``env.unwrapped.model_prior``,
             read by :class:`shields.ARCBFShield`; never the plant itself). Default for the thesis' plant:
             the guess ``A0 = [[0.5, 0.5], [0.5, 1.5]]``, ``B0 = [1.5, 1.25]'`` (each entry 0.25-0.5 off the
-            truth; its LQR gain stabilizes the true plant, as Algorithm 2 needs of K_0) with Table 3.1's initial bounds ``w_bar = 1.8`` on the four
-            entries of ``A``, 1 on ``B1`` and 0.5 on ``B2``. For another plant the default is no prior.
+            truth; its LQR gain stabilizes the true plant, as Algorithm 2 needs of K_0) with Table 3.1's initial
+            bounds ``w_bar = 1.8`` on the four entries of ``A``, 1 on ``B1`` and 0.5 on ``B2``. For another plant the
+            default is no prior.
     """
 
     A: tuple = ((0.0, 1.0), (1.0, 2.0))

@@ -125,7 +125,8 @@ class MultiRobotSwapEnv(SafeEnv):
         self._cost = QuadraticStepCost(self.model.A, self.model.B, self.model.E, self.cost.Q, self.cost.R, self.dt)
         self.pairs = tuple(combinations(range(n), 2))
         self._barriers = tuple(
-            DistanceBarrier(f"|p{i + 1} - p{j + 1}| >= D_s", (2 * i, 2 * i + 1), (2 * j, 2 * j + 1), p.safe_distance, alpha=p.alpha)
+            DistanceBarrier(f"|p{i + 1} - p{j + 1}| >= D_s", (2 * i, 2 * i + 1), (2 * j, 2 * j + 1), p.safe_distance,
+                            alpha=p.alpha)
             for i, j in self.pairs
         )
         self._pair_i = np.array([i for i, _ in self.pairs])

@@ -233,7 +233,8 @@ class UrbanCrossingEnv(SafeEnv):
         if self._vehicle_2_guarded(self._x2):
             barriers.append(AffineBarrier("l2 headway (4.39)", c=HEADWAY_GRADIENT, d=p.y_cross, alpha=p.alpha))
         y3_next = self._lead_after(self._t, self._y3, self.dt)
-        barriers.append(AffineBarrier("l3 headway (4.39)", c=HEADWAY_GRADIENT, d=self._y3, d_next=y3_next, alpha=p.alpha))
+        barriers.append(AffineBarrier("l3 headway (4.39)", c=HEADWAY_GRADIENT, d=self._y3, d_next=y3_next,
+                                      alpha=p.alpha))
         return SafetySpec(barriers=tuple(barriers), state=self._x, agents=self._sensed_agents())
 
     def _sensed_agents(self) -> tuple:

@@ -70,7 +70,8 @@ def _name_list(kind: str, known):
 
 def _add_env_options(parser) -> None:
     parser.add_argument("--env", default="LaneKeeping-v0", metavar="ID",
-                        help="Gymnasium env id; safe_envs ids need no prefix, others as 'module:Id' (default: %(default)s)")
+                        help="Gymnasium env id; safe_envs ids need no prefix, others as 'module:Id' "
+                             "(default: %(default)s)")
     parser.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE",
                         help="env constructor argument, a Python literal (repeatable), e.g. --env-kwarg dt=0.02")
 
@@ -99,19 +100,22 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--eval-episodes", type=_count, default=10,
                          help="evaluation episodes per trained policy (default: %(default)s)")
     compare.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE",
-                         help="SB3 hyperparameter override, a Python literal (repeatable), e.g. --hp learning_rate=1e-4")
+                         help="SB3 hyperparameter override, a Python literal (repeatable), "
+                              "e.g. --hp learning_rate=1e-4")
     compare.add_argument("--out", type=Path, default=None,
                          help="output directory (default: results/<env>-<algo>)")
     compare.add_argument("--workers", type=_count, default=None,
                          help=f"runs at a time (default: the number of cores, {os.cpu_count()})")
     compare.add_argument("--backend", choices=("local", "ray"), default="local",
-                         help="local processes, or Ray tasks (pip install 'safe-cbf-shields[ray]') (default: %(default)s)")
+                         help="local processes, or Ray tasks (pip install 'safe-cbf-shields[ray]') "
+                              "(default: %(default)s)")
     compare.add_argument("--ray-address", default=None,
                          help="Ray cluster address for ray.init (default: RAY_ADDRESS, a cluster started on "
                               "this machine, or a new local one)")
     compare.add_argument("--deterministic", action="store_true",
                          help="single-threaded deterministic torch: the same seed gives bit-identical records")
-    compare.add_argument("--baseline", type=_name_list("controller", tuple(CONTROLLERS)), default=(), metavar="NAME[,NAME]",
+    compare.add_argument("--baseline", type=_name_list("controller", tuple(CONTROLLERS)), default=(),
+                         metavar="NAME[,NAME]",
                          help="also evaluate these agents controllers (lqr, safe-off-policy) under the same "
                               "shields and seeds, without SB3 training")
     compare.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -124,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "terminate_on_violation=False), then --env-kwarg.")
     evaluate.add_argument("model", metavar="MODEL", help="path to an SB3 model .zip, or a controller name (lqr)")
     _add_env_options(evaluate)
-    evaluate.add_argument("--shield", default="none", choices=tuple(SHIELDS), help="shield to evaluate under (default: %(default)s)")
+    evaluate.add_argument("--shield", default="none", choices=tuple(SHIELDS),
+                          help="shield to evaluate under (default: %(default)s)")
     evaluate.add_argument("--algo", choices=ALGORITHMS, default=None,
                           help="SB3 class of MODEL (default: read from the run.json beside it)")
     evaluate.add_argument("--episodes", type=_count, default=10, help="episodes (default: %(default)s)")
@@ -185,7 +190,8 @@ def _load_policy(args, env):
         try:
             return make_controller(args.model, env, seed=args.seed)
         except (AttributeError, TypeError, ValueError) as error:
-            raise UsageError(f"safeshield evaluate: error: controller {args.model!r} does not fit {args.env}: {error}") from None
+            raise UsageError(f"safeshield evaluate: error: controller {args.model!r} does not fit {args.env}: "
+                             f"{error}") from None
     path = Path(args.model)
     if not path.is_file():
         raise UsageError(f"safeshield evaluate: error: {args.model!r} is neither a model file nor a controller "
@@ -199,7 +205,8 @@ def _load_policy(args, env):
     try:
         return algorithm_class(algo).load(path, device="cpu")
     except Exception as error:  # noqa: BLE001 - any load failure is a bad MODEL argument
-        raise UsageError(f"safeshield evaluate: error: cannot load {path} as {algo}: {type(error).__name__}: {error}") from None
+        raise UsageError(f"safeshield evaluate: error: cannot load {path} as {algo}: "
+                         f"{type(error).__name__}: {error}") from None
 
 
 def _evaluate(args) -> int:
@@ -226,7 +233,8 @@ def _evaluate(args) -> int:
     rows = evaluate_policy_rows(policy, lambda: make_run_env(spec), range(args.seed, args.seed + args.episodes))
     returns = np.array([row["return"] for row in rows])
     violating = sum(row["violations"] > 0 for row in rows)
-    print(f"{args.model} on {args.env}, shield {args.shield}, {len(rows)} episodes (seeds {args.seed}..{args.seed + len(rows) - 1}):")
+    last_seed = args.seed + len(rows) - 1
+    print(f"{args.model} on {args.env}, shield {args.shield}, {len(rows)} episodes (seeds {args.seed}..{last_seed}):")
     print(f"  return {returns.mean():.4g} ± {returns.std():.3g}; violating steps {sum(r['violations'] for r in rows)} "
           f"in {violating}/{len(rows)} episodes; interventions {sum(r['interventions'] for r in rows)}; "
           f"infeasible steps {sum(r['infeasible'] for r in rows)}")

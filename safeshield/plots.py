@@ -35,7 +35,10 @@ def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
 
 
 def curves(records, metric: str, grid_points: int = 200, window: int = 5):
-    """``{shield: (steps_grid, mean, lowest, highest)}`` over seeds of ``metric`` (``"return"`` or ``"cumulative_violations"``)."""
+    """``{shield: (steps_grid, mean, lowest, highest)}`` over seeds of ``metric``.
+
+    ``metric`` is ``"return"`` or ``"cumulative_violations"``.
+    """
     by_shield = defaultdict(list)
     for record in records:
         if record.episodes:  # baselines (agents controllers) have no training episodes

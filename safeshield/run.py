@@ -172,8 +172,12 @@ def _evaluation_files(spec: RunSpec, policy) -> dict:
     eval_seeds = [EVAL_SEED_OFFSET + 1000 * spec.seed + i for i in range(spec.eval_episodes)]
     eval_rows = evaluate_policy_rows(policy, lambda: make_run_env(spec), eval_seeds)
     bare = replace(spec, shield="none", shield_kwargs={})
-    bare_rows = eval_rows if spec.shield == "none" else evaluate_policy_rows(policy, lambda: make_run_env(bare), eval_seeds)
-    return {"eval.csv": rows_to_csv(eval_rows, EVAL_COLUMNS), "eval_unshielded.csv": rows_to_csv(bare_rows, EVAL_COLUMNS)}
+    if spec.shield == "none":
+        bare_rows = eval_rows
+    else:
+        bare_rows = evaluate_policy_rows(policy, lambda: make_run_env(bare), eval_seeds)
+    return {"eval.csv": rows_to_csv(eval_rows, EVAL_COLUMNS),
+            "eval_unshielded.csv": rows_to_csv(bare_rows, EVAL_COLUMNS)}
 
 
 def _execute_controller(spec: RunSpec, start: float) -> dict:

@@ -88,7 +88,9 @@ def summarize(records) -> list[dict]:
     for record in records:
         groups[record.key].append(record.metrics())
     rows = []
-    for (env_id, algo, shield), values in sorted(groups.items(), key=lambda item: (item[0][0], item[0][1], item[0][2] != "none", item[0][2])):
+    for (env_id, algo, shield), values in sorted(
+        groups.items(), key=lambda item: (item[0][0], item[0][1], item[0][2] != "none", item[0][2])
+    ):
         row = {"env": env_id, "algo": algo, "shield": shield, "seeds": len(values)}
         for metric, _ in METRICS:
             column = np.array([v[metric] for v in values])
@@ -126,10 +128,11 @@ def format_table(rows) -> str:
     header = ["env", "algo", "shield", "seeds"] + [label for _, label in METRICS]
     lines = [header]
     for row in rows:
-        lines.append([row["env"], row["algo"], row["shield"], str(row["seeds"])]
-                     + [_number(row[f"{m}_mean"], row[f"{m}_std"], row["seeds"], m in COUNTS) for m, _ in METRICS])
+        lines.append(
+            [row["env"], row["algo"], row["shield"], str(row["seeds"])]
+            + [_number(row[f"{m}_mean"], row[f"{m}_std"], row["seeds"], m in COUNTS) for m, _ in METRICS]
+        )
     widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
     rendered = ["  ".join(cell.ljust(width) for cell, width in zip(line, widths)).rstrip() for line in lines]
     rendered.insert(1, "  ".join("-" * width for width in widths))
     return "\n".join(rendered)
-

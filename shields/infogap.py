@@ -142,7 +142,8 @@ class InfoGapFilter:
             if error_bounds.shape != (self.n,) or np.any(error_bounds < 0) or not np.all(np.isfinite(error_bounds)):
                 raise ValueError(f"InfoGapCBFShield: error_bounds must be {self.n} numbers >= 0, got {error_bounds!r}")
         self.error_bounds = error_bounds
-        backup = None if backup_action is None else np.asarray(backup_action, dtype=np.float64).reshape(self.n, self.dim)
+        backup = (None if backup_action is None
+                  else np.asarray(backup_action, dtype=np.float64).reshape(self.n, self.dim))
         self.qps = [ProjectionQP(self.low[i], self.high[i], slack_weight=slack_weight,
                                  backup_action=None if backup is None else backup[i]) for i in range(self.n)]
         self.action_dtype = np.dtype(action_dtype)
@@ -258,7 +259,8 @@ class InfoGapFilter:
         return flat_safe.astype(self.action_dtype), report
 
     def horizon(self, pairs, slacks: dict, confidence: np.ndarray) -> float:
-        """Smallest info-gap horizon ``s*`` (5.24)-(5.25) over the neighbour pairs (module docstring), ``inf`` if none."""
+        """Smallest info-gap horizon ``s*`` (5.24)-(5.25) over the neighbour pairs (module docstring); ``inf`` if
+        none."""
         smallest = math.inf
         for i, j in pairs:
             if (i, j) not in slacks or (j, i) not in slacks:

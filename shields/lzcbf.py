@@ -26,8 +26,9 @@ so the invariant set is ``C n C_hat`` (Lemma 4.2). Like the thesis' Theorem 4.2,
 barrier only as far as ``z_hat^+`` does not run ahead of the agent. A second row per agent guards the true
 barrier: ``l(x^+, z_pred - miss) >= 0`` at the next sample, with ``z_pred`` the agent's next coordinate predicted
 from its *sensed* one by the learned model, and ``miss`` the largest one-step over-prediction ``b (z_pred - z^+)``
-seen for that agent in the last :data:`MISS_WINDOW` steps (0 while the prediction errs on the safe side). Without it, the identifier's O(dt^2) filter bias (W_3 = -0.100005 for -0.1) let the headway
-cross 0 by 4 micrometres after 41 s. The tests count crashes over many seeds.
+seen for that agent in the last :data:`MISS_WINDOW` steps (0 while the prediction errs on the safe side).
+Without it, the identifier's O(dt^2) filter bias (W_3 = -0.100005 for -0.1) let the headway cross 0 by 4 micrometres
+after 41 s. The tests count crashes over many seeds.
 
 Algorithm 3's bookkeeping, per step:
 
@@ -282,7 +283,8 @@ class LZCBFFilter:
             previous = self._lateral.get(agent.agent_id)
             approaching = previous is not None and agent.lateral < previous
             risky = agent.ahead and agent.lateral < self.x_min
-            watched = agent.ahead and (risky or approaching or agent.agent_id in self.identifiers and agent.lateral <= previous)
+            staying = agent.agent_id in self.identifiers and agent.lateral <= previous
+            watched = agent.ahead and (risky or approaching or staying)
             status[agent.agent_id] = (risky, watched)
         self._lateral = {agent.agent_id: agent.lateral for agent in agents}
         for agent_id in list(self.identifiers):
@@ -373,7 +375,8 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
         x_min: the lateral distance below which an agent is risky (m); default the env's ``x_min``.
         conservative: constrain approaching agents before they are risky (Remark 4.12's conservative option).
         alpha: class-K gain (1/s); default the agents' own.
-        a, learning_rate, basis, safety_aware, replay, stack_size: each identifier's, see :class:`SafetyAwareIdentifier`.
+        a, learning_rate, basis, safety_aware, replay, stack_size: each identifier's, see
+            :class:`SafetyAwareIdentifier`.
         intervention_penalty, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
 
     Reads of the env: ``model`` and ``x_min`` (at construction; ``x_min`` unless given), ``safety`` (the ego

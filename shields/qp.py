@@ -103,7 +103,8 @@ class ProjectionQP:
         self.solver = solver
         backup = np.zeros_like(self.low) if backup_action is None else np.asarray(backup_action, dtype=np.float64)
         if backup.shape != self.low.shape or not np.all(np.isfinite(backup)):
-            raise ValueError(f"ProjectionQP: backup_action must be finite of shape {self.low.shape}, got {backup_action!r}")
+            raise ValueError(f"ProjectionQP: backup_action must be finite of shape {self.low.shape}, "
+                             f"got {backup_action!r}")
         self.backup_action = np.clip(backup, self.low, self.high)
         self.slack_weight = float(slack_weight)
         self._osqp: Any | None = None  # osqp.OSQP once set up

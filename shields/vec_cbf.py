@@ -1,8 +1,8 @@
 """Batched CBF shields for vector envs: one vectorized certification for all sub-envs per step.
 
 :class:`BatchCBFFilter` certifies ``E`` actions at once and returns exactly what ``E`` calls of
-:meth:`CBFFilter.certify <shields.cbf.CBFFilter.certify>` would (tested to 1e-9 on every env; the rows come from the same
-stacked chains, so the actions differ at most by the rounding of a batched matrix product):
+:meth:`CBFFilter.certify <shields.cbf.CBFFilter.certify>` would (tested to 1e-9 on every env; the rows come from
+the same stacked chains, so the actions differ at most by the rounding of a batched matrix product):
 
 * the constraint rows of affine barriers are built for all sub-envs in one pass (the chains of
   :class:`~shields.rows.CBFRows` are shared); convex barriers (robot distances) are built per sub-env;
@@ -13,8 +13,9 @@ stacked chains, so the actions differ at most by the rounding of a batched matri
   the per-env filter (DAQP, then the slack QP, then the backup action), so nothing is ever passed
   unverified. With several inputs only the sub-envs that need a correction pay for a QP.
 
-:class:`~shields.vec_sb3.VecCBFShield` wraps an SB3 ``VecEnv`` (``DummyVecEnv`` or ``SubprocVecEnv``), :class:`VectorCBFShield`
-a ``gymnasium.vector`` env. Both read each sub-env's ``model`` (at construction) and ``safety`` (barriers
+:class:`~shields.vec_sb3.VecCBFShield` wraps an SB3 ``VecEnv`` (``DummyVecEnv`` or ``SubprocVecEnv``),
+:class:`VectorCBFShield` a ``gymnasium.vector`` env. Both read each sub-env's ``model`` (at construction) and
+``safety`` (barriers
 and true state, one ``get_attr`` call per step), and put the report (:class:`~shields.base.ShieldReport`'s
 keys) in ``infos[i]["shield"]`` (SB3) or ``info["shield"]`` as arrays (gymnasium). Every sub-env must share
 one :class:`~safe_envs.spec.LinearModel`.
@@ -188,9 +189,11 @@ class BatchCBFFilter:
         lo = np.full(len(u), self.low[0])
         hi = np.full(len(u), self.high[0])
         if positive.any():
-            lo = np.maximum(np.max((bT[positive] + filter._ulp * np.abs(a_col[positive])) / a_col[positive], axis=0), lo)
+            ends = (bT[positive] + filter._ulp * np.abs(a_col[positive])) / a_col[positive]
+            lo = np.maximum(np.max(ends, axis=0), lo)
         if negative.any():
-            hi = np.minimum(np.min((bT[negative] + filter._ulp * np.abs(a_col[negative])) / a_col[negative], axis=0), hi)
+            ends = (bT[negative] + filter._ulp * np.abs(a_col[negative])) / a_col[negative]
+            hi = np.minimum(np.min(ends, axis=0), hi)
         feasible = lo <= hi
         if zero.any():
             bt = bT[zero] + filter._ulp * np.abs(a_col[zero])

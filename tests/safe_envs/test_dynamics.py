@@ -43,7 +43,10 @@ def test_env_step_is_the_model_step_with_the_scheduled_disturbance():
     u = np.array([0.02])
     env.step(u.astype(np.float32))
     def f(z):
-        return base.model.A @ z + base.model.B @ np.array([np.float32(0.02)], dtype=np.float64) + base.model.E[:, 0] * 0.05
+        return (
+            base.model.A @ z + base.model.B @ np.array([np.float32(0.02)], dtype=np.float64) + base.model.E[:, 0] * 0.05
+        )
+
     np.testing.assert_allclose(base.safety.state, rk4(f, x0, base.dt), rtol=1e-9, atol=1e-11)
 
 

@@ -37,7 +37,15 @@ def test_unknown_kwarg_is_rejected():
 
 def test_table_defaults():
     lane = gym.make("LaneKeeping-v0").unwrapped.params
-    assert (lane.M, lane.Iz, lane.v0, lane.Cf, lane.Cr, lane.a, lane.b) == (1650.0, 2315.3, 27.7, 133000.0, 98800.0, 1.11, 1.59)
+    assert (lane.M, lane.Iz, lane.v0, lane.Cf, lane.Cr, lane.a, lane.b) == (
+        1650.0,
+        2315.3,
+        27.7,
+        133000.0,
+        98800.0,
+        1.11,
+        1.59,
+    )
     assert (lane.y_min, lane.y_max, lane.Q, lane.R) == (-0.45, 0.45, 2.0, 1.0)
     box = gym.make("LinearExploration-v0").unwrapped.params
     assert (box.a1, box.a2) == (1.0, 1.4)

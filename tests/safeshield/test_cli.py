@@ -46,7 +46,8 @@ def test_bad_arguments_give_one_line_and_exit_code_2(argv, message, capsys, tmp_
 
 
 def test_evaluate_a_controller_with_and_without_the_shield(capsys, tmp_path):
-    assert main(["evaluate", "lqr", "--env", "UrbanCrossing-v0", "--episodes", "3", "--csv", str(tmp_path / "a.csv")]) == 0
+    csv_path = str(tmp_path / "a.csv")
+    assert main(["evaluate", "lqr", "--env", "UrbanCrossing-v0", "--episodes", "3", "--csv", csv_path]) == 0
     unshielded = read_csv(tmp_path / "a.csv")
     assert main(["evaluate", "lqr", "--env", "UrbanCrossing-v0", "--shield", "cbf", "--episodes", "3",
                  "--csv", str(tmp_path / "b.csv")]) == 0
@@ -106,7 +107,7 @@ def test_ctrl_c_then_the_same_command_resumes(tmp_path):
 
 
 def test_evaluate_algorithm_2_under_the_arcbf_shield(capsys):
-    """Algorithm 2's learned gain, evaluated through the AR-CBF shield by name; the shield is refused where no prior is."""
+    """Algorithm 2's learned gain, evaluated through the AR-CBF shield by name; refused where the env has no prior."""
     assert main(["evaluate", "safe-stable-off-policy", "--env", "LinearExploration-v0", "--shield", "arcbf",
                  "--episodes", "3"]) == 0
     assert "violating steps 0 in 0/3 episodes" in capsys.readouterr().out

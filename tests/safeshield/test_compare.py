@@ -48,7 +48,8 @@ def test_sweep_writes_every_file(sweep):
         assert list((run / "tensorboard").rglob("events.out.tfevents.*")), f"{name} has no TensorBoard log"
         episodes = read_csv(run / "episodes.csv")
         assert tuple(episodes[0]) == EPISODE_COLUMNS
-        assert sum(int(row["length"]) for row in episodes) == json.loads((run / "run.json").read_text())["result"]["train_steps"]
+        train_steps = json.loads((run / "run.json").read_text())["result"]["train_steps"]
+        assert sum(int(row["length"]) for row in episodes) == train_steps
     for plot in result.plots:
         assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert {p.name for p in result.plots} == {"LaneKeeping-v0__PPO__learning_curves.png",
@@ -151,7 +152,8 @@ def test_ray_backend_runs_the_same_sweep(sweep, tmp_path):
     assert os.path.isfile(tmp_path / "summary.csv")
     # same config, same seed, other backend: the same records
     for name in result.ran:
-        assert (tmp_path / "runs" / name / "eval.csv").read_bytes() == (sweep[0] / "runs" / name / "eval.csv").read_bytes()
+        expected = (sweep[0] / "runs" / name / "eval.csv").read_bytes()
+        assert (tmp_path / "runs" / name / "eval.csv").read_bytes() == expected
 
 
 def test_agents_controllers_as_baselines(tmp_path):

@@ -44,7 +44,8 @@ def test_scenario_1_story_and_weights():
     before_cross = run.ego[run.ego[:, 0] < -30.0]
     assert before_cross[:, 1].min() < 0.5 * before_cross[:, 1].max()  # slows for vehicle 2
     assert run.ego[-1, 0] < 0.0 and abs(run.ego[-1, 1]) < 0.1  # follows vehicle 3, stops short of the origin
-    assert run.weights[3][-1, 1] == pytest.approx(-0.1, abs=1e-4)  # scenario 1: the model is exact (O(dt^2) filter bias)
+    # scenario 1: the model is exact (the O(dt^2) filter bias is below the tolerance)
+    assert run.weights[3][-1, 1] == pytest.approx(-0.1, abs=1e-4)
     assert run.weights[2][-1, 1] == pytest.approx(0.0, abs=1e-6)  # vehicle 2's y never changes
 
 
