@@ -83,12 +83,14 @@ __all__ = [
 
 
 def _as_vector(name: str, value, length: int | None = None) -> np.ndarray:
-    array = np.asarray(value, dtype=np.float64)
+    """A read-only float64 copy of ``value`` (the spec's records are immutable, so shields may cache by them)."""
+    array = np.array(value, dtype=np.float64)
     if array.ndim != 1 or (length is not None and array.shape[0] != length):
         want = f"shape ({length},)" if length is not None else "a 1-D array"
         raise ValueError(f"{name} must be {want}, got shape {array.shape}")
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{name} must be finite, got {array}")
+    array.setflags(write=False)
     return array
 
 

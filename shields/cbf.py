@@ -138,9 +138,9 @@ class CBFFilter:
         stack = self.rows.stacked(barriers)
         if stack is None:
             return None
-        x = np.asarray(state, dtype=np.float64).tolist()
-        d = [barrier.d for barrier in barriers]
-        d_next = [barrier.offset_next for barrier in barriers]
+        x = (state if isinstance(state, np.ndarray) and state.dtype == np.float64
+             else np.asarray(state, dtype=np.float64)).tolist()
+        d, d_next = self.rows.scalar_offsets(barriers)
         b = []
         for K_row, f_d, f_next, robust, owner in stack.rows_scalar:
             # the same operations, in the same order, as CBFRows.offsets: bit-identical rows
@@ -148,7 +148,8 @@ class CBFFilter:
             for x_k, K_k in zip(x[1:], K_row[1:]):
                 Kx = Kx + x_k * K_k
             b.append(Kx + f_d * d[owner] + f_next * d_next[owner] + robust)
-        u0 = float(np.asarray(action, dtype=self.action_dtype).reshape(-1)[0])
+        u0 = float(self.action_dtype.type(action[0]) if isinstance(action, np.ndarray) and action.ndim == 1
+                   else np.asarray(action, dtype=self.action_dtype).reshape(-1)[0])
         rows = list(zip(stack.a_scalar, b))
         tol = FEASIBILITY_TOL
         if self._low_scalar <= u0 <= self._high_scalar and all(a * u0 - bi >= -tol * (1.0 + abs(bi)) for a, bi in rows):

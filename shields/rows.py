@@ -100,6 +100,7 @@ class CBFRows:
         self.alpha = alpha
         self._chains: dict = {}
         self._stacks: dict = {}
+        self._last: tuple = (None, None, None)  # (barriers tuple, its stack, its offsets (d, d_next) as floats)
 
     def gain(self, index: int, barrier: Any) -> float:
         """Class-K gain ``alpha`` (1/s) for the ``index``-th barrier of the spec."""
@@ -147,9 +148,12 @@ class CBFRows:
 
     def stacked(self, barriers: Sequence[Any]) -> StackedRows | None:
         """The stacked rows of a set of affine barriers (cached by names and normals), else ``None``."""
+        if barriers is self._last[0]:  # the same (immutable) tuple of frozen barriers as the last call
+            return self._last[1]
         key = tuple((b.name, b.c.tobytes()) if getattr(b, "affine", False) else None for b in barriers)
         stack = self._stacks.get(key)
         if stack is not None or None in key:
+            self._remember(barriers, stack)
             return stack
         chains = [self.affine_chain(b, self.gain(i, b)) for i, b in enumerate(barriers)]
         m, n = self.model.action_dim, self.model.state_dim
@@ -170,7 +174,19 @@ class CBFRows:
                                                              stack.f_next.tolist(), stack.robust.tolist(), stack.owner)
             ]
         self._stacks[key] = stack
+        self._remember(barriers, stack)
         return stack
+
+    def _remember(self, barriers: Sequence[Any], stack: StackedRows | None) -> None:
+        if isinstance(barriers, tuple):  # a list could change under the cache
+            offsets = None if stack is None else ([b.d for b in barriers], [b.offset_next for b in barriers])
+            self._last = (barriers, stack, offsets)
+
+    def scalar_offsets(self, barriers: Sequence[Any]) -> tuple:
+        """``([d], [d_next])`` of affine barriers as floats (cached with the last stack)."""
+        if barriers is self._last[0] and self._last[2] is not None:
+            return self._last[2]
+        return [b.d for b in barriers], [b.offset_next for b in barriers]
 
     @staticmethod
     def offsets(stack: StackedRows, states: np.ndarray, d: np.ndarray, d_next: np.ndarray) -> np.ndarray:
