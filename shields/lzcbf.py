@@ -268,6 +268,7 @@ class LZCBFFilter:
         self._lateral: dict = {}
         self._predictions: dict = {}  # agent id -> b z_hat^+ used in this step's row
         self._misses: dict = {}  # agent id -> the last MISS_WINDOW one-step over-predictions b (z_hat^+ - z^+) >= 0
+        self._pending: tuple | None = None  # the last certify's bookkeeping, committed by observe
         self.qp.reset()
 
     # ------------------------------------------------------------------ Algorithm 3 bookkeeping
@@ -276,8 +277,13 @@ class LZCBFFilter:
             return self._W0.get(agent_id, 0.0)
         return self._W0
 
-    def _assess(self, agents) -> dict:
-        """Risky / approaching per sensed agent (§4.5.2); drops identifiers of agents gone, behind or leaving."""
+    def _assess(self, agents) -> tuple:
+        """Risky / approaching per sensed agent (§4.5.2), without changing the filter's state.
+
+        Returns ``(status, lateral, identifiers)``: per agent id ``(risky, watched)``; the lateral distances to
+        remember; the identifiers after this step's bookkeeping (agents gone, behind or moving away dropped, a
+        new identifier for each agent watched for the first time). :meth:`observe` commits the last two.
+        """
         status = {}
         for agent in agents:
             previous = self._lateral.get(agent.agent_id)
@@ -286,29 +292,30 @@ class LZCBFFilter:
             staying = agent.agent_id in self.identifiers and agent.lateral <= previous
             watched = agent.ahead and (risky or approaching or staying)
             status[agent.agent_id] = (risky, watched)
-        self._lateral = {agent.agent_id: agent.lateral for agent in agents}
-        for agent_id in list(self.identifiers):
-            if agent_id not in status or not status[agent_id][1]:
-                del self.identifiers[agent_id]  # vanished, behind or moving away: no identifier, no constraint
+        lateral = {agent.agent_id: agent.lateral for agent in agents}
+        # vanished, behind or moving away: no identifier, no constraint
+        identifiers = {agent_id: identifier for agent_id, identifier in self.identifiers.items()
+                       if agent_id in status and status[agent_id][1]}
         for agent in agents:
             risky, watched = status[agent.agent_id]
-            if watched and agent.agent_id not in self.identifiers:
+            if watched and agent.agent_id not in identifiers:
                 identifier = SafetyAwareIdentifier(self._initial_weight(agent.agent_id), float(self.model.dt),
                                                    **self._identifier_kwargs)
                 identifier.start(agent.z)
-                self.identifiers[agent.agent_id] = identifier
-        return status
+                identifiers[agent.agent_id] = identifier
+        return status, lateral, identifiers
 
     # ------------------------------------------------------------------ the filter
-    def rows(self, x: np.ndarray, agents, status):
-        """``(G, b, ids)`` of the rows ``G u >= b`` of (4.14) for the constrained agents."""
+    def rows(self, x: np.ndarray, agents, status, identifiers) -> tuple:
+        """``(G, b, ids, predictions)``: the rows ``G u >= b`` of (4.14) for the constrained agents, and per agent
+        the guard row's prediction ``b z_pred`` (compared with the agent's next coordinate in :meth:`observe`)."""
         model = self.model
-        G, b, ids = [], [], []
+        G, b, ids, predictions = [], [], [], {}
         for agent in agents:
             risky, watched = status[agent.agent_id]
-            if not (risky or (self.conservative and watched)) or agent.agent_id not in self.identifiers:
+            if not (risky or (self.conservative and watched)) or agent.agent_id not in identifiers:
                 continue
-            identifier = self.identifiers[agent.agent_id]
+            identifier = identifiers[agent.agent_id]
             alpha = self.alpha if self.alpha is not None else (agent.alpha if agent.alpha is not None else 1.0)
             gamma = -math.expm1(-alpha * model.dt)
             z_hat, z_next = float(identifier.z_hat[0]), float(identifier.predicted(agent.z)[0])
@@ -322,36 +329,46 @@ class LZCBFFilter:
             # learned model, less the largest recent over-prediction: l(x^+, z_pred - miss) >= 0 at the next sample
             z_pred = float(identifier.step_ahead(agent.z)[0])
             miss = max(self._misses.get(agent.agent_id, [0.0]))
-            self._predictions[agent.agent_id] = agent.b * z_pred
+            predictions[agent.agent_id] = agent.b * z_pred
             G.append(agent.c @ model.Bd)
             b.append(miss - free - agent.b * z_pred)
             ids.append(agent.agent_id)
         if not G:
-            return np.zeros((0, model.action_dim)), np.zeros(0), ids
-        return np.array(G).reshape(len(G), -1), np.array(b), ids
+            return np.zeros((0, model.action_dim)), np.zeros(0), ids, predictions
+        return np.array(G).reshape(len(G), -1), np.array(b), ids, predictions
 
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
-        """The safe action nearest to ``action`` at the ego ``state`` given the agents ``spec.agents`` senses."""
+        """The safe action nearest to ``action`` at the ego ``state`` given the agents ``spec.agents`` senses.
+
+        It changes nothing of the filter's state: Algorithm 3's bookkeeping of this step (identifiers started or
+        dropped, the lateral distances) is committed by :meth:`observe`, after the env has stepped, so calling
+        it twice gives the same answer.
+        """
         start = time.perf_counter()
         agents = spec.agents
         x = np.asarray(state, dtype=np.float64)
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
-        status = self._assess(agents)
-        G, b, ids = self.rows(x, agents, status)
+        status, lateral, identifiers = self._assess(agents)
+        G, b, ids, predictions = self.rows(x, agents, status, identifiers)
+        self._pending = (lateral, identifiers, predictions)
         u_exec, feasible, solver = verified_action(self.qp, u_nom, G, b, self._ulp, self.action_dtype)
         u_safe = u_exec.astype(np.float64)
         residual = float(np.min(G @ u_safe - b)) if len(b) else math.inf
         report = make_report(u_nom, u_safe, feasible, start, solver, residual)
         report["agents"] = {
-            agent_id: {"W": self.identifiers[agent_id].W.copy(), "z_hat": float(self.identifiers[agent_id].z_hat[0]),
-                       "set_error": self.identifiers[agent_id].set_error, "rank_ok": self.identifiers[agent_id].rank_ok}
+            agent_id: {"W": identifiers[agent_id].W.copy(), "z_hat": float(identifiers[agent_id].z_hat[0]),
+                       "set_error": identifiers[agent_id].set_error, "rank_ok": identifiers[agent_id].rank_ok}
             for agent_id in ids
         }
-        report["watched"] = sorted(self.identifiers, key=str)
+        report["watched"] = sorted(identifiers, key=str)
         return u_exec, report
 
     def observe(self, state: np.ndarray, action: np.ndarray, next_spec: SafetySpec) -> None:
-        """Feed each identifier its agent's new sensed coordinate (Algorithm 3, line 18)."""
+        """Commit the step's bookkeeping and feed each identifier its agent's new sensed coordinate (Algorithm 3,
+        line 18)."""
+        if self._pending is not None:
+            self._lateral, self.identifiers, self._predictions = self._pending
+            self._pending = None
         agents = {agent.agent_id: agent for agent in next_spec.agents}
         for agent_id, identifier in self.identifiers.items():
             if agent_id in agents:

@@ -147,10 +147,11 @@ class CBFRows:
         return chain
 
     def stacked(self, barriers: Sequence[Any]) -> StackedRows | None:
-        """The stacked rows of a set of affine barriers (cached by names and normals), else ``None``."""
+        """The stacked rows of a set of affine barriers (cached by names, normals and gains), else ``None``."""
         if barriers is self._last[0]:  # the same (immutable) tuple of frozen barriers as the last call
             return self._last[1]
-        key = tuple((b.name, b.c.tobytes()) if getattr(b, "affine", False) else None for b in barriers)
+        key = tuple((b.name, b.c.tobytes(), self.gain(i, b)) if getattr(b, "affine", False) else None
+                    for i, b in enumerate(barriers))
         stack = self._stacks.get(key)
         if stack is not None or None in key:
             self._remember(barriers, stack)
@@ -232,7 +233,7 @@ class CBFRows:
                 b_rows.append(chain.K @ x + chain.f_d * barrier.d + chain.f_next * barrier.offset_next + chain.robust)
             elif getattr(barrier, "convex", False):
                 grad = np.asarray(barrier.gradient(x), dtype=np.float64)
-                if not np.any(grad @ model.B):
+                if np.any(grad) and not np.any(grad @ model.B):  # a zero gradient is a zero row: see below
                     raise ValueError(
                         f"CBFShield: convex barrier {barrier.name!r} has relative degree > 1 at this state; "
                         "only affine barriers support higher relative degree"
@@ -275,8 +276,11 @@ class CBFRows:
         rows = np.arange(len(barriers))[:, None]
         grad[rows, i] = unit
         grad[rows, j] = -unit
-        if not np.all(np.any(grad @ model.B, axis=1)):
-            bad = barriers[int(np.flatnonzero(~np.any(grad @ model.B, axis=1))[0])]
+        # Coincident positions have no direction: their row is 0 u >= b with b > 0 (h = -D < 0), which the QP
+        # cannot meet, so it goes to the least-violating action and reports the step infeasible.
+        blind = np.any(grad, axis=1) & ~np.any(grad @ model.B, axis=1)
+        if np.any(blind):
+            bad = barriers[int(np.flatnonzero(blind)[0])]
             raise ValueError(
                 f"CBFShield: convex barrier {bad.name!r} has relative degree > 1 at this state; "
                 "only affine barriers support higher relative degree"

@@ -1,0 +1,53 @@
+"""Regression tests for failures that used to pass silently or crash mid-episode (issue #15, first part)."""
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import safe_envs  # noqa: F401
+from safe_envs.spec import AffineBarrier, LinearModel, SafetySpec
+from shields import CBFFilter, LZCBFShield
+
+
+def test_coincident_robots_go_to_the_least_violating_action_instead_of_raising():
+    env = gym.make("MultiRobotSwap-v0")
+    env.reset(seed=0)
+    model, space = env.unwrapped.model, env.action_space
+    filt = CBFFilter(model, space.low, space.high)
+    positions = env.unwrapped.safety.state.copy()
+    positions[2:4] = positions[0:2]  # robots 1 and 2 on the same spot: no direction between them
+    spec = SafetySpec(env.unwrapped.barriers, positions)
+    u, report = filt.certify(positions, np.zeros(space.shape[0]), spec)
+    assert not report["feasible"] and report["solver"] in ("slack", "backup")
+    assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= space.high)
+    apart = positions.copy()
+    apart[2] += 0.5  # the same robots half a metre apart: feasible again
+    assert filt.certify(apart, np.zeros(space.shape[0]), SafetySpec(env.unwrapped.barriers, apart))[1]["feasible"]
+
+
+def test_the_row_cache_tells_barriers_apart_by_their_gain():
+    model = LinearModel(A=[[0.0]], B=[[1.0]], dt=0.1)
+    filt = CBFFilter(model, np.array([-1.0]), np.array([1.0]))
+    state = np.array([0.5])
+    slow, fast = (AffineBarrier("x <= 1", c=np.array([-1.0]), d=1.0, alpha=alpha) for alpha in (0.1, 10.0))
+    b_slow = filt.constraints(state, (slow,))[1]
+    b_fast = filt.constraints(state, (fast,))[1]  # same name and normal, another gain: other rows
+    expected = [np.exp(-alpha * 0.1) * 0.5 - 0.5 for alpha in (0.1, 10.0)]  # keep h - h(x+ without u)
+    assert b_slow[0] == pytest.approx(expected[0]) and b_fast[0] == pytest.approx(expected[1])
+
+
+def test_lzcbf_certify_has_no_side_effects_and_validates_its_input():
+    env = LZCBFShield(gym.make("UrbanCrossing-v0", scenario=1))
+    env.reset(seed=0)
+    for _ in range(5):  # vehicle 2 comes into view: identifiers start
+        env.step(np.array([2.0], dtype=np.float32))
+    before = copy.deepcopy((env.filter._lateral, sorted(env.filter.identifiers, key=str)))
+    state = env.safety_spec.state
+    first = env.certify(state, np.array([4.0], dtype=np.float32))
+    second = env.certify(state, np.array([4.0], dtype=np.float32))
+    assert np.array_equal(first[0], second[0]) and first[1]["watched"] == second[1]["watched"]
+    assert (env.filter._lateral, sorted(env.filter.identifiers, key=str)) == before
+    with pytest.raises(ValueError, match="LZCBFShield: action must be finite"):
+        env.certify(state, np.array([np.nan], dtype=np.float32))
