@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import math
 import time
-from typing import cast
 
 import daqp
 import gymnasium as gym
@@ -62,6 +61,7 @@ from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, mak
 from shields.gains import barrier_gain, validate_alpha
 from shields.identifier import ExperienceReplayIdentifier
 from shields.qp import DAQP_PRIMAL_TOL, FEASIBILITY_TOL
+from shields.transforms import ActionTransform
 
 __all__ = ["ARCBFFilter", "ARCBFShield", "BOUNDS"]
 
@@ -118,6 +118,8 @@ class ARCBFFilter:
     """
 
     learns = True
+    executor: ActionTransform | None = None
+    """Set by the shield when action wrappers lie below it (:mod:`shields.transforms`)."""
 
     def __init__(self, identifier: ExperienceReplayIdentifier, low, high, alpha=None, bound: str = "data",
                  schedule_rate: float = 0.5, clf: bool = False, clf_weight: float = 10.0, Q=None, R=None,
@@ -257,14 +259,15 @@ class ARCBFFilter:
         a, b_t, r = self.rows(state, barriers)
         clf = self.clf_row(state) if self.clf else None
         rho = 0.0
-        if clf is None and self._ok(u_nom, a, b_t, r):
-            u, solver = u_nom, "none"
+        passed = self._execute(u_nom)
+        if clf is None and self._ok(passed.astype(np.float64), a, b_t, r):
+            u_exec, solver = passed, "none"
         else:
             tight = r + self._ulp * (np.abs(a).sum(axis=1) + b_t.sum(axis=1))
             u, rho, solver = self._solve(u_nom, a, b_t, tight, clf)
             if u is None or not self._ok(u, a, b_t, r):
                 u, solver = self._least_violating(u_nom, a, b_t, tight), "slack"
-        u_exec = execute(u, self.low, self.high, self.action_dtype)
+            u_exec = self._execute(u)
         u_safe = u_exec.astype(np.float64)
         residual = float(np.min(self.residuals(u_safe, a, b_t, r))) if len(r) else math.inf
         report = make_report(u_nom, u_safe, self._ok(u_safe, a, b_t, r), start, solver, residual)
@@ -272,6 +275,12 @@ class ARCBFFilter:
         report.update(self.identifier.report())  # type: ignore[typeddict-item]
         report["error_bound"] = float(np.linalg.norm(self.element_bound()))
         return u_exec, report
+
+    def _execute(self, u: np.ndarray) -> np.ndarray:
+        """``u`` as executed: in the action dtype, or through the action wrappers below the shield."""
+        if self.executor is not None:
+            return self.executor.execute(u)
+        return execute(u, self.low, self.high, self.action_dtype)
 
     def _solve(self, u_nom, a, b_t, r, clf):
         """Closed form (one input, no CLF) or the lifted QP in ``(u, t[, rho])`` by DAQP."""
@@ -385,7 +394,7 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
             slack_weight=slack_weight, backup_action=backup_action,
         )
         name = type(self).__name__
-        ShieldWrapper.check_env(env, name)
+        transform = ShieldWrapper.check_env(env, name)
         if A0 is None or B0 is None or prior_bound is None:
             prior = read_contract(env, "model_prior", name, required=False)
             if prior is None:
@@ -399,7 +408,7 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         self.identifier = ExperienceReplayIdentifier(A0, B0, dt=float(dt), prior_bound=prior_bound, beta=beta,
                                                      beta_psi1=beta_psi1, beta_psi2=beta_psi2,
                                                      stack_size=stack_size)
-        space = cast(gym.spaces.Box, env.action_space)
+        space = transform.model_space
         if int(np.prod(space.shape)) != self.identifier.m:
             raise ValueError(f"ARCBFShield: the action space has {int(np.prod(space.shape))} inputs, "
                              f"B0 has {self.identifier.m} columns")

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, NotRequired, Protocol, TypedDict
+from typing import Any, NotRequired, Protocol, TypedDict, cast
 
 import gymnasium as gym
 import numpy as np
@@ -39,6 +39,7 @@ import numpy as np
 from safe_envs.spec import SafetySpec, contract_provider
 from safe_envs.validation import ActionCheck
 from shields.qp import ProjectionQP, satisfies
+from shields.transforms import ActionTransform, find_action_transform
 
 __all__ = [
     "ActionFilter",
@@ -170,27 +171,37 @@ def execute(u: np.ndarray, low: np.ndarray, high: np.ndarray, dtype: Any) -> np.
 
 
 def verified_action(qp: ProjectionQP, u_nominal: np.ndarray, G: np.ndarray, b: np.ndarray, margin: float,
-                    dtype: Any) -> tuple[np.ndarray, bool, str]:
+                    dtype: Any, executor: ActionTransform | None = None) -> tuple[np.ndarray, bool, str]:
     """Check, solve, tighten, re-verify: ``(u_exec, feasible, solver)`` for the rows ``G u >= b``.
 
     The nominal action passes unchanged when it satisfies the rows; otherwise the QP is solved on rows
     tightened by ``margin |G|`` (see :func:`float_margin`), its answer executed in ``dtype`` and checked
     again against the untightened rows. The QP itself falls back to the slack QP and the backup action.
+    With an ``executor`` (action wrappers below the shield, :mod:`shields.transforms`), "executed" is what
+    the wrappers make of the action: that is what is checked, and returned (float64, model units).
     """
-    if satisfies(u_nominal, G, b, qp.low, qp.high):
-        return u_nominal.astype(dtype), True, "none"
+    if executor is None:
+        if satisfies(u_nominal, G, b, qp.low, qp.high):
+            return u_nominal.astype(dtype), True, "none"
+        u, status = qp.solve(u_nominal, G, b + margin * np.abs(G).sum(axis=1))
+        u_exec = execute(u, qp.low, qp.high, dtype)
+        feasible = status.feasible and satisfies(u_exec.astype(np.float64), G, b, qp.low, qp.high)
+        return u_exec, feasible, status.solver
+    passed = executor.execute(u_nominal)
+    if satisfies(passed, G, b, qp.low, qp.high):
+        return passed, True, "none"
     u, status = qp.solve(u_nominal, G, b + margin * np.abs(G).sum(axis=1))
-    u_exec = execute(u, qp.low, qp.high, dtype)
-    feasible = status.feasible and satisfies(u_exec.astype(np.float64), G, b, qp.low, qp.high)
-    return u_exec, feasible, status.solver
+    u_exec = executor.execute(u)
+    return u_exec, status.feasible and satisfies(u_exec, G, b, qp.low, qp.high), status.solver
 
 
-def _check_shieldable(env: gym.Env, name: str) -> Any:
-    """The layer that provides ``safety``; raises ``TypeError`` unless ``env`` has it and a Box action space."""
+def _check_shieldable(env: gym.Env, name: str) -> tuple[Any, ActionTransform]:
+    """The layer that provides ``safety`` and the action transform below the shield; ``TypeError`` unless ``env``
+    has ``safety``, a Box action space and only affine action wrappers below the shield."""
     source = contract_provider(env, "safety", name)
     if not isinstance(env.action_space, gym.spaces.Box):
         raise TypeError(f"{name} needs a Box action space, got {env.action_space}")
-    return source
+    return source, find_action_transform(env, name)
 
 
 class ShieldWrapper(gym.Wrapper):
@@ -201,28 +212,41 @@ class ShieldWrapper(gym.Wrapper):
         filter: the filter that certifies each action.
         intervention_penalty: ``k`` in ``reward - k ||u_safe - u_nom||^2``, default 0 (reward unchanged).
 
+    Action wrappers below the shield (``RescaleAction``, ``ClipAction``, :mod:`shields.transforms`) are
+    composed: build the filter on :meth:`check_env`'s ``model_space`` (the model's units), and the wrapper maps
+    the agent's action into it and the certified action back; ``info["shield"]``'s actions are in model units.
+
     Raises:
-        TypeError: when no layer of ``env`` has ``.safety`` or the action space is not a ``Box``.
+        TypeError: when no layer of ``env`` has ``.safety``, the action space is not a ``Box``, or an action
+            wrapper below the shield is not affine.
         ValueError: on a NaN, inf or wrong-shaped action (naming the shield and showing the action).
     """
 
     def __init__(self, env: gym.Env, filter: ActionFilter, intervention_penalty: float = 0.0):
         name = type(self).__name__
-        self._safety_source = _check_shieldable(env, name)
+        self._safety_source, self.transform = _check_shieldable(env, name)
         gym.Wrapper.__init__(self, env)
         if not (isinstance(intervention_penalty, (int, float)) and math.isfinite(intervention_penalty)
                 and intervention_penalty >= 0):
             raise ValueError(f"{name}: intervention_penalty must be >= 0, got {intervention_penalty!r}")
         self.filter = filter
+        if not self.transform.identity:
+            if not hasattr(filter, "executor"):
+                raise TypeError(f"{name}: {type(filter).__name__} cannot work through action wrappers; put the "
+                                f"shield below them")
+            composable = cast(Any, filter)  # the filters of shields: CBFFilter, ARCBFFilter, LZCBFFilter
+            composable.executor = self.transform
+            composable._ulp = max(float(composable._ulp), self.transform.margin)
         self.intervention_penalty = float(intervention_penalty)
         self.action_check = ActionCheck(name, env.action_space)  # type: ignore[arg-type]
         self.interventions = 0
         self.infeasible_steps = 0
 
     @staticmethod
-    def check_env(env: gym.Env, name: str) -> None:
-        """Raise ``TypeError`` unless ``env`` can be shielded at all (``.safety``, a Box action space)."""
-        _check_shieldable(env, name)
+    def check_env(env: gym.Env, name: str) -> ActionTransform:
+        """The action transform below the shield (its ``model_space`` is where the filter works); raises
+        ``TypeError`` unless ``env`` can be shielded at all (``.safety``, a Box action space, affine wrappers)."""
+        return _check_shieldable(env, name)[1]
 
     @property
     def safety_spec(self) -> SafetySpec:
@@ -230,8 +254,15 @@ class ShieldWrapper(gym.Wrapper):
         return self._safety_source.safety
 
     def certify(self, state: Any, action: Any, spec: SafetySpec | None = None) -> tuple[np.ndarray, ShieldReport]:
-        """Validate ``action`` and certify it at ``state`` (``spec`` default: the env's current one)."""
-        return self.filter.certify(state, self.action_check(action), self.safety_spec if spec is None else spec)
+        """Validate ``action`` and certify it at ``state`` (``spec`` default: the env's current one).
+
+        The action is in the shield's units; the answer in the model's (see the class docstring).
+        """
+        return self.filter.certify(state, self._to_model(self.action_check(action)),
+                                   self.safety_spec if spec is None else spec)
+
+    def _to_model(self, action: np.ndarray) -> np.ndarray:
+        return action if self.transform.identity else self.transform.to_model(action)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self.filter.reset()
@@ -240,12 +271,13 @@ class ShieldWrapper(gym.Wrapper):
     def step(self, action):
         spec = self._safety_source.safety
         state = spec.state
-        u_safe, report = self.filter.certify(state, self.action_check(action), spec)
+        u_safe, report = self.filter.certify(state, self._to_model(self.action_check(action)), spec)
         self.interventions += int(report["intervened"])
         self.infeasible_steps += int(not report["feasible"])
         report["interventions"] = self.interventions
         report["infeasible_steps"] = self.infeasible_steps
-        obs, reward, terminated, truncated, info = self.env.step(u_safe.reshape(self.action_space.shape))
+        sent = u_safe if self.transform.identity else self.transform.outer(u_safe)
+        obs, reward, terminated, truncated, info = self.env.step(sent.reshape(self.action_space.shape))
         if self.filter.learns:
             self.filter.observe(state, u_safe, self._safety_source.safety)
         info.setdefault("env_reward", float(reward))

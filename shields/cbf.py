@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, cast
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -34,6 +34,7 @@ from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report,
 from shields.gains import validate_alpha
 from shields.qp import FEASIBILITY_TOL, ProjectionQP, clip_to_interval
 from shields.rows import CBFRows, StackedRows
+from shields.transforms import ActionTransform
 
 __all__ = ["CBFFilter", "CBFShield"]
 
@@ -55,6 +56,8 @@ class CBFFilter:
     """
 
     learns = False
+    executor: ActionTransform | None = None
+    """Set by the shield when action wrappers lie below it (:mod:`shields.transforms`)."""
 
     def __init__(
         self,
@@ -118,13 +121,13 @@ class CBFFilter:
         """
         start = time.perf_counter()
         barriers = spec.barriers
-        if self._scalar_path:
+        if self._scalar_path and self.executor is None:
             fast = self._certify_scalar(state, action, barriers, start)
             if fast is not None:
                 return fast
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64)
         G, b = self.rows.rows(state, barriers)
-        u_exec, feasible, solver = verified_action(self.qp, u_nom, G, b, self._ulp, self.action_dtype)
+        u_exec, feasible, solver = verified_action(self.qp, u_nom, G, b, self._ulp, self.action_dtype, self.executor)
         u_safe = u_exec.astype(np.float64)
         residual = float(np.min(G @ u_safe - b)) if len(b) else math.inf
         return u_exec, make_report(u_nom, u_safe, feasible, start, solver, residual)
@@ -228,8 +231,7 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
             slack_weight=slack_weight,
             backup_action=backup_action,
         )
-        ShieldWrapper.check_env(env, type(self).__name__)
-        space = cast(gym.spaces.Box, env.action_space)
+        space = ShieldWrapper.check_env(env, type(self).__name__).model_space
         model = read_contract(env, "model", type(self).__name__, required=False)
         filter = CBFFilter(
             model,

@@ -58,7 +58,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -69,6 +68,7 @@ from safe_envs.validation import is_positive, require_positive
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
 from shields.qp import ProjectionQP
 from shields.replay import best_swap, exact_step, filter_weights
+from shields.transforms import ActionTransform
 
 __all__ = ["LZCBFFilter", "LZCBFShield", "MISS_WINDOW", "SafetyAwareIdentifier", "polynomial_basis"]
 
@@ -238,6 +238,8 @@ class LZCBFFilter:
     """
 
     learns = True
+    executor: ActionTransform | None = None
+    """Set by the shield when action wrappers lie below it (:mod:`shields.transforms`)."""
 
     def __init__(self, model: LinearModel, low, high, x_min: float, W0=0.0, conservative: bool = True,
                  alpha: float | None = None, a: float = 0.7, learning_rate: float = 0.01,
@@ -351,7 +353,7 @@ class LZCBFFilter:
         status, lateral, identifiers = self._assess(agents)
         G, b, ids, predictions = self.rows(x, agents, status, identifiers)
         self._pending = (lateral, identifiers, predictions)
-        u_exec, feasible, solver = verified_action(self.qp, u_nom, G, b, self._ulp, self.action_dtype)
+        u_exec, feasible, solver = verified_action(self.qp, u_nom, G, b, self._ulp, self.action_dtype, self.executor)
         u_safe = u_exec.astype(np.float64)
         residual = float(np.min(G @ u_safe - b)) if len(b) else math.inf
         report = make_report(u_nom, u_safe, feasible, start, solver, residual)
@@ -416,11 +418,11 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
                                        intervention_penalty=intervention_penalty, slack_weight=slack_weight,
                                        backup_action=backup_action)
         name = type(self).__name__
-        ShieldWrapper.check_env(env, name)
+        transform = ShieldWrapper.check_env(env, name)
         model = read_contract(env, "model", name, required=False)
         if x_min is None:
             x_min = read_contract(env, "x_min", name, required=False)
-        space = cast(gym.spaces.Box, env.action_space)
+        space = transform.model_space
         filter = LZCBFFilter(model, space.low, space.high, x_min, W0=W0, conservative=conservative, alpha=alpha,
                              a=a, learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
                              replay=replay, stack_size=stack_size, slack_weight=slack_weight,

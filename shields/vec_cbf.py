@@ -39,6 +39,7 @@ from shields.base import BatchShieldReport
 from shields.cbf import CBFFilter
 from shields.qp import FEASIBILITY_TOL
 from shields.rows import CBFRows
+from shields.transforms import require_unwrapped_actions
 
 __all__ = ["BatchCBFFilter", "VectorCBFShield", "batch_filter"]
 
@@ -241,6 +242,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         space = env.single_action_space
         if not isinstance(space, gym.spaces.Box):
             raise TypeError(f"VectorCBFShield needs a Box action space, got {space}")
+        require_unwrapped_actions(space, [base.action_space for base in env.get_attr("unwrapped")], "VectorCBFShield")
         self.batch = batch_filter(list(env.get_attr("model")), space, alpha, solver, slack_weight, backup_action)
         self.action_check = ActionCheck("VectorCBFShield", space)
         self.interventions = np.zeros(env.num_envs, dtype=np.int64)

@@ -22,6 +22,7 @@ except ImportError as error:  # pragma: no cover - exercised only without the sb
 
 from safe_envs.validation import ActionCheck
 from shields.base import BatchShieldReport, report_row
+from shields.transforms import require_unwrapped_actions
 from shields.vec_cbf import batch_filter
 
 __all__ = ["VecCBFShield"]
@@ -39,6 +40,8 @@ class VecCBFShield(VecEnvWrapper):
         super().__init__(venv)
         if not isinstance(venv.action_space, gym.spaces.Box):
             raise TypeError(f"VecCBFShield needs a Box action space, got {venv.action_space}")
+        require_unwrapped_actions(venv.action_space, [base.action_space for base in venv.get_attr("unwrapped")],
+                                  "VecCBFShield")
         self.batch = batch_filter(venv.get_attr("model"), venv.action_space, alpha, solver, slack_weight, backup_action)
         self.action_check = ActionCheck("VecCBFShield", venv.action_space)
         self.interventions = np.zeros(venv.num_envs, dtype=np.int64)
