@@ -61,6 +61,7 @@ from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, mak
 from shields.gains import barrier_gain, validate_alpha
 from shields.identifier import ExperienceReplayIdentifier
 from shields.qp import DAQP_PRIMAL_TOL, FEASIBILITY_TOL
+from shields.rows import relative_degree
 from shields.transforms import ActionTransform
 
 __all__ = ["ARCBFFilter", "ARCBFShield", "BOUNDS"]
@@ -207,15 +208,29 @@ class ARCBFFilter:
         r = keep * (C @ x + d) - C @ (Ad @ x) - d_next + C_abs @ (Dx @ np.abs(x))
         return C @ Bd, C_abs @ Du, r
 
+    def check_barriers(self, barriers) -> None:
+        """``ValueError`` for a barrier that is not affine; ``TypeError`` for one of relative degree > 1 in the
+        prior model (``c B0 = 0``): the rows (3.32)/(3.34) have no lever on ``u`` there, so every step near the
+        boundary would be infeasible."""
+        ident = self.identifier
+        for barrier in barriers:
+            if not getattr(barrier, "affine", False):
+                raise ValueError(
+                    f"ARCBFShield: barrier {barrier.name!r} is not affine; the AR-CBF rows need h = c x + d")
+            degree = relative_degree(barrier.c, ident.W0[:, :ident.n], ident.W0[:, ident.n:])
+            if degree != 1:
+                raise TypeError(
+                    f"ARCBFShield: barrier {barrier.name!r} has relative degree {degree} in the prior model "
+                    f"(c B0 = 0); the AR-CBF rows (3.32)/(3.34) need relative degree 1. Use CBFShield with a known "
+                    f"model, or a barrier that the input moves directly")
+
     def _barrier_rows(self, barriers):
-        """Stacked normals ``C``, ``|C|`` and ``1 - gamma`` per barrier (cached by names and normals)."""
-        key = tuple((b.name, b.c.tobytes()) if getattr(b, "affine", False) else None for b in barriers)
+        """Stacked normals ``C``, ``|C|`` and ``1 - gamma`` per barrier (cached by names, normals and gains)."""
+        key = tuple((b.name, b.c.tobytes(), barrier_gain(self.alpha, i, b)) if getattr(b, "affine", False) else None
+                    for i, b in enumerate(barriers))
         cached = self._rows_cache.get(key)
         if cached is None:
-            for barrier in barriers:
-                if not getattr(barrier, "affine", False):
-                    raise ValueError(
-                        f"ARCBFShield: barrier {barrier.name!r} is not affine; the AR-CBF rows need h = c x + d")
+            self.check_barriers(barriers)
             C = np.array([np.asarray(b.c, dtype=np.float64) for b in barriers])
             keep = np.array([math.exp(-barrier_gain(self.alpha, i, b) * self.identifier.dt)
                              for i, b in enumerate(barriers)])
@@ -376,8 +391,10 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
     ``identifier_sigma_min`` and ``clf_relaxation``.
 
     Raises:
-        TypeError: when no guess is given and the env has no ``model_prior``.
-        ValueError: on bad arguments, and on a NaN, inf or wrong-shaped action (naming the shield).
+        TypeError: when no guess is given and the env has no ``model_prior``; for a barrier of relative degree
+            > 1 in the prior model (at construction when the env offers ``barriers``, else at the first step).
+        ValueError: on bad arguments, a ``dt`` at which the identifier's bound cannot be computed (the message
+            names the largest that works), and on a NaN, inf or wrong-shaped action (naming the shield).
     """
 
     filter: ARCBFFilter
@@ -416,6 +433,9 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
                              schedule_rate=schedule_rate, clf=clf, clf_weight=clf_weight, Q=Q, R=R,
                              slack_weight=slack_weight, backup_action=backup_action, action_dtype=space.dtype,
                              learn=learn)
+        static = read_contract(env, "barriers", name, required=False)
+        if static is not None:  # else the first step checks them
+            filter.check_barriers(static)
         ShieldWrapper.__init__(self, env, filter, intervention_penalty)
 
     @property

@@ -131,6 +131,11 @@ class ExperienceReplayIdentifier:
         self.prior_bound = prior
         # an upper bound of ||A||_2 from the prior: ||A0||_2 + ||bound_A||_F
         self.a_bar = float(np.linalg.norm(A0, 2) + np.linalg.norm(prior[:, :n]))
+        if self.a_bar * self.dt >= 1.0:  # the interpolation bound of the module docstring needs a_bar dt < 1
+            raise ValueError(
+                f"ExperienceReplayIdentifier: the data bound needs a_bar dt < 1, with a_bar = {self.a_bar:.4g} 1/s "
+                f"(an upper bound of ||A|| from the prior); at dt = {self.dt} s it would be infinite and every "
+                f"sample dropped. Use dt < {1.0 / self.a_bar:.4g} s, or a tighter prior")
         self._decay, self._c0, self._w0, self._w1 = filter_weights(self.beta, self.dt)
         self.psi = self.W0.reshape(-1, order="F").copy()
         self.stack: list = []

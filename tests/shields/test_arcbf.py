@@ -166,7 +166,8 @@ def test_schedule_bound_decays_as_table_3_1():
 
 
 def test_infeasible_rows_give_the_least_violating_action_and_are_counted():
-    env = ARCBFShield(gym.make("LinearExploration-v0"), prior_bound=50.0)  # a bound no action can beat
+    # a bound on B no action can beat (a bound of 50 on A too would now be refused: a_bar dt >= 1)
+    env = ARCBFShield(gym.make("LinearExploration-v0"), prior_bound=[[1.8, 1.8, 50.0], [1.8, 1.8, 50.0]])
     env.reset(seed=0, options={"state": np.array([0.99, 1.39])})
     _, _, _, _, info = env.step(np.array([5.0], dtype=np.float32))
     report = info["shield"]

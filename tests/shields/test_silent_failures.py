@@ -51,3 +51,24 @@ def test_lzcbf_certify_has_no_side_effects_and_validates_its_input():
     assert (env.filter._lateral, sorted(env.filter.identifiers, key=str)) == before
     with pytest.raises(ValueError, match="LZCBFShield: action must be finite"):
         env.certify(state, np.array([np.nan], dtype=np.float32))
+
+
+def test_arcbf_refuses_a_barrier_of_relative_degree_two():
+    from shields import ARCBFShield
+    from tests.shields.test_user_env import Cart
+
+    class TimedCart(Cart):
+        dt = 0.05  # the step period the AR-CBF needs
+
+    env = ARCBFShield(TimedCart(), A0=[[0.0, 1.0], [0.0, 0.0]], B0=[[0.0], [1.0]], prior_bound=0.01)
+    env.reset(seed=0)
+    with pytest.raises(TypeError, match=r"'x <= 1' has relative degree 2 in the prior model"):
+        env.step(np.array([2.0], dtype=np.float32))  # the cart offers no static barriers: the first step checks
+
+
+def test_arcbf_refuses_a_dt_its_bound_cannot_cover_and_names_the_largest_that_works():
+    from shields import ARCBFShield
+
+    with pytest.raises(ValueError, match=r"at dt = 0.2 s .* Use dt < 0.1\d+ s"):
+        ARCBFShield(gym.make("LinearExploration-v0", dt=0.2))
+    ARCBFShield(gym.make("LinearExploration-v0", dt=0.15))  # below the limit: accepted
