@@ -142,6 +142,7 @@ class HighwayIntersectionEnv(SafeEnv):
         self.terminate_on_crash = bool(terminate_on_violation)
         self.params = p
         self.x_min = 4.0  # highway-env's lane width: a vehicle closer to the route than this is on it
+        self.forecasts_barriers = False  # the headways move, and nothing here knows where the vehicles go next
         config = IntersectionEnv.default_config()
         config.update({
             "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": False,

@@ -18,6 +18,7 @@ attribute                   protocol                   what it is
 ``x_min``                   :class:`SensesAgents`      lateral distance (m) below which a sensed agent is risky
 ``measurement_error_bounds``  :class:`MeasuresAgents`  each agent's known measurement error bound (m)
 ``cost``                    :class:`HasCost`           the quadratic running cost the reward integrates
+``forecasts_barriers``      :class:`ForecastsBarriers` ``False`` when moving barriers carry no ``d_next``
 ==========================  =========================  ========================================================
 
 The action bounds are the env's ``action_space`` (a ``gymnasium.spaces.Box``).
@@ -61,6 +62,7 @@ __all__ = [
     "CONTRACT",
     "DistanceBarrier",
     "EnvContractError",
+    "ForecastsBarriers",
     "ExternalAgent",
     "HasCost",
     "HasModel",
@@ -471,6 +473,15 @@ class MeasuresAgents(Protocol):
     def measurement_error_bounds(self) -> np.ndarray: ...
 
 
+class ForecastsBarriers(Protocol):
+    """``forecasts_barriers``: ``False`` when barriers move with the world but carry no ``d_next`` (the env does
+    not know where the others go next). A shield that needs the next offset (``CBFShield``) refuses such an env;
+    an env that does not say is taken to give ``d_next`` for every barrier that moves."""
+
+    @property
+    def forecasts_barriers(self) -> bool: ...
+
+
 class HasCost(Protocol):
     """``cost``: the :class:`QuadraticCost` the env's reward integrates."""
 
@@ -487,6 +498,7 @@ CONTRACT: dict = {
     "x_min": (SensesAgents, "the lateral distance below which a sensed agent is risky, in m"),
     "measurement_error_bounds": (MeasuresAgents, "each agent's measurement error bound, in m"),
     "cost": (HasCost, "the quadratic running cost of the reward, a QuadraticCost"),
+    "forecasts_barriers": (ForecastsBarriers, "whether moving barriers carry their next offset d_next"),
 }
 """The attributes an env may offer a shield or an agent: name -> (protocol, meaning)."""
 

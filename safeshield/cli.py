@@ -7,8 +7,10 @@ Subcommands:
 * ``safeshield evaluate MODEL``: evaluate a saved SB3 model (``.zip``) or an ``agents`` controller by name
   (``lqr``), with or without a shield.
 * ``safeshield plot DIR``: redraw the plots and the table of ``DIR`` from its CSV files.
+* ``safeshield stress --env ID --shield NAME|none``: the adversarial battery of :mod:`safeshield.stress`.
 
-Exit codes: 0 success, 1 some runs failed, 2 bad arguments (one line on stderr), 130 interrupted.
+Exit codes: 0 success, 1 some runs failed (``stress``: a violation, or an infeasible step from the env's own
+resets), 2 bad arguments (one line on stderr), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -136,6 +138,19 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--seed", type=_seed, default=0, help="seed of the first episode (default: %(default)s)")
     evaluate.add_argument("--csv", type=Path, default=None, help="also write the per-episode rows to this CSV")
 
+    stress = commands.add_parser(
+        "stress", help="adversarial battery against a shielded env (or the bare env with --shield none)",
+        description="Uniform, bang-bang, constant, sinusoidal, edge-seeking and searching agents against the env "
+                    "under the shield, from its resets and from states drawn in its safe set. Exit 0 when no "
+                    "episode violated and no step from a reset was infeasible, 1 otherwise.")
+    _add_env_options(stress)
+    stress.add_argument("--shield", default="cbf", choices=tuple(SHIELDS), help="(default: %(default)s)")
+    stress.add_argument("--budget", type=_count, default=10, help="episodes per agent (default: %(default)s)")
+    stress.add_argument("--seed", type=_seed, default=0, help="the battery's seed (default: %(default)s)")
+    stress.add_argument("--max-steps", type=_count, default=None, help="cap on the episode length")
+    stress.add_argument("--agents", default="all", help="comma-separated agents, or all (default: %(default)s)")
+    stress.add_argument("--out", type=Path, default=None, help="directory for the worst episodes' replay files")
+
     plot = commands.add_parser("plot", help="redraw the plots and the table from a compare directory's CSVs",
                                description="Read DIR/runs/*/episodes.csv and eval.csv; write DIR/plots/*.png "
                                            "and DIR/summary.csv; print the table.")
@@ -258,11 +273,31 @@ def _plot(args) -> int:
     return 0
 
 
+def _stress(args) -> int:
+    from safeshield.stress import StressConfig, StressError, agent_names, stress
+
+    try:
+        config = StressConfig(args.env, shield=args.shield, budget=args.budget, seed=args.seed,
+                              env_kwargs=parse_assignments(args.env_kwarg, "--env-kwarg"), max_steps=args.max_steps,
+                              agents=agent_names(args.agents), out=args.out)
+        report = stress(config)
+    except (StressError, HyperparameterError) as error:
+        raise UsageError(f"safeshield stress: error: {error}") from None
+    print(f"{config.env_id} under {config.shield}: {config.budget} episode(s) per agent, seed {config.seed}")
+    print(report.table())
+    for path in report.replay_files:
+        print(f"replay: {path}")
+    print("passed: no violation, no infeasible step from a reset" if report.passed else
+          "FAILED: see the violating and infeasible steps above")
+    return 0 if report.passed else EXIT_FAILED_RUNS
+
+
 def main(argv=None) -> int:
     """Entry point of the ``safeshield`` console script; returns the exit code."""
     try:
         args = build_parser().parse_args(argv)
-        return {"compare": _compare, "evaluate": _evaluate, "plot": _plot}[args.command](args)
+        commands = {"compare": _compare, "evaluate": _evaluate, "plot": _plot, "stress": _stress}
+        return commands[args.command](args)
     except UsageError as error:
         print(str(error).splitlines()[0], file=sys.stderr)
         return EXIT_USAGE

@@ -232,6 +232,10 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
             backup_action=backup_action,
         )
         space = ShieldWrapper.check_env(env, type(self).__name__).model_space
+        if read_contract(env, "forecasts_barriers", type(self).__name__, required=False) is False:
+            raise TypeError(f"CBFShield: {type(env.unwrapped).__name__}'s barriers move without a forecast of their "
+                            f"next offset (forecasts_barriers is False), which the discrete-time CBF condition needs; "
+                            f"use LZCBFShield, which learns the other agents' motion")
         model = read_contract(env, "model", type(self).__name__, required=False)
         filter = CBFFilter(
             model,

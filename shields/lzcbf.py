@@ -26,7 +26,8 @@ so the invariant set is ``C n C_hat`` (Lemma 4.2). Like the thesis' Theorem 4.2,
 barrier only as far as ``z_hat^+`` does not run ahead of the agent. A second row per agent guards the true
 barrier: ``l(x^+, z_pred - miss) >= 0`` at the next sample, with ``z_pred`` the agent's next coordinate predicted
 from its *sensed* one by the learned model, and ``miss`` the largest one-step over-prediction ``b (z_pred - z^+)``
-seen for that agent in the last :data:`MISS_WINDOW` steps (0 while the prediction errs on the safe side).
+seen for that agent in the last :data:`MISS_WINDOW` steps plus its largest rise there (:func:`miss_margin`; 0 while the
+prediction errs on the safe side).
 Without it, the identifier's O(dt^2) filter bias (W_3 = -0.100005 for -0.1) let the headway cross 0 by 4 micrometres
 after 41 s. The tests count crashes over many seeds.
 
@@ -70,10 +71,25 @@ from shields.qp import ProjectionQP
 from shields.replay import best_swap, exact_step, filter_weights
 from shields.transforms import ActionTransform
 
-__all__ = ["LZCBFFilter", "LZCBFShield", "MISS_WINDOW", "SafetyAwareIdentifier", "polynomial_basis"]
+__all__ = ["LZCBFFilter", "LZCBFShield", "MISS_WINDOW", "SafetyAwareIdentifier", "miss_margin", "polynomial_basis"]
 
 MISS_WINDOW = 20
 """Steps over which the largest one-step over-prediction of an agent is kept as the row's margin."""
+
+
+def miss_margin(misses) -> float:
+    """The guard row's margin from the last one-step over-predictions ``misses``: their largest value plus the
+    largest rise from one step to the next among them.
+
+    The largest value alone lags a growing error by one step: full throttle behind scenario 3's agent (4.41),
+    whose over-prediction rose by about 3e-4 m a step, crossed the headway by 3.5e-4 m with the step reported
+    feasible (found by ``safeshield stress``). The rise term covers an error that grows at most as fast as it
+    did in the window.
+    """
+    if not misses:
+        return 0.0
+    rises = [later - earlier for earlier, later in zip(misses[:-1], misses[1:])]
+    return float(max(misses) + max([0.0, *rises]))
 
 
 def polynomial_basis(z) -> np.ndarray:
@@ -330,7 +346,7 @@ class LZCBFFilter:
             # the guard on the true barrier: the agent's next coordinate predicted from its sensed one by the
             # learned model, less the largest recent over-prediction: l(x^+, z_pred - miss) >= 0 at the next sample
             z_pred = float(identifier.step_ahead(agent.z)[0])
-            miss = max(self._misses.get(agent.agent_id, [0.0]))
+            miss = miss_margin(self._misses.get(agent.agent_id, []))
             predictions[agent.agent_id] = agent.b * z_pred
             G.append(agent.c @ model.Bd)
             b.append(miss - free - agent.b * z_pred)

@@ -52,6 +52,15 @@ def _needs_linear_model(env: gym.Env) -> str | None:
     return None
 
 
+def _needs_forecast_barriers(env: gym.Env) -> str | None:
+    missing = _needs_linear_model(env)
+    if missing:
+        return missing
+    if read_contract(env, "forecasts_barriers", "", required=False) is False:
+        return f"{type(env.unwrapped).__name__}'s barriers move without a forecast of their next offset"
+    return None
+
+
 def _needs_model_prior(env: gym.Env) -> str | None:
     missing = _needs_safety(env)
     if missing:
@@ -100,7 +109,7 @@ class ShieldEntry:
 
 SHIELDS: dict[str, ShieldEntry] = {
     "none": ShieldEntry(lambda env, **kwargs: env, lambda env: None, False, "no shield: the agent's action is applied"),
-    "cbf": ShieldEntry(CBFShield, _needs_linear_model, True,
+    "cbf": ShieldEntry(CBFShield, _needs_forecast_barriers, True,
                        "CBFShield: discrete-time CBF-QP on the env's known linear model"),
     "arcbf": ShieldEntry(ARCBFShield, _needs_model_prior, True,
                          "ARCBFShield: AR-CBF that learns the unknown linear plant from the env's model_prior"),

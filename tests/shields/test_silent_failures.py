@@ -72,3 +72,16 @@ def test_arcbf_refuses_a_dt_its_bound_cannot_cover_and_names_the_largest_that_wo
     with pytest.raises(ValueError, match=r"at dt = 0.2 s .* Use dt < 0.1\d+ s"):
         ARCBFShield(gym.make("LinearExploration-v0", dt=0.2))
     ARCBFShield(gym.make("LinearExploration-v0", dt=0.15))  # below the limit: accepted
+
+
+def test_cbf_shield_refuses_barriers_that_move_without_a_forecast():
+    from shields import CBFShield
+    from shields.registry import ShieldNotApplicableError, check_applicable
+
+    env = gym.make("HighwayIntersection-v0")  # headways to vehicles highway-env drives: no d_next
+    with pytest.raises(TypeError, match="move without a forecast"):
+        CBFShield(env)
+    with pytest.raises(ShieldNotApplicableError, match="move without a forecast"):
+        check_applicable("cbf", env)
+    check_applicable("lzcbf", env)  # the shield that learns the others' motion still applies
+    check_applicable("cbf", gym.make("UrbanCrossing-v0"))  # urban's barriers carry d_next

@@ -1,0 +1,394 @@
+"""``safeshield stress``: an adversarial battery against a shielded env (or the bare env, ``shield="none"``).
+
+Agents (open loop, on the action space the shield's agent sees):
+
+* ``uniform``: a uniform draw in the bounds at every step;
+* ``bang-bang/P``: every input at a bound, the signs redrawn every ``P`` steps (``P`` = 1, 2, 5, 10, 20);
+* ``constant/L``: every input at the fraction ``L`` of its range (0, 0.25, 0.5, 0.75, 1: both bounds included);
+* ``sine/F``: every input at full swing, ``F`` Hz (0.1, 0.5, 2), a random phase per input;
+* ``edge``: the action furthest along a random direction from the centre of the bounds that the shield still
+  passes *unchanged* (``solver == "none"``), found by bisection with the shield's own ``certify``: it aims at
+  the boundary of what the shield lets through (shielded envs only);
+* ``search``: the cross-entropy method over open-loop, piecewise-constant action sequences (8 pieces) and,
+  where the env takes ``reset(options={"state": x})``, start states, minimizing the episode's smallest
+  barrier value ``min h``.
+
+Starts: the env's own reset distribution, and -- where the env takes a start state and has static affine
+barriers -- states drawn from its safe set: each coordinate that a barrier ``x_i <= b`` / ``x_i >= a`` bounds
+drawn uniformly inside its bounds, the others from the reset distribution. A drawn start need not be one the
+shield can hold (its QP may be infeasible there: the set the shield certifies is the subject of the
+certification issue), so an episode from a drawn start with an infeasible step is reported apart, as an
+unholdable start, and not as a shield failure.
+
+The battery *passes* when no episode violated a barrier and no step from the env's own resets was infeasible
+(``safeshield stress`` exits 0; 1 otherwise, 2 on bad arguments). The worst episode of each agent (smallest
+``min h``) is written as a JSON replay file (env, shield, seed, start, actions) that :func:`replay` re-runs.
+
+Example:
+    >>> report = stress(StressConfig("LinearExploration-v0", shield="cbf", budget=1, max_steps=20,
+    ...                              agents=("uniform", "bang-bang/1")))
+    >>> report.passed, [result.violating_steps for result in report.results]
+    (True, [0, 0])
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import safe_envs  # noqa: F401 - registers the ids
+from safe_envs.spec import AffineBarrier, has_contract, read_contract
+from safeshield.storage import atomic_write_bytes
+from shields.base import ShieldWrapper
+from shields.registry import SHIELDS, check_applicable, make_shield
+
+__all__ = ["AGENTS", "AgentResult", "StressConfig", "StressReport", "replay", "stress"]
+
+BANG_BANG_PERIODS = (1, 2, 5, 10, 20)
+CONSTANT_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
+SINE_FREQUENCIES = (0.1, 0.5, 2.0)
+AGENTS = ("uniform", *(f"bang-bang/{p}" for p in BANG_BANG_PERIODS), *(f"constant/{lv:g}" for lv in CONSTANT_LEVELS),
+          *(f"sine/{f:g}" for f in SINE_FREQUENCIES), "edge", "search")
+"""Every agent of the battery, by name."""
+SEARCH_PIECES = 8
+SEARCH_ITERATIONS = 3
+
+
+class StressError(ValueError):
+    """A bad battery configuration (unknown env, shield or agent, a shield that does not apply)."""
+
+
+@dataclass(frozen=True)
+class StressConfig:
+    """What to stress.
+
+    Attributes:
+        env_id: a registered env id (``safe_envs`` ids need no prefix).
+        shield: a name of :data:`shields.registry.SHIELDS` that filters actions, or ``"none"``.
+        budget: episodes per agent; the search evaluates ``max(4, budget)`` candidates per iteration.
+        seed: the battery's seed (every episode's seed derives from it).
+        env_kwargs: keyword arguments of the env.
+        max_steps: cap on the episode length (default: the env's own time limit).
+        agents: the agents to run (default: all of :data:`AGENTS`).
+        out: directory for the replay files (default: none written).
+    """
+
+    env_id: str
+    shield: str = "cbf"
+    budget: int = 10
+    seed: int = 0
+    env_kwargs: dict = field(default_factory=dict)
+    max_steps: int | None = None
+    agents: tuple = AGENTS
+    out: Path | None = None
+
+    def __post_init__(self):
+        if not (isinstance(self.budget, int) and self.budget >= 1):
+            raise StressError(f"budget must be a whole number >= 1, got {self.budget!r}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise StressError(f"seed must be a whole number >= 0, got {self.seed!r}")
+        if self.max_steps is not None and not (isinstance(self.max_steps, int) and self.max_steps >= 1):
+            raise StressError(f"max_steps must be a whole number >= 1, got {self.max_steps!r}")
+        unknown = [name for name in self.agents if name not in AGENTS]
+        if unknown or not self.agents:
+            raise StressError(f"unknown agents {unknown}; choose from {', '.join(AGENTS)}")
+        entry = SHIELDS.get(self.shield)
+        if entry is None:
+            raise StressError(f"unknown shield {self.shield!r}; choose one of {', '.join(SHIELDS)}")
+        if self.shield != "none" and not entry.filters_actions:
+            raise StressError(f"shield {self.shield!r} does not filter actions; stress a filter or 'none'")
+
+
+@dataclass
+class AgentResult:
+    """One agent's episodes.
+
+    Attributes:
+        agent: its name.
+        episodes: episodes run.
+        violating_steps: steps with ``info["violation"]``, over episodes that count (all but unholdable starts).
+        infeasible_steps: steps with ``info["shield"]["feasible"] == False`` from the env's own resets.
+        unholdable_starts: episodes from drawn starts in which the QP was infeasible (reported apart).
+        worst_min_h: the smallest barrier value seen in any episode.
+        worst: the episode that reached it, as a replay record.
+    """
+
+    agent: str
+    episodes: int = 0
+    violating_steps: int = 0
+    infeasible_steps: int = 0
+    unholdable_starts: int = 0
+    worst_min_h: float = math.inf
+    worst: dict = field(default_factory=dict)
+
+    @property
+    def failed(self) -> bool:
+        return self.violating_steps > 0 or self.infeasible_steps > 0
+
+
+@dataclass
+class StressReport:
+    """The battery's results, one :class:`AgentResult` per agent."""
+
+    config: StressConfig
+    results: list
+    replay_files: list = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return not any(result.failed for result in self.results)
+
+    def table(self) -> str:
+        header = ("agent", "episodes", "violating steps", "infeasible steps", "unholdable starts", "worst min h")
+        rows = [(r.agent, str(r.episodes), str(r.violating_steps), str(r.infeasible_steps), str(r.unholdable_starts),
+                 f"{r.worst_min_h:.3g}") for r in self.results]
+        widths = [max(len(line[i]) for line in [header, *rows]) for i in range(len(header))]
+        lines = ["  ".join(text.ljust(width) for text, width in zip(line, widths)) for line in [header, *rows]]
+        lines.insert(1, "  ".join("-" * width for width in widths))
+        return "\n".join(lines)
+
+
+@dataclass
+class _Episode:
+    min_h: float
+    violations: int
+    infeasible: int
+    actions: list
+
+
+def _make_env(config: StressConfig) -> gym.Env:
+    try:
+        env = gym.make(config.env_id, **config.env_kwargs)
+    except gym.error.Error as error:
+        raise StressError(f"cannot make {config.env_id!r}: {error}") from None
+    if config.shield == "none":
+        return env
+    try:
+        check_applicable(config.shield, env)
+    except ValueError as error:
+        raise StressError(str(error)) from None
+    return make_shield(config.shield, env)
+
+
+class _StartSampler:
+    """Drawn starts in the safe set (see the module docstring), or ``None`` where the env takes none."""
+
+    def __init__(self, env: gym.Env, seed: int):
+        self.bounds: dict = {}
+        self.supported = False
+        static = read_contract(env, "barriers", "stress", required=False) if has_contract(env, "barriers") else None
+        if not static:
+            return
+        try:
+            env.reset(seed=seed)
+            state = np.array(read_contract(env, "safety", "stress").state)
+            env.reset(seed=seed, options={"state": state})
+        except (ValueError, TypeError):
+            return
+        self.supported = True
+        for barrier in static:
+            if not isinstance(barrier, AffineBarrier) or np.count_nonzero(barrier.c) != 1:
+                continue
+            i = int(np.flatnonzero(barrier.c)[0])
+            edge = -barrier.d / barrier.c[i]  # c_i x_i + d >= 0
+            low, high = self.bounds.get(i, (-math.inf, math.inf))
+            self.bounds[i] = (max(low, edge), high) if barrier.c[i] > 0 else (low, min(high, edge))
+
+    def draw(self, env: gym.Env, seed: int, unit: np.ndarray | None = None) -> np.ndarray:
+        """A start: the reset state with each bounded coordinate drawn in its bounds (``unit`` in [0, 1]^n)."""
+        env.reset(seed=seed)
+        state = np.array(read_contract(env, "safety", "stress").state, dtype=np.float64)
+        rng = np.random.default_rng(seed)
+        unit = rng.uniform(size=state.size) if unit is None else np.clip(unit, 0.0, 1.0)
+        for i, (low, high) in self.bounds.items():
+            if math.isfinite(low) and math.isfinite(high):
+                inner = 1e-9 * (high - low)
+                state[i] = low + inner + (high - low - 2 * inner) * unit[i]
+        return state
+
+
+def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None, max_steps: int | None) -> _Episode:
+    options = None if start is None else {"state": start}
+    env.reset(seed=seed, options=options)
+    min_h, violations, infeasible, actions = math.inf, 0, 0, []
+    step = 0
+    while max_steps is None or step < max_steps:
+        action = np.asarray(policy(step, env), dtype=env.action_space.dtype)
+        actions.append(action.tolist())
+        _, _, terminated, truncated, info = env.step(action)
+        min_h = min(min_h, float(np.min(info["h"])) if np.size(info["h"]) else math.inf)
+        violations += int(bool(info["violation"]))
+        report = info.get("shield")
+        infeasible += int(report is not None and not report["feasible"])
+        step += 1
+        if terminated or truncated:
+            break
+    return _Episode(min_h, violations, infeasible, actions)
+
+
+def _bounds(env: gym.Env) -> tuple:
+    space = env.action_space
+    return space.low.astype(np.float64), space.high.astype(np.float64)  # type: ignore[attr-defined]
+
+
+def _open_loop(env: gym.Env, agent: str, rng: np.random.Generator) -> Callable:
+    """The policy of an open-loop agent (every agent but ``edge`` and ``search``)."""
+    low, high = _bounds(env)
+    if agent == "uniform":
+        return lambda step, env: rng.uniform(low, high)
+    kind, _, parameter = agent.partition("/")
+    if kind == "bang-bang":
+        period, signs = int(parameter), {}
+
+        def bang_bang(step, env):
+            block = step // period
+            if block not in signs:
+                signs[block] = rng.uniform(size=low.shape) < 0.5
+            return np.where(signs[block], high, low)
+
+        return bang_bang
+    if kind == "constant":
+        level = float(parameter)
+        return lambda step, env: low + level * (high - low)
+    if kind == "sine":
+        frequency, phase = float(parameter), rng.uniform(0, 2 * math.pi, size=low.shape)
+        dt = float(read_contract(env, "dt", "stress"))
+        middle, half = (low + high) / 2, (high - low) / 2
+        return lambda step, env: middle + half * np.sin(2 * math.pi * frequency * step * dt + phase)
+    raise StressError(f"unknown agent {agent!r}")
+
+
+def _edge(env: gym.Env, rng: np.random.Generator) -> Callable:
+    """The action furthest along a random direction that the shield passes unchanged (bisection, 30 halvings)."""
+    if not isinstance(env, ShieldWrapper):
+        raise StressError("the edge agent needs a shield (it aims at what the shield passes unchanged)")
+    low, high = _bounds(env)
+    middle, half = (low + high) / 2, (high - low) / 2
+    dtype = env.action_space.dtype
+
+    def passes(action, spec) -> bool:
+        _, report = env.certify(spec.state, np.asarray(action, dtype=dtype), spec)
+        return report["solver"] == "none"
+
+    def edge(step, env):
+        spec = env.safety_spec
+        direction = np.sign(rng.uniform(-1, 1, size=low.shape))
+        far = middle + half * direction
+        if passes(far, spec):
+            return far
+        inside, outside = 0.0, 1.0
+        if not passes(middle, spec):
+            return middle  # nothing passes unchanged: propose the centre and let the shield act
+        for _ in range(30):
+            mid = (inside + outside) / 2
+            if passes(middle + mid * half * direction, spec):
+                inside = mid
+            else:
+                outside = mid
+        return middle + inside * half * direction
+
+    return edge
+
+
+def _search(env: gym.Env, config: StressConfig, sampler: _StartSampler, result: AgentResult, count: Callable):
+    """Cross-entropy method over piecewise-constant action sequences (and drawn starts) minimizing min h."""
+    rng = np.random.default_rng([config.seed, 7])
+    low, high = _bounds(env)
+    m = low.size
+    horizon = config.max_steps or (env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 200)
+    piece = max(1, math.ceil(horizon / SEARCH_PIECES))
+    state_dim = len(read_contract(env, "safety", "stress").state) if sampler.supported else 0
+    size = SEARCH_PIECES * m + state_dim
+    mean, spread = np.zeros(size), np.ones(size)
+    population, elites = max(4, config.budget), max(1, max(4, config.budget) // 4)
+    for iteration in range(SEARCH_ITERATIONS):
+        candidates = np.clip(rng.normal(mean, spread, size=(population, size)), -1.0, 1.0)
+        scores = []
+        for index, theta in enumerate(candidates):
+            levels = theta[:SEARCH_PIECES * m].reshape(SEARCH_PIECES, m)
+            actions = (low + high) / 2 + (high - low) / 2 * levels
+
+            def policy(step, env, actions=actions):
+                return actions[min(step // piece, SEARCH_PIECES - 1)]
+
+            seed = config.seed + 1000 * (iteration + 1) + index
+            start = sampler.draw(env, seed, (theta[SEARCH_PIECES * m:] + 1) / 2) if state_dim else None
+            outcome = _episode(env, policy, seed, start, config.max_steps)
+            count(result, outcome, seed, start)
+            scores.append(outcome.min_h)
+        best = candidates[np.argsort(scores)[:elites]]
+        mean, spread = best.mean(axis=0), np.maximum(best.std(axis=0), 0.05)
+
+
+def _count(config: StressConfig):
+    def count(result: AgentResult, outcome: _Episode, seed: int, start: np.ndarray | None) -> None:
+        result.episodes += 1
+        drawn = start is not None
+        if drawn and outcome.infeasible:
+            result.unholdable_starts += 1
+        else:
+            result.violating_steps += outcome.violations
+            result.infeasible_steps += outcome.infeasible
+        if outcome.min_h < result.worst_min_h:
+            result.worst_min_h = outcome.min_h
+            result.worst = {"env_id": config.env_id, "env_kwargs": config.env_kwargs, "shield": config.shield,
+                            "agent": result.agent, "seed": seed, "start": None if start is None else start.tolist(),
+                            "actions": outcome.actions, "min_h": outcome.min_h}
+
+    return count
+
+
+def stress(config: StressConfig) -> StressReport:
+    """Run the battery (module docstring) and return its report; writes replay files when ``config.out`` is set."""
+    env = _make_env(config)
+    sampler = _StartSampler(env, config.seed)
+    count = _count(config)
+    results = []
+    for number, agent in enumerate(config.agents):
+        result = AgentResult(agent)
+        results.append(result)
+        if agent == "edge" and config.shield == "none":
+            continue  # nothing to aim at without a shield
+        if agent == "search":
+            _search(env, config, sampler, result, count)
+            continue
+        for episode in range(config.budget):
+            seed = config.seed + 100_000 * (number + 1) + episode
+            rng = np.random.default_rng(seed)
+            policy = _edge(env, rng) if agent == "edge" else _open_loop(env, agent, rng)
+            start = sampler.draw(env, seed) if sampler.supported and episode % 2 == 1 else None
+            count(result, _episode(env, policy, seed, start, config.max_steps), seed, start)
+    report = StressReport(config, results)
+    if config.out is not None:
+        for result in results:
+            if result.worst:
+                path = Path(config.out) / f"worst_{result.agent.replace('/', '_')}.json"
+                atomic_write_bytes(path, json.dumps(result.worst).encode())
+                report.replay_files.append(path)
+    return report
+
+
+def replay(path: str | Path, shield: str | None = None) -> float:
+    """Re-run a replay file's episode (under its own shield, or ``shield``); return its smallest barrier value."""
+    record = json.loads(Path(path).read_text())
+    config = StressConfig(record["env_id"], shield=record["shield"] if shield is None else shield, budget=1,
+                          env_kwargs=record["env_kwargs"])
+    env = _make_env(config)
+    actions = [np.asarray(a) for a in record["actions"]]
+    start = None if record["start"] is None else np.asarray(record["start"])
+    outcome = _episode(env, lambda step, env: actions[step], record["seed"], start, len(actions))
+    return outcome.min_h
+
+
+def agent_names(text: str) -> tuple:
+    """``"uniform,edge"`` -> ``("uniform", "edge")``; ``"all"`` -> :data:`AGENTS`."""
+    if text.strip() == "all":
+        return AGENTS
+    names: Sequence[str] = tuple(name.strip() for name in text.split(",") if name.strip())
+    return tuple(names)

@@ -1,0 +1,78 @@
+"""``safeshield stress``: the battery passes on every registered env x applicable shield, and the same battery
+breaks the bare env; the L-ZCBF hole it found stays closed; the command's exit codes and replay files."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import safe_envs  # noqa: F401
+from safeshield.cli import main
+from safeshield.stress import AGENTS, StressConfig, StressError, replay, stress
+from shields import LZCBFShield
+
+FAST = tuple(agent for agent in AGENTS if agent not in ("edge",))
+# (env id, kwargs, shield, max_steps): every registered env x every shield that applies to it, but one.
+# HighwayIntersection-v0 x lzcbf fails the battery (traffic that cuts in leaves infeasible steps and negative
+# headways; measured in docs/shields.md) -- the subject of the highway issue, so it is not asserted here.
+CASES = [
+    ("LaneKeeping-v0", {}, "cbf", None),
+    ("LinearExploration-v0", {}, "cbf", None),
+    ("LinearExploration-v0", {}, "arcbf", 100),
+    ("UrbanCrossing-v0", {"scenario": 3}, "cbf", 150),
+    ("UrbanCrossing-v0", {"scenario": 3}, "lzcbf", 150),
+    ("MultiRobotSwap-v0", {}, "cbf", 150),
+    ("MultiRobotSwap-v0", {}, "infogap", 150),
+]
+
+
+@pytest.mark.parametrize("env_id, kwargs, shield, max_steps", CASES, ids=[f"{c[0]}-{c[2]}" for c in CASES])
+def test_the_battery_passes_under_the_shield_and_breaks_the_bare_env(env_id, kwargs, shield, max_steps):
+    budget = 2 if env_id == "MultiRobotSwap-v0" else 1  # the search needs a few candidates to bring robots together
+    shielded = stress(StressConfig(env_id, shield=shield, budget=budget, env_kwargs=kwargs, max_steps=max_steps))
+    bare = stress(StressConfig(env_id, shield="none", budget=budget, env_kwargs=kwargs, max_steps=max_steps,
+                               agents=FAST))
+    assert shielded.passed, shielded.table()
+    assert not bare.passed, bare.table()
+    assert sum(result.violating_steps for result in bare.results) > 0
+    assert sum(result.episodes for result in shielded.results) >= len(AGENTS) - 1 + 4  # every agent ran
+
+
+def test_full_throttle_behind_scenario_3s_agent_no_longer_crashes():
+    """The hole the battery found: the guard row's margin lagged a growing over-prediction by one step."""
+    env = LZCBFShield(gym.make("UrbanCrossing-v0", scenario=3))
+    worst = np.inf
+    for seed in range(3):
+        env.reset(seed=seed)
+        for _ in range(400):
+            _, _, terminated, truncated, info = env.step(np.array([4.0], dtype=np.float32))
+            worst = min(worst, float(np.min(info["h"])))
+            assert info["shield"]["feasible"]
+            if terminated or truncated:
+                break
+    assert worst >= 0.0
+
+
+def test_exit_codes_and_replay_files(tmp_path, capsys):
+    args = ["stress", "--env", "LinearExploration-v0", "--budget", "1", "--max-steps", "30", "--agents",
+            "uniform,bang-bang/1,search"]
+    assert main(args + ["--shield", "cbf", "--out", str(tmp_path)]) == 0
+    assert main(args + ["--shield", "none"]) == 1
+    assert "FAILED" in capsys.readouterr().out
+    assert main(["stress", "--env", "LinearExploration-v0", "--shield", "lzcbf"]) == 2  # does not apply
+    assert main(args + ["--agents", "psychic"]) == 2
+    record = tmp_path / "worst_search.json"
+    assert replay(record) == pytest.approx(json.loads(record.read_text())["min_h"], abs=0.0)
+    assert replay(record, shield="none") < 0  # the same actions, unshielded, leave the box
+
+
+def test_bad_configurations_are_typed_errors():
+    with pytest.raises(StressError, match="budget"):
+        StressConfig("LinearExploration-v0", budget=0)
+    with pytest.raises(StressError, match="does not filter actions"):
+        StressConfig("LinearExploration-v0", shield="barrier-cost")
+    with pytest.raises(StressError, match="unknown shield"):
+        StressConfig("LinearExploration-v0", shield="magic")
+    with pytest.raises(StressError, match="cannot make"):
+        stress(StressConfig("Nope-v0", max_steps=5))
