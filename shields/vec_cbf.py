@@ -27,11 +27,13 @@ Example:
 
 from __future__ import annotations
 
+import copy
 import time
 from typing import cast
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.vector import AutoresetMode
 
 from safe_envs.spec import LinearModel, SafetySpec
 from safe_envs.validation import ActionCheck
@@ -63,12 +65,30 @@ class BatchCBFFilter:
 
     def __init__(self, filter: CBFFilter):
         self.filter = filter
+        self._filters: dict = {}  # sub-env index -> its own per-env filter (own warm starts), made on first use
+        self._index_map: np.ndarray | None = None  # batch row -> sub-env index, while certifying a subset
         self.low = filter.qp.low
         self.high = filter.qp.high
         self.action_check: ActionCheck | None = None  # set by the vector wrappers
 
     def reset(self) -> None:
         self.filter.reset()
+        for filter in self._filters.values():
+            filter.reset()
+
+    def reset_envs(self, indices) -> None:
+        """Forget the warm starts of the sub-envs ``indices`` (they start a new episode)."""
+        for e in np.asarray(indices, dtype=int).reshape(-1):
+            if int(e) in self._filters:
+                self._filters[int(e)].reset()
+
+    def filter_for(self, e: int) -> CBFFilter:
+        """Sub-env ``e``'s per-env filter: the rules of :attr:`filter`, its own solver state."""
+        filter = self._filters.get(int(e))
+        if filter is None:
+            filter = self._filters[int(e)] = copy.deepcopy(self.filter)
+            filter.reset()
+        return filter
 
     # ------------------------------------------------------------------ reading the barriers
     def gather(self, barrier_sets):
@@ -94,11 +114,15 @@ class BatchCBFFilter:
         return stack, d, d_next
 
     # ------------------------------------------------------------------ certifying
-    def certify_batch(self, states, actions, barrier_sets):
+    def certify_batch(self, states, actions, barrier_sets, skip=None):
         """Safe actions ``(E, m)`` of the filter's dtype and a report of arrays (keys of ``info["shield"]``).
 
         ``actions`` must already be finite and inside the bounds (the wrappers clip them, as ``CBFShield``).
+        ``skip`` (a boolean mask) marks sub-envs whose action the vector env ignores this step (next-step
+        autoreset): they are not certified, their action passes with ``solver == "reset"``.
         """
+        if skip is not None and np.any(skip):
+            return self._certify_skipping(states, actions, barrier_sets, np.asarray(skip, dtype=bool))
         start = time.perf_counter()
         states = np.asarray(states, dtype=np.float64)
         actions = np.asarray(actions, dtype=np.float64)
@@ -107,6 +131,30 @@ class BatchCBFFilter:
             return self._per_env(states, actions, barrier_sets, np.arange(len(actions)), start)
         stack, d, d_next = gathered
         return self.certify_affine(states, actions, stack, d, d_next, barrier_sets=barrier_sets, start=start)
+
+    def _certify_skipping(self, states, actions, barrier_sets, skip):
+        keep = np.flatnonzero(~skip)
+        dtype = self.filter.action_dtype
+        u_nom = np.asarray(actions, dtype=dtype).astype(np.float64)
+        u_exec = u_nom.astype(dtype)
+        count = len(u_nom)
+        report: BatchShieldReport = {
+            "u_nominal": u_nom, "u_safe": u_exec.astype(np.float64), "intervened": np.zeros(count, dtype=bool),
+            "correction": np.zeros(count), "feasible": np.ones(count, dtype=bool),
+            "solver": np.full(count, "reset", dtype=object), "solve_time_s": np.zeros(count),
+            "min_residual": np.full(count, np.inf),
+        }
+        if len(keep):
+            self._index_map = keep
+            try:
+                kept_exec, kept = self.certify_batch(np.asarray(states)[keep], np.asarray(actions)[keep],
+                                                     [barrier_sets[e] for e in keep])
+            finally:
+                self._index_map = None
+            u_exec[keep] = kept_exec
+            for key, values in kept.items():
+                report[key][keep] = values  # type: ignore[literal-required]
+        return u_exec, report
 
     def certify_affine(self, states, actions, stack, d, d_next, barrier_sets=None, start=None):
         """Certify from arrays: states ``(E, n)``, actions ``(E, m)``, the stacked rows and the offsets ``(E, nb)``.
@@ -150,7 +198,8 @@ class BatchCBFFilter:
         feasible = np.ones(len(u_nom), dtype=bool)
         min_residual = np.full(len(u_nom), np.inf)
         for e in pending:  # the per-env filter, fallbacks included: nothing passes unverified
-            u, report = filter.certify(states[e], u_nom[e], SafetySpec(barrier_sets[e], states[e]))
+            sub_env = int(e) if self._index_map is None else int(self._index_map[e])
+            u, report = self.filter_for(sub_env).certify(states[e], u_nom[e], SafetySpec(barrier_sets[e], states[e]))
             u_exec[e] = u
             feasible[e] = report["feasible"]
             solver[e] = report["solver"]
@@ -247,18 +296,27 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         self.action_check = ActionCheck("VectorCBFShield", space)
         self.interventions = np.zeros(env.num_envs, dtype=np.int64)
         self.infeasible_steps = np.zeros(env.num_envs, dtype=np.int64)
+        self._next_step_autoreset = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) == \
+            AutoresetMode.NEXT_STEP
+        self._resetting = np.zeros(env.num_envs, dtype=bool)  # sub-envs the vector env resets at this step
 
     def reset(self, *, seed=None, options=None):
         self.batch.reset()
+        self._resetting[:] = False
         return self.env.reset(seed=seed, options=options)
 
     def step(self, actions):
         specs = self.env.get_attr("safety")  # type: ignore[attr-defined]
         states = np.stack([spec.state for spec in specs])
         space = cast(gym.spaces.Box, self.env.single_action_space)
+        skip = self._resetting.copy()
+        if np.any(skip):  # next-step autoreset: these sub-envs ignore the action and start a new episode
+            self.batch.reset_envs(np.flatnonzero(skip))
         u_safe, report = self.batch.certify_batch(states, self.action_check.batch(actions),
-                                                  [spec.barriers for spec in specs])
+                                                  [spec.barriers for spec in specs], skip=skip)
         obs, rewards, terminations, truncations, info = self.env.step(u_safe.reshape((len(u_safe), *space.shape)))
+        if self._next_step_autoreset:
+            self._resetting = np.asarray(terminations, dtype=bool) | np.asarray(truncations, dtype=bool)
         self.interventions += report["intervened"]
         self.infeasible_steps += ~report["feasible"]
         info = dict(info)

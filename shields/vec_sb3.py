@@ -64,6 +64,7 @@ class VecCBFShield(VecEnvWrapper):
 
     def step_wait(self):
         obs, rewards, dones, infos = self.venv.step_wait()
+        self.batch.reset_envs(np.flatnonzero(dones))  # SB3 resets a done sub-env within the step
         report = self._reports
         if report is None:
             raise RuntimeError("VecCBFShield: step_wait() before step_async()")

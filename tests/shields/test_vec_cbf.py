@@ -116,3 +116,35 @@ def test_sb3_trains_on_the_vec_shield_without_violations():
     callback = ShieldLoggerCallback()
     PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu").learn(512, callback=callback)
     assert callback.total_violations == 0 and callback.total_interventions > 0
+
+
+def test_next_step_autoreset_does_not_certify_the_terminal_state():
+    """Gymnasium's default autoreset ignores the action after a termination; the shield must not certify the
+    terminal (violating) state then, nor count an infeasible step there."""
+    env = VectorCBFShield(gym.vector.SyncVectorEnv([lambda: gym.make("LaneKeeping-v0")] * 2))
+    env.reset(seed=0)
+    base = env.env.envs[0].unwrapped
+    base._x = np.array([0.5, 0.0, 0.0, 0.0])  # outside the lane: the next step terminates sub-env 0
+    _, _, terminated, _, info = env.step(np.zeros((2, 1), dtype=np.float32))
+    assert terminated[0] and not terminated[1]
+    infeasible_before = env.infeasible_steps.copy()  # sub-env 0 was infeasible outside the lane: counted
+    _, _, _, _, info = env.step(np.zeros((2, 1), dtype=np.float32))
+    report = info["shield"]
+    assert report["solver"][0] == "reset" and report["feasible"][0] and not report["intervened"][0]
+    assert report["solver"][1] != "reset"
+    np.testing.assert_array_equal(env.infeasible_steps, infeasible_before)  # the reset step adds nothing
+
+
+def test_each_sub_env_keeps_its_own_solver_state():
+    """With OSQP's warm start, a sub-env's actions must not depend on what the other sub-envs did."""
+    def run(other_action):
+        env = VectorCBFShield(gym.vector.SyncVectorEnv([lambda: gym.make("LinearExploration-v0")] * 3),
+                              solver="osqp")
+        env.reset(seed=0)
+        taken = []
+        for k in range(30):
+            actions = np.array([[5.0 if (k // 3) % 2 else -5.0], [other_action], [other_action]], dtype=np.float32)
+            taken.append(env.step(actions)[4]["shield"]["u_safe"][0].copy())
+        return np.array(taken)
+
+    np.testing.assert_array_equal(run(5.0), run(-5.0))
