@@ -87,6 +87,15 @@ class AffineChain:
     degree: int
 
 
+def _check_moving(barrier: Any, chain: AffineChain) -> None:
+    """A moving barrier (``d_next`` given) of relative degree > 1 is refused: the chain's stage ``i`` at the next
+    sample needs the offset ``i + 1`` steps ahead, and the env gives one step."""
+    if barrier.d_next is not None and chain.degree > 1:
+        raise ValueError(
+            f"CBFShield: barrier {barrier.name!r} moves (d_next is given) and has relative degree {chain.degree}; "
+            f"its high-order chain would need the offset {chain.degree} steps ahead, and the env gives one")
+
+
 class CBFRows:
     """Builds (and caches) the rows ``G u >= b`` of the discrete-time CBF conditions on a linear model.
 
@@ -150,13 +159,15 @@ class CBFRows:
         """The stacked rows of a set of affine barriers (cached by names, normals and gains), else ``None``."""
         if barriers is self._last[0]:  # the same (immutable) tuple of frozen barriers as the last call
             return self._last[1]
-        key = tuple((b.name, b.c.tobytes(), self.gain(i, b)) if getattr(b, "affine", False) else None
-                    for i, b in enumerate(barriers))
+        key = tuple((b.name, b.c.tobytes(), self.gain(i, b), b.d_next is None) if getattr(b, "affine", False)
+                    else None for i, b in enumerate(barriers))
         stack = self._stacks.get(key)
         if stack is not None or None in key:
             self._remember(barriers, stack)
             return stack
         chains = [self.affine_chain(b, self.gain(i, b)) for i, b in enumerate(barriers)]
+        for barrier, chain in zip(barriers, chains):
+            _check_moving(barrier, chain)
         m, n = self.model.action_dim, self.model.state_dim
         stack = StackedRows(
             a=np.vstack([c.a for c in chains]) if chains else np.zeros((0, m)),
@@ -229,6 +240,7 @@ class CBFRows:
             alpha = self.gain(index, barrier)
             if getattr(barrier, "affine", False):
                 chain = self.affine_chain(barrier, alpha)
+                _check_moving(barrier, chain)
                 G_rows.append(chain.a)
                 b_rows.append(chain.K @ x + chain.f_d * barrier.d + chain.f_next * barrier.offset_next + chain.robust)
             elif getattr(barrier, "convex", False):

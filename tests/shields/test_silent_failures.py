@@ -85,3 +85,15 @@ def test_cbf_shield_refuses_barriers_that_move_without_a_forecast():
         check_applicable("cbf", env)
     check_applicable("lzcbf", env)  # the shield that learns the others' motion still applies
     check_applicable("cbf", gym.make("UrbanCrossing-v0"))  # urban's barriers carry d_next
+
+
+def test_a_moving_barrier_of_relative_degree_two_is_refused():
+    """The high-order chain's later stages would need offsets more than one step ahead (they used d instead)."""
+    model = LinearModel(A=[[0.0, 1.0], [0.0, 0.0]], B=[[0.0], [1.0]], dt=0.1)
+    filt = CBFFilter(model, np.array([-1.0]), np.array([1.0]))
+    state = np.zeros(2)
+    still = AffineBarrier("x <= wall", c=np.array([-1.0, 0.0]), d=1.0)
+    moving = AffineBarrier("x <= wall", c=np.array([-1.0, 0.0]), d=1.0, d_next=0.9)
+    filt.certify(state, np.zeros(1), SafetySpec((still,), state))
+    with pytest.raises(ValueError, match="moves .* relative degree 2"):
+        filt.certify(state, np.zeros(1), SafetySpec((moving,), state))
