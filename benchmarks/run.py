@@ -234,6 +234,35 @@ def bench_infogap_scaling(rows, repeats, inner, sizes):
         rows[-1].case += f", shield us/agent {(result[0] - result[1]) / n:.1f}"
 
 
+STRESS_CASES = (("LaneKeeping-v0", {}, "cbf"), ("LinearExploration-v0", {}, "cbf"),
+                ("LinearExploration-v0", {}, "arcbf"), ("UrbanCrossing-v0", {"scenario": 3}, "cbf"),
+                ("UrbanCrossing-v0", {"scenario": 3}, "lzcbf"), ("MultiRobotSwap-v0", {}, "cbf"),
+                ("MultiRobotSwap-v0", {}, "infogap"), ("HighwayIntersection-v0", {}, "lzcbf"))
+
+
+def bench_stress_counts(rows, budget):
+    """Not a timing: ``safeshield stress`` at ``budget`` episodes per agent, under each shield and bare.
+
+    The row's subject / reference columns hold the violating steps (shielded / bare); the case text holds the
+    episodes, the infeasible steps from resets and the unholdable drawn starts of the shielded battery.
+    """
+    from safeshield.stress import StressConfig, stress
+
+    for env_id, kwargs, shield in STRESS_CASES:
+        counts = {}
+        for name in (shield, "none"):
+            report = stress(StressConfig(env_id, shield=name, budget=budget, env_kwargs=kwargs))
+            counts[name] = (sum(r.episodes for r in report.results), sum(r.violating_steps for r in report.results),
+                            sum(r.infeasible_steps for r in report.results),
+                            sum(r.unholdable_starts for r in report.results))
+        episodes, violating, infeasible, unholdable = counts[shield]
+        scenario = f" scenario {kwargs['scenario']}" if "scenario" in kwargs else ""
+        rows.append(Row("9 stress battery", f"{env_id}{scenario} {shield}: {episodes} episodes, {infeasible} "
+                        f"infeasible steps, {unholdable} unholdable starts; bare {counts['none'][0]} episodes",
+                        "violating steps shielded", "violating steps bare", float(violating),
+                        float(counts["none"][1]), violating / max(counts["none"][1], 1), 0.0, 1))
+
+
 def bench_highway_counts(rows, episodes):
     """Not a timing: crashes in ``episodes`` seeded HighwayIntersection-v0 episodes, bare and under LZCBFShield.
 
@@ -337,7 +366,8 @@ def main(argv=None) -> list:
     parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes (about a minute)")
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results.csv")
     parser.add_argument("--only", default="",
-                        help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap,highway")
+                        help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap,highway "
+                             "(the default), and stress (the battery at 60 episodes per agent, about 20 minutes)")
     args = parser.parse_args(argv)
     repeats, inner = (7, 200) if args.quick else (21, 500)
     only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched", "infogap",
@@ -359,6 +389,8 @@ def main(argv=None) -> list:
         bench_infogap_scaling(rows, repeats, inner // 5, (5, 20) if args.quick else (5, 10, 20, 50))
     if "highway" in only:
         bench_highway_counts(rows, 5 if args.quick else 20)
+    if "stress" in only:
+        bench_stress_counts(rows, 5 if args.quick else 60)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"numpy {np.__version__}")
     print(render(rows))
