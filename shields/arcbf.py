@@ -60,7 +60,7 @@ from safe_envs.validation import require_positive
 from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
 from shields.gains import barrier_gain, validate_alpha
 from shields.identifier import ExperienceReplayIdentifier
-from shields.qp import DAQP_PRIMAL_TOL, FEASIBILITY_TOL
+from shields.qp import DAQP_PRIMAL_TOL, ROUNDING_MARGIN
 from shields.rows import relative_degree
 from shields.transforms import ActionTransform
 
@@ -263,7 +263,8 @@ class ARCBFFilter:
     def _ok(self, u: np.ndarray, a, b_t, r) -> bool:
         if np.any(u < self.low) or np.any(u > self.high):
             return False
-        return bool(np.all(self.residuals(u, a, b_t, r) >= -FEASIBILITY_TOL * (1.0 + np.abs(r))))
+        size = 1.0 + np.abs(a) @ np.abs(u) + b_t @ np.abs(u) + np.abs(r)
+        return bool(np.all(self.residuals(u, a, b_t, r) >= ROUNDING_MARGIN * size))  # no tolerance below 0
 
     # ------------------------------------------------------------------ the filter
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:

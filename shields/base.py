@@ -38,7 +38,7 @@ import numpy as np
 
 from safe_envs.spec import SafetySpec, contract_provider
 from safe_envs.validation import ActionCheck
-from shields.qp import ProjectionQP, satisfies
+from shields.qp import SOLUTION_MARGIN, ProjectionQP, holds
 from shields.transforms import ActionTransform, find_action_transform
 
 __all__ = [
@@ -65,7 +65,7 @@ class ShieldReport(TypedDict):
     u_safe: np.ndarray  # the executed action
     intervened: bool  # u_safe != u_nominal
     correction: float  # ||u_safe - u_nominal||
-    feasible: bool  # the executed action satisfies every row (to 1e-9), verified after rounding
+    feasible: bool  # every row holds at the executed action, with the rounding margin, checked after rounding
     solve_time_s: float  # wall time of the certification (s)
     solver: str  # the path that produced u_safe: "none" (nominal passed), "closed-form", "daqp", ...
     min_residual: float  # min over rows of G u_safe - b (inf without rows)
@@ -162,7 +162,7 @@ def float_margin(dtype: Any, low: np.ndarray, high: np.ndarray) -> float:
     that the action still satisfies them once rounded to the dtype it is executed in."""
     dtype = np.dtype(dtype)
     eps = float(np.finfo(dtype).eps) if dtype.kind == "f" else 0.0
-    return 2.0 * eps * float(max(np.max(np.abs(low)), np.max(np.abs(high)), 1.0))
+    return max(2.0 * eps * float(max(np.max(np.abs(low)), np.max(np.abs(high)), 1.0)), SOLUTION_MARGIN)
 
 
 def execute(u: np.ndarray, low: np.ndarray, high: np.ndarray, dtype: Any) -> np.ndarray:
@@ -174,25 +174,26 @@ def verified_action(qp: ProjectionQP, u_nominal: np.ndarray, G: np.ndarray, b: n
                     dtype: Any, executor: ActionTransform | None = None) -> tuple[np.ndarray, bool, str]:
     """Check, solve, tighten, re-verify: ``(u_exec, feasible, solver)`` for the rows ``G u >= b``.
 
-    The nominal action passes unchanged when it satisfies the rows; otherwise the QP is solved on rows
+    The nominal action passes unchanged when its rows hold with the rounding margin
+    (:func:`shields.qp.holds`: no tolerance on the unsafe side); otherwise the QP is solved on rows
     tightened by ``margin |G|`` (see :func:`float_margin`), its answer executed in ``dtype`` and checked
     again against the untightened rows. The QP itself falls back to the slack QP and the backup action.
     With an ``executor`` (action wrappers below the shield, :mod:`shields.transforms`), "executed" is what
     the wrappers make of the action: that is what is checked, and returned (float64, model units).
     """
     if executor is None:
-        if satisfies(u_nominal, G, b, qp.low, qp.high):
+        if holds(u_nominal, G, b, qp.low, qp.high):
             return u_nominal.astype(dtype), True, "none"
         u, status = qp.solve(u_nominal, G, b + margin * np.abs(G).sum(axis=1))
         u_exec = execute(u, qp.low, qp.high, dtype)
-        feasible = status.feasible and satisfies(u_exec.astype(np.float64), G, b, qp.low, qp.high)
+        feasible = status.feasible and holds(u_exec.astype(np.float64), G, b, qp.low, qp.high)
         return u_exec, feasible, status.solver
     passed = executor.execute(u_nominal)
-    if satisfies(passed, G, b, qp.low, qp.high):
+    if holds(passed, G, b, qp.low, qp.high):
         return passed, True, "none"
     u, status = qp.solve(u_nominal, G, b + margin * np.abs(G).sum(axis=1))
     u_exec = executor.execute(u)
-    return u_exec, status.feasible and satisfies(u_exec, G, b, qp.low, qp.high), status.solver
+    return u_exec, status.feasible and holds(u_exec, G, b, qp.low, qp.high), status.solver
 
 
 def _check_shieldable(env: gym.Env, name: str) -> tuple[Any, ActionTransform]:

@@ -32,7 +32,7 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import LinearModel, SafetySpec, read_contract
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
 from shields.gains import validate_alpha
-from shields.qp import FEASIBILITY_TOL, ProjectionQP, clip_to_interval
+from shields.qp import ROUNDING_MARGIN, ProjectionQP, clip_to_interval
 from shields.rows import CBFRows, StackedRows
 from shields.transforms import ActionTransform
 
@@ -154,8 +154,9 @@ class CBFFilter:
         u0 = float(self.action_dtype.type(action[0]) if isinstance(action, np.ndarray) and action.ndim == 1
                    else np.asarray(action, dtype=self.action_dtype).reshape(-1)[0])
         rows = list(zip(stack.a_scalar, b))
-        tol = FEASIBILITY_TOL
-        if self._low_scalar <= u0 <= self._high_scalar and all(a * u0 - bi >= -tol * (1.0 + abs(bi)) for a, bi in rows):
+        tol = ROUNDING_MARGIN  # rows must hold by the rounding margin (qp.holds), never within a tolerance below 0
+        if self._low_scalar <= u0 <= self._high_scalar and all(
+                a * u0 - bi >= tol * (1.0 + abs(a * u0) + abs(bi)) for a, bi in rows):
             u_exec, solver = u0, "none"
         else:
             ulp = self._ulp
@@ -165,7 +166,7 @@ class CBFFilter:
                 return None
             executed = float(np.asarray(clipped, dtype=self.action_dtype))
             u_exec = min(max(executed, self._low_exec), self._high_exec)
-            if not all(a * u_exec - bi >= -tol * (1.0 + abs(bi)) for a, bi in rows):
+            if not all(a * u_exec - bi >= tol * (1.0 + abs(a * u_exec) + abs(bi)) for a, bi in rows):
                 return None
             solver = "closed-form"
         correction = abs(u_exec - u0)

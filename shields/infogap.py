@@ -55,7 +55,7 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import SafetySpec, read_contract
 from safe_envs.validation import is_positive, require_positive
 from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
-from shields.qp import FEASIBILITY_TOL, ProjectionQP
+from shields.qp import ROUNDING_MARGIN, ProjectionQP
 
 __all__ = ["ALLOCATIONS", "InfoGapCBFShield", "InfoGapFilter", "share", "steady_dip"]
 
@@ -244,7 +244,8 @@ class InfoGapFilter:
             u, status = qp.solve(u_nom[agent], G, b + self._ulp * np.abs(G).sum(axis=1))
             executed = execute(u, qp.low, qp.high, self.action_dtype).astype(np.float64)
             residual = G @ executed - b if len(b) else np.zeros(0)
-            ok = status.feasible and bool(np.all(residual >= -FEASIBILITY_TOL * (1.0 + np.abs(b))))
+            size = 1.0 + np.abs(G) @ np.abs(executed) + np.abs(b) if len(b) else np.zeros(0)
+            ok = status.feasible and bool(np.all(residual >= ROUNDING_MARGIN * size))  # no tolerance below 0
             feasible &= ok
             if len(b):
                 worst = min(worst, float(residual.min()))

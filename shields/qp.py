@@ -35,7 +35,7 @@ import numpy as np
 import osqp
 import scipy.sparse
 
-__all__ = ["ProjectionQP", "QPStatus", "SOLVERS", "clip_to_interval"]
+__all__ = ["ProjectionQP", "QPStatus", "ROUNDING_MARGIN", "SOLVERS", "clip_to_interval", "holds", "satisfies"]
 
 SOLVERS = ("auto", "closed-form", "daqp", "osqp")
 FEASIBILITY_TOL = 1e-9
@@ -52,6 +52,27 @@ class QPStatus:
     solver: str
     feasible: bool
     min_residual: float
+
+
+ROUNDING_MARGIN = 8.0 * float(np.finfo(np.float64).eps)
+"""What the shields ask of the action they execute: every row holds by this much relative to the size of its
+terms, ``G u - b >= ROUNDING_MARGIN (1 + |G| |u| + |b|)`` (:func:`holds`) -- no tolerance on the unsafe side.
+A row held with only a solver's tolerance (``-1e-9``) let an agent aiming at the edge of what passes unchanged
+reach ``h = -7.7e-10`` (a counted violation); the margin also covers the rounding of the env's own float64
+step and ``h``. The solvers' answers are on rows tightened by :func:`shields.base.float_margin`, far above it."""
+SOLUTION_MARGIN = 1e-8
+"""The least tightening of the rows the QP is solved on (per unit of ``|G|``): above DAQP's and OSQP's primal
+tolerances, so that a solved action also :func:`holds` for float64 action spaces."""
+
+
+def holds(u: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
+    """Whether ``u`` lies in the bounds and every row holds with the rounding margin (:data:`ROUNDING_MARGIN`)."""
+    if (u < low).any() or (u > high).any():
+        return False
+    if not len(b):
+        return True
+    Gu = G @ u
+    return bool((Gu - b >= ROUNDING_MARGIN * (1.0 + np.abs(G) @ np.abs(u) + np.abs(b))).all())
 
 
 def satisfies(u: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:

@@ -39,7 +39,7 @@ from safe_envs.spec import LinearModel, SafetySpec
 from safe_envs.validation import ActionCheck
 from shields.base import BatchShieldReport
 from shields.cbf import CBFFilter
-from shields.qp import FEASIBILITY_TOL
+from shields.qp import FEASIBILITY_TOL, ROUNDING_MARGIN
 from shields.rows import CBFRows
 from shields.transforms import require_unwrapped_actions
 
@@ -179,7 +179,8 @@ class BatchCBFFilter:
                 return np.min(u_safe[:, 0] * a_col - bT, axis=0)
         else:
             b = rows.offsets(stack, states, d, d_next)
-            passing = inside & np.all(u_nom @ stack.a.T - b >= -FEASIBILITY_TOL * (1.0 + np.abs(b)), axis=1)
+            size = 1.0 + np.abs(u_nom) @ np.abs(stack.a).T + np.abs(b)
+            passing = inside & np.all(u_nom @ stack.a.T - b >= ROUNDING_MARGIN * size, axis=1)
             pending = np.flatnonzero(~passing)
 
             def residuals(u_safe):
@@ -231,8 +232,7 @@ class BatchCBFFilter:
         filter, dtype = self.filter, self.filter.action_dtype
         u = u_nom[:, 0]
         a_col = a[:, None]
-        tolerance = FEASIBILITY_TOL * (1.0 + np.abs(bT))
-        passing = inside & np.all(u * a_col - bT >= -tolerance, axis=0)
+        passing = inside & np.all(u * a_col - bT >= ROUNDING_MARGIN * (1.0 + np.abs(u * a_col) + np.abs(bT)), axis=0)
         if passing.all():
             return np.zeros(0, dtype=np.int64)
         positive, negative, zero = a > 0, a < 0, a == 0
@@ -250,7 +250,8 @@ class BatchCBFFilter:
             feasible &= ~np.any(bt > FEASIBILITY_TOL * (1.0 + np.abs(bt)), axis=0)
         executed = np.minimum(np.maximum(u, lo), hi).astype(dtype)
         executed = np.minimum(np.maximum(executed, self.low.astype(dtype)[0]), self.high.astype(dtype)[0])
-        verified = np.all(executed.astype(np.float64) * a_col - bT >= -tolerance, axis=0)
+        executed_au = executed.astype(np.float64) * a_col
+        verified = np.all(executed_au - bT >= ROUNDING_MARGIN * (1.0 + np.abs(executed_au) + np.abs(bT)), axis=0)
         clipped = ~passing & feasible & verified
         u_exec[:, 0] = np.where(clipped, executed, u_exec[:, 0])
         solver[clipped] = 1

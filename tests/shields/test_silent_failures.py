@@ -97,3 +97,23 @@ def test_a_moving_barrier_of_relative_degree_two_is_refused():
     filt.certify(state, np.zeros(1), SafetySpec((still,), state))
     with pytest.raises(ValueError, match="moves .* relative degree 2"):
         filt.certify(state, np.zeros(1), SafetySpec((moving,), state))
+
+
+def test_an_action_at_the_edge_of_what_passes_unchanged_does_not_violate():
+    """From a start on the box's edge (x2 = 1.4), the float32 action just past the row's boundary -- within the
+    solvers' 1e-9 tolerance, which the shield used to accept -- reached h = -7.7e-10. Rows must now hold with a
+    rounding margin; the action is projected instead."""
+    from shields import CBFShield
+
+    env = CBFShield(gym.make("LinearExploration-v0"))
+    env.reset(seed=0, options={"state": np.array([-0.89, 1.4])})
+    spec = env.unwrapped.safety
+    G, b = env.filter.constraints(spec.state, spec.barriers)
+    row = int(np.argmin(np.abs(b)))  # the row of the barrier at its boundary (h = 0)
+    a = G[row, 0]
+    u = np.float32(b[row] / a)
+    while a * np.float64(u) - b[row] >= 0:  # walk to the first float32 past the boundary
+        u = np.nextafter(u, np.float32(-np.sign(a) * 10), dtype=np.float32)
+    assert -1e-9 * (1 + abs(b[row])) <= a * np.float64(u) - b[row] < 0  # within the old tolerance
+    info = env.step(np.array([u], dtype=np.float32))[4]
+    assert not info["violation"] and info["shield"]["feasible"] and info["shield"]["solver"] != "none"
