@@ -371,11 +371,15 @@ class ModelPrior:
         B: guess ``B0`` of the input matrix, ``(n, m)``.
         bound: element-wise bound on ``|[A - A0, B - B0]|``, ``(n, n + m)`` (a number is broadcast): the
             ``w_bar_i`` of Table 3.1 at ``t = 0``. Safety from the first step holds only if it is true.
+        disturbed: whether the plant has an exogenous disturbance ``E d`` (known to the user even when the
+            plant is not). The AR-CBF's identifier and error bound (3.15)-(3.33) assume none, so
+            :class:`shields.ARCBFShield` refuses a prior that says so.
     """
 
     A: Any  # array-like in, np.ndarray (n, n) after construction
     B: Any  # array-like in, np.ndarray (n, m)
     bound: Any  # a number or array-like in, np.ndarray (n, n + m)
+    disturbed: bool = False
 
     def __post_init__(self):
         A = np.atleast_2d(np.asarray(self.A, dtype=np.float64))

@@ -419,6 +419,11 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
                 raise TypeError(
                     f"ARCBFShield: {type(env.unwrapped).__name__} offers no model_prior; pass A0, B0 and prior_bound"
                 )
+            if prior.disturbed:
+                raise TypeError(
+                    f"ARCBFShield: {type(env.unwrapped).__name__}'s plant has a disturbance (model_prior.disturbed), "
+                    f"which the identifier (3.15)-(3.26) and its error bound (3.33) do not carry; the bound would be "
+                    f"unsound. Use CBFShield with the known model and its disturbance_bound")
             A0 = prior.A if A0 is None else A0
             B0 = prior.B if B0 is None else B0
             prior_bound = prior.bound if prior_bound is None else prior_bound

@@ -117,3 +117,14 @@ def test_an_action_at_the_edge_of_what_passes_unchanged_does_not_violate():
     assert -1e-9 * (1 + abs(b[row])) <= a * np.float64(u) - b[row] < 0  # within the old tolerance
     info = env.step(np.array([u], dtype=np.float32))[4]
     assert not info["violation"] and info["shield"]["feasible"] and info["shield"]["solver"] != "none"
+
+
+def test_arcbf_refuses_a_prior_that_says_the_plant_is_disturbed():
+    from safe_envs.spec import ModelPrior
+    from shields import ARCBFShield
+
+    env = gym.make("LinearExploration-v0")
+    prior = env.unwrapped.model_prior
+    env.unwrapped.model_prior = ModelPrior(prior.A, prior.B, prior.bound, disturbed=True)
+    with pytest.raises(TypeError, match="has a disturbance .* would be unsound"):
+        ARCBFShield(env)
