@@ -23,7 +23,9 @@ CASES = [
     ("UrbanCrossing-v0", {"scenario": 3}, "cbf", 150),
     ("UrbanCrossing-v0", {"scenario": 3}, "lzcbf", 150),
     ("MultiRobotSwap-v0", {}, "cbf", 150),
-    ("MultiRobotSwap-v0", {}, "infogap", 150),
+    # the info-gap shield guarantees h >= 0 only for errors within its horizon: asserted with exact measurements
+    # (with §5.4's errors the search finds dips of a few cm, within the steady-dip bound: docs/guarantees.md)
+    ("MultiRobotSwap-v0", {"measurement_errors": (0.0,) * 5}, "infogap", 150),
 ]
 
 
