@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,7 +43,7 @@ import gymnasium as gym
 import numpy as np
 
 import safe_envs  # noqa: F401 - registers the ids
-from safe_envs.spec import AffineBarrier, has_contract, read_contract
+from safe_envs.spec import AffineBarrier, read_contract
 from safeshield.storage import atomic_write_bytes
 from shields.base import ShieldWrapper
 from shields.registry import SHIELDS, check_applicable, make_shield
@@ -182,7 +182,7 @@ class _StartSampler:
     def __init__(self, env: gym.Env, seed: int):
         self.bounds: dict = {}
         self.supported = False
-        static = read_contract(env, "barriers", "stress", required=False) if has_contract(env, "barriers") else None
+        static = read_contract(env, "barriers", "stress", required=False)
         if not static:
             return
         try:
@@ -390,5 +390,4 @@ def agent_names(text: str) -> tuple:
     """``"uniform,edge"`` -> ``("uniform", "edge")``; ``"all"`` -> :data:`AGENTS`."""
     if text.strip() == "all":
         return AGENTS
-    names: Sequence[str] = tuple(name.strip() for name in text.split(",") if name.strip())
-    return tuple(names)
+    return tuple(name.strip() for name in text.split(",") if name.strip())

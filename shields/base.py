@@ -181,19 +181,15 @@ def verified_action(qp: ProjectionQP, u_nominal: np.ndarray, G: np.ndarray, b: n
     With an ``executor`` (action wrappers below the shield, :mod:`shields.transforms`), "executed" is what
     the wrappers make of the action: that is what is checked, and returned (float64, model units).
     """
-    if executor is None:
-        if holds(u_nominal, G, b, qp.low, qp.high):
-            return u_nominal.astype(dtype), True, "none"
-        u, status = qp.solve(u_nominal, G, b + margin * np.abs(G).sum(axis=1))
-        u_exec = execute(u, qp.low, qp.high, dtype)
-        feasible = status.feasible and holds(u_exec.astype(np.float64), G, b, qp.low, qp.high)
-        return u_exec, feasible, status.solver
-    passed = executor.execute(u_nominal)
-    if holds(passed, G, b, qp.low, qp.high):
+    def executed(u: np.ndarray) -> np.ndarray:
+        return execute(u, qp.low, qp.high, dtype) if executor is None else executor.execute(u)
+
+    passed = executed(u_nominal)  # the nominal is already in the dtype: without wrappers this is a no-op
+    if holds(passed.astype(np.float64), G, b, qp.low, qp.high):
         return passed, True, "none"
     u, status = qp.solve(u_nominal, G, b + margin * np.abs(G).sum(axis=1))
-    u_exec = executor.execute(u)
-    return u_exec, status.feasible and holds(u_exec, G, b, qp.low, qp.high), status.solver
+    u_exec = executed(u)
+    return u_exec, status.feasible and holds(u_exec.astype(np.float64), G, b, qp.low, qp.high), status.solver
 
 
 def _check_shieldable(env: gym.Env, name: str) -> tuple[Any, ActionTransform]:

@@ -35,59 +35,35 @@ class ShieldNotApplicableError(ValueError):
     """The named shield cannot protect this env (it lacks what the shield reads), or the name is unknown."""
 
 
-def _needs_safety(env: gym.Env) -> str | None:
-    if not has_contract(env, "safety"):
-        return f"{type(env.unwrapped).__name__} exposes no .safety (barriers); see safe_envs.spec"
-    return None
+Check = tuple  # (holds(env) -> bool, reason(env class name, env) -> str)
+
+SAFETY: Check = (lambda env: has_contract(env, "safety"),
+                 lambda name, env: f"{name} exposes no .safety (barriers); see safe_envs.spec")
+LINEAR_MODEL: Check = (lambda env: isinstance(read_contract(env, "model", "", required=False), LinearModel),
+                       lambda name, env: f"{name} has no .model of type safe_envs.spec.LinearModel")
+BOX_ACTIONS: Check = (lambda env: isinstance(env.action_space, gym.spaces.Box),
+                      lambda name, env: f"the action space is {env.action_space}, not a Box")
+FORECASTS: Check = (lambda env: read_contract(env, "forecasts_barriers", "", required=False) is not False,
+                    lambda name, env: f"{name}'s barriers move without a forecast of their next offset")
+MODEL_PRIOR: Check = (lambda env: read_contract(env, "model_prior", "", required=False) is not None,
+                      lambda name, env: f"{name} offers no .model_prior (a guess and error bound to learn from)")
+DISTANCES: Check = (lambda env: any(hasattr(b, "distance")
+                                    for b in read_contract(env, "barriers", "", required=False) or ()),
+                    lambda name, env: f"{name} has no pairwise distance barriers (a multi-agent env)")
+SENSED_AGENTS: Check = (lambda env: read_contract(env, "x_min", "", required=False) is not None,
+                        lambda name, env: f"{name} senses no external agents (no .x_min, no .safety.agents)")
 
 
-def _needs_linear_model(env: gym.Env) -> str | None:
-    missing = _needs_safety(env)
-    if missing:
-        return missing
-    if not isinstance(read_contract(env, "model", "", required=False), LinearModel):
-        return f"{type(env.unwrapped).__name__} has no .model of type safe_envs.spec.LinearModel"
-    if not isinstance(env.action_space, gym.spaces.Box):
-        return f"the action space is {env.action_space}, not a Box"
-    return None
+def _requirement(*checks: Check) -> Callable[[gym.Env], str | None]:
+    """A shield's requirement: the reason of the first check that fails, in order, else ``None``."""
 
+    def requirement(env: gym.Env) -> str | None:
+        for holds, reason in checks:
+            if not holds(env):
+                return reason(type(env.unwrapped).__name__, env)
+        return None
 
-def _needs_forecast_barriers(env: gym.Env) -> str | None:
-    missing = _needs_linear_model(env)
-    if missing:
-        return missing
-    if read_contract(env, "forecasts_barriers", "", required=False) is False:
-        return f"{type(env.unwrapped).__name__}'s barriers move without a forecast of their next offset"
-    return None
-
-
-def _needs_model_prior(env: gym.Env) -> str | None:
-    missing = _needs_safety(env)
-    if missing:
-        return missing
-    if read_contract(env, "model_prior", "", required=False) is None:
-        return f"{type(env.unwrapped).__name__} offers no .model_prior (a guess and error bound to learn from)"
-    if not isinstance(env.action_space, gym.spaces.Box):
-        return f"the action space is {env.action_space}, not a Box"
-    return None
-
-
-def _needs_distance_barriers(env: gym.Env) -> str | None:
-    missing = _needs_safety(env)
-    if missing:
-        return missing
-    if not any(hasattr(b, "distance") for b in read_contract(env, "barriers", "", required=False) or ()):
-        return f"{type(env.unwrapped).__name__} has no pairwise distance barriers (a multi-agent env)"
-    return None
-
-
-def _needs_sensed_agents(env: gym.Env) -> str | None:
-    missing = _needs_linear_model(env)
-    if missing:
-        return missing
-    if read_contract(env, "x_min", "", required=False) is None:
-        return f"{type(env.unwrapped).__name__} senses no external agents (no .x_min, no .safety.agents)"
-    return None
+    return requirement
 
 
 @dataclass(frozen=True)
@@ -109,15 +85,15 @@ class ShieldEntry:
 
 SHIELDS: dict[str, ShieldEntry] = {
     "none": ShieldEntry(lambda env, **kwargs: env, lambda env: None, False, "no shield: the agent's action is applied"),
-    "cbf": ShieldEntry(CBFShield, _needs_forecast_barriers, True,
+    "cbf": ShieldEntry(CBFShield, _requirement(SAFETY, LINEAR_MODEL, BOX_ACTIONS, FORECASTS), True,
                        "CBFShield: discrete-time CBF-QP on the env's known linear model"),
-    "arcbf": ShieldEntry(ARCBFShield, _needs_model_prior, True,
+    "arcbf": ShieldEntry(ARCBFShield, _requirement(SAFETY, MODEL_PRIOR, BOX_ACTIONS), True,
                          "ARCBFShield: AR-CBF that learns the unknown linear plant from the env's model_prior"),
-    "lzcbf": ShieldEntry(LZCBFShield, _needs_sensed_agents, True,
+    "lzcbf": ShieldEntry(LZCBFShield, _requirement(SAFETY, LINEAR_MODEL, BOX_ACTIONS, SENSED_AGENTS), True,
                          "LZCBFShield: L-ZCBF that learns the other agents' dynamics from what the ego senses"),
-    "infogap": ShieldEntry(InfoGapCBFShield, _needs_distance_barriers, True,
+    "infogap": ShieldEntry(InfoGapCBFShield, _requirement(SAFETY, DISTANCES), True,
                            "InfoGapCBFShield: distributed multi-agent CBF, info-gap split of alpha_ij (5.27)"),
-    "barrier-cost": ShieldEntry(BarrierCost, _needs_safety, False,
+    "barrier-cost": ShieldEntry(BarrierCost, _requirement(SAFETY), False,
                                 "BarrierCost: reward minus the barrier cost (2.10); actions unchanged"),
 }
 

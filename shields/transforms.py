@@ -147,8 +147,7 @@ def find_action_transform(env: gym.Env, name: str) -> ActionTransform:
         layer = layer.env
     if not layers:
         return ActionTransform([], np.ones(1), np.zeros(1), outer_space, base_space)
-    assert_box = all(isinstance(space, gym.spaces.Box) for space in (outer_space, base_space))
-    if not assert_box:
+    if not all(isinstance(space, gym.spaces.Box) for space in (outer_space, base_space)):
         raise TypeError(f"{name} needs Box action spaces, got {outer_space} over {base_space}")
     if np.any(scale == 0) or not np.all(np.isfinite(scale)) or not np.all(np.isfinite(offset)):
         raise TypeError(f"{name}: the action wrappers below the shield map actions with scale {scale}, "
