@@ -6,8 +6,9 @@ A shield is :class:`ShieldWrapper` around an :class:`ActionFilter`. The wrapper 
 * validates the agent's action (finite, of the action space's size, clipped into its bounds),
 * asks the filter to certify it at the current state, steps the env with the *certified* action, lets a
   learning filter observe the transition, counts interventions and infeasible steps,
-* puts the filter's :class:`ShieldReport` in ``info["shield"]`` (with the running counts) and the env's own
-  reward in ``info["env_reward"]``.
+* puts the filter's :class:`ShieldReport` in ``info["shield"]`` (with the running counts, and ``certified``:
+  whether the shield's :class:`~shields.certificate.Certificate` holds from the step's state on) and the env's
+  own reward in ``info["env_reward"]``.
 
 A filter does the maths and works without an env: ``certify(state, action, spec) -> (u_safe, report)`` with a
 :class:`~safe_envs.spec.SafetySpec`, ``reset()`` at every episode, ``observe(state, action, next_spec)`` after
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from typing import Any, NotRequired, Protocol, TypedDict, cast
 
 import gymnasium as gym
@@ -38,6 +40,7 @@ import numpy as np
 
 from safe_envs.spec import SafetySpec, contract_provider
 from safe_envs.validation import ActionCheck
+from shields.certificate import Certificate, UncertifiedShieldWarning, no_certificate
 from shields.qp import SOLUTION_MARGIN, ProjectionQP, holds
 from shields.transforms import ActionTransform, find_action_transform
 
@@ -52,6 +55,7 @@ __all__ = [
     "make_report",
     "report_row",
     "verified_action",
+    "warn_uncertified",
 ]
 
 
@@ -71,6 +75,7 @@ class ShieldReport(TypedDict):
     min_residual: float  # min over rows of G u_safe - b (inf without rows)
     interventions: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
     infeasible_steps: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
+    certified: NotRequired[bool]  # the shield's certificate holds from this step's state on (set by ShieldWrapper)
     # ARCBFShield
     clf_relaxation: NotRequired[float]
     bound: NotRequired[str]
@@ -89,7 +94,7 @@ class ShieldReport(TypedDict):
 
 
 REPORT_KEYS = ("u_nominal", "u_safe", "intervened", "correction", "feasible", "solve_time_s", "solver",
-               "min_residual", "interventions", "infeasible_steps")
+               "min_residual", "interventions", "infeasible_steps", "certified")
 """The keys every shield's ``info["shield"]`` has, the vector shields' included."""
 
 
@@ -122,7 +127,8 @@ def make_report(u_nominal: np.ndarray, u_safe: np.ndarray, feasible: bool, start
     }
 
 
-def report_row(batch: BatchShieldReport, e: int, interventions: int, infeasible_steps: int) -> ShieldReport:
+def report_row(batch: BatchShieldReport, e: int, interventions: int, infeasible_steps: int,
+               certified: bool) -> ShieldReport:
     """Sub-env ``e``'s :class:`ShieldReport` from a batched one, with its running counts."""
     return {
         "u_nominal": batch["u_nominal"][e],
@@ -135,6 +141,7 @@ def report_row(batch: BatchShieldReport, e: int, interventions: int, infeasible_
         "min_residual": float(batch["min_residual"][e]),
         "interventions": int(interventions),
         "infeasible_steps": int(infeasible_steps),
+        "certified": bool(certified),
     }
 
 
@@ -192,6 +199,16 @@ def verified_action(qp: ProjectionQP, u_nominal: np.ndarray, G: np.ndarray, b: n
     return u_exec, status.feasible and holds(u_exec.astype(np.float64), G, b, qp.low, qp.high), status.solver
 
 
+def warn_uncertified(name: str, certificate: Certificate) -> None:
+    """Emit the :class:`~shields.certificate.UncertifiedShieldWarning` of a refuted certificate."""
+    where = ("" if certificate.counterexample is None else
+             f" at the state {np.array2string(certificate.counterexample, precision=4)} (rows in conflict: "
+             f"{'; '.join(certificate.conflicting_rows)})")
+    warnings.warn(f"{name}: the QP is not proven feasible on the set the shield keeps: {certificate.reason}{where}. "
+                  f"info['shield']['certified'] is False; see shields.certify and shields.certified_gains",
+                  UncertifiedShieldWarning, stacklevel=4)
+
+
 def _check_shieldable(env: gym.Env, name: str) -> tuple[Any, ActionTransform]:
     """The layer that provides ``safety`` and the action transform below the shield; ``TypeError`` unless ``env``
     has ``safety``, a Box action space and only affine action wrappers below the shield."""
@@ -208,6 +225,8 @@ class ShieldWrapper(gym.Wrapper):
         env: the env to protect (its ``safety`` may come from any layer of its wrapper stack).
         filter: the filter that certifies each action.
         intervention_penalty: ``k`` in ``reward - k ||u_safe - u_nom||^2``, default 0 (reward unchanged).
+        certificate: where the filter's QP is proven feasible (:mod:`shields.certificate`); default: none.
+            A refuted one (a counterexample found) raises :class:`~shields.certificate.UncertifiedShieldWarning`.
 
     Action wrappers below the shield (``RescaleAction``, ``ClipAction``, :mod:`shields.transforms`) are
     composed: build the filter on :meth:`check_env`'s ``model_space`` (the model's units), and the wrapper maps
@@ -219,7 +238,8 @@ class ShieldWrapper(gym.Wrapper):
         ValueError: on a NaN, inf or wrong-shaped action (naming the shield and showing the action).
     """
 
-    def __init__(self, env: gym.Env, filter: ActionFilter, intervention_penalty: float = 0.0):
+    def __init__(self, env: gym.Env, filter: ActionFilter, intervention_penalty: float = 0.0,
+                 certificate: Certificate | None = None):
         name = type(self).__name__
         self._safety_source, self.transform = _check_shieldable(env, name)
         gym.Wrapper.__init__(self, env)
@@ -238,6 +258,9 @@ class ShieldWrapper(gym.Wrapper):
         self.action_check = ActionCheck(name, env.action_space)  # type: ignore[arg-type]
         self.interventions = 0
         self.infeasible_steps = 0
+        self.certificate = certificate or no_certificate(f"{type(filter).__name__} has no feasibility certificate")
+        if self.certificate.method != "none" and not self.certificate.certified:
+            warn_uncertified(name, self.certificate)
 
     @staticmethod
     def check_env(env: gym.Env, name: str) -> ActionTransform:
@@ -273,6 +296,7 @@ class ShieldWrapper(gym.Wrapper):
         self.infeasible_steps += int(not report["feasible"])
         report["interventions"] = self.interventions
         report["infeasible_steps"] = self.infeasible_steps
+        report["certified"] = self.certificate.holds(state, spec)
         sent = u_safe if self.transform.identity else self.transform.outer(u_safe)
         obs, reward, terminated, truncated, info = self.env.step(sent.reshape(self.action_space.shape))
         if self.filter.learns:

@@ -31,6 +31,7 @@ from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import LinearModel, SafetySpec, read_contract
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
+from shields.certificate import shield_certificate
 from shields.gains import validate_alpha
 from shields.qp import ROUNDING_MARGIN, ProjectionQP, clip_to_interval
 from shields.rows import CBFRows, StackedRows
@@ -232,7 +233,8 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
             slack_weight=slack_weight,
             backup_action=backup_action,
         )
-        space = ShieldWrapper.check_env(env, type(self).__name__).model_space
+        transform = ShieldWrapper.check_env(env, type(self).__name__)
+        space = transform.model_space
         if read_contract(env, "forecasts_barriers", type(self).__name__, required=False) is False:
             raise TypeError(f"CBFShield: {type(env.unwrapped).__name__}'s barriers move without a forecast of their "
                             f"next offset (forecasts_barriers is False), which the discrete-time CBF condition needs; "
@@ -248,4 +250,6 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
             backup_action=None if backup_action is None else np.asarray(backup_action).reshape(-1),
             action_dtype=space.dtype,
         )
-        ShieldWrapper.__init__(self, env, filter, intervention_penalty)
+        margin = max(float(filter._ulp), transform.margin)
+        certificate = shield_certificate(env, model, filter.qp.low, filter.qp.high, alpha, margin)
+        ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=certificate)

@@ -85,6 +85,8 @@ class AffineChain:
     f_next: np.ndarray  # (r,) coefficient of the next offset d_next
     robust: np.ndarray  # (r,) worst-case disturbance term
     degree: int
+    psi_c: np.ndarray  # (r, n) the chain's sets ``psi_i(x) = psi_c[i] x + psi_d[i] d >= 0`` (psi_0 = h)
+    psi_d: np.ndarray  # (r,)
 
 
 def _check_moving(barrier: Any, chain: AffineChain) -> None:
@@ -130,9 +132,11 @@ class CBFRows:
         keep = math.exp(-alpha * model.dt)  # 1 - gamma
         n = model.state_dim
         bound = np.asarray(model.disturbance_bound)
-        rows_a, rows_k, f_d, f_next, robust = [], [], [], [], []
+        rows_a, rows_k, f_d, f_next, robust, psi_c, psi_d = [], [], [], [], [], [], []
         c_i, offset_weight = barrier.c.astype(np.float64), 1.0  # psi_i = c_i x + offset_weight * d
         for i in range(degree):
+            psi_c.append(c_i)
+            psi_d.append(offset_weight)
             rows_a.append(c_i @ model.Bd)
             rows_k.append(keep * c_i - c_i @ model.Ad)
             # psi_i(x+) uses d_next for the barrier itself (i = 0); higher stages are defined with d.
@@ -151,6 +155,8 @@ class CBFRows:
             f_next=np.array(f_next),
             robust=np.array(robust),
             degree=degree,
+            psi_c=np.array(psi_c).reshape(degree, n),
+            psi_d=np.array(psi_d),
         )
         self._chains[key] = chain
         return chain

@@ -37,8 +37,9 @@ from gymnasium.vector import AutoresetMode
 
 from safe_envs.spec import LinearModel, SafetySpec
 from safe_envs.validation import ActionCheck
-from shields.base import BatchShieldReport
+from shields.base import BatchShieldReport, warn_uncertified
 from shields.cbf import CBFFilter
+from shields.certificate import batch_certificate
 from shields.qp import FEASIBILITY_TOL, ROUNDING_MARGIN
 from shields.rows import CBFRows
 from shields.transforms import require_unwrapped_actions
@@ -294,6 +295,9 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             raise TypeError(f"VectorCBFShield needs a Box action space, got {space}")
         require_unwrapped_actions(space, [base.action_space for base in env.get_attr("unwrapped")], "VectorCBFShield")
         self.batch = batch_filter(list(env.get_attr("model")), space, alpha, solver, slack_weight, backup_action)
+        self.certificate = batch_certificate(env.get_attr, self.batch.filter)
+        if self.certificate.method != "none" and not self.certificate.certified:
+            warn_uncertified("VectorCBFShield", self.certificate)
         self.action_check = ActionCheck("VectorCBFShield", space)
         self.interventions = np.zeros(env.num_envs, dtype=np.int64)
         self.infeasible_steps = np.zeros(env.num_envs, dtype=np.int64)
@@ -322,5 +326,6 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         self.infeasible_steps += ~report["feasible"]
         info = dict(info)
         info["shield"] = {**report, "interventions": self.interventions.copy(),
-                          "infeasible_steps": self.infeasible_steps.copy()}
+                          "infeasible_steps": self.infeasible_steps.copy(),
+                          "certified": self.certificate.holds_batch(states, specs)}
         return obs, rewards, terminations, truncations, info

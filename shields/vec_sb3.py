@@ -21,7 +21,8 @@ except ImportError as error:  # pragma: no cover - exercised only without the sb
     raise ImportError("VecCBFShield needs stable-baselines3: pip install 'safe-cbf-shields[sb3]'") from error
 
 from safe_envs.validation import ActionCheck
-from shields.base import BatchShieldReport, report_row
+from shields.base import BatchShieldReport, report_row, warn_uncertified
+from shields.certificate import batch_certificate
 from shields.transforms import require_unwrapped_actions
 from shields.vec_cbf import batch_filter
 
@@ -43,10 +44,14 @@ class VecCBFShield(VecEnvWrapper):
         require_unwrapped_actions(venv.action_space, [base.action_space for base in venv.get_attr("unwrapped")],
                                   "VecCBFShield")
         self.batch = batch_filter(venv.get_attr("model"), venv.action_space, alpha, solver, slack_weight, backup_action)
+        self.certificate = batch_certificate(venv.get_attr, self.batch.filter)
+        if self.certificate.method != "none" and not self.certificate.certified:
+            warn_uncertified("VecCBFShield", self.certificate)
         self.action_check = ActionCheck("VecCBFShield", venv.action_space)
         self.interventions = np.zeros(venv.num_envs, dtype=np.int64)
         self.infeasible_steps = np.zeros(venv.num_envs, dtype=np.int64)
         self._reports: BatchShieldReport | None = None
+        self._certified = np.zeros(venv.num_envs, dtype=bool)
 
     def reset(self):
         self.batch.reset()
@@ -60,6 +65,7 @@ class VecCBFShield(VecEnvWrapper):
         self.interventions += report["intervened"]
         self.infeasible_steps += ~report["feasible"]
         self._reports = report
+        self._certified = self.certificate.holds_batch(states, specs)
         self.venv.step_async(u_safe.reshape((len(u_safe),) + self.action_space.shape))
 
     def step_wait(self):
@@ -69,5 +75,5 @@ class VecCBFShield(VecEnvWrapper):
         if report is None:
             raise RuntimeError("VecCBFShield: step_wait() before step_async()")
         for e, info in enumerate(infos):
-            info["shield"] = report_row(report, e, self.interventions[e], self.infeasible_steps[e])
+            info["shield"] = report_row(report, e, self.interventions[e], self.infeasible_steps[e], self._certified[e])
         return obs, rewards, dones, infos

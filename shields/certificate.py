@@ -1,0 +1,484 @@
+"""Where a CBF shield's guarantee holds: an exact feasibility certificate for linear plants.
+
+:class:`~shields.CBFShield` keeps ``h >= 0`` only while its QP is feasible. For a
+:class:`~safe_envs.spec.LinearModel` with static affine barriers the shield's rows (:mod:`shields.rows`)
+
+    a_i u >= K_i x + q_i        (the discrete-time high-order CBF rows, disturbance taken at its worst)
+
+and the action box ``low <= u <= high`` are jointly linear in ``(x, u)``, so the states at which the QP is
+feasible are the projection onto ``x`` of a polyhedron: itself a polyhedron ``F``. This module computes
+``F``'s halfspaces exactly by Fourier-Motzkin elimination of the inputs (one input gives one pair of rows per
+lower and upper bound on ``u``; more inputs are eliminated one at a time, rows implied by the domain pruned by
+an LP) and proves ``K ⊆ F`` for the set ``K`` the shield keeps with one LP per halfspace of ``F`` (HiGHS,
+through ``scipy.optimize.linprog``). No vertex of ``K`` is enumerated, so unbounded sets are handled too: an
+unbounded LP is a refutation.
+
+The set the shield keeps is the intersection of the chains' sets ``psi_i(x) >= 0`` (``psi_0 = h``) of every
+barrier: the rows impose ``psi_i(x+) >= (1 - gamma) psi_i(x)``, so wherever the QP is feasible the next state
+is in ``K`` again, for every disturbance within its bound. Hence ``K ⊆ F`` makes ``K`` robustly forward
+invariant under the shield: from any state in ``K``, whatever any agent proposes, the executed action keeps the
+state in ``K`` at every step. A state the env does not bound (lane keeping's lateral velocity) makes
+the set unbounded; where the QP is infeasible far along it, the refutation says so, and the remedy is to bound
+those states with more barriers in the env (:func:`box_barriers`), which the shield then keeps as well.
+
+When ``K ⊄ F`` the certificate is a refutation: a state of ``K`` (the LP's minimizer) at which no action in the
+bounds satisfies the rows, and the rows that conflict there (the ones Fourier-Motzkin combined into the violated
+halfspace). :func:`certified_gains` then searches the class-K gains (a common scale of every barrier's gain)
+for which ``K`` is certified.
+
+The rows certified are the shield's rows tightened by its float margin (``float_margin |a|``), so a certified
+state has an action the shield finds and executes in float32.
+
+Example:
+    >>> import gymnasium as gym, safe_envs
+    >>> cert = certify(gym.make("LinearExploration-v0"))
+    >>> cert.certified, cert.method
+    (True, 'fourier-motzkin+lp')
+    >>> cert.contains([0.0, 0.0])
+    True
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from scipy.optimize import linprog
+
+from safe_envs.spec import AffineBarrier, DistanceBarrier, LinearModel, has_contract, read_contract
+from shields.gains import barrier_gain, validate_alpha
+from shields.rows import CBFRows
+
+__all__ = [
+    "Certificate",
+    "Polytope",
+    "UncertifiedShieldWarning",
+    "box_barriers",
+    "certified_gains",
+    "certify",
+    "batch_certificate",
+    "certify_linear",
+    "distance_certificate",
+    "no_certificate",
+    "shield_certificate",
+]
+
+TOLERANCE = 1e-9
+"""Relative slack (``TOLERANCE * (1 + |q|)``) below which an LP's value counts as a violation."""
+
+
+class UncertifiedShieldWarning(UserWarning):
+    """A shield whose QP is not proven feasible on the set it keeps (the warning names the counterexample)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Polytope:
+    """The polyhedron ``{x : A x <= b}``, each row named."""
+
+    A: np.ndarray  # (k, n)
+    b: np.ndarray  # (k,)
+    names: tuple[str, ...]
+
+    @property
+    def dim(self) -> int:
+        return self.A.shape[1]
+
+    def contains(self, x: Any, tol: float = TOLERANCE) -> bool:
+        """Whether ``x`` satisfies every halfspace (to ``tol * (1 + |b|)``)."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1)
+        if x.shape != (self.dim,):
+            raise ValueError(f"Polytope.contains: expected a state of shape ({self.dim},), got {x.shape}")
+        return bool(np.all(self.A @ x - self.b <= tol * (1.0 + np.abs(self.b))))
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The smallest box around the set, ``(low, high)`` (``-inf``/``inf`` where it is unbounded)."""
+        n = self.dim
+        low, high = np.full(n, -np.inf), np.full(n, np.inf)
+        for k in range(n):
+            for sign, out in ((1.0, low), (-1.0, high)):
+                result = _lp(sign * np.eye(n)[k], self.A, self.b)
+                if result.status == 0:
+                    out[k] = sign * result.fun
+        return low, high
+
+    def sample(self, rng: np.random.Generator, count: int, burn_in: int = 20) -> np.ndarray:
+        """``count`` states spread over the set (hit-and-run from its Chebyshev centre); it must be bounded."""
+        low, high = self.bounds()
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+            raise ValueError("Polytope.sample: the set is unbounded; intersect it with a box first")
+        x = self.chebyshev_centre()
+        samples = []
+        for step in range(burn_in + count):
+            direction = rng.normal(size=self.dim)
+            direction /= np.linalg.norm(direction)
+            slack, rate = self.b - self.A @ x, self.A @ direction
+            with np.errstate(divide="ignore"):
+                limits = slack / rate
+            upper = np.min(limits[rate > 0], initial=np.inf)
+            lower = np.max(limits[rate < 0], initial=-np.inf)
+            x = x + rng.uniform(lower, upper) * direction
+            if step >= burn_in:
+                samples.append(x.copy())
+        return np.array(samples)
+
+    def chebyshev_centre(self) -> np.ndarray:
+        """The centre of the largest ball inside the set (``ValueError`` if the set is empty or unbounded)."""
+        norms = np.linalg.norm(self.A, axis=1)
+        cost = np.zeros(self.dim + 1)
+        cost[-1] = -1.0
+        result = _lp(cost, np.hstack([self.A, norms[:, None]]), self.b)
+        if result.status != 0 or result.x[-1] < 0:
+            raise ValueError("Polytope.chebyshev_centre: the set is empty or unbounded")
+        return np.asarray(result.x[:-1])
+
+
+@dataclass(frozen=True, eq=False)
+class Certificate:
+    """Whether a shield's QP is feasible at every state of the set it keeps, and what was assumed.
+
+    Attributes:
+        certified: ``True`` when proven.
+        method: ``"fourier-motzkin+lp"`` (exact, linear plants), ``"zero-action"`` (distance barriers whose
+            rows ``u = 0`` always satisfies) or ``"none"`` (no certificate: see ``reason``).
+        reason: one sentence: what was proven, or why not.
+        set: the set certified (``K``): the chains' halfspaces, empty when there is none.
+        assumptions: the conditions the guarantee needs (model exact, disturbance within its bound, ...).
+        counterexample: a state of ``K`` where no admissible action satisfies the rows (refutations only).
+        conflicting_rows: the rows that cannot hold together there.
+        gains: the class-K gain of each barrier (1/s), in the shield's barrier order. dt: step (s).
+    """
+
+    certified: bool
+    method: str
+    reason: str
+    set: Polytope | None = None
+    assumptions: tuple[str, ...] = ()
+    counterexample: np.ndarray | None = None
+    conflicting_rows: tuple[str, ...] = ()
+    gains: tuple[float, ...] = ()
+    dt: float | None = None
+    halfspaces_checked: int = field(default=0)
+
+    def contains(self, x: Any) -> bool:
+        """Whether ``x`` lies in the certified set (``False`` when nothing is certified)."""
+        return bool(self.certified and self.set is not None and self.set.contains(x))
+
+    def holds(self, state: Any, spec: Any = None) -> bool:
+        """Whether the guarantee holds from ``state`` on: certified, and ``state`` in the certified set (the safe
+        set of ``spec`` for the zero-action certificate, which has no polytope)."""
+        if not self.certified:
+            return False
+        if self.set is not None:
+            return self.set.contains(state)
+        return spec is not None and bool(np.all(spec.values(np.asarray(state, dtype=np.float64)) >= 0))
+
+    def holds_batch(self, states: np.ndarray, specs: Sequence[Any]) -> np.ndarray:
+        """:meth:`holds` for ``(E, n)`` states and their specs."""
+        if not self.certified:
+            return np.zeros(len(states), dtype=bool)
+        if self.set is not None:
+            slack = self.set.A @ np.asarray(states, dtype=np.float64).T - self.set.b[:, None]
+            return np.all(slack <= TOLERANCE * (1.0 + np.abs(self.set.b))[:, None], axis=0)
+        return np.array([self.holds(x, spec) for x, spec in zip(states, specs)], dtype=bool)
+
+    def summary(self) -> str:
+        """A few lines for a terminal."""
+        lines = [("CERTIFIED" if self.certified else "NOT CERTIFIED") + f" ({self.method}): {self.reason}"]
+        if self.set is not None and self.set.A.shape[0]:
+            lines.append(f"  set: {self.set.A.shape[0]} halfspaces in {self.set.dim} states "
+                         f"({', '.join(self.set.names[:6])}{', ...' if len(self.set.names) > 6 else ''})")
+        if self.counterexample is not None:
+            lines.append(f"  counterexample state: {np.array2string(self.counterexample, precision=4)}")
+            lines.append(f"  conflicting rows: {'; '.join(self.conflicting_rows)}")
+        if self.gains:
+            lines.append(f"  gains (1/s): {', '.join(f'{g:g}' for g in self.gains)}; dt = {self.dt:g} s")
+        lines.extend(f"  assumes: {a}" for a in self.assumptions)
+        return "\n".join(lines)
+
+
+def no_certificate(reason: str) -> Certificate:
+    """The certificate of a shield that has none, with the reason."""
+    return Certificate(certified=False, method="none", reason=reason)
+
+
+def _lp(cost: np.ndarray, A_ub: np.ndarray, b_ub: np.ndarray):
+    return linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * len(cost), method="highs")
+
+
+# ---------------------------------------------------------------------------------------------- the rows
+@dataclass
+class _Rows:
+    """``Pu u + Px x >= q``, each row with the indices of the original rows it combines."""
+
+    Px: np.ndarray  # (R, n)
+    Pu: np.ndarray  # (R, m)
+    q: np.ndarray  # (R,)
+    origin: list  # R frozensets of original row indices
+
+    def take(self, keep: np.ndarray) -> _Rows:
+        return _Rows(self.Px[keep], self.Pu[keep], self.q[keep], [self.origin[i] for i in np.flatnonzero(keep)])
+
+
+def _eliminate(rows: _Rows, j: int) -> _Rows:
+    """Fourier-Motzkin elimination of input ``j``: every positive combination of a lower and an upper bound."""
+    col = rows.Pu[:, j]
+    scale = np.maximum(np.abs(rows.Pu).max(axis=1), np.abs(rows.Px).max(axis=1, initial=0.0))
+    zero = np.abs(col) <= 1e-12 * np.maximum(scale, 1e-300)
+    pos, neg = np.flatnonzero(~zero & (col > 0)), np.flatnonzero(~zero & (col < 0))
+    kept = rows.take(zero)
+    kept.Pu[:, j] = 0.0
+    Px, Pu, q, origin = [kept.Px], [kept.Pu], [kept.q], list(kept.origin)
+    if len(pos) and len(neg):
+        wp, wn = 1.0 / col[pos], 1.0 / -col[neg]
+        Px.append((rows.Px[pos] * wp[:, None])[:, None, :] + (rows.Px[neg] * wn[:, None])[None, :, :])
+        Pu.append((rows.Pu[pos] * wp[:, None])[:, None, :] + (rows.Pu[neg] * wn[:, None])[None, :, :])
+        q.append((rows.q[pos] * wp)[:, None] + (rows.q[neg] * wn)[None, :])
+        Px[-1] = Px[-1].reshape(-1, rows.Px.shape[1])
+        Pu[-1] = Pu[-1].reshape(-1, rows.Pu.shape[1])
+        Pu[-1][:, j] = 0.0
+        q[-1] = q[-1].reshape(-1)
+        origin.extend(rows.origin[p] | rows.origin[n] for p in pos for n in neg)
+    return _Rows(np.vstack(Px), np.vstack(Pu), np.concatenate(q), origin)
+
+
+def _prune(rows: _Rows, domain: Polytope, low: np.ndarray, high: np.ndarray) -> _Rows:
+    """Drop duplicate rows and rows that hold on the whole domain for every input in the bounds."""
+    norm = np.maximum(np.abs(np.hstack([rows.Px, rows.Pu, rows.q[:, None]])).max(axis=1), 1e-300)
+    scaled = np.round(np.hstack([rows.Px, rows.Pu, rows.q[:, None]]) / norm[:, None], 12)
+    _, first = np.unique(scaled, axis=0, return_index=True)
+    unique = np.zeros(len(rows.q), bool)
+    unique[first] = True
+    rows = rows.take(unique)
+    keep = np.ones(len(rows.q), bool)
+    for r in range(len(rows.q)):
+        result = _lp(rows.Px[r], domain.A, domain.b)
+        if result.status != 0:
+            continue
+        worst_u = np.minimum(rows.Pu[r] * low, rows.Pu[r] * high).sum()
+        keep[r] = result.fun + worst_u < rows.q[r] + TOLERANCE * (1.0 + abs(rows.q[r]))
+    return rows.take(keep)
+
+
+# ---------------------------------------------------------------------------------------------- certify
+def box_barriers(low: Any, high: Any, names: Sequence[str] | None = None,
+                 alpha: float | None = None) -> tuple[AffineBarrier, ...]:
+    """The faces of the box ``low <= x <= high`` as affine barriers (infinite sides are skipped), for an env
+    whose safe set leaves some states unbounded (the shield keeps them, and the certificate can then hold)."""
+    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+    if (low.shape != high.shape or low.ndim != 1 or np.any(np.isnan(low)) or np.any(np.isnan(high))
+            or np.any(low >= high)):
+        raise ValueError(f"box_barriers: need 1-D low < high of one shape, got {low!r} and {high!r}")
+    labels = list(names) if names is not None else [f"x{k + 1}" for k in range(low.size)]
+    barriers = []
+    for k in range(low.size):
+        unit = np.eye(low.size)[k]
+        if np.isfinite(high[k]):
+            barriers.append(AffineBarrier(f"{labels[k]} <= {high[k]:g}", c=-unit, d=high[k], alpha=alpha))
+        if np.isfinite(low[k]):
+            barriers.append(AffineBarrier(f"{labels[k]} >= {low[k]:g}", c=unit, d=-low[k], alpha=alpha))
+    return tuple(barriers)
+
+
+_CACHE: dict = {}
+
+
+def _cache_key(model: LinearModel, barriers: Sequence[Any], low, high, gains, margin) -> tuple:
+    arrays = (model.A, model.B, model.E, model.disturbance_bound, np.asarray(low, float), np.asarray(high, float))
+    return (tuple(a.tobytes() for a in arrays), model.dt, tuple((b.name, b.c.tobytes(), b.d) for b in barriers),
+            tuple(gains), margin)
+
+
+def certify_linear(model: LinearModel, barriers: Sequence[Any], low: Any, high: Any, alpha: Any = None,
+                   margin: float = 0.0) -> Certificate:
+    """Certify the CBF-QP of ``model`` with static affine ``barriers`` and the action box ``[low, high]``.
+
+    Args:
+        model: the known plant.
+        barriers: static :class:`~safe_envs.spec.AffineBarrier` s (include :func:`box_barriers` for an
+            box of states the safe set leaves unbounded).
+        low, high: the action bounds, in the model's units.
+        alpha: the shield's class-K gain(s), as for :class:`~shields.CBFShield`.
+        margin: the shield's float margin: each row ``a u >= b`` is certified as ``a u >= b + margin |a|``.
+
+    Returns:
+        The :class:`Certificate` (cached by model, barriers, bounds, gains, ``dt`` and margin).
+    """
+    if not isinstance(model, LinearModel):
+        return no_certificate(f"the model is a {type(model).__name__}, not a LinearModel")
+    validate_alpha(alpha, "certify")
+    for barrier in barriers:
+        if not getattr(barrier, "affine", False):
+            return no_certificate(f"barrier {barrier.name!r} is not affine: only affine barriers are certified "
+                                  "exactly (distance barriers: distance_certificate)")
+        if barrier.d_next is not None:
+            return no_certificate(f"barrier {barrier.name!r} moves with the world: its certificate needs "
+                                  "bounds on the other agents' motion")
+    low = np.asarray(low, dtype=np.float64).reshape(-1)
+    high = np.asarray(high, dtype=np.float64).reshape(-1)
+    if low.shape != (model.action_dim,) or high.shape != low.shape or np.any(low > high):
+        raise ValueError(f"certify: action bounds must be {model.action_dim} pairs low <= high, got {low}, {high}")
+    gains = tuple(barrier_gain(alpha, i, b) for i, b in enumerate(barriers))
+    key = _cache_key(model, barriers, low, high, gains, margin)
+    if key in _CACHE:
+        return _CACHE[key]
+    certificate = _certify(model, tuple(barriers), low, high, gains, margin)
+    _CACHE[key] = certificate
+    return certificate
+
+
+def _certify(model: LinearModel, barriers: tuple, low: np.ndarray, high: np.ndarray, gains: tuple,
+             margin: float) -> Certificate:
+    n, m = model.state_dim, model.action_dim
+    builder = CBFRows(model, list(gains))
+    Px, Pu, q, names, set_A, set_b, set_names = [], [], [], [], [], [], []
+    for barrier, gain in zip(barriers, gains):
+        chain = builder.affine_chain(barrier, gain)
+        for i in range(chain.degree):
+            stage = barrier.name if i == 0 else f"{barrier.name} (chain stage {i})"
+            Pu.append(chain.a[i])
+            Px.append(-chain.K[i])
+            q.append((chain.f_d[i] + chain.f_next[i]) * barrier.d + chain.robust[i]
+                     + margin * float(np.abs(chain.a[i]).sum()))
+            names.append(f"CBF row of {stage}")
+            set_A.append(-chain.psi_c[i])
+            set_b.append(chain.psi_d[i] * barrier.d)
+            set_names.append(f"psi_{i} of {barrier.name} >= 0")
+    for k in range(m):
+        unit = np.eye(m)[k]
+        Pu.extend([unit, -unit])
+        Px.extend([np.zeros(n), np.zeros(n)])
+        q.extend([low[k], -high[k]])
+        names.extend([f"u{k + 1} >= {low[k]:g}", f"u{k + 1} <= {high[k]:g}"])
+    kept = Polytope(np.array(set_A).reshape(-1, n), np.array(set_b), tuple(set_names))
+    assumptions = (
+        "the env steps exactly this LinearModel by zero-order hold",
+        "every disturbance stays within the model's disturbance_bound",
+        "the barriers and the action bounds are the ones certified (static, in the model's units)",
+    )
+    rows = _Rows(np.array(Px).reshape(-1, n), np.array(Pu).reshape(-1, m), np.array(q),
+                 [frozenset([i]) for i in range(len(q))])
+    for j in range(m):
+        rows = _eliminate(rows, j)
+        if j < m - 1:
+            rows = _prune(rows, kept, low, high)
+    common = dict(set=kept, assumptions=assumptions, gains=gains, dt=model.dt)
+    if not len(rows.q):
+        return Certificate(True, "fourier-motzkin+lp", "no halfspace limits feasibility", halfspaces_checked=0,
+                           **common)
+    if _lp(np.zeros(n), kept.A, kept.b).status != 0:
+        return Certificate(False, "fourier-motzkin+lp", "the set the shield keeps is empty", **common)
+    worst: tuple = (0.0, None, -1)
+    for r in range(len(rows.q)):
+        result = _lp(rows.Px[r], kept.A, kept.b)
+        if result.status in (2, 3):  # unbounded below (HiGHS may say "infeasible or unbounded" on a nonempty set)
+            shortfall, x = math.inf, None
+        elif result.status == 0:
+            shortfall, x = rows.q[r] - result.fun, np.asarray(result.x)
+            if shortfall <= TOLERANCE * (1.0 + abs(rows.q[r])):
+                continue
+        else:
+            raise RuntimeError(f"certify: the LP solver failed ({result.message})")
+        if shortfall > worst[0]:
+            worst = (shortfall, x, r)
+    if worst[2] < 0:
+        return Certificate(True, "fourier-motzkin+lp",
+                           f"the QP is feasible at every state of the set the shield keeps ({len(rows.q)} "
+                           f"halfspaces of the feasible set checked)", halfspaces_checked=len(rows.q), **common)
+    shortfall, x, r = worst
+    if x is None:  # a concrete state one unit of shortfall beyond feasibility
+        result = _lp(np.zeros(n), np.vstack([kept.A, rows.Px[r][None]]), np.append(kept.b, rows.q[r] - 1.0))
+        x = np.asarray(result.x)
+    conflicting = tuple(names[i] for i in sorted(rows.origin[r]))
+    reason = (f"at a state of the set the shield keeps, no action in the bounds satisfies the rows (short by "
+              f"{shortfall:.3g})" if math.isfinite(shortfall) else
+              "the set the shield keeps is unbounded and the QP is infeasible far along it; bound those states "
+              "with more barriers (box_barriers)")
+    return Certificate(False, "fourier-motzkin+lp", reason, counterexample=x, conflicting_rows=conflicting,
+                       halfspaces_checked=len(rows.q), **common)
+
+
+def distance_certificate(model: LinearModel, barriers: Sequence[DistanceBarrier], low: Any,
+                         high: Any) -> Certificate:
+    """The robots' argument (chapter 5) as a certificate: ``u = 0`` satisfies every distance row.
+
+    With ``x+ = x + Bd u`` on the positions (no drift, no disturbance), ``u = 0`` leaves every distance
+    unchanged, so ``h(x+) = h(x) >= (1 - gamma) h(x)`` whenever ``h(x) >= 0``: the QP is feasible on the whole
+    safe set if ``0`` is an admissible action.
+    """
+    low = np.asarray(low, dtype=np.float64).reshape(-1)
+    high = np.asarray(high, dtype=np.float64).reshape(-1)
+    assumptions = ("the env steps exactly this LinearModel by zero-order hold",
+                   "the shield sees the true positions")
+    if not np.all((low <= 0) & (high >= 0)):
+        return no_certificate("u = 0 is not an admissible action")
+    if np.any(model.Ad != np.eye(model.state_dim)):
+        return no_certificate("the positions drift (Ad != I): u = 0 does not hold them")
+    if np.any(model.disturbance_bound > 0) and np.any(model.Ed):
+        return no_certificate("a disturbance moves the positions: u = 0 does not hold them")
+    return Certificate(True, "zero-action",
+                       f"u = 0 keeps every one of the {len(barriers)} distances, so every row holds on the safe set",
+                       assumptions=assumptions, dt=model.dt)
+
+
+def shield_certificate(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float,
+                       reader: str = "CBFShield") -> Certificate:
+    """The certificate of a CBF shield with this ``model``, bounds, gains and float margin on ``env``'s static
+    ``barriers`` (a gymnasium env, or a list of sub-envs' barriers for the vector shields)."""
+    if isinstance(env, (list, tuple)):
+        barriers = env
+    elif has_contract(env, "barriers"):
+        barriers = tuple(read_contract(env, "barriers", reader))
+    else:
+        return no_certificate("the env's barriers are not static (no `barriers` before reset): they move with the "
+                              "world, and a certificate needs bounds on the other agents' motion")
+    if barriers and all(isinstance(b, DistanceBarrier) for b in barriers):
+        return distance_certificate(model, barriers, low, high)
+    return certify_linear(model, barriers, low, high, alpha=alpha, margin=margin)
+
+
+def _barriers_key(barriers: Sequence[Any]) -> tuple:
+    return tuple((b.name, repr(vars(b))) for b in barriers)
+
+
+def batch_certificate(get_attr: Any, filter: Any) -> Certificate:
+    """The certificate of a batched shield: its one filter's on the sub-envs' static barriers, when they share
+    them (``get_attr`` is the vector env's)."""
+    try:
+        barrier_sets = list(get_attr("barriers"))
+    except (AttributeError, TypeError):
+        return no_certificate("the sub-envs' barriers are not static (no `barriers` before reset)")
+    first = tuple(barrier_sets[0]) if barrier_sets else ()
+    if any(_barriers_key(b) != _barriers_key(first) for b in barrier_sets[1:]):
+        return no_certificate("the sub-envs' barriers differ")
+    return shield_certificate(tuple(first), filter.model, filter.qp.low, filter.qp.high, filter.alpha,
+                              float(filter._ulp))
+
+
+def certify(env: gym.Env, alpha: Any = None, margin: float | None = None) -> Certificate:
+    """The certificate :class:`~shields.CBFShield` would compute on ``env`` (``model``, static ``barriers``, bounds).
+
+    Args:
+        env: an env with the contract's ``model`` and ``barriers`` (static: readable before reset).
+        alpha: the shield's gains (default: each barrier's own).
+        margin: the float margin certified (default: the shield's, two float32 ulps of the bounds).
+    """
+    from shields.base import ShieldWrapper, float_margin  # base imports this module
+
+    space = ShieldWrapper.check_env(env, "certify").model_space
+    low, high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+    model = read_contract(env, "model", "certify")
+    if margin is None:
+        margin = float_margin(space.dtype, low, high)
+    return shield_certificate(env, model, low, high, alpha, margin, reader="certify")
+
+
+def certified_gains(env: gym.Env, scales: Sequence[float] = tuple(np.geomspace(0.125, 8.0, 13)),
+                    alpha: Any = None) -> list[tuple[float, Certificate]]:
+    """:func:`certify` with every barrier's gain multiplied by each of ``scales``: ``[(scale, certificate)]``."""
+    barriers = tuple(read_contract(env, "barriers", "certified_gains"))
+    base = [barrier_gain(alpha, i, b) for i, b in enumerate(barriers)]
+    return [(float(scale), certify(env, alpha=[g * scale for g in base])) for scale in scales]
