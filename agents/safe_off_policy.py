@@ -465,12 +465,17 @@ class SafeBehaviour:
         frequencies: ``f_k`` (Hz).
         excursion: state offset of the reference at full swing, ``(n,)`` (default: none).
         reference_frequency: ``f_ref`` (Hz) of the reference sweep.
+        keep: what the shield keeps (:class:`shields.CBFShield`). Default ``"barriers"``: the CBF on the safe
+            set's own barriers, so the data reach the boundary (Remark 2.12); on the lane its QP is not proven
+            feasible everywhere, and the shield warns so (``"auto"`` keeps a certified subset, farther from the
+            edges: measured on ``data_env``, the closest approach to an edge is 0.27 m with it, under 0.15 m
+            without).
     """
 
     def __init__(self, env, gain=None, noise: float = 0.03, frequencies: Sequence[float] = (0.3, 0.7, 1.9, 4.3),
-                 excursion=None, reference_frequency: float = 0.2):
+                 excursion=None, reference_frequency: float = 0.2, keep="barriers"):
         self.K = LQR.from_env(env).K if gain is None else np.atleast_2d(np.asarray(gain, dtype=np.float64))
-        self.env = CBFShield(env)
+        self.env = CBFShield(env, keep=keep)
         self.dt = float(read_contract(env, "dt", "SafeBehaviour"))
         self.noise = float(noise)
         self.frequencies = np.asarray(frequencies, dtype=np.float64)

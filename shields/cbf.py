@@ -16,7 +16,7 @@ Example:
     >>> obs, info = env.reset(seed=0)
     >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     >>> sorted(info["shield"])[:3]
-    ['correction', 'feasible', 'infeasible_steps']
+    ['certified', 'correction', 'feasible']
 """
 
 from __future__ import annotations
@@ -31,10 +31,10 @@ from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import LinearModel, SafetySpec, read_contract
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
-from shields.certificate import shield_certificate
+from shields.certificate import Polytope, shield_plan
 from shields.gains import validate_alpha
 from shields.qp import ROUNDING_MARGIN, ProjectionQP, clip_to_interval
-from shields.rows import CBFRows, StackedRows
+from shields.rows import CBFRows, SetRows, StackedRows
 from shields.transforms import ActionTransform
 
 __all__ = ["CBFFilter", "CBFShield"]
@@ -54,6 +54,8 @@ class CBFFilter:
         backup_action: applied when even the slack QP fails.
         action_dtype: dtype the action is executed in; the QP's rows are tightened by two ulps of it so
             that the rounded action still satisfies them.
+        invariant_set: a control-invariant :class:`~shields.certificate.Polytope` inside the safe set to keep
+            instead of the barriers' chains: the rows say "the next state is in it" (:class:`shields.rows.SetRows`).
     """
 
     learns = False
@@ -70,6 +72,7 @@ class CBFFilter:
         slack_weight: float = 1e6,
         backup_action=None,
         action_dtype=np.float32,
+        invariant_set: Polytope | None = None,
     ):
         if not isinstance(model, LinearModel):
             raise TypeError(
@@ -85,7 +88,8 @@ class CBFFilter:
             )
         validate_alpha(alpha)
         self.alpha = alpha
-        self.rows = CBFRows(model, alpha)
+        self.invariant_set = invariant_set
+        self.rows = CBFRows(model, alpha) if invariant_set is None else SetRows(model, invariant_set.A, invariant_set.b)
         self.action_dtype = np.dtype(action_dtype)
         self._ulp = float_margin(self.action_dtype, self.qp.low, self.qp.high)
         self._scalar_path = self.qp.action_dim == 1 and self.qp.solver in ("auto", "closed-form")
@@ -203,6 +207,13 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
         intervention_penalty: ``k`` in ``reward - k ||u_safe - u_nom||^2``, default 0 (reward unchanged).
         slack_weight: weight of the slack when the CBF-QP is infeasible.
         backup_action: the action applied when even the slack QP fails (default zeros).
+        keep: what the shield keeps (:func:`shields.certificate.shield_plan`). ``"auto"`` (default): the
+            barriers' CBF rows when the QP is proven feasible on the whole set they keep, otherwise a certified
+            control-invariant subset of the safe set when one is found (lane keeping), otherwise the barriers'
+            rows with an :class:`~shields.certificate.UncertifiedShieldWarning`. ``"barriers"``: always the
+            barriers' rows; ``"subset"``: always the subset; or a :class:`~shields.certificate.Polytope`.
+            :attr:`certificate` says what was proven and ``info["shield"]["certified"]`` whether it holds at
+            the step's state.
 
     Raises:
         ValueError: on a NaN, inf or wrong-shaped action (naming the shield and showing the action).
@@ -224,9 +235,11 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
         intervention_penalty: float = 0.0,
         slack_weight: float = 1e6,
         backup_action=None,
+        keep="auto",
     ):
         RecordConstructorArgs.__init__(
             self,
+            keep=keep,
             alpha=alpha,
             solver=solver,
             intervention_penalty=intervention_penalty,
@@ -240,6 +253,12 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
                             f"next offset (forecasts_barriers is False), which the discrete-time CBF condition needs; "
                             f"use LZCBFShield, which learns the other agents' motion")
         model = read_contract(env, "model", type(self).__name__, required=False)
+        if not isinstance(model, LinearModel):
+            raise TypeError(f"CBFShield needs a safe_envs.spec.LinearModel as the env's model, got "
+                            f"{type(model).__name__}")
+        low, high = space.low.reshape(-1).astype(np.float64), space.high.reshape(-1).astype(np.float64)
+        margin = max(float_margin(space.dtype, low, high), transform.margin)
+        certificate, invariant_set = shield_plan(env, model, low, high, alpha, margin, keep, type(self).__name__)
         filter = CBFFilter(
             model,
             space.low.reshape(-1).astype(np.float64),
@@ -249,7 +268,6 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
             slack_weight=slack_weight,
             backup_action=None if backup_action is None else np.asarray(backup_action).reshape(-1),
             action_dtype=space.dtype,
+            invariant_set=invariant_set,
         )
-        margin = max(float(filter._ulp), transform.margin)
-        certificate = shield_certificate(env, model, filter.qp.low, filter.qp.high, alpha, margin)
         ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=certificate)

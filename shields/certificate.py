@@ -43,15 +43,16 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
+import scipy.linalg
 from scipy.optimize import linprog
 
 from safe_envs.spec import AffineBarrier, DistanceBarrier, LinearModel, has_contract, read_contract
 from shields.gains import barrier_gain, validate_alpha
-from shields.rows import CBFRows
+from shields.rows import CBFRows, set_rows
 
 __all__ = [
     "Certificate",
@@ -60,8 +61,11 @@ __all__ = [
     "box_barriers",
     "certified_gains",
     "certify",
-    "batch_certificate",
+    "batch_plan",
     "certify_linear",
+    "certify_set",
+    "invariant_subset",
+    "shield_plan",
     "distance_certificate",
     "no_certificate",
     "shield_certificate",
@@ -162,6 +166,7 @@ class Certificate:
     gains: tuple[float, ...] = ()
     dt: float | None = None
     halfspaces_checked: int = field(default=0)
+    backup_weight: float | None = None
 
     def contains(self, x: Any) -> bool:
         """Whether ``x`` lies in the certified set (``False`` when nothing is certified)."""
@@ -287,7 +292,8 @@ _CACHE: dict = {}
 
 
 def _cache_key(model: LinearModel, barriers: Sequence[Any], low, high, gains, margin) -> tuple:
-    arrays = (model.A, model.B, model.E, model.disturbance_bound, np.asarray(low, float), np.asarray(high, float))
+    arrays = (model.A, model.B, model.Ed, np.asarray(model.disturbance_bound), np.asarray(low, float),
+              np.asarray(high, float))
     return (tuple(a.tobytes() for a in arrays), model.dt, tuple((b.name, b.c.tobytes(), b.d) for b in barriers),
             tuple(gains), margin)
 
@@ -332,7 +338,7 @@ def certify_linear(model: LinearModel, barriers: Sequence[Any], low: Any, high: 
 
 def _certify(model: LinearModel, barriers: tuple, low: np.ndarray, high: np.ndarray, gains: tuple,
              margin: float) -> Certificate:
-    n, m = model.state_dim, model.action_dim
+    n = model.state_dim
     builder = CBFRows(model, list(gains))
     Px, Pu, q, names, set_A, set_b, set_names = [], [], [], [], [], [], []
     for barrier, gain in zip(barriers, gains):
@@ -347,32 +353,38 @@ def _certify(model: LinearModel, barriers: tuple, low: np.ndarray, high: np.ndar
             set_A.append(-chain.psi_c[i])
             set_b.append(chain.psi_d[i] * barrier.d)
             set_names.append(f"psi_{i} of {barrier.name} >= 0")
-    for k in range(m):
-        unit = np.eye(m)[k]
-        Pu.extend([unit, -unit])
-        Px.extend([np.zeros(n), np.zeros(n)])
-        q.extend([low[k], -high[k]])
-        names.extend([f"u{k + 1} >= {low[k]:g}", f"u{k + 1} <= {high[k]:g}"])
     kept = Polytope(np.array(set_A).reshape(-1, n), np.array(set_b), tuple(set_names))
-    assumptions = (
-        "the env steps exactly this LinearModel by zero-order hold",
-        "every disturbance stays within the model's disturbance_bound",
-        "the barriers and the action bounds are the ones certified (static, in the model's units)",
-    )
-    rows = _Rows(np.array(Px).reshape(-1, n), np.array(Pu).reshape(-1, m), np.array(q),
-                 [frozenset([i]) for i in range(len(q))])
+    return _prove(model, np.array(Px).reshape(-1, n), np.array(Pu).reshape(len(q), -1), np.array(q), names, kept,
+                  low, high, "fourier-motzkin+lp", dict(gains=gains))
+
+
+ASSUMPTIONS = (
+    "the env steps exactly this LinearModel by zero-order hold",
+    "every disturbance stays within the model's disturbance_bound",
+    "the barriers and the action bounds are the ones certified (static, in the model's units)",
+)
+
+
+def _prove(model: LinearModel, Px: np.ndarray, Pu: np.ndarray, q: np.ndarray, names: list, kept: Polytope,
+           low: np.ndarray, high: np.ndarray, method: str, extra: dict) -> Certificate:
+    """Whether the rows ``Pu u + Px x >= q`` and ``low <= u <= high`` have a solution at every state of ``kept``."""
+    n, m = model.state_dim, model.action_dim
+    units = np.eye(m)
+    Pu = np.vstack([Pu.reshape(-1, m), units, -units])
+    Px = np.vstack([Px.reshape(-1, n), np.zeros((2 * m, n))])
+    q = np.concatenate([q, low, -high])
+    names = list(names) + [f"u{k + 1} >= {low[k]:g}" for k in range(m)] + [f"u{k + 1} <= {high[k]:g}" for k in range(m)]
+    rows = _Rows(Px, Pu, q, [frozenset([i]) for i in range(len(q))])
     for j in range(m):
         rows = _eliminate(rows, j)
         if j < m - 1:
             rows = _prune(rows, kept, low, high)
-    common = dict(set=kept, assumptions=assumptions, gains=gains, dt=model.dt)
-    if not len(rows.q):
-        return Certificate(True, "fourier-motzkin+lp", "no halfspace limits feasibility", halfspaces_checked=0,
-                           **common)
+    common: dict[str, Any] = dict(set=kept, assumptions=ASSUMPTIONS, dt=model.dt, **extra)
     if _lp(np.zeros(n), kept.A, kept.b).status != 0:
-        return Certificate(False, "fourier-motzkin+lp", "the set the shield keeps is empty", **common)
+        return Certificate(False, method, "the set the shield keeps is empty", **common)
     worst: tuple = (0.0, None, -1)
-    for r in range(len(rows.q)):
+    screened = _screen_pairs(rows, Pu, Px, q, kept) if m == 1 else np.ones(len(rows.q), bool)
+    for r in np.flatnonzero(screened):
         result = _lp(rows.Px[r], kept.A, kept.b)
         if result.status in (2, 3):  # unbounded below (HiGHS may say "infeasible or unbounded" on a nonempty set)
             shortfall, x = math.inf, None
@@ -385,7 +397,7 @@ def _certify(model: LinearModel, barriers: tuple, low: np.ndarray, high: np.ndar
         if shortfall > worst[0]:
             worst = (shortfall, x, r)
     if worst[2] < 0:
-        return Certificate(True, "fourier-motzkin+lp",
+        return Certificate(True, method,
                            f"the QP is feasible at every state of the set the shield keeps ({len(rows.q)} "
                            f"halfspaces of the feasible set checked)", halfspaces_checked=len(rows.q), **common)
     shortfall, x, r = worst
@@ -397,8 +409,215 @@ def _certify(model: LinearModel, barriers: tuple, low: np.ndarray, high: np.ndar
               f"{shortfall:.3g})" if math.isfinite(shortfall) else
               "the set the shield keeps is unbounded and the QP is infeasible far along it; bound those states "
               "with more barriers (box_barriers)")
-    return Certificate(False, "fourier-motzkin+lp", reason, counterexample=x, conflicting_rows=conflicting,
+    return Certificate(False, method, reason, counterexample=x, conflicting_rows=conflicting,
                        halfspaces_checked=len(rows.q), **common)
+
+
+def _screen_pairs(rows: _Rows, Pu: np.ndarray, Px: np.ndarray, q: np.ndarray, kept: Polytope) -> np.ndarray:
+    """One input: which Fourier-Motzkin rows still need their LP. The row of the pair (lower bound ``l_p(x)``,
+    upper bound ``u_n(x)`` on ``u``) holds on the whole set when ``max l_p <= min u_n`` over it, which two LPs per
+    original row decide (instead of one per pair)."""
+    a = Pu[:, 0]
+    extreme = np.full(len(q), np.nan)  # max of l_p over the set for lower rows, min of u_n for upper rows
+    for i in np.flatnonzero(a != 0):
+        # b_i(x) = (q_i - Px_i x) / a_i: for a_i > 0 its max, for a_i < 0 its min, both at the min of Px_i x
+        result = _lp(Px[i], kept.A, kept.b) if np.any(Px[i]) else None
+        if result is None:
+            extreme[i] = q[i] / a[i]
+        elif result.status == 0:
+            extreme[i] = (q[i] - result.fun) / a[i]
+    need = np.ones(len(rows.q), bool)
+    for r, origin in enumerate(rows.origin):
+        if len(origin) != 2:
+            continue
+        lower, upper = sorted(origin, key=lambda i: -a[i])
+        if np.isfinite(extreme[lower]) and np.isfinite(extreme[upper]) and extreme[lower] <= extreme[upper]:
+            need[r] = False
+    return need
+
+
+CONTRACTION = 1e-6
+"""Relative slack (``CONTRACTION * (1 + |g|)``) of every row of :func:`invariant_subset`'s set at the backup action."""
+
+LQR_WEIGHTS = (0.3, 1.0, 3.0, 10.0, 30.0)
+"""Weights ``s`` of the backup controllers tried by :func:`invariant_subset`: LQR with ``Q = I + s sum c c'``."""
+
+
+def _backup_gain(model: LinearModel, normals: np.ndarray, weight: float) -> np.ndarray | None:
+    Q = np.eye(model.state_dim) + weight * normals.T @ normals
+    R = np.eye(model.action_dim)
+    try:
+        P = scipy.linalg.solve_discrete_are(model.Ad, model.Bd, Q, R)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    return np.linalg.solve(R + model.Bd.T @ P @ model.Bd, model.Bd.T @ P @ model.Ad)
+
+
+def _robust_mpi(model: LinearModel, gain: np.ndarray, F: np.ndarray, g: np.ndarray, names: list,
+                max_steps: int, margin: float) -> Polytope | None:
+    """The maximal robust positively invariant set of ``x+ = (Ad - Bd gain) x + Ed w`` in ``{F x <= g}``
+    (Kolmanovsky & Gilbert 1998): the rows ``F A_cl^k x <= g - sum_(i<k) (|F A_cl^i Ed| w_bar + eps)`` up to the
+    first ``k`` whose rows the others imply; ``None`` if empty or not reached in ``max_steps``. The extra
+    ``eps`` per step (:data:`CONTRACTION`, the shield's float ``margin`` times the row's ``|a|`` and the proof's
+    tolerance) leaves the backup action that much slack in every row of "the next state is in the set"."""
+    closed = model.Ad - model.Bd @ gain
+    bound = np.asarray(model.disturbance_bound)
+    H, k, labels = [F], [g], [f"{name}" for name in names]
+    Fk, gk = F.copy(), g.copy()
+    for step in range(1, max_steps + 1):
+        # the slack the backup action leaves in the row F A_cl^(k-1): the shield's float margin and the proof's
+        # tolerance, twice over, plus the contraction
+        slack = (2.0 * (margin * np.abs(Fk @ model.Bd).sum(axis=1) + TOLERANCE * (1.0 + np.abs(gk)))
+                 + CONTRACTION * (1.0 + np.abs(g)))
+        gk = gk - slack - (np.abs(Fk @ model.Ed) @ bound if bound.size else 0.0)
+        Fk = Fk @ closed
+        A, b = np.vstack(H), np.concatenate(k)
+        if step % 10 == 0 and _lp(np.zeros(model.state_dim), A, b).status != 0:
+            return None
+        if all(_implied(Fk[j], gk[j], A, b) for j in range(len(gk))):
+            return Polytope(A, b, tuple(labels)) if _lp(np.zeros(model.state_dim), A, b).status == 0 else None
+        H.append(Fk.copy())
+        k.append(gk.copy())
+        labels.extend(f"{name} after {step} steps of the backup controller" for name in names)
+    return None
+
+
+def _implied(row: np.ndarray, bound: float, A: np.ndarray, b: np.ndarray) -> bool:
+    """Whether ``{A x <= b}`` implies ``row x <= bound`` (an LP)."""
+    result = _lp(-row, A, b)
+    return bool(result.status == 0 and -result.fun <= bound + TOLERANCE * (1 + abs(bound)))
+
+
+def _irredundant(polytope: Polytope) -> Polytope:
+    """``polytope`` without the halfspaces the others imply (one LP each)."""
+    keep = np.ones(len(polytope.b), bool)
+    for r in range(len(polytope.b)):
+        keep[r] = False
+        keep[r] = not _implied(polytope.A[r], polytope.b[r], polytope.A[keep], polytope.b[keep])
+    return Polytope(polytope.A[keep], polytope.b[keep], tuple(n for n, k in zip(polytope.names, keep) if k))
+
+
+def _normalized_radius(polytope: Polytope, scale: np.ndarray) -> float:
+    try:
+        return float(np.min((polytope.b - polytope.A @ polytope.chebyshev_centre())
+                            / np.linalg.norm(polytope.A * scale, axis=1)))
+    except ValueError:
+        return 0.0
+
+
+def invariant_subset(model: LinearModel, barriers: Sequence[Any], low: Any, high: Any, margin: float = 0.0,
+                     weights: Sequence[float] = LQR_WEIGHTS, max_steps: int = 500) -> Certificate:
+    """A certified subset of the safe set when the whole of it is not: a robust control-invariant polytope.
+
+    For each weight ``s`` of ``weights`` a backup controller ``u = -K x`` (discrete LQR with ``Q = I + s sum c c'``
+    over the barriers' normals, ``R = I``) is computed, and the maximal robust positively invariant set of its
+    closed loop within the safe set and the action bounds (:func:`_robust_mpi`). The largest of them (by its
+    inscribed ball, in the coordinates scaled by their bounding boxes) is kept. From any state in it some action
+    (``-K x``) keeps the next state in it for every disturbance, so a shield that imposes "the next state is in
+    the set" (:func:`shields.rows.set_rows`) has a feasible QP there and keeps the state in it. That is checked
+    again, independently of the construction, by the same Fourier-Motzkin + LP proof as :func:`certify_linear`,
+    on the shield's rows tightened by ``margin``.
+    """
+    low = np.asarray(low, dtype=np.float64).reshape(-1)
+    high = np.asarray(high, dtype=np.float64).reshape(-1)
+    key = ("invariant-subset", _cache_key(model, barriers, low, high, tuple(weights), margin), max_steps)
+    if key in _CACHE:
+        return _CACHE[key]
+    normals = np.array([b.c for b in barriers])
+    F_safe = -normals
+    g_safe = np.array([b.d for b in barriers])
+    candidates = []
+    for weight in weights:
+        gain = _backup_gain(model, normals, weight)
+        if gain is None:
+            continue
+        F = np.vstack([F_safe, -gain, gain])
+        g = np.concatenate([g_safe, high, -low])
+        names = [b.name for b in barriers] + [f"backup u{k + 1} <= {h:g}" for k, h in enumerate(high)] + \
+            [f"backup u{k + 1} >= {lo:g}" for k, lo in enumerate(low)]
+        polytope = _robust_mpi(model, gain, F, g, names, max_steps, margin)
+
+        if polytope is not None:
+            candidates.append((weight, gain, polytope))
+    if not candidates:
+        return no_certificate("no backup controller tried has a nonempty robust invariant set in the safe set")
+    extents = np.array([np.subtract(*reversed(p.bounds())) for _, _, p in candidates])
+    scale = np.max(np.where(np.isfinite(extents), extents, 0.0), axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    weight, gain, best = max(candidates, key=lambda c: _normalized_radius(c[2], scale))
+    certificate = _prove_by_witness(model, _irredundant(best), gain, low, high, margin, weight)
+    _CACHE[key] = certificate
+    return certificate
+
+
+def _prove_by_witness(model: LinearModel, polytope: Polytope, gain: np.ndarray, low: np.ndarray, high: np.ndarray,
+                      margin: float, weight: float) -> Certificate:
+    """The QP of "the next state is in ``polytope``" is feasible at every state of it if the backup action
+    ``u = -gain x`` is admissible there and satisfies every (tightened) row: one LP per row and per bound."""
+    a, K, q = set_rows(model, polytope.A, polytope.b)
+    # row j at u = -gain x:  a_j (-gain x) >= K_j x + q_j + margin |a_j|  <=>  (K_j + a_j gain) x <= -q_j - margin |a_j|
+    lhs = np.vstack([K + a @ gain, -gain, gain])
+    rhs = np.concatenate([-q - margin * np.abs(a).sum(axis=1), high, -low])
+    names = [f"next state in: {name}" for name in polytope.names] + \
+        [f"u{k + 1} <= {h:g}" for k, h in enumerate(high)] + [f"u{k + 1} >= {lo:g}" for k, lo in enumerate(low)]
+    common: dict[str, Any] = dict(set=polytope, assumptions=ASSUMPTIONS, dt=model.dt, backup_weight=weight,
+                                  halfspaces_checked=len(rhs))
+    for j in range(len(rhs)):
+        if not _implied(lhs[j], rhs[j], polytope.A, polytope.b):
+            result = _lp(-lhs[j], polytope.A, polytope.b)
+            x = np.asarray(result.x) if result.status == 0 else None
+            return Certificate(False, "invariant-subset", "the backup action fails a row of the set it was built for",
+                               counterexample=x, conflicting_rows=(names[j],), **common)
+    return Certificate(True, "invariant-subset",
+                       f"the backup controller u = -K x (LQR, weight {weight:g}) is admissible and keeps the next "
+                       f"state in the set at every state of it, for every disturbance ({len(rhs)} LPs): the QP is "
+                       "feasible there and the shield keeps the state in it", **common)
+
+
+def certify_set(model: LinearModel, polytope: Polytope, low: Any, high: Any, margin: float = 0.0,
+                method: str = "invariant-set", backup_weight: float | None = None) -> Certificate:
+    """Certify a shield that keeps ``polytope`` by the one-step rows "the next state is in it"
+    (:func:`shields.rows.set_rows`): is there an admissible action at every state of it?"""
+    low = np.asarray(low, dtype=np.float64).reshape(-1)
+    high = np.asarray(high, dtype=np.float64).reshape(-1)
+    a, K, q = set_rows(model, polytope.A, polytope.b)
+    q = q + margin * np.abs(a).sum(axis=1)
+    names = [f"next state in: {name}" for name in polytope.names]
+    return _prove(model, -K, a, q, names, polytope, low, high, method, dict(backup_weight=backup_weight))
+
+
+KEEP_MODES = ("auto", "barriers", "subset")
+
+
+def shield_plan(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float, keep: Any = "auto",
+                reader: str = "CBFShield") -> tuple[Certificate, Polytope | None]:
+    """What a CBF shield keeps, and its certificate: ``(certificate, invariant_set)``.
+
+    ``keep``: ``"barriers"`` imposes the env's barriers' (high-order) CBF rows; ``"subset"`` the certified
+    invariant subset of :func:`invariant_subset` (``ValueError`` if none is found); ``"auto"`` the barriers'
+    rows when their certificate holds, else the subset when one is certified, else the barriers' rows (the
+    shield then warns); a :class:`Polytope` keeps that set (one-step rows), certified by :func:`certify_set`.
+    ``invariant_set`` is ``None`` when the barriers' rows are used.
+    """
+    if isinstance(keep, Polytope):
+        return certify_set(model, keep, low, high, margin), keep
+    if keep not in KEEP_MODES:
+        raise ValueError(f"{reader}: keep must be one of {KEEP_MODES} or a shields.certificate.Polytope, got {keep!r}")
+    chain = shield_certificate(env, model, low, high, alpha, margin, reader) if keep != "subset" else None
+    if chain is not None and (keep == "barriers" or chain.certified or chain.method != "fourier-motzkin+lp"):
+        return chain, None
+    barriers = tuple(env) if isinstance(env, (list, tuple)) else (
+        tuple(read_contract(env, "barriers", reader)) if has_contract(env, "barriers") else ())
+    if barriers and all(getattr(b, "affine", False) and b.d_next is None for b in barriers) and \
+            isinstance(model, LinearModel):
+        subset = invariant_subset(model, barriers, low, high, margin)
+        if subset.certified:
+            return subset, subset.set
+    else:
+        subset = no_certificate("an invariant subset needs static affine barriers and a LinearModel")
+    if keep == "subset":
+        raise ValueError(f"{reader}: keep='subset' but no certified invariant subset was found: {subset.reason}")
+    return cast(Certificate, chain), None
 
 
 def distance_certificate(model: LinearModel, barriers: Sequence[DistanceBarrier], low: Any,
@@ -417,7 +636,7 @@ def distance_certificate(model: LinearModel, barriers: Sequence[DistanceBarrier]
         return no_certificate("u = 0 is not an admissible action")
     if np.any(model.Ad != np.eye(model.state_dim)):
         return no_certificate("the positions drift (Ad != I): u = 0 does not hold them")
-    if np.any(model.disturbance_bound > 0) and np.any(model.Ed):
+    if np.any(np.asarray(model.disturbance_bound) > 0) and np.any(model.Ed):
         return no_certificate("a disturbance moves the positions: u = 0 does not hold them")
     return Certificate(True, "zero-action",
                        f"u = 0 keeps every one of the {len(barriers)} distances, so every row holds on the safe set",
@@ -444,27 +663,30 @@ def _barriers_key(barriers: Sequence[Any]) -> tuple:
     return tuple((b.name, repr(vars(b))) for b in barriers)
 
 
-def batch_certificate(get_attr: Any, filter: Any) -> Certificate:
-    """The certificate of a batched shield: its one filter's on the sub-envs' static barriers, when they share
-    them (``get_attr`` is the vector env's)."""
+def batch_plan(get_attr: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float, keep: Any = "auto",
+               reader: str = "VectorCBFShield") -> tuple[Certificate, Polytope | None]:
+    """:func:`shield_plan` for a batched shield (``get_attr`` is the vector env's): on the sub-envs' static
+    barriers, when they share them."""
     try:
         barrier_sets = list(get_attr("barriers"))
     except (AttributeError, TypeError):
-        return no_certificate("the sub-envs' barriers are not static (no `barriers` before reset)")
+        if keep == "subset" or isinstance(keep, Polytope):
+            return shield_plan((), model, low, high, alpha, margin, keep, reader)
+        return no_certificate("the sub-envs' barriers are not static (no `barriers` before reset)"), None
     first = tuple(barrier_sets[0]) if barrier_sets else ()
     if any(_barriers_key(b) != _barriers_key(first) for b in barrier_sets[1:]):
-        return no_certificate("the sub-envs' barriers differ")
-    return shield_certificate(tuple(first), filter.model, filter.qp.low, filter.qp.high, filter.alpha,
-                              float(filter._ulp))
+        return no_certificate("the sub-envs' barriers differ"), None
+    return shield_plan(first, model, low, high, alpha, margin, keep, reader)
 
 
-def certify(env: gym.Env, alpha: Any = None, margin: float | None = None) -> Certificate:
-    """The certificate :class:`~shields.CBFShield` would compute on ``env`` (``model``, static ``barriers``, bounds).
+def certify(env: gym.Env, alpha: Any = None, keep: Any = "auto", margin: float | None = None) -> Certificate:
+    """The certificate :class:`~shields.CBFShield` computes on ``env`` (``model``, static ``barriers``, bounds).
 
     Args:
         env: an env with the contract's ``model`` and ``barriers`` (static: readable before reset).
         alpha: the shield's gains (default: each barrier's own).
-        margin: the float margin certified (default: the shield's, two float32 ulps of the bounds).
+        keep: what the shield keeps (:func:`shield_plan`): ``"auto"``, ``"barriers"``, ``"subset"`` or a set.
+        margin: the float margin certified (default: the shield's, two ulps of the action dtype).
     """
     from shields.base import ShieldWrapper, float_margin  # base imports this module
 
@@ -473,7 +695,7 @@ def certify(env: gym.Env, alpha: Any = None, margin: float | None = None) -> Cer
     model = read_contract(env, "model", "certify")
     if margin is None:
         margin = float_margin(space.dtype, low, high)
-    return shield_certificate(env, model, low, high, alpha, margin, reader="certify")
+    return shield_plan(env, model, low, high, alpha, margin, keep, reader="certify")[0]
 
 
 def certified_gains(env: gym.Env, scales: Sequence[float] = tuple(np.geomspace(0.125, 8.0, 13)),
@@ -481,4 +703,4 @@ def certified_gains(env: gym.Env, scales: Sequence[float] = tuple(np.geomspace(0
     """:func:`certify` with every barrier's gain multiplied by each of ``scales``: ``[(scale, certificate)]``."""
     barriers = tuple(read_contract(env, "barriers", "certified_gains"))
     base = [barrier_gain(alpha, i, b) for i, b in enumerate(barriers)]
-    return [(float(scale), certify(env, alpha=[g * scale for g in base])) for scale in scales]
+    return [(float(scale), certify(env, alpha=[g * scale for g in base], keep="barriers")) for scale in scales]

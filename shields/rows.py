@@ -36,7 +36,7 @@ import numpy as np
 from safe_envs.spec import DistanceBarrier, LinearModel
 from shields.gains import barrier_gain
 
-__all__ = ["AffineChain", "CBFRows", "StackedRows", "relative_degree"]
+__all__ = ["AffineChain", "CBFRows", "SetRows", "StackedRows", "relative_degree", "set_rows"]
 
 
 def relative_degree(c: np.ndarray, A: np.ndarray, B: np.ndarray, rtol: float = 1e-10) -> int | None:
@@ -70,6 +70,17 @@ class StackedRows:
     owner: np.ndarray  # (M,) index of the barrier of each row
     a_scalar: list = field(default_factory=list)  # a[:, 0] as floats when m == 1 (the closed-form fast path)
     rows_scalar: list = field(default_factory=list)  # per row (K row, f_d, f_next, robust, owner) as floats
+
+
+def _fill_scalar(stack: StackedRows) -> None:
+    """The plain-float copies of a one-input stack (the closed-form fast path reads them)."""
+    if stack.a.shape[1] == 1:
+        stack.a_scalar = stack.a[:, 0].tolist()
+        stack.rows_scalar = [
+            (K_row, f_d, f_next, robust, int(owner))
+            for K_row, f_d, f_next, robust, owner in zip(stack.K.tolist(), stack.f_d.tolist(),
+                                                         stack.f_next.tolist(), stack.robust.tolist(), stack.owner)
+        ]
 
 
 @dataclass
@@ -184,13 +195,7 @@ class CBFRows:
             owner=(np.concatenate([np.full(c.degree, i) for i, c in enumerate(chains)]).astype(int)
                    if chains else np.zeros(0, int)),
         )
-        if m == 1:
-            stack.a_scalar = stack.a[:, 0].tolist()
-            stack.rows_scalar = [
-                (K_row, f_d, f_next, robust, int(owner))
-                for K_row, f_d, f_next, robust, owner in zip(stack.K.tolist(), stack.f_d.tolist(),
-                                                             stack.f_next.tolist(), stack.robust.tolist(), stack.owner)
-            ]
+        _fill_scalar(stack)
         self._stacks[key] = stack
         self._remember(barriers, stack)
         return stack
@@ -308,3 +313,33 @@ class CBFRows:
         robust = np.abs(grad @ model.Ed) @ bound if bound.size else np.zeros(len(barriers))
         drift = model.Ad @ x - x
         return grad @ model.Bd, keep * h - h - grad @ drift + robust
+
+
+def set_rows(model: LinearModel, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows ``a u >= K x + q`` of "the next state lies in ``{A x <= b}`` for every disturbance":
+    ``-A Bd u >= A Ad x + |A Ed| w_bar - b`` (the one-step condition of a control-invariant polytope)."""
+    bound = np.asarray(model.disturbance_bound)
+    robust = np.abs(A @ model.Ed) @ bound if bound.size else np.zeros(len(b))
+    return -A @ model.Bd, A @ model.Ad, robust - b
+
+
+class SetRows(CBFRows):
+    """The rows of "the next state lies in the polytope ``{A x <= b}``" (:func:`set_rows`), whatever the env's
+    barriers: for a shield that keeps a certified control-invariant subset of the safe set
+    (:func:`shields.certificate.invariant_subset`). The env's barriers must be static and affine (the offsets
+    are read from them, with zero weight, so the batched paths work unchanged)."""
+
+    def __init__(self, model: LinearModel, A: np.ndarray, b: np.ndarray):
+        super().__init__(model, None)
+        a, K, q = set_rows(model, np.asarray(A, dtype=np.float64), np.asarray(b, dtype=np.float64))
+        M = len(q)
+        self.stack = StackedRows(a=a, K=K, f_d=np.zeros(M), f_next=np.zeros(M), robust=q,
+                                 owner=np.zeros(M, dtype=int))
+        _fill_scalar(self.stack)
+
+    def stacked(self, barriers: Sequence[Any]) -> StackedRows | None:
+        if not barriers or not all(getattr(b, "affine", False) and b.d_next is None for b in barriers):
+            raise ValueError("CBFShield: the invariant subset was certified for static affine barriers; "
+                             f"the env now gives {[b.name for b in barriers]}")
+        self._remember(barriers, self.stack)
+        return self.stack

@@ -37,9 +37,9 @@ from gymnasium.vector import AutoresetMode
 
 from safe_envs.spec import LinearModel, SafetySpec
 from safe_envs.validation import ActionCheck
-from shields.base import BatchShieldReport, warn_uncertified
+from shields.base import BatchShieldReport, float_margin, warn_uncertified
 from shields.cbf import CBFFilter
-from shields.certificate import batch_certificate
+from shields.certificate import Certificate, batch_plan, no_certificate
 from shields.qp import FEASIBILITY_TOL, ROUNDING_MARGIN
 from shields.rows import CBFRows
 from shields.transforms import require_unwrapped_actions
@@ -272,12 +272,24 @@ def _shared_model(models) -> LinearModel:
     return first
 
 
-def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, backup_action) -> BatchCBFFilter:
+def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, backup_action, get_attr=None,
+                 keep="auto", name: str = "VectorCBFShield") -> tuple[BatchCBFFilter, Certificate]:
+    """The batched filter of the vector shields and its certificate (:func:`shields.certificate.batch_plan` on the
+    sub-envs' static barriers, read through ``get_attr``)."""
     low = space.low.reshape(-1).astype(np.float64)
     high = space.high.reshape(-1).astype(np.float64)
+    model = _shared_model(models)
+    if get_attr is None:
+        certificate, invariant_set = no_certificate("no sub-env barriers were given"), None
+    else:
+        certificate, invariant_set = batch_plan(get_attr, model, low, high, alpha,
+                                                float_margin(space.dtype, low, high), keep, name)
     backup = None if backup_action is None else np.asarray(backup_action).reshape(-1)
-    return BatchCBFFilter(CBFFilter(_shared_model(models), low, high, alpha=alpha, solver=solver,
-                                    slack_weight=slack_weight, backup_action=backup, action_dtype=space.dtype))
+    filter = CBFFilter(model, low, high, alpha=alpha, solver=solver, slack_weight=slack_weight,
+                       backup_action=backup, action_dtype=space.dtype, invariant_set=invariant_set)
+    if certificate.method != "none" and not certificate.certified:
+        warn_uncertified(name, certificate)
+    return BatchCBFFilter(filter), certificate
 
 
 class VectorCBFShield(gym.vector.VectorWrapper):
@@ -285,19 +297,18 @@ class VectorCBFShield(gym.vector.VectorWrapper):
 
     Args:
         env: the vector env (every sub-env exposing ``safety`` and a shared linear ``model``).
-        alpha, solver, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
+        alpha, solver, slack_weight, backup_action, keep: as for :class:`~shields.CBFShield`.
     """
 
-    def __init__(self, env, alpha=None, solver: str = "auto", slack_weight: float = 1e6, backup_action=None):
+    def __init__(self, env, alpha=None, solver: str = "auto", slack_weight: float = 1e6, backup_action=None,
+                 keep="auto"):
         super().__init__(env)
         space = env.single_action_space
         if not isinstance(space, gym.spaces.Box):
             raise TypeError(f"VectorCBFShield needs a Box action space, got {space}")
         require_unwrapped_actions(space, [base.action_space for base in env.get_attr("unwrapped")], "VectorCBFShield")
-        self.batch = batch_filter(list(env.get_attr("model")), space, alpha, solver, slack_weight, backup_action)
-        self.certificate = batch_certificate(env.get_attr, self.batch.filter)
-        if self.certificate.method != "none" and not self.certificate.certified:
-            warn_uncertified("VectorCBFShield", self.certificate)
+        self.batch, self.certificate = batch_filter(list(env.get_attr("model")), space, alpha, solver, slack_weight,
+                                                    backup_action, env.get_attr, keep, "VectorCBFShield")
         self.action_check = ActionCheck("VectorCBFShield", space)
         self.interventions = np.zeros(env.num_envs, dtype=np.int64)
         self.infeasible_steps = np.zeros(env.num_envs, dtype=np.int64)

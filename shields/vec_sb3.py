@@ -7,7 +7,7 @@ Example:
     >>> obs = venv.reset()
     >>> obs, rewards, dones, infos = venv.step(venv.action_space.sample()[None].repeat(4, axis=0))
     >>> sorted(infos[0]["shield"])[:3]
-    ['correction', 'feasible', 'infeasible_steps']
+    ['certified', 'correction', 'feasible']
 """
 
 from __future__ import annotations
@@ -21,8 +21,7 @@ except ImportError as error:  # pragma: no cover - exercised only without the sb
     raise ImportError("VecCBFShield needs stable-baselines3: pip install 'safe-cbf-shields[sb3]'") from error
 
 from safe_envs.validation import ActionCheck
-from shields.base import BatchShieldReport, report_row, warn_uncertified
-from shields.certificate import batch_certificate
+from shields.base import BatchShieldReport, report_row
 from shields.transforms import require_unwrapped_actions
 from shields.vec_cbf import batch_filter
 
@@ -34,19 +33,18 @@ class VecCBFShield(VecEnvWrapper):
 
     Args:
         venv: the vector env (every sub-env exposing ``safety`` and a shared linear ``model``).
-        alpha, solver, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
+        alpha, solver, slack_weight, backup_action, keep: as for :class:`~shields.CBFShield`.
     """
 
-    def __init__(self, venv, alpha=None, solver: str = "auto", slack_weight: float = 1e6, backup_action=None):
+    def __init__(self, venv, alpha=None, solver: str = "auto", slack_weight: float = 1e6, backup_action=None,
+                 keep="auto"):
         super().__init__(venv)
         if not isinstance(venv.action_space, gym.spaces.Box):
             raise TypeError(f"VecCBFShield needs a Box action space, got {venv.action_space}")
         require_unwrapped_actions(venv.action_space, [base.action_space for base in venv.get_attr("unwrapped")],
                                   "VecCBFShield")
-        self.batch = batch_filter(venv.get_attr("model"), venv.action_space, alpha, solver, slack_weight, backup_action)
-        self.certificate = batch_certificate(venv.get_attr, self.batch.filter)
-        if self.certificate.method != "none" and not self.certificate.certified:
-            warn_uncertified("VecCBFShield", self.certificate)
+        self.batch, self.certificate = batch_filter(venv.get_attr("model"), venv.action_space, alpha, solver,
+                                                    slack_weight, backup_action, venv.get_attr, keep, "VecCBFShield")
         self.action_check = ActionCheck("VecCBFShield", venv.action_space)
         self.interventions = np.zeros(venv.num_envs, dtype=np.int64)
         self.infeasible_steps = np.zeros(venv.num_envs, dtype=np.int64)
