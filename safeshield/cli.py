@@ -8,9 +8,12 @@ Subcommands:
   (``lqr``), with or without a shield.
 * ``safeshield plot DIR``: redraw the plots and the table of ``DIR`` from its CSV files.
 * ``safeshield stress --env ID --shield NAME|none``: the adversarial battery of :mod:`safeshield.stress`.
+* ``safeshield certify --env ID [--shield NAME]``: where the shield's QP is proven feasible
+  (:mod:`safeshield.certify`), and whether the env's resets lie there; PNG slices with ``--out``.
 
-Exit codes: 0 success, 1 some runs failed (``stress``: a violation, or an infeasible step from the env's own
-resets), 2 bad arguments (one line on stderr), 130 interrupted.
+Exit codes: 0 success, 1 some runs failed (``stress``: a violation, or an infeasible step from a claimed start;
+``certify``: not certified, or a reset outside the certified set), 2 bad arguments (one line on stderr),
+130 interrupted.
 """
 
 from __future__ import annotations
@@ -141,8 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     stress = commands.add_parser(
         "stress", help="adversarial battery against a shielded env (or the bare env with --shield none)",
         description="Uniform, bang-bang, constant, sinusoidal, edge-seeking and searching agents against the env "
-                    "under the shield, from its resets and from states drawn in its safe set. Exit 0 when no "
-                    "episode violated and no step from a reset was infeasible, 1 otherwise.")
+                    "under the shield, from its resets and from states drawn in its certified set (else its safe set). "
+                    "Exit 0 when no episode violated and no step from a claimed start was infeasible, 1 otherwise.")
     _add_env_options(stress)
     stress.add_argument("--shield", default="cbf", choices=tuple(SHIELDS), help="(default: %(default)s)")
     stress.add_argument("--budget", type=_count, default=10, help="episodes per agent (default: %(default)s)")
@@ -150,6 +153,19 @@ def build_parser() -> argparse.ArgumentParser:
     stress.add_argument("--max-steps", type=_count, default=None, help="cap on the episode length")
     stress.add_argument("--agents", default="all", help="comma-separated agents, or all (default: %(default)s)")
     stress.add_argument("--out", type=Path, default=None, help="directory for the worst episodes' replay files")
+
+    certify = commands.add_parser(
+        "certify", help="where the shield's QP is proven feasible, and whether the env's resets lie there",
+        description="Compute the shield's certificate (shields.certificate): the set on which its QP is proven "
+                    "feasible and which it keeps, or a counterexample state. Exit 0 when certified and every "
+                    "drawn reset lies in the certified set, 1 otherwise.")
+    _add_env_options(certify)
+    certify.add_argument("--shield", default="cbf", choices=tuple(n for n in SHIELDS if n != "none"),
+                         help="(default: %(default)s)")
+    certify.add_argument("--keep", default=None, choices=("auto", "barriers", "subset"),
+                         help="what CBFShield keeps (default: its own default, auto)")
+    certify.add_argument("--resets", type=_count, default=200, help="reset states drawn (default: %(default)s)")
+    certify.add_argument("--out", type=Path, default=None, help="directory for PNG slices of the certified set")
 
     plot = commands.add_parser("plot", help="redraw the plots and the table from a compare directory's CSVs",
                                description="Read DIR/runs/*/episodes.csv and eval.csv; write DIR/plots/*.png "
@@ -287,16 +303,31 @@ def _stress(args) -> int:
     print(report.table())
     for path in report.replay_files:
         print(f"replay: {path}")
-    print("passed: no violation, no infeasible step from a reset" if report.passed else
+    print("passed: no violation, no infeasible step from a claimed start" if report.passed else
           "FAILED: see the violating and infeasible steps above")
     return 0 if report.passed else EXIT_FAILED_RUNS
+
+
+def _certify(args) -> int:
+    from safeshield.certify import CertifyError, certify_env
+
+    if args.keep is not None and args.shield != "cbf":
+        raise UsageError("safeshield certify: error: --keep applies to --shield cbf only")
+    try:
+        result = certify_env(args.env, args.shield, parse_assignments(args.env_kwarg, "--env-kwarg"),
+                             {} if args.keep is None else {"keep": args.keep}, resets=args.resets, out=args.out)
+    except (CertifyError, HyperparameterError) as error:
+        raise UsageError(f"safeshield certify: error: {error}") from None
+    print(result.summary())
+    return 0 if result.passed else EXIT_FAILED_RUNS
 
 
 def main(argv=None) -> int:
     """Entry point of the ``safeshield`` console script; returns the exit code."""
     try:
         args = build_parser().parse_args(argv)
-        commands = {"compare": _compare, "evaluate": _evaluate, "plot": _plot, "stress": _stress}
+        commands = {"compare": _compare, "evaluate": _evaluate, "plot": _plot, "stress": _stress,
+                    "certify": _certify}
         return commands[args.command](args)
     except UsageError as error:
         print(str(error).splitlines()[0], file=sys.stderr)

@@ -13,16 +13,21 @@ Agents (open loop, on the action space the shield's agent sees):
   where the env takes ``reset(options={"state": x})``, start states, minimizing the episode's smallest
   barrier value ``min h``.
 
-Starts: the env's own reset distribution, and -- where the env takes a start state and has static affine
-barriers -- states drawn from its safe set: each coordinate that a barrier ``x_i <= b`` / ``x_i >= a`` bounds
-drawn uniformly inside its bounds, the others from the reset distribution. A drawn start need not be one the
-shield can hold (its QP may be infeasible there: the set the shield certifies is the subject of the
-certification issue), so an episode from a drawn start with an infeasible step is reported apart, as an
-unholdable start, and not as a shield failure.
+Starts: the env's own reset distribution, and -- where the env takes a start state and has static barriers --
+drawn states, every other episode:
 
-The battery *passes* when no episode violated a barrier and no step from the env's own resets was infeasible
-(``safeshield stress`` exits 0; 1 otherwise, 2 on bad arguments). The worst episode of each agent (smallest
-``min h``) is written as a JSON replay file (env, shield, seed, start, actions) that :func:`replay` re-runs.
+* when the shield has a bounded certified set (:mod:`shields.certificate`; for ``--shield none`` the set
+  ``CBFShield`` would certify), states drawn from it (hit-and-run). The shield claims every one of them, so an
+  infeasible step there is a failure like a violation;
+* otherwise states drawn from the safe set: each coordinate that a barrier ``x_i <= b`` / ``x_i >= a`` bounds
+  drawn uniformly inside its bounds, the others from the reset distribution. The shield does not claim these,
+  so an episode from such a start with an infeasible step is reported apart, as an unholdable start, and not as
+  a shield failure.
+
+The battery *passes* when no episode violated a barrier and no step from a claimed start (the env's resets, the
+certified set) was infeasible (``safeshield stress`` exits 0; 1 otherwise, 2 on bad arguments). The worst
+episode of each agent (smallest ``min h``) is written as a JSON replay file (env, shield, seed, start, actions)
+that :func:`replay` re-runs.
 
 Example:
     >>> report = stress(StressConfig("LinearExploration-v0", shield="cbf", budget=1, max_steps=20,
@@ -46,6 +51,7 @@ import safe_envs  # noqa: F401 - registers the ids
 from safe_envs.spec import AffineBarrier, read_contract
 from safeshield.storage import atomic_write_bytes
 from shields.base import ShieldWrapper
+from shields.certificate import Polytope, certify
 from shields.registry import SHIELDS, check_applicable, make_shield
 
 __all__ = ["AGENTS", "AgentResult", "StressConfig", "StressReport", "replay", "stress"]
@@ -139,6 +145,7 @@ class StressReport:
     config: StressConfig
     results: list
     replay_files: list = field(default_factory=list)
+    starts: str = "the env's resets"  # and where the drawn starts came from
 
     @property
     def passed(self) -> bool:
@@ -151,7 +158,7 @@ class StressReport:
         widths = [max(len(line[i]) for line in [header, *rows]) for i in range(len(header))]
         lines = ["  ".join(text.ljust(width) for text, width in zip(line, widths)) for line in [header, *rows]]
         lines.insert(1, "  ".join("-" * width for width in widths))
-        return "\n".join(lines)
+        return "\n".join(lines + [f"starts: {self.starts}"])
 
 
 @dataclass
@@ -177,11 +184,13 @@ def _make_env(config: StressConfig) -> gym.Env:
 
 
 class _StartSampler:
-    """Drawn starts in the safe set (see the module docstring), or ``None`` where the env takes none."""
+    """Drawn starts (see the module docstring): in the shield's certified set when it has a bounded one, else in
+    the safe set; ``supported`` is false where the env takes no start state."""
 
     def __init__(self, env: gym.Env, seed: int):
         self.bounds: dict = {}
         self.supported = False
+        self.certified: Polytope | None = None
         static = read_contract(env, "barriers", "stress", required=False)
         if not static:
             return
@@ -192,6 +201,7 @@ class _StartSampler:
         except (ValueError, TypeError):
             return
         self.supported = True
+        self.certified = _certified_set(env)
         for barrier in static:
             if not isinstance(barrier, AffineBarrier) or np.count_nonzero(barrier.c) != 1:
                 continue
@@ -201,16 +211,53 @@ class _StartSampler:
             self.bounds[i] = (max(low, edge), high) if barrier.c[i] > 0 else (low, min(high, edge))
 
     def draw(self, env: gym.Env, seed: int, unit: np.ndarray | None = None) -> np.ndarray:
-        """A start: the reset state with each bounded coordinate drawn in its bounds (``unit`` in [0, 1]^n)."""
+        """A start: in the certified set (a hit-and-run draw, or the point ``unit`` in [0, 1]^n of its bounding
+        box pulled towards its centre until inside), else the reset state with each coordinate the barriers bound
+        drawn in its bounds."""
+        rng = np.random.default_rng(seed)
+        if self.certified is not None:
+            if unit is None:
+                return self.certified.sample(rng, 1, burn_in=30)[0]
+            return _pull_inside(self.certified, np.clip(unit, 0.0, 1.0))
         env.reset(seed=seed)
         state = np.array(read_contract(env, "safety", "stress").state, dtype=np.float64)
-        rng = np.random.default_rng(seed)
         unit = rng.uniform(size=state.size) if unit is None else np.clip(unit, 0.0, 1.0)
         for i, (low, high) in self.bounds.items():
             if math.isfinite(low) and math.isfinite(high):
                 inner = 1e-9 * (high - low)
                 state[i] = low + inner + (high - low - 2 * inner) * unit[i]
         return state
+
+
+def _certified_set(env: gym.Env) -> Polytope | None:
+    """The bounded set the shield certifies (``CBFShield``'s, also for the bare env), else ``None``."""
+    certificate = getattr(env, "certificate", None)
+    if certificate is None:
+        try:
+            certificate = certify(env)
+        except (TypeError, ValueError):
+            return None
+    if not certificate.certified or certificate.set is None:
+        return None
+    low, high = certificate.set.bounds()
+    return certificate.set if np.all(np.isfinite(low)) and np.all(np.isfinite(high)) else None
+
+
+def _pull_inside(polytope: Polytope, unit: np.ndarray) -> np.ndarray:
+    """The point ``unit`` of the set's bounding box, moved along the segment to the set's centre until inside."""
+    low, high = polytope.bounds()
+    centre = polytope.chebyshev_centre()
+    point = low + unit * (high - low)
+    if polytope.contains(point, tol=0.0):
+        return point
+    inside, outside = 0.0, 1.0  # fractions of the way from the centre to the point
+    for _ in range(50):
+        middle = (inside + outside) / 2
+        if polytope.contains(centre + middle * (point - centre), tol=0.0):
+            inside = middle
+        else:
+            outside = middle
+    return centre + inside * (point - centre)
 
 
 def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None, max_steps: int | None) -> _Episode:
@@ -326,11 +373,11 @@ def _search(env: gym.Env, config: StressConfig, sampler: _StartSampler, result: 
         mean, spread = best.mean(axis=0), np.maximum(best.std(axis=0), 0.05)
 
 
-def _count(config: StressConfig):
+def _count(config: StressConfig, certified: bool):
     def count(result: AgentResult, outcome: _Episode, seed: int, start: np.ndarray | None) -> None:
         result.episodes += 1
-        drawn = start is not None
-        if drawn and outcome.infeasible:
+        drawn_outside_certificate = start is not None and not certified
+        if drawn_outside_certificate and outcome.infeasible:
             result.unholdable_starts += 1
         else:
             result.violating_steps += outcome.violations
@@ -348,7 +395,7 @@ def stress(config: StressConfig) -> StressReport:
     """Run the battery (module docstring) and return its report; writes replay files when ``config.out`` is set."""
     env = _make_env(config)
     sampler = _StartSampler(env, config.seed)
-    count = _count(config)
+    count = _count(config, sampler.certified is not None)
     results = []
     for number, agent in enumerate(config.agents):
         result = AgentResult(agent)
@@ -364,7 +411,9 @@ def stress(config: StressConfig) -> StressReport:
             policy = _edge(env, rng) if agent == "edge" else _open_loop(env, agent, rng)
             start = sampler.draw(env, seed) if sampler.supported and episode % 2 == 1 else None
             count(result, _episode(env, policy, seed, start, config.max_steps), seed, start)
-    report = StressReport(config, results)
+    starts = ("the env's resets and its certified set" if sampler.certified is not None else
+              "the env's resets and its safe set" if sampler.supported else "the env's resets")
+    report = StressReport(config, results, starts=starts)
     if config.out is not None:
         for result in results:
             if result.worst:

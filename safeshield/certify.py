@@ -1,0 +1,137 @@
+"""``safeshield certify``: where a shield's guarantee holds on an env, and whether the env's resets lie there.
+
+:func:`certify_env` builds the shield, reads its :class:`~shields.certificate.Certificate`, draws the env's
+reset distribution (``resets`` seeded resets) and counts the starts from which the certificate holds. With an
+output directory it writes one PNG per pair of state coordinates: the slice of the certified set (through the
+mean reset state, or the set's centre when that is outside) over the slice of the safe set, with the reset
+states projected on it.
+
+Example:
+    >>> result = certify_env("LinearExploration-v0", resets=20)
+    >>> result.passed, result.resets_inside
+    (True, 20)
+"""
+
+from __future__ import annotations
+
+import io
+import itertools
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import safe_envs  # noqa: F401 - registers the ids
+from safe_envs.spec import read_contract
+from safeshield.storage import atomic_write_bytes
+from shields.certificate import Certificate, no_certificate
+from shields.registry import check_applicable, make_shield
+
+__all__ = ["CertifyError", "CertifyResult", "certify_env"]
+
+GRID = 161
+"""Points per axis of a slice's picture."""
+
+
+class CertifyError(ValueError):
+    """Bad input to :func:`certify_env` (an unknown env, a shield that does not apply)."""
+
+
+@dataclass
+class CertifyResult:
+    """What :func:`certify_env` found."""
+
+    env_id: str
+    shield: str
+    certificate: Certificate
+    resets: int
+    resets_inside: int
+    pictures: list = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        """Certified, and every drawn reset state inside the certified set."""
+        return self.certificate.certified and self.resets_inside == self.resets
+
+    def summary(self) -> str:
+        lines = [f"{self.env_id} under {self.shield}:", self.certificate.summary(),
+                 f"resets inside the certified set: {self.resets_inside} of {self.resets}"]
+        lines.extend(f"wrote {path}" for path in self.pictures)
+        return "\n".join(lines)
+
+
+def certify_env(env_id: str, shield: str = "cbf", env_kwargs: dict | None = None, shield_kwargs: dict | None = None,
+                resets: int = 200, out: Path | str | None = None) -> CertifyResult:
+    """Certify ``shield`` on ``env_id`` (see the module docstring)."""
+    try:
+        env = gym.make(env_id, **(env_kwargs or {}))
+    except gym.error.Error as error:
+        raise CertifyError(f"cannot make {env_id!r}: {error}") from None
+    try:
+        check_applicable(shield, env)
+    except ValueError as error:
+        raise CertifyError(str(error)) from None
+    shielded = make_shield(shield, env, **(shield_kwargs or {}))
+    certificate = getattr(shielded, "certificate", None) or no_certificate(f"{shield} has no certificate")
+    states = []
+    for seed in range(resets):
+        shielded.reset(seed=seed)
+        spec = read_contract(shielded, "safety", "certify")
+        states.append((np.array(spec.state, dtype=np.float64), spec))
+    inside = sum(certificate.holds(state, spec) for state, spec in states)
+    result = CertifyResult(env_id, shield, certificate, resets, int(inside))
+    if out is not None and certificate.set is not None and certificate.set.A.shape[0]:
+        barriers = read_contract(env, "barriers", "certify", required=False) or ()
+        result.pictures = _pictures(certificate, tuple(barriers), np.array([s for s, _ in states]), Path(out), env_id)
+    return result
+
+
+def _pictures(certificate: Certificate, barriers: tuple, resets: np.ndarray, out: Path, env_id: str) -> list[Path]:
+    polytope = certificate.set
+    if polytope is None:
+        return []
+    low, high = polytope.bounds()
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        return []
+    centre = resets.mean(axis=0) if len(resets) and polytope.contains(resets.mean(axis=0)) else \
+        polytope.chebyshev_centre()
+    paths = []
+    for i, j in itertools.combinations(range(polytope.dim), 2):
+        path = out / f"certified_set_x{i + 1}_x{j + 1}.png"
+        atomic_write_bytes(path, _slice_png(polytope, barriers, resets, centre, low, high, i, j, env_id))
+        paths.append(path)
+    return paths
+
+
+def _slice_png(polytope, barriers, resets, centre, low, high, i, j, env_id) -> bytes:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pad_i, pad_j = 0.15 * (high[i] - low[i]), 0.15 * (high[j] - low[j])
+    xs = np.linspace(low[i] - pad_i, high[i] + pad_i, GRID)
+    ys = np.linspace(low[j] - pad_j, high[j] + pad_j, GRID)
+    X, Y = np.meshgrid(xs, ys)
+    points = np.repeat(centre[None], X.size, axis=0)
+    points[:, i], points[:, j] = X.ravel(), Y.ravel()
+    certified = np.all(points @ polytope.A.T <= polytope.b, axis=1).reshape(X.shape)
+    safe = np.ones(X.size, dtype=bool)
+    for barrier in barriers:
+        safe &= np.array([barrier.value(x) >= 0 for x in points])
+    figure, axis = plt.subplots(figsize=(5.2, 4.4), dpi=110)
+    axis.contourf(X, Y, safe.reshape(X.shape).astype(float), levels=[0.5, 1.5], colors=["#cfe3f5"])
+    axis.contourf(X, Y, certified.astype(float), levels=[0.5, 1.5], colors=["#2b7bba"], alpha=0.8)
+    axis.scatter(resets[:, i], resets[:, j], s=6, color="#d95f02", label="reset states (projected)", zorder=3)
+    axis.set_xlabel(f"x{i + 1}")
+    axis.set_ylabel(f"x{j + 1}")
+    others = ", ".join(f"x{k + 1} = {centre[k]:.3g}" for k in range(len(centre)) if k not in (i, j))
+    axis.set_title(f"{env_id}: certified set (dark) in the safe set (light)" + (f"\nslice at {others}" if others
+                                                                                else ""), fontsize=9)
+    axis.legend(loc="upper right", fontsize=8)
+    figure.tight_layout()
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png")
+    plt.close(figure)
+    return buffer.getvalue()
