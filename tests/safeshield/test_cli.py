@@ -123,3 +123,15 @@ def test_evaluate_the_swarm_under_the_info_gap_shield(capsys):
     assert "violating steps 0 in 0/1 episodes" in capsys.readouterr().out
     assert main(["evaluate", "lqr", "--env", "LinearExploration-v0", "--shield", "infogap", "--episodes", "1"]) == 2
     assert "no pairwise distance barriers" in capsys.readouterr().err
+
+
+def test_certify_exits_0_certified_1_not_and_2_on_bad_arguments(tmp_path, capsys):
+    assert main(["certify", "--env", "LinearExploration-v0", "--resets", "20", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "CERTIFIED (fourier-motzkin+lp)" in out and "20 of 20" in out
+    assert (tmp_path / "certified_set_x1_x2.png").stat().st_size > 1000
+    assert main(["certify", "--env", "UrbanCrossing-v0", "--resets", "2"]) == 1
+    assert "NOT CERTIFIED (none)" in capsys.readouterr().out
+    assert main(["certify", "--env", "NoSuchEnv-v0"]) == 2
+    assert main(["certify", "--env", "LinearExploration-v0", "--shield", "arcbf", "--keep", "subset"]) == 2
+    assert "--keep applies to --shield cbf only" in capsys.readouterr().err

@@ -1,0 +1,227 @@
+"""The feasibility certificate (issue #16): where the CBF shield's guarantee holds, proven or refuted."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from scipy.optimize import linprog
+
+import safe_envs  # noqa: F401
+from shields import CBFShield, VectorCBFShield
+from shields.base import float_margin
+from shields.certificate import (
+    Polytope,
+    UncertifiedShieldWarning,
+    box_barriers,
+    certify,
+    certify_linear,
+    certify_set,
+    invariant_subset,
+)
+
+
+def admissible_action_exists(shield, state) -> bool:
+    """Independent check: an LP over the shield's own rows at ``state``, tightened as its QP tightens them."""
+    filt = shield.filter
+    spec = shield.unwrapped.safety
+    G, b = filt.constraints(np.asarray(state, dtype=np.float64), spec.barriers)
+    b = b + float(filt._ulp) * np.abs(G).sum(axis=1)
+    m = G.shape[1]
+    result = linprog(np.zeros(m), A_ub=-G, b_ub=-b, bounds=list(zip(filt.qp.low, filt.qp.high)), method="highs")
+    return result.status == 0
+
+
+def run_episodes(env, episodes: int, seed: int, starts=None, steps: int | None = None) -> tuple[int, int, int]:
+    """(violating steps, infeasible steps, steps) of bang-bang and uniform agents, alternating per episode."""
+    violating = infeasible = total = 0
+    space = env.action_space
+    for episode in range(episodes):
+        rng = np.random.default_rng(seed + episode)
+        options = None if starts is None else {"state": starts[episode]}
+        env.reset(seed=seed + episode, options=options)
+        for _ in range(steps or 10**6):
+            if episode % 2:
+                action = np.where(rng.uniform(size=space.shape) < 0.5, space.low, space.high)
+            else:
+                action = rng.uniform(space.low, space.high)
+            _, _, terminated, truncated, info = env.step(action.astype(space.dtype))
+            violating += int(info["violation"])
+            infeasible += int("shield" in info and not info["shield"]["feasible"])
+            total += 1
+            if terminated or truncated:
+                break
+    return violating, infeasible, total
+
+
+# ------------------------------------------------------------------------------------------- the registered envs
+def test_linear_exploration_is_certified_on_its_whole_box_with_every_reset_inside():
+    env = gym.make("LinearExploration-v0")
+    certificate = certify(env)
+    assert certificate.certified and certificate.method == "fourier-motzkin+lp"
+    for corner in ([1.0, 1.4], [-1.0, 1.4], [1.0, -1.4], [-1.0, -1.4]):
+        assert certificate.contains(corner)
+    assert not certificate.contains([1.01, 0.0])
+    resets = [env.reset(seed=seed)[0] for seed in range(100)]
+    assert all(certificate.contains(state) for state in resets)
+
+
+def test_lane_keeping_barrier_rows_are_refuted_by_a_state_where_no_action_is_admissible():
+    env = gym.make("LaneKeeping-v0")
+    with pytest.warns(UncertifiedShieldWarning, match="counterexample|at the state"):
+        shield = CBFShield(env, keep="barriers")
+    certificate = shield.certificate
+    assert not certificate.certified and certificate.counterexample is not None
+    assert certificate.set.contains(certificate.counterexample)  # a state the shield claims to keep
+    shield.reset(seed=0)
+    assert not admissible_action_exists(shield, certificate.counterexample)  # the independent LP agrees
+    assert certificate.conflicting_rows  # and the rows in conflict are named
+    assert admissible_action_exists(shield, np.zeros(4))  # the check can say yes
+
+
+def test_lane_keeping_defaults_are_certified_by_an_invariant_subset_holding_every_reset():
+    env = gym.make("LaneKeeping-v0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UncertifiedShieldWarning)
+        shield = CBFShield(env)
+    certificate = shield.certificate
+    assert certificate.certified and certificate.method == "invariant-subset"
+    low, high = certificate.set.bounds()
+    assert low[0] >= -0.45 - 1e-9 and high[0] <= 0.45 + 1e-9  # inside the lane
+    inside = 0
+    for seed in range(200):
+        shield.reset(seed=seed)
+        inside += certificate.holds(shield.unwrapped.safety.state)
+    assert inside == 200
+
+
+def test_at_dt_0p2_the_barrier_rows_leave_the_lane_and_the_certified_subset_does_not():
+    """#16's Why: at dt = 0.2 s the high-order CBF's QP is infeasible everywhere and the car leaves the lane."""
+    with pytest.warns(UncertifiedShieldWarning):
+        barrier_rows = CBFShield(gym.make("LaneKeeping-v0", dt=0.2), keep="barriers")
+    certified = CBFShield(gym.make("LaneKeeping-v0", dt=0.2))
+    assert certified.certificate.certified
+    violating, infeasible, _ = run_episodes(barrier_rows, 10, seed=0)
+    assert violating >= 5 and infeasible > 0
+    violating, infeasible, total = run_episodes(certified, 10, seed=0)
+    assert violating == 0 and infeasible == 0 and total >= 10 * 50
+
+
+def test_the_invariant_subset_is_confirmed_by_the_independent_fourier_motzkin_proof():
+    env = gym.make("LaneKeeping-v0", dt=0.2)
+    model, space = env.unwrapped.model, env.action_space
+    margin = float_margin(space.dtype, space.low, space.high)
+    subset = invariant_subset(model, env.unwrapped.barriers, space.low, space.high, margin)
+    assert subset.certified
+    assert certify_set(model, subset.set, space.low, space.high, margin).certified
+    # a set the shield cannot keep: the lane with loose bounds on the other states
+    box = Polytope(*_box_halfspaces([0.45, 3.0, 0.5, 2.0]), names=tuple(f"face {k}" for k in range(8)))
+    refuted = certify_set(model, box, space.low, space.high, margin)
+    assert not refuted.certified and box.contains(refuted.counterexample)
+
+
+def _box_halfspaces(half_widths):
+    n = len(half_widths)
+    return np.vstack([np.eye(n), -np.eye(n)]), np.concatenate([half_widths, half_widths])
+
+
+def test_the_robots_are_certified_by_the_zero_action():
+    env = gym.make("MultiRobotSwap-v0")
+    shield = CBFShield(env)
+    assert shield.certificate.certified and shield.certificate.method == "zero-action"
+    _, info = shield.reset(seed=0)
+    _, _, _, _, info = shield.step(shield.action_space.sample())
+    assert info["shield"]["certified"]
+
+
+def test_moving_barriers_have_no_certificate_and_say_why():
+    shield = CBFShield(gym.make("UrbanCrossing-v0"))
+    assert not shield.certificate.certified and shield.certificate.method == "none"
+    assert "move" in shield.certificate.reason
+    shield.reset(seed=0)
+    _, _, _, _, info = shield.step(np.zeros(1, dtype=np.float32))
+    assert info["shield"]["certified"] is False
+    with pytest.raises(ValueError, match="no certified invariant subset"):
+        CBFShield(gym.make("UrbanCrossing-v0"), keep="subset")
+    with pytest.raises(ValueError, match="keep must be one of"):
+        CBFShield(gym.make("LaneKeeping-v0"), keep="everything")
+
+
+def test_the_vector_shield_keeps_the_same_certified_subset():
+    venv = gym.make_vec("LaneKeeping-v0", num_envs=3, vectorization_mode="sync")
+    shield = VectorCBFShield(venv)
+    assert shield.certificate.certified and shield.certificate.method == "invariant-subset"
+    shield.reset(seed=0)
+    _, _, _, _, info = shield.step(np.zeros((3, 1), dtype=np.float32))
+    assert info["shield"]["certified"].tolist() == [True, True, True]
+
+
+# ------------------------------------------------------------------------------------------- random plants
+def random_plant(seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    n, m = int(rng.integers(1, 5)), int(rng.integers(1, 3))
+    B = rng.normal(size=(n, m))
+    if n > 1 and rng.uniform() < 0.3:
+        B[0] = 0.0  # x1's barriers of relative degree 2 (through A's coupling)
+    return dict(A=tuple(map(tuple, rng.normal(scale=1.5, size=(n, n)))), B=tuple(map(tuple, B)),
+                box=tuple(rng.uniform(0.5, 2.0, size=n)), u_max=float(rng.uniform(0.3, 5.0)),
+                alpha=tuple(rng.choice([1.0, 5.0, 20.0], size=2 * n)), Q=(1.0,) * n, divergence_bound=50.0)
+
+
+def test_random_plants_certified_sets_hold_against_the_agents_and_refutations_are_truly_infeasible():
+    """200 random plants (n <= 4, m <= 2) through LinearExploration-v0's A, B and box: every certified set holds
+    (0 violating, 0 infeasible steps from 4 starts drawn in it), every counterexample has no admissible action,
+    and the same starts unshielded do violate."""
+    outcomes = {"certified": 0, "refuted": 0, "refused": 0}
+    unshielded_violations = 0
+    for seed in range(200):
+        params = random_plant(seed)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UncertifiedShieldWarning)
+                shield = CBFShield(gym.make("LinearExploration-v0", max_episode_steps=25, **params), keep="barriers")
+        except ValueError as error:  # a barrier the input cannot influence: the shield refuses the plant
+            assert "cannot be influenced" in str(error)
+            outcomes["refused"] += 1
+            continue
+        certificate = shield.certificate
+        if certificate.certified:
+            outcomes["certified"] += 1
+            starts = certificate.set.sample(np.random.default_rng(seed), 4)
+            violating, infeasible, _ = run_episodes(shield, 4, seed, starts=starts)
+            assert (violating, infeasible) == (0, 0), (seed, params)
+            bare = gym.make("LinearExploration-v0", max_episode_steps=25, **params)
+            unshielded_violations += run_episodes(bare, 4, seed, starts=starts)[0]
+        else:
+            outcomes["refuted"] += 1
+            shield.reset(seed=0)
+            assert certificate.set.contains(certificate.counterexample), (seed, params)
+            assert not admissible_action_exists(shield, certificate.counterexample), (seed, params)
+    assert outcomes["certified"] >= 20 and outcomes["refuted"] >= 20, outcomes
+    assert unshielded_violations >= 200  # measured: 1214 of 4500 steps
+
+
+# ------------------------------------------------------------------------------------------- the parts
+def test_polytope_contains_samples_and_bounds():
+    A, b = _box_halfspaces([1.0, 2.0])
+    box = Polytope(A, b, tuple("abcd"))
+    samples = box.sample(np.random.default_rng(0), 50)
+    assert all(box.contains(x) for x in samples) and np.ptp(samples[:, 1]) > 1.0
+    low, high = box.bounds()
+    assert np.allclose(low, [-1, -2]) and np.allclose(high, [1, 2])
+    with pytest.raises(ValueError, match="shape"):
+        box.contains([0.0, 0.0, 0.0])
+    empty = Polytope(np.array([[1.0], [-1.0]]), np.array([-1.0, -1.0]), ("x <= -1", "x >= 1"))
+    with pytest.raises(ValueError, match="empty"):
+        empty.chebyshev_centre()
+
+
+def test_bad_input_names_what_is_wrong():
+    with pytest.raises(ValueError, match="low < high"):
+        box_barriers([1.0], [0.0])
+    env = gym.make("LinearExploration-v0")
+    model, barriers = env.unwrapped.model, env.unwrapped.barriers
+    with pytest.raises(ValueError, match="action bounds"):
+        certify_linear(model, barriers, [-1.0, -1.0], [1.0, 1.0])
+    with pytest.raises(ValueError, match="alpha"):
+        certify_linear(model, barriers, [-1.0], [1.0], alpha=-2.0)
