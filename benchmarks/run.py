@@ -83,6 +83,33 @@ def stepper(env, actions):
     return step
 
 
+def bench_certify(rows, repeats):
+    """The certificate's cost at construction (its cache cleared before each call) against one HiGHS LP of the
+    lane's size (4 variables, 8 rows)."""
+    from scipy.optimize import linprog
+
+    import shields.certificate as certificate
+
+    rng = np.random.default_rng(0)
+    A, b, c = rng.normal(size=(8, 4)), np.ones(8), rng.normal(size=4)
+
+    def one_lp():
+        linprog(c, A_ub=A, b_ub=b, bounds=[(None, None)] * 4, method="highs")
+
+    cases = (("LinearExploration-v0", {}), ("LaneKeeping-v0", {}), ("LaneKeeping-v0", {"dt": 0.2}))
+    for env_id, kwargs in cases:
+        env = gym.make(env_id, **kwargs)
+
+        def certify(env=env):
+            certificate._CACHE.clear()
+            certificate.certify(env)
+
+        result = compare_timings(certify, one_lp, repeats, 1)
+        label = env_id + "".join(f" {k}={v}" for k, v in kwargs.items())
+        rows.append(Row("10 certificate", label, f"certify ({certificate.certify(env).method})", "one HiGHS LP",
+                        *result, repeats))
+
+
 def bench_step_overhead(rows, repeats, inner):
     for env_id, kwargs in ENVS:
         space = gym.make(env_id, **kwargs).action_space
@@ -91,6 +118,7 @@ def bench_step_overhead(rows, repeats, inner):
         bare = stepper(gym.make(env_id, **kwargs), actions)
         subjects = {
             "cbf (auto)": CBFShield(gym.make(env_id, **kwargs)),
+            "cbf (keep=barriers)": CBFShield(gym.make(env_id, **kwargs), keep="barriers"),
             "cbf (osqp)": CBFShield(gym.make(env_id, **kwargs), solver="osqp"),
             "barrier-cost": BarrierCost(gym.make(env_id, **kwargs)),
         }
@@ -366,12 +394,13 @@ def main(argv=None) -> list:
     parser.add_argument("--quick", action="store_true", help="fewer repeats and sizes (about a minute)")
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results.csv")
     parser.add_argument("--only", default="",
-                        help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap,highway "
-                             "(the default), and stress (the battery at 60 episodes per agent, about 20 minutes)")
+                        help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap,highway,"
+                             "certify (the default), and stress (the battery at 60 episodes per agent, about 30 "
+                             "minutes)")
     args = parser.parse_args(argv)
     repeats, inner = (7, 200) if args.quick else (21, 500)
     only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched", "infogap",
-                                                       "highway"}
+                                                       "highway", "certify"}
     rows: list = []
     if "step" in only:
         bench_step_overhead(rows, repeats, inner)
@@ -389,6 +418,8 @@ def main(argv=None) -> list:
         bench_infogap_scaling(rows, repeats, inner // 5, (5, 20) if args.quick else (5, 10, 20, 50))
     if "highway" in only:
         bench_highway_counts(rows, 5 if args.quick else 20)
+    if "certify" in only:
+        bench_certify(rows, 3 if args.quick else 7)
     if "stress" in only:
         bench_stress_counts(rows, 5 if args.quick else 60)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "

@@ -7,9 +7,9 @@ from benchmarks.run import main
 
 def test_benchmark_command_writes_a_row_per_measurement(tmp_path):
     out = tmp_path / "results.csv"
-    rows = main(["--quick", "--only", "qp,batched", "--out", str(out)])
+    rows = main(["--quick", "--only", "qp,batched,certify", "--out", str(out)])
     with open(out, newline="") as handle:
         written = list(csv.DictReader(handle))
     assert len(written) == len(rows) > 0
-    assert {row["section"] for row in written} >= {"2 QP", "6 batched shield"}
+    assert {row["section"] for row in written} >= {"2 QP", "6 batched shield", "10 certificate"}
     assert all(float(row["ratio"]) > 0 for row in written)
