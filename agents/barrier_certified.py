@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gymnasium as gym
 import numpy as np
 
 from agents.lqr import LQR
@@ -48,11 +49,22 @@ class CrossingRun:
         return float(np.min(self.headways[np.isfinite(self.headways)]))
 
 
+def _shield_in(env) -> LZCBFShield | None:
+    """The L-ZCBF shield somewhere in ``env``'s wrapper stack, if any."""
+    layer = env
+    while isinstance(layer, gym.Wrapper):
+        if isinstance(layer, LZCBFShield):
+            return layer
+        layer = layer.env
+    return None
+
+
 class BarrierCertifiedController:
     """Algorithm 3: LQR nominal, L-ZCBF guardian (see module docstring).
 
     Args:
-        env: ``UrbanCrossing-v0`` or any env :class:`shields.LZCBFShield` accepts (wrapped unless it already is).
+        env: ``UrbanCrossing-v0`` or any env :class:`shields.LZCBFShield` accepts (wrapped unless a layer of it
+            already is one).
         W0: initial identifier weights (default Table 4.1's).
         shield: ``False`` runs the LQR alone (Fig. 4.5b).
         shield_kwargs: more keyword arguments for the shield.
@@ -61,8 +73,9 @@ class BarrierCertifiedController:
     def __init__(self, env, W0=None, shield: bool = True, shield_kwargs: dict | None = None):
         self.lqr = LQR.from_env(env)
         self.shielded = bool(shield)
-        if shield and not isinstance(env, LZCBFShield):
-            env = LZCBFShield(env, W0=TABLE_4_1_WEIGHTS if W0 is None else W0, **(shield_kwargs or {}))
+        self.shield = _shield_in(env)
+        if shield and self.shield is None:
+            env = self.shield = LZCBFShield(env, W0=TABLE_4_1_WEIGHTS if W0 is None else W0, **(shield_kwargs or {}))
         self.env = env
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
@@ -93,4 +106,4 @@ class BarrierCertifiedController:
         return CrossingRun(t=np.array(t), ego=np.array(ego), agents=np.array(others), headways=np.array(headways),
                            weights={k: np.array(v) for k, v in weights.items()},
                            set_errors={k: np.array(v) for k, v in errors.items()}, crashed=crashed,
-                           infeasible_steps=self.env.infeasible_steps if isinstance(self.env, LZCBFShield) else 0)
+                           infeasible_steps=self.shield.infeasible_steps if self.shield is not None else 0)

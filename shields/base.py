@@ -233,10 +233,14 @@ class ShieldWrapper(gym.Wrapper):
     the agent's action into it and the certified action back; ``info["shield"]``'s actions are in model units.
 
     Raises:
-        TypeError: when no layer of ``env`` has ``.safety``, the action space is not a ``Box``, or an action
-            wrapper below the shield is not affine.
+        TypeError: when no layer of ``env`` has ``.safety``, the action space is not a ``Box``, an action
+            wrapper below the shield is not affine, or another shield lies below it.
         ValueError: on a NaN, inf or wrong-shaped action (naming the shield and showing the action).
     """
+
+    replaces_actions = True
+    """A shield below another would replace the action the outer one certified: shields refuse that
+    (:func:`shields.transforms.find_action_transform`)."""
 
     def __init__(self, env: gym.Env, filter: ActionFilter, intervention_penalty: float = 0.0,
                  certificate: Certificate | None = None):

@@ -124,7 +124,8 @@ def find_action_transform(env: gym.Env, name: str) -> ActionTransform:
     """Compose the action wrappers between ``env`` (the shield's env) and ``env.unwrapped``.
 
     Raises:
-        TypeError: for an action wrapper that is not known to be affine, naming it and where the shield goes.
+        TypeError: for an action wrapper that is not known to be affine, naming it and where the shield goes, and
+            for another shield (a wrapper whose class sets ``replaces_actions``) below this one.
     """
     outer_space: Any = env.action_space
     base_space: Any = env.unwrapped.action_space
@@ -133,6 +134,11 @@ def find_action_transform(env: gym.Env, name: str) -> ActionTransform:
     scale, offset = np.ones(size), np.zeros(size)
     layer: Any = env
     while isinstance(layer, gym.Wrapper):
+        if getattr(type(layer), "replaces_actions", False):
+            raise TypeError(
+                f"{name}: {type(layer).__name__} below this shield replaces the action this shield certifies, so "
+                f"the certified action would not be the executed one. Use one shield (each shield's rows already "
+                f"cover its barriers), or put the other shield outside")
         if isinstance(layer, gym.ActionWrapper):
             mapping = _layer_map(layer)
             if mapping is None:

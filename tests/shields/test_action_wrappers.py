@@ -89,3 +89,14 @@ def test_sb3_trains_on_a_rescaled_env_under_each_shield_without_a_violation(env_
     env = shield(rescaled(env_id, **kwargs))
     PPO("MlpPolicy", env, n_steps=128, batch_size=64, n_epochs=1, seed=0, device="cpu").learn(256, callback=Count())
     assert Count.violations == 0
+
+
+def test_a_shield_below_another_shield_is_refused():
+    """The outer shield would certify an action the inner one then replaces: refused at construction."""
+    from shields import LZCBFShield
+
+    inner = CBFShield(gym.make("UrbanCrossing-v0"))
+    with pytest.raises(TypeError, match="CBFShield below this shield replaces the action"):
+        LZCBFShield(inner)
+    with pytest.raises(TypeError, match="replaces the action"):
+        CBFShield(gym.wrappers.TimeLimit(CBFShield(gym.make("LinearExploration-v0")), 10))
