@@ -58,6 +58,7 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import SafetySpec, read_contract
 from safe_envs.validation import require_positive
 from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
+from shields.certificate import no_certificate
 from shields.gains import barrier_gain, validate_alpha
 from shields.identifier import ExperienceReplayIdentifier
 from shields.qp import DAQP_PRIMAL_TOL, ROUNDING_MARGIN
@@ -442,7 +443,9 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         static = read_contract(env, "barriers", name, required=False)
         if static is not None:  # else the first step checks them
             filter.check_barriers(static)
-        ShieldWrapper.__init__(self, env, filter, intervention_penalty)
+        ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=no_certificate(
+            "the plant is unknown: the rows are robust to the identifier's error bound, which shrinks as it learns; "
+            "certifying the QP over the prior's whole set of models is not implemented"))
 
     @property
     def learn(self) -> bool:

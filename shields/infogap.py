@@ -55,6 +55,7 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import SafetySpec, read_contract
 from safe_envs.validation import is_positive, require_positive
 from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
+from shields.certificate import no_certificate
 from shields.qp import ROUNDING_MARGIN, ProjectionQP
 
 __all__ = ["ALLOCATIONS", "InfoGapCBFShield", "InfoGapFilter", "share", "steady_dip"]
@@ -331,4 +332,6 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
                                space.low, space.high, alpha=alpha, allocation=allocation,
                                sensing_radius=sensing_radius, error_bounds=error_bounds,
                                slack_weight=slack_weight, backup_action=backup_action, action_dtype=space.dtype)
-        ShieldWrapper.__init__(self, env, filter, intervention_penalty)
+        ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=no_certificate(
+            "each robot's rows are built on its measured distances; the zero action satisfies them only where "
+            "every measured distance is safe, which measurement errors make less than the whole safe set"))

@@ -67,6 +67,7 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import LinearModel, SafetySpec, read_contract
 from safe_envs.validation import is_positive, require_positive
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
+from shields.certificate import no_certificate
 from shields.qp import ProjectionQP
 from shields.replay import best_swap, exact_step, filter_weights
 from shields.transforms import ActionTransform
@@ -443,7 +444,9 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
                              a=a, learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
                              replay=replay, stack_size=stack_size, slack_weight=slack_weight,
                              backup_action=backup_action, action_dtype=space.dtype)
-        ShieldWrapper.__init__(self, env, filter, intervention_penalty)
+        ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=no_certificate(
+            "the other agents' motion is learned online and no bound on it is assumed, so no state set can be "
+            "proven holdable in advance"))
 
     @property
     def identifiers(self) -> dict:

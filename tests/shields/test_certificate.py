@@ -225,3 +225,25 @@ def test_bad_input_names_what_is_wrong():
         certify_linear(model, barriers, [-1.0, -1.0], [1.0, 1.0])
     with pytest.raises(ValueError, match="alpha"):
         certify_linear(model, barriers, [-1.0], [1.0], alpha=-2.0)
+
+
+def test_every_shield_without_a_certificate_says_why():
+    from shields import ARCBFShield, InfoGapCBFShield, LZCBFShield
+
+    for shield, env_id, word in ((ARCBFShield, "LinearExploration-v0", "unknown"),
+                                 (LZCBFShield, "UrbanCrossing-v0", "learned"),
+                                 (InfoGapCBFShield, "MultiRobotSwap-v0", "measured")):
+        certificate = shield(gym.make(env_id)).certificate
+        assert certificate.method == "none" and not certificate.certified and word in certificate.reason
+
+
+def test_certified_gains_reports_the_gains_that_certify_the_whole_box():
+    """LinearExploration's box at a tenth of Table 3.1's gains is still certified; lane keeping's barrier rows
+    are refuted at every scale (unbounded states), which is why its shield keeps the subset."""
+    from shields.certificate import certified_gains
+
+    box = certified_gains(gym.make("LinearExploration-v0"), scales=(0.1, 1.0))
+    assert [(scale, c.certified) for scale, c in box] == [(0.1, True), (1.0, True)]
+    assert box[0][1].gains == pytest.approx((4.0, 4.0, 1.0, 1.0))
+    lane = certified_gains(gym.make("LaneKeeping-v0"), scales=(0.25, 1.0, 4.0))
+    assert not any(c.certified for _, c in lane)
