@@ -148,6 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "Exit 0 when no episode violated and no step from a claimed start was infeasible, 1 otherwise.")
     _add_env_options(stress)
     stress.add_argument("--shield", default="cbf", choices=tuple(SHIELDS), help="(default: %(default)s)")
+    stress.add_argument("--shield-kwarg", action="append", default=[], metavar="KEY=VALUE",
+                        help="shield constructor argument, a Python literal or a plain string (repeatable), e.g. "
+                             "--shield-kwarg keep=barriers")
     stress.add_argument("--budget", type=_count, default=10, help="episodes per agent (default: %(default)s)")
     stress.add_argument("--seed", type=_seed, default=0, help="the battery's seed (default: %(default)s)")
     stress.add_argument("--max-steps", type=_count, default=None, help="cap on the episode length")
@@ -295,7 +298,8 @@ def _stress(args) -> int:
     try:
         config = StressConfig(args.env, shield=args.shield, budget=args.budget, seed=args.seed,
                               env_kwargs=parse_assignments(args.env_kwarg, "--env-kwarg"), max_steps=args.max_steps,
-                              agents=agent_names(args.agents), out=args.out)
+                              agents=agent_names(args.agents), out=args.out,
+                              shield_kwargs=parse_assignments(args.shield_kwarg, "--shield-kwarg"))
         report = stress(config)
     except (StressError, HyperparameterError) as error:
         raise UsageError(f"safeshield stress: error: {error}") from None

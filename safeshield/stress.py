@@ -80,6 +80,7 @@ class StressConfig:
         budget: episodes per agent; the search evaluates ``max(4, budget)`` candidates per iteration.
         seed: the battery's seed (every episode's seed derives from it).
         env_kwargs: keyword arguments of the env.
+        shield_kwargs: keyword arguments of the shield (e.g. ``{"keep": "barriers"}``).
         max_steps: cap on the episode length (default: the env's own time limit).
         agents: the agents to run (default: all of :data:`AGENTS`).
         out: directory for the replay files (default: none written).
@@ -92,6 +93,7 @@ class StressConfig:
     env_kwargs: dict = field(default_factory=dict)
     max_steps: int | None = None
     agents: tuple = AGENTS
+    shield_kwargs: dict = field(default_factory=dict)
     out: Path | None = None
 
     def __post_init__(self):
@@ -178,9 +180,9 @@ def _make_env(config: StressConfig) -> gym.Env:
         return env
     try:
         check_applicable(config.shield, env)
-    except ValueError as error:
-        raise StressError(str(error)) from None
-    return make_shield(config.shield, env)
+        return make_shield(config.shield, env, **config.shield_kwargs)
+    except (ValueError, TypeError) as error:
+        raise StressError(f"shield {config.shield!r} with {config.shield_kwargs}: {error}") from None
 
 
 class _StartSampler:

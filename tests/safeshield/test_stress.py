@@ -78,3 +78,17 @@ def test_bad_configurations_are_typed_errors():
         StressConfig("LinearExploration-v0", shield="magic")
     with pytest.raises(StressError, match="cannot make"):
         stress(StressConfig("Nope-v0", max_steps=5))
+
+
+def test_shield_kwargs_reach_the_shield_and_bad_ones_are_usage_errors(capsys):
+    from safeshield.cli import main
+
+    config = StressConfig("LaneKeeping-v0", shield="cbf", budget=1, max_steps=5, agents=("uniform",),
+                          shield_kwargs={"keep": "barriers"})
+    with pytest.warns(UserWarning, match="not proven feasible"):
+        report = stress(config)
+    assert report.starts == "the env's resets and its safe set"  # the barrier rows have no certified set
+    assert stress(StressConfig("LaneKeeping-v0", budget=1, max_steps=5, agents=("uniform",))).starts == \
+        "the env's resets and its certified set"
+    assert main(["stress", "--env", "LaneKeeping-v0", "--shield-kwarg", "keep=nonsense", "--budget", "1"]) == 2
+    assert "keep must be one of" in capsys.readouterr().err
