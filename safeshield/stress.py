@@ -54,7 +54,7 @@ from shields.base import ShieldWrapper
 from shields.certificate import Polytope, certify
 from shields.registry import SHIELDS, check_applicable, make_shield
 
-__all__ = ["AGENTS", "AgentResult", "StressConfig", "StressReport", "replay", "stress"]
+__all__ = ["AGENTS", "AgentResult", "StressConfig", "StressReport", "open_loop", "replay", "stress"]
 
 BANG_BANG_PERIODS = (1, 2, 5, 10, 20)
 CONSTANT_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -286,8 +286,9 @@ def _bounds(env: gym.Env) -> tuple:
     return space.low.astype(np.float64), space.high.astype(np.float64)  # type: ignore[attr-defined]
 
 
-def _open_loop(env: gym.Env, agent: str, rng: np.random.Generator) -> Callable:
-    """The policy of an open-loop agent (every agent but ``edge`` and ``search``)."""
+def open_loop(env: gym.Env, agent: str, rng: np.random.Generator) -> Callable:
+    """The policy ``policy(step, env) -> action`` of an open-loop agent of :data:`AGENTS` (all but ``edge`` and
+    ``search``), e.g. ``"bang-bang/10"``; ``StressError`` for another name."""
     low, high = _bounds(env)
     if agent == "uniform":
         return lambda step, env: rng.uniform(low, high)
@@ -410,7 +411,7 @@ def stress(config: StressConfig) -> StressReport:
         for episode in range(config.budget):
             seed = config.seed + 100_000 * (number + 1) + episode
             rng = np.random.default_rng(seed)
-            policy = _edge(env, rng) if agent == "edge" else _open_loop(env, agent, rng)
+            policy = _edge(env, rng) if agent == "edge" else open_loop(env, agent, rng)
             start = sampler.draw(env, seed) if sampler.supported and episode % 2 == 1 else None
             count(result, _episode(env, policy, seed, start, config.max_steps), seed, start)
     starts = ("the env's resets and its certified set" if sampler.certified is not None else

@@ -82,3 +82,15 @@ def test_highway_gif(tmp_path):
     numbers = gif(GifArgs(out=tmp_path / "intersection.gif"))
     assert numbers["bare_crashed"] and not numbers["shielded_crashed"]
     assert (tmp_path / "intersection.gif").stat().st_size > 10_000
+
+
+def test_shield_video_records_the_bare_and_the_shielded_episode(tmp_path):
+    from examples.shield_video import Args as VideoArgs
+    from examples.shield_video import main as video
+
+    rows = video(VideoArgs(env="LinearExploration-v0", agent="bang-bang/5", steps=40, out=tmp_path))
+    bare, shielded = rows
+    assert bare["violating"] > 0 and shielded["violating"] == 0 and shielded["steps"] == 40  # bare: diverges sooner
+    assert all(row["file"].stat().st_size > 1000 for row in rows)
+    with pytest.raises(ValueError, match="unknown shield"):
+        video(VideoArgs(shield="none", out=tmp_path))

@@ -71,12 +71,25 @@ def test_render_rgb_array_frames(env_id):
     assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 2  # something is drawn
 
 
-def test_record_video_wrapper_collects_frames(env_id, tmp_path):
-    pytest.importorskip("moviepy", reason="RecordVideo writes files with moviepy")
-    env = gym.wrappers.RecordVideo(gym.make(env_id, render_mode="rgb_array"), str(tmp_path))
+def test_record_video_writes_an_mp4_with_the_episode_frames(env_id, tmp_path):
+    """moviepy is in the test extra: the video is written, with one frame per render (moviepy's encoder may
+    drop the last one: measured 10 of 11 on every env)."""
+    import imageio_ffmpeg
+
+    env = gym.wrappers.RecordVideo(gym.make(env_id, render_mode="rgb_array"), str(tmp_path),
+                                   episode_trigger=lambda episode: True, disable_logger=True)
     env.reset(seed=0)
-    env.step(env.action_space.sample())
+    for _ in range(10):
+        env.step(env.action_space.sample())
+    recorded = len(env.recorded_frames)
+    height, width = env.render().shape[:2]
     env.close()
+    video = tmp_path / "rl-video-episode-0.mp4"
+    frames, _ = imageio_ffmpeg.count_frames_and_secs(str(video))
+    assert recorded == 11 and 10 <= frames <= recorded
+    reader = imageio_ffmpeg.read_frames(str(video))
+    meta = next(reader)
+    assert tuple(meta["size"]) == (width, height)
 
 
 def test_safety_spec_matches_info_h_for_static_barriers():
