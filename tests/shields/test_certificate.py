@@ -201,6 +201,29 @@ def test_random_plants_certified_sets_hold_against_the_agents_and_refutations_ar
     assert unshielded_violations >= 200  # measured: 1214 of 4500 steps
 
 
+def test_random_plants_whose_barrier_rows_are_refuted_get_a_certified_subset_that_holds():
+    """The default shield (keep="auto") on the first 20 refuted plants with n <= 3: each gets a certified invariant
+    subset, and from 4 starts drawn in it the agents make 0 violating and 0 infeasible steps (measured on 60 such
+    plants too: 0 and 0); the same starts unshielded violate."""
+    found, unshielded_violations = 0, 0
+    for seed in range(400):
+        params = random_plant(seed)
+        if len(params["A"]) > 3:
+            continue
+        shield = CBFShield(gym.make("LinearExploration-v0", max_episode_steps=25, **params))
+        if shield.certificate.method != "invariant-subset":
+            continue
+        found += 1
+        assert shield.certificate.certified, (seed, shield.certificate.reason)
+        starts = shield.certificate.set.sample(np.random.default_rng(seed), 4)
+        assert run_episodes(shield, 4, seed, starts=starts)[:2] == (0, 0), (seed, params)
+        bare = gym.make("LinearExploration-v0", max_episode_steps=25, **params)
+        unshielded_violations += run_episodes(bare, 4, seed, starts=starts)[0]
+        if found == 20:
+            break
+    assert found == 20 and unshielded_violations > 0
+
+
 # ------------------------------------------------------------------------------------------- the parts
 def test_polytope_contains_samples_and_bounds():
     A, b = _box_halfspaces([1.0, 2.0])
