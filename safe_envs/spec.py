@@ -19,6 +19,7 @@ attribute                   protocol                   what it is
 ``measurement_error_bounds``  :class:`MeasuresAgents`  each agent's known measurement error bound (m)
 ``cost``                    :class:`HasCost`           the quadratic running cost the reward integrates
 ``forecasts_barriers``      :class:`ForecastsBarriers` ``False`` when moving barriers carry no ``d_next``
+``barrier_motion``          :class:`HasBarrierMotion`  how fast each moving barrier's offset may change
 ==========================  =========================  ========================================================
 
 The action bounds are the env's ``action_space`` (a ``gymnasium.spaces.Box``).
@@ -59,11 +60,13 @@ import scipy.linalg
 
 __all__ = [
     "AffineBarrier",
+    "BarrierMotion",
     "CONTRACT",
     "DistanceBarrier",
     "EnvContractError",
     "ForecastsBarriers",
     "ExternalAgent",
+    "HasBarrierMotion",
     "HasCost",
     "HasModel",
     "HasModelPrior",
@@ -180,6 +183,34 @@ class DistanceBarrier:
         grad[list(self.i)] = delta / norm
         grad[list(self.j)] = -delta / norm
         return grad
+
+
+@dataclass(frozen=True, eq=False)
+class BarrierMotion:
+    """What is assumed of a moving affine barrier ``h(x) = c.x + d(t)``: how fast its offset can change.
+
+    A certificate for moving barriers (:mod:`shields.certificate`) holds under this assumption: over any step,
+    ``(d_next - d) / dt`` lies in ``[rate_low, rate_high]`` (units of ``h`` per second; for a headway, the other
+    vehicle's speed, m/s).
+
+    Attributes:
+        name: the barrier's name, as the :class:`SafetySpec` lists it while it applies.
+        c: its gradient ``dh/dx``, shape ``(n,)`` (fixed; only the offset moves).
+        rate_low, rate_high: the assumed bounds on the offset's rate of change.
+        alpha: the class-K gain the env suggests (as :class:`AffineBarrier`'s).
+    """
+
+    name: str
+    c: np.ndarray
+    rate_low: float
+    rate_high: float
+    alpha: float | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "c", _as_vector(f"BarrierMotion {self.name!r} c", self.c))
+        if not (np.isfinite(self.rate_low) and np.isfinite(self.rate_high) and self.rate_low <= self.rate_high):
+            raise ValueError(f"BarrierMotion {self.name!r}: need finite rate_low <= rate_high, got "
+                             f"{self.rate_low!r}, {self.rate_high!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -486,6 +517,14 @@ class ForecastsBarriers(Protocol):
     def forecasts_barriers(self) -> bool: ...
 
 
+class HasBarrierMotion(Protocol):
+    """``barrier_motion``: a :class:`BarrierMotion` for every moving barrier the env can list (readable before
+    ``reset``): the assumption under which a shield's feasibility can be certified for them."""
+
+    @property
+    def barrier_motion(self) -> tuple: ...
+
+
 class HasCost(Protocol):
     """``cost``: the :class:`QuadraticCost` the env's reward integrates."""
 
@@ -503,6 +542,7 @@ CONTRACT: dict = {
     "measurement_error_bounds": (MeasuresAgents, "each agent's measurement error bound, in m"),
     "cost": (HasCost, "the quadratic running cost of the reward, a QuadraticCost"),
     "forecasts_barriers": (ForecastsBarriers, "whether moving barriers carry their next offset d_next"),
+    "barrier_motion": (HasBarrierMotion, "how fast each moving barrier's offset may change, a BarrierMotion each"),
 }
 """The attributes an env may offer a shield or an agent: name -> (protocol, meaning)."""
 

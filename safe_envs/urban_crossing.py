@@ -50,7 +50,7 @@ import numpy as np
 
 from safe_envs.base import QuadraticStepCost, SafeEnv, positive
 from safe_envs.canvas import BLUE, DARK, GREY, ORANGE, RED, WHITE, Canvas
-from safe_envs.spec import AffineBarrier, ExternalAgent, LinearModel, QuadraticCost, SafetySpec
+from safe_envs.spec import AffineBarrier, BarrierMotion, ExternalAgent, LinearModel, QuadraticCost, SafetySpec
 
 __all__ = ["UrbanCrossingParams", "UrbanCrossingEnv", "agent_441_velocity"]
 
@@ -86,6 +86,8 @@ class UrbanCrossingParams:
             unbounded acceleration; with ``|u| <= u_max`` the headway (4.39) then becomes infeasible at
             high closing speed (the CBF asks for a braking of about ``2 * closing speed`` at the boundary),
             so the default is 0.3, measured here to keep the LQR-nominal ego feasible in all scenarios.
+        motion_horizon_s: the time (s) over which ``barrier_motion`` bounds the lead agent's speed (default 40 s,
+            the registered time limit of 400 steps).
     """
 
     scenario: int = 1
@@ -107,12 +109,13 @@ class UrbanCrossingParams:
     y1_offset: float = 2.0
     v1: float = 3.0
     alpha: float = 0.3
+    motion_horizon_s: float = 40.0
 
     def __post_init__(self):
         owner = type(self).__name__
         if self.scenario not in (1, 2, 3):
             raise ValueError(f"{owner}.scenario must be 1, 2 or 3, got {self.scenario!r}")
-        for name in ("Q", "R", "u_max", "lane_width", "v2", "sensing_range", "alpha"):
+        for name in ("Q", "R", "u_max", "lane_width", "v2", "sensing_range", "alpha", "motion_horizon_s"):
             positive(owner, name, getattr(self, name))
         if self.init_noise < 0:
             raise ValueError(f"{owner}.init_noise must be >= 0, got {self.init_noise!r}")
@@ -178,6 +181,21 @@ class UrbanCrossingEnv(SafeEnv):
             y += h * (k1 + 2 * k2 + 2 * k3 + k4) / 6
             t += h
         return float(y)
+
+    @property
+    def barrier_motion(self) -> tuple:
+        """The headways' offsets' rates (m/s): 0 for vehicle 2's crossing point, and the lead agent's speed range
+        over ``motion_horizon_s`` from the start, from its own law stepped as the env steps it (exact there)."""
+        p = self.params
+        y, t, rates = (p.y_agent_0 if p.scenario == 3 else p.y3_0), 0.0, []
+        while t < p.motion_horizon_s:
+            y_next = self._lead_after(t, y, self.dt)
+            rates.append((y_next - y) / self.dt)
+            y, t = y_next, t + self.dt
+        crossing = BarrierMotion("l2 headway (4.39)", HEADWAY_GRADIENT, 0.0, 0.0, alpha=p.alpha)
+        lead = BarrierMotion("l3 headway (4.39)", HEADWAY_GRADIENT, float(min(rates)), float(max(rates)),
+                             alpha=p.alpha)
+        return (crossing, lead) if self.has_vehicle_2 else (lead,)
 
     def _vehicle_2_in_lane(self, x2: float) -> bool:
         return self.has_vehicle_2 and abs(x2) < self.x_min

@@ -18,6 +18,7 @@ import io
 import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -28,7 +29,7 @@ from safeshield.storage import atomic_write_bytes
 from shields.certificate import Certificate, no_certificate
 from shields.registry import check_applicable, make_shield
 
-__all__ = ["CertifyError", "CertifyResult", "certify_env"]
+__all__ = ["CertifyError", "CertifyResult", "certify_env", "motion_assumption"]
 
 GRID = 161
 """Points per axis of a slice's picture."""
@@ -48,6 +49,7 @@ class CertifyResult:
     resets: int
     resets_inside: int
     pictures: list = field(default_factory=list)
+    motion: dict | None = None  # how often the moving barriers' assumption held (envs with barrier_motion)
 
     @property
     def passed(self) -> bool:
@@ -57,6 +59,11 @@ class CertifyResult:
     def summary(self) -> str:
         lines = [f"{self.env_id} under {self.shield}:", self.certificate.summary(),
                  f"resets inside the certified set: {self.resets_inside} of {self.resets}"]
+        if self.motion is not None:
+            m = self.motion
+            lines.append(f"motion assumption, {m['episodes']} uniform-agent episodes ({m['steps']} steps): offsets "
+                         f"outside their rate bounds on {m['rate_violations']} barrier-steps of {m['barrier_steps']}; "
+                         f"{m['appearances_negative']} of {m['appearances']} barriers started to apply at h < 0")
         lines.extend(f"wrote {path}" for path in self.pictures)
         return "\n".join(lines)
 
@@ -81,10 +88,45 @@ def certify_env(env_id: str, shield: str = "cbf", env_kwargs: dict | None = None
         states.append((np.array(spec.state, dtype=np.float64), spec))
     inside = sum(certificate.holds(state, spec) for state, spec in states)
     result = CertifyResult(env_id, shield, certificate, resets, int(inside))
+    motions = read_contract(env, "barrier_motion", "certify", required=False)
+    if motions:
+        result.motion = motion_assumption(shielded, {m.name: m for m in motions}, episodes=10)
     if out is not None and certificate.set is not None and certificate.set.A.shape[0]:
         barriers = read_contract(env, "barriers", "certify", required=False) or ()
         result.pictures = _pictures(certificate, tuple(barriers), np.array([s for s, _ in states]), Path(out), env_id)
     return result
+
+
+def motion_assumption(env: gym.Env, motions: dict, episodes: int = 10, seed: int = 0) -> dict:
+    """How often :class:`~safe_envs.spec.BarrierMotion`'s assumption holds on ``env`` under a uniform agent:
+    barrier-steps whose offset moved outside its rate bounds, and barriers that started to apply at ``h < 0``."""
+    dt = float(read_contract(env, "dt", "certify"))
+    counts = dict(episodes=episodes, steps=0, barrier_steps=0, rate_violations=0, appearances=0,
+                  appearances_negative=0)
+    rng = np.random.default_rng(seed)
+    space = cast(gym.spaces.Box, env.action_space)
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        present: set = set()
+        while True:
+            spec = read_contract(env, "safety", "certify")
+            for barrier in spec.barriers:
+                motion = motions.get(barrier.name)
+                if motion is None:
+                    continue
+                counts["barrier_steps"] += 1
+                rate = (barrier.offset_next - barrier.d) / dt
+                slack = 1e-9 * (1.0 + abs(rate))
+                counts["rate_violations"] += int(not motion.rate_low - slack <= rate <= motion.rate_high + slack)
+                if barrier.name not in present:
+                    counts["appearances"] += 1
+                    counts["appearances_negative"] += int(barrier.value(spec.state) < 0)
+            present = {barrier.name for barrier in spec.barriers}
+            _, _, terminated, truncated, _ = env.step(rng.uniform(space.low, space.high).astype(space.dtype))
+            counts["steps"] += 1
+            if terminated or truncated:
+                break
+    return counts
 
 
 def _pictures(certificate: Certificate, barriers: tuple, resets: np.ndarray, out: Path, env_id: str) -> list[Path]:

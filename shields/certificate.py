@@ -63,6 +63,7 @@ __all__ = [
     "certify",
     "batch_plan",
     "certify_linear",
+    "certify_moving",
     "certify_set",
     "invariant_subset",
     "shield_plan",
@@ -336,6 +337,13 @@ def certify_linear(model: LinearModel, barriers: Sequence[Any], low: Any, high: 
     return certificate
 
 
+ASSUMPTIONS = (
+    "the env steps exactly this LinearModel by zero-order hold",
+    "every disturbance stays within the model's disturbance_bound",
+    "the barriers and the action bounds are the ones certified (static, in the model's units)",
+)
+
+
 def _certify(model: LinearModel, barriers: tuple, low: np.ndarray, high: np.ndarray, gains: tuple,
              margin: float) -> Certificate:
     n = model.state_dim
@@ -354,21 +362,18 @@ def _certify(model: LinearModel, barriers: tuple, low: np.ndarray, high: np.ndar
             set_b.append(chain.psi_d[i] * barrier.d)
             set_names.append(f"psi_{i} of {barrier.name} >= 0")
     kept = Polytope(np.array(set_A).reshape(-1, n), np.array(set_b), tuple(set_names))
-    return _prove(model, np.array(Px).reshape(-1, n), np.array(Pu).reshape(len(q), -1), np.array(q), names, kept,
+    return _prove(model.dt, np.array(Px).reshape(-1, n), np.array(Pu).reshape(len(q), -1), np.array(q), names, kept,
                   low, high, "fourier-motzkin+lp", dict(gains=gains))
 
 
-ASSUMPTIONS = (
-    "the env steps exactly this LinearModel by zero-order hold",
-    "every disturbance stays within the model's disturbance_bound",
-    "the barriers and the action bounds are the ones certified (static, in the model's units)",
-)
 
 
-def _prove(model: LinearModel, Px: np.ndarray, Pu: np.ndarray, q: np.ndarray, names: list, kept: Polytope,
-           low: np.ndarray, high: np.ndarray, method: str, extra: dict) -> Certificate:
-    """Whether the rows ``Pu u + Px x >= q`` and ``low <= u <= high`` have a solution at every state of ``kept``."""
-    n, m = model.state_dim, model.action_dim
+def _prove(dt: float, Px: np.ndarray, Pu: np.ndarray, q: np.ndarray, names: list, kept: Polytope,
+           low: np.ndarray, high: np.ndarray, method: str, extra: dict,
+           assumptions: tuple = ASSUMPTIONS) -> Certificate:
+    """Whether the rows ``Pu u + Px x >= q`` and ``low <= u <= high`` have a solution at every state of ``kept``
+    (``x`` of ``kept``'s dimension, ``u`` of the bounds')."""
+    n, m = kept.dim, len(low)
     units = np.eye(m)
     Pu = np.vstack([Pu.reshape(-1, m), units, -units])
     Px = np.vstack([Px.reshape(-1, n), np.zeros((2 * m, n))])
@@ -379,7 +384,7 @@ def _prove(model: LinearModel, Px: np.ndarray, Pu: np.ndarray, q: np.ndarray, na
         rows = _eliminate(rows, j)
         if j < m - 1:
             rows = _prune(rows, kept, low, high)
-    common: dict[str, Any] = dict(set=kept, assumptions=ASSUMPTIONS, dt=model.dt, **extra)
+    common: dict[str, Any] = dict(set=kept, assumptions=assumptions, dt=dt, **extra)
     if _lp(np.zeros(n), kept.A, kept.b).status != 0:
         return Certificate(False, method, "the set the shield keeps is empty", **common)
     worst: tuple = (0.0, None, -1)
@@ -407,8 +412,8 @@ def _prove(model: LinearModel, Px: np.ndarray, Pu: np.ndarray, q: np.ndarray, na
     conflicting = tuple(names[i] for i in sorted(rows.origin[r]))
     reason = (f"at a state of the set the shield keeps, no action in the bounds satisfies the rows (short by "
               f"{shortfall:.3g})" if math.isfinite(shortfall) else
-              "the set the shield keeps is unbounded and the QP is infeasible far along it; bound those states "
-              "with more barriers (box_barriers)")
+              "the set the shield keeps is unbounded and the QP's shortfall grows without bound along it (the "
+              "counterexample is a state where it is 1); bound those states with more barriers (box_barriers)")
     return Certificate(False, method, reason, counterexample=x, conflicting_rows=conflicting,
                        halfspaces_checked=len(rows.q), **common)
 
@@ -583,7 +588,7 @@ def certify_set(model: LinearModel, polytope: Polytope, low: Any, high: Any, mar
     a, K, q = set_rows(model, polytope.A, polytope.b)
     q = q + margin * np.abs(a).sum(axis=1)
     names = [f"next state in: {name}" for name in polytope.names]
-    return _prove(model, -K, a, q, names, polytope, low, high, method, dict(backup_weight=backup_weight))
+    return _prove(model.dt, -K, a, q, names, polytope, low, high, method, dict(backup_weight=backup_weight))
 
 
 KEEP_MODES = ("auto", "barriers", "subset")
@@ -620,6 +625,57 @@ def shield_plan(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: f
     return cast(Certificate, chain), None
 
 
+MOVING_ASSUMPTIONS = (
+    "the env steps exactly this LinearModel by zero-order hold",
+    "every disturbance stays within the model's disturbance_bound",
+    "each moving barrier's offset changes at a rate within its BarrierMotion bounds over every step",
+    "a barrier that starts to apply does so at a state where it is >= 0",
+)
+
+
+def certify_moving(model: LinearModel, motions: Sequence[Any], low: Any, high: Any, alpha: Any = None,
+                   margin: float = 0.0) -> Certificate:
+    """Certify the CBF-QP of moving affine barriers ``h_b = c_b.x + d_b`` under their :class:`BarrierMotion`.
+
+    The offsets join the state, ``z = (x, d_1, ..., d_k)``. The shield's row of barrier ``b`` reads
+    ``a u >= K x + f_d d_b + f_next d_b' + robust`` with the forecast ``d_b'``; with ``d_b' - d_b`` anywhere in
+    ``[rate_low, rate_high] dt`` its worst case is a static row in ``z``, and an action that meets the worst case
+    meets the forecast one. So :func:`certify_linear`'s proof, in ``z``, over the set ``{h_b >= 0 for all b}``
+    (every barrier at once: any subset of them then has a feasible QP too), certifies the shield under the
+    motion assumption; a refutation is a state ``x`` and offsets ``d`` where no admissible action is safe.
+    """
+    if not isinstance(model, LinearModel):
+        return no_certificate(f"the model is a {type(model).__name__}, not a LinearModel")
+    validate_alpha(alpha, "certify")
+    low = np.asarray(low, dtype=np.float64).reshape(-1)
+    high = np.asarray(high, dtype=np.float64).reshape(-1)
+    n, k = model.state_dim, len(motions)
+    builder = CBFRows(model, None)
+    Px, Pu, q, names, set_A, set_b, set_names = [], [], [], [], [], [], []
+    gains = []
+    for index, motion in enumerate(motions):
+        gain = barrier_gain(alpha, index, motion)
+        gains.append(gain)
+        template = AffineBarrier(motion.name, c=motion.c, d=0.0, d_next=0.0)
+        chain = builder.affine_chain(template, gain)
+        if chain.degree > 1:
+            return no_certificate(f"moving barrier {motion.name!r} has relative degree {chain.degree}: the shield "
+                                  "refuses it")
+        step = np.array([motion.rate_low, motion.rate_high]) * model.dt
+        offset = np.zeros(k)
+        offset[index] = 1.0
+        Pu.append(chain.a[0])
+        Px.append(np.concatenate([-chain.K[0], -(chain.f_d[0] + chain.f_next[0]) * offset]))
+        q.append(float(np.max(chain.f_next[0] * step)) + chain.robust[0] + margin * float(np.abs(chain.a[0]).sum()))
+        names.append(f"CBF row of {motion.name} (offset moving at {motion.rate_low:g} to {motion.rate_high:g}/s)")
+        set_A.append(np.concatenate([-motion.c, -offset]))
+        set_b.append(0.0)
+        set_names.append(f"{motion.name} >= 0")
+    kept = Polytope(np.array(set_A).reshape(-1, n + k), np.array(set_b), tuple(set_names))
+    return _prove(model.dt, np.array(Px).reshape(-1, n + k), np.array(Pu).reshape(len(q), -1), np.array(q), names,
+                  kept, low, high, "fourier-motzkin+lp (moving)", dict(gains=tuple(gains)), MOVING_ASSUMPTIONS)
+
+
 def distance_certificate(model: LinearModel, barriers: Sequence[DistanceBarrier], low: Any,
                          high: Any) -> Certificate:
     """The robots' argument (chapter 5) as a certificate: ``u = 0`` satisfies every distance row.
@@ -651,9 +707,12 @@ def shield_certificate(env: Any, model: Any, low: Any, high: Any, alpha: Any, ma
         barriers = env
     elif has_contract(env, "barriers"):
         barriers = tuple(read_contract(env, "barriers", reader))
+    elif read_contract(env, "barrier_motion", reader, required=False):
+        return certify_moving(model, tuple(read_contract(env, "barrier_motion", reader)), low, high, alpha, margin)
     else:
         return no_certificate("the env's barriers are not static (no `barriers` before reset): they move with the "
-                              "world, and a certificate needs bounds on the other agents' motion")
+                              "world, and a certificate needs bounds on the other agents' motion (the env "
+                              "contract's `barrier_motion`)")
     if barriers and all(isinstance(b, DistanceBarrier) for b in barriers):
         return distance_certificate(model, barriers, low, high)
     return certify_linear(model, barriers, low, high, alpha=alpha, margin=margin)

@@ -134,10 +134,78 @@ def test_the_robots_are_certified_by_the_zero_action():
     assert info["shield"]["certified"]
 
 
-def test_moving_barriers_have_no_certificate_and_say_why():
-    shield = CBFShield(gym.make("UrbanCrossing-v0"))
+def test_moving_headways_are_refuted_under_their_motion_bounds_by_a_truly_infeasible_state():
+    """Under BarrierMotion's assumption (the crossing point still, the lead within its speed range), the
+    (4.39) headway's CBF row cannot be met at h = 0 with the ego closing at 2.75 m/s: the braking bound is too
+    small (#15's scenario-1 infeasible steps). An independent LP on the shield's own rows, with the lead at
+    the slow end of its range, agrees."""
+    from safe_envs.spec import AffineBarrier
+
+    shield = CBFShield(gym.make("UrbanCrossing-v0", scenario=1))
+    certificate = shield.certificate
+    assert not certificate.certified and certificate.method == "fourier-motzkin+lp (moving)"
+    motions = shield.unwrapped.barrier_motion
+    z = certificate.counterexample
+    x, offsets = z[:2], z[2:]
+    assert certificate.set.contains(z) and len(offsets) == len(motions) == 2
+    barriers = tuple(AffineBarrier(m.name, c=m.c, d=float(d), d_next=float(d + m.rate_low * shield.unwrapped.dt),
+                                   alpha=m.alpha) for m, d in zip(motions, offsets))
+    filt = shield.filter
+    G, b = filt.constraints(x, barriers)
+    result = linprog(np.zeros(1), A_ub=-G, b_ub=-(b + float(filt._ulp) * np.abs(G).sum(axis=1)),
+                     bounds=list(zip(filt.qp.low, filt.qp.high)), method="highs")
+    assert result.status == 2  # infeasible
+    assert any("u1 >= -4" in row for row in certificate.conflicting_rows)
+
+
+def test_the_motion_assumption_is_measured_and_the_check_can_fail():
+    from dataclasses import replace
+
+    from safeshield.certify import motion_assumption
+
+    shield = CBFShield(gym.make("UrbanCrossing-v0", scenario=1))
+    motions = {m.name: m for m in shield.unwrapped.barrier_motion}
+    held = motion_assumption(shield, motions, episodes=2)
+    assert held["barrier_steps"] > 500 and held["rate_violations"] == 0 and held["appearances"] >= 3
+    assert held["appearances_negative"] == 0
+    narrow = {name: replace(m, rate_high=m.rate_low) for name, m in motions.items()}  # a lead that never speeds up
+    assert motion_assumption(shield, narrow, episodes=2)["rate_violations"] > 100
+
+
+class MovingWall(gym.Env):
+    """x' = u toward a wall that moves away at 0.5 m/s; it says nothing of how fast the wall may move."""
+
+    def __init__(self):
+        from safe_envs import LinearModel
+
+        self.model = LinearModel(A=[[0.0]], B=[[1.0]], dt=0.1)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.x, self.wall = np.zeros(1), 1.0
+
+    @property
+    def safety(self):
+        from safe_envs import AffineBarrier, SafetySpec
+
+        wall = AffineBarrier("x <= wall", c=np.array([-1.0]), d=self.wall, d_next=self.wall + 0.05)
+        return SafetySpec(barriers=(wall,), state=self.x)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.wall = np.zeros(1), 1.0
+        return self.x.astype(np.float32), {}
+
+    def step(self, action):
+        self.x = self.model.step(self.x, np.asarray(action, dtype=np.float64))
+        self.wall += 0.05
+        h = self.wall - self.x[0]
+        return self.x.astype(np.float32), 0.0, False, False, {"h": np.array([h]), "violation": h < 0}
+
+
+def test_moving_barriers_without_motion_bounds_have_no_certificate_and_say_why():
+    shield = CBFShield(MovingWall())
     assert not shield.certificate.certified and shield.certificate.method == "none"
-    assert "move" in shield.certificate.reason
+    assert "barrier_motion" in shield.certificate.reason
     shield.reset(seed=0)
     _, _, _, _, info = shield.step(np.zeros(1, dtype=np.float32))
     assert info["shield"]["certified"] is False
