@@ -27,11 +27,11 @@ Reward: forward progress, ``(s_e(t + dt) - s_e(t)) / (v_ref dt)``, so that stand
 known trouble of continuous-action agents on this env, which learn to stop), minus ``crash_penalty`` on a crash.
 A crash ends the episode; so does arriving at the exit.
 
-Example:
+Example (needs the ``highway`` extra, which the test extra includes):
     >>> import gymnasium as gym, safe_envs
-    >>> env = gym.make("HighwayIntersection-v0")                       # doctest: +SKIP
-    >>> obs, info = env.reset(seed=0)                                  # doctest: +SKIP
-    >>> obs.shape                                                      # doctest: +SKIP
+    >>> env = gym.make("HighwayIntersection-v0")
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape
     (22,)
 """
 

@@ -6,8 +6,14 @@ Records, per rollout, ``safety/violations`` (steps with ``info["cost"] == 1``), 
 an unshielded run logs zeros for the shield keys, so curves line up. Needs stable-baselines3.
 
 Example:
-    >>> from stable_baselines3 import PPO  # doctest: +SKIP
-    >>> model.learn(2048, callback=ShieldLoggerCallback())  # doctest: +SKIP
+    >>> import gymnasium as gym, safe_envs
+    >>> from stable_baselines3 import PPO
+    >>> from shields import CBFShield
+    >>> model = PPO("MlpPolicy", CBFShield(gym.make("LinearExploration-v0")), n_steps=64, batch_size=32, seed=0)
+    >>> callback = ShieldLoggerCallback()
+    >>> _ = model.learn(64, callback=callback)
+    >>> callback.total_violations, callback.total_interventions > 0  # the shield worked; the keys were logged
+    (0, True)
 """
 
 from __future__ import annotations
