@@ -21,8 +21,12 @@ keys) in ``infos[i]["shield"]`` (SB3) or ``info["shield"]`` as arrays (gymnasium
 one :class:`~safe_envs.spec.LinearModel`.
 
 Example:
-    >>> from stable_baselines3.common.env_util import make_vec_env  # doctest: +SKIP
-    >>> venv = VecCBFShield(make_vec_env("LaneKeeping-v0", n_envs=8))  # doctest: +SKIP
+    >>> import gymnasium as gym, numpy as np, safe_envs
+    >>> venv = VectorCBFShield(gym.make_vec("LinearExploration-v0", num_envs=4, vectorization_mode="sync"))
+    >>> obs, info = venv.reset(seed=0)
+    >>> obs, rewards, terminations, truncations, info = venv.step(np.full((4, 1), 5.0, dtype=np.float32))
+    >>> info["shield"]["feasible"].tolist(), info["shield"]["certified"].tolist()
+    ([True, True, True, True], [True, True, True, True])
 """
 
 from __future__ import annotations

@@ -131,7 +131,8 @@ def test_certify_exits_0_certified_1_not_and_2_on_bad_arguments(tmp_path, capsys
     assert "CERTIFIED (fourier-motzkin+lp)" in out and "20 of 20" in out
     assert (tmp_path / "certified_set_x1_x2.png").stat().st_size > 1000
     assert main(["certify", "--env", "UrbanCrossing-v0", "--resets", "2"]) == 1
-    assert "NOT CERTIFIED (none)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "NOT CERTIFIED (fourier-motzkin+lp (moving))" in out and "motion assumption" in out
     assert main(["certify", "--env", "NoSuchEnv-v0"]) == 2
     assert main(["certify", "--env", "LinearExploration-v0", "--shield", "arcbf", "--keep", "subset"]) == 2
     assert "--keep applies to --shield cbf only" in capsys.readouterr().err
