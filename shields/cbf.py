@@ -270,4 +270,6 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
             action_dtype=space.dtype,
             invariant_set=invariant_set,
         )
+        if isinstance(filter.rows, SetRows):
+            filter.rows.certified = certificate
         ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=certificate)

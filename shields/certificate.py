@@ -40,6 +40,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -168,6 +169,23 @@ class Certificate:
     dt: float | None = None
     halfspaces_checked: int = field(default=0)
     backup_weight: float | None = None
+    barrier_key: tuple | None = None  # what was certified (set by shield_plan): the barriers, by value
+
+    def covers(self, barriers: Sequence[Any]) -> bool:
+        """Whether ``barriers`` (a step's) are the ones certified: the same names, normals and (static) offsets;
+        for moving barriers, each one of the certified motions. ``True`` when nothing was recorded."""
+        if self.barrier_key is None:
+            return True
+        cache = self.__dict__.get("_covered")
+        if cache is not None and cache[0] is barriers:
+            return cache[1]
+        if self.method.endswith("(moving)"):
+            known = dict(self.barrier_key)
+            covered = all(known.get(b.name) == _normal(b) for b in barriers)
+        else:
+            covered = barriers_key(barriers) == self.barrier_key
+        object.__setattr__(self, "_covered", (barriers, covered))
+        return covered
 
     def contains(self, x: Any) -> bool:
         """Whether ``x`` lies in the certified set (``False`` when nothing is certified)."""
@@ -176,9 +194,9 @@ class Certificate:
     def holds(self, state: Any, spec: Any = None) -> bool:
         """Whether the guarantee holds from ``state`` on: certified, and ``state`` in the certified set (the safe
         set of ``spec`` for the zero-action certificate, which has no polytope)."""
-        if not self.certified:
+        if not self.certified or (spec is not None and not self.covers(spec.barriers)):
             return False
-        if self.set is not None:
+        if self.set is not None and not self.method.endswith("(moving)"):
             return self.set.contains(state)
         return spec is not None and bool(np.all(spec.values(np.asarray(state, dtype=np.float64)) >= 0))
 
@@ -186,9 +204,10 @@ class Certificate:
         """:meth:`holds` for ``(E, n)`` states and their specs."""
         if not self.certified:
             return np.zeros(len(states), dtype=bool)
-        if self.set is not None:
+        if self.set is not None and not self.method.endswith("(moving)"):
             slack = self.set.A @ np.asarray(states, dtype=np.float64).T - self.set.b[:, None]
-            return np.all(slack <= TOLERANCE * (1.0 + np.abs(self.set.b))[:, None], axis=0)
+            inside = np.all(slack <= TOLERANCE * (1.0 + np.abs(self.set.b))[:, None], axis=0)
+            return inside & np.array([self.covers(spec.barriers) for spec in specs], dtype=bool)
         return np.array([self.holds(x, spec) for x, spec in zip(states, specs)], dtype=bool)
 
     def summary(self) -> str:
@@ -596,6 +615,23 @@ KEEP_MODES = ("auto", "barriers", "subset")
 
 def shield_plan(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float, keep: Any = "auto",
                 reader: str = "CBFShield") -> tuple[Certificate, Polytope | None]:
+    """:func:`_plan`, with the certified barriers recorded in the certificate (``barrier_key``), so that a step
+    whose barriers differ from them is not reported certified (:meth:`Certificate.covers`)."""
+    certificate, invariant_set = _plan(env, model, low, high, alpha, margin, keep, reader)
+    if certificate.method == "none":
+        return certificate, invariant_set
+    if certificate.method.endswith("(moving)"):
+        motions = tuple(read_contract(env, "barrier_motion", reader))
+        key: tuple | None = tuple((m.name, _normal(m)) for m in motions)
+    elif isinstance(env, (list, tuple)):
+        key = barriers_key(env)
+    else:
+        key = barriers_key(tuple(read_contract(env, "barriers", reader))) if has_contract(env, "barriers") else None
+    return dataclasses.replace(certificate, barrier_key=key), invariant_set
+
+
+def _plan(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float, keep: Any = "auto",
+          reader: str = "CBFShield") -> tuple[Certificate, Polytope | None]:
     """What a CBF shield keeps, and its certificate: ``(certificate, invariant_set)``.
 
     ``keep``: ``"barriers"`` imposes the env's barriers' (high-order) CBF rows; ``"subset"`` the certified
@@ -718,8 +754,14 @@ def shield_certificate(env: Any, model: Any, low: Any, high: Any, alpha: Any, ma
     return certify_linear(model, barriers, low, high, alpha=alpha, margin=margin)
 
 
-def _barriers_key(barriers: Sequence[Any]) -> tuple:
+def barriers_key(barriers: Sequence[Any]) -> tuple:
+    """The barriers by value (names, normals, offsets, distances), to tell whether a step's are the certified."""
     return tuple((b.name, repr(vars(b))) for b in barriers)
+
+
+def _normal(barrier: Any) -> bytes | None:
+    c = getattr(barrier, "c", None)
+    return None if c is None else np.asarray(c, dtype=np.float64).tobytes()
 
 
 def batch_plan(get_attr: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float, keep: Any = "auto",
@@ -733,7 +775,7 @@ def batch_plan(get_attr: Any, model: Any, low: Any, high: Any, alpha: Any, margi
             return shield_plan((), model, low, high, alpha, margin, keep, reader)
         return no_certificate("the sub-envs' barriers are not static (no `barriers` before reset)"), None
     first = tuple(barrier_sets[0]) if barrier_sets else ()
-    if any(_barriers_key(b) != _barriers_key(first) for b in barrier_sets[1:]):
+    if any(barriers_key(b) != barriers_key(first) for b in barrier_sets[1:]):
         return no_certificate("the sub-envs' barriers differ"), None
     return shield_plan(first, model, low, high, alpha, margin, keep, reader)
 

@@ -337,9 +337,17 @@ class SetRows(CBFRows):
                                  owner=np.zeros(M, dtype=int))
         _fill_scalar(self.stack)
 
+    certified: Any = None
+    """The :class:`~shields.certificate.Certificate` of the set (set by the shield): the env's barriers must stay
+    the ones it was built for."""
+
     def stacked(self, barriers: Sequence[Any]) -> StackedRows | None:
-        if not barriers or not all(getattr(b, "affine", False) and b.d_next is None for b in barriers):
-            raise ValueError("CBFShield: the invariant subset was certified for static affine barriers; "
-                             f"the env now gives {[b.name for b in barriers]}")
+        if barriers is self._last[0]:
+            return self.stack
+        if not barriers or not all(getattr(b, "affine", False) and b.d_next is None for b in barriers) or (
+                self.certified is not None and not self.certified.covers(barriers)):
+            raise ValueError("CBFShield: the invariant subset was certified for the env's static affine barriers, "
+                             f"and the env now gives others ({[b.name for b in barriers]}); build the shield again "
+                             "for them, or use keep='barriers'")
         self._remember(barriers, self.stack)
         return self.stack

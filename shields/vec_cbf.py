@@ -45,7 +45,7 @@ from shields.base import BatchShieldReport, float_margin, warn_uncertified
 from shields.cbf import CBFFilter
 from shields.certificate import Certificate, batch_plan, no_certificate
 from shields.qp import FEASIBILITY_TOL, ROUNDING_MARGIN
-from shields.rows import CBFRows
+from shields.rows import CBFRows, SetRows
 from shields.transforms import require_unwrapped_actions
 
 __all__ = ["BatchCBFFilter", "VectorCBFShield", "batch_filter"]
@@ -291,6 +291,8 @@ def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, bac
     backup = None if backup_action is None else np.asarray(backup_action).reshape(-1)
     filter = CBFFilter(model, low, high, alpha=alpha, solver=solver, slack_weight=slack_weight,
                        backup_action=backup, action_dtype=space.dtype, invariant_set=invariant_set)
+    if isinstance(filter.rows, SetRows):
+        filter.rows.certified = certificate
     if certificate.method != "none" and not certificate.certified:
         warn_uncertified(name, certificate)
     return BatchCBFFilter(filter), certificate

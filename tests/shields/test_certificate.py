@@ -338,3 +338,26 @@ def test_certified_gains_reports_the_gains_that_certify_the_whole_box():
     assert box[0][1].gains == pytest.approx((4.0, 4.0, 1.0, 1.0))
     lane = certified_gains(gym.make("LaneKeeping-v0"), scales=(0.25, 1.0, 4.0))
     assert not any(c.certified for _, c in lane)
+
+
+def test_a_step_whose_barriers_differ_from_the_certified_ones_is_not_certified_and_the_subset_refuses_them():
+    """A user env whose barriers move after construction: the certificate no longer covers them, and the subset
+    (built for the old lane) raises instead of keeping a set that may lie outside the new one."""
+    from safe_envs.spec import AffineBarrier, SafetySpec
+
+    shield = CBFShield(gym.make("LaneKeeping-v0"))
+    shield.reset(seed=0)
+    spec = shield.unwrapped.safety
+    assert shield.certificate.holds(spec.state, spec)
+    narrower = (AffineBarrier("y <= y_max", c=np.array([-1.0, 0, 0, 0]), d=0.2, alpha=4.0), spec.barriers[1])
+    moved = SafetySpec(barriers=narrower, state=spec.state)
+    assert not shield.certificate.holds(spec.state, moved)
+    with pytest.raises(ValueError, match="now gives others"):
+        shield.filter.certify(spec.state, np.zeros(1), moved)
+    linear = CBFShield(gym.make("LinearExploration-v0"))
+    linear.reset(seed=0)
+    box = linear.unwrapped.safety
+    assert linear.certificate.holds(box.state, box)
+    smaller = SafetySpec(barriers=(AffineBarrier("x1 <= 1", c=np.array([-1.0, 0.0]), d=0.5),) + box.barriers[1:],
+                         state=box.state)
+    assert not linear.certificate.holds(box.state, smaller)
