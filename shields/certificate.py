@@ -17,14 +17,21 @@ The set the shield keeps is the intersection of the chains' sets ``psi_i(x) >= 0
 barrier: the rows impose ``psi_i(x+) >= (1 - gamma) psi_i(x)``, so wherever the QP is feasible the next state
 is in ``K`` again, for every disturbance within its bound. Hence ``K ⊆ F`` makes ``K`` robustly forward
 invariant under the shield: from any state in ``K``, whatever any agent proposes, the executed action keeps the
-state in ``K`` at every step. A state the env does not bound (lane keeping's lateral velocity) makes
-the set unbounded; where the QP is infeasible far along it, the refutation says so, and the remedy is to bound
-those states with more barriers in the env (:func:`box_barriers`), which the shield then keeps as well.
+state in ``K`` at every step.
 
-When ``K ⊄ F`` the certificate is a refutation: a state of ``K`` (the LP's minimizer) at which no action in the
-bounds satisfies the rows, and the rows that conflict there (the ones Fourier-Motzkin combined into the violated
-halfspace). :func:`certified_gains` then searches the class-K gains (a common scale of every barrier's gain)
-for which ``K`` is certified.
+When ``K ⊄ F`` the certificate is a refutation: a state of ``K`` (the LP's minimizer; for an unbounded
+shortfall, a state where it is 1) at which no action in the bounds satisfies the rows, and the rows that
+conflict there (the ones Fourier-Motzkin combined into the violated halfspace). Then:
+
+* :func:`invariant_subset` computes a certified robust control-invariant subset of the safe set (an LQR backup's
+  maximal robust positively invariant set, proven by the backup action), which :class:`~shields.CBFShield`
+  keeps by default instead (``keep="auto"``, :func:`shield_plan`); :func:`certify_set` proves any polytope kept
+  that way;
+* :func:`certified_gains` reports the common scales of the gains at which ``K`` is certified.
+
+Other barriers: :func:`distance_certificate` (the robots: ``u = 0`` keeps every distance) and
+:func:`certify_moving` (moving affine barriers, under the env's :class:`~safe_envs.spec.BarrierMotion`
+assumption). The shields without a certificate say why (:func:`no_certificate`).
 
 The rows certified are the shield's rows tightened by its float margin (``float_margin |a|``), so a certified
 state has an action the shield finds and executes in float32.
@@ -59,18 +66,19 @@ __all__ = [
     "Certificate",
     "Polytope",
     "UncertifiedShieldWarning",
+    "barriers_key",
+    "batch_plan",
     "box_barriers",
     "certified_gains",
     "certify",
-    "batch_plan",
     "certify_linear",
     "certify_moving",
     "certify_set",
-    "invariant_subset",
-    "shield_plan",
     "distance_certificate",
+    "invariant_subset",
     "no_certificate",
     "shield_certificate",
+    "shield_plan",
 ]
 
 TOLERANCE = 1e-9
@@ -148,10 +156,14 @@ class Certificate:
 
     Attributes:
         certified: ``True`` when proven.
-        method: ``"fourier-motzkin+lp"`` (exact, linear plants), ``"zero-action"`` (distance barriers whose
-            rows ``u = 0`` always satisfies) or ``"none"`` (no certificate: see ``reason``).
+        method: ``"fourier-motzkin+lp"`` (exact, linear plants), ``"fourier-motzkin+lp (moving)"`` (the same
+            in the state and the moving offsets, under their motion bounds), ``"invariant-subset"`` (a certified
+            subset the shield keeps instead, :func:`invariant_subset`), ``"invariant-set"`` (a given polytope,
+            :func:`certify_set`), ``"zero-action"`` (distance barriers whose rows ``u = 0`` always satisfies) or
+            ``"none"`` (no certificate: see ``reason``).
         reason: one sentence: what was proven, or why not.
-        set: the set certified (``K``): the chains' halfspaces, empty when there is none.
+        set: the set certified (``K``): the chains' halfspaces, or the subset's; ``None`` when there is none
+            (for ``"(moving)"`` its coordinates are the state followed by the barriers' offsets).
         assumptions: the conditions the guarantee needs (model exact, disturbance within its bound, ...).
         counterexample: a state of ``K`` where no admissible action satisfies the rows (refutations only).
         conflicting_rows: the rows that cannot hold together there.
