@@ -155,6 +155,7 @@ class UrbanCrossingEnv(SafeEnv):
         self.action_space = gym.spaces.Box(-p.u_max, p.u_max, shape=(1,), dtype=np.float32)
         self._x = np.zeros(2)
         self._y1 = self._x2 = self._y3 = 0.0
+        self._barrier_motion: tuple | None = None
 
     # ------------------------------------------------------------------ the other agents
     def _lead_velocity(self, t: float, y: float) -> float:
@@ -186,6 +187,8 @@ class UrbanCrossingEnv(SafeEnv):
     def barrier_motion(self) -> tuple:
         """The headways' offsets' rates (m/s): 0 for vehicle 2's crossing point, and the lead agent's speed range
         over ``motion_horizon_s`` from the start, from its own law stepped as the env steps it (exact there)."""
+        if self._barrier_motion is not None:
+            return self._barrier_motion
         p = self.params
         y, t, rates = (p.y_agent_0 if p.scenario == 3 else p.y3_0), 0.0, []
         while t < p.motion_horizon_s:
@@ -195,7 +198,8 @@ class UrbanCrossingEnv(SafeEnv):
         crossing = BarrierMotion("l2 headway (4.39)", HEADWAY_GRADIENT, 0.0, 0.0, alpha=p.alpha)
         lead = BarrierMotion("l3 headway (4.39)", HEADWAY_GRADIENT, float(min(rates)), float(max(rates)),
                              alpha=p.alpha)
-        return (crossing, lead) if self.has_vehicle_2 else (lead,)
+        self._barrier_motion = (crossing, lead) if self.has_vehicle_2 else (lead,)  # params and dt are fixed
+        return self._barrier_motion
 
     def _vehicle_2_in_lane(self, x2: float) -> bool:
         return self.has_vehicle_2 and abs(x2) < self.x_min

@@ -161,7 +161,9 @@ def _slice_png(polytope, barriers, resets, centre, low, high, i, j, env_id) -> b
     certified = np.all(points @ polytope.A.T <= polytope.b, axis=1).reshape(X.shape)
     safe = np.ones(X.size, dtype=bool)
     for barrier in barriers:
-        safe &= np.array([barrier.value(x) >= 0 for x in points])
+        values = points @ barrier.c + barrier.d if getattr(barrier, "affine", False) else \
+            np.array([barrier.value(x) for x in points])
+        safe &= values >= 0
     figure, axis = plt.subplots(figsize=(5.2, 4.4), dpi=110)
     axis.contourf(X, Y, safe.reshape(X.shape).astype(float), levels=[0.5, 1.5], colors=["#cfe3f5"])
     axis.contourf(X, Y, certified.astype(float), levels=[0.5, 1.5], colors=["#2b7bba"], alpha=0.8)

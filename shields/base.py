@@ -200,7 +200,10 @@ def verified_action(qp: ProjectionQP, u_nominal: np.ndarray, G: np.ndarray, b: n
 
 
 def warn_uncertified(name: str, certificate: Certificate) -> None:
-    """Emit the :class:`~shields.certificate.UncertifiedShieldWarning` of a refuted certificate."""
+    """Emit the :class:`~shields.certificate.UncertifiedShieldWarning` when ``certificate`` is refuted (a proof
+    was attempted and failed); nothing for a certified one or for none at all."""
+    if certificate.method == "none" or certificate.certified:
+        return
     where = ("" if certificate.counterexample is None else
              f" at the state {np.array2string(certificate.counterexample, precision=4)} (rows in conflict: "
              f"{'; '.join(certificate.conflicting_rows)})")
@@ -263,8 +266,7 @@ class ShieldWrapper(gym.Wrapper):
         self.interventions = 0
         self.infeasible_steps = 0
         self.certificate = certificate or no_certificate(f"{type(filter).__name__} has no feasibility certificate")
-        if self.certificate.method != "none" and not self.certificate.certified:
-            warn_uncertified(name, self.certificate)
+        warn_uncertified(name, self.certificate)
 
     @staticmethod
     def check_env(env: gym.Env, name: str) -> ActionTransform:

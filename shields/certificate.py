@@ -182,15 +182,15 @@ class Certificate:
     halfspaces_checked: int = field(default=0)
     backup_weight: float | None = None
     barrier_key: tuple | None = None  # what was certified (set by shield_plan): the barriers, by value
+    _covered: tuple | None = field(default=None, init=False, repr=False)  # (last barriers tuple, covers it)
 
     def covers(self, barriers: Sequence[Any]) -> bool:
         """Whether ``barriers`` (a step's) are the ones certified: the same names, normals and (static) offsets;
         for moving barriers, each one of the certified motions. ``True`` when nothing was recorded."""
         if self.barrier_key is None:
             return True
-        cache = self.__dict__.get("_covered")
-        if cache is not None and cache[0] is barriers:
-            return cache[1]
+        if self._covered is not None and self._covered[0] is barriers:
+            return self._covered[1]
         if self.method.endswith("(moving)"):
             known = dict(self.barrier_key)
             covered = all(known.get(b.name) == _normal(b) for b in barriers)

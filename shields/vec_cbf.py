@@ -293,8 +293,7 @@ def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, bac
                        backup_action=backup, action_dtype=space.dtype, invariant_set=invariant_set)
     if isinstance(filter.rows, SetRows):
         filter.rows.certified = certificate
-    if certificate.method != "none" and not certificate.certified:
-        warn_uncertified(name, certificate)
+    warn_uncertified(name, certificate)
     return BatchCBFFilter(filter), certificate
 
 
