@@ -14,8 +14,9 @@ Spaces (float32): observation = the positions ``p`` flattened, shape ``(2N,)`` (
 position); action = the velocities ``u`` flattened, shape ``(2N,)``, ``[u_1x, u_1y, u_2x, ...]`` in
 ``[-u_max, u_max]`` m/s. ``info`` carries ``"positions"`` (true, ``(N, 2)``), ``"relative_measurements"``
 (``(N, N, 2)``, entry ``[i, j]`` is agent ``i``'s measurement of ``p_i - p_j``), ``"confidence"`` (``(N,)``)
-and ``"measurement_errors"`` (``(N,)``).
-Reward: ``-int (||p - p_goal||^2 + ||u||^2) dt`` over the step (exact; ``Q = R = 1`` as in §5.4).
+``"measurement_errors"`` (``(N,)``) and ``"agent_rewards"`` (``(N,)``: agent ``i``'s own share
+``-int (Q ||p_i - p_goal_i||^2 + R ||u_i||^2) dt``; the cost is separable, so the shares sum to the reward).
+Reward: ``-int (Q ||p - p_goal||^2 + R ||u||^2) dt`` over the step (exact; ``Q = R = 1`` as in §5.4).
 
 Example:
     >>> import gymnasium as gym, safe_envs
@@ -123,6 +124,10 @@ class MultiRobotSwapEnv(SafeEnv):
         self.model = LinearModel(A=np.zeros((2 * n, 2 * n)), B=np.eye(2 * n), dt=self.dt)
         self.cost = QuadraticCost(Q=p.Q * np.eye(2 * n), R=p.R * np.eye(2 * n), goal=self.goal)
         self._cost = QuadraticStepCost(self.model.A, self.model.B, self.model.E, self.cost.Q, self.cost.R, self.dt)
+        # one robot's block of the same integral: each robot's share of the cost (5.6 is decoupled)
+        self._agent_cost = QuadraticStepCost(np.zeros((2, 2)), np.eye(2), np.zeros((2, 0)), p.Q * np.eye(2),
+                                             p.R * np.eye(2), self.dt)
+        self._agent_rewards = np.zeros(n)
         self.pairs = tuple(combinations(range(n), 2))
         self._barriers = tuple(
             DistanceBarrier(f"|p{i + 1} - p{j + 1}| >= D_s", (2 * i, 2 * i + 1), (2 * j, 2 * j + 1), p.safe_distance,
@@ -150,10 +155,13 @@ class MultiRobotSwapEnv(SafeEnv):
 
     def _reset_state(self) -> None:
         self._p = self.start.copy()
+        self._agent_rewards = np.zeros(self.params.n_agents)
 
     def _advance(self, u: np.ndarray) -> float:
         x = self._p.reshape(-1)
         reward = -self._cost(x - self.goal, u)
+        z = np.concatenate([self._p - self.goals, u.reshape(-1, 2)], axis=1)  # (N, 4): [p_i - goal_i, u_i]
+        self._agent_rewards = -np.einsum("ni,ij,nj->n", z, self._agent_cost.Wd, z)
         self._p = self.model.step(x, u).reshape(-1, 2)
         return reward
 
@@ -191,6 +199,7 @@ class MultiRobotSwapEnv(SafeEnv):
             "relative_measurements": self._measured.copy(),
             "confidence": self.confidence.copy(),
             "measurement_errors": self.params.errors.copy(),
+            "agent_rewards": self._agent_rewards.copy(),
         }
 
     def _canvas(self) -> Canvas:
