@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -27,6 +28,8 @@ from pathlib import Path
 from agents.registry import CONTROLLERS
 from safeshield.hyperparams import ALGORITHMS, STEPS, HyperparameterError, parse_assignments
 from shields.registry import SHIELDS
+
+SHIELD_MODES = ("proposed", "executed", "penalty")  # shields.training_modes.SHIELD_MODES (that module needs SB3)
 
 __all__ = ["build_parser", "main"]
 
@@ -57,6 +60,17 @@ def _seed(text: str) -> int:
     if value is None or value < 0:
         raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}")
     return value
+
+
+def _positive_list(text: str) -> tuple:
+    """An argparse type: comma-separated finite numbers > 0."""
+    try:
+        values = tuple(float(item) for item in text.split(",") if item.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not values or not all(math.isfinite(v) and v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected finite numbers > 0, got {text!r}")
+    return values
 
 
 def _name_list(kind: str, known):
@@ -123,6 +137,13 @@ def build_parser() -> argparse.ArgumentParser:
                          metavar="NAME[,NAME]",
                          help="also evaluate these agents controllers (lqr, safe-off-policy) under the same "
                               "shields and seeds, without SB3 training")
+    compare.add_argument("--shield-mode", type=_name_list("shield mode", SHIELD_MODES), default=("proposed",),
+                         metavar="MODE[,MODE]",
+                         help="what the learner trains on under the shield: proposed (SB3's default), executed (the "
+                              "executed action in its buffers), penalty (reward - k ||u_safe - u_nom||^2); several "
+                              "comma-separated modes are several configurations (default: proposed)")
+    compare.add_argument("--penalty", type=_positive_list, default=(0.1, 1.0, 10.0), metavar="K[,K]",
+                         help="the intervention penalties k that --shield-mode penalty sweeps (default: 0.1,1,10)")
     compare.add_argument("--quiet", action="store_true", help="no progress bars")
 
     evaluate = commands.add_parser(
@@ -182,6 +203,10 @@ def _full_size_command(args, out: Path) -> str:
              "--seeds 10", f"--steps {STEPS['full'][args.algo]}", f"--out {out.parent / (out.name + '-full')}"]
     parts += [f"--env-kwarg {item}" for item in args.env_kwarg] + [f"--hp {item}" for item in args.hp]
     parts += [f"--baseline {','.join(args.baseline)}"] if args.baseline else []
+    if args.shield_mode != ("proposed",):
+        parts.append(f"--shield-mode {','.join(args.shield_mode)}")
+        if "penalty" in args.shield_mode:
+            parts.append(f"--penalty {','.join(f'{k:g}' for k in args.penalty)}")
     return " ".join(parts)
 
 
@@ -198,7 +223,8 @@ def _compare(args) -> int:
                            steps=args.steps, out=out, seed_start=args.seed_start, eval_episodes=args.eval_episodes,
                            hyperparams=hyperparams, env_kwargs=env_kwargs, workers=args.workers,
                            backend=args.backend, ray_address=args.ray_address, deterministic=args.deterministic,
-                           quiet=args.quiet, baselines=args.baseline)
+                           quiet=args.quiet, baselines=args.baseline, shield_modes=args.shield_mode,
+                           penalties=args.penalty)
     try:
         result = compare(config)
     except ConfigError as error:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from safeshield.run import shield_label
 from safeshield.storage import atomic_write_bytes
 from safeshield.summary import load_runs
 
@@ -42,7 +43,7 @@ def curves(records, metric: str, grid_points: int = 200, window: int = 5):
     by_shield = defaultdict(list)
     for record in records:
         if record.episodes:  # baselines (agents controllers) have no training episodes
-            by_shield[record.config["shield"]].append(record.episodes)
+            by_shield[shield_label(record.config)].append(record.episodes)
     out = {}
     for shield, runs in by_shield.items():
         last = min(run[-1]["total_steps"] for run in runs if run)

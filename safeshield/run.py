@@ -30,7 +30,8 @@ import numpy as np
 from safeshield.records import EPISODE_COLUMNS, EVAL_COLUMNS, EpisodeRecorder, rows_to_csv
 from shields.registry import make_shield
 
-__all__ = ["EVAL_SEED_OFFSET", "RunSpec", "evaluate_policy_rows", "execute_run", "expected_steps", "make_run_env"]
+__all__ = ["EVAL_SEED_OFFSET", "RunSpec", "evaluate_policy_rows", "execute_run", "expected_steps", "make_run_env",
+           "shield_label"]
 
 EVAL_SEED_OFFSET = 1_000_000
 """Evaluation episode ``i`` of the run with seed ``s`` resets with ``EVAL_SEED_OFFSET + 1000 s + i``."""
@@ -49,7 +50,9 @@ class RunSpec:
         eval_episodes: evaluation episodes after training.
         hyperparams: SB3 keyword arguments (plus ``action_noise_std``).
         env_kwargs: arguments of ``gym.make``.
-        shield_kwargs: arguments of the shield's constructor.
+        shield_kwargs: arguments of the shield's constructor (``penalty`` mode: its ``intervention_penalty``).
+        shield_mode: what the learner trains on, :data:`shields.training_modes.SHIELD_MODES`: ``"proposed"``,
+            ``"executed"`` or ``"penalty"``.
         deterministic: one torch thread and deterministic torch algorithms (bit-identical records).
         torch_threads: torch threads when not ``deterministic`` (0: leave torch's default).
     """
@@ -65,23 +68,40 @@ class RunSpec:
     shield_kwargs: dict = field(default_factory=dict)
     deterministic: bool = False
     torch_threads: int = 0
+    shield_mode: str = "proposed"
 
     @property
     def name(self) -> str:
-        """Directory name: ``<env>__<algo>__<shield>__seed<k>``."""
+        """Directory name: ``<env>__<algo>__<shield label>__seed<k>`` (:func:`shield_label`)."""
         env = self.env_id.split(":")[-1]
-        return f"{env}__{self.algo}__{self.shield}__seed{self.seed}"
+        return f"{env}__{self.algo}__{shield_label(self.config)}__seed{self.seed}"
 
     @property
     def config(self) -> dict:
-        """The spec as JSON-ready data, without the thread count (it does not change results)."""
+        """The spec as JSON-ready data, without the thread count (it does not change results) and without the
+        default ``shield_mode`` (so runs written before the modes keep their configuration hash)."""
         data = asdict(self)
         data.pop("torch_threads")
+        if data["shield_mode"] == "proposed":
+            data.pop("shield_mode")
         return data
 
     @property
     def config_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.config, sort_keys=True, default=repr).encode()).hexdigest()[:16]
+
+
+def shield_label(config: dict) -> str:
+    """How a run's shield and training mode are named in tables, plots and directories.
+
+    ``"cbf"`` (proposed actions), ``"cbf-executed"``, ``"cbf-penalty1"`` (``k = 1``).
+    """
+    mode = config.get("shield_mode", "proposed")
+    if mode == "executed":
+        return f"{config['shield']}-executed"
+    if mode == "penalty":
+        return f"{config['shield']}-penalty{config['shield_kwargs']['intervention_penalty']:g}"
+    return config["shield"]
 
 
 def expected_steps(spec: RunSpec) -> int:
@@ -171,7 +191,7 @@ def _evaluation_files(spec: RunSpec, policy) -> dict:
     """``eval.csv`` (with the run's shield) and ``eval_unshielded.csv`` (same seeds, no shield)."""
     eval_seeds = [EVAL_SEED_OFFSET + 1000 * spec.seed + i for i in range(spec.eval_episodes)]
     eval_rows = evaluate_policy_rows(policy, lambda: make_run_env(spec), eval_seeds)
-    bare = replace(spec, shield="none", shield_kwargs={})
+    bare = replace(spec, shield="none", shield_kwargs={}, shield_mode="proposed")
     if spec.shield == "none":
         bare_rows = eval_rows
     else:
@@ -217,7 +237,12 @@ def execute_run(spec: RunSpec, report: Callable[[int], None] = lambda steps: Non
     with tempfile.TemporaryDirectory(prefix="safeshield-run-") as scratch:
         env = make_run_env(spec)
         model = _build_model(spec, env, os.path.join(scratch, "tensorboard"))
-        callback = CallbackList([ShieldLoggerCallback(), _progress_callback(report, spec.steps)])
+        callbacks = [ShieldLoggerCallback(), _progress_callback(report, spec.steps)]
+        if spec.shield_mode == "executed":
+            from shields.training_modes import ExecutedActionCallback
+
+            callbacks.insert(0, ExecutedActionCallback())
+        callback = CallbackList(callbacks)
         model.learn(total_timesteps=spec.steps, callback=callback, tb_log_name=spec.algo)
         env.finish_partial()
         train_time = time.perf_counter() - start

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from safeshield.records import EPISODE_COLUMNS, EVAL_COLUMNS, read_rows, rows_to_csv
+from safeshield.run import shield_label
 from safeshield.storage import MANIFEST, atomic_write_bytes, finished_manifest
 
 __all__ = ["METRICS", "RunRecord", "format_table", "load_runs", "summarize", "write_summary"]
@@ -48,7 +49,7 @@ class RunRecord:
 
     @property
     def key(self) -> tuple:
-        return self.config["env_id"], self.config["algo"], self.config["shield"]
+        return self.config["env_id"], self.config["algo"], shield_label(self.config)
 
     def metrics(self) -> dict:
         steps = sum(row["length"] for row in self.episodes)

@@ -8,6 +8,7 @@ is reported with its seed and error and does not stop the others.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from dataclasses import dataclass, field, replace
@@ -59,6 +60,9 @@ class CompareConfig:
         quiet: no progress bars.
         baselines: ``agents`` controllers (e.g. ``"lqr"``, ``"safe-off-policy"``) evaluated beside the trained
             policies, under every shield of the sweep and for every seed (no SB3 training).
+        shield_modes: what the learner trains on under each shield (:mod:`shields.training_modes`): any of
+            ``"proposed"`` (default), ``"executed"``, ``"penalty"``; each mode is its own configuration.
+        penalties: the intervention penalties ``k`` that ``"penalty"`` sweeps, one configuration each.
     """
 
     env_id: str = "LaneKeeping-v0"
@@ -77,6 +81,8 @@ class CompareConfig:
     deterministic: bool = False
     quiet: bool = False
     baselines: tuple = ()
+    shield_modes: tuple = ("proposed",)
+    penalties: tuple = (0.1, 1.0, 10.0)
 
 
 @dataclass
@@ -139,6 +145,7 @@ def plan_runs(config: CompareConfig) -> list[RunSpec]:
                 raise ConfigError(str(error)) from None
     finally:
         env.close()
+    _check_training_modes(config, shields)
     from agents.registry import CONTROLLERS
 
     unknown = [name for name in config.baselines if name not in CONTROLLERS]
@@ -149,8 +156,9 @@ def plan_runs(config: CompareConfig) -> list[RunSpec]:
     runs = [
         RunSpec(env_id=config.env_id, algo=config.algo, shield=shield, seed=seed, steps=steps,
                 eval_episodes=config.eval_episodes, hyperparams=hyperparams, env_kwargs=env_kwargs,
-                deterministic=config.deterministic)
+                shield_kwargs=shield_kwargs, shield_mode=mode, deterministic=config.deterministic)
         for shield in shields
+        for mode, shield_kwargs in _training_modes(config, shield)
         for seed in seeds
     ]
     runs += [
@@ -161,6 +169,39 @@ def plan_runs(config: CompareConfig) -> list[RunSpec]:
         for seed in seeds
     ]
     return runs
+
+
+def _training_modes(config: CompareConfig, shield: str) -> list[tuple[str, dict]]:
+    """``(mode, shield_kwargs)`` of each configuration of ``shield`` (the unshielded baseline has one)."""
+    if shield == "none":
+        return [("proposed", {})]
+    modes: list[tuple[str, dict]] = []
+    for mode in dict.fromkeys(config.shield_modes):
+        if mode == "penalty":
+            modes += [("penalty", {"intervention_penalty": float(k)}) for k in dict.fromkeys(config.penalties)]
+        else:
+            modes.append((mode, {}))
+    return modes
+
+
+def _check_training_modes(config: CompareConfig, shields) -> None:
+    from shields.registry import SHIELDS
+    from shields.training_modes import SHIELD_MODES
+
+    unknown = [mode for mode in config.shield_modes if mode not in SHIELD_MODES]
+    if not config.shield_modes or unknown:
+        raise ConfigError(f"unknown shield mode {', '.join(map(repr, unknown)) or '(none given)'}; "
+                          f"choose from {', '.join(SHIELD_MODES)}")
+    if "penalty" in config.shield_modes:
+        bad = [k for k in config.penalties if not (isinstance(k, (int, float)) and not isinstance(k, bool)
+                                                   and math.isfinite(k) and k > 0)]
+        if not config.penalties or bad:
+            raise ConfigError(f"penalties must be finite numbers > 0, got {list(config.penalties)!r}")
+    if set(config.shield_modes) - {"proposed"}:
+        passive = [name for name in shields if name != "none" and not SHIELDS[name].filters_actions]
+        if passive:
+            raise ConfigError(f"shield mode(s) {', '.join(m for m in config.shield_modes if m != 'proposed')} need "
+                              f"a shield that changes the action; {', '.join(passive)} only shapes the reward")
 
 
 def _workers(config: CompareConfig) -> int:

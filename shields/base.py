@@ -7,8 +7,9 @@ A shield is :class:`ShieldWrapper` around an :class:`ActionFilter`. The wrapper 
 * asks the filter to certify it at the current state, steps the env with the *certified* action, lets a
   learning filter observe the transition, counts interventions and infeasible steps,
 * puts the filter's :class:`ShieldReport` in ``info["shield"]`` (with the running counts, and ``certified``:
-  whether the shield's :class:`~shields.certificate.Certificate` holds from the step's state on) and the env's
-  own reward in ``info["env_reward"]``.
+  whether the shield's :class:`~shields.certificate.Certificate` holds from the step's state on), the env's
+  own reward in ``info["env_reward"]`` and the action it sent below it, in its own action space (the agent's
+  units), in ``info["executed_action"]`` (what :mod:`shields.training_modes` trains on).
 
 A filter does the maths and works without an env: ``certify(state, action, spec) -> (u_safe, report)`` with a
 :class:`~safe_envs.spec.SafetySpec`, ``reset()`` at every episode, ``observe(state, action, next_spec)`` after
@@ -308,6 +309,7 @@ class ShieldWrapper(gym.Wrapper):
         if self.filter.learns:
             self.filter.observe(state, u_safe, self._safety_source.safety)
         info.setdefault("env_reward", float(reward))
+        info["executed_action"] = sent.reshape(self.action_space.shape)
         if self.intervention_penalty:
             reward = float(reward) - self.intervention_penalty * report["correction"] ** 2
         info["shield"] = report

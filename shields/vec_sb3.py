@@ -74,4 +74,5 @@ class VecCBFShield(VecEnvWrapper):
             raise RuntimeError("VecCBFShield: step_wait() before step_async()")
         for e, info in enumerate(infos):
             info["shield"] = report_row(report, e, self.interventions[e], self.infeasible_steps[e], self._certified[e])
+            info["executed_action"] = report["u_safe"][e].reshape(self.action_space.shape)
         return obs, rewards, dones, infos
