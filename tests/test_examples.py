@@ -94,3 +94,16 @@ def test_shield_video_records_the_bare_and_the_shielded_episode(tmp_path):
     assert all(row["file"].stat().st_size > 1000 for row in rows)
     with pytest.raises(ValueError, match="unknown shield"):
         video(VideoArgs(shield="none", out=tmp_path))
+
+
+def test_pettingzoo_swap_trains_with_and_without_the_shield():
+    from examples.pettingzoo_swap import Args as SwapArgs
+    from examples.pettingzoo_swap import main as swap
+
+    rows = swap(SwapArgs(steps=4000, episodes=1, shield="cbf", quiet=True))
+    bare, shielded, without = rows
+    assert (bare["trained"], shielded["trained"], without["evaluated"]) == ("none", "cbf", "none")
+    assert bare["train_violating_steps"] > 0 and shielded["train_violating_steps"] == 0
+    assert shielded["violating_steps"] == 0 and shielded["min_h"] >= 0
+    with pytest.raises(ValueError, match="unknown shield"):
+        swap(SwapArgs(shield="magic"))

@@ -191,3 +191,23 @@ def test_ctrl_c_in_the_middle_of_a_commit_leaves_no_staging_directory(tmp_path, 
     with pytest.raises(KeyboardInterrupt):
         storage.commit_run(tmp_path, "run", {"a.csv": b"1", "b.csv": b"2"}, {})
     assert list(tmp_path.iterdir()) == []
+
+
+def test_training_modes_are_configurations_of_their_own(tmp_path):
+    """--shield-mode proposed,executed,penalty: four configurations with the baseline, each with its own
+    directory and summary row; executed and proposed train on different actions (different records), the
+    penalty runs see the penalty in their reward and record the env's own return."""
+    result = compare(tiny_config(tmp_path, algo="SAC", seeds=1, steps=250, deterministic=True, eval_episodes=1,
+                                 hyperparams={"learning_starts": 50, "buffer_size": 1000},
+                                 shield_modes=("proposed", "executed", "penalty"), penalties=(10.0,)))
+    assert not result.failed
+    assert sorted(row["shield"] for row in result.summary) == ["cbf", "cbf-executed", "cbf-penalty10", "none"]
+    runs = {path.name.split("__")[2]: path for path in (tmp_path / "runs").iterdir()}
+    config = json.loads((runs["cbf-penalty10"] / "run.json").read_text())["config"]
+    assert config["shield_mode"] == "penalty" and config["shield_kwargs"] == {"intervention_penalty": 10.0}
+    assert "shield_mode" not in json.loads((runs["cbf"] / "run.json").read_text())["config"]
+    proposed, executed = (read_csv(runs[name] / "episodes.csv") for name in ("cbf", "cbf-executed"))
+    assert [row["return"] for row in proposed] != [row["return"] for row in executed]
+    penalized = read_csv(runs["cbf-penalty10"] / "episodes.csv")
+    assert all(float(row["agent_return"]) <= float(row["return"]) for row in penalized)
+    assert any(float(row["agent_return"]) < float(row["return"]) for row in penalized)
