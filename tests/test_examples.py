@@ -107,3 +107,4 @@ def test_pettingzoo_swap_trains_with_and_without_the_shield():
     assert shielded["violating_steps"] == 0 and shielded["min_h"] >= 0
     with pytest.raises(ValueError, match="unknown shield"):
         swap(SwapArgs(shield="magic"))
+

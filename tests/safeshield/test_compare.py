@@ -193,16 +193,20 @@ def test_ctrl_c_in_the_middle_of_a_commit_leaves_no_staging_directory(tmp_path, 
     assert list(tmp_path.iterdir()) == []
 
 
-def test_training_modes_are_configurations_of_their_own(tmp_path):
+def test_training_modes_are_configurations_of_their_own(tmp_path, capsys):
     """--shield-mode proposed,executed,penalty: four configurations with the baseline, each with its own
     directory and summary row; executed and proposed train on different actions (different records), the
-    penalty runs see the penalty in their reward and record the env's own return."""
-    result = compare(tiny_config(tmp_path, algo="SAC", seeds=1, steps=250, deterministic=True, eval_episodes=1,
-                                 hyperparams={"learning_starts": 50, "buffer_size": 1000},
+    penalty runs see the penalty in their reward and record the env's own return; the study script
+    (examples/training_modes.py) tables and draws them."""
+    from examples.training_modes import main as study
+
+    out = tmp_path / "LaneKeeping-v0-PPO"
+    result = compare(tiny_config(out, seeds=1, steps=200, deterministic=True, eval_episodes=1,
+                                 hyperparams={"n_steps": 100, "batch_size": 50, "n_epochs": 1},
                                  shield_modes=("proposed", "executed", "penalty"), penalties=(10.0,)))
     assert not result.failed
     assert sorted(row["shield"] for row in result.summary) == ["cbf", "cbf-executed", "cbf-penalty10", "none"]
-    runs = {path.name.split("__")[2]: path for path in (tmp_path / "runs").iterdir()}
+    runs = {path.name.split("__")[2]: path for path in (out / "runs").iterdir()}
     config = json.loads((runs["cbf-penalty10"] / "run.json").read_text())["config"]
     assert config["shield_mode"] == "penalty" and config["shield_kwargs"] == {"intervention_penalty": 10.0}
     assert "shield_mode" not in json.loads((runs["cbf"] / "run.json").read_text())["config"]
@@ -211,3 +215,9 @@ def test_training_modes_are_configurations_of_their_own(tmp_path):
     penalized = read_csv(runs["cbf-penalty10"] / "episodes.csv")
     assert all(float(row["agent_return"]) <= float(row["return"]) for row in penalized)
     assert any(float(row["agent_return"]) < float(row["return"]) for row in penalized)
+
+    table = study(["--out", str(tmp_path), "--plot-only"])
+    assert sorted(label for _, _, label in table) == ["cbf", "cbf-executed", "cbf-penalty10", "none"]
+    assert "cbf-penalty10" in capsys.readouterr().out
+    assert (tmp_path / "training_modes.png").stat().st_size > 10_000
+    assert (tmp_path / "training_modes.csv").read_text().count("\n") == 5  # header and four configurations
