@@ -58,11 +58,11 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import SafetySpec, read_contract
 from safe_envs.validation import require_positive
 from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
-from shields.certificate import no_certificate
+from shields.certificate import certify_robust, no_certificate
 from shields.gains import barrier_gain, validate_alpha
 from shields.identifier import ExperienceReplayIdentifier
 from shields.qp import DAQP_PRIMAL_TOL, ROUNDING_MARGIN
-from shields.rows import relative_degree
+from shields.rows import relative_degree, robust_zoh
 from shields.transforms import ActionTransform
 
 __all__ = ["ARCBFFilter", "ARCBFShield", "BOUNDS"]
@@ -184,17 +184,8 @@ class ARCBFFilter:
 
     def discrete_model(self):
         """``(Ad_hat, Bd_hat, Dx, Du)``: the estimate's ZOH matrices and their element-wise error bounds."""
-        ident = self.identifier
-        n, m = ident.n, ident.m
         centre, radius = self.model_set()
-        M = np.zeros((n + m, n + m))
-        M[:n] = centre
-        E = np.zeros_like(M)
-        E[:n] = radius
-        dt = ident.dt
-        exact = scipy.linalg.expm(M * dt)
-        spread = scipy.linalg.expm((np.abs(M) + E) * dt) - scipy.linalg.expm(np.abs(M) * dt)
-        return exact[:n, :n], exact[:n, n:], spread[:n, :n], spread[:n, n:]
+        return robust_zoh(centre, radius, self.identifier.dt)
 
     def rows(self, state: np.ndarray, barriers):
         """``(a, b_t, r)``: row ``i`` reads ``a_i u - b_t_i |u| >= r_i`` (before float tightening)."""
@@ -443,9 +434,19 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         static = read_contract(env, "barriers", name, required=False)
         if static is not None:  # else the first step checks them
             filter.check_barriers(static)
-        ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=no_certificate(
-            "the plant is unknown: the rows are robust to the identifier's error bound, which shrinks as it learns; "
-            "certifying the QP over the prior's whole set of models is not implemented"))
+        ShieldWrapper.__init__(self, env, filter, intervention_penalty,
+                               certificate=self._certificate(static, space, alpha, bound, filter))
+
+    def _certificate(self, static, space, alpha, bound: str, filter: ARCBFFilter):
+        """The robust QP certified over the prior's box (:func:`~shields.certificate.certify_robust`), or why not."""
+        if bound == "schedule":
+            return no_certificate("bound='schedule' uses an error bound nothing checks (Table 3.1's w_bar e^{-rate t} "
+                                  "around the estimate); only the data bound is certified")
+        if static is None:
+            return no_certificate("the env's barriers are not static (no `barriers` before reset)")
+        ident = self.identifier
+        return certify_robust(ident.W0[:, :ident.n], ident.W0[:, ident.n:], ident.prior_bound, ident.dt, static,
+                              space.low, space.high, alpha=alpha, margin=filter._ulp)
 
     @property
     def learn(self) -> bool:

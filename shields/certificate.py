@@ -57,10 +57,11 @@ import gymnasium as gym
 import numpy as np
 import scipy.linalg
 from scipy.optimize import linprog
+from scipy.spatial import HalfspaceIntersection, QhullError
 
 from safe_envs.spec import AffineBarrier, DistanceBarrier, LinearModel, has_contract, read_contract
 from shields.gains import barrier_gain, validate_alpha
-from shields.rows import CBFRows, set_rows
+from shields.rows import CBFRows, robust_zoh, set_rows
 
 __all__ = [
     "Certificate",
@@ -72,6 +73,7 @@ __all__ = [
     "certified_gains",
     "certify",
     "certify_linear",
+    "certify_robust",
     "certify_moving",
     "certify_set",
     "distance_certificate",
@@ -138,6 +140,22 @@ class Polytope:
             if step >= burn_in:
                 samples.append(x.copy())
         return np.array(samples)
+
+    def vertices(self) -> np.ndarray:
+        """The set's vertices ``(V, n)`` (qhull's halfspace intersection from the Chebyshev centre); ``ValueError``
+        if the set is empty, unbounded or has no interior."""
+        centre = self.chebyshev_centre()
+        if float(np.min(self.b - self.A @ centre)) <= 1e-12 * (1.0 + float(np.max(np.abs(self.b)))):
+            raise ValueError("Polytope.vertices: the set has no interior")
+        if self.dim == 1:  # an interval (qhull needs two dimensions)
+            low, high = self.bounds()
+            return np.array([low, high])
+        keep = np.linalg.norm(self.A, axis=1) > 0
+        halfspaces = np.hstack([self.A[keep], -self.b[keep, None]])
+        points = HalfspaceIntersection(halfspaces, centre).intersections
+        scale = 1.0 + float(np.max(np.abs(points)))
+        _, first = np.unique(np.round(points / scale, 10), axis=0, return_index=True)
+        return points[np.sort(first)]
 
     def chebyshev_centre(self) -> np.ndarray:
         """The centre of the largest ball inside the set (``ValueError`` if the set is empty or unbounded)."""
@@ -401,15 +419,18 @@ def _certify(model: LinearModel, barriers: tuple, low: np.ndarray, high: np.ndar
 
 def _prove(dt: float, Px: np.ndarray, Pu: np.ndarray, q: np.ndarray, names: list, kept: Polytope,
            low: np.ndarray, high: np.ndarray, method: str, extra: dict,
-           assumptions: tuple = ASSUMPTIONS) -> Certificate:
+           assumptions: tuple = ASSUMPTIONS, variables: Sequence[str] | None = None) -> Certificate:
     """Whether the rows ``Pu u + Px x >= q`` and ``low <= u <= high`` have a solution at every state of ``kept``
-    (``x`` of ``kept``'s dimension, ``u`` of the bounds')."""
+    (``x`` of ``kept``'s dimension, ``u`` of the bounds'; ``variables`` names ``u``'s entries, default
+    ``u1, u2, ...``)."""
     n, m = kept.dim, len(low)
+    variables = list(variables) if variables is not None else [f"u{k + 1}" for k in range(m)]
     units = np.eye(m)
     Pu = np.vstack([Pu.reshape(-1, m), units, -units])
     Px = np.vstack([Px.reshape(-1, n), np.zeros((2 * m, n))])
     q = np.concatenate([q, low, -high])
-    names = list(names) + [f"u{k + 1} >= {low[k]:g}" for k in range(m)] + [f"u{k + 1} <= {high[k]:g}" for k in range(m)]
+    names = (list(names) + [f"{variables[k]} >= {low[k]:g}" for k in range(m)]
+             + [f"{variables[k]} <= {high[k]:g}" for k in range(m)])
     rows = _Rows(Px, Pu, q, [frozenset([i]) for i in range(len(q))])
     for j in range(m):
         rows = _eliminate(rows, j)
@@ -471,6 +492,111 @@ def _screen_pairs(rows: _Rows, Pu: np.ndarray, Px: np.ndarray, q: np.ndarray, ke
             need[r] = False
     return need
 
+
+ROBUST_ASSUMPTIONS = (
+    "the plant's [A, B] lies in the prior's box |[A, B] - [A0, B0]| <= prior_bound (the prior is true)",
+    "the env steps that plant by zero-order hold, with no disturbance",
+    "the shield's error bound is the data bound (bound='data'): the identifier's box of models stays inside the "
+    "prior's, and the rows of any box inside it are implied by the prior box's (rows.robust_zoh), so the "
+    "certificate holds at every step of learning",
+    "the barriers and the action bounds are the ones certified (static, in the model's units)",
+)
+
+
+def certify_robust(A0: Any, B0: Any, prior_bound: Any, dt: float, barriers: Sequence[Any], low: Any, high: Any,
+                   alpha: Any = None, margin: float = 0.0) -> Certificate:
+    """Certify the AR-CBF QP (:mod:`shields.arcbf`) over every model of the prior's box, exactly.
+
+    The rows ``a u - b |u| >= r(x)`` have ``b >= 0`` and ``r`` convex in ``x`` (``r`` holds ``|c| Dx |x|``), so
+    the states and actions that meet them form a convex set, and so does its projection, the states where the
+    QP is feasible. The QP is therefore feasible on the whole polytope the shield keeps iff it is feasible at
+    its vertices: one LP per vertex (in ``(u, t)`` with ``t >= |u|``; a slack LP names the rows that conflict
+    where it is not). The rows are built on the prior's box (centre ``[A0, B0]``, radius ``prior_bound``); the
+    data bound's boxes lie inside it, so the certificate covers the whole run (:data:`ROBUST_ASSUMPTIONS`).
+    Static affine barriers of relative degree 1 only (what the AR-CBF accepts), bounding a polytope.
+
+    Args:
+        A0, B0, prior_bound: the prior (:class:`~safe_envs.spec.ModelPrior`'s fields).
+        dt: the sampling period (s).
+        barriers: static affine barriers.
+        low, high: the action bounds, in the model's units.
+        alpha: the shield's class-K gain(s).
+        margin: the shield's float margin per unit of ``|a| + |b|``.
+    """
+    centre = np.hstack([np.atleast_2d(np.asarray(A0, dtype=np.float64)),
+                        np.asarray(B0, dtype=np.float64).reshape(np.atleast_2d(A0).shape[0], -1)])
+    n = centre.shape[0]
+    m = centre.shape[1] - n
+    radius = np.broadcast_to(np.asarray(prior_bound, dtype=np.float64), centre.shape)
+    low = np.asarray(low, dtype=np.float64).reshape(-1)
+    high = np.asarray(high, dtype=np.float64).reshape(-1)
+    if low.shape != (m,) or high.shape != low.shape or np.any(low > high):
+        raise ValueError(f"certify_robust: action bounds must be {m} pairs low <= high, got {low}, {high}")
+    validate_alpha(alpha, "certify")
+    for barrier in barriers:
+        if not getattr(barrier, "affine", False) or barrier.d_next is not None:
+            return no_certificate(f"barrier {barrier.name!r} is not a static affine barrier: the AR-CBF "
+                                  "certificate covers static affine barriers only")
+    gains = tuple(barrier_gain(alpha, i, b) for i, b in enumerate(barriers))
+    key = ("robust", centre.tobytes(), radius.tobytes(), float(dt), low.tobytes(), high.tobytes(),
+           tuple((b.name, b.c.tobytes(), b.d) for b in barriers), gains, margin)
+    if key not in _CACHE:
+        _CACHE[key] = _certify_robust(centre, radius, float(dt), tuple(barriers), low, high, gains, margin)
+    return _CACHE[key]
+
+
+def _certify_robust(centre: np.ndarray, radius: np.ndarray, dt: float, barriers: tuple, low: np.ndarray,
+                    high: np.ndarray, gains: tuple, margin: float) -> Certificate:
+    n = centre.shape[0]
+    Ad, Bd, Dx, Du = robust_zoh(centre, radius, dt)
+    C = np.array([np.asarray(b.c, dtype=np.float64) for b in barriers]).reshape(-1, n)
+    d = np.array([b.d for b in barriers], dtype=np.float64)
+    keep = np.exp(-np.array(gains) * dt)
+    a, b_t = C @ Bd, np.abs(C) @ Du
+    kept = Polytope(-C, d, tuple(f"{b.name} >= 0" for b in barriers))
+    common: dict[str, Any] = dict(set=kept, assumptions=ROBUST_ASSUMPTIONS, dt=dt, gains=gains)
+    try:
+        vertices = kept.vertices()
+    except (ValueError, QhullError) as error:
+        return Certificate(False, ROBUST_METHOD, f"the set the shield keeps is not a bounded polytope with an "
+                           f"interior ({error}); bound it with more barriers (box_barriers)", **common)
+    worst: tuple = (0.0, None, ())
+    for x in vertices:
+        r = (keep * (C @ x + d) - C @ (Ad @ x) - d + np.abs(C) @ (Dx @ np.abs(x))
+             + margin * (np.abs(a).sum(axis=1) + b_t.sum(axis=1)))
+        shortfall, rows = _robust_shortfall(a, b_t, r, low, high)
+        if shortfall > TOLERANCE * (1.0 + float(np.max(np.abs(r)))) and shortfall > worst[0]:
+            worst = (shortfall, x, rows)
+    if worst[1] is None:
+        return Certificate(True, ROBUST_METHOD,
+                           f"the robust QP is feasible at every vertex of the set the shield keeps ({len(vertices)}), "
+                           f"hence on all of it: its feasible states form a convex set", **common)
+    shortfall, x, rows = worst
+    conflicting = tuple(f"AR-CBF row of {barriers[i].name}" for i in rows)
+    return Certificate(False, ROBUST_METHOD, f"at a vertex of the set the shield keeps, no action in the bounds "
+                       f"satisfies the robust rows (short by {shortfall:.3g})", counterexample=np.asarray(x),
+                       conflicting_rows=conflicting, **common)
+
+
+ROBUST_METHOD = "vertices+lp (robust)"
+
+
+def _robust_shortfall(a: np.ndarray, b_t: np.ndarray, r: np.ndarray, low: np.ndarray, high: np.ndarray):
+    """``(largest row slack, rows that need it)`` of the LP ``min sum(sigma)`` s.t. ``a u - b_t t + sigma >= r``,
+    ``t >= |u|``, ``u`` in the bounds, ``sigma >= 0``: 0 when the robust rows have a solution."""
+    k, m = a.shape
+    cost = np.concatenate([np.zeros(2 * m), np.ones(k)])  # z = (u, t, sigma)
+    A_ub = np.vstack([np.hstack([-a, b_t, -np.eye(k)]),
+                      np.hstack([np.eye(m), -np.eye(m), np.zeros((m, k))]),
+                      np.hstack([-np.eye(m), -np.eye(m), np.zeros((m, k))])])
+    b_ub = np.concatenate([-r, np.zeros(2 * m)])
+    reach = np.maximum(np.abs(low), np.abs(high))
+    bounds = list(zip(low, high)) + [(0.0, float(v)) for v in reach] + [(0.0, None)] * k
+    result = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs")
+    if result.status != 0:
+        raise RuntimeError(f"certify_robust: the LP solver failed ({result.message})")
+    sigma = np.asarray(result.x[2 * m:])
+    return float(sigma.max(initial=0.0)), tuple(int(i) for i in np.flatnonzero(sigma > TOLERANCE))
 
 CONTRACTION = 1e-6
 """Relative slack (``CONTRACTION * (1 + |g|)``) of every row of :func:`invariant_subset`'s set at the backup action."""

@@ -32,11 +32,33 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 
 from safe_envs.spec import DistanceBarrier, LinearModel
 from shields.gains import barrier_gain
 
-__all__ = ["AffineChain", "CBFRows", "SetRows", "StackedRows", "relative_degree", "set_rows"]
+__all__ = ["AffineChain", "CBFRows", "SetRows", "StackedRows", "relative_degree", "robust_zoh", "set_rows"]
+
+
+def robust_zoh(centre: np.ndarray, radius: np.ndarray, dt: float):
+    """``(Ad, Bd, Dx, Du)``: the ZOH matrices of the model ``[A, B] = centre`` and element-wise bounds on their
+    error for every model of the box ``|[A, B] - centre| <= radius`` (the AR-CBF's rows, :mod:`shields.arcbf`).
+
+    With ``M = [[A, B], [0, 0]]`` and ``E`` its radius, ``|expm(M~ dt) - expm(M dt)| <= expm((|M| + E) dt) -
+    expm(|M| dt) = [Dx, Du]`` for every ``M~`` of the box (each power ``(M + E~)^k - M^k`` is a sum of products
+    with at least one ``E~`` factor). The spread is monotone: a box inside this one, with any centre, has a
+    spread plus centre shift no larger, so rows built on the outer box imply the inner box's.
+    """
+    centre = np.asarray(centre, dtype=np.float64)
+    n = centre.shape[0]
+    m = centre.shape[1] - n
+    M = np.zeros((n + m, n + m))
+    M[:n] = centre
+    E = np.zeros_like(M)
+    E[:n] = radius
+    exact = scipy.linalg.expm(M * dt)
+    spread = scipy.linalg.expm((np.abs(M) + E) * dt) - scipy.linalg.expm(np.abs(M) * dt)
+    return exact[:n, :n], exact[:n, n:], spread[:n, :n], spread[:n, n:]
 
 
 def relative_degree(c: np.ndarray, A: np.ndarray, B: np.ndarray, rtol: float = 1e-10) -> int | None:

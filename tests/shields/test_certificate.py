@@ -321,11 +321,12 @@ def test_bad_input_names_what_is_wrong():
 def test_every_shield_without_a_certificate_says_why():
     from shields import ARCBFShield, InfoGapCBFShield, LZCBFShield
 
-    for shield, env_id, word in ((ARCBFShield, "LinearExploration-v0", "unknown"),
-                                 (LZCBFShield, "UrbanCrossing-v0", "learned"),
+    for shield, env_id, word in ((LZCBFShield, "UrbanCrossing-v0", "learned"),
                                  (InfoGapCBFShield, "MultiRobotSwap-v0", "measured")):
         certificate = shield(gym.make(env_id)).certificate
         assert certificate.method == "none" and not certificate.certified and word in certificate.reason
+    schedule = ARCBFShield(gym.make("LinearExploration-v0"), bound="schedule").certificate
+    assert schedule.method == "none" and "schedule" in schedule.reason
 
 
 def test_certified_gains_reports_the_gains_that_certify_the_whole_box():
@@ -361,3 +362,114 @@ def test_a_step_whose_barriers_differ_from_the_certified_ones_is_not_certified_a
     smaller = SafetySpec(barriers=(AffineBarrier("x1 <= 1", c=np.array([-1.0, 0.0]), d=0.5),) + box.barriers[1:],
                          state=box.state)
     assert not linear.certificate.holds(box.state, smaller)
+
+
+# ------------------------------------------------------------------------------------------- AR-CBF over the prior
+def robust_action_exists(shield, state) -> bool:
+    """Independent check of the AR-CBF's rows at ``state`` (one input): the best residual over a fine grid of
+    admissible actions, with the rows' own float tightening."""
+    filt = shield.filter
+    a, b_t, r = filt.rows(np.asarray(state, dtype=np.float64), shield.unwrapped.safety.barriers)
+    r = r + filt._ulp * (np.abs(a).sum(axis=1) + b_t.sum(axis=1))
+    u = np.linspace(filt.low[0], filt.high[0], 400_001)
+    residual = a[:, 0][None] * u[:, None] - b_t[:, 0][None] * np.abs(u)[:, None] - r[None]
+    return bool(residual.min(axis=1).max() >= 0.0)
+
+
+def test_arcbf_at_the_default_prior_is_refuted_by_a_state_where_no_action_is_admissible():
+    """LinearExploration-v0's prior (Table 3.1's bounds) is wide: the robust rows conflict at the box's corner."""
+    from shields import ARCBFShield
+
+    with pytest.warns(UncertifiedShieldWarning, match="ARCBFShield"):
+        shield = ARCBFShield(gym.make("LinearExploration-v0"))
+    certificate = shield.certificate
+    assert not certificate.certified and certificate.method == "vertices+lp (robust)"
+    shield.reset(seed=0)
+    assert certificate.set.contains(certificate.counterexample)
+    assert not robust_action_exists(shield, certificate.counterexample)
+    assert robust_action_exists(shield, np.zeros(2))  # the check itself can say yes
+
+
+def arcbf_with_prior(env, offset, bound, learn=True):
+    from shields import ARCBFShield
+
+    model = env.unwrapped.model
+    return ARCBFShield(env, A0=model.A + offset, B0=model.B + offset, prior_bound=bound, learn=learn)
+
+
+def test_arcbf_certified_prior_holds_from_every_sampled_start_while_it_learns_and_a_refuted_one_does_not():
+    """A prior box of half-width 0.01 around a guess 0.005 off the true plant: certified. From 20 states drawn
+    over the whole box and 4 at the refuted prior's counterexample, bang-bang and uniform agents, learning on:
+    no violation, no infeasible step. With the half-width 0.1 (refuted), the starts at its counterexample are
+    infeasible."""
+    with pytest.warns(UncertifiedShieldWarning):
+        refuted = arcbf_with_prior(gym.make("LinearExploration-v0", max_episode_steps=100), 0.005, 0.1)
+    corner = refuted.certificate.counterexample
+    certified = arcbf_with_prior(gym.make("LinearExploration-v0", max_episode_steps=100), 0.005, 0.01)
+    assert certified.certificate.certified, certified.certificate.summary()
+    starts = np.vstack([certified.certificate.set.sample(np.random.default_rng(0), 20), np.tile(corner, (4, 1))])
+    violating, infeasible, steps = run_episodes(certified, 24, seed=0, starts=starts)
+    assert (violating, infeasible) == (0, 0) and steps == 2400
+    _, infeasible_refuted, _ = run_episodes(refuted, 4, seed=0, starts=starts[20:])
+    assert infeasible_refuted >= 4
+
+
+def test_arcbf_robust_certificate_equals_the_exact_one_when_the_prior_is_exact():
+    from shields.certificate import certify_robust
+
+    env = gym.make("LinearExploration-v0")
+    base, space = env.unwrapped, env.action_space
+    exact = certify_linear(base.model, base.barriers, space.low, space.high)
+    robust = certify_robust(base.model.A, base.model.B, 0.0, base.dt, base.barriers, space.low, space.high)
+    assert exact.certified and robust.certified
+    with pytest.raises(ValueError, match="action bounds"):
+        certify_robust(base.model.A, base.model.B, 0.0, base.dt, base.barriers, [1.0], [-1.0])
+
+
+def robust_lp_action_exists(shield, state) -> bool:
+    """Independent check for any number of inputs: an LP in (u, t) with t >= |u| over the AR-CBF's rows."""
+    filt = shield.filter
+    a, b_t, r = filt.rows(np.asarray(state, dtype=np.float64), shield.unwrapped.safety.barriers)
+    r = r + filt._ulp * (np.abs(a).sum(axis=1) + b_t.sum(axis=1))
+    m = a.shape[1]
+    A_ub = np.vstack([np.hstack([-a, b_t]), np.hstack([np.eye(m), -np.eye(m)]), np.hstack([-np.eye(m), -np.eye(m)])])
+    b_ub = np.concatenate([-r, np.zeros(2 * m)])
+    bounds = list(zip(filt.low, filt.high)) + [(0, None)] * m
+    return linprog(np.zeros(2 * m), A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs").status == 0
+
+
+def test_random_plants_arcbf_certificates_hold_while_learning_and_refutations_are_truly_infeasible():
+    """60 random plants (n <= 3, m <= 2, every barrier of relative degree 1) with a prior box around a guess off
+    the true plant, of random width: certified priors hold from 3 starts drawn in the box (learning on, 0
+    violating and 0 infeasible steps); every refutation's counterexample is a vertex where an independent LP
+    finds no admissible action."""
+    from shields import ARCBFShield
+
+    outcomes = {"certified": 0, "refuted": 0}
+    for seed in range(60):
+        params = random_plant(seed)
+        n = len(params["box"])
+        if n > 3:
+            continue
+        rng = np.random.default_rng(1000 + seed)
+        A, B = np.array(params["A"]), np.array(params["B"])
+        B[np.all(np.abs(B) < 0.2, axis=1)] = 0.5  # relative degree 1 everywhere
+        params["B"] = tuple(map(tuple, B))
+        bound = float(rng.choice([0.002, 0.02, 0.2]))
+        offset = rng.uniform(-0.5, 0.5, size=(n, n + B.shape[1])) * bound
+        env = gym.make("LinearExploration-v0", max_episode_steps=25, **params)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UncertifiedShieldWarning)
+            shield = ARCBFShield(env, A0=A + offset[:, :n], B0=B + offset[:, n:], prior_bound=bound)
+        certificate = shield.certificate
+        if certificate.certified:
+            outcomes["certified"] += 1
+            starts = certificate.set.sample(np.random.default_rng(seed), 3)
+            violating, infeasible, _ = run_episodes(shield, 3, seed, starts=starts)
+            assert (violating, infeasible) == (0, 0), (seed, params, bound)
+        else:
+            outcomes["refuted"] += 1
+            shield.reset(seed=0)
+            assert certificate.set.contains(certificate.counterexample), (seed, params)
+            assert not robust_lp_action_exists(shield, certificate.counterexample), (seed, params, bound)
+    assert outcomes["certified"] >= 5 and outcomes["refuted"] >= 5, outcomes
