@@ -79,7 +79,10 @@ def certify_env(env_id: str, shield: str = "cbf", env_kwargs: dict | None = None
         check_applicable(shield, env)
     except ValueError as error:
         raise CertifyError(str(error)) from None
-    shielded = make_shield(shield, env, **(shield_kwargs or {}))
+    try:
+        shielded = make_shield(shield, env, **(shield_kwargs or {}))
+    except (TypeError, ValueError) as error:
+        raise CertifyError(f"shield {shield!r} with {shield_kwargs or {}}: {error}") from None
     certificate = getattr(shielded, "certificate", None) or no_certificate(f"{shield} has no certificate")
     states = []
     for seed in range(resets):

@@ -187,7 +187,11 @@ def build_parser() -> argparse.ArgumentParser:
     certify.add_argument("--shield", default="cbf", choices=tuple(n for n in SHIELDS if n != "none"),
                          help="(default: %(default)s)")
     certify.add_argument("--keep", default=None, choices=("auto", "barriers", "subset"),
-                         help="what CBFShield keeps (default: its own default, auto)")
+                         help="what CBFShield keeps (default: its own default, auto); the same as "
+                              "--shield-kwarg keep=...")
+    certify.add_argument("--shield-kwarg", action="append", default=[], metavar="KEY=VALUE",
+                         help="shield constructor argument, a Python literal or a plain string (repeatable), e.g. "
+                              "--shield arcbf --shield-kwarg prior_bound=0.01")
     certify.add_argument("--resets", type=_count, default=200, help="reset states drawn (default: %(default)s)")
     certify.add_argument("--out", type=Path, default=None, help="directory for PNG slices of the certified set")
 
@@ -344,8 +348,11 @@ def _certify(args) -> int:
     if args.keep is not None and args.shield != "cbf":
         raise UsageError("safeshield certify: error: --keep applies to --shield cbf only")
     try:
+        shield_kwargs = parse_assignments(args.shield_kwarg, "--shield-kwarg")
+        if args.keep is not None:
+            shield_kwargs["keep"] = args.keep
         result = certify_env(args.env, args.shield, parse_assignments(args.env_kwarg, "--env-kwarg"),
-                             {} if args.keep is None else {"keep": args.keep}, resets=args.resets, out=args.out)
+                             shield_kwargs, resets=args.resets, out=args.out)
     except (CertifyError, HyperparameterError) as error:
         raise UsageError(f"safeshield certify: error: {error}") from None
     print(result.summary())

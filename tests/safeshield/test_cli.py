@@ -139,3 +139,10 @@ def test_certify_exits_0_certified_1_not_and_2_on_bad_arguments(tmp_path, capsys
     assert main(["certify", "--env", "NoSuchEnv-v0"]) == 2
     assert main(["certify", "--env", "LinearExploration-v0", "--shield", "arcbf", "--keep", "subset"]) == 2
     assert "--keep applies to --shield cbf only" in capsys.readouterr().err
+    with pytest.warns(UserWarning, match="ARCBFShield"):
+        assert main(["certify", "--env", "LinearExploration-v0", "--shield", "arcbf", "--resets", "2"]) == 1
+    assert "NOT CERTIFIED (vertices+lp (robust))" in capsys.readouterr().out
+    assert main(["certify", "--env", "LinearExploration-v0", "--shield", "cbf", "--shield-kwarg", "keep=subset",
+                 "--resets", "2"]) == 0
+    assert main(["certify", "--env", "LinearExploration-v0", "--shield", "arcbf", "--shield-kwarg", "bogus=1"]) == 2
+    assert "unexpected keyword argument 'bogus'" in capsys.readouterr().err
