@@ -47,7 +47,7 @@ class Args:
     shield: str = "info-gap"
     seed: int = 0
     episodes: int = 3
-    arrival: float = 0.25
+    arrival: float = 0.5
     errors: str = "harmful"
     quiet: bool = False
 

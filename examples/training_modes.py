@@ -60,6 +60,14 @@ def labels_in_order(table: dict) -> list:
     return [label for label in order + penalties if any(key[2] == label for key in table)]
 
 
+def cell(metric: str, values: list) -> str:
+    """Mean ± standard deviation over seeds: counts as whole numbers, returns to 3 significant digits."""
+    mean, std = float(np.mean(values)), float(np.std(values))
+    if metric == "eval_return":
+        return f"{mean:.3g} ± {std:.2g}"
+    return f"{mean:.0f} ± {std:.0f}"
+
+
 def print_table(table: dict, out: Path) -> None:
     labels = labels_in_order(table)
     header = ["env", "algo", "mode", "seeds"] + [title for _, title in METRICS]
@@ -70,7 +78,7 @@ def print_table(table: dict, out: Path) -> None:
                 row = table.get((env_id, algo, label))
                 if row is None:
                     continue
-                cells = [f"{np.mean(v):.4g} ± {np.std(v):.2g}" for v in (row[m] for m, _ in METRICS)]
+                cells = [cell(metric, row[metric]) for metric, _ in METRICS]
                 lines.append([env_id, algo, label, str(len(row[METRICS[0][0]]))] + cells)
     widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
     text = "\n".join("  ".join(cell.ljust(w) for cell, w in zip(line, widths)).rstrip() for line in lines)
