@@ -1,5 +1,6 @@
 """Benchmarks of the shields: per-step overhead, the QP against a numpy floor and cvxpy, SB3 throughput,
-multi-robot scaling, the chapter 2 learner, and the batched shield.
+multi-robot scaling, the chapter 2 learner, the batched shield, the certificate, and the ecosystem adapters
+(PettingZoo, the executed-action training mode).
 
 Run ``python benchmarks/run.py`` (``--quick`` for a short run, ``--out FILE`` for the CSV, default
 ``benchmarks/results.csv``). Every figure is a *ratio taken in the same run* against a reference measured
@@ -108,6 +109,18 @@ def bench_certify(rows, repeats):
         label = env_id + "".join(f" {k}={v}" for k, v in kwargs.items())
         rows.append(Row("10 certificate", label, f"certify ({certificate.certify(env).method})", "one HiGHS LP",
                         *result, repeats))
+
+    env = gym.make("LinearExploration-v0")
+    base, prior = env.unwrapped, env.unwrapped.model_prior
+
+    def robust():
+        certificate._CACHE.clear()
+        certificate.certify_robust(prior.A, prior.B, prior.bound, base.dt, base.barriers, env.action_space.low,
+                                   env.action_space.high)
+
+    rows.append(Row("10 certificate", "LinearExploration-v0, AR-CBF over the prior's box",
+                    "certify_robust (vertices+lp)", "one HiGHS LP", *compare_timings(robust, one_lp, repeats, 1),
+                    repeats))
 
 
 def bench_step_overhead(rows, repeats, inner):
@@ -379,6 +392,58 @@ def bench_batched(rows, repeats, inner, counts):
                         "per-env CBFFilter.certify loop", *looped, max(3, repeats // 3)))
 
 
+def bench_ecosystem(rows, repeats, inner, quick):
+    """Section 11: a PettingZoo step of the swap against a step of the Gymnasium env it wraps (bare and under the
+    info-gap shield), and SB3 training in the executed-action mode against the default (proposed) mode."""
+    import torch
+    from stable_baselines3 import PPO, SAC
+
+    from safe_envs.pettingzoo import multi_robot_swap_v0
+    from shields.pettingzoo import InfoGapParallelShield
+    from shields.training_modes import ExecutedActionCallback
+
+    rng = np.random.default_rng(0)
+    joint_actions = rng.uniform(-1, 1, size=(997, 10)).astype(np.float32)
+    for name, parallel, joint in (
+            ("bare", multi_robot_swap_v0.parallel_env(), gym.make("MultiRobotSwap-v0")),
+            ("info-gap shield", InfoGapParallelShield(multi_robot_swap_v0.parallel_env()),
+             InfoGapCBFShield(gym.make("MultiRobotSwap-v0")))):
+        agents = parallel.possible_agents
+        actions = [{a: row[2 * i: 2 * i + 2] for i, a in enumerate(agents)} for row in joint_actions]
+        result = compare_timings(_parallel_stepper(parallel, actions), stepper(joint, joint_actions), repeats, inner)
+        rows.append(Row("11 ecosystem", f"MultiRobotSwap-v0, {name}", "PettingZoo parallel step",
+                        "Gymnasium joint step", *result, repeats))
+
+    torch.set_num_threads(1)
+    steps = {"PPO": 1024 if quick else 2048, "SAC": 200 if quick else 400}
+    for algo, cls in (("PPO", PPO), ("SAC", SAC)):
+        extra = {"learning_starts": 50} if algo == "SAC" else {}
+
+        def train(executed, cls=cls, algo=algo, extra=extra):
+            model = cls("MlpPolicy", CBFShield(gym.make("LaneKeeping-v0")), seed=0, device="cpu", **extra)
+            model.learn(steps[algo], callback=ExecutedActionCallback() if executed else None)
+
+        runs = 2 if quick else 3
+        result = compare_timings(lambda: train(True), lambda: train(False), runs, 1)
+        rows.append(Row("11 ecosystem", f"LaneKeeping-v0 {algo} {steps[algo]} steps", "train, executed mode",
+                        "train, proposed mode", *result, runs))
+
+
+def _parallel_stepper(env, actions):
+    """:func:`stepper` for a PettingZoo parallel env."""
+    state = {"k": 0}
+    env.reset(seed=0)
+
+    def step():
+        k = state["k"] % len(actions)
+        state["k"] += 1
+        env.step(actions[k])
+        if not env.agents:
+            env.reset()
+
+    return step
+
+
 def render(rows) -> str:
     header = ["section", "case", "subject", "reference", "subject (us)", "reference (us)", "ratio", "IQR"]
     table = [header] + [[r.section, r.case, r.subject, r.reference, f"{r.subject_us:.2f}", f"{r.reference_us:.2f}",
@@ -395,12 +460,12 @@ def main(argv=None) -> list:
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results.csv")
     parser.add_argument("--only", default="",
                         help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap,highway,"
-                             "certify (the default), and stress (the battery at 60 episodes per agent, about 30 "
-                             "minutes)")
+                             "certify,ecosystem (the default), and stress (the battery at 60 episodes per agent, "
+                             "about 30 minutes)")
     args = parser.parse_args(argv)
     repeats, inner = (7, 200) if args.quick else (21, 500)
     only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched", "infogap",
-                                                       "highway", "certify"}
+                                                       "highway", "certify", "ecosystem"}
     rows: list = []
     if "step" in only:
         bench_step_overhead(rows, repeats, inner)
@@ -422,6 +487,8 @@ def main(argv=None) -> list:
         bench_certify(rows, 3 if args.quick else 7)
     if "stress" in only:
         bench_stress_counts(rows, 5 if args.quick else 60)
+    if "ecosystem" in only:
+        bench_ecosystem(rows, repeats, inner // 5, args.quick)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"numpy {np.__version__}")
     print(render(rows))
