@@ -554,7 +554,8 @@ def _certify_robust(centre: np.ndarray, radius: np.ndarray, dt: float, barriers:
     keep = np.exp(-np.array(gains) * dt)
     a, b_t = C @ Bd, np.abs(C) @ Du
     kept = Polytope(-C, d, tuple(f"{b.name} >= 0" for b in barriers))
-    common: dict[str, Any] = dict(set=kept, assumptions=ROBUST_ASSUMPTIONS, dt=dt, gains=gains)
+    common: dict[str, Any] = dict(set=kept, assumptions=ROBUST_ASSUMPTIONS, dt=dt, gains=gains,
+                                  barrier_key=barriers_key(barriers))
     try:
         vertices = kept.vertices()
     except (ValueError, QhullError) as error:

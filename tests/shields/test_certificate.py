@@ -473,3 +473,15 @@ def test_random_plants_arcbf_certificates_hold_while_learning_and_refutations_ar
             assert certificate.set.contains(certificate.counterexample), (seed, params)
             assert not robust_lp_action_exists(shield, certificate.counterexample), (seed, params, bound)
     assert outcomes["certified"] >= 5 and outcomes["refuted"] >= 5, outcomes
+
+
+def test_arcbf_certificate_does_not_cover_barriers_other_than_the_certified_ones():
+    from safe_envs.spec import SafetySpec
+
+    env = gym.make("LinearExploration-v0", max_episode_steps=100)
+    shield = arcbf_with_prior(env, 0.005, 0.01)
+    shield.reset(seed=0)
+    spec = shield.unwrapped.safety
+    assert shield.certificate.holds(np.zeros(2), spec)
+    narrower = box_barriers([-0.5, -0.5], [0.5, 0.5])
+    assert not shield.certificate.holds(np.zeros(2), SafetySpec(barriers=narrower, state=np.zeros(2)))

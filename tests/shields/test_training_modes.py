@@ -73,3 +73,30 @@ def test_executed_mode_without_a_shield_is_an_error():
     model = SAC("MlpPolicy", gym.make("LaneKeeping-v0"), learning_starts=0, seed=0, device="cpu")
     with pytest.raises(RuntimeError, match="put a shield"):
         model.learn(8, callback=ExecutedActionCallback())
+
+
+def test_the_batched_sb3_shield_reports_the_executed_action_the_callback_stores():
+    """VecCBFShield (one batched QP for every sub-env): SAC's replay buffer holds its executed actions where it
+    intervened, sub-env by sub-env."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from shields import VecCBFShield
+
+    venv = VecCBFShield(DummyVecEnv([lambda: gym.make("LaneKeeping-v0")] * 2))
+    model = SAC("MlpPolicy", venv, learning_starts=200, buffer_size=1000, seed=0, device="cpu")
+    log = []
+
+    class Record(BaseCallback):  # runs after the executed-action callback
+        def _on_step(self):
+            log.append([(bool(i["shield"]["intervened"]), np.asarray(i["executed_action"]).copy())
+                        for i in self.locals["infos"]])
+            return True
+
+    callback = ExecutedActionCallback()
+    model.learn(200, callback=[callback, Record()])
+    stored = model.replay_buffer.actions[:100]  # (steps, n_envs, 1)
+    intervened = np.array([[flag for flag, _ in step] for step in log])
+    executed = np.array([[action for _, action in step] for step in log])
+    assert intervened.sum() > 10 and callback.replaced == intervened.sum()
+    np.testing.assert_allclose(stored[intervened], model.policy.scale_action(executed[intervened]), atol=1e-6)
