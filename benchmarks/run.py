@@ -70,15 +70,17 @@ def compare_timings(subject, reference, repeats: int, inner: int):
 
 
 def stepper(env, actions):
-    """A callable doing one env step per call over a fixed action sequence (resetting at episode ends)."""
+    """A callable doing one env step per call over a fixed action sequence (resetting at episode ends); ``env``
+    is a Gymnasium env or a PettingZoo parallel env (its actions then dicts by agent)."""
     state = {"k": 0}
     env.reset(seed=0)
+    parallel = hasattr(env, "possible_agents")
 
     def step():
         k = state["k"] % len(actions)
         state["k"] += 1
-        _, _, terminated, truncated, _ = env.step(actions[k])
-        if terminated or truncated:
+        result = env.step(actions[k])
+        if (not env.agents) if parallel else (result[2] or result[3]):
             env.reset()
 
     return step
@@ -410,7 +412,7 @@ def bench_ecosystem(rows, repeats, inner, quick):
              InfoGapCBFShield(gym.make("MultiRobotSwap-v0")))):
         agents = parallel.possible_agents
         actions = [{a: row[2 * i: 2 * i + 2] for i, a in enumerate(agents)} for row in joint_actions]
-        result = compare_timings(_parallel_stepper(parallel, actions), stepper(joint, joint_actions), repeats, inner)
+        result = compare_timings(stepper(parallel, actions), stepper(joint, joint_actions), repeats, inner)
         rows.append(Row("11 ecosystem", f"MultiRobotSwap-v0, {name}", "PettingZoo parallel step",
                         "Gymnasium joint step", *result, repeats))
 
@@ -427,21 +429,6 @@ def bench_ecosystem(rows, repeats, inner, quick):
         result = compare_timings(lambda: train(True), lambda: train(False), runs, 1)
         rows.append(Row("11 ecosystem", f"LaneKeeping-v0 {algo} {steps[algo]} steps", "train, executed mode",
                         "train, proposed mode", *result, runs))
-
-
-def _parallel_stepper(env, actions):
-    """:func:`stepper` for a PettingZoo parallel env."""
-    state = {"k": 0}
-    env.reset(seed=0)
-
-    def step():
-        k = state["k"] % len(actions)
-        state["k"] += 1
-        env.step(actions[k])
-        if not env.agents:
-            env.reset()
-
-    return step
 
 
 def render(rows) -> str:
