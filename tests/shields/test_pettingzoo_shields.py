@@ -141,3 +141,33 @@ def test_shared_policy_vec_env_autoresets_with_terminal_observations_and_trains_
     model = PPO("MlpPolicy", venv, n_steps=32, batch_size=48, n_epochs=1, seed=0, device="cpu")
     model.learn(96)
     assert model.num_timesteps >= 96
+
+
+@pytest.mark.parametrize("name", SHIELDS)
+def test_shielded_env_is_deterministic_given_its_seed(name):
+    """PettingZoo's seed test, less the solver's wall time (info["shield"]["solve_time_s"], which differs run to
+    run): the same seed and actions give the same observations, rewards and reports; another seed differs."""
+
+    def episode(seed):
+        env = SHIELDS[name](multi_robot_swap_v0.parallel_env(error_direction="random", max_episode_steps=60))
+        observations, _ = env.reset(seed=seed)
+        rng = np.random.default_rng(0)
+        trace = []
+        while env.agents:
+            actions = {a: np.clip(straight_to_goal(observations[a]) + rng.uniform(-0.3, 0.3, 2), -1, 1)
+                       .astype(np.float32) for a in env.agents}
+            observations, rewards, _, _, infos = env.step(actions)
+            reports = [{k: v for k, v in info["shield"].items() if k != "solve_time_s"} for info in infos.values()]
+            trace.append((np.concatenate(list(observations.values())), list(rewards.values()), reports))
+        return trace
+
+    first, again, other = episode(7), episode(7), episode(8)
+    for (obs_a, rew_a, rep_a), (obs_b, rew_b, rep_b) in zip(first, again):
+        np.testing.assert_array_equal(obs_a, obs_b)
+        assert rew_a == rew_b
+        for a, b in zip(rep_a, rep_b):
+            assert a.keys() == b.keys()
+            for key in a:
+                np.testing.assert_array_equal(a[key], b[key])
+    assert len(first) == len(again) == 60
+    assert not all(np.array_equal(a[0], b[0]) for a, b in zip(first, other))
