@@ -33,7 +33,7 @@ from safe_envs.pettingzoo.shared_policy import SharedPolicyVecEnv  # noqa: E402
 from shields.pettingzoo import CBFParallelShield, InfoGapParallelShield  # noqa: E402
 
 SHIELDS = {
-    "info-gap": lambda env: InfoGapParallelShield(env),
+    "info-gap": InfoGapParallelShield,
     "worst-case": lambda env: InfoGapParallelShield(env, allocation="worst-case"),
     "cbf": CBFParallelShield,
 }

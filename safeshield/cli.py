@@ -27,9 +27,7 @@ from pathlib import Path
 
 from agents.registry import CONTROLLERS
 from safeshield.hyperparams import ALGORITHMS, STEPS, HyperparameterError, parse_assignments
-from shields.registry import SHIELDS
-
-SHIELD_MODES = ("proposed", "executed", "penalty")  # shields.training_modes.SHIELD_MODES (that module needs SB3)
+from shields.registry import SHIELD_MODES, SHIELDS
 
 __all__ = ["build_parser", "main"]
 

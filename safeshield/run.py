@@ -51,7 +51,7 @@ class RunSpec:
         hyperparams: SB3 keyword arguments (plus ``action_noise_std``).
         env_kwargs: arguments of ``gym.make``.
         shield_kwargs: arguments of the shield's constructor (``penalty`` mode: its ``intervention_penalty``).
-        shield_mode: what the learner trains on, :data:`shields.training_modes.SHIELD_MODES`: ``"proposed"``,
+        shield_mode: what the learner trains on, :data:`shields.registry.SHIELD_MODES`: ``"proposed"``,
             ``"executed"`` or ``"penalty"``.
         deterministic: one torch thread and deterministic torch algorithms (bit-identical records).
         torch_threads: torch threads when not ``deterministic`` (0: leave torch's default).

@@ -185,8 +185,7 @@ def _training_modes(config: CompareConfig, shield: str) -> list[tuple[str, dict]
 
 
 def _check_training_modes(config: CompareConfig, shields) -> None:
-    from shields.registry import SHIELDS
-    from shields.training_modes import SHIELD_MODES
+    from shields.registry import SHIELD_MODES, SHIELDS
 
     unknown = [mode for mode in config.shield_modes if mode not in SHIELD_MODES]
     if not config.shield_modes or unknown:

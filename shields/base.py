@@ -51,6 +51,7 @@ __all__ = [
     "REPORT_KEYS",
     "ShieldReport",
     "ShieldWrapper",
+    "checked_penalty",
     "execute",
     "float_margin",
     "make_report",
@@ -110,6 +111,13 @@ class BatchShieldReport(TypedDict):
     solve_time_s: np.ndarray
     solver: np.ndarray
     min_residual: np.ndarray
+
+
+def checked_penalty(owner: str, value: Any) -> float:
+    """The intervention penalty ``k`` as a float; ``ValueError`` naming ``owner`` unless it is a finite number >= 0."""
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        raise ValueError(f"{owner}: intervention_penalty must be >= 0, got {value!r}")
+    return float(value)
 
 
 def make_report(u_nominal: np.ndarray, u_safe: np.ndarray, feasible: bool, start: float, solver: str,
@@ -251,9 +259,7 @@ class ShieldWrapper(gym.Wrapper):
         name = type(self).__name__
         self._safety_source, self.transform = _check_shieldable(env, name)
         gym.Wrapper.__init__(self, env)
-        if not (isinstance(intervention_penalty, (int, float)) and math.isfinite(intervention_penalty)
-                and intervention_penalty >= 0):
-            raise ValueError(f"{name}: intervention_penalty must be >= 0, got {intervention_penalty!r}")
+        penalty = checked_penalty(name, intervention_penalty)
         self.filter = filter
         if not self.transform.identity:
             if not hasattr(filter, "executor"):
@@ -262,7 +268,7 @@ class ShieldWrapper(gym.Wrapper):
             composable = cast(Any, filter)  # the filters of shields: CBFFilter, ARCBFFilter, LZCBFFilter
             composable.executor = self.transform
             composable._ulp = max(float(composable._ulp), self.transform.margin)
-        self.intervention_penalty = float(intervention_penalty)
+        self.intervention_penalty = penalty
         self.action_check = ActionCheck(name, env.action_space)  # type: ignore[arg-type]
         self.interventions = 0
         self.infeasible_steps = 0

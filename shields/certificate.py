@@ -419,18 +419,15 @@ def _certify(model: LinearModel, barriers: tuple, low: np.ndarray, high: np.ndar
 
 def _prove(dt: float, Px: np.ndarray, Pu: np.ndarray, q: np.ndarray, names: list, kept: Polytope,
            low: np.ndarray, high: np.ndarray, method: str, extra: dict,
-           assumptions: tuple = ASSUMPTIONS, variables: Sequence[str] | None = None) -> Certificate:
+           assumptions: tuple = ASSUMPTIONS) -> Certificate:
     """Whether the rows ``Pu u + Px x >= q`` and ``low <= u <= high`` have a solution at every state of ``kept``
-    (``x`` of ``kept``'s dimension, ``u`` of the bounds'; ``variables`` names ``u``'s entries, default
-    ``u1, u2, ...``)."""
+    (``x`` of ``kept``'s dimension, ``u`` of the bounds')."""
     n, m = kept.dim, len(low)
-    variables = list(variables) if variables is not None else [f"u{k + 1}" for k in range(m)]
     units = np.eye(m)
     Pu = np.vstack([Pu.reshape(-1, m), units, -units])
     Px = np.vstack([Px.reshape(-1, n), np.zeros((2 * m, n))])
     q = np.concatenate([q, low, -high])
-    names = (list(names) + [f"{variables[k]} >= {low[k]:g}" for k in range(m)]
-             + [f"{variables[k]} <= {high[k]:g}" for k in range(m)])
+    names = list(names) + [f"u{k + 1} >= {low[k]:g}" for k in range(m)] + [f"u{k + 1} <= {high[k]:g}" for k in range(m)]
     rows = _Rows(Px, Pu, q, [frozenset([i]) for i in range(len(q))])
     for j in range(m):
         rows = _eliminate(rows, j)

@@ -28,7 +28,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 from typing import Any, cast
 
 import numpy as np
@@ -36,7 +35,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseParallelWrapper
 
 from safe_envs.pettingzoo.swap import MultiRobotSwapParallelEnv
-from shields.base import ShieldWrapper
+from shields.base import ShieldWrapper, checked_penalty
 from shields.cbf import CBFShield
 from shields.infogap import InfoGapCBFShield
 
@@ -60,10 +59,7 @@ class ParallelShield(BaseParallelWrapper):
         if not isinstance(base, MultiRobotSwapParallelEnv):
             raise TypeError(f"{name}: needs a MultiRobotSwapParallelEnv (safe_envs.pettingzoo), got "
                             f"{type(base).__name__}")
-        if not (isinstance(intervention_penalty, (int, float)) and math.isfinite(intervention_penalty)
-                and intervention_penalty >= 0):
-            raise ValueError(f"{name}: intervention_penalty must be >= 0, got {intervention_penalty!r}")
-        self.intervention_penalty = float(intervention_penalty)
+        self.intervention_penalty = checked_penalty(name, intervention_penalty)
         super().__init__(env)
         self.swap = base
         self.shield = cast(ShieldWrapper, base.wrap_joint(lambda joint: shield(joint, **shield_kwargs)))

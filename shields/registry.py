@@ -28,7 +28,10 @@ from shields.cbf import CBFShield
 from shields.infogap import InfoGapCBFShield
 from shields.lzcbf import LZCBFShield
 
-__all__ = ["SHIELDS", "ShieldNotApplicableError", "ShieldEntry", "check_applicable", "make_shield"]
+__all__ = ["SHIELDS", "SHIELD_MODES", "ShieldNotApplicableError", "ShieldEntry", "check_applicable", "make_shield"]
+
+SHIELD_MODES = ("proposed", "executed", "penalty")
+"""What a learner trains on under a shield (:mod:`shields.training_modes`, ``safeshield compare --shield-mode``)."""
 
 
 class ShieldNotApplicableError(ValueError):

@@ -42,10 +42,10 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
+from shields.registry import SHIELD_MODES
+
 __all__ = ["SHIELD_MODES", "ExecutedActionCallback"]
 
-SHIELD_MODES = ("proposed", "executed", "penalty")
-"""The training modes (module docstring)."""
 
 
 class ExecutedActionCallback(BaseCallback):
