@@ -10,10 +10,14 @@ id                          chapter  plant and safe set
 ``UrbanCrossing-v0``        4        ego double integrator, crossing and lead vehicles, headway (4.39)
 ``MultiRobotSwap-v0``       5        ``N`` single integrators swapping across a circle, ``D_s`` (5.7)
 ``HighwayIntersection-v0``  4        highway-env's intersection, ego acceleration, headways (4.39)
+``SafePendulum-v0``         beyond   Gymnasium's Pendulum-v1 with ``|theta| <= 0.3`` rad, a safety wrapper
+``UnicycleObstacles-v0``    beyond   unicycle to a goal among circular obstacles, distance barriers
 ==========================  =======  ===============================================================
 
-Every env exposes ``env.unwrapped.safety`` (:class:`~safe_envs.spec.SafetySpec`) and
-``env.unwrapped.model`` (:class:`~safe_envs.spec.LinearModel`); see :mod:`safe_envs.spec`.
+Every env exposes ``safety`` (:class:`~safe_envs.spec.SafetySpec`) and ``model`` (a
+:class:`~safe_envs.spec.LinearModel`, or a :class:`~safe_envs.spec.ControlAffineModel` for the last two); see
+:mod:`safe_envs.spec`. They are attributes of ``env.unwrapped``, except ``SafePendulum-v0``'s, which its safety
+wrapper supplies (read them with ``env.get_wrapper_attr``).
 
 Example:
     >>> import gymnasium as gym
@@ -24,7 +28,16 @@ Example:
 
 import gymnasium
 
-from safe_envs.spec import AffineBarrier, DistanceBarrier, LinearModel, ModelPrior, SafetySpec, zoh_discretize
+from safe_envs.spec import (
+    AffineBarrier,
+    Barrier,
+    ControlAffineModel,
+    DistanceBarrier,
+    LinearModel,
+    ModelPrior,
+    SafetySpec,
+    zoh_discretize,
+)
 
 __version__ = "0.1.0"
 
@@ -34,6 +47,8 @@ ENVIRONMENTS = {
     "UrbanCrossing-v0": ("safe_envs.urban_crossing:UrbanCrossingEnv", 400),
     "MultiRobotSwap-v0": ("safe_envs.multi_robot_swap:MultiRobotSwapEnv", 400),
     "HighwayIntersection-v0": ("safe_envs.highway_intersection:HighwayIntersectionEnv", 65),
+    "SafePendulum-v0": ("safe_envs.pendulum:make_safe_pendulum", 200),
+    "UnicycleObstacles-v0": ("safe_envs.unicycle:UnicycleObstaclesEnv", 300),
 }
 """Registered ids -> (entry point, max_episode_steps)."""
 
@@ -49,6 +64,8 @@ register_envs()
 
 __all__ = [
     "AffineBarrier",
+    "Barrier",
+    "ControlAffineModel",
     "DistanceBarrier",
     "ENVIRONMENTS",
     "LinearModel",

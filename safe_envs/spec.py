@@ -10,7 +10,8 @@ attribute                   protocol                   what it is
 ``safety``                  :class:`HasSafety`         :class:`SafetySpec` of the *current* step: the barriers
                                                        ``h_i(x) >= 0`` (safe), the true state ``x`` they take,
                                                        the sensed agents and the agents' measurements
-``model``                   :class:`HasModel`          the known plant, a :class:`LinearModel`
+``model``                   :class:`HasModel`          the known plant, a :class:`LinearModel` or a
+                                                       :class:`ControlAffineModel`
 ``model_prior``             :class:`HasModelPrior`     a guess of an unknown plant and its error bound
 ``dt``                      :class:`HasStepPeriod`     the step period (s)
 ``barriers``                :class:`HasStaticBarriers` the barriers, readable before ``reset`` (envs whose
@@ -38,6 +39,11 @@ Barriers are of two kinds:
 * :class:`DistanceBarrier` ``h(x) = ||P_i x - P_j x|| - D``: the pairwise distance of chapter 5 (5.7).
   It is convex in ``x``, so its linearization is a global lower bound -- which is what makes a
   discrete-time CBF condition built on it exact (see ``shields.cbf``).
+* :class:`Barrier` ``h(x)`` or ``h(x, t)``: any smooth function, its gradient given or differentiated
+  (:mod:`safe_envs.autodiff`); shielded by evaluating it on the model's own step (:mod:`shields.nonlinear`).
+
+Models are of two kinds: :class:`LinearModel` (exact zero-order hold) and :class:`ControlAffineModel`
+``x' = f(x) + g(x) u (+ E d)``, stepped by its own integrator (RK4 sub-steps by default, or the env's).
 
 Changing these classes' fields or meaning is a breaking change and bumps the package's major version.
 
@@ -52,14 +58,20 @@ Example:
 
 from __future__ import annotations
 
+import inspect
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 import scipy.linalg
 
+from safe_envs.autodiff import Derivative
+
 __all__ = [
     "AffineBarrier",
+    "Barrier",
+    "ControlAffineModel",
     "BarrierMotion",
     "CONTRACT",
     "DistanceBarrier",
@@ -185,6 +197,89 @@ class DistanceBarrier:
         return grad
 
 
+def _takes_time(fn: Callable) -> bool:
+    """Whether ``fn`` is called ``fn(x, t)`` (two or more positional parameters without a default) or ``fn(x)``."""
+    try:
+        parameters = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):  # a builtin without a signature: called with x alone
+        return False
+    required = [p for p in parameters if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.default is p.empty]
+    return len(required) >= 2 or any(p.kind == p.VAR_POSITIONAL for p in parameters)
+
+
+@dataclass(frozen=True, eq=False)
+class Barrier:
+    """Any smooth barrier ``h(x) >= 0`` (or time-varying ``h(x, t) >= 0``, ``t`` in s), the safe set.
+
+    The shield evaluates ``h`` on the model's own one-step prediction (:mod:`shields.nonlinear`), so ``h`` needs
+    no particular form; its gradient serves the linearization that proposes an action (every proposed action is
+    then checked on ``h`` itself) and the relative-degree test.
+
+    Attributes:
+        name: label, e.g. ``"|theta| <= 0.6"``.
+        h: ``h(x) -> float`` or ``h(x, t) -> float``, on a numpy state ``(n,)`` (taken to be time-varying when it
+            has two positional parameters; the shield then reads ``t`` from :attr:`SafetySpec.time`).
+        grad: ``grad(x) -> (n,)`` (or ``grad(x, t)``); default: differentiated (:mod:`safe_envs.autodiff`:
+            the complex step, checked once against central differences).
+        alpha: class-K gain (1/s) the env suggests, as for :class:`AffineBarrier`.
+        relative_degree: the barrier's relative degree, when known; default: found from the model's Lie
+            derivatives at the first state the shield sees.
+    """
+
+    name: str
+    h: Callable
+    grad: Callable | None = None
+    alpha: float | None = None
+    relative_degree: int | None = None
+    affine = False
+    convex = False
+
+    def __post_init__(self):
+        if not callable(self.h):
+            raise TypeError(f"Barrier {self.name!r}: h must be a callable h(x) or h(x, t), got {type(self.h).__name__}")
+        if self.grad is not None and not callable(self.grad):
+            raise TypeError(f"Barrier {self.name!r}: grad must be a callable or None, got {type(self.grad).__name__}")
+        if self.relative_degree is not None and not (isinstance(self.relative_degree, int)
+                                                     and self.relative_degree >= 1):
+            raise ValueError(f"Barrier {self.name!r}: relative_degree must be an int >= 1, got {self.relative_degree!r}")
+        object.__setattr__(self, "time_varying", _takes_time(self.h))
+        object.__setattr__(self, "_derivative", Derivative(self.h, f"Barrier {self.name!r}'s h"))
+
+    time_varying: bool = field(init=False, default=False)
+    """Whether ``h`` takes ``(x, t)``."""
+
+    def _time(self, t: float | None) -> float:
+        if t is None:
+            raise ValueError(f"Barrier {self.name!r} is time-varying (h(x, t)) and needs the time: the env's "
+                             "SafetySpec must give `time`")
+        return float(t)
+
+    def value(self, x: np.ndarray, t: float | None = None) -> float:
+        """``h(x)`` (``h(x, t)`` for a time-varying barrier)."""
+        x = np.asarray(x, dtype=np.float64)
+        value = float(np.real(self.h(x, self._time(t)) if self.time_varying else self.h(x)))
+        if not np.isfinite(value):
+            raise ValueError(f"Barrier {self.name!r}: h is not finite at {np.asarray(x).tolist()}")
+        return value
+
+    def gradient(self, x: np.ndarray, t: float | None = None) -> np.ndarray:
+        """``dh/dx`` at ``x``: the given ``grad``, else differentiated (see :attr:`derivative_method`)."""
+        x = np.asarray(x, dtype=np.float64)
+        args = (self._time(t),) if self.time_varying else ()
+        source = self.grad if self.grad is not None else self.__dict__["_derivative"]
+        grad = np.asarray(source(x, *args), dtype=np.float64).reshape(-1)
+        if grad.shape != x.shape or not np.all(np.isfinite(grad)):
+            raise ValueError(f"Barrier {self.name!r}: the gradient must be {x.size} finite numbers at "
+                             f"{x.tolist()}, got {grad.tolist()}")
+        return grad
+
+    @property
+    def derivative_method(self) -> str:
+        """How the gradient is computed: ``"given"``, ``"complex-step"``, ``"central-differences"`` or
+        ``"unchecked"`` (not yet used)."""
+        return "given" if self.grad is not None else self.__dict__["_derivative"].method
+
+
 @dataclass(frozen=True, eq=False)
 class BarrierMotion:
     """What is assumed of a moving affine barrier ``h(x) = c.x + d(t)``: how fast its offset can change.
@@ -275,12 +370,15 @@ class SafetySpec:
             empty for envs without any.
         measurements: the agents' measurements of each other (:class:`RelativeMeasurements`), for the
             distributed shield of chapter 5; ``None`` for envs without them.
+        time: the env's time at this step (s), for time-varying :class:`Barrier` s; ``None`` when the env does
+            not give it.
     """
 
     barriers: tuple
     state: np.ndarray = field(default_factory=lambda: np.zeros(0))
     agents: tuple = ()
     measurements: RelativeMeasurements | None = None
+    time: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "barriers", tuple(self.barriers))
@@ -290,7 +388,8 @@ class SafetySpec:
     def values(self, x: np.ndarray | None = None) -> np.ndarray:
         """Barrier values ``h_i(x)`` at ``x`` (default: the spec's own state)."""
         x = self.state if x is None else np.asarray(x, dtype=np.float64)
-        return np.array([b.value(x) for b in self.barriers], dtype=np.float64)
+        return np.array([b.value(x, self.time) if isinstance(b, Barrier) else b.value(x) for b in self.barriers],
+                        dtype=np.float64)
 
 
 def zoh_discretize(A, B, E, dt: float):
@@ -390,6 +489,145 @@ class LinearModel:
         return x_next
 
 
+def _rk4(field_fn: Callable, x: np.ndarray, u: np.ndarray, d: np.ndarray | None, dt: float, substeps: int):
+    """``substeps`` classical Runge-Kutta steps of ``x' = field_fn(x, u, d)`` over ``dt``, ``u`` and ``d`` held."""
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = field_fn(x, u, d)
+        k2 = field_fn(x + (0.5 * h) * k1, u, d)
+        k3 = field_fn(x + (0.5 * h) * k2, u, d)
+        k4 = field_fn(x + h * k3, u, d)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+@dataclass(frozen=True, eq=False)
+class ControlAffineModel:
+    """Known nonlinear plant ``x' = f(x) + g(x) u + E d``, stepped over ``dt`` (s) with ``u`` and ``d`` held.
+
+    ``step`` is the plant as the env steps it: classical RK4 with ``substeps`` sub-steps by default, or the env's
+    own ``integrator(x, u, d) -> x_next`` (Gymnasium's Pendulum integrates by semi-implicit Euler; its safety
+    wrapper passes that). The CBF shield's guarantee is about this ``step``: it holds for an env that steps
+    through the same function (:mod:`shields.nonlinear`).
+
+    ``f`` and ``g`` are callables on numpy arrays. Written with analytic numpy operations they are differentiated
+    exactly by the complex step (:mod:`safe_envs.autodiff`), else by central differences; a given
+    ``jacobian_f`` is used as is.
+
+    Attributes:
+        f: drift ``f(x) -> (n,)``; ``None`` for a driftless plant (``f = 0``, e.g. a kinematic unicycle).
+        g: input matrix ``g(x) -> (n, m)``.
+        dt: step (s).
+        state_dim: ``n``; default the size of ``state_bounds``.
+        E: disturbance matrix ``(n, p)`` (default none); ``disturbance_bound``: ``|d| <= bound`` element-wise.
+        integrator: ``integrator(x, u, d) -> x_next`` over ``dt``; default RK4 with ``substeps``.
+        substeps: RK4 sub-steps per ``dt`` (default 4).
+        jacobian_f: ``df/dx (x) -> (n, n)``, when known.
+        state_bounds: ``(low, high)``, the box (in state units) where the model is meant to hold: the sampled
+            feasibility check of :func:`shields.nonlinear.certify_nonlinear` draws from it.
+    """
+
+    f: Callable | None
+    g: Callable
+    dt: float
+    state_dim: int | None = None
+    E: Any = None
+    disturbance_bound: Any = None
+    integrator: Callable | None = None
+    substeps: int = 4
+    jacobian_f: Callable | None = None
+    state_bounds: tuple | None = None
+    driftless: bool = field(init=False, default=False)
+    action_dim: int = field(init=False, default=0)
+
+    def __post_init__(self):
+        owner = "ControlAffineModel"
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"{owner}: dt must be a positive number of seconds, got {self.dt!r}")
+        if not callable(self.g) or (self.f is not None and not callable(self.f)):
+            raise TypeError(f"{owner}: f (or None) and g must be callables on numpy arrays")
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ValueError(f"{owner}: substeps must be an int >= 1, got {self.substeps!r}")
+        if self.integrator is not None and not callable(self.integrator):
+            raise TypeError(f"{owner}: integrator must be a callable integrator(x, u, d) -> x_next")
+        bounds = None
+        if self.state_bounds is not None:
+            low, high = (np.asarray(b, dtype=np.float64).reshape(-1) for b in self.state_bounds)
+            if low.shape != high.shape or not np.all(np.isfinite(low) & np.isfinite(high) & (low < high)):
+                raise ValueError(f"{owner}: state_bounds must be (low, high) of equal size, finite, low < high; got "
+                                 f"{self.state_bounds!r}")
+            bounds = (low, high)
+            object.__setattr__(self, "state_bounds", bounds)
+        n = self.state_dim if self.state_dim is not None else (None if bounds is None else bounds[0].size)
+        if not (isinstance(n, int) and n >= 1) or (bounds is not None and bounds[0].size != n):
+            raise ValueError(f"{owner}: give state_dim (an int >= 1) or state_bounds of that size; got state_dim="
+                             f"{self.state_dim!r}")
+        object.__setattr__(self, "state_dim", n)
+        probe = np.zeros(n) if bounds is None else 0.5 * (bounds[0] + bounds[1])
+        G = np.asarray(self.g(probe), dtype=np.float64)
+        G = G.reshape(n, 1) if G.ndim == 1 and G.size == n else G
+        if G.ndim != 2 or G.shape[0] != n:
+            raise ValueError(f"{owner}: g(x) must be an (n, m) = ({n}, m) array, got shape {G.shape}")
+        object.__setattr__(self, "action_dim", G.shape[1])
+        if self.f is None:
+            object.__setattr__(self, "driftless", True)
+        else:
+            drift = np.asarray(self.f(probe), dtype=np.float64)
+            if drift.shape != (n,):
+                raise ValueError(f"{owner}: f(x) must be an ({n},) array, got shape {drift.shape}")
+        E = np.zeros((n, 0)) if self.E is None else np.asarray(self.E, dtype=np.float64).reshape(n, -1)
+        bound = (np.zeros(E.shape[1]) if self.disturbance_bound is None
+                 else _as_vector(f"{owner} disturbance_bound", self.disturbance_bound, E.shape[1]))
+        if np.any(bound < 0):
+            raise ValueError(f"{owner}: disturbance_bound must be >= 0, got {bound}")
+        E.setflags(write=False)
+        object.__setattr__(self, "E", E)
+        object.__setattr__(self, "disturbance_bound", bound)
+        object.__setattr__(self, "_f_jacobian", Derivative(self._drift, "ControlAffineModel's f"))
+
+    # ------------------------------------------------------------------ the plant
+    def _drift(self, x: np.ndarray) -> np.ndarray:
+        return np.zeros_like(x) if self.f is None else self.f(x)
+
+    def _input_matrix(self, x: np.ndarray) -> np.ndarray:
+        G = self.g(x)
+        return G.reshape(-1, 1) if np.ndim(G) == 1 else G
+
+    def vector_field(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """The vector field ``f(x) + g(x) u + E d``."""
+        value = self._drift(x) + self._input_matrix(x) @ u
+        return value if d is None or not self.E.shape[1] else value + self.E @ d
+
+    def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """The state after ``dt`` under ``u`` (and ``d``) held: the env's ``integrator``, or RK4."""
+        u = np.atleast_1d(u)
+        if self.integrator is not None:
+            return self.integrator(x, u, d)
+        return _rk4(self.vector_field, x, u, d, float(self.dt), self.substeps)
+
+    # ------------------------------------------------------------------ derivatives
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """``df/dx`` at ``x``, ``(n, n)``: the given ``jacobian_f``, else differentiated."""
+        if self.jacobian_f is not None:
+            return np.asarray(self.jacobian_f(np.asarray(x, dtype=np.float64)), dtype=np.float64)
+        return self.__dict__["_f_jacobian"](np.asarray(x, dtype=np.float64))
+
+    @property
+    def derivative_method(self) -> str:
+        """How ``df/dx`` is computed: ``"given"``, ``"complex-step"``, ``"central-differences"``, ``"unchecked"``."""
+        return "given" if self.jacobian_f is not None else self.__dict__["_f_jacobian"].method
+
+    def linearize(self, x: Any, u: Any) -> LinearModel:
+        """The continuous-time linearization at ``(x, u)``: ``A = d(f + g u)/dx``, ``B = g(x)``, as a
+        :class:`LinearModel` at this ``dt`` (e.g. for an LQR nominal controller)."""
+        x = np.asarray(x, dtype=np.float64)
+        u = np.atleast_1d(np.asarray(u, dtype=np.float64))
+        input_part = Derivative(lambda z: self._input_matrix(z) @ u, "g(x) u")(x)
+        return LinearModel(A=self.jacobian(x) + input_part, B=self._input_matrix(x), dt=float(self.dt),
+                           E=self.E if self.E.shape[1] else None,
+                           disturbance_bound=self.disturbance_bound if self.E.shape[1] else None)
+
+
 @dataclass(frozen=True, eq=False)
 class ModelPrior:
     """What a user knows of an unknown linear plant before any data: a guess and a bound on its error.
@@ -470,7 +708,7 @@ class HasModel(Protocol):
     """``model``: the known plant."""
 
     @property
-    def model(self) -> LinearModel: ...
+    def model(self) -> LinearModel | ControlAffineModel: ...
 
 
 class HasModelPrior(Protocol):
@@ -534,7 +772,7 @@ class HasCost(Protocol):
 
 CONTRACT: dict = {
     "safety": (HasSafety, "the barriers and the true state of the current step, a SafetySpec"),
-    "model": (HasModel, "the known plant, a LinearModel"),
+    "model": (HasModel, "the known plant, a LinearModel or a ControlAffineModel"),
     "model_prior": (HasModelPrior, "a guess of the plant and its error bound, a ModelPrior"),
     "dt": (HasStepPeriod, "the step period in seconds"),
     "barriers": (HasStaticBarriers, "the barriers, readable before reset"),

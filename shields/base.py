@@ -210,8 +210,10 @@ def verified_action(qp: ProjectionQP, u_nominal: np.ndarray, G: np.ndarray, b: n
 
 def warn_uncertified(name: str, certificate: Certificate) -> None:
     """Emit the :class:`~shields.certificate.UncertifiedShieldWarning` when ``certificate`` is refuted (a proof
-    was attempted and failed); nothing for a certified one or for none at all."""
-    if certificate.method == "none" or certificate.certified:
+    was attempted and failed, or a sample found a state without a safe action); nothing for a certified one, a
+    sample that found none, or no certificate at all."""
+    if certificate.method == "none" or certificate.certified or (certificate.method == "sampled"
+                                                                   and certificate.counterexample is None):
         return
     where = ("" if certificate.counterexample is None else
              f" at the state {np.array2string(certificate.counterexample, precision=4)} (rows in conflict: "

@@ -21,6 +21,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import Any
@@ -29,10 +30,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
-from safe_envs.spec import LinearModel, SafetySpec, read_contract
+from safe_envs.spec import ControlAffineModel, LinearModel, SafetySpec, read_contract
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
-from shields.certificate import Polytope, shield_plan
+from shields.certificate import Polytope, barriers_key, shield_plan
 from shields.gains import validate_alpha
+from shields.nonlinear import NonlinearCBFFilter, certify_nonlinear, needs_nonlinear_filter
 from shields.qp import ROUNDING_MARGIN, ProjectionQP, clip_to_interval
 from shields.rows import CBFRows, SetRows, StackedRows
 from shields.transforms import ActionTransform
@@ -189,7 +191,13 @@ class CBFFilter:
 
 
 class CBFShield(ShieldWrapper, RecordConstructorArgs):
-    """Wrap any env with ``.safety`` and a :class:`~safe_envs.spec.LinearModel` in a CBF safety filter.
+    """Wrap any env with ``.safety`` and a known model in a CBF safety filter.
+
+    With a :class:`~safe_envs.spec.LinearModel` and affine or distance barriers, the filter is
+    :class:`CBFFilter` (exact rows, certificates of :mod:`shields.certificate`). With a
+    :class:`~safe_envs.spec.ControlAffineModel`, or any :class:`~safe_envs.spec.Barrier` among the env's static
+    barriers, it is :class:`shields.nonlinear.NonlinearCBFFilter` (every action checked on the model's own step;
+    its certificate is :func:`shields.nonlinear.certify_nonlinear`'s).
 
     At each step the agent's action ``u_nom`` is clipped into the action space (documented behaviour:
     SB3 policies can propose out-of-bounds actions), replaced by the solution of the CBF-QP
@@ -217,7 +225,7 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
 
     Raises:
         ValueError: on a NaN, inf or wrong-shaped action (naming the shield and showing the action).
-        TypeError: when the env's model is not a ``LinearModel``.
+        TypeError: when the env's model is neither a ``LinearModel`` nor a ``ControlAffineModel``.
 
     SB3 stores the agent's *proposed* action in its replay buffer; ``info["shield"]["u_safe"]`` is the
     executed one for users who want the other reading.
@@ -253,10 +261,24 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
                             f"next offset (forecasts_barriers is False), which the discrete-time CBF condition needs; "
                             f"use LZCBFShield, which learns the other agents' motion")
         model = read_contract(env, "model", type(self).__name__, required=False)
-        if not isinstance(model, LinearModel):
-            raise TypeError(f"CBFShield needs a safe_envs.spec.LinearModel as the env's model, got "
-                            f"{type(model).__name__}")
+        if not isinstance(model, (LinearModel, ControlAffineModel)):
+            raise TypeError(f"CBFShield needs a safe_envs.spec.LinearModel or ControlAffineModel as the env's model, "
+                            f"got {type(model).__name__}")
         low, high = space.low.reshape(-1).astype(np.float64), space.high.reshape(-1).astype(np.float64)
+        static = tuple(read_contract(env, "barriers", type(self).__name__, required=False) or ())
+        if needs_nonlinear_filter(model, static):
+            if keep not in ("auto", "barriers"):
+                raise ValueError(f"CBFShield: keep={keep!r} needs a LinearModel with affine barriers (a certified "
+                                 f"invariant polytope); on a nonlinear model or barrier use keep='auto' or 'barriers'")
+            nonlinear = NonlinearCBFFilter(model, low, high, alpha=alpha, solver=solver, slack_weight=slack_weight,
+                                           backup_action=None if backup_action is None else
+                                           np.asarray(backup_action).reshape(-1), action_dtype=space.dtype)
+            nonlinear._ulp = max(nonlinear._ulp, transform.margin)
+            certificate = certify_nonlinear(model, static, low, high, alpha=alpha, filter=nonlinear)
+            if certificate.method != "none":
+                certificate = dataclasses.replace(certificate, barrier_key=barriers_key(static))
+            ShieldWrapper.__init__(self, env, nonlinear, intervention_penalty, certificate=certificate)
+            return
         margin = max(float_margin(space.dtype, low, high), transform.margin)
         certificate, invariant_set = shield_plan(env, model, low, high, alpha, margin, keep, type(self).__name__)
         filter = CBFFilter(

@@ -927,9 +927,14 @@ def certify(env: gym.Env, alpha: Any = None, keep: Any = "auto", margin: float |
     """
     from shields.base import ShieldWrapper, float_margin  # base imports this module
 
+    from shields.nonlinear import certify_nonlinear, needs_nonlinear_filter
+
     space = ShieldWrapper.check_env(env, "certify").model_space
     low, high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
     model = read_contract(env, "model", "certify")
+    static = tuple(read_contract(env, "barriers", "certify", required=False) or ())
+    if needs_nonlinear_filter(model, static):
+        return certify_nonlinear(model, static, low, high, alpha=alpha)
     if margin is None:
         margin = float_margin(space.dtype, low, high)
     return shield_plan(env, model, low, high, alpha, margin, keep, reader="certify")[0]

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 
-from safe_envs.spec import LinearModel, has_contract, read_contract
+from safe_envs.spec import ControlAffineModel, LinearModel, has_contract, read_contract
 from shields.arcbf import ARCBFShield
 from shields.barrier_cost import BarrierCost
 from shields.cbf import CBFShield
@@ -44,6 +44,9 @@ SAFETY: Check = (lambda env: has_contract(env, "safety"),
                  lambda name, env: f"{name} exposes no .safety (barriers); see safe_envs.spec")
 LINEAR_MODEL: Check = (lambda env: isinstance(read_contract(env, "model", "", required=False), LinearModel),
                        lambda name, env: f"{name} has no .model of type safe_envs.spec.LinearModel")
+KNOWN_MODEL: Check = (lambda env: isinstance(read_contract(env, "model", "", required=False),
+                                             (LinearModel, ControlAffineModel)),
+                      lambda name, env: f"{name} has no .model (a safe_envs.spec.LinearModel or ControlAffineModel)")
 BOX_ACTIONS: Check = (lambda env: isinstance(env.action_space, gym.spaces.Box),
                       lambda name, env: f"the action space is {env.action_space}, not a Box")
 FORECASTS: Check = (lambda env: read_contract(env, "forecasts_barriers", "", required=False) is not False,
@@ -88,8 +91,8 @@ class ShieldEntry:
 
 SHIELDS: dict[str, ShieldEntry] = {
     "none": ShieldEntry(lambda env, **kwargs: env, lambda env: None, False, "no shield: the agent's action is applied"),
-    "cbf": ShieldEntry(CBFShield, _requirement(SAFETY, LINEAR_MODEL, BOX_ACTIONS, FORECASTS), True,
-                       "CBFShield: discrete-time CBF-QP on the env's known linear model"),
+    "cbf": ShieldEntry(CBFShield, _requirement(SAFETY, KNOWN_MODEL, BOX_ACTIONS, FORECASTS), True,
+                       "CBFShield: discrete-time CBF-QP on the env's known (linear or control-affine) model"),
     "arcbf": ShieldEntry(ARCBFShield, _requirement(SAFETY, MODEL_PRIOR, BOX_ACTIONS), True,
                          "ARCBFShield: AR-CBF that learns the unknown linear plant from the env's model_prior"),
     "lzcbf": ShieldEntry(LZCBFShield, _requirement(SAFETY, LINEAR_MODEL, BOX_ACTIONS, SENSED_AGENTS), True,

@@ -1,0 +1,423 @@
+"""The CBF shield on a nonlinear plant: barriers of any smooth form, checked on the model's own step.
+
+For a :class:`~safe_envs.spec.ControlAffineModel` (``x' = f(x) + g(x) u``, stepped by ``F(x, u)``: RK4 sub-steps
+or the env's own integrator) the discrete-time CBF condition of :mod:`shields.rows`,
+
+    psi_i(F(x, u), t + dt) >= (1 - gamma) psi_i(x, t),      gamma = 1 - exp(-alpha dt),   i = 0 .. r-1,
+
+is no longer linear in ``u``. The high-order chain is the same as the linear one with the zero-input step
+``Phi(x) = F(x, 0)`` in place of ``Ad x``: ``psi_0 = h``, ``psi_i(x, t) = psi_(i-1)(Phi(x), t + dt) - (1 - gamma)
+psi_(i-1)(x, t)``, so each ``psi_i`` is a fixed combination of ``h`` along the drift trajectory
+``x, Phi(x), Phi(Phi(x)), ...`` and needs nothing but ``h`` and ``F``. The relative degree ``r`` comes from the
+Lie derivatives (``L_g L_f^(k-1) h``, the first that is not zero, at the first state the shield sees and a few
+around it), as the continuous-time high-order CBF (Xiao & Belta 2019) defines it; the rows are the sampled
+chain, which is exact between samples where the continuous-time condition is not.
+
+**How an action is certified** (sequential quadratic programming, every answer checked on ``F`` itself):
+
+1. the agent's action, as executed (rounded to the action dtype), passes unchanged when every row holds on the
+   model's one-step prediction, by the rounding margin;
+2. otherwise the rows are linearized in ``u`` at the current candidate (their Jacobian by the complex step,
+   :mod:`safe_envs.autodiff`), the projection QP of :mod:`shields.qp` is solved on them, and its answer, as
+   executed, is checked on ``F``;
+3. where a row still fails, it is tightened by its shortfall and linearized again at the new candidate, up to
+   ``max_iterations`` times. An action that fails the check is never reported feasible: after the last
+   iteration the shield executes the best candidate it found (the largest smallest row) and flags the step.
+
+So ``feasible=True`` means: on the model's own step, from this state, the executed action satisfies every row.
+The guarantee ``h >= 0`` at every step then holds for an env that steps ``F`` (the same function, in the same
+floating-point operations), from a state where every ``psi_i >= 0``, while the steps stay feasible.
+
+**With a disturbance** ``E d``, ``|d| <= w_bar``, every row is checked at each vertex of the disturbance box
+(``2^p`` one-step predictions) and the smallest taken. That is the worst case when the rows are concave in ``d``
+(affine, for instance, when ``d`` enters an integrator chain and ``h`` is affine); the certificate lists it as an
+assumption.
+
+**Certificates** (:func:`certify_nonlinear`): a driftless plant stepped by RK4 with static barriers has the
+zero-action certificate (``u = 0`` leaves the state where it is, so every row holds on the safe set: exact).
+Otherwise the shield's own solver is run from many states drawn in the model's ``state_bounds`` inside the set
+the chains keep; the certificate reports what it found (a counterexample state, with a warning, or none), and
+is *not* ``certified``: a sample is not a proof (no Lipschitz constant of ``F`` is known to the library).
+
+Example:
+    >>> import numpy as np
+    >>> from safe_envs.spec import Barrier, ControlAffineModel, SafetySpec
+    >>> pendulum = ControlAffineModel(f=lambda x: np.array([x[1], 15.0 * np.sin(x[0])]),
+    ...                               g=lambda x: np.array([[0.0], [3.0]]), dt=0.05, state_dim=2)
+    >>> upper = Barrier("theta <= 0.5", h=lambda x: 0.5 - x[0])
+    >>> shield = NonlinearCBFFilter(pendulum, low=[-2.0], high=[2.0], alpha=2.0)
+    >>> u, report = shield.certify(np.array([0.4, 1.0]), np.array([2.0], dtype=np.float32),
+    ...                            SafetySpec((upper,), state=np.array([0.4, 1.0])))
+    >>> report["feasible"], bool(u[0] < 0)
+    (True, True)
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from safe_envs.autodiff import Derivative, central_differences
+from safe_envs.spec import AffineBarrier, Barrier, DistanceBarrier, SafetySpec
+from shields.base import ShieldReport, execute, float_margin, make_report
+from shields.certificate import Certificate, no_certificate
+from shields.gains import barrier_gain, validate_alpha
+from shields.qp import ROUNDING_MARGIN, ProjectionQP
+from shields.transforms import ActionTransform
+
+__all__ = ["NONLINEAR_ASSUMPTIONS", "NonlinearCBFFilter", "certify_nonlinear", "lie_relative_degree",
+           "needs_nonlinear_filter"]
+
+MAX_ITERATIONS = 8
+"""Linearize-solve-check rounds before a step is flagged infeasible."""
+DEGREE_TOL = 1e-7
+"""A Lie derivative ``L_g L_f^(k-1) h`` below this (relative to its terms) counts as zero."""
+DEGREE_PROBES = 4
+"""States around the first one at which the relative degree is also tested (a degree-1 barrier can have
+``L_g h = 0`` at isolated states, e.g. a unicycle driving tangent to an obstacle)."""
+
+NONLINEAR_ASSUMPTIONS = (
+    "the env steps exactly the model's step function F (the same integrator and floating-point operations)",
+    "the shield sees the true state",
+    "the episode starts where every chain stage psi_i >= 0",
+)
+
+
+def needs_nonlinear_filter(model: Any, barriers: Sequence[Any] = ()) -> bool:
+    """Whether a CBF shield on ``model`` with these (static) ``barriers`` needs this module: a nonlinear model, or
+    a :class:`~safe_envs.spec.Barrier` of any smooth form."""
+    from safe_envs.spec import ControlAffineModel
+
+    return isinstance(model, ControlAffineModel) or any(isinstance(b, Barrier) for b in barriers)
+
+
+# ---------------------------------------------------------------------------------------------- barriers
+def _raw_value(barrier: Any, x: np.ndarray, t: float | None, next_sample: bool):
+    """``h`` at ``x`` without casting to float (complex input stays complex, for the complex step); ``next_sample``
+    reads a moving affine barrier's ``d_next``."""
+    if isinstance(barrier, Barrier):
+        return barrier.h(x, barrier._time(t)) if barrier.time_varying else barrier.h(x)
+    if isinstance(barrier, AffineBarrier):
+        return barrier.c @ x + (barrier.offset_next if next_sample else barrier.d)
+    if isinstance(barrier, DistanceBarrier):
+        delta = x[list(barrier.i)] - x[list(barrier.j)]
+        return np.sqrt(delta @ delta) - barrier.distance
+    raise TypeError(f"CBFShield: barrier {getattr(barrier, 'name', barrier)!r} is a {type(barrier).__name__}; "
+                    "give an AffineBarrier, a DistanceBarrier or a safe_envs.spec.Barrier")
+
+
+def _gradient(barrier: Any, x: np.ndarray, t: float | None) -> np.ndarray:
+    if isinstance(barrier, Barrier):
+        return barrier.gradient(x, t)
+    return np.asarray(barrier.gradient(x), dtype=np.float64)
+
+
+def lie_relative_degree(model: Any, barrier: Any, x: np.ndarray, t: float | None = None) -> int | None:
+    """The relative degree of ``barrier`` on ``model`` at ``x``: the first ``k`` with ``L_g L_f^(k-1) h(x) != 0``
+    (to :data:`DEGREE_TOL`), ``None`` when the input reaches none of the first ``n`` derivatives.
+
+    ``L_f^k h`` is built by recursion, ``L_f^k h = grad(L_f^(k-1) h) . f``, the first gradient from the barrier
+    (given or the complex step), the later ones by central differences of the previous Lie derivative.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    drift = model.f if getattr(model, "f", None) is not None and not getattr(model, "driftless", False) else None
+
+    def lie(k: int):
+        if k == 0:
+            return lambda z: _gradient(barrier, z, t)
+        inner = lie(k - 1)
+        return lambda z: central_differences(lambda w: inner(w) @ _drift(model, drift, w), z).reshape(-1)
+
+    for k in range(model.state_dim):
+        grad = lie(k)(x)
+        G = np.asarray(model.g(x), dtype=np.float64).reshape(model.state_dim, -1)
+        scale = 1.0 + float(np.abs(grad) @ np.abs(G).sum(axis=1))
+        if np.max(np.abs(grad @ G)) > DEGREE_TOL * scale:
+            return k + 1
+        if drift is None:  # driftless: L_f h = 0, nothing more reaches the input
+            return None
+    return None
+
+
+def _drift(model: Any, drift: Any, x: np.ndarray) -> np.ndarray:
+    return np.zeros_like(x) if drift is None else np.asarray(drift(x))
+
+
+@dataclass(frozen=True)
+class _Chain:
+    """One barrier's rows: row ``i`` is ``sum_j coef[i, j] h(y_j) - keep * sum_j coef[i, j] h(x_j)`` with ``y_j``
+    the drift trajectory from the next state and ``x_j`` the one from the current state."""
+
+    degree: int
+    keep: float  # 1 - gamma
+    coef: np.ndarray  # (r, r), lower triangular: psi_i = sum_j coef[i, j] h(Phi^j(.))
+
+
+def _chain(degree: int, keep: float) -> _Chain:
+    coef = np.zeros((degree, degree))
+    coef[0, 0] = 1.0
+    for i in range(1, degree):  # psi_i = S psi_(i-1) - keep psi_(i-1), S the shift along the drift
+        coef[i, 1:] += coef[i - 1, :-1]
+        coef[i] -= keep * coef[i - 1]
+    return _Chain(degree, keep, coef)
+
+
+# ---------------------------------------------------------------------------------------------- the filter
+class NonlinearCBFFilter:
+    """The CBF filter of the module docstring: ``certify(state, action, spec) -> (safe_action, report)``.
+
+    Args:
+        model: a :class:`~safe_envs.spec.ControlAffineModel` (or a :class:`~safe_envs.spec.LinearModel`, for
+            :class:`~safe_envs.spec.Barrier` s of any form on a linear plant).
+        low, high: action bounds (model units).
+        alpha: class-K gain(s) (1/s), as :class:`shields.CBFFilter`'s.
+        solver, slack_weight, backup_action: the projection QP's (:mod:`shields.qp`).
+        action_dtype: dtype the action is executed in (rows are checked on the rounded action).
+        max_iterations: linearize-solve-check rounds before a step is flagged infeasible.
+
+    Its report adds ``iterations`` (the rounds used: 0 when the agent's action passed).
+    """
+
+    learns = False
+    executor: ActionTransform | None = None
+    """Set by the shield when action wrappers lie below it (:mod:`shields.transforms`)."""
+
+    def __init__(self, model: Any, low, high, alpha=None, solver: str = "auto", slack_weight: float = 1e6,
+                 backup_action=None, action_dtype=np.float32, max_iterations: int = MAX_ITERATIONS):
+        for name in ("step", "g", "dt", "state_dim", "action_dim"):
+            if not hasattr(model, name):
+                raise TypeError(f"CBFShield: the model needs .{name} (a safe_envs.spec.ControlAffineModel or "
+                                f"LinearModel), got {type(model).__name__}")
+        if not (isinstance(max_iterations, int) and max_iterations >= 1):
+            raise ValueError(f"CBFShield: max_iterations must be an int >= 1, got {max_iterations!r}")
+        validate_alpha(alpha)
+        self.model = model
+        self.alpha = alpha
+        self.max_iterations = max_iterations
+        self.qp = ProjectionQP(np.asarray(low, dtype=np.float64).reshape(-1),
+                               np.asarray(high, dtype=np.float64).reshape(-1), solver=solver,
+                               slack_weight=slack_weight, backup_action=backup_action)
+        if self.qp.action_dim != model.action_dim:
+            raise ValueError(f"CBFShield: the action space has {self.qp.action_dim} inputs, the model "
+                             f"{model.action_dim}")
+        self.action_dtype = np.dtype(action_dtype)
+        self._ulp = float_margin(self.action_dtype, self.qp.low, self.qp.high)
+        self._zero = np.zeros(model.action_dim)
+        bound = np.asarray(getattr(model, "disturbance_bound", np.zeros(0)), dtype=np.float64).reshape(-1)
+        E = np.asarray(getattr(model, "E", np.zeros((model.state_dim, 0))))
+        self._vertices: list = ([None] if not bound.size or not np.any(bound) or not np.any(E) else
+                                [np.array(signs) * bound for signs in itertools.product((-1.0, 1.0), repeat=bound.size)])
+        self._chains: dict = {}
+        self._degrees: dict = {}
+        self._derivative = Derivative(self._residuals, "the CBF rows through the model's step")
+
+    def reset(self) -> None:
+        """Forget solver warm starts."""
+        self.qp.reset()
+
+    def observe(self, state: Any, action: np.ndarray, next_spec: SafetySpec) -> None:
+        """Nothing to learn: the model is known."""
+
+    @property
+    def derivative_method(self) -> str:
+        """How the rows' Jacobian in ``u`` is taken: ``"complex-step"`` or ``"central-differences"``."""
+        return self._derivative.method
+
+    # ------------------------------------------------------------------ rows
+    def degree(self, barrier: Any, state: np.ndarray, t: float | None) -> int:
+        """The relative degree of ``barrier`` (given, or from the Lie derivatives at ``state`` and around it)."""
+        if isinstance(barrier, Barrier) and barrier.relative_degree is not None:
+            return barrier.relative_degree
+        key = (type(barrier).__name__, barrier.name)
+        degree = self._degrees.get(key)
+        if degree is None:
+            rng = np.random.default_rng(0)
+            probes = [state] + [state + 0.05 * (1.0 + np.abs(state)) * rng.standard_normal(state.size)
+                                for _ in range(DEGREE_PROBES)]
+            found = [d for d in (lie_relative_degree(self.model, barrier, p, t) for p in probes) if d is not None]
+            if not found:
+                raise ValueError(f"CBFShield: barrier {barrier.name!r} cannot be influenced by the input (no Lie "
+                                 f"derivative L_g L_f^k h is nonzero near {state.tolist()})")
+            degree = self._degrees[key] = min(found)
+        return degree
+
+    def chain(self, index: int, barrier: Any, state: np.ndarray, t: float | None) -> _Chain:
+        gain = barrier_gain(self.alpha, index, barrier)
+        degree = self.degree(barrier, state, t)
+        if isinstance(barrier, AffineBarrier) and barrier.d_next is not None and degree > 1:
+            raise ValueError(f"CBFShield: barrier {barrier.name!r} moves (d_next is given) and has relative degree "
+                             f"{degree}; its high-order chain would need the offset {degree} steps ahead")
+        key = (degree, gain)
+        chain = self._chains.get(key)
+        if chain is None:
+            chain = self._chains[key] = _chain(degree, math.exp(-gain * float(self.model.dt)))
+        return chain
+
+    def _trajectory(self, first: np.ndarray, length: int) -> list:
+        states = [first]
+        for _ in range(length - 1):
+            states.append(self.model.step(states[-1], self._zero))
+        return states
+
+    def _stage_values(self, barriers, chains, states, t, next_sample: bool) -> list:
+        """``psi_i`` of every barrier along ``states`` (a drift trajectory), stacked in row order."""
+        dt = float(self.model.dt)
+        values = []
+        for barrier, chain in zip(barriers, chains):
+            h = [_raw_value(barrier, states[j], None if t is None else t + j * dt, next_sample and j == 0)
+                 for j in range(chain.degree)]
+            values.extend(chain.coef[i, : i + 1] @ np.array(h[: i + 1]) for i in range(chain.degree))
+        return values
+
+    def _residuals(self, u: np.ndarray, state: np.ndarray, t: float | None, barriers, chains, targets: np.ndarray):
+        """Every row's ``psi_i(F(x, u)) - (1 - gamma) psi_i(x)``, the worst over the disturbance's vertices."""
+        length = max(chain.degree for chain in chains)
+        t_next = None if t is None else t + float(self.model.dt)
+        worst = None
+        for vertex in self._vertices:
+            first = self.model.step(state, u, vertex)
+            values = np.array(self._stage_values(barriers, chains, self._trajectory(first, length), t_next, True))
+            rows = values - targets
+            if worst is None:
+                worst = rows
+            else:
+                worst = np.where(np.real(rows) < np.real(worst), rows, worst)
+        return worst
+
+    def rows_at(self, state: np.ndarray, spec: SafetySpec):
+        """``(residuals(u), barriers, chains)`` at ``state``: ``residuals(u)`` gives every row's value at ``u``."""
+        barriers = tuple(spec.barriers)
+        t = spec.time
+        chains = [self.chain(i, b, state, t) for i, b in enumerate(barriers)]
+        if not barriers:
+            return (lambda u: np.zeros(0)), barriers, chains
+        length = max(chain.degree for chain in chains)
+        keep = np.concatenate([np.full(c.degree, c.keep) for c in chains])
+        targets = keep * np.real(np.array(self._stage_values(barriers, chains, self._trajectory(state, length), t,
+                                                             False)))
+
+        def residuals(u: np.ndarray) -> np.ndarray:
+            return self._residuals(u, state, t, barriers, chains, targets)
+
+        residuals.targets = targets  # type: ignore[attr-defined]
+        residuals.arguments = (state, t, barriers, chains, targets)  # type: ignore[attr-defined]
+        return residuals, barriers, chains
+
+    # ------------------------------------------------------------------ the filter
+    def _executed(self, u: np.ndarray) -> np.ndarray:
+        return (execute(u, self.qp.low, self.qp.high, self.action_dtype) if self.executor is None
+                else self.executor.execute(u))
+
+    @staticmethod
+    def _holds(rows: np.ndarray, targets: np.ndarray) -> bool:
+        return bool(np.all(rows >= ROUNDING_MARGIN * (1.0 + np.abs(rows) + np.abs(targets))))
+
+    def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
+        """The safe action nearest ``action`` at ``state`` under ``spec``'s barriers, and the step's report."""
+        start = time.perf_counter()
+        x = np.asarray(state, dtype=np.float64)
+        residuals, barriers, chains = self.rows_at(x, spec)
+        u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
+        passed = self._executed(u_nom)
+        if not barriers:
+            return passed, self._report(u_nom, passed, True, start, "none", math.inf, 0)
+        targets = residuals.targets  # type: ignore[attr-defined]
+        candidate = passed.astype(np.float64)
+        rows = np.real(residuals(candidate))
+        if (candidate >= self.qp.low).all() and (candidate <= self.qp.high).all() and self._holds(rows, targets):
+            return passed, self._report(u_nom, candidate, True, start, "none", float(np.min(rows)), 0)
+        best, best_rows = passed, rows
+        tighten = np.zeros_like(rows)
+        solver = "none"
+        arguments = residuals.arguments  # type: ignore[attr-defined]
+        for iteration in range(1, self.max_iterations + 1):
+            J = np.real(self._derivative(candidate, *arguments)).reshape(len(rows), -1)
+            b = J @ candidate - rows + tighten
+            u, status = self.qp.solve(u_nom, J, b + self._ulp * np.abs(J).sum(axis=1))
+            solver = status.solver
+            u_exec = self._executed(u)
+            new_rows = np.real(residuals(u_exec.astype(np.float64)))
+            if np.min(new_rows) > np.min(best_rows):
+                best, best_rows = u_exec, new_rows
+            if self._holds(new_rows, targets):
+                return u_exec, self._report(u_nom, u_exec.astype(np.float64), True, start, solver,
+                                            float(np.min(new_rows)), iteration)
+            if not status.feasible:
+                break  # the linearized rows have no solution: the slack QP's answer is the best it can do
+            shortfall = np.maximum(-new_rows, 0.0)
+            tighten = tighten + shortfall + ROUNDING_MARGIN * (1.0 + np.abs(targets))
+            candidate, rows = u_exec.astype(np.float64), new_rows
+        backup = self._executed(self.qp.backup_action)
+        backup_rows = np.real(residuals(backup.astype(np.float64)))
+        if np.min(backup_rows) > np.min(best_rows):
+            best, best_rows = backup, backup_rows
+        feasible = self._holds(best_rows, targets)
+        return best, self._report(u_nom, best.astype(np.float64), feasible, start, solver if feasible else
+                                  f"{solver} (infeasible)", float(np.min(best_rows)), self.max_iterations)
+
+    @staticmethod
+    def _report(u_nom, u_safe, feasible, start, solver, residual, iterations) -> ShieldReport:
+        report = make_report(u_nom, u_safe, feasible, start, solver, residual)
+        report["iterations"] = iterations  # type: ignore[typeddict-unknown-key]
+        return report
+
+
+# ---------------------------------------------------------------------------------------------- certificates
+def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, alpha: Any = None,
+                      samples: int = 400, seed: int = 0, filter: NonlinearCBFFilter | None = None) -> Certificate:
+    """What can be said of the nonlinear shield's feasibility on the set it keeps (module docstring).
+
+    * A driftless model stepped by its own RK4 (``u = 0`` then leaves the state unchanged, exactly), static
+      barriers and ``0`` admissible: the ``"zero-action"`` certificate, proven.
+    * Otherwise, with ``model.state_bounds``: ``samples`` states drawn uniformly in them, those where every chain
+      stage ``psi_i >= 0`` kept, and the shield's solver run at each from the bounds' corners and centre; the
+      ``"sampled"`` result, never ``certified``, with the first state where no action was found as its
+      counterexample.
+    * Without ``state_bounds``: no certificate, with the reason.
+    """
+    low = np.asarray(low, dtype=np.float64).reshape(-1)
+    high = np.asarray(high, dtype=np.float64).reshape(-1)
+    barriers = tuple(barriers)
+    dt = float(model.dt)
+    static = all(not getattr(b, "time_varying", False) and getattr(b, "d_next", None) is None for b in barriers)
+    zero_ok = bool(np.all((low <= 0) & (high >= 0)))
+    exact_rest = (getattr(model, "driftless", False) and getattr(model, "integrator", None) is None and
+                  not np.any(getattr(model, "disturbance_bound", np.zeros(0))))
+    if barriers and static and zero_ok and exact_rest:
+        return Certificate(True, "zero-action", f"u = 0 leaves the driftless plant where it is, so every row of the "
+                           f"{len(barriers)} barriers holds on the safe set",
+                           assumptions=NONLINEAR_ASSUMPTIONS[:2], dt=dt)
+    bounds = getattr(model, "state_bounds", None)
+    if bounds is None:
+        return no_certificate("a nonlinear model without state_bounds: nothing to sample the shield's feasibility on")
+    if not barriers or not static:
+        return no_certificate("the barriers move with time: a sample of states says nothing of later steps")
+    filter = filter or NonlinearCBFFilter(model, low, high, alpha=alpha)
+    rng = np.random.default_rng(seed)
+    starts = [0.5 * (low + high)] + [np.array(corner) for corner in itertools.product(*zip(low, high))]
+    inside = infeasible = 0
+    counterexample = None
+    for state in rng.uniform(bounds[0], bounds[1], size=(samples, model.state_dim)):
+        spec = SafetySpec(barriers, state=state)
+        residuals, _, chains = filter.rows_at(state, spec)
+        stages = residuals.targets / np.concatenate([np.full(c.degree, c.keep) for c in chains])
+        if np.any(stages < 0):
+            continue
+        inside += 1
+        if not any(filter.certify(state, u0.astype(filter.action_dtype), spec)[1]["feasible"] for u0 in starts):
+            infeasible += 1
+            counterexample = state if counterexample is None else counterexample
+    assumptions = NONLINEAR_ASSUMPTIONS + ("feasibility between the sampled states (not proven: a sample)",)
+    if counterexample is not None:
+        return Certificate(False, "sampled", f"the shield found no safe action at {infeasible} of {inside} sampled "
+                           f"states of the kept set", assumptions=assumptions, counterexample=counterexample,
+                           conflicting_rows=tuple(b.name for b in barriers), dt=dt)
+    return Certificate(False, "sampled", f"the shield found a safe action at every one of {inside} states drawn "
+                       f"in the kept set ({samples} drawn in state_bounds); a sample, not a proof",
+                       assumptions=assumptions, dt=dt)
