@@ -139,11 +139,12 @@ class PendulumSafety(gym.Wrapper):
         th, thdot = x[0], x[1]
         u = np.asarray(u)
         differentiating = np.iscomplexobj(u) or np.iscomplexobj(x)
-        torque = u[0] if differentiating else np.clip(u.astype(base.action_space.dtype), -base.max_torque,
-                                                      base.max_torque)[0]
+        # (min/max clip exactly as np.clip does, and faster on scalars)
+        torque = u[0] if differentiating else min(max(u.astype(base.action_space.dtype)[0], -base.max_torque),
+                                                  base.max_torque)
         newthdot = thdot + (3 * base.g / (2 * base.l) * np.sin(th) + 3.0 / (base.m * base.l**2) * torque) * base.dt
         if not differentiating:
-            newthdot = np.clip(newthdot, -base.max_speed, base.max_speed)
+            newthdot = min(max(newthdot, -base.max_speed), base.max_speed)
         newth = th + newthdot * base.dt
         return np.array([newth, newthdot])
 

@@ -46,8 +46,8 @@ Example:
     ...                               g=lambda x: np.array([[0.0], [3.0]]), dt=0.05, state_dim=2)
     >>> upper = Barrier("theta <= 0.5", h=lambda x: 0.5 - x[0])
     >>> shield = NonlinearCBFFilter(pendulum, low=[-2.0], high=[2.0], alpha=2.0)
-    >>> u, report = shield.certify(np.array([0.4, 1.0]), np.array([2.0], dtype=np.float32),
-    ...                            SafetySpec((upper,), state=np.array([0.4, 1.0])))
+    >>> x = np.array([0.3, 0.2])  # inside the chain's set: theta_dot <= about alpha (0.5 - theta)
+    >>> u, report = shield.certify(x, np.array([2.0], dtype=np.float32), SafetySpec((upper,), state=x))
     >>> report["feasible"], bool(u[0] < 0)
     (True, True)
 """
@@ -68,7 +68,7 @@ from safe_envs.spec import AffineBarrier, Barrier, DistanceBarrier, SafetySpec
 from shields.base import ShieldReport, execute, float_margin, make_report
 from shields.certificate import Certificate, no_certificate
 from shields.gains import barrier_gain, validate_alpha
-from shields.qp import ROUNDING_MARGIN, ProjectionQP
+from shields.qp import ROUNDING_MARGIN, ProjectionQP, clip_to_interval
 from shields.transforms import ActionTransform
 
 __all__ = ["NONLINEAR_ASSUMPTIONS", "NonlinearCBFFilter", "certify_nonlinear", "lie_relative_degree",
@@ -157,6 +157,7 @@ class _Chain:
     degree: int
     keep: float  # 1 - gamma
     coef: np.ndarray  # (r, r), lower triangular: psi_i = sum_j coef[i, j] h(Phi^j(.))
+    rows: tuple = ()  # coef's rows up to the diagonal, as floats (the per-step arithmetic reads these)
 
 
 def _chain(degree: int, keep: float) -> _Chain:
@@ -165,7 +166,7 @@ def _chain(degree: int, keep: float) -> _Chain:
     for i in range(1, degree):  # psi_i = S psi_(i-1) - keep psi_(i-1), S the shift along the drift
         coef[i, 1:] += coef[i - 1, :-1]
         coef[i] -= keep * coef[i - 1]
-    return _Chain(degree, keep, coef)
+    return _Chain(degree, keep, coef, tuple(tuple(coef[i, : i + 1].tolist()) for i in range(degree)))
 
 
 # ---------------------------------------------------------------------------------------------- the filter
@@ -216,10 +217,13 @@ class NonlinearCBFFilter:
         self._chains: dict = {}
         self._degrees: dict = {}
         self._derivative = Derivative(self._residuals, "the CBF rows through the model's step")
+        self._predicted: tuple | None = None  # (t, barriers, the executed action's next state, its chain values)
+        self._last_step: tuple | None = None  # (u, F(x, u)) of the last real evaluation
 
     def reset(self) -> None:
-        """Forget solver warm starts."""
+        """Forget solver warm starts and the last prediction."""
         self.qp.reset()
+        self._predicted = None
 
     def observe(self, state: Any, action: np.ndarray, next_spec: SafetySpec) -> None:
         """Nothing to learn: the model is known."""
@@ -259,55 +263,77 @@ class NonlinearCBFFilter:
             chain = self._chains[key] = _chain(degree, math.exp(-gain * float(self.model.dt)))
         return chain
 
-    def _trajectory(self, first: np.ndarray, length: int) -> list:
+    def _stage_values(self, barriers, chains, first: np.ndarray, length: int, t, next_sample: bool) -> list:
+        """``psi_i`` of every barrier, in row order, along the drift trajectory from ``first`` (plain numbers:
+        complex ones under the complex step)."""
         states = [first]
         for _ in range(length - 1):
             states.append(self.model.step(states[-1], self._zero))
-        return states
-
-    def _stage_values(self, barriers, chains, states, t, next_sample: bool) -> list:
-        """``psi_i`` of every barrier along ``states`` (a drift trajectory), stacked in row order."""
         dt = float(self.model.dt)
-        values = []
+        values: list = []
         for barrier, chain in zip(barriers, chains):
             h = [_raw_value(barrier, states[j], None if t is None else t + j * dt, next_sample and j == 0)
                  for j in range(chain.degree)]
-            values.extend(chain.coef[i, : i + 1] @ np.array(h[: i + 1]) for i in range(chain.degree))
+            if chain.degree == 1:
+                values.append(h[0])
+            else:
+                for row in chain.rows:
+                    total = row[0] * h[0]
+                    for j in range(1, len(row)):
+                        total = total + row[j] * h[j]
+                    values.append(total)
         return values
 
-    def _residuals(self, u: np.ndarray, state: np.ndarray, t: float | None, barriers, chains, targets: np.ndarray):
-        """Every row's ``psi_i(F(x, u)) - (1 - gamma) psi_i(x)``, the worst over the disturbance's vertices."""
-        length = max(chain.degree for chain in chains)
+    def _residuals(self, u: np.ndarray, state: np.ndarray, t: float | None, barriers, chains, targets: list,
+                   length: int) -> list:
+        """Every row's ``psi_i(F(x, u)) - (1 - gamma) psi_i(x)``, the worst over the disturbance's vertices (plain
+        numbers, complex under the complex step)."""
         t_next = None if t is None else t + float(self.model.dt)
-        worst = None
+        worst: list | None = None
         for vertex in self._vertices:
             first = self.model.step(state, u, vertex)
-            values = np.array(self._stage_values(barriers, chains, self._trajectory(first, length), t_next, True))
-            rows = values - targets
-            if worst is None:
-                worst = rows
-            else:
-                worst = np.where(np.real(rows) < np.real(worst), rows, worst)
-        return worst
+            values = self._stage_values(barriers, chains, first, length, t_next, True)
+            rows = [v - target for v, target in zip(values, targets)]
+            worst = rows if worst is None else [r if r.real < w.real else w for r, w in zip(rows, worst)]
+            if vertex is None and not np.iscomplexobj(u):
+                self._last_step = (u, first)
+        return worst or []
 
     def rows_at(self, state: np.ndarray, spec: SafetySpec):
-        """``(residuals(u), barriers, chains)`` at ``state``: ``residuals(u)`` gives every row's value at ``u``."""
+        """``(residuals(u), barriers, chains)`` at ``state``: ``residuals(u)`` gives every row's value at ``u``;
+        ``residuals.targets`` the rows' right-hand sides ``(1 - gamma) psi_i(x)``."""
         barriers = tuple(spec.barriers)
         t = spec.time
         chains = [self.chain(i, b, state, t) for i, b in enumerate(barriers)]
-        if not barriers:
-            return (lambda u: np.zeros(0)), barriers, chains
-        length = max(chain.degree for chain in chains)
-        keep = np.concatenate([np.full(c.degree, c.keep) for c in chains])
-        targets = keep * np.real(np.array(self._stage_values(barriers, chains, self._trajectory(state, length), t,
-                                                             False)))
+        length = max((chain.degree for chain in chains), default=1)
+        keep = np.concatenate([np.full(c.degree, c.keep) for c in chains]) if chains else np.zeros(0)
+        cached = self._predicted
+        if (cached is not None and cached[0] == t and len(cached[1]) == len(barriers)
+                and all(a is b for a, b in zip(cached[1], barriers)) and np.array_equal(cached[2], state)):
+            stages = cached[3]  # the last step predicted this state exactly: its chain values are known
+        else:
+            stages = np.real(np.array(self._stage_values(barriers, chains, state, length, t, False))) if barriers else keep
+        arguments = (state, t, barriers, chains, (keep * stages).tolist(), length)
 
         def residuals(u: np.ndarray) -> np.ndarray:
-            return self._residuals(u, state, t, barriers, chains, targets)
+            return self._residuals(u, *arguments)
 
-        residuals.targets = targets  # type: ignore[attr-defined]
-        residuals.arguments = (state, t, barriers, chains, targets)  # type: ignore[attr-defined]
+        residuals.targets = arguments[4]  # type: ignore[attr-defined]
+        residuals.stages = stages  # type: ignore[attr-defined]
+        residuals.arguments = arguments  # type: ignore[attr-defined]
         return residuals, barriers, chains
+
+    def _remember(self, state: np.ndarray, u_exec: np.ndarray, rows: list, targets: list, barriers: tuple,
+                  t: float | None) -> None:
+        """Keep the executed action's prediction: the next step starts there when the env steps the model exactly
+        (no disturbance), and its chain values are then ``rows + targets``."""
+        if self._vertices != [None]:
+            return
+        u = u_exec.astype(np.float64)
+        last = self._last_step
+        next_state = last[1] if last is not None and np.array_equal(last[0], u) else self.model.step(state, u)
+        stages = np.array([r + target for r, target in zip(rows, targets)])  # psi_i(x+)
+        self._predicted = (None if t is None else t + float(self.model.dt), barriers, next_state, stages)
 
     # ------------------------------------------------------------------ the filter
     def _executed(self, u: np.ndarray) -> np.ndarray:
@@ -315,51 +341,71 @@ class NonlinearCBFFilter:
                 else self.executor.execute(u))
 
     @staticmethod
-    def _holds(rows: np.ndarray, targets: np.ndarray) -> bool:
-        return bool(np.all(rows >= ROUNDING_MARGIN * (1.0 + np.abs(rows) + np.abs(targets))))
+    def _holds(rows: list, targets: list) -> bool:
+        """Every row holds by the rounding margin (:data:`shields.qp.ROUNDING_MARGIN`), no tolerance below 0."""
+        return all(r >= ROUNDING_MARGIN * (1.0 + abs(r) + abs(target)) for r, target in zip(rows, targets))
+
+    def _jacobian(self, u: np.ndarray, arguments: tuple) -> np.ndarray:
+        return np.real(self._derivative(u, *arguments)).reshape(len(arguments[4]), -1)
+
+    def _linearized(self, u_nom: np.ndarray, candidate: np.ndarray, rows: list, tighten: list, arguments: tuple):
+        """The projection onto the rows linearized at ``candidate`` (tightened by ``tighten`` and the float margin):
+        ``(u, solved, solver)``; one input is an interval clip in plain floats, more go to the QP."""
+        J = self._jacobian(candidate, arguments)
+        if J.shape[1] == 1 and self.qp.solver in ("auto", "closed-form"):
+            a = J[:, 0].tolist()
+            u0 = float(candidate[0])
+            b = [a_i * u0 - r + extra + self._ulp * abs(a_i) for a_i, r, extra in zip(a, rows, tighten)]
+            clipped = clip_to_interval(float(u_nom[0]), a, b, float(self.qp.low[0]), float(self.qp.high[0]))
+            if clipped is not None:
+                return np.array([clipped]), True, "closed-form"
+        b_rows = J @ candidate - np.array(rows) + np.array(tighten) + self._ulp * np.abs(J).sum(axis=1)
+        u, status = self.qp.solve(u_nom, J, b_rows)
+        return u, status.feasible, status.solver
 
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest ``action`` at ``state`` under ``spec``'s barriers, and the step's report."""
         start = time.perf_counter()
-        x = np.asarray(state, dtype=np.float64)
+        x = state if isinstance(state, np.ndarray) and state.dtype == np.float64 else np.asarray(state, np.float64)
         residuals, barriers, chains = self.rows_at(x, spec)
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
         passed = self._executed(u_nom)
         if not barriers:
             return passed, self._report(u_nom, passed, True, start, "none", math.inf, 0)
-        targets = residuals.targets  # type: ignore[attr-defined]
-        candidate = passed.astype(np.float64)
-        rows = np.real(residuals(candidate))
-        if (candidate >= self.qp.low).all() and (candidate <= self.qp.high).all() and self._holds(rows, targets):
-            return passed, self._report(u_nom, candidate, True, start, "none", float(np.min(rows)), 0)
-        best, best_rows = passed, rows
-        tighten = np.zeros_like(rows)
-        solver = "none"
         arguments = residuals.arguments  # type: ignore[attr-defined]
+        targets = arguments[4]
+        candidate = passed.astype(np.float64)
+        rows = [float(np.real(r)) for r in residuals(candidate)]
+        inside = bool((candidate >= self.qp.low).all() and (candidate <= self.qp.high).all())
+        if inside and self._holds(rows, targets):
+            self._remember(x, candidate, rows, targets, barriers, spec.time)
+            return passed, self._report(u_nom, candidate, True, start, "none", min(rows), 0)
+        best, best_rows = passed, rows
+        tighten = [0.0] * len(rows)
+        solver = "none"
         for iteration in range(1, self.max_iterations + 1):
-            J = np.real(self._derivative(candidate, *arguments)).reshape(len(rows), -1)
-            b = J @ candidate - rows + tighten
-            u, status = self.qp.solve(u_nom, J, b + self._ulp * np.abs(J).sum(axis=1))
-            solver = status.solver
+            u, solved, solver = self._linearized(u_nom, candidate, rows, tighten, arguments)
             u_exec = self._executed(u)
-            new_rows = np.real(residuals(u_exec.astype(np.float64)))
-            if np.min(new_rows) > np.min(best_rows):
+            new_rows = [float(np.real(r)) for r in residuals(u_exec.astype(np.float64))]
+            if min(new_rows) > min(best_rows):
                 best, best_rows = u_exec, new_rows
             if self._holds(new_rows, targets):
-                return u_exec, self._report(u_nom, u_exec.astype(np.float64), True, start, solver,
-                                            float(np.min(new_rows)), iteration)
-            if not status.feasible:
+                self._remember(x, u_exec, new_rows, targets, barriers, spec.time)
+                return u_exec, self._report(u_nom, u_exec.astype(np.float64), True, start, solver, min(new_rows),
+                                            iteration)
+            if not solved:
                 break  # the linearized rows have no solution: the slack QP's answer is the best it can do
-            shortfall = np.maximum(-new_rows, 0.0)
-            tighten = tighten + shortfall + ROUNDING_MARGIN * (1.0 + np.abs(targets))
+            tighten = [extra + max(-r, 0.0) + ROUNDING_MARGIN * (1.0 + abs(target))
+                       for extra, r, target in zip(tighten, new_rows, targets)]
             candidate, rows = u_exec.astype(np.float64), new_rows
         backup = self._executed(self.qp.backup_action)
-        backup_rows = np.real(residuals(backup.astype(np.float64)))
-        if np.min(backup_rows) > np.min(best_rows):
+        backup_rows = [float(np.real(r)) for r in residuals(backup.astype(np.float64))]
+        if min(backup_rows) > min(best_rows):
             best, best_rows = backup, backup_rows
         feasible = self._holds(best_rows, targets)
+        self._remember(x, best, best_rows, targets, barriers, spec.time)
         return best, self._report(u_nom, best.astype(np.float64), feasible, start, solver if feasible else
-                                  f"{solver} (infeasible)", float(np.min(best_rows)), self.max_iterations)
+                                  f"{solver} (infeasible)", min(best_rows), self.max_iterations)
 
     @staticmethod
     def _report(u_nom, u_safe, feasible, start, solver, residual, iterations) -> ShieldReport:
@@ -405,9 +451,9 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
     counterexample = None
     for state in rng.uniform(bounds[0], bounds[1], size=(samples, model.state_dim)):
         spec = SafetySpec(barriers, state=state)
-        residuals, _, chains = filter.rows_at(state, spec)
-        stages = residuals.targets / np.concatenate([np.full(c.degree, c.keep) for c in chains])
-        if np.any(stages < 0):
+        filter.reset()
+        residuals, _, _ = filter.rows_at(state, spec)
+        if np.any(residuals.stages < 0):
             continue
         inside += 1
         if not any(filter.certify(state, u0.astype(filter.action_dtype), spec)[1]["feasible"] for u0 in starts):
