@@ -19,6 +19,9 @@ drawn states, every other episode:
 * when the shield has a bounded certified set (:mod:`shields.certificate`; for ``--shield none`` the set
   ``CBFShield`` would certify), states drawn from it (hit-and-run). The shield claims every one of them, so an
   infeasible step there is a failure like a violation;
+* when its certificate is ``"zero-action"`` (the QP feasible on the whole safe set) and the model has
+  ``state_bounds`` (the nonlinear models, :class:`~safe_envs.spec.ControlAffineModel`), states drawn uniformly in
+  them and inside every barrier: claimed starts too;
 * otherwise states drawn from the safe set: each coordinate that a barrier ``x_i <= b`` / ``x_i >= a`` bounds
   drawn uniformly inside its bounds, the others from the reset distribution. The shield does not claim these,
   so an episode from such a start with an infeasible step is reported apart, as an unholdable start, and not as
@@ -204,6 +207,8 @@ class _StartSampler:
             return
         self.supported = True
         self.certified = _certified_set(env)
+        self.safe_box = _zero_action_box(env) if self.certified is None else None
+        self.static = tuple(static)
         for barrier in static:
             if not isinstance(barrier, AffineBarrier) or np.count_nonzero(barrier.c) != 1:
                 continue
@@ -221,6 +226,8 @@ class _StartSampler:
             if unit is None:
                 return self.certified.sample(rng, 1, burn_in=30)[0]
             return _pull_inside(self.certified, np.clip(unit, 0.0, 1.0))
+        if self.safe_box is not None:
+            return self._draw_safe(rng, unit)
         env.reset(seed=seed)
         state = np.array(read_contract(env, "safety", "stress").state, dtype=np.float64)
         unit = rng.uniform(size=state.size) if unit is None else np.clip(unit, 0.0, 1.0)
@@ -229,6 +236,39 @@ class _StartSampler:
                 inner = 1e-9 * (high - low)
                 state[i] = low + inner + (high - low - 2 * inner) * unit[i]
         return state
+
+
+    @property
+    def claims(self) -> bool:
+        """Whether the drawn starts are states the shield claims (its certified set, or the whole safe set)."""
+        return self.certified is not None or self.safe_box is not None
+
+    def _draw_safe(self, rng: np.random.Generator, unit: np.ndarray | None) -> np.ndarray:
+        """A state of the safe set: uniform in the model's ``state_bounds`` (``unit`` first, when given), redrawn
+        until every barrier is ``>= 0``."""
+        low, high = self.safe_box  # type: ignore[misc]
+        for attempt in range(10_000):
+            point = (rng.uniform(size=low.size) if unit is None or attempt else np.clip(unit, 0.0, 1.0))
+            state = low + point * (high - low)
+            if all(b.value(state) >= 0 for b in self.static):
+                return state
+        raise StressError("no state of the safe set found in 10000 draws of the model's state_bounds")
+
+
+def _zero_action_box(env: gym.Env) -> tuple | None:
+    """The model's ``state_bounds`` when the shield's certificate is ``"zero-action"`` (its QP feasible on the whole
+    safe set, e.g. a driftless nonlinear plant), else ``None``."""
+    certificate = getattr(env, "certificate", None)
+    if certificate is None:
+        try:
+            certificate = certify(env)
+        except (TypeError, ValueError):
+            return None
+    model = read_contract(env, "model", "stress", required=False)
+    bounds = getattr(model, "state_bounds", None)
+    if not (certificate.certified and certificate.method == "zero-action") or bounds is None:
+        return None
+    return np.asarray(bounds[0], dtype=np.float64), np.asarray(bounds[1], dtype=np.float64)
 
 
 def _certified_set(env: gym.Env) -> Polytope | None:
@@ -398,7 +438,7 @@ def stress(config: StressConfig) -> StressReport:
     """Run the battery (module docstring) and return its report; writes replay files when ``config.out`` is set."""
     env = _make_env(config)
     sampler = _StartSampler(env, config.seed)
-    count = _count(config, sampler.certified is not None)
+    count = _count(config, sampler.claims)
     results = []
     for number, agent in enumerate(config.agents):
         result = AgentResult(agent)
@@ -415,6 +455,7 @@ def stress(config: StressConfig) -> StressReport:
             start = sampler.draw(env, seed) if sampler.supported and episode % 2 == 1 else None
             count(result, _episode(env, policy, seed, start, config.max_steps), seed, start)
     starts = ("the env's resets and its certified set" if sampler.certified is not None else
+              "the env's resets and its whole safe set (certified)" if sampler.safe_box is not None else
               "the env's resets and its safe set" if sampler.supported else "the env's resets")
     report = StressReport(config, results, starts=starts)
     if config.out is not None:

@@ -415,14 +415,19 @@ class NonlinearCBFFilter:
 
 
 # ---------------------------------------------------------------------------------------------- certificates
+SAMPLE_DRAWS = 100
+"""The sampled check draws up to this many times ``samples`` states to find ``samples`` inside the kept set."""
+
+
 def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, alpha: Any = None,
-                      samples: int = 400, seed: int = 0, filter: NonlinearCBFFilter | None = None) -> Certificate:
+                      samples: int = 300, seed: int = 0, filter: NonlinearCBFFilter | None = None) -> Certificate:
     """What can be said of the nonlinear shield's feasibility on the set it keeps (module docstring).
 
     * A driftless model stepped by its own RK4 (``u = 0`` then leaves the state unchanged, exactly), static
       barriers and ``0`` admissible: the ``"zero-action"`` certificate, proven.
-    * Otherwise, with ``model.state_bounds``: ``samples`` states drawn uniformly in them, those where every chain
-      stage ``psi_i >= 0`` kept, and the shield's solver run at each from the bounds' corners and centre; the
+    * Otherwise, with ``model.state_bounds``: states drawn uniformly in them until ``samples`` lie where every chain
+      stage ``psi_i >= 0`` (or ``SAMPLE_DRAWS * samples`` were drawn), and the shield's solver run at each from the
+      action bounds' corners and centre; the
       ``"sampled"`` result, never ``certified``, with the first state where no action was found as its
       counterexample.
     * Without ``state_bounds``: no certificate, with the reason.
@@ -447,23 +452,31 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
     filter = filter or NonlinearCBFFilter(model, low, high, alpha=alpha)
     rng = np.random.default_rng(seed)
     starts = [0.5 * (low + high)] + [np.array(corner) for corner in itertools.product(*zip(low, high))]
-    inside = infeasible = 0
+    inside = infeasible = drawn = 0
     counterexample = None
-    for state in rng.uniform(bounds[0], bounds[1], size=(samples, model.state_dim)):
-        spec = SafetySpec(barriers, state=state)
-        filter.reset()
-        residuals, _, _ = filter.rows_at(state, spec)
-        if np.any(residuals.stages < 0):
-            continue
-        inside += 1
-        if not any(filter.certify(state, u0.astype(filter.action_dtype), spec)[1]["feasible"] for u0 in starts):
-            infeasible += 1
-            counterexample = state if counterexample is None else counterexample
+    while inside < samples and drawn < SAMPLE_DRAWS * samples:
+        states = rng.uniform(bounds[0], bounds[1], size=(samples, model.state_dim))
+        drawn += samples
+        for state in states:
+            spec = SafetySpec(barriers, state=state)
+            filter.reset()
+            residuals, _, _ = filter.rows_at(state, spec)
+            if np.any(residuals.stages < 0):
+                continue
+            inside += 1
+            if not any(filter.certify(state, u0.astype(filter.action_dtype), spec)[1]["feasible"] for u0 in starts):
+                infeasible += 1
+                counterexample = state if counterexample is None else counterexample
+            if inside == samples:
+                break
+    filter.reset()
     assumptions = NONLINEAR_ASSUMPTIONS + ("feasibility between the sampled states (not proven: a sample)",)
     if counterexample is not None:
         return Certificate(False, "sampled", f"the shield found no safe action at {infeasible} of {inside} sampled "
                            f"states of the kept set", assumptions=assumptions, counterexample=counterexample,
                            conflicting_rows=tuple(b.name for b in barriers), dt=dt)
+    if not inside:
+        return no_certificate(f"none of {drawn} states drawn in state_bounds lies in the kept set")
     return Certificate(False, "sampled", f"the shield found a safe action at every one of {inside} states drawn "
-                       f"in the kept set ({samples} drawn in state_bounds); a sample, not a proof",
+                       f"in the kept set ({drawn} drawn in state_bounds); a sample, not a proof",
                        assumptions=assumptions, dt=dt)
