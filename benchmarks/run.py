@@ -1,6 +1,6 @@
 """Benchmarks of the shields: per-step overhead, the QP against a numpy floor and cvxpy, SB3 throughput,
-multi-robot scaling, the chapter 2 learner, the batched shield, the certificate, and the ecosystem adapters
-(PettingZoo, the executed-action training mode).
+multi-robot scaling, the chapter 2 learner, the batched shield, the certificate, the ecosystem adapters
+(PettingZoo, the executed-action training mode), and the nonlinear shield.
 
 Run ``python benchmarks/run.py`` (``--quick`` for a short run, ``--out FILE`` for the CSV, default
 ``benchmarks/results.csv``). Every figure is a *ratio taken in the same run* against a reference measured
@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import math
 import os
 import platform
 import sys
@@ -431,6 +432,47 @@ def bench_ecosystem(rows, repeats, inner, quick):
                         "train, proposed mode", *result, runs))
 
 
+def _pd_stepper(env):
+    """One closed-loop step per call of the pendulum under ``u = -8 theta - 2 theta_dot`` (from the observation
+    ``(cos, sin, theta_dot)``), resetting at episode ends."""
+    state = {"obs": env.reset(seed=0)[0]}
+
+    def step():
+        obs = state["obs"]
+        action = np.array([-8.0 * math.atan2(obs[1], obs[0]) - 2.0 * obs[2]], dtype=np.float32)
+        obs, _, terminated, truncated, _ = env.step(np.clip(action, -2.0, 2.0))
+        state["obs"] = env.reset()[0] if terminated or truncated else obs
+
+    return step
+
+
+def bench_nonlinear(rows, repeats, inner):
+    """Section 12: the CBF shield on the nonlinear envs (shields.nonlinear) against their bare steps, for agents
+    whose actions the shield mostly passes and mostly corrects, and the complex-step Jacobian of the rows against
+    one evaluation of them (the autodiff's cost)."""
+    cases = (("SafePendulum-v0", "PD agent", None),
+             ("SafePendulum-v0", "torque at +-2 N m", lambda rng, n: np.where(rng.uniform(size=(n, 1)) < 0.5, -2, 2)),
+             ("UnicycleObstacles-v0", "uniform (v, omega)", lambda rng, n: rng.uniform([-1, -2], [1, 2], (n, 2))))
+    for env_id, agent, draw in cases:
+        shielded = CBFShield(gym.make(env_id))
+        if draw is None:  # a stabilizing agent, u = -8 theta - 2 theta_dot from the observation: the shield passes it
+            result = compare_timings(_pd_stepper(shielded), _pd_stepper(gym.make(env_id)), repeats, inner)
+        else:
+            actions = draw(np.random.default_rng(0), 997).astype(np.float32)
+            result = compare_timings(stepper(shielded, actions), stepper(gym.make(env_id), actions), repeats, inner)
+        share = shielded.interventions / (repeats * inner)  # the shielded stepper took repeats * inner steps
+        rows.append(Row("12 nonlinear", f"{env_id}, {agent} ({100 * share:.0f}% corrected)",
+                        "shielded step, cbf (nonlinear)", "bare env step", *result, repeats))
+        filter = shielded.filter
+        spec = shielded.get_wrapper_attr("safety")
+        residuals, _, _ = filter.rows_at(spec.state, spec)
+        u = actions[0].astype(np.float64)
+        arguments = residuals.arguments
+        result = compare_timings(lambda: filter._jacobian(u, arguments), lambda: residuals(u), repeats, inner)
+        rows.append(Row("12 nonlinear", env_id, f"rows' Jacobian in u ({filter.derivative_method})",
+                        "one evaluation of the rows", *result, repeats))
+
+
 def render(rows) -> str:
     header = ["section", "case", "subject", "reference", "subject (us)", "reference (us)", "ratio", "IQR"]
     table = [header] + [[r.section, r.case, r.subject, r.reference, f"{r.subject_us:.2f}", f"{r.reference_us:.2f}",
@@ -447,12 +489,12 @@ def main(argv=None) -> list:
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results.csv")
     parser.add_argument("--only", default="",
                         help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap,highway,"
-                             "certify,ecosystem (the default), and stress (the battery at 60 episodes per agent, "
+                             "certify,ecosystem,nonlinear (the default), and stress (the battery at 60 episodes per agent, "
                              "about 30 minutes)")
     args = parser.parse_args(argv)
     repeats, inner = (7, 200) if args.quick else (21, 500)
     only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched", "infogap",
-                                                       "highway", "certify", "ecosystem"}
+                                                       "highway", "certify", "ecosystem", "nonlinear"}
     rows: list = []
     if "step" in only:
         bench_step_overhead(rows, repeats, inner)
@@ -476,6 +518,8 @@ def main(argv=None) -> list:
         bench_stress_counts(rows, 5 if args.quick else 60)
     if "ecosystem" in only:
         bench_ecosystem(rows, repeats, inner // 5, args.quick)
+    if "nonlinear" in only:
+        bench_nonlinear(rows, repeats, inner // 5)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"numpy {np.__version__}")
     print(render(rows))

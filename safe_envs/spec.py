@@ -595,7 +595,9 @@ class ControlAffineModel:
 
     def vector_field(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """The vector field ``f(x) + g(x) u + E d``."""
-        value = self._drift(x) + self._input_matrix(x) @ u
+        value = self._input_matrix(x) @ u
+        if self.f is not None:
+            value = self.f(x) + value
         return value if d is None or not self.E.shape[1] else value + self.E @ d
 
     def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:

@@ -66,7 +66,7 @@ OBSTACLES = ((-1.5, 0.0, 0.8), (1.5, 0.3, 0.7), (0.0, -1.5, 0.6))
 def unicycle_input_matrix(x: np.ndarray) -> np.ndarray:
     """``g(x)`` of the unicycle: ``[[cos theta, 0], [sin theta, 0], [0, 1]]``."""
     c, s = np.cos(x[2]), np.sin(x[2])
-    return np.array([[c, 0.0 * c], [s, 0.0 * s], [0.0 * c, 1.0 + 0.0 * c]])
+    return np.array([[c, 0.0], [s, 0.0], [0.0, 1.0]])  # complex when theta is (the complex step)
 
 
 def _disc_barrier(k: int, ox: float, oy: float, radius: float, alpha: float) -> Barrier:

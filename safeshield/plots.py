@@ -26,6 +26,9 @@ from safeshield.summary import load_runs
 __all__ = ["curves", "plot_directory"]
 
 COLORS = {"none": "#c0392b", "cbf": "#2471a3", "barrier-cost": "#7d3c98"}
+OTHER_COLORS = ("#e67e22", "#27ae60", "#17a589", "#b7950b", "#5d6d7e", "#a93226", "#1abc9c", "#6c3483")
+"""Colours of the configurations COLORS does not name (other shields, training modes), in order of appearance:
+none of them is the default cycle's blue, which is hard to tell from cbf's."""
 
 
 def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
@@ -71,8 +74,9 @@ def _figure(curve_set, title: str, ylabel: str) -> bytes:
     import matplotlib.pyplot as plt
 
     figure, axis = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    others = iter(OTHER_COLORS * (1 + len(curve_set) // len(OTHER_COLORS)))
     for shield, (grid, mean, lowest, highest) in curve_set.items():
-        color = COLORS.get(shield)
+        color = COLORS.get(shield) or next(others)
         axis.plot(grid, mean, label=shield, color=color, linewidth=1.8)
         axis.fill_between(grid, lowest, highest, color=color, alpha=0.2, linewidth=0)
     means = np.concatenate([np.abs(mean) for _, mean, _, _ in curve_set.values()])

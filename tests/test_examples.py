@@ -108,3 +108,14 @@ def test_pettingzoo_swap_trains_with_and_without_the_shield():
     with pytest.raises(ValueError, match="unknown shield"):
         swap(SwapArgs(shield="magic"))
 
+
+
+def test_nonlinear_figures(tmp_path):
+    from examples.nonlinear_figures import Args as FigureArgs
+    from examples.nonlinear_figures import main as figures
+
+    numbers = figures(FigureArgs(out=tmp_path, episodes=2, quiet=True))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["nonlinear_pendulum.png", "nonlinear_unicycle.png"]
+    for env_name in ("pendulum", "unicycle"):
+        assert numbers[env_name]["bare"]["violating_steps"] > 0
+        assert numbers[env_name]["cbf"]["violating_steps"] == 0 and numbers[env_name]["cbf"]["infeasible_steps"] == 0

@@ -221,3 +221,15 @@ def test_training_modes_are_configurations_of_their_own(tmp_path, capsys):
     assert "cbf-penalty10" in capsys.readouterr().out
     assert (tmp_path / "training_modes.png").stat().st_size > 10_000
     assert (tmp_path / "training_modes.csv").read_text().count("\n") == 5  # header and four configurations
+
+
+def test_sac_on_the_nonlinear_pendulum_shielded_and_not(tmp_path):
+    """The nonlinear shield through compare: SAC on SafePendulum-v0 for 400 steps, bare and under cbf."""
+    result = compare(CompareConfig(env_id="SafePendulum-v0", algo="SAC", shields=("cbf",), seeds=1, steps=400,
+                                   out=tmp_path, eval_episodes=1, workers=2, quiet=True,
+                                   hyperparams={"learning_starts": 100, "buffer_size": 1_000}))
+    assert not result.failed
+    by_shield = {row["shield"]: row for row in result.summary}
+    assert by_shield["none"]["train_violations_mean"] > 0
+    assert by_shield["cbf"]["train_violations_mean"] == 0 and by_shield["cbf"]["eval_violations_mean"] == 0
+    assert by_shield["cbf"]["interventions_mean"] > 0
