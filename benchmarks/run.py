@@ -466,7 +466,7 @@ def bench_nonlinear(rows, repeats, inner):
         filter = shielded.filter
         spec = shielded.get_wrapper_attr("safety")
         residuals, _, _ = filter.rows_at(spec.state, spec)
-        u = actions[0].astype(np.float64)
+        u = np.asarray(shielded.action_space.sample(), dtype=np.float64)
         arguments = residuals.arguments
         result = compare_timings(lambda: filter._jacobian(u, arguments), lambda: residuals(u), repeats, inner)
         rows.append(Row("12 nonlinear", env_id, f"rows' Jacobian in u ({filter.derivative_method})",

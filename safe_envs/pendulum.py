@@ -106,6 +106,8 @@ class PendulumSafety(gym.Wrapper):
         self.terminate_on_violation = bool(terminate_on_violation)
         self._render_mode = render_mode
         self.dt = float(base.dt)
+        self._action_dtype = base.action_space.dtype
+        self._pendulum = base
         limit = self.theta_max
         self.barriers = (
             Barrier(f"theta <= {limit:g}", h=lambda x: limit - x[0], grad=lambda x: np.array([-1.0, 0.0]),
@@ -138,12 +140,11 @@ class PendulumSafety(gym.Wrapper):
         Complex input (the complex step of :mod:`safe_envs.autodiff`) skips the rounding and the two clips: at a
         bound a clip's complex step is one-sided (0 at ``u = u_max``), and inside the bounds, where the shield keeps
         the torque and the chain keeps the speed, the clips do nothing, so the derivative is the unclipped one."""
-        base: Any = self.env.unwrapped
+        base: Any = self._pendulum
         th, thdot = x[0], x[1]
-        u = np.asarray(u)
-        differentiating = np.iscomplexobj(u) or np.iscomplexobj(x)
+        differentiating = u.dtype.kind == "c" or x.dtype.kind == "c"
         # (min/max clip exactly as np.clip does, and faster on scalars)
-        torque = u[0] if differentiating else min(max(u.astype(base.action_space.dtype)[0], -base.max_torque),
+        torque = u[0] if differentiating else min(max(u.astype(self._action_dtype)[0], -base.max_torque),
                                                   base.max_torque)
         newthdot = thdot + (3 * base.g / (2 * base.l) * np.sin(th) + 3.0 / (base.m * base.l**2) * torque) * base.dt
         if not differentiating:

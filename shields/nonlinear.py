@@ -17,10 +17,11 @@ chain, which is exact between samples where the continuous-time condition is not
 
 1. the agent's action, as executed (rounded to the action dtype), passes unchanged when every row holds on the
    model's one-step prediction, by the rounding margin;
-2. otherwise the rows are linearized in ``u`` at the current candidate (their Jacobian by the complex step,
+2. otherwise the rows are linearized in ``u`` at the agent's action (their Jacobian by the complex step,
    :mod:`safe_envs.autodiff`), the projection QP of :mod:`shields.qp` is solved on them, and its answer, as
    executed, is checked on ``F``;
-3. where a row still fails, it is tightened by its shortfall and linearized again at the new candidate, up to
+3. where a row still fails, it is tightened by its shortfall and linearized again at the new candidate (for one
+   input by the secant through the two evaluations already made, else by the complex step again), up to
    ``max_iterations`` times. An action that fails the check is never reported feasible: after the last
    iteration the shield executes the best candidate it found (the largest smallest row) and flags the step.
 
@@ -219,6 +220,7 @@ class NonlinearCBFFilter:
         self._derivative = Derivative(self._residuals, "the CBF rows through the model's step")
         self._predicted: tuple | None = None  # (t, barriers, the executed action's next state, its chain values)
         self._last_step: tuple | None = None  # (u, F(x, u)) of the last real evaluation
+        self._layout: tuple | None = None  # (barriers tuple, chains, keep, length) of the last step
 
     def reset(self) -> None:
         """Forget solver warm starts and the last prediction."""
@@ -302,11 +304,17 @@ class NonlinearCBFFilter:
     def rows_at(self, state: np.ndarray, spec: SafetySpec):
         """``(residuals(u), barriers, chains)`` at ``state``: ``residuals(u)`` gives every row's value at ``u``;
         ``residuals.targets`` the rows' right-hand sides ``(1 - gamma) psi_i(x)``."""
-        barriers = tuple(spec.barriers)
         t = spec.time
-        chains = [self.chain(i, b, state, t) for i, b in enumerate(barriers)]
-        length = max((chain.degree for chain in chains), default=1)
-        keep = np.concatenate([np.full(c.degree, c.keep) for c in chains]) if chains else np.zeros(0)
+        layout = self._layout
+        if layout is not None and layout[0] is spec.barriers:  # the same (immutable) barriers as the last step
+            barriers, chains, keep, length = layout
+        else:
+            barriers = tuple(spec.barriers)
+            chains = [self.chain(i, b, state, t) for i, b in enumerate(barriers)]
+            length = max((chain.degree for chain in chains), default=1)
+            keep = np.concatenate([np.full(c.degree, c.keep) for c in chains]) if chains else np.zeros(0)
+            if isinstance(spec.barriers, tuple):
+                self._layout = (barriers, chains, keep, length)
         cached = self._predicted
         if (cached is not None and cached[0] == t and len(cached[1]) == len(barriers)
                 and all(a is b for a, b in zip(cached[1], barriers)) and np.array_equal(cached[2], state)):
@@ -348,10 +356,10 @@ class NonlinearCBFFilter:
     def _jacobian(self, u: np.ndarray, arguments: tuple) -> np.ndarray:
         return np.real(self._derivative(u, *arguments)).reshape(len(arguments[4]), -1)
 
-    def _linearized(self, u_nom: np.ndarray, candidate: np.ndarray, rows: list, tighten: list, arguments: tuple):
-        """The projection onto the rows linearized at ``candidate`` (tightened by ``tighten`` and the float margin):
-        ``(u, solved, solver)``; one input is an interval clip in plain floats, more go to the QP."""
-        J = self._jacobian(candidate, arguments)
+    def _linearized(self, u_nom: np.ndarray, candidate: np.ndarray, rows: list, tighten: list, J: np.ndarray):
+        """The projection onto the rows linearized at ``candidate`` with Jacobian ``J`` (tightened by ``tighten``
+        and the float margin): ``(u, solved, solver)``; one input is an interval clip in plain floats, more go to
+        the QP."""
         if J.shape[1] == 1 and self.qp.solver in ("auto", "closed-form"):
             a = J[:, 0].tolist()
             u0 = float(candidate[0])
@@ -362,6 +370,15 @@ class NonlinearCBFFilter:
         b_rows = J @ candidate - np.array(rows) + np.array(tighten) + self._ulp * np.abs(J).sum(axis=1)
         u, status = self.qp.solve(u_nom, J, b_rows)
         return u, status.feasible, status.solver
+
+    def _next_jacobian(self, J: np.ndarray, candidate: np.ndarray, rows: list, u: np.ndarray, new_rows: list,
+                       arguments: tuple) -> np.ndarray:
+        """The Jacobian at the new candidate ``u``: for one input the secant through the two rows already
+        evaluated (no further evaluation), else the complex step again."""
+        step = float(u[0] - candidate[0]) if u.size == 1 else 0.0
+        if step != 0.0:
+            return ((np.array(new_rows) - np.array(rows)) / step).reshape(-1, 1)
+        return self._jacobian(u, arguments)
 
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest ``action`` at ``state`` under ``spec``'s barriers, and the step's report."""
@@ -383,8 +400,9 @@ class NonlinearCBFFilter:
         best, best_rows = passed, rows
         tighten = [0.0] * len(rows)
         solver = "none"
+        J = self._jacobian(candidate, arguments)
         for iteration in range(1, self.max_iterations + 1):
-            u, solved, solver = self._linearized(u_nom, candidate, rows, tighten, arguments)
+            u, solved, solver = self._linearized(u_nom, candidate, rows, tighten, J)
             u_exec = self._executed(u)
             new_rows = [float(np.real(r)) for r in residuals(u_exec.astype(np.float64))]
             if min(new_rows) > min(best_rows):
@@ -397,6 +415,7 @@ class NonlinearCBFFilter:
                 break  # the linearized rows have no solution: the slack QP's answer is the best it can do
             tighten = [extra + max(-r, 0.0) + ROUNDING_MARGIN * (1.0 + abs(target))
                        for extra, r, target in zip(tighten, new_rows, targets)]
+            J = self._next_jacobian(J, candidate, rows, u_exec.astype(np.float64), new_rows, arguments)
             candidate, rows = u_exec.astype(np.float64), new_rows
         backup = self._executed(self.qp.backup_action)
         backup_rows = [float(np.real(r)) for r in residuals(backup.astype(np.float64))]
