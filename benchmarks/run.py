@@ -452,7 +452,8 @@ def bench_nonlinear(rows, repeats, inner):
     one evaluation of them (the autodiff's cost)."""
     cases = (("SafePendulum-v0", "PD agent", None),
              ("SafePendulum-v0", "torque at +-2 N m", lambda rng, n: np.where(rng.uniform(size=(n, 1)) < 0.5, -2, 2)),
-             ("UnicycleObstacles-v0", "uniform (v, omega)", lambda rng, n: rng.uniform([-1, -2], [1, 2], (n, 2))))
+             ("UnicycleObstacles-v0", "uniform (v, omega)", lambda rng, n: rng.uniform([-1, -2], [1, 2], (n, 2))),
+             ("UnicycleObstacles-v0", "full speed ahead, into obstacle 0", lambda rng, n: np.tile([1.0, 0.0], (n, 1))))
     for env_id, agent, draw in cases:
         shielded = CBFShield(gym.make(env_id))
         if draw is None:  # a stabilizing agent, u = -8 theta - 2 theta_dot from the observation: the shield passes it
