@@ -490,7 +490,8 @@ def main(argv=None) -> list:
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results.csv")
     parser.add_argument("--only", default="",
                         help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap,highway,"
-                             "certify,ecosystem,nonlinear (the default), and stress (the battery at 60 episodes per agent, "
+                             "certify,ecosystem,nonlinear (the default), and stress (the battery at 60 episodes per "
+                             "agent, "
                              "about 30 minutes)")
     args = parser.parse_args(argv)
     repeats, inner = (7, 200) if args.quick else (21, 500)

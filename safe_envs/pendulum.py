@@ -196,7 +196,7 @@ class PendulumSafety(gym.Wrapper):
         terminated = bool(terminated or (info["violation"] and self.terminate_on_violation))
         return obs, reward, terminated, truncated, info
 
-    def render(self):  # type: ignore[override]
+    def render(self):
         if self._render_mode != "rgb_array":
             return None
         th = self._state()[0]

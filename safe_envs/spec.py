@@ -203,7 +203,8 @@ def _takes_time(fn: Callable) -> bool:
         parameters = inspect.signature(fn).parameters.values()
     except (TypeError, ValueError):  # a builtin without a signature: called with x alone
         return False
-    required = [p for p in parameters if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.default is p.empty]
+    positional = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    required = [p for p in parameters if p.kind in positional and p.default is p.empty]
     return len(required) >= 2 or any(p.kind == p.VAR_POSITIONAL for p in parameters)
 
 
@@ -241,7 +242,8 @@ class Barrier:
             raise TypeError(f"Barrier {self.name!r}: grad must be a callable or None, got {type(self.grad).__name__}")
         if self.relative_degree is not None and not (isinstance(self.relative_degree, int)
                                                      and self.relative_degree >= 1):
-            raise ValueError(f"Barrier {self.name!r}: relative_degree must be an int >= 1, got {self.relative_degree!r}")
+            raise ValueError(f"Barrier {self.name!r}: relative_degree must be an int >= 1, got "
+                             f"{self.relative_degree!r}")
         object.__setattr__(self, "time_varying", _takes_time(self.h))
         object.__setattr__(self, "_derivative", Derivative(self.h, f"Barrier {self.name!r}'s h"))
 

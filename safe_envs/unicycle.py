@@ -149,7 +149,7 @@ class UnicycleObstaclesEnv(SafeEnv):
         parts = [x[:2], [math.cos(x[2]), math.sin(x[2])], self.goal - x[:2]]
         for (ox, oy, _), h in zip(self.obstacles, self._barrier_values()):
             parts.append([ox - x[0], oy - x[1], h])
-        big = float(self.observation_space.high[0])
+        big = 4.0 * self.arena  # the observation space's bound
         return np.clip(np.concatenate(parts), -big, big).astype(np.float32)
 
     def _barrier_values(self) -> np.ndarray:

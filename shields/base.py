@@ -78,6 +78,8 @@ class ShieldReport(TypedDict):
     interventions: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
     infeasible_steps: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
     certified: NotRequired[bool]  # the shield's certificate holds from this step's state on (set by ShieldWrapper)
+    # CBFShield on a nonlinear model (shields.nonlinear)
+    iterations: NotRequired[int]
     # ARCBFShield
     clf_relaxation: NotRequired[float]
     bound: NotRequired[str]

@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -282,7 +282,7 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
         margin = max(float_margin(space.dtype, low, high), transform.margin)
         certificate, invariant_set = shield_plan(env, model, low, high, alpha, margin, keep, type(self).__name__)
         filter = CBFFilter(
-            model,
+            cast(LinearModel, model),  # a ControlAffineModel took the nonlinear path above
             space.low.reshape(-1).astype(np.float64),
             space.high.reshape(-1).astype(np.float64),
             alpha=alpha,

@@ -926,7 +926,6 @@ def certify(env: gym.Env, alpha: Any = None, keep: Any = "auto", margin: float |
         margin: the float margin certified (default: the shield's, two ulps of the action dtype).
     """
     from shields.base import ShieldWrapper, float_margin  # base imports this module
-
     from shields.nonlinear import certify_nonlinear, needs_nonlinear_filter
 
     space = ShieldWrapper.check_env(env, "certify").model_space

@@ -170,6 +170,23 @@ def _chain(degree: int, keep: float) -> _Chain:
     return _Chain(degree, keep, coef, tuple(tuple(coef[i, : i + 1].tolist()) for i in range(degree)))
 
 
+@dataclass(frozen=True)
+class StepRows:
+    """The rows at one state: ``rows(u)`` is every row's value at ``u`` (plain numbers; complex under the complex
+    step), ``targets`` the rows' right-hand sides ``(1 - gamma) psi_i(x)``, ``stages`` the ``psi_i(x)``."""
+
+    owner: Any  # the NonlinearCBFFilter
+    arguments: tuple  # (state, t, barriers, chains, targets, length)
+    stages: np.ndarray
+
+    @property
+    def targets(self) -> list:
+        return self.arguments[4]
+
+    def __call__(self, u: np.ndarray) -> list:
+        return self.owner._residuals(u, *self.arguments)
+
+
 # ---------------------------------------------------------------------------------------------- the filter
 class NonlinearCBFFilter:
     """The CBF filter of the module docstring: ``certify(state, action, spec) -> (safe_action, report)``.
@@ -213,8 +230,9 @@ class NonlinearCBFFilter:
         self._zero = np.zeros(model.action_dim)
         bound = np.asarray(getattr(model, "disturbance_bound", np.zeros(0)), dtype=np.float64).reshape(-1)
         E = np.asarray(getattr(model, "E", np.zeros((model.state_dim, 0))))
+        corners = itertools.product((-1.0, 1.0), repeat=bound.size)
         self._vertices: list = ([None] if not bound.size or not np.any(bound) or not np.any(E) else
-                                [np.array(signs) * bound for signs in itertools.product((-1.0, 1.0), repeat=bound.size)])
+                                [np.array(signs) * bound for signs in corners])
         self._chains: dict = {}
         self._degrees: dict = {}
         self._derivative = Derivative(self._residuals, "the CBF rows through the model's step")
@@ -301,9 +319,8 @@ class NonlinearCBFFilter:
                 self._last_step = (u, first)
         return worst or []
 
-    def rows_at(self, state: np.ndarray, spec: SafetySpec):
-        """``(residuals(u), barriers, chains)`` at ``state``: ``residuals(u)`` gives every row's value at ``u``;
-        ``residuals.targets`` the rows' right-hand sides ``(1 - gamma) psi_i(x)``."""
+    def rows_at(self, state: np.ndarray, spec: SafetySpec) -> tuple[StepRows, tuple, list]:
+        """``(rows, barriers, chains)`` at ``state`` (:class:`StepRows`)."""
         t = spec.time
         layout = self._layout
         if layout is not None and layout[0] is spec.barriers:  # the same (immutable) barriers as the last step
@@ -320,15 +337,10 @@ class NonlinearCBFFilter:
                 and all(a is b for a, b in zip(cached[1], barriers)) and np.array_equal(cached[2], state)):
             stages = cached[3]  # the last step predicted this state exactly: its chain values are known
         else:
-            stages = np.real(np.array(self._stage_values(barriers, chains, state, length, t, False))) if barriers else keep
+            stages = (np.real(np.array(self._stage_values(barriers, chains, state, length, t, False))) if barriers
+                      else keep)
         arguments = (state, t, barriers, chains, (keep * stages).tolist(), length)
-
-        def residuals(u: np.ndarray) -> np.ndarray:
-            return self._residuals(u, *arguments)
-
-        residuals.targets = arguments[4]  # type: ignore[attr-defined]
-        residuals.stages = stages  # type: ignore[attr-defined]
-        residuals.arguments = arguments  # type: ignore[attr-defined]
+        residuals = StepRows(self, arguments, stages)
         return residuals, barriers, chains
 
     def _remember(self, state: np.ndarray, u_exec: np.ndarray, rows: list, targets: list, barriers: tuple,
@@ -389,7 +401,7 @@ class NonlinearCBFFilter:
         passed = self._executed(u_nom)
         if not barriers:
             return passed, self._report(u_nom, passed, True, start, "none", math.inf, 0)
-        arguments = residuals.arguments  # type: ignore[attr-defined]
+        arguments = residuals.arguments
         targets = arguments[4]
         candidate = passed.astype(np.float64)
         rows = [float(np.real(r)) for r in residuals(candidate)]
@@ -429,7 +441,7 @@ class NonlinearCBFFilter:
     @staticmethod
     def _report(u_nom, u_safe, feasible, start, solver, residual, iterations) -> ShieldReport:
         report = make_report(u_nom, u_safe, feasible, start, solver, residual)
-        report["iterations"] = iterations  # type: ignore[typeddict-unknown-key]
+        report["iterations"] = iterations
         return report
 
 

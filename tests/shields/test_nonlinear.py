@@ -19,11 +19,16 @@ from safe_envs.autodiff import Derivative, central_differences
 from safe_envs.spec import AffineBarrier, Barrier, ControlAffineModel, LinearModel, SafetySpec
 from shields import CBFShield
 from shields.certificate import UncertifiedShieldWarning, certify
-from shields.nonlinear import NonlinearCBFFilter, certify_nonlinear, lie_relative_degree
+from shields.nonlinear import NonlinearCBFFilter, lie_relative_degree
 from shields.registry import make_shield
 
-PENDULUM_F = (lambda x: np.array([x[1], 15.0 * np.sin(x[0])]))
-PENDULUM_G = (lambda x: np.array([[0.0], [3.0]]))
+
+def PENDULUM_F(x):
+    return np.array([x[1], 15.0 * np.sin(x[0])])
+
+
+def PENDULUM_G(x):
+    return np.array([[0.0], [3.0]])
 
 
 def run(env, policy, episodes, seed=0, max_steps=None):
