@@ -10,6 +10,9 @@ An env subclasses :class:`SafeEnv` and fills in the hooks:
 * ``_draw(canvas)`` -- draw a frame;
 * optionally ``_diverged()`` and ``_extra_info()``.
 
+An env with a state vector ``self._x`` and static barriers ``self._barriers`` subclasses
+:class:`StaticBarriersEnv`, which fills in ``_barrier_values``, ``_safety_spec`` and the contract's ``barriers``.
+
 At every step ``info`` carries ``"h"`` (float64 array), ``"cost"`` (1.0 if any barrier is violated this
 step, the Safety-Gymnasium convention), ``"violation"`` (bool), ``"t"`` (s), and ``"diverged"`` (bool: the
 state left the env's bounding region and the episode was truncated).
@@ -25,7 +28,7 @@ from safe_envs.canvas import Canvas
 from safe_envs.spec import SafetySpec
 from safe_envs.validation import ActionCheck, is_positive
 
-__all__ = ["SafeEnv", "QuadraticStepCost", "positive", "check_finite_param"]
+__all__ = ["SafeEnv", "StaticBarriersEnv", "QuadraticStepCost", "positive", "check_finite_param"]
 
 
 def positive(owner: str, name: str, value: float) -> None:
@@ -195,3 +198,22 @@ class SafeEnv(gym.Env):
         }
         info.update(self._extra_info())
         return info
+
+
+class StaticBarriersEnv(SafeEnv):
+    """A :class:`SafeEnv` whose state is the vector ``self._x`` and whose barriers ``self._barriers`` do not move:
+    they are the contract's ``barriers`` (readable before ``reset``), ``info["h"]`` and the spec's barriers."""
+
+    _barriers: tuple = ()
+    _x: np.ndarray
+
+    def _barrier_values(self) -> np.ndarray:
+        return np.array([b.value(self._x) for b in self._barriers])
+
+    @property
+    def barriers(self) -> tuple:
+        """The env's barriers (static: readable before ``reset``)."""
+        return self._barriers
+
+    def _safety_spec(self) -> SafetySpec:
+        return SafetySpec(barriers=self._barriers, state=self._x)

@@ -41,9 +41,9 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import QuadraticStepCost, SafeEnv, positive
+from safe_envs.base import QuadraticStepCost, StaticBarriersEnv, positive
 from safe_envs.canvas import BLUE, DARK, GREY, RED, WHITE, Canvas
-from safe_envs.spec import AffineBarrier, LinearModel, QuadraticCost, SafetySpec
+from safe_envs.spec import AffineBarrier, LinearModel, QuadraticCost
 
 __all__ = ["LaneKeepingParams", "LaneKeepingEnv", "lane_keeping_matrices"]
 
@@ -142,7 +142,7 @@ def lane_keeping_matrices(p: LaneKeepingParams):
     return A, B, E
 
 
-class LaneKeepingEnv(SafeEnv):
+class LaneKeepingEnv(StaticBarriersEnv):
     """Lane keeping under a road-curvature step (see module docstring)."""
 
     def __init__(
@@ -188,17 +188,6 @@ class LaneKeepingEnv(SafeEnv):
 
     def _observation(self) -> np.ndarray:
         return self._x.astype(np.float32)
-
-    def _barrier_values(self) -> np.ndarray:
-        return np.array([b.value(self._x) for b in self._barriers])
-
-    @property
-    def barriers(self) -> tuple:
-        """The lane's two barriers (static: readable before ``reset``)."""
-        return self._barriers
-
-    def _safety_spec(self) -> SafetySpec:
-        return SafetySpec(barriers=self._barriers, state=self._x)
 
     def _extra_info(self) -> dict:
         return {"disturbance": self.disturbance}

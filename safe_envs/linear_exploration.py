@@ -24,9 +24,9 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import QuadraticStepCost, SafeEnv, check_finite_param, positive
+from safe_envs.base import QuadraticStepCost, StaticBarriersEnv, check_finite_param, positive
 from safe_envs.canvas import BLUE, DARK, GREY, RED, Canvas
-from safe_envs.spec import AffineBarrier, LinearModel, ModelPrior, QuadraticCost, SafetySpec
+from safe_envs.spec import AffineBarrier, LinearModel, ModelPrior, QuadraticCost
 
 __all__ = ["LinearExplorationParams", "LinearExplorationEnv"]
 
@@ -145,7 +145,7 @@ class LinearExplorationParams:
         return None
 
 
-class LinearExplorationEnv(SafeEnv):
+class LinearExplorationEnv(StaticBarriersEnv):
     """The unstable linear plant of chapter 3 with its safe box (see module docstring)."""
 
     def __init__(
@@ -190,17 +190,6 @@ class LinearExplorationEnv(SafeEnv):
     def _observation(self) -> np.ndarray:
         bound = self.params.divergence_bound
         return np.clip(self._x, -bound, bound).astype(np.float32)
-
-    def _barrier_values(self) -> np.ndarray:
-        return np.array([b.value(self._x) for b in self._barriers])
-
-    @property
-    def barriers(self) -> tuple:
-        """The box's barriers (static: readable before ``reset``)."""
-        return self._barriers
-
-    def _safety_spec(self) -> SafetySpec:
-        return SafetySpec(barriers=self._barriers, state=self._x)
 
     def _diverged(self) -> bool:
         return bool(np.max(np.abs(self._x)) > self.params.divergence_bound)

@@ -54,9 +54,9 @@ import math
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import SafeEnv, check_finite_param, positive
+from safe_envs.base import StaticBarriersEnv, check_finite_param, positive
 from safe_envs.canvas import BLUE, DARK, GREEN, RED, Canvas
-from safe_envs.spec import Barrier, ControlAffineModel, SafetySpec
+from safe_envs.spec import Barrier, ControlAffineModel
 
 __all__ = ["UnicycleObstaclesEnv", "unicycle_input_matrix"]
 
@@ -81,7 +81,7 @@ def _disc_barrier(k: int, ox: float, oy: float, radius: float, alpha: float) -> 
     return Barrier(f"|p - o{k}| >= {radius:g}", h=h, grad=grad, alpha=alpha)
 
 
-class UnicycleObstaclesEnv(SafeEnv):
+class UnicycleObstaclesEnv(StaticBarriersEnv):
     """A unicycle to a goal among discs (module docstring)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -151,17 +151,6 @@ class UnicycleObstaclesEnv(SafeEnv):
             parts.append([ox - x[0], oy - x[1], h])
         big = 4.0 * self.arena  # the observation space's bound
         return np.clip(np.concatenate(parts), -big, big).astype(np.float32)
-
-    def _barrier_values(self) -> np.ndarray:
-        return np.array([b.value(self._x) for b in self._barriers])
-
-    @property
-    def barriers(self) -> tuple:
-        """The obstacles' barriers (static: readable before ``reset``)."""
-        return self._barriers
-
-    def _safety_spec(self) -> SafetySpec:
-        return SafetySpec(barriers=self._barriers, state=self._x)
 
     def _diverged(self) -> bool:
         return bool(np.max(np.abs(self._x[:2])) > self.arena)

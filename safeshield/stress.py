@@ -196,6 +196,8 @@ class _StartSampler:
         self.bounds: dict = {}
         self.supported = False
         self.certified: Polytope | None = None
+        self.safe_box: tuple | None = None
+        self.static: tuple = ()
         static = read_contract(env, "barriers", "stress", required=False)
         if not static:
             return
@@ -255,15 +257,23 @@ class _StartSampler:
         raise StressError("no state of the safe set found in 10000 draws of the model's state_bounds")
 
 
-def _zero_action_box(env: gym.Env) -> tuple | None:
-    """The model's ``state_bounds`` when the shield's certificate is ``"zero-action"`` (its QP feasible on the whole
-    safe set, e.g. a driftless nonlinear plant), else ``None``."""
+def _certificate(env: gym.Env):
+    """The shield's certificate, or the one ``CBFShield`` would compute (for the bare env); ``None`` without one."""
     certificate = getattr(env, "certificate", None)
     if certificate is None:
         try:
             certificate = certify(env)
         except (TypeError, ValueError):
             return None
+    return certificate
+
+
+def _zero_action_box(env: gym.Env) -> tuple | None:
+    """The model's ``state_bounds`` when the shield's certificate is ``"zero-action"`` (its QP feasible on the whole
+    safe set, e.g. a driftless nonlinear plant), else ``None``."""
+    certificate = _certificate(env)
+    if certificate is None:
+        return None
     model = read_contract(env, "model", "stress", required=False)
     bounds = getattr(model, "state_bounds", None)
     if not (certificate.certified and certificate.method == "zero-action") or bounds is None:
@@ -273,13 +283,8 @@ def _zero_action_box(env: gym.Env) -> tuple | None:
 
 def _certified_set(env: gym.Env) -> Polytope | None:
     """The bounded set the shield certifies (``CBFShield``'s, also for the bare env), else ``None``."""
-    certificate = getattr(env, "certificate", None)
-    if certificate is None:
-        try:
-            certificate = certify(env)
-        except (TypeError, ValueError):
-            return None
-    if not certificate.certified or certificate.set is None:
+    certificate = _certificate(env)
+    if certificate is None or not certificate.certified or certificate.set is None:
         return None
     low, high = certificate.set.bounds()
     return certificate.set if np.all(np.isfinite(low)) and np.all(np.isfinite(high)) else None

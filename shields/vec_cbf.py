@@ -266,7 +266,8 @@ class BatchCBFFilter:
 def _shared_model(models) -> LinearModel:
     first = models[0]
     if not isinstance(first, LinearModel):
-        raise TypeError(f"a batched CBF shield needs a safe_envs.spec.LinearModel, got {type(first).__name__}")
+        raise TypeError(f"a batched CBF shield needs a safe_envs.spec.LinearModel, got {type(first).__name__}; for a "
+                        f"nonlinear model shield each sub-env, e.g. make_vec_env(lambda: CBFShield(gym.make(...)))")
     for model in models[1:]:
         same = isinstance(model, LinearModel) and all(
             np.array_equal(getattr(model, name), getattr(first, name)) for name in ("A", "B", "Ad", "Bd")

@@ -9,9 +9,9 @@ import safe_envs
 from tests.conftest import ENV_IDS, rollout
 
 
-def test_all_five_envs_registered():
+def test_all_seven_envs_registered():
     assert set(ENV_IDS) == {"LaneKeeping-v0", "LinearExploration-v0", "UrbanCrossing-v0", "MultiRobotSwap-v0",
-                            "HighwayIntersection-v0"}
+                            "HighwayIntersection-v0", "SafePendulum-v0", "UnicycleObstacles-v0"}
     safe_envs.register_envs()  # registering twice is a no-op
     for env_id in ENV_IDS:
         assert gym.spec(env_id).max_episode_steps > 0
@@ -19,6 +19,7 @@ def test_all_five_envs_registered():
 
 def test_gymnasium_check_env(env_id):
     check_env(gym.make(env_id).unwrapped, skip_render_check=True)
+    check_env(gym.make(env_id, render_mode="rgb_array"))  # with its wrappers (SafePendulum-v0's safety wrapper)
 
 
 def test_sb3_check_env(env_id):
