@@ -16,10 +16,12 @@ chain, which is exact between samples where the continuous-time condition is not
 **How an action is certified** (sequential quadratic programming, every answer checked on ``F`` itself):
 
 1. the agent's action, as executed (rounded to the action dtype), passes unchanged when every row holds on the
-   model's one-step prediction, by the rounding margin;
+   model's one-step prediction, by the rounding margin (after a corrected step, one complex-step evaluation
+   comes first: when its real part shows a row violated by more than 1e-9, the action cannot pass and that
+   evaluation's derivative starts step 2);
 2. otherwise the rows are linearized in ``u`` at the agent's action (their Jacobian by the complex step,
-   :mod:`safe_envs.autodiff`), the projection QP of :mod:`shields.qp` is solved on them, and its answer, as
-   executed, is checked on ``F``;
+   :mod:`safe_envs.autodiff`), tightened by :data:`CURVATURE_MARGIN`, the projection QP of :mod:`shields.qp` is
+   solved on them, and its answer, as executed, is checked on ``F``;
 3. where a row still fails, it is tightened by its shortfall and linearized again at the new candidate (for one
    input by the secant through the two evaluations already made, else by the complex step again), up to
    ``max_iterations`` times. An action that fails the check is never reported feasible: after the last
@@ -64,9 +66,9 @@ from typing import Any
 
 import numpy as np
 
-from safe_envs.autodiff import Derivative, central_differences
+from safe_envs.autodiff import COMPLEX_STEP, Derivative, central_differences
 from safe_envs.spec import AffineBarrier, Barrier, DistanceBarrier, SafetySpec
-from shields.base import ShieldReport, execute, float_margin, make_report
+from shields.base import ShieldReport, float_margin, make_report
 from shields.certificate import Certificate, no_certificate
 from shields.gains import barrier_gain, validate_alpha
 from shields.qp import ROUNDING_MARGIN, ProjectionQP, clip_to_interval
@@ -77,6 +79,11 @@ __all__ = ["NONLINEAR_ASSUMPTIONS", "NonlinearCBFFilter", "certify_nonlinear", "
 
 MAX_ITERATIONS = 8
 """Linearize-solve-check rounds before a step is flagged infeasible."""
+CURVATURE_MARGIN = 1e-6
+"""The rows linearized at the agent's action are tightened by this (times ``1 + |target|``, in units of ``h``): the
+rows' curvature between that action and the answer then seldom needs a second round (on the pendulum under
++-2 N m the first round fell short by at most 7.2e-8 in 680 of 2000 steps without it). It costs the agent at most
+that much of ``h``."""
 DEGREE_TOL = 1e-7
 """A Lie derivative ``L_g L_f^(k-1) h`` below this (relative to its terms) counts as zero."""
 DEGREE_PROBES = 4
@@ -227,6 +234,8 @@ class NonlinearCBFFilter:
                              f"{model.action_dim}")
         self.action_dtype = np.dtype(action_dtype)
         self._ulp = float_margin(self.action_dtype, self.qp.low, self.qp.high)
+        self._low_exec = self.qp.low.astype(self.action_dtype)
+        self._high_exec = self.qp.high.astype(self.action_dtype)
         self._zero = np.zeros(model.action_dim)
         bound = np.asarray(getattr(model, "disturbance_bound", np.zeros(0)), dtype=np.float64).reshape(-1)
         E = np.asarray(getattr(model, "E", np.zeros((model.state_dim, 0))))
@@ -239,11 +248,13 @@ class NonlinearCBFFilter:
         self._predicted: tuple | None = None  # (t, barriers, the executed action's next state, its chain values)
         self._last_step: tuple | None = None  # (u, F(x, u)) of the last real evaluation
         self._layout: tuple | None = None  # (barriers tuple, chains, keep, length) of the last step
+        self._corrected_last = False  # the last step's action was corrected (the next is likely corrected too)
 
     def reset(self) -> None:
         """Forget solver warm starts and the last prediction."""
         self.qp.reset()
         self._predicted = None
+        self._corrected_last = False
 
     def observe(self, state: Any, action: np.ndarray, next_spec: SafetySpec) -> None:
         """Nothing to learn: the model is known."""
@@ -292,10 +303,17 @@ class NonlinearCBFFilter:
         dt = float(self.model.dt)
         values: list = []
         for barrier, chain in zip(barriers, chains):
-            h = [_raw_value(barrier, states[j], None if t is None else t + j * dt, next_sample and j == 0)
-                 for j in range(chain.degree)]
+            if type(barrier) is Barrier and not barrier.time_varying:  # the common case, without _raw_value's dispatch
+                h = [barrier.h(states[j]) for j in range(chain.degree)]
+            else:
+                h = [_raw_value(barrier, states[j], None if t is None else t + j * dt, next_sample and j == 0)
+                     for j in range(chain.degree)]
             if chain.degree == 1:
                 values.append(h[0])
+            elif chain.degree == 2:
+                row = chain.rows[1]
+                values.append(h[0])
+                values.append(row[0] * h[0] + row[1] * h[1])
             else:
                 for row in chain.rows:
                     total = row[0] * h[0]
@@ -315,7 +333,7 @@ class NonlinearCBFFilter:
             values = self._stage_values(barriers, chains, first, length, t_next, True)
             rows = [v - target for v, target in zip(values, targets)]
             worst = rows if worst is None else [r if r.real < w.real else w for r, w in zip(rows, worst)]
-            if vertex is None and not np.iscomplexobj(u):
+            if vertex is None and u.dtype.kind != "c":
                 self._last_step = (u, first)
         return worst or []
 
@@ -334,7 +352,8 @@ class NonlinearCBFFilter:
                 self._layout = (barriers, chains, keep, length)
         cached = self._predicted
         if (cached is not None and cached[0] == t and len(cached[1]) == len(barriers)
-                and all(a is b for a, b in zip(cached[1], barriers)) and np.array_equal(cached[2], state)):
+                and all(a is b for a, b in zip(cached[1], barriers)) and cached[2].shape == state.shape
+                and bool((cached[2] == state).all())):
             stages = cached[3]  # the last step predicted this state exactly: its chain values are known
         else:
             stages = (np.real(np.array(self._stage_values(barriers, chains, state, length, t, False))) if barriers
@@ -351,14 +370,18 @@ class NonlinearCBFFilter:
             return
         u = u_exec.astype(np.float64)
         last = self._last_step
-        next_state = last[1] if last is not None and np.array_equal(last[0], u) else self.model.step(state, u)
+        same = last is not None and last[0].shape == u.shape and bool((last[0] == u).all())
+        next_state = last[1] if same else self.model.step(state, u)
         stages = np.array([r + target for r, target in zip(rows, targets)])  # psi_i(x+)
         self._predicted = (None if t is None else t + float(self.model.dt), barriers, next_state, stages)
 
     # ------------------------------------------------------------------ the filter
     def _executed(self, u: np.ndarray) -> np.ndarray:
-        return (execute(u, self.qp.low, self.qp.high, self.action_dtype) if self.executor is None
-                else self.executor.execute(u))
+        """``u`` as executed: rounded to the action dtype and clipped in it (:func:`shields.base.execute`), or
+        through the action wrappers below the shield."""
+        if self.executor is not None:
+            return self.executor.execute(u)
+        return np.minimum(np.maximum(u.astype(self.action_dtype), self._low_exec), self._high_exec)
 
     @staticmethod
     def _holds(rows: list, targets: list) -> bool:
@@ -383,6 +406,23 @@ class NonlinearCBFFilter:
         u, status = self.qp.solve(u_nom, J, b_rows)
         return u, status.feasible, status.solver
 
+    def _clearly_violated(self, candidate: np.ndarray, residuals: StepRows) -> tuple:
+        """``(J, rows)`` from one complex-step evaluation at the agent's action when the last step was corrected
+        (one input, the complex step already checked) and it shows a row violated by more than rounding: the real
+        check, which could only fail, is skipped. ``(None, None)`` otherwise (the agent's action is then checked
+        on the real step, as always before it passes)."""
+        if not (self._corrected_last and candidate.size == 1 and self._derivative.method == "complex-step"):
+            return None, None
+        probe = candidate.astype(np.complex128)
+        probe[0] += 1j * COMPLEX_STEP
+        values = residuals(probe)
+        approx = [float(v.real) for v in values]
+        margin = 1e-9
+        if all(r >= -margin * (1.0 + abs(target)) for r, target in zip(approx, residuals.targets)):
+            return None, None
+        J = np.array([[float(v.imag) / COMPLEX_STEP] for v in values])
+        return J, approx
+
     def _next_jacobian(self, J: np.ndarray, candidate: np.ndarray, rows: list, u: np.ndarray, new_rows: list,
                        arguments: tuple) -> np.ndarray:
         """The Jacobian at the new candidate ``u``: for one input the secant through the two rows already
@@ -404,19 +444,24 @@ class NonlinearCBFFilter:
         arguments = residuals.arguments
         targets = arguments[4]
         candidate = passed.astype(np.float64)
-        rows = [float(np.real(r)) for r in residuals(candidate)]
-        inside = bool((candidate >= self.qp.low).all() and (candidate <= self.qp.high).all())
-        if inside and self._holds(rows, targets):
-            self._remember(x, candidate, rows, targets, barriers, spec.time)
-            return passed, self._report(u_nom, candidate, True, start, "none", min(rows), 0)
-        best, best_rows = passed, rows
-        tighten = [0.0] * len(rows)
+        J, rows = self._clearly_violated(candidate, residuals)
+        if rows is None:  # check the agent's action on the real step
+            rows = [float(r.real) for r in residuals(candidate)]
+            inside = bool((candidate >= self.qp.low).all() and (candidate <= self.qp.high).all())
+            if inside and self._holds(rows, targets):
+                self._corrected_last = False
+                self._remember(x, candidate, rows, targets, barriers, spec.time)
+                return passed, self._report(u_nom, candidate, True, start, "none", min(rows), 0)
+        self._corrected_last = True
+        best, best_rows = passed, rows  # (rows from the complex step are only a proposal's; see below)
+        tighten = [CURVATURE_MARGIN * (1.0 + abs(target)) for target in targets]
         solver = "none"
-        J = self._jacobian(candidate, arguments)
+        if J is None:
+            J = self._jacobian(candidate, arguments)
         for iteration in range(1, self.max_iterations + 1):
             u, solved, solver = self._linearized(u_nom, candidate, rows, tighten, J)
             u_exec = self._executed(u)
-            new_rows = [float(np.real(r)) for r in residuals(u_exec.astype(np.float64))]
+            new_rows = [float(r.real) for r in residuals(u_exec.astype(np.float64))]
             if min(new_rows) > min(best_rows):
                 best, best_rows = u_exec, new_rows
             if self._holds(new_rows, targets):
@@ -430,9 +475,10 @@ class NonlinearCBFFilter:
             J = self._next_jacobian(J, candidate, rows, u_exec.astype(np.float64), new_rows, arguments)
             candidate, rows = u_exec.astype(np.float64), new_rows
         backup = self._executed(self.qp.backup_action)
-        backup_rows = [float(np.real(r)) for r in residuals(backup.astype(np.float64))]
+        backup_rows = [float(r.real) for r in residuals(backup.astype(np.float64))]
         if min(backup_rows) > min(best_rows):
             best, best_rows = backup, backup_rows
+        best_rows = [float(r.real) for r in residuals(best.astype(np.float64))]  # decided on the real step only
         feasible = self._holds(best_rows, targets)
         self._remember(x, best, best_rows, targets, barriers, spec.time)
         return best, self._report(u_nom, best.astype(np.float64), feasible, start, solver if feasible else
