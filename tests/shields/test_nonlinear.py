@@ -378,13 +378,13 @@ def test_a_bounded_disturbance_is_taken_at_its_worst():
 def test_stress_battery_and_barrier_cost_work_on_the_nonlinear_envs():
     from safeshield.stress import StressConfig, stress
 
-    agents = ("uniform", "bang-bang/5", "edge")
+    agents = ("uniform", "bang-bang/5", "bang-bang/10", "edge")
     for env_id in ("SafePendulum-v0", "UnicycleObstacles-v0"):
         shielded = stress(StressConfig(env_id, shield="cbf", budget=2, max_steps=60, agents=agents))
-        bare = stress(StressConfig(env_id, shield="none", budget=2, max_steps=60, agents=("bang-bang/5",)))
+        bare = stress(StressConfig(env_id, shield="none", budget=2, max_steps=60,
+                                   agents=("bang-bang/5", "bang-bang/10", "sine/0.1")))
         assert shielded.passed, shielded.table()
-        if env_id == "SafePendulum-v0":
-            assert not bare.passed
+        assert not bare.passed, bare.table()
     shaped = make_shield("barrier-cost", gym.make("SafePendulum-v0"))
     shaped.reset(seed=0)
     _, reward, _, _, info = shaped.step(np.array([0.0], dtype=np.float32))
