@@ -61,7 +61,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 import scipy.linalg
@@ -491,6 +491,11 @@ class LinearModel:
         return x_next
 
 
+def _zero_drift(x: np.ndarray) -> np.ndarray:
+    """``f = 0``: the drift of a driftless :class:`ControlAffineModel`."""
+    return np.zeros_like(x)
+
+
 def _rk4(field_fn: Callable, x: np.ndarray, u: np.ndarray, d: np.ndarray | None, dt: float, substeps: int):
     """``substeps`` classical Runge-Kutta steps of ``x' = field_fn(x, u, d)`` over ``dt``, ``u`` and ``d`` held."""
     h = dt / substeps
@@ -517,7 +522,8 @@ class ControlAffineModel:
     ``jacobian_f`` is used as is.
 
     Attributes:
-        f: drift ``f(x) -> (n,)``; ``None`` for a driftless plant (``f = 0``, e.g. a kinematic unicycle).
+        f: drift ``f(x) -> (n,)``; ``None`` for a driftless plant (``f = 0``, e.g. a kinematic unicycle; ``f`` is
+            then the zero function and ``driftless`` is ``True``).
         g: input matrix ``g(x) -> (n, m)``.
         dt: step (s).
         state_dim: ``n``; default the size of ``state_bounds``.
@@ -571,8 +577,9 @@ class ControlAffineModel:
         if G.ndim != 2 or G.shape[0] != n:
             raise ValueError(f"{owner}: g(x) must be an (n, m) = ({n}, m) array, got shape {G.shape}")
         object.__setattr__(self, "action_dim", G.shape[1])
-        if self.f is None:
+        if self.f is None:  # driftless: f = 0, still callable as model.f(x) like LinearModel.f
             object.__setattr__(self, "driftless", True)
+            object.__setattr__(self, "f", _zero_drift)
         else:
             drift = np.asarray(self.f(probe), dtype=np.float64)
             if drift.shape != (n,):
@@ -589,7 +596,7 @@ class ControlAffineModel:
 
     # ------------------------------------------------------------------ the plant
     def _drift(self, x: np.ndarray) -> np.ndarray:
-        return np.zeros_like(x) if self.f is None else self.f(x)
+        return cast(Callable, self.f)(x)  # None was replaced by the zero function at construction
 
     def _input_matrix(self, x: np.ndarray) -> np.ndarray:
         G = self.g(x)
@@ -598,8 +605,8 @@ class ControlAffineModel:
     def vector_field(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """The vector field ``f(x) + g(x) u + E d``."""
         value = self._input_matrix(x) @ u
-        if self.f is not None:
-            value = self.f(x) + value
+        if not self.driftless:
+            value = self._drift(x) + value
         return value if d is None or not self.E.shape[1] else value + self.E @ d
 
     def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:

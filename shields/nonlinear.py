@@ -134,7 +134,7 @@ def lie_relative_degree(model: Any, barrier: Any, x: np.ndarray, t: float | None
     (given or the complex step), the later ones by central differences of the previous Lie derivative.
     """
     x = np.asarray(x, dtype=np.float64)
-    drift = model.f if getattr(model, "f", None) is not None and not getattr(model, "driftless", False) else None
+    drift = None if getattr(model, "driftless", False) else model.f
 
     def lie(k: int):
         if k == 0:
@@ -370,8 +370,10 @@ class NonlinearCBFFilter:
             return
         u = u_exec.astype(np.float64)
         last = self._last_step
-        same = last is not None and last[0].shape == u.shape and bool((last[0] == u).all())
-        next_state = last[1] if same else self.model.step(state, u)
+        if last is not None and last[0].shape == u.shape and bool((last[0] == u).all()):
+            next_state = last[1]
+        else:
+            next_state = self.model.step(state, u)
         stages = np.array([r + target for r, target in zip(rows, targets)])  # psi_i(x+)
         self._predicted = (None if t is None else t + float(self.model.dt), barriers, next_state, stages)
 
