@@ -1,6 +1,6 @@
 """Benchmarks of the shields: per-step overhead, the QP against a numpy floor and cvxpy, SB3 throughput,
 multi-robot scaling, the chapter 2 learner, the batched shield, the certificate, the ecosystem adapters
-(PettingZoo, the executed-action training mode), and the nonlinear shield.
+(PettingZoo, the executed-action training mode), the nonlinear shield, and the native vector env.
 
 Run ``python benchmarks/run.py`` (``--quick`` for a short run, ``--out FILE`` for the CSV, default
 ``benchmarks/results.csv``). Every figure is a *ratio taken in the same run* against a reference measured
@@ -474,6 +474,36 @@ def bench_nonlinear(rows, repeats, inner):
                         "one evaluation of the rows", *result, repeats))
 
 
+def bench_vector(rows, repeats, inner, counts):
+    """Section 13: LinearExploration-v0's native vector env (safe_envs.vector, one numpy pass) against gymnasium's
+    SyncVectorEnv over the single env, bare and under VectorCBFShield, per env-step."""
+    from shields import VectorCBFShield
+
+    for count in counts:
+        rng = np.random.default_rng(0)
+        actions = rng.uniform(-5, 5, size=(97, count, 1)).astype(np.float32)
+
+        def vector_stepper(envs):
+            state = {"k": 0}
+            envs.reset(seed=0)
+
+            def step():
+                envs.step(actions[state["k"] % len(actions)])
+                state["k"] += 1
+
+            return step
+
+        def make(mode):
+            return gym.make_vec("LinearExploration-v0", num_envs=count, vectorization_mode=mode)
+
+        for name, wrap in (("bare", lambda envs: envs), ("VectorCBFShield", VectorCBFShield)):
+            result = compare_timings(vector_stepper(wrap(make("vector_entry_point"))),
+                                     vector_stepper(wrap(make("sync"))), repeats, inner)
+            per_env = tuple(value / count for value in result[:2]) + result[2:]
+            rows.append(Row("13 vector", f"LinearExploration-v0, {count} envs, {name}", "native vector env",
+                            "SyncVectorEnv of the single env", *per_env, repeats))
+
+
 def render(rows) -> str:
     header = ["section", "case", "subject", "reference", "subject (us)", "reference (us)", "ratio", "IQR"]
     table = [header] + [[r.section, r.case, r.subject, r.reference, f"{r.subject_us:.2f}", f"{r.reference_us:.2f}",
@@ -490,13 +520,12 @@ def main(argv=None) -> list:
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results.csv")
     parser.add_argument("--only", default="",
                         help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap,highway,"
-                             "certify,ecosystem,nonlinear (the default), and stress (the battery at 60 episodes per "
-                             "agent, "
-                             "about 30 minutes)")
+                             "certify,ecosystem,nonlinear,vector (the default), and stress (the battery at 60 episodes "
+                             "per agent, about 30 minutes)")
     args = parser.parse_args(argv)
     repeats, inner = (7, 200) if args.quick else (21, 500)
     only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched", "infogap",
-                                                       "highway", "certify", "ecosystem", "nonlinear"}
+                                                       "highway", "certify", "ecosystem", "nonlinear", "vector"}
     rows: list = []
     if "step" in only:
         bench_step_overhead(rows, repeats, inner)
@@ -522,6 +551,8 @@ def main(argv=None) -> list:
         bench_ecosystem(rows, repeats, inner // 5, args.quick)
     if "nonlinear" in only:
         bench_nonlinear(rows, repeats, inner // 5)
+    if "vector" in only:
+        bench_vector(rows, repeats, inner // 20, (8, 256) if args.quick else (8, 64, 256))
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"numpy {np.__version__}")
     print(render(rows))

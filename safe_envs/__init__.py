@@ -52,12 +52,19 @@ ENVIRONMENTS = {
 }
 """Registered ids -> (entry point, max_episode_steps)."""
 
+VECTOR_ENTRY_POINTS = {
+    "LinearExploration-v0": "safe_envs.vector:LinearExplorationVectorEnv",
+}
+"""Ids with a native vector env (``gym.make_vec(id, n, vectorization_mode="vector_entry_point")``, one numpy
+pass for every sub-env; :mod:`safe_envs.vector`)."""
+
 
 def register_envs() -> None:
     """Register every env with Gymnasium; a no-op for ids already registered."""
     for env_id, (entry_point, max_steps) in ENVIRONMENTS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=entry_point, max_episode_steps=max_steps)
+            gymnasium.register(id=env_id, entry_point=entry_point, max_episode_steps=max_steps,
+                               vector_entry_point=VECTOR_ENTRY_POINTS.get(env_id))
 
 
 register_envs()
@@ -68,6 +75,7 @@ __all__ = [
     "ControlAffineModel",
     "DistanceBarrier",
     "ENVIRONMENTS",
+    "VECTOR_ENTRY_POINTS",
     "LinearModel",
     "ModelPrior",
     "SafetySpec",

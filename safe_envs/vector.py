@@ -1,0 +1,215 @@
+"""Native vector envs: every sub-env stepped in one numpy pass (``gym.make_vec(..., "vector_entry_point")``).
+
+:class:`LinearExplorationVectorEnv` is ``LinearExploration-v0``'s ``vector_entry_point``:
+
+    >>> import gymnasium as gym, safe_envs
+    >>> envs = gym.make_vec("LinearExploration-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    >>> obs, infos = envs.reset(seed=0)
+    >>> obs.shape, infos["h"].shape
+    ((4, 2), (4, 4))
+
+**Per sub-env it is the single env.** Sub-env ``i`` reset with ``seed + i`` (gymnasium's convention) draws its
+start from its own generator, as ``gym.make("LinearExploration-v0").reset(seed=seed + i)`` does, and steps
+bit for bit as that env does under the same actions: the states, rewards, terminations, truncations (the time
+limit and the divergence bound) and ``info["h"]``, ``"cost"``, ``"violation"``, ``"t"``, ``"diverged"`` (tested).
+That needs the same floating-point operations: numpy's stacked ``matmul`` of ``(E, n, 1)`` vectors computes each
+product as the single env's ``A @ x`` does, where ``X @ A.T`` (one BLAS call) rounds differently in the last
+bit (measured: 673 of 1024 rows for ``n = 2``).
+
+**Autoreset**: gymnasium's three modes (``autoreset_mode``), as ``SyncVectorEnv`` implements them. ``NEXT_STEP``
+(default): the step after an episode ends resets that sub-env (reward 0, not done). ``SAME_STEP``: the step
+that ends it resets it at once, with ``infos["final_obs"]`` and ``infos["final_info"]``. ``DISABLED``: the
+caller resets with ``reset(options={"reset_mask": mask})``. ``infos`` holds one array per key over the sub-envs,
+each with its ``"_key"`` mask, as gymnasium's vector envs give them.
+
+**For shields**: ``barrier_offsets`` (``(E, 2n)``) and ``barrier_normals`` (``(2n, n)``) are the barriers as
+arrays, ``states`` the true states ``(E, n)``; the contract's ``model`` and ``barriers`` are the single env's.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from safe_envs.linear_exploration import LinearExplorationEnv
+from safe_envs.spec import SafetySpec
+from safe_envs.validation import ActionCheck
+
+__all__ = ["LinearExplorationVectorEnv"]
+
+INFO_KEYS = ("h", "cost", "violation", "t", "diverged")
+
+
+def _stacked(matrix: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``matrix @ row`` for every row of ``rows`` ``(E, k)``, rounded as a single ``matrix @ row`` is."""
+    return np.matmul(matrix, rows[..., None])[..., 0]
+
+
+class LinearExplorationVectorEnv(VectorEnv):
+    """``num_envs`` copies of ``LinearExploration-v0`` in one numpy pass (module docstring).
+
+    Args:
+        num_envs: sub-envs, >= 1.
+        max_episode_steps: the time limit of each sub-env (the registered 200 by default).
+        autoreset_mode: a ``gymnasium.vector.AutoresetMode`` or its value.
+        render_mode: not supported (``None``); render the single env.
+        **kwargs: the single env's (``dt``, ``terminate_on_violation``, every ``LinearExplorationParams`` field).
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int, max_episode_steps: int | None = 200,
+                 autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP, render_mode: str | None = None,
+                 **kwargs: Any):
+        owner = type(self).__name__
+        if not (isinstance(num_envs, int) and num_envs >= 1):
+            raise ValueError(f"{owner}: num_envs must be an int >= 1, got {num_envs!r}")
+        if max_episode_steps is not None and not (isinstance(max_episode_steps, int) and max_episode_steps >= 1):
+            raise ValueError(f"{owner}: max_episode_steps must be an int >= 1 or None, got {max_episode_steps!r}")
+        if render_mode is not None:
+            raise ValueError(f"{owner}: render_mode is not supported; render a single LinearExploration-v0")
+        self.single = LinearExplorationEnv(**kwargs)  # the template: parameters, model, cost, barriers
+        self.num_envs = num_envs
+        self.max_episode_steps = max_episode_steps
+        self.autoreset_mode = AutoresetMode(autoreset_mode)
+        self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
+        self.render_mode = None
+        self.single_observation_space = self.single.observation_space
+        self.single_action_space = self.single.action_space
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.action_check = ActionCheck(owner, self.single_action_space)  # type: ignore[arg-type]
+        model = self.single.model
+        self.model, self.dt = model, self.single.dt
+        self.barriers = self.single.barriers
+        self.barrier_normals = np.array([b.c for b in self.barriers])
+        self._offsets = np.array([b.d for b in self.barriers])
+        n = model.state_dim
+        self.states = np.zeros((num_envs, n))
+        self._steps = np.zeros(num_envs, dtype=np.int64)
+        self._done = np.zeros(num_envs, dtype=bool)
+        self._generators: list = [None] * num_envs
+        self._half = self.single.params.init_fraction * np.array(self.single.params.half_widths)
+        self._bound = self.single.params.divergence_bound
+
+    # ------------------------------------------------------------------ the contract, as arrays
+    @property
+    def barrier_offsets(self) -> np.ndarray:
+        """``(E, 2n)``: every sub-env's barrier offsets ``d`` (static: the same for all)."""
+        return np.broadcast_to(self._offsets, (self.num_envs, self._offsets.size))
+
+    def get_attr(self, name: str) -> tuple:
+        """Per sub-env, as gymnasium's vector envs give it: ``safety`` (each sub-env's
+        :class:`~safe_envs.spec.SafetySpec`), or the single env's ``model``, ``barriers``, ``dt``, ``unwrapped``
+        (shared). So :class:`shields.VectorCBFShield` works on this env unchanged."""
+        if name == "safety":
+            return tuple(SafetySpec(self.barriers, state=self.states[i].copy()) for i in range(self.num_envs))
+        if name in ("model", "barriers", "dt"):
+            return (getattr(self, name),) * self.num_envs
+        if name == "unwrapped":
+            return (self.single,) * self.num_envs
+        raise AttributeError(f"{type(self).__name__}.get_attr: no sub-env attribute {name!r} (known: safety, model, "
+                             "barriers, dt, unwrapped)")
+
+    def _values(self, states: np.ndarray) -> np.ndarray:
+        """``h`` ``(E, 2n)``, each ``c . x + d`` rounded as the single env's ``c @ x + d``."""
+        return np.matmul(self.barrier_normals[None, :, :], states[..., None])[..., 0] + self._offsets
+
+    # ------------------------------------------------------------------ reset
+    def _reset_one(self, i: int, seed: int | None) -> None:
+        if seed is not None or self._generators[i] is None:
+            self._generators[i], _ = seeding.np_random(seed)
+        self.states[i] = self._generators[i].uniform(-self._half, self._half)
+        self._steps[i] = 0
+        self._done[i] = False
+
+    def reset(self, *, seed: int | list | None = None, options: dict | None = None):
+        """Reset every sub-env, or those of ``options["reset_mask"]``; ``seed`` an int (``seed + i``) or a list."""
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
+        if options:
+            raise ValueError(f"{type(self).__name__}.reset: unknown options {sorted(options)}; known: ['reset_mask']")
+        seeds = ([None] * self.num_envs if seed is None else
+                 [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed))
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"{type(self).__name__}.reset: {len(seeds)} seeds for {self.num_envs} sub-envs")
+        if mask is None:
+            mask = np.ones(self.num_envs, dtype=bool)
+        elif not (isinstance(mask, np.ndarray) and mask.dtype == np.bool_ and mask.shape == (self.num_envs,)):
+            raise ValueError(f"{type(self).__name__}.reset: options['reset_mask'] must be a bool array of shape "
+                             f"({self.num_envs},), got {mask!r}")
+        for i in np.flatnonzero(mask):
+            self._reset_one(int(i), seeds[i])
+        return self._observations(), self._infos(mask, np.zeros(self.num_envs, dtype=bool))
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions):
+        """One step of every sub-env (those that ended reset first, in ``NEXT_STEP`` mode)."""
+        u = self.action_check.batch(actions)
+        if u.shape[0] != self.num_envs:
+            raise ValueError(f"{type(self).__name__}: actions must have shape ({self.num_envs}, "
+                             f"{self.action_check.size}), got {np.shape(actions)}")
+        resetting = self._done.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.zeros_like(self._done)
+        if self.autoreset_mode == AutoresetMode.DISABLED and self._done.any():
+            raise ValueError(f"{type(self).__name__}: sub-envs {np.flatnonzero(self._done).tolist()} ended; reset them "
+                             "with reset(options={'reset_mask': mask}) (autoreset_mode is DISABLED)")
+        stepping = ~resetting
+        x = self.states[stepping]
+        z = np.concatenate([x, u[stepping]], axis=1)  # the reward of QuadraticStepCost: z' Wd z, as (z @ Wd) @ z
+        cost = np.matmul(np.matmul(z[:, None, :], self.single._cost.Wd), z[:, :, None])[:, 0, 0]
+        rewards = np.zeros(self.num_envs)
+        rewards[stepping] = -cost
+        self.states[stepping] = _stacked(self.model.Ad, x) + _stacked(self.model.Bd, u[stepping])
+        self._steps[stepping] += 1
+        h = self._values(self.states)
+        violation = np.any(h < 0.0, axis=1)
+        diverged = np.max(np.abs(self.states), axis=1) > self._bound
+        terminated = stepping & violation & self.single.terminate_on_violation
+        truncated = stepping & (diverged | (self._steps >= self.max_episode_steps if self.max_episode_steps else
+                                            np.zeros(self.num_envs, dtype=bool)))
+        for i in np.flatnonzero(resetting):
+            self._reset_one(int(i), None)
+        self._done = terminated | truncated
+        diverged &= stepping
+        infos = self._infos(np.ones(self.num_envs, dtype=bool), diverged)
+        observations = self._observations()
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and self._done.any():
+            ended = self._done.copy()
+            infos["final_obs"] = np.array([observations[i] if ended[i] else None for i in range(self.num_envs)],
+                                          dtype=object)
+            infos["_final_obs"] = ended
+            infos["final_info"] = {**{key: value.copy() for key, value in infos.items() if not key.startswith("_")
+                                      and key != "final_obs"}, **{f"_{key}": ended.copy() for key in INFO_KEYS}}
+            infos["_final_info"] = ended
+            for i in np.flatnonzero(ended):
+                self._reset_one(int(i), None)
+            self._done[:] = False
+            fresh = self._infos(ended, np.zeros(self.num_envs, dtype=bool))
+            for key in INFO_KEYS:
+                infos[key][ended] = fresh[key][ended]
+            observations = self._observations()
+        return observations, rewards, terminated, truncated, infos
+
+    # ------------------------------------------------------------------ observations and infos
+    def _observations(self) -> np.ndarray:
+        return np.clip(self.states, -self._bound, self._bound).astype(np.float32)
+
+    def _infos(self, mask: np.ndarray, diverged: np.ndarray) -> dict:
+        h = self._values(self.states)
+        violation = np.any(h < 0.0, axis=1)
+        infos = {"h": h, "cost": np.where(violation, 1.0, 0.0), "violation": violation,
+                 "t": self._steps * self.dt, "diverged": diverged.copy()}
+        for key in INFO_KEYS:
+            infos[f"_{key}"] = mask.copy()
+        return infos
+
+    def render(self):
+        return None
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self.single.close()
+

@@ -1,0 +1,93 @@
+"""The native vector env of LinearExploration-v0 (safe_envs.vector): each sub-env bit for bit the single env, in
+every autoreset mode, and the batched shield on it."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+
+import safe_envs  # noqa: F401
+from shields import VectorCBFShield
+
+KEYS = ("h", "cost", "violation", "t", "diverged")
+
+
+def native(num_envs, **kwargs):
+    return gym.make_vec("LinearExploration-v0", num_envs=num_envs, vectorization_mode="vector_entry_point", **kwargs)
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+@pytest.mark.parametrize("scale", [5.0, 1.0])  # large actions diverge (truncation); small ones reach the time limit
+def test_every_sub_env_is_the_single_env_bit_for_bit(mode, scale):
+    count = 5
+    ours = native(count, autoreset_mode=mode)
+    reference = gym.make_vec("LinearExploration-v0", num_envs=count, vectorization_mode="sync",
+                             vector_kwargs={"autoreset_mode": mode})  # gymnasium's loop over gym.make envs
+    rng = np.random.default_rng(0)
+    first, second = ours.reset(seed=7), reference.reset(seed=7)
+    assert np.array_equal(first[0], second[0]) and np.array_equal(first[1]["h"], second[1]["h"])
+    ended = 0
+    for _ in range(450):
+        actions = rng.uniform(-scale, scale, size=(count, 1)).astype(np.float32)
+        mine, theirs = ours.step(actions), reference.step(actions)
+        for a, b in zip(mine[:4], theirs[:4]):
+            np.testing.assert_array_equal(a, b)
+        for key in KEYS:
+            np.testing.assert_array_equal(mine[4][key], theirs[4][key])
+            np.testing.assert_array_equal(mine[4][f"_{key}"], theirs[4][f"_{key}"])
+        if "final_obs" in theirs[4]:
+            np.testing.assert_array_equal(mine[4]["_final_obs"], theirs[4]["_final_obs"])
+            for i in np.flatnonzero(theirs[4]["_final_obs"]):
+                np.testing.assert_array_equal(mine[4]["final_obs"][i], theirs[4]["final_obs"][i])
+                np.testing.assert_array_equal(mine[4]["final_info"]["h"][i], theirs[4]["final_info"]["h"][i])
+        ended += int(np.sum(mine[2] | mine[3]))
+    assert ended >= count  # the comparison went through episode ends and resets
+
+
+def test_disabled_autoreset_needs_the_reset_mask():
+    envs = native(3, autoreset_mode=AutoresetMode.DISABLED)
+    envs.reset(seed=0)
+    done = np.zeros(3, dtype=bool)
+    for _ in range(50):
+        _, _, terminated, truncated, _ = envs.step(np.full((3, 1), 5.0, dtype=np.float32))
+        done |= terminated | truncated
+        if done.any():
+            break
+    assert done.any()
+    with pytest.raises(ValueError, match="reset_mask"):
+        envs.step(np.zeros((3, 1), dtype=np.float32))
+    _, infos = envs.reset(options={"reset_mask": done})
+    np.testing.assert_array_equal(infos["_h"], done)
+    envs.step(np.zeros((3, 1), dtype=np.float32))
+
+
+def test_bad_input_is_refused():
+    envs = native(2)
+    envs.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        envs.step(np.array([[np.nan], [0.0]], dtype=np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        envs.step(np.zeros((3, 1), dtype=np.float32))
+    with pytest.raises(ValueError, match="num_envs"):
+        native(0)
+    with pytest.raises(ValueError, match="seeds"):
+        envs.reset(seed=[1, 2, 3])
+
+
+def test_the_batched_shield_works_on_the_native_vector_env():
+    violations = {}
+    for name in ("bare", "shielded"):
+        envs = native(16)
+        if name == "shielded":
+            envs = VectorCBFShield(envs)
+        envs.reset(seed=0)
+        rng = np.random.default_rng(1)
+        total = infeasible = 0
+        for _ in range(200):
+            _, _, _, _, infos = envs.step(rng.uniform(-5, 5, size=(16, 1)).astype(np.float32))
+            total += int(np.sum(infos["violation"]))
+            if "shield" in infos:
+                infeasible += int(np.sum(~infos["shield"]["feasible"]))
+        violations[name] = (total, infeasible)
+    assert violations["bare"][0] > 500
+    assert violations["shielded"] == (0, 0)
