@@ -475,13 +475,15 @@ def bench_nonlinear(rows, repeats, inner):
 
 
 def bench_vector(rows, repeats, inner, counts):
-    """Section 13: LinearExploration-v0's native vector env (safe_envs.vector, one numpy pass) against gymnasium's
-    SyncVectorEnv over the single env, bare and under VectorCBFShield, per env-step."""
+    """Section 13: the native vector envs (safe_envs.vector, one numpy pass) against gymnasium's SyncVectorEnv over
+    the single env, bare and under VectorCBFShield, per env-step."""
     from shields import VectorCBFShield
 
-    for count in counts:
+    for env_id, bound, kwargs, count in [(e, b, k, n) for e, b, k in (
+            ("LinearExploration-v0", 5.0, {}), ("LaneKeeping-v0", 0.1, {"terminate_on_violation": False}))
+            for n in counts]:
         rng = np.random.default_rng(0)
-        actions = rng.uniform(-5, 5, size=(97, count, 1)).astype(np.float32)
+        actions = rng.uniform(-bound, bound, size=(97, count, 1)).astype(np.float32)
 
         def vector_stepper(envs):
             state = {"k": 0}
@@ -493,14 +495,14 @@ def bench_vector(rows, repeats, inner, counts):
 
             return step
 
-        def make(mode):
-            return gym.make_vec("LinearExploration-v0", num_envs=count, vectorization_mode=mode)
+        def make(mode, env_id=env_id, count=count, kwargs=kwargs):
+            return gym.make_vec(env_id, num_envs=count, vectorization_mode=mode, **kwargs)
 
         for name, wrap in (("bare", lambda envs: envs), ("VectorCBFShield", VectorCBFShield)):
             result = compare_timings(vector_stepper(wrap(make("vector_entry_point"))),
                                      vector_stepper(wrap(make("sync"))), repeats, inner)
             per_env = tuple(value / count for value in result[:2]) + result[2:]
-            rows.append(Row("13 vector", f"LinearExploration-v0, {count} envs, {name}", "native vector env",
+            rows.append(Row("13 vector", f"{env_id}, {count} envs, {name}", "native vector env",
                             "SyncVectorEnv of the single env", *per_env, repeats))
 
 

@@ -1,6 +1,7 @@
 """Native vector envs: every sub-env stepped in one numpy pass (``gym.make_vec(..., "vector_entry_point")``).
 
-:class:`LinearExplorationVectorEnv` is ``LinearExploration-v0``'s ``vector_entry_point``:
+:class:`LinearExplorationVectorEnv` and :class:`LaneKeepingVectorEnv` (both on :class:`LinearVectorEnv`) are the
+``vector_entry_point`` of ``LinearExploration-v0`` and ``LaneKeeping-v0``:
 
     >>> import gymnasium as gym, safe_envs
     >>> envs = gym.make_vec("LinearExploration-v0", num_envs=4, vectorization_mode="vector_entry_point")
@@ -9,9 +10,10 @@
     ((4, 2), (4, 4))
 
 **Per sub-env it is the single env.** Sub-env ``i`` reset with ``seed + i`` (gymnasium's convention) draws its
-start from its own generator, as ``gym.make("LinearExploration-v0").reset(seed=seed + i)`` does, and steps
-bit for bit as that env does under the same actions: the states, rewards, terminations, truncations (the time
-limit and the divergence bound) and ``info["h"]``, ``"cost"``, ``"violation"``, ``"t"``, ``"diverged"`` (tested).
+start from its own generator, as ``gym.make(id).reset(seed=seed + i)`` does, and steps bit for bit as that env
+does under the same actions: the states, rewards, terminations (a violation, where the env ends on one),
+truncations (the time limit, the divergence bound) and ``info["h"]``, ``"cost"``, ``"violation"``, ``"t"``,
+``"diverged"`` (and the lane's ``"disturbance"``) (tested).
 That needs the same floating-point operations: numpy's stacked ``matmul`` of ``(E, n, 1)`` vectors computes each
 product as the single env's ``A @ x`` does, where ``X @ A.T`` (one BLAS call) rounds differently in the last
 bit (measured: 673 of 1024 rows for ``n = 2``).
@@ -35,11 +37,12 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from safe_envs.lane_keeping import LaneKeepingEnv
 from safe_envs.linear_exploration import LinearExplorationEnv
 from safe_envs.spec import SafetySpec
 from safe_envs.validation import ActionCheck
 
-__all__ = ["LinearExplorationVectorEnv"]
+__all__ = ["LaneKeepingVectorEnv", "LinearExplorationVectorEnv", "LinearVectorEnv"]
 
 INFO_KEYS = ("h", "cost", "violation", "t", "diverged")
 
@@ -49,18 +52,24 @@ def _stacked(matrix: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return np.matmul(matrix, rows[..., None])[..., 0]
 
 
-class LinearExplorationVectorEnv(VectorEnv):
-    """``num_envs`` copies of ``LinearExploration-v0`` in one numpy pass (module docstring).
+class LinearVectorEnv(VectorEnv):
+    """``num_envs`` copies of a linear env with static affine barriers in one numpy pass (module docstring).
+
+    A subclass names the single env (``single_class``) and fills in the hooks: ``_start`` (one sub-env's start,
+    drawn from its generator as the single env draws it), ``_disturbances`` (``(E, p)`` at the sub-envs' times,
+    or ``None``), ``_observations``, ``_diverged`` and ``_extra_infos``.
 
     Args:
         num_envs: sub-envs, >= 1.
-        max_episode_steps: the time limit of each sub-env (the registered 200 by default).
+        max_episode_steps: the time limit of each sub-env (the registered one by default).
         autoreset_mode: a ``gymnasium.vector.AutoresetMode`` or its value.
         render_mode: not supported (``None``); render the single env.
-        **kwargs: the single env's (``dt``, ``terminate_on_violation``, every ``LinearExplorationParams`` field).
+        **kwargs: the single env's keyword arguments.
     """
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    single_class: Any = None
+    extra_keys: tuple = ()
 
     def __init__(self, num_envs: int, max_episode_steps: int | None = 200,
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP, render_mode: str | None = None,
@@ -72,7 +81,7 @@ class LinearExplorationVectorEnv(VectorEnv):
             raise ValueError(f"{owner}: max_episode_steps must be an int >= 1 or None, got {max_episode_steps!r}")
         if render_mode is not None:
             raise ValueError(f"{owner}: render_mode is not supported; render a single LinearExploration-v0")
-        self.single = LinearExplorationEnv(**kwargs)  # the template: parameters, model, cost, barriers
+        self.single = self.single_class(**kwargs)  # the template: parameters, model, cost, barriers
         self.num_envs = num_envs
         self.max_episode_steps = max_episode_steps
         self.autoreset_mode = AutoresetMode(autoreset_mode)
@@ -93,8 +102,6 @@ class LinearExplorationVectorEnv(VectorEnv):
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._done = np.zeros(num_envs, dtype=bool)
         self._generators: list = [None] * num_envs
-        self._half = self.single.params.init_fraction * np.array(self.single.params.half_widths)
-        self._bound = self.single.params.divergence_bound
 
     # ------------------------------------------------------------------ the contract, as arrays
     @property
@@ -123,7 +130,7 @@ class LinearExplorationVectorEnv(VectorEnv):
     def _reset_one(self, i: int, seed: int | None) -> None:
         if seed is not None or self._generators[i] is None:
             self._generators[i], _ = seeding.np_random(seed)
-        self.states[i] = self._generators[i].uniform(-self._half, self._half)
+        self.states[i] = self._start(self._generators[i])
         self._steps[i] = 0
         self._done[i] = False
 
@@ -159,15 +166,20 @@ class LinearExplorationVectorEnv(VectorEnv):
                              "with reset(options={'reset_mask': mask}) (autoreset_mode is DISABLED)")
         stepping = ~resetting
         x = self.states[stepping]
-        z = np.concatenate([x, u[stepping]], axis=1)  # the reward of QuadraticStepCost: z' Wd z, as (z @ Wd) @ z
+        d = self._disturbances(self._steps[stepping])
+        parts = [x, u[stepping]] + ([] if d is None else [d])
+        z = np.concatenate(parts, axis=1)  # the reward of QuadraticStepCost: z' Wd z, as (z @ Wd) @ z
         cost = np.matmul(np.matmul(z[:, None, :], self.single._cost.Wd), z[:, :, None])[:, 0, 0]
         rewards = np.zeros(self.num_envs)
         rewards[stepping] = -cost
-        self.states[stepping] = _stacked(self.model.Ad, x) + _stacked(self.model.Bd, u[stepping])
+        x_next = _stacked(self.model.Ad, x) + _stacked(self.model.Bd, u[stepping])
+        if d is not None:  # as LinearModel.step: Ad x + Bd u, then + Ed d
+            x_next = x_next + _stacked(self.model.Ed, d)
+        self.states[stepping] = x_next
         self._steps[stepping] += 1
         h = self._values(self.states)
         violation = np.any(h < 0.0, axis=1)
-        diverged = np.max(np.abs(self.states), axis=1) > self._bound
+        diverged = self._diverged(self.states)
         terminated = stepping & violation & self.single.terminate_on_violation
         truncated = stepping & (diverged | (self._steps >= self.max_episode_steps if self.max_episode_steps else
                                             np.zeros(self.num_envs, dtype=bool)))
@@ -183,29 +195,43 @@ class LinearExplorationVectorEnv(VectorEnv):
                                           dtype=object)
             infos["_final_obs"] = ended
             infos["final_info"] = {**{key: value.copy() for key, value in infos.items() if not key.startswith("_")
-                                      and key != "final_obs"}, **{f"_{key}": ended.copy() for key in INFO_KEYS}}
+                                      and key != "final_obs"},
+                                   **{f"_{key}": ended.copy() for key in INFO_KEYS + self.extra_keys}}
             infos["_final_info"] = ended
             for i in np.flatnonzero(ended):
                 self._reset_one(int(i), None)
             self._done[:] = False
             fresh = self._infos(ended, np.zeros(self.num_envs, dtype=bool))
-            for key in INFO_KEYS:
+            for key in INFO_KEYS + self.extra_keys:
                 infos[key][ended] = fresh[key][ended]
             observations = self._observations()
         return observations, rewards, terminated, truncated, infos
 
     # ------------------------------------------------------------------ observations and infos
-    def _observations(self) -> np.ndarray:
-        return np.clip(self.states, -self._bound, self._bound).astype(np.float32)
-
     def _infos(self, mask: np.ndarray, diverged: np.ndarray) -> dict:
         h = self._values(self.states)
         violation = np.any(h < 0.0, axis=1)
         infos = {"h": h, "cost": np.where(violation, 1.0, 0.0), "violation": violation,
-                 "t": self._steps * self.dt, "diverged": diverged.copy()}
-        for key in INFO_KEYS:
+                 "t": self._steps * self.dt, "diverged": diverged.copy(), **self._extra_infos()}
+        for key in INFO_KEYS + self.extra_keys:
             infos[f"_{key}"] = mask.copy()
         return infos
+
+    # ------------------------------------------------------------------ hooks
+    def _start(self, rng: np.random.Generator) -> np.ndarray:
+        raise NotImplementedError
+
+    def _disturbances(self, steps: np.ndarray) -> np.ndarray | None:
+        return None
+
+    def _observations(self) -> np.ndarray:
+        return self.states.astype(np.float32)
+
+    def _diverged(self, states: np.ndarray) -> np.ndarray:
+        return np.zeros(len(states), dtype=bool)
+
+    def _extra_infos(self) -> dict:
+        return {}
 
     def render(self):
         return None
@@ -213,3 +239,51 @@ class LinearExplorationVectorEnv(VectorEnv):
     def close_extras(self, **kwargs: Any) -> None:
         self.single.close()
 
+
+class LinearExplorationVectorEnv(LinearVectorEnv):
+    """``LinearExploration-v0``'s ``vector_entry_point`` (module docstring): starts uniform in ``init_fraction``
+    of the box, observations clipped to the divergence bound, truncated beyond it."""
+
+    single_class = LinearExplorationEnv
+
+    def __init__(self, num_envs: int, max_episode_steps: int | None = 200, **kwargs: Any):
+        super().__init__(num_envs, max_episode_steps, **kwargs)
+        params = self.single.params
+        self._half = params.init_fraction * np.array(params.half_widths)
+        self._bound = params.divergence_bound
+
+    def _start(self, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(-self._half, self._half)
+
+    def _observations(self) -> np.ndarray:
+        return np.clip(self.states, -self._bound, self._bound).astype(np.float32)
+
+    def _diverged(self, states: np.ndarray) -> np.ndarray:
+        return np.max(np.abs(states), axis=1) > self._bound
+
+
+class LaneKeepingVectorEnv(LinearVectorEnv):
+    """``LaneKeeping-v0``'s ``vector_entry_point``: starts uniform in ``init_y`` and ``init_rates``, the curvature
+    ``d(t)`` of the schedule at each sub-env's own time (``info["disturbance"]``), a violation ends the episode by
+    default (``terminate_on_violation=True``, as the single env)."""
+
+    single_class = LaneKeepingEnv
+    extra_keys = ("disturbance",)
+
+    def __init__(self, num_envs: int, max_episode_steps: int | None = 200, **kwargs: Any):
+        super().__init__(num_envs, max_episode_steps, **kwargs)
+        params = self.single.params
+        self._spread = np.array([params.init_y, *params.init_rates])
+
+    def _start(self, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(-self._spread, self._spread)
+
+    def _disturbance(self, steps: np.ndarray) -> np.ndarray:
+        """``d`` at the sub-envs' times ``steps * dt``, as the single env reads ``disturbance_at(t)``."""
+        return np.array([self.single.params.disturbance_at(float(k) * self.dt) for k in steps])
+
+    def _disturbances(self, steps: np.ndarray) -> np.ndarray:
+        return self._disturbance(steps)[:, None]
+
+    def _extra_infos(self) -> dict:
+        return {"disturbance": self._disturbance(self._steps)}

@@ -1,5 +1,5 @@
-"""The native vector env of LinearExploration-v0 (safe_envs.vector): each sub-env bit for bit the single env, in
-every autoreset mode, and the batched shield on it."""
+"""The native vector envs (safe_envs.vector): each sub-env bit for bit the single env, in every autoreset mode,
+and the batched shield on them."""
 
 import gymnasium as gym
 import numpy as np
@@ -10,18 +10,24 @@ import safe_envs  # noqa: F401
 from shields import VectorCBFShield
 
 KEYS = ("h", "cost", "violation", "t", "diverged")
+EXTRA = {"LinearExploration-v0": (), "LaneKeeping-v0": ("disturbance",)}
 
 
-def native(num_envs, **kwargs):
-    return gym.make_vec("LinearExploration-v0", num_envs=num_envs, vectorization_mode="vector_entry_point", **kwargs)
+def native(num_envs, env_id="LinearExploration-v0", **kwargs):
+    return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **kwargs)
 
 
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
-@pytest.mark.parametrize("scale", [5.0, 1.0])  # large actions diverge (truncation); small ones reach the time limit
-def test_every_sub_env_is_the_single_env_bit_for_bit(mode, scale):
+@pytest.mark.parametrize("env_id, scale", [
+    ("LinearExploration-v0", 5.0),  # large actions diverge (truncation)
+    ("LinearExploration-v0", 1.0),  # small ones reach the time limit
+    ("LaneKeeping-v0", 0.1),  # full steering leaves the lane (termination), through the curvature step at 3 s
+    ("LaneKeeping-v0", 0.01),
+])
+def test_every_sub_env_is_the_single_env_bit_for_bit(mode, env_id, scale):
     count = 5
-    ours = native(count, autoreset_mode=mode)
-    reference = gym.make_vec("LinearExploration-v0", num_envs=count, vectorization_mode="sync",
+    ours = native(count, env_id, autoreset_mode=mode)
+    reference = gym.make_vec(env_id, num_envs=count, vectorization_mode="sync",
                              vector_kwargs={"autoreset_mode": mode})  # gymnasium's loop over gym.make envs
     rng = np.random.default_rng(0)
     first, second = ours.reset(seed=7), reference.reset(seed=7)
@@ -32,7 +38,7 @@ def test_every_sub_env_is_the_single_env_bit_for_bit(mode, scale):
         mine, theirs = ours.step(actions), reference.step(actions)
         for a, b in zip(mine[:4], theirs[:4]):
             np.testing.assert_array_equal(a, b)
-        for key in KEYS:
+        for key in KEYS + EXTRA[env_id]:
             np.testing.assert_array_equal(mine[4][key], theirs[4][key])
             np.testing.assert_array_equal(mine[4][f"_{key}"], theirs[4][f"_{key}"])
         if "final_obs" in theirs[4]:
@@ -74,17 +80,19 @@ def test_bad_input_is_refused():
         envs.reset(seed=[1, 2, 3])
 
 
-def test_the_batched_shield_works_on_the_native_vector_env():
+@pytest.mark.parametrize("env_id, bound, kwargs", [("LinearExploration-v0", 5.0, {}),
+                                                    ("LaneKeeping-v0", 0.1, {"terminate_on_violation": False})])
+def test_the_batched_shield_works_on_the_native_vector_env(env_id, bound, kwargs):
     violations = {}
     for name in ("bare", "shielded"):
-        envs = native(16)
+        envs = native(16, env_id, **kwargs)
         if name == "shielded":
             envs = VectorCBFShield(envs)
         envs.reset(seed=0)
         rng = np.random.default_rng(1)
         total = infeasible = 0
         for _ in range(200):
-            _, _, _, _, infos = envs.step(rng.uniform(-5, 5, size=(16, 1)).astype(np.float32))
+            _, _, _, _, infos = envs.step(rng.uniform(-bound, bound, size=(16, 1)).astype(np.float32))
             total += int(np.sum(infos["violation"]))
             if "shield" in infos:
                 infeasible += int(np.sum(~infos["shield"]["feasible"]))
