@@ -505,6 +505,23 @@ def bench_vector(rows, repeats, inner, counts):
             rows.append(Row("13 vector", f"{env_id}, {count} envs, {name}", "native vector env",
                             "SyncVectorEnv of the single env", *per_env, repeats))
 
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from safe_envs.native_sb3 import make_native_vec_env
+
+    torch.set_num_threads(1)
+
+    def train(venv):
+        PPO("MlpPolicy", venv, n_steps=256, batch_size=256, n_epochs=1, seed=0, device="cpu").learn(4096)
+
+    runs = 3
+    result = compare_timings(lambda: train(make_native_vec_env("LinearExploration-v0", 16, seed=0)),
+                             lambda: train(make_vec_env("LinearExploration-v0", n_envs=16, seed=0)), runs, 1)
+    rows.append(Row("13 vector", "LinearExploration-v0, PPO 4096 steps, 16 envs", "train on NativeVecEnv",
+                    "train on make_vec_env (DummyVecEnv)", *result, runs))
+
 
 def render(rows) -> str:
     header = ["section", "case", "subject", "reference", "subject (us)", "reference (us)", "ratio", "IQR"]

@@ -111,11 +111,11 @@ class LinearVectorEnv(VectorEnv):
 
     def get_attr(self, name: str) -> tuple:
         """Per sub-env, as gymnasium's vector envs give it: ``safety`` (each sub-env's
-        :class:`~safe_envs.spec.SafetySpec`), or the single env's ``model``, ``barriers``, ``dt``, ``unwrapped``
-        (shared). So :class:`shields.VectorCBFShield` works on this env unchanged."""
+        :class:`~safe_envs.spec.SafetySpec`), or the single env's ``model``, ``barriers``, ``dt``, ``unwrapped``,
+        and ``render_mode`` (``None``) (shared). So :class:`shields.VectorCBFShield` works on this env unchanged."""
         if name == "safety":
             return tuple(SafetySpec(self.barriers, state=self.states[i].copy()) for i in range(self.num_envs))
-        if name in ("model", "barriers", "dt"):
+        if name in ("model", "barriers", "dt", "render_mode"):
             return (getattr(self, name),) * self.num_envs
         if name == "unwrapped":
             return (self.single,) * self.num_envs

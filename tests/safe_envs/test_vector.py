@@ -99,3 +99,44 @@ def test_the_batched_shield_works_on_the_native_vector_env(env_id, bound, kwargs
         violations[name] = (total, infeasible)
     assert violations["bare"][0] > 500
     assert violations["shielded"] == (0, 0)
+
+
+@pytest.mark.parametrize("env_id, bound", [("LinearExploration-v0", 5.0), ("LaneKeeping-v0", 0.1)])
+def test_the_sb3_adapter_is_dummy_vec_env_bit_for_bit(env_id, bound):
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from safe_envs.native_sb3 import make_native_vec_env
+
+    count = 4
+    ours = make_native_vec_env(env_id, count, seed=3, monitor=False)
+    reference = DummyVecEnv([lambda: gym.make(env_id)] * count)
+    reference.seed(3)
+    np.testing.assert_array_equal(ours.reset(), reference.reset())
+    rng = np.random.default_rng(0)
+    ended = 0
+    for _ in range(300):
+        actions = rng.uniform(-bound, bound, size=(count, 1)).astype(np.float32)
+        mine, theirs = ours.step(actions), reference.step(actions)
+        for a, b in zip(mine[:3], theirs[:3]):
+            np.testing.assert_array_equal(a, b)
+        for info_a, info_b in zip(mine[3], theirs[3]):
+            np.testing.assert_array_equal(info_a["h"], info_b["h"])
+            assert ("terminal_observation" in info_a) == ("terminal_observation" in info_b)
+            if "terminal_observation" in info_b:
+                np.testing.assert_array_equal(info_a["terminal_observation"], info_b["terminal_observation"])
+                assert info_a["TimeLimit.truncated"] == info_b["TimeLimit.truncated"]
+        ended += int(mine[2].sum())
+    assert ended > 0
+
+
+def test_ppo_trains_on_the_sb3_adapter():
+    from stable_baselines3 import PPO
+
+    from safe_envs.native_sb3 import NativeVecEnv, make_native_vec_env
+
+    model = PPO("MlpPolicy", make_native_vec_env("LinearExploration-v0", 8, seed=0), n_steps=32, batch_size=64,
+                n_epochs=1, seed=0, device="cpu")
+    model.learn(512)
+    assert model.num_timesteps == 512 and len(model.ep_info_buffer) > 0
+    with pytest.raises(ValueError, match="SAME_STEP"):
+        NativeVecEnv(native(2))
