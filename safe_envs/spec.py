@@ -232,6 +232,7 @@ class Barrier:
     grad: Callable | None = None
     alpha: float | None = None
     relative_degree: int | None = None
+    time_varying: bool = field(init=False, default=False)  # whether h takes (x, t), found from its signature
     affine = False
     convex = False
 
@@ -246,9 +247,6 @@ class Barrier:
                              f"{self.relative_degree!r}")
         object.__setattr__(self, "time_varying", _takes_time(self.h))
         object.__setattr__(self, "_derivative", Derivative(self.h, f"Barrier {self.name!r}'s h"))
-
-    time_varying: bool = field(init=False, default=False)
-    """Whether ``h`` takes ``(x, t)``."""
 
     def _time(self, t: float | None) -> float:
         if t is None:

@@ -67,7 +67,7 @@ from typing import Any
 import numpy as np
 
 from safe_envs.autodiff import COMPLEX_STEP, Derivative, central_differences
-from safe_envs.spec import AffineBarrier, Barrier, DistanceBarrier, SafetySpec
+from safe_envs.spec import AffineBarrier, Barrier, ControlAffineModel, DistanceBarrier, SafetySpec
 from shields.base import ShieldReport, float_margin, make_report
 from shields.certificate import Certificate, no_certificate
 from shields.gains import barrier_gain, validate_alpha
@@ -84,6 +84,9 @@ CURVATURE_MARGIN = 1e-6
 rows' curvature between that action and the answer then seldom needs a second round (on the pendulum under
 +-2 N m the first round fell short by at most 7.2e-8 in 680 of 2000 steps without it). It costs the agent at most
 that much of ``h``."""
+CLEAR_VIOLATION = 1e-9
+"""A row whose complex-step value is below ``-CLEAR_VIOLATION (1 + |target|)`` is violated beyond any rounding of
+the real evaluation (the two agree to about 1e-16 relative), so the agent's action cannot pass."""
 DEGREE_TOL = 1e-7
 """A Lie derivative ``L_g L_f^(k-1) h`` below this (relative to its terms) counts as zero."""
 DEGREE_PROBES = 4
@@ -100,8 +103,6 @@ NONLINEAR_ASSUMPTIONS = (
 def needs_nonlinear_filter(model: Any, barriers: Sequence[Any] = ()) -> bool:
     """Whether a CBF shield on ``model`` with these (static) ``barriers`` needs this module: a nonlinear model, or
     a :class:`~safe_envs.spec.Barrier` of any smooth form."""
-    from safe_envs.spec import ControlAffineModel
-
     return isinstance(model, ControlAffineModel) or any(isinstance(b, Barrier) for b in barriers)
 
 
@@ -134,13 +135,13 @@ def lie_relative_degree(model: Any, barrier: Any, x: np.ndarray, t: float | None
     (given or the complex step), the later ones by central differences of the previous Lie derivative.
     """
     x = np.asarray(x, dtype=np.float64)
-    drift = None if getattr(model, "driftless", False) else model.f
+    driftless = getattr(model, "driftless", False)
 
     def lie(k: int):
         if k == 0:
             return lambda z: _gradient(barrier, z, t)
         inner = lie(k - 1)
-        return lambda z: central_differences(lambda w: inner(w) @ _drift(model, drift, w), z).reshape(-1)
+        return lambda z: central_differences(lambda w: inner(w) @ np.asarray(model.f(w)), z).reshape(-1)
 
     for k in range(model.state_dim):
         grad = lie(k)(x)
@@ -148,13 +149,9 @@ def lie_relative_degree(model: Any, barrier: Any, x: np.ndarray, t: float | None
         scale = 1.0 + float(np.abs(grad) @ np.abs(G).sum(axis=1))
         if np.max(np.abs(grad @ G)) > DEGREE_TOL * scale:
             return k + 1
-        if drift is None:  # driftless: L_f h = 0, nothing more reaches the input
+        if driftless:  # L_f h = 0: nothing more reaches the input
             return None
     return None
-
-
-def _drift(model: Any, drift: Any, x: np.ndarray) -> np.ndarray:
-    return np.zeros_like(x) if drift is None else np.asarray(drift(x))
 
 
 @dataclass(frozen=True)
@@ -310,10 +307,6 @@ class NonlinearCBFFilter:
                      for j in range(chain.degree)]
             if chain.degree == 1:
                 values.append(h[0])
-            elif chain.degree == 2:
-                row = chain.rows[1]
-                values.append(h[0])
-                values.append(row[0] * h[0] + row[1] * h[1])
             else:
                 for row in chain.rows:
                     total = row[0] * h[0]
@@ -419,8 +412,7 @@ class NonlinearCBFFilter:
         probe[0] += 1j * COMPLEX_STEP
         values = residuals(probe)
         approx = [float(v.real) for v in values]
-        margin = 1e-9
-        if all(r >= -margin * (1.0 + abs(target)) for r, target in zip(approx, residuals.targets)):
+        if all(r >= -CLEAR_VIOLATION * (1.0 + abs(target)) for r, target in zip(approx, residuals.targets)):
             return None, None
         J = np.array([[float(v.imag) / COMPLEX_STEP] for v in values])
         return J, approx
@@ -463,19 +455,19 @@ class NonlinearCBFFilter:
         for iteration in range(1, self.max_iterations + 1):
             u, solved, solver = self._linearized(u_nom, candidate, rows, tighten, J)
             u_exec = self._executed(u)
-            new_rows = [float(r.real) for r in residuals(u_exec.astype(np.float64))]
+            executed = u_exec.astype(np.float64)
+            new_rows = [float(r.real) for r in residuals(executed)]
             if min(new_rows) > min(best_rows):
                 best, best_rows = u_exec, new_rows
             if self._holds(new_rows, targets):
                 self._remember(x, u_exec, new_rows, targets, barriers, spec.time)
-                return u_exec, self._report(u_nom, u_exec.astype(np.float64), True, start, solver, min(new_rows),
-                                            iteration)
+                return u_exec, self._report(u_nom, executed, True, start, solver, min(new_rows), iteration)
             if not solved:
                 break  # the linearized rows have no solution: the slack QP's answer is the best it can do
             tighten = [extra + max(-r, 0.0) + ROUNDING_MARGIN * (1.0 + abs(target))
                        for extra, r, target in zip(tighten, new_rows, targets)]
-            J = self._next_jacobian(J, candidate, rows, u_exec.astype(np.float64), new_rows, arguments)
-            candidate, rows = u_exec.astype(np.float64), new_rows
+            J = self._next_jacobian(J, candidate, rows, executed, new_rows, arguments)
+            candidate, rows = executed, new_rows
         backup = self._executed(self.qp.backup_action)
         backup_rows = [float(r.real) for r in residuals(backup.astype(np.float64))]
         if min(backup_rows) > min(best_rows):
