@@ -59,7 +59,7 @@ import scipy.linalg
 from scipy.optimize import linprog
 from scipy.spatial import HalfspaceIntersection, QhullError
 
-from safe_envs.spec import AffineBarrier, DistanceBarrier, LinearModel, has_contract, read_contract
+from safe_envs.spec import AffineBarrier, DistanceBarrier, LinearModel, SafetySpec, has_contract, read_contract
 from shields.gains import barrier_gain, validate_alpha
 from shields.rows import CBFRows, robust_zoh, set_rows
 
@@ -235,10 +235,22 @@ class Certificate:
         if not self.certified:
             return np.zeros(len(states), dtype=bool)
         if self.set is not None and not self.method.endswith("(moving)"):
-            slack = self.set.A @ np.asarray(states, dtype=np.float64).T - self.set.b[:, None]
-            inside = np.all(slack <= TOLERANCE * (1.0 + np.abs(self.set.b))[:, None], axis=0)
-            return inside & np.array([self.covers(spec.barriers) for spec in specs], dtype=bool)
+            return self._inside(states) & np.array([self.covers(spec.barriers) for spec in specs], dtype=bool)
         return np.array([self.holds(x, spec) for x, spec in zip(states, specs)], dtype=bool)
+
+    def holds_shared(self, states: np.ndarray, barriers: Sequence[Any]) -> np.ndarray:
+        """:meth:`holds_batch` when every sub-env has the same static ``barriers`` (a native vector env)."""
+        if not self.certified or not self.covers(barriers):
+            return np.zeros(len(states), dtype=bool)
+        if self.set is not None and not self.method.endswith("(moving)"):
+            return self._inside(states)
+        spec = SafetySpec(tuple(barriers))
+        return np.array([bool(np.all(spec.values(x) >= 0)) for x in np.asarray(states, dtype=np.float64)])
+
+    def _inside(self, states: np.ndarray) -> np.ndarray:
+        polytope = cast(Polytope, self.set)
+        slack = polytope.A @ np.asarray(states, dtype=np.float64).T - polytope.b[:, None]
+        return np.all(slack <= TOLERANCE * (1.0 + np.abs(polytope.b))[:, None], axis=0)
 
     def summary(self) -> str:
         """A few lines for a terminal."""

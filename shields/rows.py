@@ -246,17 +246,6 @@ class CBFRows:
             Kx = Kx + x[..., k, :] * stack.K[:, k]
         return Kx + stack.f_d * d[..., stack.owner] + stack.f_next * d_next[..., stack.owner] + stack.robust
 
-    @staticmethod
-    def offsets_by_row(stack: StackedRows, states: np.ndarray, d: np.ndarray, d_next: np.ndarray) -> np.ndarray:
-        """:meth:`offsets` for ``(E, n)`` states as ``(M, E)``: the same operations, transposed (sub-envs along
-        the fast axis, so every reduction over rows is elementwise)."""
-        xT = states.T
-        Kx = stack.K[:, :1] * xT[0]
-        for k in range(1, stack.K.shape[1]):
-            Kx = Kx + stack.K[:, k:k + 1] * xT[k]
-        return (Kx + stack.f_d[:, None] * d.T[stack.owner] + stack.f_next[:, None] * d_next.T[stack.owner]
-                + stack.robust[:, None])
-
     def rows(self, state: np.ndarray, barriers: Sequence[Any]) -> tuple:
         """Rows ``(G, b)`` of ``G u >= b`` for the barriers at ``state`` (before float tightening)."""
         model = self.model

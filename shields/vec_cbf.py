@@ -42,17 +42,19 @@ from gymnasium.vector import AutoresetMode
 from safe_envs.spec import LinearModel, SafetySpec
 from safe_envs.validation import ActionCheck
 from shields.base import BatchShieldReport, float_margin, warn_uncertified
+from shields.batch_kernels import PENDING, IntervalKernel
 from shields.cbf import CBFFilter
 from shields.certificate import Certificate, batch_plan, no_certificate
-from shields.qp import FEASIBILITY_TOL, ROUNDING_MARGIN
-from shields.rows import CBFRows, SetRows
+from shields.qp import ROUNDING_MARGIN
+from shields.rows import SetRows
 from shields.transforms import require_unwrapped_actions
 
 __all__ = ["BatchCBFFilter", "VectorCBFShield", "batch_filter"]
 
 
-SOLVER_CODES = np.array(["none", "closed-form"], dtype=object)
-"""``report["solver"]`` of the vectorized paths, by code; sub-envs of the per-env filter get its name."""
+SOLVER_CODES = np.array(["none", "closed-form", "pending"], dtype=object)
+"""``report["solver"]`` of the vectorized paths by :mod:`shields.batch_kernels` code; sub-envs left pending are
+answered by the per-env filter and get its solver's name."""
 
 SMALL_BATCH = 2
 """Up to this many sub-envs, the per-env filter is called in a loop (numpy's per-call cost dominates)."""
@@ -71,10 +73,20 @@ class BatchCBFFilter:
     def __init__(self, filter: CBFFilter):
         self.filter = filter
         self._filters: dict = {}  # sub-env index -> its own per-env filter (own warm starts), made on first use
+        self._none = np.zeros(0, dtype=object)  # the cached solver names of an all-passing step
+        self._kernels: dict = {}  # id(stack) -> (stack, its IntervalKernel)
         self._index_map: np.ndarray | None = None  # batch row -> sub-env index, while certifying a subset
         self.low = filter.qp.low
         self.high = filter.qp.high
         self.action_check: ActionCheck | None = None  # set by the vector wrappers
+
+    def kernel(self, stack) -> IntervalKernel:
+        """The one-input kernel of ``stack`` (made once per stack)."""
+        kernel = self._kernels.get(id(stack))
+        if kernel is None or kernel[0] is not stack:
+            kernel = self._kernels[id(stack)] = (stack, IntervalKernel(stack, self.low[0], self.high[0],
+                                                                       self.filter._ulp, self.filter.action_dtype))
+        return kernel[1]
 
     def reset(self) -> None:
         self.filter.reset()
@@ -119,25 +131,27 @@ class BatchCBFFilter:
         return stack, d, d_next
 
     # ------------------------------------------------------------------ certifying
-    def certify_batch(self, states, actions, barrier_sets, skip=None):
+    def certify_batch(self, states, actions, barrier_sets, skip=None, arrays=None):
         """Safe actions ``(E, m)`` of the filter's dtype and a report of arrays (keys of ``info["shield"]``).
 
         ``actions`` must already be finite and inside the bounds (the wrappers clip them, as ``CBFShield``).
         ``skip`` (a boolean mask) marks sub-envs whose action the vector env ignores this step (next-step
-        autoreset): they are not certified, their action passes with ``solver == "reset"``.
+        autoreset): they are not certified, their action passes with ``solver == "reset"``. ``arrays``:
+        ``(stack, d, d_next)`` already read (a native vector env's), in place of :meth:`gather`.
         """
         if skip is not None and np.any(skip):
-            return self._certify_skipping(states, actions, barrier_sets, np.asarray(skip, dtype=bool))
+            return self._certify_skipping(states, actions, barrier_sets, np.asarray(skip, dtype=bool), arrays)
         start = time.perf_counter()
         states = np.asarray(states, dtype=np.float64)
         actions = np.asarray(actions, dtype=np.float64)
-        gathered = None if len(actions) <= SMALL_BATCH else self.gather(barrier_sets)
+        gathered = arrays if arrays is not None else None if len(actions) <= SMALL_BATCH else \
+            self.gather(barrier_sets)
         if gathered is None:
             return self._per_env(states, actions, barrier_sets, np.arange(len(actions)), start)
         stack, d, d_next = gathered
         return self.certify_affine(states, actions, stack, d, d_next, barrier_sets=barrier_sets, start=start)
 
-    def _certify_skipping(self, states, actions, barrier_sets, skip):
+    def _certify_skipping(self, states, actions, barrier_sets, skip, arrays=None):
         keep = np.flatnonzero(~skip)
         dtype = self.filter.action_dtype
         u_nom = np.asarray(actions, dtype=dtype).astype(np.float64)
@@ -152,8 +166,9 @@ class BatchCBFFilter:
         if len(keep):
             self._index_map = keep
             try:
+                kept_arrays = None if arrays is None else (arrays[0], arrays[1][keep], arrays[2][keep])
                 kept_exec, kept = self.certify_batch(np.asarray(states)[keep], np.asarray(actions)[keep],
-                                                     [barrier_sets[e] for e in keep])
+                                                     [barrier_sets[e] for e in keep], arrays=kept_arrays)
             finally:
                 self._index_map = None
             u_exec[keep] = kept_exec
@@ -171,29 +186,61 @@ class BatchCBFFilter:
         rows = filter.rows
         dtype = filter.action_dtype
         u_nom = np.asarray(actions, dtype=dtype).astype(np.float64)
-        inside = np.all((u_nom >= self.low) & (u_nom <= self.high), axis=1)
-        u_exec = u_nom.astype(dtype)
-        solver = np.zeros(len(u_nom), dtype=np.int8)  # index into SOLVER_CODES
         if stack.a.shape[1] == 1 and filter.qp.solver in ("auto", "closed-form"):
-            # rows by constraint, sub-envs along the fast axis: every reduction is then elementwise
-            bT = CBFRows.offsets_by_row(stack, np.asarray(states, dtype=np.float64), d, d_next)
-            pending = self._interval_clip(u_nom, stack.a[:, 0], bT, inside, u_exec, solver)
-            a_col = stack.a[:, :1]
+            return self._certify_interval(states, u_nom, stack, d, d_next, barrier_sets, start)
+        u_exec = u_nom.astype(dtype)
+        inside = np.all((u_nom >= self.low) & (u_nom <= self.high), axis=1)
+        b = rows.offsets(stack, states, d, d_next)
+        size = 1.0 + np.abs(u_nom) @ np.abs(stack.a).T + np.abs(b)
+        passing = inside & np.all(u_nom @ stack.a.T - b >= ROUNDING_MARGIN * size, axis=1)
+        pending = np.flatnonzero(~passing)
+        solver = SOLVER_CODES[np.zeros(len(u_nom), dtype=np.int8)]
 
-            def residuals(u_safe):
-                return np.min(u_safe[:, 0] * a_col - bT, axis=0)
-        else:
-            b = rows.offsets(stack, states, d, d_next)
-            size = 1.0 + np.abs(u_nom) @ np.abs(stack.a).T + np.abs(b)
-            passing = inside & np.all(u_nom @ stack.a.T - b >= ROUNDING_MARGIN * size, axis=1)
-            pending = np.flatnonzero(~passing)
-
-            def residuals(u_safe):
-                return np.min(u_safe @ stack.a.T - b, axis=1)
+        def residuals(u_safe, per_env_residual):
+            return np.min(u_safe @ stack.a.T - b, axis=1)
         if len(pending) and barrier_sets is None:
             raise ValueError("certify_affine: some sub-envs need the per-env filter; pass barrier_sets")
-        return self._per_env(states, u_nom, barrier_sets, pending, start, u_exec, SOLVER_CODES[solver],
+        return self._per_env(states, u_nom, barrier_sets, pending, start, u_exec, solver,
                              residuals if len(stack.owner) else None)
+
+    def _certify_interval(self, states, u_nom, stack, d, d_next, barrier_sets, start):
+        """One input: :class:`~shields.batch_kernels.IntervalKernel`, the report built from its arrays, the
+        sub-envs it leaves pending through the per-env filter."""
+        dtype = self.filter.action_dtype
+        result = self.kernel(stack).certify(np.asarray(states, dtype=np.float64), u_nom[:, 0],
+                                            np.asarray(d, dtype=np.float64), np.asarray(d_next, dtype=np.float64))
+        count = len(u_nom)
+        u_safe = result.executed[:, None]
+        u_exec = u_safe.astype(dtype)
+        feasible = np.ones(count, dtype=bool)
+        min_residual = result.min_residual
+        solver = SOLVER_CODES[result.code] if result.code.any() else self._all_passed(count)
+        if (result.code == PENDING).any():
+            if barrier_sets is None:
+                raise ValueError("certify_affine: some sub-envs need the per-env filter; pass barrier_sets")
+            for e in np.flatnonzero(result.code == PENDING):  # DAQP, the slack QP, the backup action
+                sub_env = int(e) if self._index_map is None else int(self._index_map[e])
+                u, report = self.filter_for(sub_env).certify(states[e], u_nom[e],
+                                                             SafetySpec(barrier_sets[e], states[e]))
+                u_exec[e] = u
+                u_safe[e] = u.astype(np.float64)
+                feasible[e] = report["feasible"]
+                solver[e] = report["solver"]
+                min_residual[e] = report["min_residual"]
+        correction = np.abs(u_safe[:, 0] - u_nom[:, 0])
+        batch: BatchShieldReport = {
+            "u_nominal": u_nom, "u_safe": u_safe, "intervened": correction > 0.0, "correction": correction,
+            "feasible": feasible, "solver": solver,
+            "solve_time_s": np.full(count, (time.perf_counter() - start) / max(count, 1)),
+            "min_residual": min_residual,
+        }
+        return u_exec, batch
+
+    def _all_passed(self, count: int) -> np.ndarray:
+        """``report["solver"]`` when every sub-env passed: a copy of a cached array of ``"none"``."""
+        if len(self._none) != count:
+            self._none = np.full(count, "none", dtype=object)
+        return self._none.copy()
 
     def _per_env(self, states, u_nom, barrier_sets, pending, start, u_exec=None, solver=None, residuals=None):
         filter = self.filter
@@ -212,7 +259,7 @@ class BatchCBFFilter:
             min_residual[e] = report["min_residual"]
         u_safe = u_exec.astype(np.float64)
         if residuals is not None:  # the stacked rows: every sub-env's residual in one pass
-            min_residual = residuals(u_safe)
+            min_residual = residuals(u_safe, min_residual)
         difference = u_safe - u_nom
         correction = np.abs(difference[:, 0]) if difference.shape[1] == 1 else np.linalg.norm(difference, axis=1)
         batch: BatchShieldReport = {
@@ -226,41 +273,6 @@ class BatchCBFFilter:
             "min_residual": min_residual,
         }
         return u_exec, batch
-
-    def _interval_clip(self, u_nom, a, bT, inside, u_exec, solver) -> np.ndarray:
-        """One input: pass or clip every sub-env at once; return the sub-envs left for the per-env filter.
-
-        ``bT`` holds the rows' offsets by row, ``(M, E)``. The same operations as the per-env filter's closed
-        form (the check of the nominal action, two-ulp tightening, division ``b / a``, the check of the
-        executed float action), so the actions are bit-identical.
-        """
-        filter, dtype = self.filter, self.filter.action_dtype
-        u = u_nom[:, 0]
-        a_col = a[:, None]
-        passing = inside & np.all(u * a_col - bT >= ROUNDING_MARGIN * (1.0 + np.abs(u * a_col) + np.abs(bT)), axis=0)
-        if passing.all():
-            return np.zeros(0, dtype=np.int64)
-        positive, negative, zero = a > 0, a < 0, a == 0
-        lo = np.full(len(u), self.low[0])
-        hi = np.full(len(u), self.high[0])
-        if positive.any():
-            ends = (bT[positive] + filter._ulp * np.abs(a_col[positive])) / a_col[positive]
-            lo = np.maximum(np.max(ends, axis=0), lo)
-        if negative.any():
-            ends = (bT[negative] + filter._ulp * np.abs(a_col[negative])) / a_col[negative]
-            hi = np.minimum(np.min(ends, axis=0), hi)
-        feasible = lo <= hi
-        if zero.any():
-            bt = bT[zero] + filter._ulp * np.abs(a_col[zero])
-            feasible &= ~np.any(bt > FEASIBILITY_TOL * (1.0 + np.abs(bt)), axis=0)
-        executed = np.minimum(np.maximum(u, lo), hi).astype(dtype)
-        executed = np.minimum(np.maximum(executed, self.low.astype(dtype)[0]), self.high.astype(dtype)[0])
-        executed_au = executed.astype(np.float64) * a_col
-        verified = np.all(executed_au - bT >= ROUNDING_MARGIN * (1.0 + np.abs(executed_au) + np.abs(bT)), axis=0)
-        clipped = ~passing & feasible & verified
-        u_exec[:, 0] = np.where(clipped, executed, u_exec[:, 0])
-        solver[clipped] = 1
-        return np.flatnonzero(~passing & ~clipped)
 
 
 def _shared_model(models) -> LinearModel:
@@ -298,6 +310,16 @@ def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, bac
     return BatchCBFFilter(filter), certificate
 
 
+def _native_arrays(env, batch: BatchCBFFilter):
+    """``(core, stack)`` when ``env`` is a native vector env with static affine barriers (``states``,
+    ``barrier_offsets`` and ``barriers`` on ``env.unwrapped``, :mod:`safe_envs.vector`), else ``None``."""
+    core = env.unwrapped
+    if not all(hasattr(core, name) for name in ("states", "barrier_offsets", "barriers")):
+        return None
+    stack = batch.filter.stacked(tuple(core.barriers))
+    return None if stack is None else (core, stack)
+
+
 class VectorCBFShield(gym.vector.VectorWrapper):
     """The CBF shield for a ``gymnasium.vector`` env; ``info["shield"]`` holds arrays over the sub-envs.
 
@@ -321,6 +343,8 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         self._next_step_autoreset = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) == \
             AutoresetMode.NEXT_STEP
         self._resetting = np.zeros(env.num_envs, dtype=bool)  # sub-envs the vector env resets at this step
+        self._arrays = _native_arrays(env, self.batch)
+        self._barrier_sets = None if self._arrays is None else [self._arrays[0].barriers] * env.num_envs
 
     def reset(self, *, seed=None, options=None):
         self.batch.reset()
@@ -328,14 +352,23 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         return self.env.reset(seed=seed, options=options)
 
     def step(self, actions):
-        specs = self.env.get_attr("safety")  # type: ignore[attr-defined]
-        states = np.stack([spec.state for spec in specs])
-        space = cast(gym.spaces.Box, self.env.single_action_space)
         skip = self._resetting.copy()
         if np.any(skip):  # next-step autoreset: these sub-envs ignore the action and start a new episode
             self.batch.reset_envs(np.flatnonzero(skip))
-        u_safe, report = self.batch.certify_batch(states, self.action_check.batch(actions),
-                                                  [spec.barriers for spec in specs], skip=skip)
+        u = self.action_check.batch(actions)
+        if self._arrays is not None:  # a native vector env: states and offsets as arrays, no Python objects
+            core, stack = self._arrays
+            states = core.states.copy()
+            offsets = core.barrier_offsets
+            u_safe, report = self.batch.certify_batch(states, u, self._barrier_sets, skip=skip,
+                                                      arrays=(stack, offsets, offsets))
+            certified = self.certificate.holds_shared(states, core.barriers)
+        else:
+            specs = self.env.get_attr("safety")  # type: ignore[attr-defined]
+            states = np.stack([spec.state for spec in specs])
+            u_safe, report = self.batch.certify_batch(states, u, [spec.barriers for spec in specs], skip=skip)
+            certified = self.certificate.holds_batch(states, specs)
+        space = cast(gym.spaces.Box, self.env.single_action_space)
         obs, rewards, terminations, truncations, info = self.env.step(u_safe.reshape((len(u_safe), *space.shape)))
         if self._next_step_autoreset:
             self._resetting = np.asarray(terminations, dtype=bool) | np.asarray(truncations, dtype=bool)
@@ -343,6 +376,5 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         self.infeasible_steps += ~report["feasible"]
         info = dict(info)
         info["shield"] = {**report, "interventions": self.interventions.copy(),
-                          "infeasible_steps": self.infeasible_steps.copy(),
-                          "certified": self.certificate.holds_batch(states, specs)}
+                          "infeasible_steps": self.infeasible_steps.copy(), "certified": certified}
         return obs, rewards, terminations, truncations, info
