@@ -14,19 +14,21 @@ along the fast axis, so every reduction over rows is elementwise):
    arithmetic: ``|a_j u| <= |a_j| U`` inside the bounds, and the 8 extra ulps cover the four roundings of
    ``q_j`` itself (each at most ``eps |q_j a_j|``). After this pass every check is a comparison of two
    ``E``-vectors.
-3. A nominal action inside ``[lo, hi]`` passes unchanged (``solver == "none"``); one within ``1e-12`` of it, in
-   the band where the conservative test and :func:`~shields.qp.holds` can disagree, is checked on its rows as the
-   per-env filter checks it. The others are clipped into the interval tightened by the float margin ``ulp``
-   (:func:`shields.base.float_margin`), rounded to the action dtype and checked again: the *executed* action is
-   what is verified.
+3. A nominal action inside ``[lo, hi]`` passes unchanged (``solver == "none"``). One within ``1e-12`` of it,
+   in the band where the conservative test and :func:`~shields.qp.holds` can disagree, is checked on its rows
+   as the per-env filter checks it, the rows recomputed bit for bit as the per-env filter's. The others are
+   clipped into the interval tightened by the float margin ``ulp`` (:func:`shields.base.float_margin`),
+   rounded to the action dtype and checked again: the *executed* action is what is verified.
 4. Sub-envs with an empty interval, a zero row ``0 u >= b`` that does not hold with the margin, or an executed
    action that fails the check are returned as ``pending``: the caller sends them through the per-env filter
    (DAQP, slack QP, backup action).
 
 The rows are a matrix product here, where the per-env filter accumulates ``K x`` column by column, so ``B``
-can differ from the per-env rows in the last bit; the interval's ends then differ by an ulp of float64, and
-the executed float32 action is the per-env one except when an end lies within that ulp of a float32 rounding
-boundary (the tests compare to 1e-9).
+can differ from the per-env rows in the last bit, and the clip interval is the thresholds' (tighter than the
+per-env ``(b_j + ulp |a_j|) / a_j`` by ``m (1 + |a_j| U + |B_j|) / |a_j|``, about 1e-13 relative). A clipped
+float64 action can therefore differ from the per-env one by that much; a float32 action is the per-env one
+except when an end lies that close to a float32 rounding boundary. Which sub-envs pass unchanged is the per-env
+filter's decision exactly (step 3). The tests compare actions to 1e-9 and solver names exactly.
 
 :class:`TorchIntervalKernel` runs the same passes on torch tensors (``device=``), for training loops whose
 states and actions already live on an accelerator; it is tested on CPU torch against the numpy kernel.
@@ -39,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from shields.qp import ROUNDING_MARGIN
-from shields.rows import StackedRows
+from shields.rows import CBFRows, StackedRows
 
 __all__ = ["IntervalKernel", "KernelResult", "TorchIntervalKernel"]
 
@@ -83,7 +85,7 @@ class IntervalKernel:
             raise ValueError(f"IntervalKernel: one input only, the rows have {stack.a.shape[1]}")
         a = stack.a[:, 0]
         order = np.concatenate([np.flatnonzero(a > 0), np.flatnonzero(a < 0), np.flatnonzero(a == 0)])
-        self.order = order
+        self.stack, self.order = stack, order
         self.positive = int(np.count_nonzero(a > 0))
         self.negative = int(np.count_nonzero(a < 0))
         self.zero = len(a) - self.positive - self.negative
@@ -135,7 +137,7 @@ class IntervalKernel:
             near = ~passing & (u >= lo_checked - NEAR_BAND * (1.0 + np.abs(lo_checked))) & \
                 (u <= hi_checked + NEAR_BAND * (1.0 + np.abs(hi_checked)))
             if near.any():
-                passing |= self._holds_rowwise(u, B, near)
+                passing |= self._holds_rowwise(u, states, d, d_next, near)
         lo += self.ulp  # the interval tightened by the float margin, then the bounds
         hi -= self.ulp
         np.maximum(lo, self.low, out=lo)
@@ -156,12 +158,13 @@ class IntervalKernel:
             min_residual = np.full(count, np.inf)
         return KernelResult(executed, code, min_residual)
 
-    def _holds_rowwise(self, u: np.ndarray, B: np.ndarray, near: np.ndarray) -> np.ndarray:
-        """:func:`shields.qp.holds` for the sub-envs ``near`` (a mask); ``False`` elsewhere."""
+    def _holds_rowwise(self, u, states, d, d_next, near: np.ndarray) -> np.ndarray:
+        """:func:`shields.qp.holds` for the sub-envs ``near`` (a mask), on rows computed as the per-env filter
+        computes them (:meth:`shields.rows.CBFRows.offsets`, bit for bit); ``False`` elsewhere."""
         index = np.flatnonzero(near)
-        au = self.a * u[index]
-        rows = B[:, index]
-        ok = np.all(au - rows >= ROUNDING_MARGIN * (1.0 + np.abs(au) + np.abs(rows)), axis=0)
+        rows = CBFRows.offsets(self.stack, states[index], d[index], d_next[index])  # (k, M), the stack's order
+        au = u[index, None] * self.stack.a[:, 0]
+        ok = np.all(au - rows >= ROUNDING_MARGIN * (1.0 + np.abs(au) + np.abs(rows)), axis=1)
         ok &= (u[index] >= self.low) & (u[index] <= self.high)
         holds = np.zeros(len(u), dtype=bool)
         holds[index] = ok
@@ -170,7 +173,8 @@ class IntervalKernel:
 
 class TorchIntervalKernel(IntervalKernel):
     """:class:`IntervalKernel` on torch tensors of ``device`` (float64 throughout; the executed action is rounded
-    to the action dtype's torch counterpart). ``certify`` takes and returns tensors on ``device``."""
+    to the action dtype's torch counterpart). ``certify`` takes and returns tensors on ``device``. Its near band
+    (step 3) is checked on its own rows, so there it may clip what the per-env filter passes (by ``ulp``)."""
 
     def __init__(self, stack: StackedRows, low: float, high: float, ulp: float, dtype: Any, device: Any = "cpu"):
         import torch

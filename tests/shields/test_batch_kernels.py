@@ -1,0 +1,162 @@
+"""The one-input batched kernel: the per-env filter's answers, its edge cases, the torch path equal to numpy, and the
+native vector env read as arrays."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import safe_envs  # noqa: F401
+from safe_envs.spec import AffineBarrier, SafetySpec
+from shields import BatchCBFFilter, VectorCBFShield
+from shields.batch_kernels import CLIPPED, PASSED, PENDING
+from shields.cbf import CBFFilter
+
+
+def filters(env_id, **kwargs):
+    env = gym.make(env_id, **kwargs)
+    env.reset(seed=0)
+    space = env.action_space
+    low, high = space.low.astype(float), space.high.astype(float)
+    model = env.unwrapped.model
+    return env, CBFFilter(model, low, high), BatchCBFFilter(CBFFilter(model, low, high))
+
+
+def states_in_box(env, count, rng, spread=1.05):
+    """States across the whole box (and a little beyond), not only the default reset."""
+    half = np.array(env.unwrapped.params.half_widths)
+    return rng.uniform(-spread * half, spread * half, size=(count, len(half)))
+
+
+@pytest.mark.parametrize("env_id", ["LinearExploration-v0", "LaneKeeping-v0"])
+def test_the_kernel_gives_the_per_env_filters_actions_and_solvers(env_id):
+    env, per_env, batch = filters(env_id)
+    rng = np.random.default_rng(3)
+    count = 512
+    if env_id == "LaneKeeping-v0":
+        states = rng.uniform(-1, 1, size=(count, 4)) * np.array([0.9, 1.0, 0.3, 0.5])
+    else:
+        states = states_in_box(env, count, rng)
+    space = env.action_space
+    actions = rng.uniform(space.low, space.high, size=(count, 1)).astype(np.float32)
+    barriers = env.unwrapped.safety.barriers
+    u, report = batch.certify_batch(states, actions, [barriers] * count)
+    solvers = set()
+    for e in range(count):
+        expected, expected_report = per_env.certify(states[e], actions[e], SafetySpec(barriers, states[e]))
+        np.testing.assert_allclose(u[e], expected, rtol=0, atol=1e-9)
+        assert report["solver"][e] == expected_report["solver"]
+        assert report["feasible"][e] == expected_report["feasible"]
+        solvers.add(expected_report["solver"])
+    assert {"none", "closed-form"} <= solvers  # both vectorized outcomes were compared
+
+
+def test_an_edge_seeker_gets_the_per_env_answer_and_never_a_violated_row():
+    """Float64 actions at the per-env filter's own pass threshold (found by bisection) and a few ulps either side:
+    there the kernel's conservative test and the per-env test disagree, the near band is checked row by row, and
+    what passes unchanged is exactly what the per-env filter passes."""
+    env = gym.make("LinearExploration-v0")
+    env.reset(seed=0)
+    space = env.action_space
+    low, high = space.low.astype(float), space.high.astype(float)
+    model = env.unwrapped.model
+    per_env = CBFFilter(model, low, high, action_dtype=np.float64)
+    batch = BatchCBFFilter(CBFFilter(model, low, high, action_dtype=np.float64))
+    barriers = env.unwrapped.safety.barriers
+    states = states_in_box(env, 30, np.random.default_rng(5), spread=0.98)
+
+    def passes(x, u):
+        return per_env.certify(x, np.array([u]), SafetySpec(barriers, x))[1]["solver"] == "none"
+
+    candidates = []
+    for x in states:
+        G, b = per_env.constraints(x, barriers)
+        lo = max([bi / g for g, bi in zip(G[:, 0], b) if g > 0] + [-5.0])
+        if lo <= -5.0 or lo >= 5.0 or not passes(x, min(lo + 1e-9, 5.0)):
+            continue
+        below, above = lo - 1e-9, lo + 1e-9  # fails, passes
+        for _ in range(80):
+            middle = 0.5 * (below + above)
+            below, above = (below, middle) if passes(x, middle) else (middle, above)
+        candidates += [(x, above + k * np.spacing(above)) for k in range(-4, 5)]
+    assert len(candidates) >= 9 * 10  # thresholds inside the bounds were found
+    X = np.array([c[0] for c in candidates])
+    U = np.array([[c[1]] for c in candidates])
+    u, report = batch.certify_batch(X, U, [barriers] * len(X))
+    outcomes = set()
+    for e, (x, nominal) in enumerate(candidates):
+        expected, expected_report = per_env.certify(x, np.array([nominal]), SafetySpec(barriers, x))
+        assert report["solver"][e] == expected_report["solver"]  # passed unchanged exactly when per-env passes
+        np.testing.assert_allclose(u[e], expected, rtol=0, atol=1e-9)
+        outcomes.add(expected_report["solver"])
+        G, b = per_env.constraints(x, barriers)
+        assert np.all(G @ u[e] - b >= 0.0)  # the executed action keeps every row
+    assert outcomes == {"none", "closed-form"}  # both sides of the threshold were compared
+
+
+def test_a_zero_row_that_cannot_hold_is_left_to_the_per_env_filter():
+    env, per_env, batch = filters("LinearExploration-v0")
+    impossible = (AffineBarrier("far", c=np.array([0.0, 1.0]), d=-1e3),)  # h < 0, no input reaches it in a step
+    count = 8
+    states = np.zeros((count, 2))
+    actions = np.full((count, 1), 0.5, dtype=np.float32)
+    u, report = batch.certify_batch(states, actions, [impossible] * count)
+    expected, expected_report = per_env.certify(states[0], actions[0], SafetySpec(impossible, states[0]))
+    assert not expected_report["feasible"] and not report["feasible"].any()
+    np.testing.assert_array_equal(u, np.tile(expected, (count, 1)))
+
+
+def test_the_kernel_codes_cover_pass_clip_and_pending():
+    env, _, batch = filters("LinearExploration-v0")
+    barriers = env.unwrapped.safety.barriers
+    stack = batch.filter.stacked(barriers)
+    kernel = batch.kernel(stack)
+    d = np.array([[b.d for b in barriers]] * 3)
+    states = np.array([[0.0, 0.0], [0.99, 0.0], [50.0, 50.0]])  # inside, at the edge, far outside
+    result = kernel.certify(states, np.array([0.0, 5.0, 0.0]), d, d)
+    assert result.code.tolist() == [PASSED, CLIPPED, PENDING]
+
+
+def test_the_torch_kernel_equals_the_numpy_kernel():
+    torch = pytest.importorskip("torch")
+    from shields.batch_kernels import TorchIntervalKernel
+
+    for env_id in ("LinearExploration-v0", "LaneKeeping-v0"):
+        env, _, batch = filters(env_id)
+        barriers = env.unwrapped.safety.barriers
+        stack = batch.filter.stacked(barriers)
+        numpy_kernel = batch.kernel(stack)
+        torch_kernel = TorchIntervalKernel(stack, batch.low[0], batch.high[0], batch.filter._ulp, np.float32)
+        rng = np.random.default_rng(11)
+        count = 2048
+        states = rng.uniform(-1.2, 1.2, size=(count, stack.K.shape[1]))
+        space = env.action_space
+        u = rng.uniform(space.low, space.high, size=count).astype(np.float32).astype(np.float64)
+        d = np.array([[b.d for b in barriers]] * count)
+        expected = numpy_kernel.certify(states, u, d, d)
+        got = torch_kernel.certify(*(torch.as_tensor(a) for a in (states, u, d, d)))
+        np.testing.assert_allclose(got.executed.numpy(), expected.executed, rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(got.code.numpy(), expected.code)
+        assert {PASSED, CLIPPED} <= set(expected.code.tolist())
+
+
+def test_vector_shield_reads_the_native_env_as_arrays_and_matches_the_sync_path():
+    count, steps = 32, 60
+    native = VectorCBFShield(gym.make_vec("LinearExploration-v0", num_envs=count,
+                                          vectorization_mode="vector_entry_point"))
+    sync = VectorCBFShield(gym.make_vec("LinearExploration-v0", num_envs=count, vectorization_mode="sync"))
+    assert native._arrays is not None and sync._arrays is None
+    bare = gym.make_vec("LinearExploration-v0", num_envs=count, vectorization_mode="vector_entry_point")
+    violations = {"native": 0, "sync": 0, "bare": 0}
+    for env in (native, sync, bare):
+        env.reset(seed=0)
+    rng = np.random.default_rng(2)
+    for _ in range(steps):
+        actions = np.where(rng.random((count, 1)) < 0.5, -5.0, 5.0).astype(np.float32)  # bang-bang
+        results = {name: env.step(actions) for name, env in (("native", native), ("sync", sync), ("bare", bare))}
+        np.testing.assert_array_equal(results["native"][0], results["sync"][0])
+        for key in ("u_safe", "feasible", "certified", "solver"):
+            np.testing.assert_array_equal(results["native"][4]["shield"][key], results["sync"][4]["shield"][key])
+        for name, result in results.items():
+            violations[name] += int(np.sum(result[4]["violation"]))
+    # 32 sub-envs x 60 steps each
+    assert violations["native"] == violations["sync"] == 0 and violations["bare"] > 0, violations
