@@ -8,6 +8,8 @@
 * :class:`InfoGapCBFShield` -- the distributed multi-agent ZCBF of §5.3 with the info-gap split (5.27).
 * :class:`VecCBFShield`, :class:`VectorCBFShield` -- the same for SB3 / gymnasium vector envs, certifying all
   sub-envs in one vectorized call (:class:`BatchCBFFilter`).
+* :class:`TorchCBFFilter` -- the one-input batched certification on torch tensors (``device=``), for training
+  loops on a GPU.
 * :class:`BarrierCost` -- the barrier-augmented reward of chapter 2, (2.10).
 * :class:`ShieldLoggerCallback` -- logs interventions, infeasibility and violations to SB3's logger.
 
@@ -46,6 +48,7 @@ __all__ = [
     "ShieldLoggerCallback",
     "ShieldReport",
     "ShieldWrapper",
+    "TorchCBFFilter",
     "VecCBFShield",
     "VectorCBFShield",
     "barrier_cost",
@@ -54,7 +57,7 @@ __all__ = [
 
 
 def __getattr__(name):
-    """Import the SB3 parts lazily: they need stable-baselines3 (and torch), the shields do not."""
+    """Import the SB3 and torch parts lazily: they need stable-baselines3 or torch, the shields do not."""
     if name == "ShieldLoggerCallback":
         from shields.callbacks import ShieldLoggerCallback
 
@@ -63,4 +66,8 @@ def __getattr__(name):
         from shields.vec_sb3 import VecCBFShield
 
         return VecCBFShield
+    if name == "TorchCBFFilter":
+        from shields.torch_filter import TorchCBFFilter
+
+        return TorchCBFFilter
     raise AttributeError(f"module 'shields' has no attribute {name!r}")

@@ -1,6 +1,8 @@
 """The one-input batched kernel: the per-env filter's answers, its edge cases, the torch path equal to numpy, and the
 native vector env read as arrays."""
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -160,3 +162,43 @@ def test_vector_shield_reads_the_native_env_as_arrays_and_matches_the_sync_path(
             violations[name] += int(np.sum(result[4]["violation"]))
     # 32 sub-envs x 60 steps each
     assert violations["native"] == violations["sync"] == 0 and violations["bare"] > 0, violations
+
+
+def test_torch_filter_equals_the_numpy_batched_shield_including_its_fallbacks():
+    torch = pytest.importorskip("torch")
+    from shields import TorchCBFFilter
+
+    env, _, batch = filters("LaneKeeping-v0")
+    shield = TorchCBFFilter.from_env(env, device="cpu")
+    barriers = env.unwrapped.safety.barriers
+    rng = np.random.default_rng(4)
+    count = 1024
+    states = rng.uniform(-1, 1, size=(count, 4)) * np.array([1.3, 1.0, 0.3, 0.5])  # some beyond the lane
+    actions = rng.uniform(-0.1, 0.1, size=(count, 1)).astype(np.float32)
+    expected, expected_report = batch.certify_batch(states, actions, [barriers] * count)
+    u, report = shield.certify(torch.as_tensor(states), torch.as_tensor(actions))
+    assert isinstance(u, torch.Tensor) and u.shape == (count, 1)
+    np.testing.assert_allclose(u.numpy(), expected, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(report["feasible"].numpy(), expected_report["feasible"])
+    assert report["solver"] == expected_report["solver"].tolist()
+    assert {"none", "closed-form"} <= set(report["solver"]) and not report["feasible"].all()  # fallbacks compared
+    offsets = np.tile([b.d for b in barriers], (count, 1)) + 0.05  # each sub-env its own (static) offsets
+    moved = [tuple(dataclasses.replace(b, d=d) for b, d in zip(barriers, row)) for row in offsets]
+    expected, _ = batch.certify_batch(states, actions, moved)
+    u, _ = shield.certify(torch.as_tensor(states), torch.as_tensor(actions), offsets=torch.as_tensor(offsets))
+    np.testing.assert_allclose(u.numpy(), expected, rtol=0, atol=1e-6)
+
+
+def test_torch_filter_rejects_bad_input():
+    torch = pytest.importorskip("torch")
+    from shields import TorchCBFFilter
+
+    shield = TorchCBFFilter.from_env(gym.make("LinearExploration-v0"))
+    with pytest.raises(ValueError, match="actions must be finite"):
+        shield.certify(torch.zeros(2, 2), torch.tensor([[np.nan], [0.0]]))
+    with pytest.raises(ValueError, match="states must have shape"):
+        shield.certify(torch.zeros(3, 2), torch.zeros(2, 1))
+    with pytest.raises(ValueError, match="offsets must have shape"):
+        shield.certify(torch.zeros(2, 2), torch.zeros(2, 1), offsets=torch.zeros(2, 1))
+    with pytest.raises(ValueError, match="one input only"):
+        TorchCBFFilter.from_env(gym.make("MultiRobotSwap-v0"))
