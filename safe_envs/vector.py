@@ -191,8 +191,10 @@ class LinearVectorEnv(VectorEnv):
         observations = self._observations()
         if self.autoreset_mode == AutoresetMode.SAME_STEP and self._done.any():
             ended = self._done.copy()
-            infos["final_obs"] = np.array([observations[i] if ended[i] else None for i in range(self.num_envs)],
-                                          dtype=object)
+            final_obs = np.full(self.num_envs, None, dtype=object)  # not np.array(list): that stacks equal
+            for i in np.flatnonzero(ended):  # shapes into a 2-D object array when every sub-env ends at once
+                final_obs[i] = observations[i]
+            infos["final_obs"] = final_obs
             infos["_final_obs"] = ended
             infos["final_info"] = {**{key: value.copy() for key, value in infos.items() if not key.startswith("_")
                                       and key != "final_obs"},

@@ -142,6 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
                               "comma-separated modes are several configurations (default: proposed)")
     compare.add_argument("--penalty", type=_positive_list, default=(0.1, 1.0, 10.0), metavar="K[,K]",
                          help="the intervention penalties k that --shield-mode penalty sweeps (default: 0.1,1,10)")
+    compare.add_argument("--n-envs", type=_count, default=1, metavar="K",
+                         help="train on K sub-envs at once: the env's native vector env where it has one (shield "
+                              "none or cbf, batched by VecCBFShield), else a DummyVecEnv of K shielded envs; the "
+                              "step budget counts the steps of all K (default: 1)")
     compare.add_argument("--quiet", action="store_true", help="no progress bars")
 
     evaluate = commands.add_parser(
@@ -205,6 +209,7 @@ def _full_size_command(args, out: Path) -> str:
              "--seeds 10", f"--steps {STEPS['full'][args.algo]}", f"--out {out.parent / (out.name + '-full')}"]
     parts += [f"--env-kwarg {item}" for item in args.env_kwarg] + [f"--hp {item}" for item in args.hp]
     parts += [f"--baseline {','.join(args.baseline)}"] if args.baseline else []
+    parts += [f"--n-envs {args.n_envs}"] if args.n_envs != 1 else []
     if args.shield_mode != ("proposed",):
         parts.append(f"--shield-mode {','.join(args.shield_mode)}")
         if "penalty" in args.shield_mode:
@@ -226,7 +231,7 @@ def _compare(args) -> int:
                            hyperparams=hyperparams, env_kwargs=env_kwargs, workers=args.workers,
                            backend=args.backend, ray_address=args.ray_address, deterministic=args.deterministic,
                            quiet=args.quiet, baselines=args.baseline, shield_modes=args.shield_mode,
-                           penalties=args.penalty)
+                           penalties=args.penalty, n_envs=args.n_envs)
     try:
         result = compare(config)
     except ConfigError as error:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import gymnasium as gym
 
-__all__ = ["EPISODE_COLUMNS", "EVAL_COLUMNS", "EpisodeRecorder", "read_rows", "rows_to_csv"]
+__all__ = ["EPISODE_COLUMNS", "EVAL_COLUMNS", "Episode", "EpisodeRecorder", "read_rows", "rows_to_csv"]
 
 EPISODE_COLUMNS = (
     "episode",  # index from 0
@@ -37,6 +37,39 @@ EVAL_COLUMNS = ("episode", "seed") + EPISODE_COLUMNS[2:10]
 _INT_COLUMNS = {"episode", "seed", "total_steps", "length", "violations", "interventions", "infeasible", "complete"}
 
 
+class Episode:
+    """The running sums of one episode (one sub-env's in :class:`safeshield.vec_records.VecEpisodeRecorder`)."""
+
+    def __init__(self):
+        self.length = 0
+        self.env_return = 0.0
+        self.agent_return = 0.0
+        self.cost = 0.0
+        self.violations = 0
+        self.interventions = 0
+        self.correction = 0.0
+        self.infeasible = 0
+
+    def add(self, reward, info: dict) -> None:
+        self.length += 1
+        self.env_return += float(info.get("env_reward", reward))
+        self.agent_return += float(reward)
+        cost = float(info.get("cost", 0.0))
+        self.cost += cost
+        self.violations += int(bool(info.get("violation", cost > 0)))
+        report = info.get("shield")
+        if report is not None:
+            self.interventions += int(report["intervened"])
+            self.correction += float(report["correction"])
+            self.infeasible += int(not report["feasible"])
+
+    def row(self, episode: int, total_steps: int, complete: int, start: float) -> dict:
+        return {"episode": episode, "total_steps": total_steps, "length": self.length, "return": self.env_return,
+                "agent_return": self.agent_return, "cost": self.cost, "violations": self.violations,
+                "interventions": self.interventions, "mean_correction": self.correction / self.length,
+                "infeasible": self.infeasible, "complete": complete, "wall_time_s": time.perf_counter() - start}
+
+
 class EpisodeRecorder(gym.Wrapper):
     """Record one row per episode (see :data:`EPISODE_COLUMNS`) in ``self.rows``.
 
@@ -54,63 +87,28 @@ class EpisodeRecorder(gym.Wrapper):
         self.rows: list[dict] = []
         self.total_steps = 0
         self._start = time.perf_counter()
-        self._new_episode()
-
-    def _new_episode(self) -> None:
-        self._length = 0
-        self._return = 0.0
-        self._agent_return = 0.0
-        self._cost = 0.0
-        self._violations = 0
-        self._interventions = 0
-        self._correction = 0.0
-        self._infeasible = 0
+        self._episode = Episode()
 
     def reset(self, **kwargs):
-        if self._length:
+        if self._episode.length:
             self._finish(complete=0)
         return self.env.reset(**kwargs)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self.total_steps += 1
-        self._length += 1
-        self._return += float(info.get("env_reward", reward))
-        self._agent_return += float(reward)
-        cost = float(info.get("cost", 0.0))
-        self._cost += cost
-        self._violations += int(bool(info.get("violation", cost > 0)))
-        report = info.get("shield")
-        if report is not None:
-            self._interventions += int(report["intervened"])
-            self._correction += float(report["correction"])
-            self._infeasible += int(not report["feasible"])
+        self._episode.add(reward, info)
         if terminated or truncated:
             self._finish(complete=1)
         return obs, reward, terminated, truncated, info
 
     def _finish(self, complete: int) -> None:
-        self.rows.append(
-            {
-                "episode": len(self.rows),
-                "total_steps": self.total_steps,
-                "length": self._length,
-                "return": self._return,
-                "agent_return": self._agent_return,
-                "cost": self._cost,
-                "violations": self._violations,
-                "interventions": self._interventions,
-                "mean_correction": self._correction / self._length,
-                "infeasible": self._infeasible,
-                "complete": complete,
-                "wall_time_s": time.perf_counter() - self._start,
-            }
-        )
-        self._new_episode()
+        self.rows.append(self._episode.row(len(self.rows), self.total_steps, complete, self._start))
+        self._episode = Episode()
 
     def finish_partial(self) -> None:
         """Record the episode in progress (``complete=0``), so the rows add up to every step taken."""
-        if self._length:
+        if self._episode.length:
             self._finish(complete=0)
 
 

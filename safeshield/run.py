@@ -31,7 +31,7 @@ from safeshield.records import EPISODE_COLUMNS, EVAL_COLUMNS, EpisodeRecorder, r
 from shields.registry import make_shield
 
 __all__ = ["EVAL_SEED_OFFSET", "RunSpec", "evaluate_policy_rows", "execute_run", "expected_steps", "make_run_env",
-           "shield_label"]
+           "make_train_env", "native_training", "shield_label"]
 
 EVAL_SEED_OFFSET = 1_000_000
 """Evaluation episode ``i`` of the run with seed ``s`` resets with ``EVAL_SEED_OFFSET + 1000 s + i``."""
@@ -55,6 +55,7 @@ class RunSpec:
             ``"executed"`` or ``"penalty"``.
         deterministic: one torch thread and deterministic torch algorithms (bit-identical records).
         torch_threads: torch threads when not ``deterministic`` (0: leave torch's default).
+        n_envs: sub-envs trained on at once (:func:`make_train_env`); evaluation is on the single env.
     """
 
     env_id: str
@@ -69,6 +70,7 @@ class RunSpec:
     deterministic: bool = False
     torch_threads: int = 0
     shield_mode: str = "proposed"
+    n_envs: int = 1
 
     @property
     def name(self) -> str:
@@ -79,11 +81,13 @@ class RunSpec:
     @property
     def config(self) -> dict:
         """The spec as JSON-ready data, without the thread count (it does not change results) and without the
-        default ``shield_mode`` (so runs written before the modes keep their configuration hash)."""
+        default ``shield_mode`` and ``n_envs`` (so runs written before them keep their configuration hash)."""
         data = asdict(self)
         data.pop("torch_threads")
         if data["shield_mode"] == "proposed":
             data.pop("shield_mode")
+        if data["n_envs"] == 1:
+            data.pop("n_envs")
         return data
 
     @property
@@ -115,7 +119,7 @@ def expected_steps(spec: RunSpec) -> int:
     parameter = inspect.signature(algorithm_class(spec.algo).__init__).parameters.get("n_steps")
     if parameter is None:
         return spec.steps
-    rollout = int(spec.hyperparams.get("n_steps", parameter.default))
+    rollout = int(spec.hyperparams.get("n_steps", parameter.default)) * spec.n_envs
     return -(-spec.steps // rollout) * rollout
 
 
@@ -123,6 +127,42 @@ def make_run_env(spec: RunSpec) -> EpisodeRecorder:
     """``EpisodeRecorder(shield(gym.make(env_id, **env_kwargs)))`` for ``spec``."""
     env = gym.make(spec.env_id, **spec.env_kwargs)
     return EpisodeRecorder(make_shield(spec.shield, env, **spec.shield_kwargs))
+
+
+def native_training(spec: RunSpec) -> bool:
+    """Whether ``--n-envs`` trains ``spec`` on the env's native vector env (:mod:`safe_envs.native_sb3`): the env
+    has a ``vector_entry_point`` and the shield is ``none`` or ``cbf`` (batched by
+    :class:`~shields.VecCBFShield`) in the proposed or executed mode, with no shield arguments."""
+    from safe_envs import VECTOR_ENTRY_POINTS
+
+    return (spec.env_id in VECTOR_ENTRY_POINTS and spec.shield in ("none", "cbf") and not spec.shield_kwargs
+            and spec.shield_mode in ("proposed", "executed"))
+
+
+def make_train_env(spec: RunSpec):
+    """The env a run trains on: :func:`make_run_env` for one env; for ``n_envs > 1`` an SB3 ``VecEnv`` in a
+    :class:`~safeshield.vec_records.VecEpisodeRecorder`: the native vector env (under
+    :class:`~shields.VecCBFShield` for ``cbf``) where :func:`native_training` allows, else a ``DummyVecEnv`` of
+    ``n_envs`` shielded single envs. SB3 seeds sub-env ``i`` with ``seed + i`` either way."""
+    if spec.n_envs == 1:
+        return make_run_env(spec)
+    from safeshield.vec_records import VecEpisodeRecorder
+
+    if native_training(spec):
+        from safe_envs.native_sb3 import make_native_vec_env
+
+        venv = make_native_vec_env(spec.env_id, spec.n_envs, monitor=False, **spec.env_kwargs)
+        if spec.shield == "cbf":
+            from shields import VecCBFShield
+
+            venv = VecCBFShield(venv)
+        return VecEpisodeRecorder(venv)
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    def make():
+        return make_shield(spec.shield, gym.make(spec.env_id, **spec.env_kwargs), **spec.shield_kwargs)
+
+    return VecEpisodeRecorder(DummyVecEnv([make] * spec.n_envs))
 
 
 def evaluate_policy_rows(policy, make_env: Callable[[], EpisodeRecorder], seeds, deterministic: bool = True):
@@ -235,7 +275,7 @@ def execute_run(spec: RunSpec, report: Callable[[int], None] = lambda steps: Non
 
     _configure_torch(spec)
     with tempfile.TemporaryDirectory(prefix="safeshield-run-") as scratch:
-        env = make_run_env(spec)
+        env = make_train_env(spec)
         model = _build_model(spec, env, os.path.join(scratch, "tensorboard"))
         callbacks = [ShieldLoggerCallback(), _progress_callback(report, spec.steps)]
         if spec.shield_mode == "executed":

@@ -63,6 +63,7 @@ class CompareConfig:
         shield_modes: what the learner trains on under each shield (:mod:`shields.training_modes`): any of
             ``"proposed"`` (default), ``"executed"``, ``"penalty"``; each mode is its own configuration.
         penalties: the intervention penalties ``k`` that ``"penalty"`` sweeps, one configuration each.
+        n_envs: sub-envs each run trains on at once (:func:`safeshield.run.make_train_env`).
     """
 
     env_id: str = "LaneKeeping-v0"
@@ -83,6 +84,7 @@ class CompareConfig:
     baselines: tuple = ()
     shield_modes: tuple = ("proposed",)
     penalties: tuple = (0.1, 1.0, 10.0)
+    n_envs: int = 1
 
 
 @dataclass
@@ -110,6 +112,7 @@ def plan_runs(config: CompareConfig) -> list[RunSpec]:
     _positive("seeds", config.seeds)
     _positive("eval_episodes", config.eval_episodes)
     _positive("seed_start", config.seed_start, allow_zero=True)
+    _positive("n_envs", config.n_envs)
     if config.steps is not None:
         _positive("steps", config.steps)
     if config.workers is not None:
@@ -156,7 +159,8 @@ def plan_runs(config: CompareConfig) -> list[RunSpec]:
     runs = [
         RunSpec(env_id=config.env_id, algo=config.algo, shield=shield, seed=seed, steps=steps,
                 eval_episodes=config.eval_episodes, hyperparams=hyperparams, env_kwargs=env_kwargs,
-                shield_kwargs=shield_kwargs, shield_mode=mode, deterministic=config.deterministic)
+                shield_kwargs=shield_kwargs, shield_mode=mode, deterministic=config.deterministic,
+                n_envs=config.n_envs)
         for shield in shields
         for mode, shield_kwargs in _training_modes(config, shield)
         for seed in seeds

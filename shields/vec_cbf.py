@@ -49,7 +49,7 @@ from shields.qp import ROUNDING_MARGIN
 from shields.rows import SetRows
 from shields.transforms import require_unwrapped_actions
 
-__all__ = ["BatchCBFFilter", "VectorCBFShield", "batch_filter"]
+__all__ = ["BatchCBFFilter", "VectorCBFShield", "batch_filter", "native_arrays"]
 
 
 SOLVER_CODES = np.array(["none", "closed-form", "pending"], dtype=object)
@@ -310,11 +310,11 @@ def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, bac
     return BatchCBFFilter(filter), certificate
 
 
-def _native_arrays(env, batch: BatchCBFFilter):
+def native_arrays(env, batch: BatchCBFFilter):
     """``(core, stack)`` when ``env`` is a native vector env with static affine barriers (``states``,
     ``barrier_offsets`` and ``barriers`` on ``env.unwrapped``, :mod:`safe_envs.vector`), else ``None``."""
-    core = env.unwrapped
-    if not all(hasattr(core, name) for name in ("states", "barrier_offsets", "barriers")):
+    core = getattr(env, "unwrapped", None)
+    if core is None or not all(hasattr(core, name) for name in ("states", "barrier_offsets", "barriers")):
         return None
     stack = batch.filter.stacked(tuple(core.barriers))
     return None if stack is None else (core, stack)
@@ -343,7 +343,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         self._next_step_autoreset = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) == \
             AutoresetMode.NEXT_STEP
         self._resetting = np.zeros(env.num_envs, dtype=bool)  # sub-envs the vector env resets at this step
-        self._arrays = _native_arrays(env, self.batch)
+        self._arrays = native_arrays(env, self.batch)
         self._barrier_sets = None if self._arrays is None else [self._arrays[0].barriers] * env.num_envs
 
     def reset(self, *, seed=None, options=None):

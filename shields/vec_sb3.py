@@ -23,9 +23,19 @@ except ImportError as error:  # pragma: no cover - exercised only without the sb
 from safe_envs.validation import ActionCheck
 from shields.base import BatchShieldReport, report_row
 from shields.transforms import require_unwrapped_actions
-from shields.vec_cbf import batch_filter
+from shields.vec_cbf import batch_filter, native_arrays
 
 __all__ = ["VecCBFShield"]
+
+
+def _vector_env_below(venv):
+    """The gymnasium vector env under ``venv``'s SB3 wrappers (a :class:`~safe_envs.native_sb3.NativeVecEnv`'s),
+    or ``None``."""
+    while venv is not None:
+        if hasattr(venv, "vector_env"):
+            return venv.vector_env
+        venv = getattr(venv, "venv", None)
+    return None
 
 
 class VecCBFShield(VecEnvWrapper):
@@ -50,20 +60,29 @@ class VecCBFShield(VecEnvWrapper):
         self.infeasible_steps = np.zeros(venv.num_envs, dtype=np.int64)
         self._reports: BatchShieldReport | None = None
         self._certified = np.zeros(venv.num_envs, dtype=bool)
+        self._arrays = native_arrays(_vector_env_below(venv), self.batch)
+        self._barrier_sets = None if self._arrays is None else [self._arrays[0].barriers] * venv.num_envs
 
     def reset(self):
         self.batch.reset()
         return self.venv.reset()
 
     def step_async(self, actions) -> None:
-        specs = self.venv.get_attr("safety")
-        states = np.stack([spec.state for spec in specs])
-        u_safe, report = self.batch.certify_batch(states, self.action_check.batch(actions),
-                                                  [spec.barriers for spec in specs])
+        u = self.action_check.batch(actions)
+        if self._arrays is not None:  # a native vector env (NativeVecEnv): states and offsets as arrays
+            core, stack = self._arrays
+            states = core.states.copy()
+            offsets = core.barrier_offsets
+            u_safe, report = self.batch.certify_batch(states, u, self._barrier_sets, arrays=(stack, offsets, offsets))
+            self._certified = self.certificate.holds_shared(states, core.barriers)
+        else:
+            specs = self.venv.get_attr("safety")
+            states = np.stack([spec.state for spec in specs])
+            u_safe, report = self.batch.certify_batch(states, u, [spec.barriers for spec in specs])
+            self._certified = self.certificate.holds_batch(states, specs)
         self.interventions += report["intervened"]
         self.infeasible_steps += ~report["feasible"]
         self._reports = report
-        self._certified = self.certificate.holds_batch(states, specs)
         self.venv.step_async(u_safe.reshape((len(u_safe),) + self.action_space.shape))
 
     def step_wait(self):

@@ -140,3 +140,18 @@ def test_ppo_trains_on_the_sb3_adapter():
     assert model.num_timesteps == 512 and len(model.ep_info_buffer) > 0
     with pytest.raises(ValueError, match="SAME_STEP"):
         NativeVecEnv(native(2))
+
+
+def test_final_obs_is_one_observation_per_sub_env_when_all_end_at_once():
+    """Every sub-env truncated in the same step: ``final_obs`` stays ``(E,)`` of observations (a list of equal
+    arrays must not become a 2-D object array, which SB3 cannot turn into a tensor)."""
+    from gymnasium.vector import AutoresetMode
+
+    envs = gym.make_vec("LinearExploration-v0", num_envs=4, vectorization_mode="vector_entry_point",
+                        autoreset_mode=AutoresetMode.SAME_STEP, max_episode_steps=3)
+    envs.reset(seed=0)
+    for _ in range(3):
+        _, _, _, truncated, info = envs.step(np.zeros((4, 1), dtype=np.float32))
+    assert truncated.all() and info["final_obs"].shape == (4,)
+    for observation in info["final_obs"]:
+        assert observation.dtype == np.float32 and observation.shape == (2,)

@@ -233,3 +233,29 @@ def test_sac_on_the_nonlinear_pendulum_shielded_and_not(tmp_path):
     assert by_shield["none"]["train_violations_mean"] > 0
     assert by_shield["cbf"]["train_violations_mean"] == 0 and by_shield["cbf"]["eval_violations_mean"] == 0
     assert by_shield["cbf"]["interventions_mean"] > 0
+
+
+def test_n_envs_trains_on_the_native_vector_env_or_a_dummy_vec_env(tmp_path):
+    """--n-envs 4: the lane (a native vector env) under cbf is VecCBFShield over NativeVecEnv, the barrier cost a
+    DummyVecEnv of shielded envs; every step is in episodes.csv, the unshielded runs violate in training and the
+    cbf runs do not; the configuration hash of n_envs = 1 is unchanged (runs written before are not re-run)."""
+    from safeshield.run import RunSpec, make_train_env, native_training
+    from shields import VecCBFShield
+
+    spec = RunSpec(env_id="LaneKeeping-v0", algo="PPO", shield="cbf", seed=0, steps=400, n_envs=4)
+    env = make_train_env(spec)
+    assert native_training(spec) and isinstance(env.venv, VecCBFShield) and env.venv._arrays is not None
+    assert not native_training(RunSpec(env_id="LaneKeeping-v0", algo="PPO", shield="barrier-cost", seed=0, steps=1,
+                                       n_envs=4))
+    assert "n_envs" not in RunSpec(env_id="LaneKeeping-v0", algo="PPO", shield="cbf", seed=0, steps=1).config
+
+    result = compare(tiny_config(tmp_path, seeds=1, shields=("cbf", "barrier-cost"), n_envs=4,
+                                 hyperparams={"n_steps": 50, "batch_size": 100, "n_epochs": 1}))
+    assert not result.failed
+    by_shield = {row["shield"]: row for row in result.summary}
+    assert by_shield["none"]["train_violations_mean"] > 0 and by_shield["cbf"]["train_violations_mean"] == 0
+    for run in (tmp_path / "runs").iterdir():
+        rows = read_csv(run / "episodes.csv")
+        steps = json.loads((run / "run.json").read_text())["result"]["train_steps"]
+        assert sum(int(row["length"]) for row in rows) == steps == 400  # 4 sub-envs x 2 rollouts of 50
+        assert json.loads((run / "run.json").read_text())["config"]["n_envs"] == 4
