@@ -25,7 +25,7 @@ import numpy as np
 import scipy.linalg
 
 from safe_envs.canvas import Canvas
-from safe_envs.spec import SafetySpec
+from safe_envs.spec import AffineBarrier, SafetySpec
 from safe_envs.validation import ActionCheck, is_positive
 
 __all__ = ["SafeEnv", "StaticBarriersEnv", "QuadraticStepCost", "positive", "check_finite_param"]
@@ -68,8 +68,7 @@ class QuadraticStepCost:
         self.Wd = 0.5 * (Wd + Wd.T)
 
     def __call__(self, x_error: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> float:
-        parts = [x_error, u] + ([d] if d is not None else [])
-        z = np.concatenate(parts)
+        z = np.concatenate((x_error, u) if d is None else (x_error, u, d))
         return float(z @ self.Wd @ z)
 
 
@@ -188,7 +187,7 @@ class SafeEnv(gym.Env):
 
     def _info(self, diverged: bool) -> dict:
         h = np.asarray(self._barrier_values(), dtype=np.float64)
-        violation = bool(np.any(h < 0.0))
+        violation = bool((h < 0.0).any())
         info = {
             "h": h,
             "cost": 1.0 if violation else 0.0,
@@ -200,6 +199,24 @@ class SafeEnv(gym.Env):
         return info
 
 
+def row_dots(normals: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """``c_i . x`` for every row ``c_i`` of ``normals`` ``(nb, n)`` and a state ``(n,)`` or states ``(E, n)``.
+
+    As a product then a sum over the last (contiguous) axis, so one state and a batch of states round alike
+    (the native vector envs are the single env bit for bit), and, for ``n < 8``, as ``c @ x`` does
+    (:meth:`~safe_envs.spec.AffineBarrier.value`; both sum short vectors in order). A BLAS matrix product would
+    not: it rounds differently in the last bit.
+    """
+    return (normals * states[..., None, :]).sum(axis=-1)
+
+
+def _stack_affine(barriers) -> tuple | None:
+    """``(normals (nb, n), offsets (nb,))`` of static affine barriers, or ``None`` when one is of another kind."""
+    if not barriers or not all(isinstance(b, AffineBarrier) and b.d_next is None for b in barriers):
+        return None
+    return np.array([b.c for b in barriers], dtype=np.float64), np.array([b.d for b in barriers], dtype=np.float64)
+
+
 class StaticBarriersEnv(SafeEnv):
     """A :class:`SafeEnv` whose state is the vector ``self._x`` and whose barriers ``self._barriers`` do not move:
     they are the contract's ``barriers`` (readable before ``reset``), ``info["h"]`` and the spec's barriers."""
@@ -208,7 +225,13 @@ class StaticBarriersEnv(SafeEnv):
     _x: np.ndarray
 
     def _barrier_values(self) -> np.ndarray:
-        return np.array([b.value(self._x) for b in self._barriers])
+        stacked = self.__dict__.get("_stacked_barriers")
+        if stacked is None or stacked[0] is not self._barriers:
+            stacked = self._stacked_barriers = (self._barriers, _stack_affine(self._barriers))
+        if stacked[1] is None:  # some barrier is not affine: each one's own value
+            return np.array([b.value(self._x) for b in self._barriers])
+        normals, offsets = stacked[1]
+        return row_dots(normals, self._x) + offsets
 
     @property
     def barriers(self) -> tuple:

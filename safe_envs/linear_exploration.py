@@ -192,7 +192,7 @@ class LinearExplorationEnv(StaticBarriersEnv):
         return np.clip(self._x, -bound, bound).astype(np.float32)
 
     def _diverged(self) -> bool:
-        return bool(np.max(np.abs(self._x)) > self.params.divergence_bound)
+        return bool(np.abs(self._x).max() > self.params.divergence_bound)
 
     def _plane(self):
         """Half-widths and the point drawn: the phase plane of ``(x1, x2)`` (``x2 = 0`` for one state)."""

@@ -483,9 +483,9 @@ class LinearModel:
 
     def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """Exact ZOH step ``Ad x + Bd u + Ed d``."""
-        x_next = self.Ad @ x + self.Bd @ np.atleast_1d(u)
+        x_next = self.Ad @ x + self.Bd @ (u if isinstance(u, np.ndarray) and u.ndim == 1 else np.atleast_1d(u))
         if d is not None and self.Ed.shape[1]:
-            x_next = x_next + self.Ed @ np.atleast_1d(d)
+            x_next = x_next + self.Ed @ (d if isinstance(d, np.ndarray) and d.ndim == 1 else np.atleast_1d(d))
         return x_next
 
 

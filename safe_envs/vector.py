@@ -37,6 +37,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from safe_envs.base import row_dots
 from safe_envs.lane_keeping import LaneKeepingEnv
 from safe_envs.linear_exploration import LinearExplorationEnv
 from safe_envs.spec import SafetySpec
@@ -123,8 +124,8 @@ class LinearVectorEnv(VectorEnv):
                              "barriers, dt, unwrapped)")
 
     def _values(self, states: np.ndarray) -> np.ndarray:
-        """``h`` ``(E, 2n)``, each ``c . x + d`` rounded as the single env's ``c @ x + d``."""
-        return np.matmul(self.barrier_normals[None, :, :], states[..., None])[..., 0] + self._offsets
+        """``h`` ``(E, 2n)``, each ``c . x + d`` rounded as the single env's (:func:`safe_envs.base.row_dots`)."""
+        return row_dots(self.barrier_normals, states) + self._offsets
 
     # ------------------------------------------------------------------ reset
     def _reset_one(self, i: int, seed: int | None) -> None:

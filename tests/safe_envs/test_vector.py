@@ -155,3 +155,21 @@ def test_final_obs_is_one_observation_per_sub_env_when_all_end_at_once():
     assert truncated.all() and info["final_obs"].shape == (4,)
     for observation in info["final_obs"]:
         assert observation.dtype == np.float32 and observation.shape == (2,)
+
+
+def test_row_dots_rounds_as_the_barriers_own_value_and_alike_for_one_state_and_a_batch():
+    """The env's h (row_dots) is b.value(x) bit for bit for general normals (n < 8), and a batch of states is each
+    state alone: what keeps the native vector env the single env bit for bit beyond the box's unit normals."""
+    from safe_envs.base import row_dots
+    from safe_envs.spec import AffineBarrier
+
+    rng = np.random.default_rng(1)
+    for n in range(1, 8):
+        barriers = [AffineBarrier(f"b{i}", c=rng.normal(size=n), d=float(rng.normal())) for i in range(5)]
+        normals = np.array([b.c for b in barriers])
+        offsets = np.array([b.d for b in barriers])
+        states = rng.normal(size=(300, n)) * rng.choice([1e-3, 1.0, 1e3], size=(300, 1))
+        batch = row_dots(normals, states) + offsets
+        for x, row in zip(states, batch):
+            np.testing.assert_array_equal(row_dots(normals, x) + offsets, [b.value(x) for b in barriers])
+            np.testing.assert_array_equal(row, row_dots(normals, x) + offsets)
