@@ -386,10 +386,34 @@ class SafetySpec:
         object.__setattr__(self, "agents", tuple(self.agents))
 
     def values(self, x: np.ndarray | None = None) -> np.ndarray:
-        """Barrier values ``h_i(x)`` at ``x`` (default: the spec's own state)."""
+        """Barrier values ``h_i(x)`` at ``x`` (default: the spec's own state); distance barriers all at once."""
         x = self.state if x is None else np.asarray(x, dtype=np.float64)
+        pairs = _distance_pairs(self.barriers)
+        if pairs is not None:
+            delta = x[pairs[0]] - x[pairs[1]]
+            return np.sqrt((delta * delta).sum(axis=1)) - pairs[2]
         return np.array([b.value(x, self.time) if isinstance(b, Barrier) else b.value(x) for b in self.barriers],
                         dtype=np.float64)
+
+
+_DISTANCE_PAIRS: dict = {}  # id(barriers tuple) -> (the tuple, its index arrays and distances, or None)
+
+
+def _distance_pairs(barriers: tuple) -> tuple | None:
+    """``(i, j, D)`` arrays when every barrier is a :class:`DistanceBarrier` (cached by the tuple), else ``None``.
+
+    ``sqrt(sum(delta * delta)) - D`` is each barrier's ``value`` to the bit (both sum short vectors in order)."""
+    cached = _DISTANCE_PAIRS.get(id(barriers))
+    if cached is not None and cached[0] is barriers:
+        return cached[1]
+    pairs = None
+    if len(barriers) > 1 and all(isinstance(b, DistanceBarrier) for b in barriers):
+        pairs = (np.array([b.i for b in barriers]), np.array([b.j for b in barriers]),
+                 np.array([b.distance for b in barriers], dtype=np.float64))
+    if len(_DISTANCE_PAIRS) > 64:
+        _DISTANCE_PAIRS.clear()
+    _DISTANCE_PAIRS[id(barriers)] = (barriers, pairs)
+    return pairs
 
 
 def zoh_discretize(A, B, E, dt: float):

@@ -91,7 +91,9 @@ class CBFFilter:
         validate_alpha(alpha)
         self.alpha = alpha
         self.invariant_set = invariant_set
-        self.rows = CBFRows(model, alpha) if invariant_set is None else SetRows(model, invariant_set.A, invariant_set.b)
+        action_bound = np.maximum(np.abs(self.qp.low), np.abs(self.qp.high))
+        self.rows = (CBFRows(model, alpha, action_bound) if invariant_set is None
+                     else SetRows(model, invariant_set.A, invariant_set.b))
         self.action_dtype = np.dtype(action_dtype)
         self._ulp = float_margin(self.action_dtype, self.qp.low, self.qp.high)
         self._scalar_path = self.qp.action_dim == 1 and self.qp.solver in ("auto", "closed-form")

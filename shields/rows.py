@@ -137,14 +137,19 @@ class CBFRows:
     Args:
         model: the known plant.
         alpha: class-K gain(s), see :mod:`shields.gains`.
+        action_bound: ``max(|low|, |high|)`` per input; with it, distance rows that every action in the bounds
+            satisfies are left out (:meth:`distance_rows`).
     """
 
-    def __init__(self, model: LinearModel, alpha: Any):
+    def __init__(self, model: LinearModel, alpha: Any, action_bound: np.ndarray | None = None):
         self.model = model
         self.alpha = alpha
+        self.action_bound = None if action_bound is None else np.asarray(action_bound, dtype=np.float64).reshape(-1)
         self._chains: dict = {}
         self._stacks: dict = {}
         self._last: tuple = (None, None, None)  # (barriers tuple, its stack, its offsets (d, d_next) as floats)
+        self._distance_set: tuple = (None, None)  # (a tuple of distance barriers, its layout)
+        self.distance_kept = np.zeros(0, dtype=int)  # the barriers of the last distance rows, by index
 
     def gain(self, index: int, barrier: Any) -> float:
         """Class-K gain ``alpha`` (1/s) for the ``index``-th barrier of the spec."""
@@ -250,6 +255,8 @@ class CBFRows:
         """Rows ``(G, b)`` of ``G u >= b`` for the barriers at ``state`` (before float tightening)."""
         model = self.model
         x = np.asarray(state, dtype=np.float64)
+        if barriers is self._distance_set[0]:  # the same tuple of distance barriers as the last step
+            return self.distance_rows(x, barriers)
         stack = self.stacked(barriers)
         if stack is not None:
             d = np.array([b.d for b in barriers], dtype=np.float64)
@@ -292,38 +299,74 @@ class CBFRows:
 
         Row ``k``: ``grad_k Bd u >= keep_k h_k - h_k - grad_k (Ad x - x) + robust_k`` with ``grad_k`` the unit
         vector of pair ``k`` on its two position blocks (the same linearization as the per-barrier code).
+
+        With :attr:`action_bound`, only the pairs that can bind this step get a row. Pair ``k``'s row holds for
+        every action in the bounds when ``(keep_k - 1) h_k + |Delta drift_k| + reach_k + disturbance_k`` is
+        below ``-1e-9 (1 + |h_k|)``: ``reach_k = sum_l |(Bd_i - Bd_j) e_l| max|u_l|`` bounds ``|grad_k Bd u|``
+        and ``disturbance_k`` bounds ``robust_k`` in the same way, so the row left out can never be active
+        (far-apart robots). The rows, the QP and its verification then scale with the pairs that can meet
+        within a step, not with all ``N (N - 1) / 2``. :attr:`distance_kept` holds the barriers' indices of the
+        rows returned.
         """
         model = self.model
-        key = ("distance",) + tuple((b.name, b.i, b.j) for b in barriers)
-        layout = self._stacks.get(key)
-        if layout is None:
-            i = np.array([b.i for b in barriers])
-            j = np.array([b.j for b in barriers])
-            keep = np.array([math.exp(-self.gain(k, b) * model.dt) for k, b in enumerate(barriers)])
-            layout = (i, j, keep, np.array([b.distance for b in barriers]))
-            self._stacks[key] = layout
-        i, j, keep, distance = layout
+        if barriers is self._distance_set[0]:
+            layout = self._distance_set[1]
+        else:
+            key = ("distance",) + tuple((b.name, b.i, b.j) for b in barriers)
+            layout = self._stacks.get(key)
+            if layout is None:
+                layout = self._stacks[key] = self._distance_layout(barriers)
+            if isinstance(barriers, tuple):  # immutable: the next step's identical tuple skips the key
+                self._distance_set = (barriers, layout)
+        i, j, keep, distance, reach = layout
+        self.distance_kept = np.arange(len(i))
         delta = x[i] - x[j]  # (P, dim)
-        norm = np.sqrt(np.einsum("pk,pk->p", delta, delta))
+        norm = np.sqrt((delta * delta).sum(axis=1))
+        h = norm - distance
+        drift = model.Ad @ x - x
+        if reach is not None:
+            moved = drift[i] - drift[j]
+            bound = (keep - 1.0) * h + np.sqrt((moved * moved).sum(axis=1)) + reach
+            near = np.flatnonzero(bound > -1e-9 * (1.0 + np.abs(h)))
+            self.distance_kept = near
+            if len(near) < len(h):
+                i, j, keep, h, delta, norm = i[near], j[near], keep[near], h[near], delta[near], norm[near]
+                barriers = [barriers[int(k)] for k in near]
         unit = np.divide(delta, norm[:, None], out=np.zeros_like(delta), where=norm[:, None] > 0)
-        grad = np.zeros((len(barriers), model.state_dim))
-        rows = np.arange(len(barriers))[:, None]
-        grad[rows, i] = unit
-        grad[rows, j] = -unit
+        # grad_k M for a matrix M is unit_k (M[i_k] - M[j_k]): the pair's two position blocks, never all n states
         # Coincident positions have no direction: their row is 0 u >= b with b > 0 (h = -D < 0), which the QP
         # cannot meet, so it goes to the least-violating action and reports the step infeasible.
-        blind = np.any(grad, axis=1) & ~np.any(grad @ model.B, axis=1)
+        blind = np.any(unit, axis=1) & ~np.any(np.einsum("pk,pkm->pm", unit, model.B[i] - model.B[j]), axis=1)
         if np.any(blind):
             bad = barriers[int(np.flatnonzero(blind)[0])]
             raise ValueError(
                 f"CBFShield: convex barrier {bad.name!r} has relative degree > 1 at this state; "
                 "only affine barriers support higher relative degree"
             )
-        h = norm - distance
+        G = np.einsum("pk,pkm->pm", unit, model.Bd[i] - model.Bd[j])
+        moved = drift[i] - drift[j]
         bound = np.asarray(model.disturbance_bound)
-        robust = np.abs(grad @ model.Ed) @ bound if bound.size else np.zeros(len(barriers))
-        drift = model.Ad @ x - x
-        return grad @ model.Bd, keep * h - h - grad @ drift + robust
+        robust = (np.abs(np.einsum("pk,pkm->pm", unit, model.Ed[i] - model.Ed[j])) @ bound if bound.size
+                  else np.zeros(len(h)))
+        return G, keep * h - h - (unit * moved).sum(axis=1) + robust
+
+    def _distance_layout(self, barriers: Sequence[Any]) -> tuple:
+        """Index arrays, ``keep``, distances and (with :attr:`action_bound`) each pair's reach bound."""
+        model = self.model
+        i = np.array([b.i for b in barriers])
+        j = np.array([b.j for b in barriers])
+        keep = np.array([math.exp(-self.gain(k, b) * model.dt) for k, b in enumerate(barriers)])
+        distance = np.array([b.distance for b in barriers])
+        reach = None
+        if self.action_bound is not None:
+            relative = model.Bd[i] - model.Bd[j]  # (P, dim, m)
+            reach = np.sqrt((relative * relative).sum(axis=1)) @ self.action_bound
+            bound = np.asarray(model.disturbance_bound, dtype=np.float64).reshape(-1)
+            if bound.size:
+                relative = model.Ed[i] - model.Ed[j]
+                reach = reach + np.sqrt((relative * relative).sum(axis=1)) @ bound
+            reach = reach * (1.0 + 1e-12)  # the norms' own rounding, on the safe side
+        return i, j, keep, distance, reach
 
 
 def set_rows(model: LinearModel, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -120,17 +120,24 @@ def test_bad_constructor_arguments():
 
 
 def test_vectorized_distance_rows_equal_the_per_barrier_linearization():
+    """Every pair's row (no action bound: no pruning) is the per-barrier linearization; with the shield's bounds
+    the rows left out are exactly rows that every action in the bounds satisfies, and some are left out."""
     import math
 
     from agents import LQR
+    from shields.rows import CBFRows
 
-    env = CBFShield(gym.make("MultiRobotSwap-v0"))
+    env = CBFShield(gym.make("MultiRobotSwap-v0", n_agents=8, radius=3.0))
     obs, _ = env.reset(seed=0)
     lqr = LQR.from_env(env)
     model = env.filter.model
+    full = CBFRows(model, env.filter.alpha)
+    pruned = env.filter.rows
+    low, high = env.filter.qp.low, env.filter.qp.high
+    omitted = 0
     for _ in range(80):  # from the start circle to the crowded centre
         spec = env.unwrapped.safety
-        G, b = env.filter.constraints(spec.state, spec.barriers)
+        G, b = full.rows(spec.state, spec.barriers)
         for k, barrier in enumerate(spec.barriers):
             grad, h = barrier.gradient(spec.state), barrier.value(spec.state)
             keep = math.exp(-env.filter.gain(k, barrier) * model.dt)
@@ -138,4 +145,41 @@ def test_vectorized_distance_rows_equal_the_per_barrier_linearization():
             np.testing.assert_allclose(G[k], grad @ model.Bd, rtol=0, atol=1e-12)
             expected = keep * h - h - grad @ (model.Ad @ spec.state - spec.state) + robust
             assert b[k] == pytest.approx(expected, abs=1e-12)
+        G_kept, b_kept = pruned.rows(spec.state, spec.barriers)
+        kept = pruned.distance_kept
+        np.testing.assert_allclose(G_kept, G[kept], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(b_kept, b[kept], rtol=0, atol=1e-12)
+        left_out = np.setdiff1d(np.arange(len(b)), kept)
+        worst = np.minimum(G[left_out] * low, G[left_out] * high).sum(axis=1) - b[left_out]  # min over the box
+        assert np.all(worst >= 0.0)  # no action in the bounds can violate a row left out
+        omitted += len(left_out)
         obs, *_ = env.step(lqr.predict(obs)[0])
+    assert omitted > 0
+
+
+def test_leaving_out_far_pairs_does_not_change_the_shields_actions():
+    """20 robots heading for their goals with noise, 60 steps: the shield with the far pairs' rows left out and
+    the shield with every pair's row execute the same actions (the rows left out are never active)."""
+    from agents import LQR
+    from shields.rows import CBFRows
+
+    make = lambda: CBFShield(gym.make("MultiRobotSwap-v0", n_agents=20, radius=4.0))  # noqa: E731
+    pruned, full = make(), make()
+    full.filter.rows = CBFRows(full.filter.model, full.filter.alpha)  # no action bound: all 190 rows
+    obs, _ = pruned.reset(seed=3)
+    full.reset(seed=3)
+    lqr = LQR.from_env(pruned)
+    rng = np.random.default_rng(0)
+    space = pruned.action_space
+    rows_used, interventions = [], 0
+    for _ in range(60):
+        action = np.clip(lqr.predict(obs)[0] + rng.normal(0.0, 0.5, size=space.shape), space.low, space.high)
+        action = action.astype(np.float32)
+        obs, _, _, _, info = pruned.step(action)
+        _, _, _, _, reference = full.step(action)
+        np.testing.assert_allclose(info["shield"]["u_safe"], reference["shield"]["u_safe"], rtol=0, atol=1e-6)
+        assert not info["violation"] and not reference["violation"]
+        rows_used.append(len(pruned.filter.rows.distance_kept))
+        interventions += info["shield"]["intervened"]
+    # far apart on the circle most rows are left out; crowded at the centre, all 190 bind
+    assert min(rows_used) < 100 and max(rows_used) == 190 and interventions > 0, (rows_used, interventions)
