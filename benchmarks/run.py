@@ -126,6 +126,21 @@ def bench_certify(rows, repeats):
                     repeats))
 
 
+def bench_physics_floor(rows, repeats, inner):
+    """The single env's own cost: a bare step through ``gym.make`` against its plant's ZOH update ``Ad x + Bd u``
+    (#18's target: at most 3x)."""
+    for env_id, kwargs in ENVS[:2]:
+        env = gym.make(env_id, **kwargs)
+        env.reset(seed=0)
+        space = env.action_space
+        actions = np.random.default_rng(0).uniform(space.low, space.high, size=(997,) + space.shape).astype(space.dtype)
+        model = env.unwrapped.model
+        x, u = np.zeros(model.state_dim), np.zeros(model.action_dim)
+        result = compare_timings(stepper(env, actions), lambda: model.Ad @ x + model.Bd @ u, repeats, inner)
+        rows.append(Row("1 step overhead", f"{env_id} (target <= 3x)", "bare env step (gym.make)",
+                        "physics floor Ad x + Bd u", *result, repeats))
+
+
 def bench_step_overhead(rows, repeats, inner):
     for env_id, kwargs in ENVS:
         space = gym.make(env_id, **kwargs).action_space
@@ -255,8 +270,9 @@ def bench_robot_scaling(rows, repeats, inner, sizes):
         bare = stepper(gym.make("MultiRobotSwap-v0", n_agents=n, radius=radius), actions)
         pairs = n * (n - 1) // 2
         result = compare_timings(stepper(env, actions), bare, repeats, max(5, inner // n))
-        rows.append(Row("4 robot scaling", f"N = {n}, {pairs} pairs", "shielded step", "bare env step", *result,
-                        repeats))
+        target = " (target <= 4x)" if n >= 50 else ""
+        rows.append(Row("4 robot scaling", f"N = {n}, {pairs} pairs{target}", "shielded step", "bare env step",
+                        *result, max(3, repeats // (3 if n >= 200 else 1))))
         per_pair = (result[0] - result[1]) / pairs
         base_time = base_time or per_pair
         rows[-1].case += f", shield us/pair {per_pair:.1f}"
@@ -505,6 +521,8 @@ def bench_vector(rows, repeats, inner, counts):
             rows.append(Row("13 vector", f"{env_id}, {count} envs, {name}", "native vector env",
                             "SyncVectorEnv of the single env", *per_env, repeats))
 
+    bench_vector_shield_floor(rows, repeats, inner)
+
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
@@ -521,6 +539,59 @@ def bench_vector(rows, repeats, inner, counts):
                              lambda: train(make_vec_env("LinearExploration-v0", n_envs=16, seed=0)), runs, 1)
     rows.append(Row("13 vector", "LinearExploration-v0, PPO 4096 steps, 16 envs", "train on NativeVecEnv",
                     "train on make_vec_env (DummyVecEnv)", *result, runs))
+
+
+def bench_vector_shield_floor(rows, repeats, inner, count=1024):
+    """#18's batched-shield targets at 1024 native sub-envs, per env-step: the certification from the env's arrays
+    (one input: target <= 0.05 us), against one matrix product of the batch's size, and a VectorCBFShield step
+    against the bare native step; then the torch path against numpy on the same arrays."""
+    from shields import TorchCBFFilter, VectorCBFShield
+
+    for env_id, bound in (("LinearExploration-v0", 5.0), ("LaneKeeping-v0", 0.1)):
+        kwargs = {"terminate_on_violation": False} if env_id == "LaneKeeping-v0" else {}
+        shielded = VectorCBFShield(gym.make_vec(env_id, num_envs=count, vectorization_mode="vector_entry_point",
+                                                **kwargs))
+        shielded.reset(seed=0)
+        core, stack = shielded._arrays
+        rng = np.random.default_rng(0)
+        actions = rng.uniform(-bound, bound, size=(count, 1)).astype(np.float32)
+        states = core.states.copy()
+        offsets = core.barrier_offsets
+        batch = shielded.batch
+        sets = [core.barriers] * count
+
+        def certify():
+            batch.certify_batch(states, actions, sets, arrays=(stack, offsets, offsets))
+
+        result = compare_timings(certify, lambda: stack.K @ states.T, repeats, inner)
+        corrected = int(batch.certify_batch(states, actions, sets, arrays=(stack, offsets, offsets))[1]
+                        ["intervened"].sum())
+        rows.append(Row("13 vector", f"{env_id}, {count} envs ({corrected} corrected), certify us/env-step "
+                        f"{result[0] / count:.3f} (target <= 0.05)", "VectorCBFShield certification (arrays in)",
+                        "numpy K @ X.T", *result, repeats))
+        bare = gym.make_vec(env_id, num_envs=count, vectorization_mode="vector_entry_point", **kwargs)
+        moves = rng.uniform(-bound, bound, size=(97, count, 1)).astype(np.float32)
+
+        def stepping(envs):
+            state = {"k": 0}
+            envs.reset(seed=0)
+
+            def step():
+                envs.step(moves[state["k"] % len(moves)])
+                state["k"] += 1
+
+            return step
+
+        result = compare_timings(stepping(shielded), stepping(bare), repeats, inner)
+        rows.append(Row("13 vector", f"{env_id}, {count} envs, us/env-step {result[0] / count:.3f} shielded, "
+                        f"{result[1] / count:.3f} bare", "VectorCBFShield step", "bare native step", *result, repeats))
+        import torch
+
+        torch_filter = TorchCBFFilter.from_env(gym.make(env_id, **kwargs))
+        states_t, actions_t = torch.as_tensor(states), torch.as_tensor(actions)
+        result = compare_timings(lambda: torch_filter.certify(states_t, actions_t), certify, repeats, inner)
+        rows.append(Row("13 vector", f"{env_id}, {count} envs, CPU torch", "TorchCBFFilter.certify",
+                        "numpy certification (arrays in)", *result, repeats))
 
 
 def render(rows) -> str:
@@ -547,13 +618,14 @@ def main(argv=None) -> list:
                                                        "highway", "certify", "ecosystem", "nonlinear", "vector"}
     rows: list = []
     if "step" in only:
+        bench_physics_floor(rows, repeats, inner)
         bench_step_overhead(rows, repeats, inner)
     if "qp" in only:
         bench_qp(rows, repeats, inner)
     if "sb3" in only:
         bench_sb3(rows, repeats, args.quick)
     if "robots" in only:
-        bench_robot_scaling(rows, repeats, inner // 5, (5, 10, 20) if args.quick else (5, 10, 20, 50))
+        bench_robot_scaling(rows, repeats, inner // 5, (5, 10, 20, 50) if args.quick else (5, 10, 20, 50, 200))
     if "learner" in only:
         bench_learner(rows, repeats)
     if "batched" in only:
