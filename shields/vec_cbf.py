@@ -8,10 +8,13 @@ the same stacked chains, so the actions differ at most by the rounding of a batc
   :class:`~shields.rows.CBFRows` are shared); convex barriers (robot distances) are built per sub-env;
 * sub-envs whose nominal action already satisfies every row pass through unchanged (one vectorized check);
 * one input: the rows reduce to an interval per sub-env and the QP's solution is a clip -- vectorized over
-  all sub-envs, with the same two-ulp tightening and the same check of the executed (rounded) action;
-* several inputs, or a sub-env the closed form cannot certify (infeasible rows): that sub-env goes through
+  all sub-envs (:mod:`shields.batch_kernels`), with the same tightening and a check of the executed (rounded)
+  action;
+* two inputs: the sub-envs whose action needs a correction solve their QPs at once by active-set enumeration
+  (:mod:`shields.projection`, exact), each executed action verified;
+* more inputs, or a sub-env the vectorized paths cannot certify (conflicting rows): that sub-env goes through
   the per-env filter (DAQP, then the slack QP, then the backup action), so nothing is ever passed
-  unverified. With several inputs only the sub-envs that need a correction pay for a QP.
+  unverified. Only the sub-envs that need a correction pay for a QP.
 
 :class:`~shields.vec_sb3.VecCBFShield` wraps an SB3 ``VecEnv`` (``DummyVecEnv`` or ``SubprocVecEnv``),
 :class:`VectorCBFShield` a ``gymnasium.vector`` env. Both read each sub-env's ``model`` (at construction) and
@@ -45,6 +48,7 @@ from shields.base import BatchShieldReport, float_margin, warn_uncertified
 from shields.batch_kernels import PENDING, IntervalKernel
 from shields.cbf import CBFFilter
 from shields.certificate import Certificate, batch_plan, no_certificate
+from shields.projection import project_two_inputs
 from shields.qp import ROUNDING_MARGIN
 from shields.rows import SetRows
 from shields.transforms import require_unwrapped_actions
@@ -195,6 +199,8 @@ class BatchCBFFilter:
         passing = inside & np.all(u_nom @ stack.a.T - b >= ROUNDING_MARGIN * size, axis=1)
         pending = np.flatnonzero(~passing)
         solver = SOLVER_CODES[np.zeros(len(u_nom), dtype=np.int8)]
+        if len(pending) and stack.a.shape[1] == 2 and filter.qp.solver == "auto":
+            pending = self._project_pending(u_nom, stack.a, b, pending, u_exec, solver)
 
         def residuals(u_safe, per_env_residual):
             return np.min(u_safe @ stack.a.T - b, axis=1)
@@ -202,6 +208,25 @@ class BatchCBFFilter:
             raise ValueError("certify_affine: some sub-envs need the per-env filter; pass barrier_sets")
         return self._per_env(states, u_nom, barrier_sets, pending, start, u_exec, solver,
                              residuals if len(stack.owner) else None)
+
+    def _project_pending(self, u_nom, a, b, pending, u_exec, solver) -> np.ndarray:
+        """Two inputs: the pending sub-envs' QPs at once (:func:`shields.projection.project_two_inputs`) on the rows
+        tightened by the float margin, as the per-env filter solves them; each executed action verified on the
+        untightened rows with the rounding margin. Returns the sub-envs still pending (conflicting rows, or an
+        executed action that fails the check): the per-env filter's slack QP answers those."""
+        dtype = self.filter.action_dtype
+        rows_b = b[pending]
+        tightened = rows_b + self.filter._ulp * np.abs(a).sum(axis=1)
+        u, solved = project_two_inputs(u_nom[pending], np.broadcast_to(a, (len(pending),) + a.shape), tightened,
+                                       self.low, self.high)
+        executed = np.clip(u.astype(dtype), self.low.astype(dtype), self.high.astype(dtype)).astype(np.float64)
+        size = 1.0 + np.abs(executed) @ np.abs(a).T + np.abs(rows_b)
+        verified = solved & np.all(executed @ a.T - rows_b >= ROUNDING_MARGIN * size, axis=1)
+        verified &= np.all((executed >= self.low) & (executed <= self.high), axis=1)
+        done = pending[verified]
+        u_exec[done] = executed[verified].astype(dtype)
+        solver[done] = "active-set"
+        return pending[~verified]
 
     def _certify_interval(self, states, u_nom, stack, d, d_next, barrier_sets, start):
         """One input: :class:`~shields.batch_kernels.IntervalKernel`, the report built from its arrays, the

@@ -202,3 +202,44 @@ def test_torch_filter_rejects_bad_input():
         shield.certify(torch.zeros(2, 2), torch.zeros(2, 1), offsets=torch.zeros(2, 1))
     with pytest.raises(ValueError, match="one input only"):
         TorchCBFFilter.from_env(gym.make("MultiRobotSwap-v0"))
+
+
+def test_two_input_projection_equals_daqp_and_the_per_env_filter():
+    """The batched active-set projection: exactly DAQP's solution on random solvable 2-input QPs (none missed, none
+    claimed where DAQP finds no solution), and through BatchCBFFilter the per-env filter's actions on a 2-input
+    plant from states across the box."""
+    from shields.projection import project_two_inputs
+    from shields.qp import ProjectionQP
+
+    rng = np.random.default_rng(0)
+    count, rows = 400, 5
+    G = rng.normal(size=(count, rows, 2))
+    b = rng.normal(size=(count, rows)) * 0.5 - 0.3
+    u_nom = rng.uniform(-1, 1, size=(count, 2))
+    low, high = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    u, solved = project_two_inputs(u_nom, G, b, low, high)
+    qp = ProjectionQP(low, high, solver="daqp")
+    for q in range(count):
+        expected, status = qp.solve(u_nom[q], G[q], b[q])
+        exact = status.feasible and "slack" not in status.solver
+        assert solved[q] == exact
+        if exact:
+            np.testing.assert_allclose(u[q], expected, rtol=0, atol=1e-7)
+    assert 0 < solved.sum() < count  # both outcomes compared
+
+    kwargs = dict(A=((0.0, 1.0), (1.0, 2.0)), B=((1.0, 0.3), (1.5, -1.0)))
+    env = gym.make("LinearExploration-v0", **kwargs)
+    env.reset(seed=0)
+    space = env.action_space
+    model = env.unwrapped.model
+    bounds = space.low.astype(float), space.high.astype(float)
+    per_env, batch = CBFFilter(model, *bounds), BatchCBFFilter(CBFFilter(model, *bounds))
+    barriers = env.unwrapped.safety.barriers
+    states = states_in_box(env, 300, rng)
+    actions = rng.uniform(space.low, space.high, size=(300, 2)).astype(np.float32)
+    got, report = batch.certify_batch(states, actions, [barriers] * 300)
+    for e in range(300):
+        expected, expected_report = per_env.certify(states[e], actions[e], SafetySpec(barriers, states[e]))
+        np.testing.assert_allclose(got[e], expected, rtol=0, atol=1e-6)
+        assert report["feasible"][e] == expected_report["feasible"]
+    assert "active-set" in set(report["solver"]) and "none" in set(report["solver"])
