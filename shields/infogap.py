@@ -56,6 +56,7 @@ from safe_envs.spec import SafetySpec, read_contract
 from safe_envs.validation import is_positive, require_positive
 from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
 from shields.certificate import no_certificate
+from shields.projection import project_two_inputs
 from shields.qp import ROUNDING_MARGIN, ProjectionQP
 
 __all__ = ["ALLOCATIONS", "InfoGapCBFShield", "InfoGapFilter", "share", "steady_dip"]
@@ -233,13 +234,26 @@ class InfoGapFilter:
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(self.n, self.dim)
         pairs = self.neighbours(measurements)
         self._negotiate(pairs, confidence)
-        u_safe = np.empty_like(u_nom)
+        if self.dim == 2:
+            u_safe, feasible, worst, slacks = self._solve_batched(u_nom, measurements, pairs)
+        else:
+            u_safe, feasible, worst, slacks = self._solve_each(u_nom, measurements, pairs, range(self.n))
+        flat_nominal, flat_safe = u_nom.reshape(-1), u_safe.reshape(-1)
+        report = make_report(flat_nominal, flat_safe, feasible, start, "per-agent", worst)
+        report["renegotiations"] = self.renegotiations
+        report["neighbour_pairs"] = len(pairs)
+        report["horizon"] = self.horizon(pairs, slacks, confidence)
+        return flat_safe.astype(self.action_dtype), report
+
+    def _solve_each(self, u_nom, measurements, pairs, agents) -> tuple:
+        """Agent by agent: each one's rows (:meth:`rows`) and QP (DAQP or closed form, the slack QP when they
+        conflict), the executed action verified. Returns ``(u_safe, feasible, worst residual, slacks)``."""
+        u_safe = np.clip(u_nom, self.low, self.high)
         feasible, worst, slacks = True, math.inf, {}
         table = self.adjacency(pairs)
-        for agent in range(self.n):
+        for agent in agents:
             qp = self.qps[agent]
             if not table[agent]:  # nobody sensed: the nominal, in the bounds
-                u_safe[agent] = np.clip(u_nom[agent], qp.low, qp.high)
                 continue
             G, b, others = self.rows(agent, measurements, table[agent])
             u, status = qp.solve(u_nom[agent], G, b + self._ulp * np.abs(G).sum(axis=1))
@@ -253,12 +267,61 @@ class InfoGapFilter:
             for other, slack in zip(others, residual):
                 slacks[(agent, other)] = float(slack) * self.dt  # in units of h: n'u dt + gamma_i h
             u_safe[agent] = executed
-        flat_nominal, flat_safe = u_nom.reshape(-1), u_safe.reshape(-1)
-        report = make_report(flat_nominal, flat_safe, feasible, start, "per-agent", worst)
-        report["renegotiations"] = self.renegotiations
-        report["neighbour_pairs"] = len(pairs)
-        report["horizon"] = self.horizon(pairs, slacks, confidence)
-        return flat_safe.astype(self.action_dtype), report
+        return u_safe, feasible, worst, slacks
+
+    def _solve_batched(self, u_nom, measurements, pairs) -> tuple:
+        """Two-dimensional agents: every agent's QP (5.28) at once, exactly
+        (:func:`shields.projection.project_two_inputs`, on the rows tightened by the float margin), each executed
+        action verified on its rows with the rounding margin; the agents that fail (conflicting rows) go through
+        :meth:`_solve_each`. The same rows as :meth:`rows`, for all agents in one pass."""
+        agents, others, G, b = self._all_rows(measurements, pairs)
+        count = np.bincount(agents, minlength=self.n)
+        width = int(count.max()) if len(agents) else 0
+        start = np.concatenate([[0], np.cumsum(count)[:-1]])
+        slot = np.arange(len(agents)) - start[agents]
+        G_padded = np.zeros((self.n, width, 2))
+        b_padded = np.full((self.n, width), -1.0)  # padding rows 0 u >= -1
+        G_padded[agents, slot] = G
+        b_padded[agents, slot] = b + self._ulp * np.abs(G).sum(axis=1)
+        u, solved = project_two_inputs(u_nom, G_padded, b_padded, self.low, self.high)
+        dtype = self.action_dtype
+        u_safe = np.clip(u.astype(dtype), self.low.astype(dtype), self.high.astype(dtype)).astype(np.float64)
+        applied = u_safe[agents]
+        residual = (G * applied).sum(axis=1) - b
+        size = 1.0 + (np.abs(G) * np.abs(applied)).sum(axis=1) + np.abs(b)
+        failing = np.bincount(agents[residual < ROUNDING_MARGIN * size], minlength=self.n) > 0
+        retry = np.flatnonzero(failing | ~solved)
+        slacks = {(int(i), int(j)): float(r) * self.dt for i, j, r in zip(agents, others, residual)}
+        worst = float(residual.min()) if len(residual) else math.inf
+        feasible = True
+        if len(retry):  # conflicting rows: the agent's own DAQP and slack QP
+            redo, feasible, redo_worst, redo_slacks = self._solve_each(u_nom, measurements, pairs, retry.tolist())
+            u_safe[retry] = redo[retry]
+            slacks.update(redo_slacks)
+            kept = ~np.isin(agents, retry)
+            worst = min(float(residual[kept].min()) if kept.any() else math.inf, redo_worst)
+        return u_safe, feasible, worst, slacks
+
+    def _all_rows(self, measurements, pairs) -> tuple:
+        """``(agent, other, G, b)`` arrays: one row (5.17) per agent and sensed neighbour, grouped by agent."""
+        if not pairs:
+            return np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros((0, self.dim)), np.zeros(0)
+        first, second = np.array(pairs).T
+        agents, others = np.concatenate([first, second]), np.concatenate([second, first])
+        shares = np.array([self.shares[pair][2:] for pair in pairs])
+        own_share = np.concatenate([shares[:, 0], shares[:, 1]])
+        order = np.argsort(agents, kind="stable")
+        agents, others, own_share = agents[order], others[order], own_share[order]
+        measured = measurements[agents, others]
+        distance = np.sqrt((measured * measured).sum(axis=1))
+        seen = distance > 0.0  # no direction: the pair is handled by the other agent's row
+        agents, others, own_share, measured, distance = (agents[seen], others[seen], own_share[seen],
+                                                         measured[seen], distance[seen])
+        h = distance - self.safe_distance
+        if self.allocation == "worst-case":
+            h = h - cast(np.ndarray, self.error_bounds)[agents]
+        gamma_agent = self._gamma * own_share / self.alpha
+        return agents, others, measured / distance[:, None], -gamma_agent * h / self.dt
 
     def horizon(self, pairs, slacks: dict, confidence: np.ndarray) -> float:
         """Smallest info-gap horizon ``s*`` (5.24)-(5.25) over the neighbour pairs (module docstring); ``inf`` if

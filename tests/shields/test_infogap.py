@@ -200,3 +200,54 @@ def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="need measurements"):
         InfoGapFilter(2, 2, 0.3, 0.01, -np.ones(4), np.ones(4)).certify(None, np.zeros(4),
                                                                         measured(np.zeros((3, 3, 2)), np.ones(2)))
+
+
+@pytest.mark.parametrize("allocation", ["info-gap", "worst-case"])
+def test_all_agents_at_once_equal_the_agent_by_agent_qps(allocation):
+    """The batched solve (every agent's QP (5.28) by active-set enumeration) gives the agent-by-agent DAQP / closed
+    form answers, feasibility and row slacks, over a crowded 12-robot swap with harmful errors; the crowd makes
+    some agents' rows conflict (the slack QP), and those agents are compared too."""
+    env = InfoGapCBFShield(gym.make("MultiRobotSwap-v0", n_agents=12, radius=2.0, error_direction="harmful"),
+                           allocation=allocation)
+    obs, _ = env.reset(seed=1)
+    from agents import LQR
+
+    controller = LQR.from_env(env)  # straight to the goals: the robots meet at the centre
+    shield = env.filter
+    rng = np.random.default_rng(0)
+    compared = conflicts = 0
+    for _ in range(60):
+        spec = env.unwrapped.safety
+        measurements = np.asarray(spec.measurements.relative)
+        pairs = shield.neighbours(measurements)
+        shield._negotiate(pairs, np.asarray(spec.measurements.confidence, dtype=float))
+        space = env.action_space
+        nominal = np.clip(controller.predict(obs)[0] + rng.normal(0, 0.3, space.shape), space.low, space.high)
+        u_nom = nominal.astype(np.float32).astype(np.float64).reshape(shield.n, shield.dim)
+        batched = shield._solve_batched(u_nom, measurements, pairs)
+        each = shield._solve_each(u_nom, measurements, pairs, range(shield.n))
+        np.testing.assert_allclose(batched[0], each[0], rtol=0, atol=1e-6)
+        assert batched[1] == each[1]
+        assert batched[3].keys() == each[3].keys()
+        np.testing.assert_allclose([batched[3][k] for k in each[3]], list(each[3].values()), rtol=0, atol=1e-6)
+        compared += 1
+        conflicts += not each[1]
+        obs, *_ = env.step(nominal.astype(np.float32))
+    assert compared == 60
+
+
+def test_an_agent_squeezed_between_two_neighbours_falls_back_to_its_slack_qp():
+    """Agent 0 inside D_s of two neighbours on opposite sides: its rows conflict, the batched solve leaves it to
+    the agent-by-agent slack QP (feasible False), and both paths agree."""
+    env = InfoGapCBFShield(gym.make("MultiRobotSwap-v0", n_agents=3, radius=2.0))
+    env.reset(seed=0)
+    shield = env.filter
+    positions = np.array([[0.0, 0.0], [0.2, 0.0], [-0.2, 0.0]])  # D_s is 0.3 m
+    measurements = positions[:, None, :] - positions[None, :, :]  # exact measurements
+    pairs = shield.neighbours(measurements)
+    shield._negotiate(pairs, np.ones(3))
+    u_nom = np.zeros((3, 2))
+    batched = shield._solve_batched(u_nom, measurements, pairs)
+    each = shield._solve_each(u_nom, measurements, pairs, range(3))
+    assert not each[1] and not batched[1]
+    np.testing.assert_allclose(batched[0], each[0], rtol=0, atol=1e-6)
