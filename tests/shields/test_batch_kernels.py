@@ -243,3 +243,64 @@ def test_two_input_projection_equals_daqp_and_the_per_env_filter():
         np.testing.assert_allclose(got[e], expected, rtol=0, atol=1e-6)
         assert report["feasible"][e] == expected_report["feasible"]
     assert "active-set" in set(report["solver"]) and "none" in set(report["solver"])
+
+
+@pytest.mark.parametrize("env_id", ["LinearExploration-v0", "LaneKeeping-v0"])
+def test_the_battery_across_a_native_batch_from_the_whole_certified_set(env_id):
+    """The stress battery's open-loop agents, one per sub-env, and a batched edge seeker (bisection on what the
+    batch passes unchanged), from starts drawn across the whole certified set, 120 steps: 0 violations and 0
+    infeasible steps under VectorCBFShield on the native env; the same open-loop agents bare violate."""
+    from safeshield.stress import AGENTS, open_loop
+
+    kwargs = {"terminate_on_violation": False} if env_id == "LaneKeeping-v0" else {}
+    single = gym.make(env_id, **kwargs)
+    single.reset(seed=0)
+    open_agents = [name for name in AGENTS if name not in ("edge", "search")]
+    per_agent = 6
+    count = per_agent * (len(open_agents) + 1)  # the last block: edge seekers
+    shielded = VectorCBFShield(gym.make_vec(env_id, num_envs=count, vectorization_mode="vector_entry_point",
+                                            **kwargs))
+    bare = gym.make_vec(env_id, num_envs=count, vectorization_mode="vector_entry_point", **kwargs)
+    certificate = shielded.certificate
+    assert certificate.certified
+    rng = np.random.default_rng(7)
+    n = single.unwrapped.model.state_dim
+    box = np.array(single.unwrapped.params.half_widths if env_id != "LaneKeeping-v0" else [0.45, 2.0, 1.0, 2.0])
+    starts = []
+    while len(starts) < count:  # uniform over the certified set, by rejection from a box around it
+        x = rng.uniform(-box, box, size=n)
+        if certificate.contains(x):
+            starts.append(x)
+    starts = np.array(starts)
+    policies = [open_loop(single, name, np.random.default_rng(k)) for name in open_agents
+                for k in range(per_agent)]
+    space = single.action_space
+    low, high = space.low.astype(float), space.high.astype(float)
+    counts = {}
+    for name, env in (("shielded", shielded), ("bare", bare)):
+        env.reset(seed=0)
+        env.unwrapped.states[:] = starts
+        violations = infeasible = 0
+        direction = np.sign(np.random.default_rng(3).uniform(-1, 1, size=(per_agent, 1)))
+        for step in range(120):
+            actions = np.array([policy(step, single) for policy in policies] + [np.zeros(1)] * per_agent)
+            if name == "shielded":  # the edge seekers: the furthest action along their direction still passed
+                core, stack = shielded._arrays
+                states, offsets = core.states.copy(), core.barrier_offsets
+                inside, outside = np.zeros((per_agent, 1)), np.ones((per_agent, 1))
+                for _ in range(30):
+                    middle = (inside + outside) / 2
+                    trial = actions.copy()
+                    trial[-per_agent:] = (low + high) / 2 + middle * direction * (high - low) / 2
+                    _, report = shielded.batch.certify_batch(states, trial.astype(np.float32),
+                                                             shielded._barrier_sets, arrays=(stack, offsets, offsets))
+                    passed = (report["solver"][-per_agent:] == "none")[:, None]
+                    inside, outside = np.where(passed, middle, inside), np.where(passed, outside, middle)
+                actions[-per_agent:] = (low + high) / 2 + inside * direction * (high - low) / 2
+            _, _, terminated, truncated, info = env.step(actions.astype(np.float32))
+            violations += int(np.sum(info["violation"]))
+            if name == "shielded":
+                infeasible += int(np.sum(~info["shield"]["feasible"]))
+        counts[name] = (violations, infeasible)
+    # count sub-envs x 120 steps each way
+    assert counts["shielded"] == (0, 0) and counts["bare"][0] > 0, counts
