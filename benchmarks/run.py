@@ -87,6 +87,19 @@ def stepper(env, actions):
     return step
 
 
+def batch_stepper(envs, actions):
+    """A callable doing one step of a vector env per call over a fixed sequence of batched actions (the vector env
+    resets its sub-envs itself)."""
+    state = {"k": 0}
+    envs.reset(seed=0)
+
+    def step():
+        envs.step(actions[state["k"] % len(actions)])
+        state["k"] += 1
+
+    return step
+
+
 def bench_certify(rows, repeats):
     """The certificate's cost at construction (its cache cleared before each call) against one HiGHS LP of the
     lane's size (4 variables, 8 rows)."""
@@ -501,22 +514,12 @@ def bench_vector(rows, repeats, inner, counts):
         rng = np.random.default_rng(0)
         actions = rng.uniform(-bound, bound, size=(97, count, 1)).astype(np.float32)
 
-        def vector_stepper(envs):
-            state = {"k": 0}
-            envs.reset(seed=0)
-
-            def step():
-                envs.step(actions[state["k"] % len(actions)])
-                state["k"] += 1
-
-            return step
-
         def make(mode, env_id=env_id, count=count, kwargs=kwargs):
             return gym.make_vec(env_id, num_envs=count, vectorization_mode=mode, **kwargs)
 
         for name, wrap in (("bare", lambda envs: envs), ("VectorCBFShield", VectorCBFShield)):
-            result = compare_timings(vector_stepper(wrap(make("vector_entry_point"))),
-                                     vector_stepper(wrap(make("sync"))), repeats, inner)
+            result = compare_timings(batch_stepper(wrap(make("vector_entry_point")), actions),
+                                     batch_stepper(wrap(make("sync")), actions), repeats, inner)
             per_env = tuple(value / count for value in result[:2]) + result[2:]
             rows.append(Row("13 vector", f"{env_id}, {count} envs, {name}", "native vector env",
                             "SyncVectorEnv of the single env", *per_env, repeats))
@@ -571,18 +574,7 @@ def bench_vector_shield_floor(rows, repeats, inner, count=1024):
                         "numpy K @ X.T", *result, repeats))
         bare = gym.make_vec(env_id, num_envs=count, vectorization_mode="vector_entry_point", **kwargs)
         moves = rng.uniform(-bound, bound, size=(97, count, 1)).astype(np.float32)
-
-        def stepping(envs):
-            state = {"k": 0}
-            envs.reset(seed=0)
-
-            def step():
-                envs.step(moves[state["k"] % len(moves)])
-                state["k"] += 1
-
-            return step
-
-        result = compare_timings(stepping(shielded), stepping(bare), repeats, inner)
+        result = compare_timings(batch_stepper(shielded, moves), batch_stepper(bare, moves), repeats, inner)
         rows.append(Row("13 vector", f"{env_id}, {count} envs, us/env-step {result[0] / count:.3f} shielded, "
                         f"{result[1] / count:.3f} bare", "VectorCBFShield step", "bare native step", *result, repeats))
         import torch
