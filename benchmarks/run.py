@@ -509,10 +509,11 @@ def bench_vector(rows, repeats, inner, counts):
     from shields import VectorCBFShield
 
     for env_id, bound, kwargs, count in [(e, b, k, n) for e, b, k in (
-            ("LinearExploration-v0", 5.0, {}), ("LaneKeeping-v0", 0.1, {"terminate_on_violation": False}))
-            for n in counts]:
+            ("LinearExploration-v0", 5.0, {}), ("LaneKeeping-v0", 0.1, {"terminate_on_violation": False}),
+            ("MultiRobotSwap-v0", 1.0, {})) for n in counts]:
         rng = np.random.default_rng(0)
-        actions = rng.uniform(-bound, bound, size=(97, count, 1)).astype(np.float32)
+        size = gym.make(env_id).action_space.shape[0]
+        actions = rng.uniform(-bound, bound, size=(97, count, size)).astype(np.float32)
 
         def make(mode, env_id=env_id, count=count, kwargs=kwargs):
             return gym.make_vec(env_id, num_envs=count, vectorization_mode=mode, **kwargs)

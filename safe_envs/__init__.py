@@ -55,6 +55,7 @@ ENVIRONMENTS = {
 VECTOR_ENTRY_POINTS = {
     "LinearExploration-v0": "safe_envs.vector:LinearExplorationVectorEnv",
     "LaneKeeping-v0": "safe_envs.vector:LaneKeepingVectorEnv",
+    "MultiRobotSwap-v0": "safe_envs.vector:MultiRobotSwapVectorEnv",
 }
 """Ids with a native vector env (``gym.make_vec(id, n, vectorization_mode="vector_entry_point")``, one numpy
 pass for every sub-env; :mod:`safe_envs.vector`)."""

@@ -1,7 +1,8 @@
 """Native vector envs: every sub-env stepped in one numpy pass (``gym.make_vec(..., "vector_entry_point")``).
 
-:class:`LinearExplorationVectorEnv` and :class:`LaneKeepingVectorEnv` (both on :class:`LinearVectorEnv`) are the
-``vector_entry_point`` of ``LinearExploration-v0`` and ``LaneKeeping-v0``:
+:class:`LinearExplorationVectorEnv`, :class:`LaneKeepingVectorEnv` and :class:`MultiRobotSwapVectorEnv` (all on
+:class:`LinearVectorEnv`) are the ``vector_entry_point`` of ``LinearExploration-v0``, ``LaneKeeping-v0`` and
+``MultiRobotSwap-v0``:
 
     >>> import gymnasium as gym, safe_envs
     >>> envs = gym.make_vec("LinearExploration-v0", num_envs=4, vectorization_mode="vector_entry_point")
@@ -24,13 +25,13 @@ that ends it resets it at once, with ``infos["final_obs"]`` and ``infos["final_i
 caller resets with ``reset(options={"reset_mask": mask})``. ``infos`` holds one array per key over the sub-envs,
 each with its ``"_key"`` mask, as gymnasium's vector envs give them.
 
-**For shields**: ``barrier_offsets`` (``(E, 2n)``) and ``barrier_normals`` (``(2n, n)``) are the barriers as
+**For shields**: ``barrier_offsets`` (``(E, 2n)``) and ``barrier_normals`` (``(2n, n)``) are the affine barriers as
 arrays, ``states`` the true states ``(E, n)``; the contract's ``model`` and ``barriers`` are the single env's.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from gymnasium.utils import seeding
@@ -40,10 +41,11 @@ from gymnasium.vector.utils import batch_space
 from safe_envs.base import row_dots
 from safe_envs.lane_keeping import LaneKeepingEnv
 from safe_envs.linear_exploration import LinearExplorationEnv
-from safe_envs.spec import SafetySpec
+from safe_envs.multi_robot_swap import MultiRobotSwapEnv
+from safe_envs.spec import AffineBarrier, RelativeMeasurements, SafetySpec
 from safe_envs.validation import ActionCheck
 
-__all__ = ["LaneKeepingVectorEnv", "LinearExplorationVectorEnv", "LinearVectorEnv"]
+__all__ = ["LaneKeepingVectorEnv", "LinearExplorationVectorEnv", "LinearVectorEnv", "MultiRobotSwapVectorEnv"]
 
 INFO_KEYS = ("h", "cost", "violation", "t", "diverged")
 
@@ -81,7 +83,7 @@ class LinearVectorEnv(VectorEnv):
         if max_episode_steps is not None and not (isinstance(max_episode_steps, int) and max_episode_steps >= 1):
             raise ValueError(f"{owner}: max_episode_steps must be an int >= 1 or None, got {max_episode_steps!r}")
         if render_mode is not None:
-            raise ValueError(f"{owner}: render_mode is not supported; render a single LinearExploration-v0")
+            raise ValueError(f"{owner}: render_mode is not supported; render a single env")
         self.single = self.single_class(**kwargs)  # the template: parameters, model, cost, barriers
         self.num_envs = num_envs
         self.max_episode_steps = max_episode_steps
@@ -96,8 +98,9 @@ class LinearVectorEnv(VectorEnv):
         model = self.single.model
         self.model, self.dt = model, self.single.dt
         self.barriers = self.single.barriers
-        self.barrier_normals = np.array([b.c for b in self.barriers])
-        self._offsets = np.array([b.d for b in self.barriers])
+        affine = all(isinstance(b, AffineBarrier) for b in self.barriers)
+        self.barrier_normals = np.array([b.c for b in self.barriers]) if affine else None
+        self._offsets = np.array([b.d for b in self.barriers]) if affine else None
         n = model.state_dim
         self.states = np.zeros((num_envs, n))
         self._steps = np.zeros(num_envs, dtype=np.int64)
@@ -107,7 +110,9 @@ class LinearVectorEnv(VectorEnv):
     # ------------------------------------------------------------------ the contract, as arrays
     @property
     def barrier_offsets(self) -> np.ndarray:
-        """``(E, 2n)``: every sub-env's barrier offsets ``d`` (static: the same for all)."""
+        """``(E, 2n)``: every sub-env's barrier offsets ``d`` (static: the same for all); affine barriers only."""
+        if self._offsets is None:
+            raise AttributeError(f"{type(self).__name__}: its barriers are not affine (no barrier offsets)")
         return np.broadcast_to(self._offsets, (self.num_envs, self._offsets.size))
 
     def get_attr(self, name: str) -> tuple:
@@ -115,7 +120,7 @@ class LinearVectorEnv(VectorEnv):
         :class:`~safe_envs.spec.SafetySpec`), or the single env's ``model``, ``barriers``, ``dt``, ``unwrapped``,
         and ``render_mode`` (``None``) (shared). So :class:`shields.VectorCBFShield` works on this env unchanged."""
         if name == "safety":
-            return tuple(SafetySpec(self.barriers, state=self.states[i].copy()) for i in range(self.num_envs))
+            return tuple(self._safety(i) for i in range(self.num_envs))
         if name in ("model", "barriers", "dt", "render_mode"):
             return (getattr(self, name),) * self.num_envs
         if name == "unwrapped":
@@ -123,9 +128,13 @@ class LinearVectorEnv(VectorEnv):
         raise AttributeError(f"{type(self).__name__}.get_attr: no sub-env attribute {name!r} (known: safety, model, "
                              "barriers, dt, unwrapped)")
 
+    def _safety(self, i: int) -> SafetySpec:
+        """Sub-env ``i``'s :class:`~safe_envs.spec.SafetySpec`, as the single env's ``safety``."""
+        return SafetySpec(self.barriers, state=self.states[i].copy())
+
     def _values(self, states: np.ndarray) -> np.ndarray:
         """``h`` ``(E, 2n)``, each ``c . x + d`` rounded as the single env's (:func:`safe_envs.base.row_dots`)."""
-        return row_dots(self.barrier_normals, states) + self._offsets
+        return row_dots(cast(np.ndarray, self.barrier_normals), states) + self._offsets
 
     # ------------------------------------------------------------------ reset
     def _reset_one(self, i: int, seed: int | None) -> None:
@@ -166,17 +175,8 @@ class LinearVectorEnv(VectorEnv):
             raise ValueError(f"{type(self).__name__}: sub-envs {np.flatnonzero(self._done).tolist()} ended; reset them "
                              "with reset(options={'reset_mask': mask}) (autoreset_mode is DISABLED)")
         stepping = ~resetting
-        x = self.states[stepping]
-        d = self._disturbances(self._steps[stepping])
-        parts = [x, u[stepping]] + ([] if d is None else [d])
-        z = np.concatenate(parts, axis=1)  # the reward of QuadraticStepCost: z' Wd z, as (z @ Wd) @ z
-        cost = np.matmul(np.matmul(z[:, None, :], self.single._cost.Wd), z[:, :, None])[:, 0, 0]
         rewards = np.zeros(self.num_envs)
-        rewards[stepping] = -cost
-        x_next = _stacked(self.model.Ad, x) + _stacked(self.model.Bd, u[stepping])
-        if d is not None:  # as LinearModel.step: Ad x + Bd u, then + Ed d
-            x_next = x_next + _stacked(self.model.Ed, d)
-        self.states[stepping] = x_next
+        rewards[stepping] = self._advance(stepping, u[stepping])
         self._steps[stepping] += 1
         h = self._values(self.states)
         violation = np.any(h < 0.0, axis=1)
@@ -215,7 +215,7 @@ class LinearVectorEnv(VectorEnv):
         h = self._values(self.states)
         violation = np.any(h < 0.0, axis=1)
         infos = {"h": h, "cost": np.where(violation, 1.0, 0.0), "violation": violation,
-                 "t": self._steps * self.dt, "diverged": diverged.copy(), **self._extra_infos()}
+                 "t": self._steps * self.dt, "diverged": diverged.copy(), **self._extra_infos(mask)}
         for key in INFO_KEYS + self.extra_keys:
             infos[f"_{key}"] = mask.copy()
         return infos
@@ -223,6 +223,20 @@ class LinearVectorEnv(VectorEnv):
     # ------------------------------------------------------------------ hooks
     def _start(self, rng: np.random.Generator) -> np.ndarray:
         raise NotImplementedError
+
+    def _advance(self, stepping: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Step the sub-envs ``stepping`` (a mask) with actions ``u``; return their rewards. The single env's
+        ``QuadraticStepCost`` (``z' Wd z`` as ``(z @ Wd) @ z``) and ``LinearModel.step`` (``Ad x + Bd u``, then
+        ``+ Ed d``), stacked."""
+        x = self.states[stepping]
+        d = self._disturbances(self._steps[stepping])
+        z = np.concatenate([x, u] + ([] if d is None else [d]), axis=1)
+        cost = np.matmul(np.matmul(z[:, None, :], self.single._cost.Wd), z[:, :, None])[:, 0, 0]
+        x_next = _stacked(self.model.Ad, x) + _stacked(self.model.Bd, u)
+        if d is not None:
+            x_next = x_next + _stacked(self.model.Ed, d)
+        self.states[stepping] = x_next
+        return -cost
 
     def _disturbances(self, steps: np.ndarray) -> np.ndarray | None:
         return None
@@ -233,7 +247,8 @@ class LinearVectorEnv(VectorEnv):
     def _diverged(self, states: np.ndarray) -> np.ndarray:
         return np.zeros(len(states), dtype=bool)
 
-    def _extra_infos(self) -> dict:
+    def _extra_infos(self, mask: np.ndarray) -> dict:
+        """Env-specific ``info`` arrays; what draws random numbers draws for the sub-envs of ``mask`` only."""
         return {}
 
     def render(self):
@@ -288,5 +303,76 @@ class LaneKeepingVectorEnv(LinearVectorEnv):
     def _disturbances(self, steps: np.ndarray) -> np.ndarray:
         return self._disturbance(steps)[:, None]
 
-    def _extra_infos(self) -> dict:
+    def _extra_infos(self, mask: np.ndarray) -> dict:
         return {"disturbance": self._disturbance(self._steps)}
+
+
+class MultiRobotSwapVectorEnv(LinearVectorEnv):
+    """``MultiRobotSwap-v0``'s ``vector_entry_point``: ``N`` robots per sub-env, the state ``(E, 2N)`` positions.
+
+    Every sub-env starts on the circle (no random start). The reward and each robot's share
+    (``info["agent_rewards"]``) are the single env's quadratic forms, stacked. ``h`` is every pair's distance
+    minus ``D_s``. Each sub-env's measurements (5.14) are drawn from its own generator, only when that sub-env's
+    ``info`` is made, as the single env draws them. ``get_attr("safety")`` carries them (what
+    :class:`~shields.InfoGapCBFShield`'s filter reads). The barriers are distances, so there are no
+    ``barrier_offsets``, and :class:`~shields.VectorCBFShield` reads the specs.
+    """
+
+    single_class = MultiRobotSwapEnv
+    extra_keys = ("positions", "relative_measurements", "confidence", "measurement_errors", "agent_rewards")
+
+    def __init__(self, num_envs: int, max_episode_steps: int | None = 400, **kwargs: Any):
+        super().__init__(num_envs, max_episode_steps, **kwargs)
+        single = self.single
+        self._agents = single.params.n_agents
+        self._measured = np.zeros((num_envs, self._agents, self._agents, 2))
+        self._agent_rewards = np.zeros((num_envs, self._agents))
+
+    def _start(self, rng: np.random.Generator) -> np.ndarray:
+        return self.single.start.reshape(-1).copy()
+
+    def _reset_one(self, i: int, seed: int | None) -> None:
+        super()._reset_one(i, seed)
+        self._agent_rewards[i] = 0.0
+
+    def _advance(self, stepping: np.ndarray, u: np.ndarray) -> np.ndarray:
+        single, n = self.single, self._agents
+        x = self.states[stepping]
+        z = np.concatenate([x - single.goal, u], axis=1)  # QuadraticStepCost(x - goal, u)
+        cost = np.matmul(np.matmul(z[:, None, :], single._cost.Wd), z[:, :, None])[:, 0, 0]
+        shares = np.concatenate([x.reshape(-1, n, 2) - single.goals, u.reshape(-1, n, 2)], axis=2).reshape(-1, 4)
+        self._agent_rewards[stepping] = -np.einsum("ni,ij,nj->n", shares, single._agent_cost.Wd,
+                                                   shares).reshape(-1, n)
+        self.states[stepping] = _stacked(self.model.Ad, x) + _stacked(self.model.Bd, u)
+        return -cost
+
+    def _values(self, states: np.ndarray) -> np.ndarray:
+        positions = states.reshape(len(states), self._agents, 2)
+        delta = positions[:, self.single._pair_i] - positions[:, self.single._pair_j]
+        return np.linalg.norm(delta, axis=2) - self.single.params.safe_distance
+
+    def _extra_infos(self, mask: np.ndarray) -> dict:
+        params, n = self.single.params, self._agents
+        positions = self.states.reshape(self.num_envs, n, 2)
+        chosen = np.flatnonzero(mask)
+        if len(chosen):
+            true = positions[chosen, :, None, :] - positions[chosen, None, :, :]
+            if params.error_direction == "harmful":
+                norm = np.linalg.norm(true, axis=3, keepdims=True)
+                direction = np.divide(true, norm, out=np.zeros_like(true), where=norm > 0)
+            else:  # each sub-env's own generator, as the single env's np_random
+                angle = np.stack([self._generators[i].uniform(0.0, 2 * np.pi, size=(n, n)) for i in chosen])
+                direction = np.stack([np.cos(angle), np.sin(angle)], axis=3)
+            measured = true + params.errors[None, :, None, None] * direction
+            index = np.arange(n)
+            measured[:, index, index] = 0.0
+            self._measured[chosen] = measured
+        count = self.num_envs
+        return {"positions": positions.copy(), "relative_measurements": self._measured.copy(),
+                "confidence": np.tile(self.single.confidence, (count, 1)),
+                "measurement_errors": np.tile(params.errors, (count, 1)),
+                "agent_rewards": self._agent_rewards.copy()}
+
+    def _safety(self, i: int) -> SafetySpec:
+        return SafetySpec(self.barriers, state=self.states[i].copy(),
+                          measurements=RelativeMeasurements(self._measured[i].copy(), self.single.confidence.copy()))

@@ -101,21 +101,23 @@ def test_the_batched_shield_works_on_the_native_vector_env(env_id, bound, kwargs
     assert violations["shielded"] == (0, 0)
 
 
-@pytest.mark.parametrize("env_id, bound", [("LinearExploration-v0", 5.0), ("LaneKeeping-v0", 0.1)])
-def test_the_sb3_adapter_is_dummy_vec_env_bit_for_bit(env_id, bound):
+@pytest.mark.parametrize("env_id, bound, kwargs", [("LinearExploration-v0", 5.0, {}), ("LaneKeeping-v0", 0.1, {}),
+                                                   ("MultiRobotSwap-v0", 1.0, {"max_episode_steps": 50})])
+def test_the_sb3_adapter_is_dummy_vec_env_bit_for_bit(env_id, bound, kwargs):
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from safe_envs.native_sb3 import make_native_vec_env
 
     count = 4
-    ours = make_native_vec_env(env_id, count, seed=3, monitor=False)
-    reference = DummyVecEnv([lambda: gym.make(env_id)] * count)
+    ours = make_native_vec_env(env_id, count, seed=3, monitor=False, **kwargs)
+    reference = DummyVecEnv([lambda: gym.make(env_id, **kwargs)] * count)
     reference.seed(3)
     np.testing.assert_array_equal(ours.reset(), reference.reset())
     rng = np.random.default_rng(0)
     ended = 0
+    size = ours.action_space.shape[0]
     for _ in range(300):
-        actions = rng.uniform(-bound, bound, size=(count, 1)).astype(np.float32)
+        actions = rng.uniform(-bound, bound, size=(count, size)).astype(np.float32)
         mine, theirs = ours.step(actions), reference.step(actions)
         for a, b in zip(mine[:3], theirs[:3]):
             np.testing.assert_array_equal(a, b)
@@ -173,3 +175,58 @@ def test_row_dots_rounds_as_the_barriers_own_value_and_alike_for_one_state_and_a
         for x, row in zip(states, batch):
             np.testing.assert_array_equal(row_dots(normals, x) + offsets, [b.value(x) for b in barriers])
             np.testing.assert_array_equal(row, row_dots(normals, x) + offsets)
+
+
+SWAP_KEYS = KEYS + ("positions", "relative_measurements", "confidence", "measurement_errors", "agent_rewards")
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+@pytest.mark.parametrize("direction", ["harmful", "random"])
+def test_the_swap_is_the_single_env_bit_for_bit(mode, direction):
+    """MultiRobotSwap-v0's native vector env against SyncVectorEnv: observations, rewards, ends and every info
+    array (measurements drawn from each sub-env's own generator in "random" mode), through episode ends."""
+    count = 3
+    kwargs = dict(error_direction=direction, max_episode_steps=40)
+    ours = native(count, "MultiRobotSwap-v0", autoreset_mode=mode, **kwargs)
+    reference = gym.make_vec("MultiRobotSwap-v0", num_envs=count, vectorization_mode="sync",
+                             vector_kwargs={"autoreset_mode": mode}, **kwargs)
+    first, second = ours.reset(seed=7), reference.reset(seed=7)
+    np.testing.assert_array_equal(first[0], second[0])
+    for key in SWAP_KEYS:
+        np.testing.assert_array_equal(first[1][key], second[1][key])
+    rng = np.random.default_rng(0)
+    ended = 0
+    for _ in range(100):
+        actions = rng.uniform(-1.0, 1.0, size=(count, 10)).astype(np.float32)
+        mine, theirs = ours.step(actions), reference.step(actions)
+        for a, b in zip(mine[:4], theirs[:4]):
+            np.testing.assert_array_equal(a, b)
+        for key in SWAP_KEYS:
+            np.testing.assert_array_equal(mine[4][key], theirs[4][key])
+        if "final_info" in theirs[4]:
+            for i in np.flatnonzero(theirs[4]["_final_info"]):
+                for key in SWAP_KEYS:
+                    np.testing.assert_array_equal(mine[4]["final_info"][key][i], theirs[4]["final_info"][key][i])
+        ended += int(np.sum(mine[2] | mine[3]))
+    assert ended >= 2 * count  # two episode ends per sub-env
+    specs = ours.get_attr("safety")
+    np.testing.assert_array_equal(specs[0].measurements.relative, mine[4]["relative_measurements"][0])
+
+
+def test_vector_shield_on_the_native_swap_keeps_every_robot_apart_and_the_bare_swap_does_not():
+    count, steps = 4, 120
+    shielded = VectorCBFShield(native(count, "MultiRobotSwap-v0"))
+    bare = native(count, "MultiRobotSwap-v0")
+    violations = {}
+    for name, env in (("shielded", shielded), ("bare", bare)):
+        env.reset(seed=0)
+        positions = env.unwrapped.states.reshape(count, 5, 2)
+        total = 0
+        for _ in range(steps):  # every robot straight at its goal across the centre
+            heading = np.clip(3.0 * (-env.unwrapped.single.start - positions), -1, 1)
+            _, _, _, _, info = env.step(heading.reshape(count, 10).astype(np.float32))
+            positions = env.unwrapped.states.reshape(count, 5, 2)
+            total += int(np.sum(info["violation"]))
+        violations[name] = total
+    # 4 sub-envs x 120 steps each way
+    assert violations["shielded"] == 0 and violations["bare"] > 0, violations
