@@ -327,7 +327,7 @@ class CBFRows:
         if reach is not None:
             moved = drift[i] - drift[j]
             bound = (keep - 1.0) * h + np.sqrt((moved * moved).sum(axis=1)) + reach
-            near = np.flatnonzero(bound > -1e-9 * (1.0 + np.abs(h)))
+            near = np.flatnonzero(~(bound <= -1e-9 * (1.0 + np.abs(h))))  # a NaN keeps its row
             self.distance_kept = near
             if len(near) < len(h):
                 i, j, keep, h, delta, norm = i[near], j[near], keep[near], h[near], delta[near], norm[near]

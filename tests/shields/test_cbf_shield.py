@@ -183,3 +183,14 @@ def test_leaving_out_far_pairs_does_not_change_the_shields_actions():
         interventions += info["shield"]["intervened"]
     # far apart on the circle most rows are left out; crowded at the centre, all 190 bind
     assert min(rows_used) < 100 and max(rows_used) == 190 and interventions > 0, (rows_used, interventions)
+
+
+def test_a_nan_position_keeps_every_row_and_is_never_passed_silently():
+    """Pair pruning must not drop the rows of a pair whose distance is NaN (a NaN bound is not 'far')."""
+    env = CBFShield(gym.make("MultiRobotSwap-v0"))
+    env.reset(seed=0)
+    rows = env.filter.rows
+    x = env.unwrapped.safety.state.copy()
+    x[0] = np.nan
+    G, b = rows.rows(x, env.unwrapped.safety.barriers)
+    assert len(rows.distance_kept) >= 4 and np.isnan(b).any()  # robot 1's four pairs are kept, NaN and all
