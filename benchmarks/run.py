@@ -247,7 +247,7 @@ def bench_qp(rows, repeats, inner):
         rows[-1].case += f" |u_cvxpy - u| = {np.abs(solve(u_nom, b) - answers[fastest]).max():.1e}"
 
 
-def bench_sb3(rows, repeats, quick):
+def bench_sb3(rows, repeats, quick, runs=None):
     import torch
     from stable_baselines3 import PPO, SAC
 
@@ -265,7 +265,7 @@ def bench_sb3(rows, repeats, quick):
                 model = cls("MlpPolicy", env, seed=0, device="cpu", verbose=0, **extra)
                 model.learn(steps)
 
-            runs = 2 if quick else 3
+            runs = runs or (2 if quick else 3)
             # timing the bare run as the subject gives bare time / shielded time = the throughput ratio
             bare_us, shielded_us, ratio, spread = compare_timings(lambda: train(False), lambda: train(True), runs, 1)
             rows.append(Row("3 SB3 throughput", f"{env_id} {algo} {steps} steps (ratio: steps/s with / without)",
@@ -605,6 +605,8 @@ def main(argv=None) -> list:
                         help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap,highway,"
                              "certify,ecosystem,nonlinear,vector (the default), and stress (the battery at 60 episodes "
                              "per agent, about 30 minutes)")
+    parser.add_argument("--sb3-runs", type=int, default=None,
+                        help="training runs per SB3 row (default 3, 2 with --quick): more narrow the IQR")
     args = parser.parse_args(argv)
     repeats, inner = (7, 200) if args.quick else (21, 500)
     only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched", "infogap",
@@ -616,7 +618,7 @@ def main(argv=None) -> list:
     if "qp" in only:
         bench_qp(rows, repeats, inner)
     if "sb3" in only:
-        bench_sb3(rows, repeats, args.quick)
+        bench_sb3(rows, repeats, args.quick, args.sb3_runs)
     if "robots" in only:
         bench_robot_scaling(rows, repeats, inner // 5, (5, 10, 20, 50) if args.quick else (5, 10, 20, 50, 200))
     if "learner" in only:
