@@ -182,37 +182,6 @@ class InfoGapFilter:
             current[(i, j)] = known
         self.shares = current  # pairs that left the graph drop their shares
 
-    def rows(self, agent: int, measurements: np.ndarray, neighbours) -> tuple:
-        """Agent ``agent``'s rows ``G u_i >= b`` (5.17) from its own measurements, and the neighbour of each row.
-
-        ``neighbours``: ``(other, alpha_agent)`` for each sensed neighbour (see :meth:`adjacency`).
-        """
-        G, b, others = [], [], []
-        for other, a_agent in neighbours:
-            measured = measurements[agent, other]
-            distance = float(np.linalg.norm(measured))
-            if distance == 0.0:
-                continue  # no direction: the pair is handled by the other agent's row
-            h = distance - self.safe_distance
-            if self.allocation == "worst-case":
-                h -= float(self.error_bounds[agent])
-            gamma_agent = self._gamma * a_agent / self.alpha
-            G.append(measured / distance)
-            b.append(-gamma_agent * h / self.dt)
-            others.append(other)
-        if not G:
-            return np.zeros((0, self.dim)), np.zeros(0), others
-        return np.array(G), np.array(b), others
-
-    def adjacency(self, pairs) -> list:
-        """Per agent, ``(other, own share alpha_i)`` of each sensed pair (after :meth:`_negotiate`)."""
-        table: list = [[] for _ in range(self.n)]
-        for i, j in pairs:
-            _, _, a_i, a_j = self.shares[(i, j)]
-            table[i].append((j, a_i))
-            table[j].append((i, a_j))
-        return table
-
     def observe(self, state, action: np.ndarray, next_spec: SafetySpec) -> None:
         """Nothing to learn: the shares follow the confidences of each step's measurements."""
 
@@ -245,17 +214,18 @@ class InfoGapFilter:
         report["horizon"] = self.horizon(pairs, slacks, confidence)
         return flat_safe.astype(self.action_dtype), report
 
-    def _solve_each(self, u_nom, measurements, pairs, agents) -> tuple:
+    def _solve_each(self, u_nom, measurements, pairs, agents, rows=None) -> tuple:
         """Agent by agent: each one's rows (:meth:`rows`) and QP (DAQP or closed form, the slack QP when they
         conflict), the executed action verified. Returns ``(u_safe, feasible, worst residual, slacks)``."""
+        owners, neighbours, normals, offsets = self.rows(measurements, pairs) if rows is None else rows
         u_safe = np.clip(u_nom, self.low, self.high)
         feasible, worst, slacks = True, math.inf, {}
-        table = self.adjacency(pairs)
         for agent in agents:
             qp = self.qps[agent]
-            if not table[agent]:  # nobody sensed: the nominal, in the bounds
+            mine = owners == agent
+            if not mine.any():  # nobody sensed: the nominal, in the bounds
                 continue
-            G, b, others = self.rows(agent, measurements, table[agent])
+            G, b, others = normals[mine], offsets[mine], neighbours[mine].tolist()
             u, status = qp.solve(u_nom[agent], G, b + self._ulp * np.abs(G).sum(axis=1))
             executed = execute(u, qp.low, qp.high, self.action_dtype).astype(np.float64)
             residual = G @ executed - b if len(b) else np.zeros(0)
@@ -274,7 +244,8 @@ class InfoGapFilter:
         (:func:`shields.projection.project_two_inputs`, on the rows tightened by the float margin), each executed
         action verified on its rows with the rounding margin; the agents that fail (conflicting rows) go through
         :meth:`_solve_each`. The same rows as :meth:`rows`, for all agents in one pass."""
-        agents, others, G, b = self._all_rows(measurements, pairs)
+        rows = self.rows(measurements, pairs)
+        agents, others, G, b = rows
         count = np.bincount(agents, minlength=self.n)
         width = int(count.max()) if len(agents) else 0
         start = np.concatenate([[0], np.cumsum(count)[:-1]])
@@ -295,26 +266,29 @@ class InfoGapFilter:
         worst = float(residual.min()) if len(residual) else math.inf
         feasible = True
         if len(retry):  # conflicting rows: the agent's own DAQP and slack QP
-            redo, feasible, redo_worst, redo_slacks = self._solve_each(u_nom, measurements, pairs, retry.tolist())
+            redo, feasible, redo_worst, redo_slacks = self._solve_each(u_nom, measurements, pairs, retry.tolist(),
+                                                                       rows)
             u_safe[retry] = redo[retry]
             slacks.update(redo_slacks)
             kept = ~np.isin(agents, retry)
             worst = min(float(residual[kept].min()) if kept.any() else math.inf, redo_worst)
         return u_safe, feasible, worst, slacks
 
-    def _all_rows(self, measurements, pairs) -> tuple:
-        """``(agent, other, G, b)`` arrays: one row (5.17) per agent and sensed neighbour, grouped by agent."""
+    def rows(self, measurements, pairs) -> tuple:
+        """``(agent, other, G, b)`` arrays: the rows ``G u_agent >= b`` (5.17), one per agent and sensed neighbour,
+        each from the agent's own measurement, grouped by agent and ordered by neighbour. A pair measured at
+        distance 0 has no direction and no row (the other agent's row handles it)."""
         if not pairs:
             return np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros((0, self.dim)), np.zeros(0)
         first, second = np.array(pairs).T
         agents, others = np.concatenate([first, second]), np.concatenate([second, first])
         shares = np.array([self.shares[pair][2:] for pair in pairs])
         own_share = np.concatenate([shares[:, 0], shares[:, 1]])
-        order = np.argsort(agents, kind="stable")
+        order = np.lexsort((others, agents))
         agents, others, own_share = agents[order], others[order], own_share[order]
         measured = measurements[agents, others]
         distance = np.sqrt((measured * measured).sum(axis=1))
-        seen = distance > 0.0  # no direction: the pair is handled by the other agent's row
+        seen = distance > 0.0
         agents, others, own_share, measured, distance = (agents[seen], others[seen], own_share[seen],
                                                          measured[seen], distance[seen])
         h = distance - self.safe_distance

@@ -202,7 +202,7 @@ class BatchCBFFilter:
         if len(pending) and stack.a.shape[1] == 2 and filter.qp.solver == "auto":
             pending = self._project_pending(u_nom, stack.a, b, pending, u_exec, solver)
 
-        def residuals(u_safe, per_env_residual):
+        def residuals(u_safe):
             return np.min(u_safe @ stack.a.T - b, axis=1)
         if len(pending) and barrier_sets is None:
             raise ValueError("certify_affine: some sub-envs need the per-env filter; pass barrier_sets")
@@ -240,18 +240,12 @@ class BatchCBFFilter:
         feasible = np.ones(count, dtype=bool)
         min_residual = result.min_residual
         solver = SOLVER_CODES[result.code] if result.code.any() else self._all_passed(count)
-        if (result.code == PENDING).any():
+        pending = np.flatnonzero(result.code == PENDING)
+        if len(pending):
             if barrier_sets is None:
                 raise ValueError("certify_affine: some sub-envs need the per-env filter; pass barrier_sets")
-            for e in np.flatnonzero(result.code == PENDING):  # DAQP, the slack QP, the backup action
-                sub_env = int(e) if self._index_map is None else int(self._index_map[e])
-                u, report = self.filter_for(sub_env).certify(states[e], u_nom[e],
-                                                             SafetySpec(barrier_sets[e], states[e]))
-                u_exec[e] = u
-                u_safe[e] = u.astype(np.float64)
-                feasible[e] = report["feasible"]
-                solver[e] = report["solver"]
-                min_residual[e] = report["min_residual"]
+            self._answer_pending(states, u_nom, barrier_sets, pending, u_exec, feasible, solver, min_residual)
+            u_safe[pending] = u_exec[pending].astype(np.float64)
         correction = np.abs(u_safe[:, 0] - u_nom[:, 0])
         batch: BatchShieldReport = {
             "u_nominal": u_nom, "u_safe": u_safe, "intervened": correction > 0.0, "correction": correction,
@@ -260,6 +254,17 @@ class BatchCBFFilter:
             "min_residual": min_residual,
         }
         return u_exec, batch
+
+    def _answer_pending(self, states, u_nom, barrier_sets, pending, u_exec, feasible, solver, min_residual) -> None:
+        """The per-env filter (DAQP, the slack QP, the backup action) for the sub-envs ``pending``, its answers
+        written into the batch's arrays: nothing passes unverified."""
+        for e in pending:
+            sub_env = int(e) if self._index_map is None else int(self._index_map[e])
+            u, report = self.filter_for(sub_env).certify(states[e], u_nom[e], SafetySpec(barrier_sets[e], states[e]))
+            u_exec[e] = u
+            feasible[e] = report["feasible"]
+            solver[e] = report["solver"]
+            min_residual[e] = report["min_residual"]
 
     def _all_passed(self, count: int) -> np.ndarray:
         """``report["solver"]`` when every sub-env passed: a copy of a cached array of ``"none"``."""
@@ -275,16 +280,10 @@ class BatchCBFFilter:
         solver = np.full(len(u_nom), "none", dtype=object) if solver is None else solver
         feasible = np.ones(len(u_nom), dtype=bool)
         min_residual = np.full(len(u_nom), np.inf)
-        for e in pending:  # the per-env filter, fallbacks included: nothing passes unverified
-            sub_env = int(e) if self._index_map is None else int(self._index_map[e])
-            u, report = self.filter_for(sub_env).certify(states[e], u_nom[e], SafetySpec(barrier_sets[e], states[e]))
-            u_exec[e] = u
-            feasible[e] = report["feasible"]
-            solver[e] = report["solver"]
-            min_residual[e] = report["min_residual"]
+        self._answer_pending(states, u_nom, barrier_sets, pending, u_exec, feasible, solver, min_residual)
         u_safe = u_exec.astype(np.float64)
         if residuals is not None:  # the stacked rows: every sub-env's residual in one pass
-            min_residual = residuals(u_safe, min_residual)
+            min_residual = residuals(u_safe)
         difference = u_safe - u_nom
         correction = np.abs(difference[:, 0]) if difference.shape[1] == 1 else np.linalg.norm(difference, axis=1)
         batch: BatchShieldReport = {
