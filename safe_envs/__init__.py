@@ -56,6 +56,7 @@ VECTOR_ENTRY_POINTS = {
     "LinearExploration-v0": "safe_envs.vector:LinearExplorationVectorEnv",
     "LaneKeeping-v0": "safe_envs.vector:LaneKeepingVectorEnv",
     "MultiRobotSwap-v0": "safe_envs.vector:MultiRobotSwapVectorEnv",
+    "UrbanCrossing-v0": "safe_envs.vector:UrbanCrossingVectorEnv",
 }
 """Ids with a native vector env (``gym.make_vec(id, n, vectorization_mode="vector_entry_point")``, one numpy
 pass for every sub-env; :mod:`safe_envs.vector`)."""

@@ -52,15 +52,51 @@ from safe_envs.base import QuadraticStepCost, SafeEnv, positive
 from safe_envs.canvas import BLUE, DARK, GREY, ORANGE, RED, WHITE, Canvas
 from safe_envs.spec import AffineBarrier, BarrierMotion, ExternalAgent, LinearModel, QuadraticCost, SafetySpec
 
-__all__ = ["UrbanCrossingParams", "UrbanCrossingEnv", "agent_441_velocity"]
+__all__ = ["UrbanCrossingParams", "UrbanCrossingEnv", "agent_441_velocity", "initial_scene", "lead_after",
+           "lead_velocity", "scene_observations", "vehicle_2_in_lane", "vehicle_2_visible"]
 
 HEADWAY_GRADIENT = np.array([-1.0, -0.5])
 """``d l / d [y_e, v_e]`` of the headway barrier (4.39)."""
 
 
-def agent_441_velocity(t: float, y: float) -> float:
-    """The hard-to-model agent of §4.6.3, (4.41): ``y' = 0.4 t + 1.2 - 0.7 sin(2 pi y) + 0.1 y`` (m/s)."""
+RK4_SUBSTEPS = 10
+"""RK4 sub-steps per step of the (4.41) agent (scenario 3)."""
+
+
+def agent_441_velocity(t, y):
+    """The hard-to-model agent of §4.6.3, (4.41): ``y' = 0.4 t + 1.2 - 0.7 sin(2 pi y) + 0.1 y`` (m/s).
+
+    ``t`` (s) and ``y`` (m) are numbers or arrays (elementwise, rounded alike: the native vector env's sub-envs
+    are the single env bit for bit)."""
     return 0.4 * t + 1.2 - 0.7 * np.sin(2 * np.pi * y) + 0.1 * y
+
+
+def lead_velocity(params: UrbanCrossingParams, t, y):
+    """The lead agent's speed (m/s) at time ``t`` (s) and position ``y`` (m): ``w3 y`` (scenario 1), ``v3`` (2),
+    (4.41) (3). Numbers or arrays."""
+    if params.scenario == 1:
+        return params.w3 * y
+    if params.scenario == 2:
+        return params.v3 if np.ndim(y) == 0 else np.full(np.shape(y), params.v3)
+    return agent_441_velocity(t, y)
+
+
+def lead_after(params: UrbanCrossingParams, t, y, duration: float):
+    """The lead agent's position (m) ``duration`` s after ``(t, y)``: exact in scenarios 1-2, :data:`RK4_SUBSTEPS`
+    RK4 sub-steps of (4.41) in 3. Numbers or arrays (elementwise, rounded alike)."""
+    if params.scenario == 1:
+        return y * np.exp(params.w3 * duration)
+    if params.scenario == 2:
+        return y + params.v3 * duration
+    h = duration / RK4_SUBSTEPS
+    for _ in range(RK4_SUBSTEPS):
+        k1 = agent_441_velocity(t, y)
+        k2 = agent_441_velocity(t + h / 2, y + h * k1 / 2)
+        k3 = agent_441_velocity(t + h / 2, y + h * k2 / 2)
+        k4 = agent_441_velocity(t + h, y + h * k3)
+        y = y + h * (k1 + 2 * k2 + 2 * k3 + k4) / 6
+        t = t + h
+    return y
 
 
 @dataclass(frozen=True)
@@ -129,12 +165,42 @@ class UrbanCrossingParams:
             )
 
 
+def vehicle_2_in_lane(params: UrbanCrossingParams, x2):
+    """Whether vehicle 2 at ``x2`` (m) is in the ego's lane, ``|x2| < x_min`` (never in scenario 3). Arrays too."""
+    return (params.scenario != 3) & (np.abs(x2) < params.lane_width)
+
+
+def vehicle_2_visible(params: UrbanCrossingParams, x2):
+    """Whether vehicle 2 at ``x2`` (m) is within ``sensing_range`` of the ego (never in scenario 3). Arrays too."""
+    return (params.scenario != 3) & (np.abs(x2) <= params.sensing_range)
+
+
+def initial_scene(params: UrbanCrossingParams, rng: np.random.Generator) -> tuple:
+    """``(x_ego, y1, x2, y3)`` at reset: the ego's ``[y_e, v_e]`` with uniform ``init_noise``, drawn from ``rng``."""
+    noise = rng.uniform(-params.init_noise, params.init_noise, size=2)
+    x = np.array([params.y_e0, params.v_e0]) + noise
+    return x, x[0] + params.y1_offset, params.x2_0, params.y_agent_0 if params.scenario == 3 else params.y3_0
+
+
+def scene_observations(params: UrbanCrossingParams, t, x, y1, x2, y3) -> np.ndarray:
+    """The observations ``(E, 17)`` (float32) of ``E`` scenes: the ego states ``x`` ``(E, 2)``, the agents'
+    ``y1``, ``x2``, ``y3`` ``(E,)`` (m) at the times ``t`` ``(E,)`` (s); the layout of the module docstring."""
+    count = len(x)
+    obs = np.zeros((count, 17))
+    obs[:, :2] = x
+    obs[:, 2], obs[:, 3], obs[:, 5], obs[:, 6] = params.lane_width, y1, params.v1, 1.0
+    vehicle_2 = np.stack([x2, np.full(count, params.y_cross), np.full(count, params.v2), np.zeros(count),
+                          np.ones(count)], axis=1)
+    obs[:, 7:12] = np.where(vehicle_2_visible(params, x2)[:, None], vehicle_2, 0.0)
+    obs[:, 13], obs[:, 15], obs[:, 16] = y3, lead_velocity(params, t, y3), 1.0
+    return obs.astype(np.float32)
+
+
 class UrbanCrossingEnv(SafeEnv):
     """The ego vehicle, a crossing vehicle and a lead agent (see module docstring)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     frame_size = (240, 400)
-    _rk4_substeps = 10
 
     def __init__(
         self,
@@ -159,29 +225,11 @@ class UrbanCrossingEnv(SafeEnv):
 
     # ------------------------------------------------------------------ the other agents
     def _lead_velocity(self, t: float, y: float) -> float:
-        p = self.params
-        if p.scenario == 1:
-            return p.w3 * y
-        if p.scenario == 2:
-            return p.v3
-        return agent_441_velocity(t, y)
+        return float(lead_velocity(self.params, t, y))
 
     def _lead_after(self, t: float, y: float, duration: float) -> float:
-        """Position of the lead agent ``duration`` s after ``(t, y)`` (exact for 1-2, RK4 for 3)."""
-        p = self.params
-        if p.scenario == 1:
-            return y * np.exp(p.w3 * duration)
-        if p.scenario == 2:
-            return y + p.v3 * duration
-        h = duration / self._rk4_substeps
-        for _ in range(self._rk4_substeps):
-            k1 = agent_441_velocity(t, y)
-            k2 = agent_441_velocity(t + h / 2, y + h * k1 / 2)
-            k3 = agent_441_velocity(t + h / 2, y + h * k2 / 2)
-            k4 = agent_441_velocity(t + h, y + h * k3)
-            y += h * (k1 + 2 * k2 + 2 * k3 + k4) / 6
-            t += h
-        return float(y)
+        """Position of the lead agent ``duration`` s after ``(t, y)`` (:func:`lead_after`)."""
+        return float(lead_after(self.params, t, y, duration))
 
     @property
     def barrier_motion(self) -> tuple:
@@ -202,10 +250,10 @@ class UrbanCrossingEnv(SafeEnv):
         return self._barrier_motion
 
     def _vehicle_2_in_lane(self, x2: float) -> bool:
-        return self.has_vehicle_2 and abs(x2) < self.x_min
+        return bool(vehicle_2_in_lane(self.params, x2))
 
     def _vehicle_2_visible(self) -> bool:
-        return self.has_vehicle_2 and abs(self._x2) <= self.params.sensing_range
+        return bool(vehicle_2_visible(self.params, self._x2))
 
     def _vehicle_2_guarded(self, x2: float) -> bool:
         """Remark 4.12, conservative: from first sight until vehicle 2 has left the ego's lane."""
@@ -214,12 +262,7 @@ class UrbanCrossingEnv(SafeEnv):
 
     # ------------------------------------------------------------------ hooks
     def _reset_state(self) -> None:
-        p = self.params
-        noise = self.np_random.uniform(-p.init_noise, p.init_noise, size=2)
-        self._x = np.array([p.y_e0, p.v_e0]) + noise
-        self._y1 = self._x[0] + p.y1_offset
-        self._x2 = p.x2_0
-        self._y3 = p.y_agent_0 if p.scenario == 3 else p.y3_0
+        self._x, self._y1, self._x2, self._y3 = initial_scene(self.params, self.np_random)
 
     def _advance(self, u: np.ndarray) -> float:
         p = self.params
@@ -231,14 +274,8 @@ class UrbanCrossingEnv(SafeEnv):
         return reward
 
     def _observation(self) -> np.ndarray:
-        p = self.params
-        obs = np.zeros(17)
-        obs[:2] = self._x
-        obs[2:7] = [p.lane_width, self._y1, 0.0, p.v1, 1.0]
-        if self._vehicle_2_visible():
-            obs[7:12] = [self._x2, p.y_cross, p.v2, 0.0, 1.0]
-        obs[12:17] = [0.0, self._y3, 0.0, self._lead_velocity(self._t, self._y3), 1.0]
-        return obs.astype(np.float32)
+        return scene_observations(self.params, np.array([self._t]), self._x[None], np.array([self._y1]),
+                                  np.array([self._x2]), np.array([self._y3]))[0]
 
     def _headway(self, y_other: float) -> float:
         return float(y_other + HEADWAY_GRADIENT @ self._x)

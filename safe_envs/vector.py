@@ -43,9 +43,19 @@ from safe_envs.lane_keeping import LaneKeepingEnv
 from safe_envs.linear_exploration import LinearExplorationEnv
 from safe_envs.multi_robot_swap import MultiRobotSwapEnv
 from safe_envs.spec import AffineBarrier, RelativeMeasurements, SafetySpec
+from safe_envs.urban_crossing import (
+    HEADWAY_GRADIENT,
+    UrbanCrossingEnv,
+    initial_scene,
+    lead_after,
+    scene_observations,
+    vehicle_2_in_lane,
+    vehicle_2_visible,
+)
 from safe_envs.validation import ActionCheck
 
-__all__ = ["LaneKeepingVectorEnv", "LinearExplorationVectorEnv", "LinearVectorEnv", "MultiRobotSwapVectorEnv"]
+__all__ = ["LaneKeepingVectorEnv", "LinearExplorationVectorEnv", "LinearVectorEnv", "MultiRobotSwapVectorEnv",
+           "UrbanCrossingVectorEnv"]
 
 INFO_KEYS = ("h", "cost", "violation", "t", "diverged")
 
@@ -73,6 +83,8 @@ class LinearVectorEnv(VectorEnv):
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
     single_class: Any = None
     extra_keys: tuple = ()
+    shared_attributes: tuple = ("model", "barriers", "dt", "render_mode")
+    """What ``get_attr`` reads from the single env, the same for every sub-env (parameters, not state)."""
 
     def __init__(self, num_envs: int, max_episode_steps: int | None = 200,
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP, render_mode: str | None = None,
@@ -97,10 +109,11 @@ class LinearVectorEnv(VectorEnv):
         self.action_check = ActionCheck(owner, self.single_action_space)  # type: ignore[arg-type]
         model = self.single.model
         self.model, self.dt = model, self.single.dt
-        self.barriers = self.single.barriers
-        affine = all(isinstance(b, AffineBarrier) for b in self.barriers)
-        self.barrier_normals = np.array([b.c for b in self.barriers]) if affine else None
-        self._offsets = np.array([b.d for b in self.barriers]) if affine else None
+        self._barriers: tuple | None = getattr(self.single, "barriers", None)  # None: they move (no static set)
+        static = self._barriers or ()
+        affine = self._barriers is not None and all(isinstance(b, AffineBarrier) for b in static)
+        self.barrier_normals = np.array([b.c for b in static]) if affine else None
+        self._offsets = np.array([b.d for b in static]) if affine else None
         n = model.state_dim
         self.states = np.zeros((num_envs, n))
         self._steps = np.zeros(num_envs, dtype=np.int64)
@@ -108,6 +121,14 @@ class LinearVectorEnv(VectorEnv):
         self._generators: list = [None] * num_envs
 
     # ------------------------------------------------------------------ the contract, as arrays
+    @property
+    def barriers(self) -> tuple:
+        """The single env's static barriers; ``AttributeError`` where they move (read ``get_attr("safety")``)."""
+        if self._barriers is None:
+            raise AttributeError(f"{type(self).__name__}: its barriers move with the other agents (no static "
+                                 "barriers); each sub-env's are in get_attr('safety')")
+        return self._barriers
+
     @property
     def barrier_offsets(self) -> np.ndarray:
         """``(E, 2n)``: every sub-env's barrier offsets ``d`` (static: the same for all); affine barriers only."""
@@ -117,16 +138,17 @@ class LinearVectorEnv(VectorEnv):
 
     def get_attr(self, name: str) -> tuple:
         """Per sub-env, as gymnasium's vector envs give it: ``safety`` (each sub-env's
-        :class:`~safe_envs.spec.SafetySpec`), or the single env's ``model``, ``barriers``, ``dt``, ``unwrapped``,
-        and ``render_mode`` (``None``) (shared). So :class:`shields.VectorCBFShield` works on this env unchanged."""
+        :class:`~safe_envs.spec.SafetySpec`), or the single env's ``unwrapped`` and :attr:`shared_attributes`
+        (``model``, ``barriers``, ``dt``, ``render_mode`` and the env's own parameters). So
+        :class:`shields.VectorCBFShield` works on this env unchanged."""
         if name == "safety":
             return tuple(self._safety(i) for i in range(self.num_envs))
-        if name in ("model", "barriers", "dt", "render_mode"):
-            return (getattr(self, name),) * self.num_envs
+        if name in self.shared_attributes:
+            return (getattr(self.single, name),) * self.num_envs
         if name == "unwrapped":
             return (self.single,) * self.num_envs
-        raise AttributeError(f"{type(self).__name__}.get_attr: no sub-env attribute {name!r} (known: safety, model, "
-                             "barriers, dt, unwrapped)")
+        known = ", ".join(("safety", "unwrapped") + self.shared_attributes)
+        raise AttributeError(f"{type(self).__name__}.get_attr: no sub-env attribute {name!r} (known: {known})")
 
     def _safety(self, i: int) -> SafetySpec:
         """Sub-env ``i``'s :class:`~safe_envs.spec.SafetySpec`, as the single env's ``safety``."""
@@ -140,7 +162,7 @@ class LinearVectorEnv(VectorEnv):
     def _reset_one(self, i: int, seed: int | None) -> None:
         if seed is not None or self._generators[i] is None:
             self._generators[i], _ = seeding.np_random(seed)
-        self.states[i] = self._start(self._generators[i])
+        self.states[i] = self._start(i, self._generators[i])
         self._steps[i] = 0
         self._done[i] = False
 
@@ -221,7 +243,9 @@ class LinearVectorEnv(VectorEnv):
         return infos
 
     # ------------------------------------------------------------------ hooks
-    def _start(self, rng: np.random.Generator) -> np.ndarray:
+    def _start(self, i: int, rng: np.random.Generator) -> np.ndarray:
+        """Sub-env ``i``'s start state, drawn from its generator ``rng`` as the single env draws it (an env with
+        more than the state, such as the urban crossing's other agents, sets theirs at ``i`` too)."""
         raise NotImplementedError
 
     def _advance(self, stepping: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -270,7 +294,7 @@ class LinearExplorationVectorEnv(LinearVectorEnv):
         self._half = params.init_fraction * np.array(params.half_widths)
         self._bound = params.divergence_bound
 
-    def _start(self, rng: np.random.Generator) -> np.ndarray:
+    def _start(self, i: int, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(-self._half, self._half)
 
     def _observations(self) -> np.ndarray:
@@ -293,7 +317,7 @@ class LaneKeepingVectorEnv(LinearVectorEnv):
         params = self.single.params
         self._spread = np.array([params.init_y, *params.init_rates])
 
-    def _start(self, rng: np.random.Generator) -> np.ndarray:
+    def _start(self, i: int, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(-self._spread, self._spread)
 
     def _disturbance(self, steps: np.ndarray) -> np.ndarray:
@@ -328,7 +352,7 @@ class MultiRobotSwapVectorEnv(LinearVectorEnv):
         self._measured = np.zeros((num_envs, self._agents, self._agents, 2))
         self._agent_rewards = np.zeros((num_envs, self._agents))
 
-    def _start(self, rng: np.random.Generator) -> np.ndarray:
+    def _start(self, i: int, rng: np.random.Generator) -> np.ndarray:
         return self.single.start.reshape(-1).copy()
 
     def _reset_one(self, i: int, seed: int | None) -> None:
@@ -376,3 +400,62 @@ class MultiRobotSwapVectorEnv(LinearVectorEnv):
     def _safety(self, i: int) -> SafetySpec:
         return SafetySpec(self.barriers, state=self.states[i].copy(),
                           measurements=RelativeMeasurements(self._measured[i].copy(), self.single.confidence.copy()))
+
+
+class UrbanCrossingVectorEnv(LinearVectorEnv):
+    """``UrbanCrossing-v0``'s ``vector_entry_point``: every sub-env's ego, vehicles 1 and 2 and the lead agent in
+    one numpy pass (the lead agent's (4.41) RK4 of scenario 3 too), ``info["h"] = [l_2, l_3]`` and the single
+    env's ``vehicle_2_visible``, ``vehicle_2_in_lane`` and ``agent_states``.
+
+    The barriers move with the other agents, so there are no static ``barriers`` and no ``barrier_offsets``.
+    ``get_attr("safety")`` gives each sub-env's spec as the single env builds it (the oracle's barriers with
+    ``d_next`` and the sensed ``agents``): it loads the sub-env's scene into the template env ``single`` and reads
+    its ``safety``, so after that call the template holds the last sub-env's scene.
+    """
+
+    single_class = UrbanCrossingEnv
+    extra_keys = ("vehicle_2_visible", "vehicle_2_in_lane", "agent_states")
+    shared_attributes = LinearVectorEnv.shared_attributes + ("barrier_motion", "x_min", "cost", "params")
+
+    def __init__(self, num_envs: int, max_episode_steps: int | None = 400, **kwargs: Any):
+        super().__init__(num_envs, max_episode_steps, **kwargs)
+        self.params = self.single.params
+        self._y1, self._x2, self._y3 = np.zeros(num_envs), np.zeros(num_envs), np.zeros(num_envs)
+
+    def _start(self, i: int, rng: np.random.Generator) -> np.ndarray:
+        x, self._y1[i], self._x2[i], self._y3[i] = initial_scene(self.params, rng)
+        return x
+
+    def _advance(self, stepping: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The single env's order: the reward on the ego's state, then the agents, then the ego."""
+        p, dt = self.params, self.dt
+        t = self._steps[stepping] * dt
+        self._y3[stepping] = lead_after(p, t, self._y3[stepping], dt)
+        self._x2[stepping] += p.v2 * dt
+        self._y1[stepping] += p.v1 * dt
+        return super()._advance(stepping, u)
+
+    def _values(self, states: np.ndarray) -> np.ndarray:
+        """``[l_2, l_3]`` per sub-env (4.39), ``l_2 = +inf`` while vehicle 2 is not in the ego's lane before it."""
+        ego = row_dots(HEADWAY_GRADIENT[None], states)[:, 0]
+        applies = vehicle_2_in_lane(self.params, self._x2) & (states[:, 0] <= self.params.y_cross)
+        l2 = np.where(applies, self.params.y_cross + ego, np.inf)
+        return np.stack([l2, self._y3 + ego], axis=1)
+
+    def _observations(self) -> np.ndarray:
+        return scene_observations(self.params, self._steps * self.dt, self.states, self._y1, self._x2, self._y3)
+
+    def _extra_infos(self, mask: np.ndarray) -> dict:
+        count, p = self.num_envs, self.params
+        agents = np.stack([np.stack([np.full(count, p.lane_width), self._y1], axis=1),
+                           np.stack([self._x2, np.full(count, p.y_cross)], axis=1),
+                           np.stack([np.zeros(count), self._y3], axis=1)], axis=1)
+        return {"vehicle_2_visible": vehicle_2_visible(p, self._x2),
+                "vehicle_2_in_lane": vehicle_2_in_lane(p, self._x2), "agent_states": agents}
+
+    def _safety(self, i: int) -> SafetySpec:
+        single = self.single
+        single._x, single._y1, single._x2, single._y3 = (self.states[i].copy(), float(self._y1[i]),
+                                                        float(self._x2[i]), float(self._y3[i]))
+        single._t, single._steps, single._has_reset = float(self._steps[i] * self.dt), int(self._steps[i]), True
+        return single.safety

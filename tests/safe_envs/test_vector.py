@@ -102,7 +102,8 @@ def test_the_batched_shield_works_on_the_native_vector_env(env_id, bound, kwargs
 
 
 @pytest.mark.parametrize("env_id, bound, kwargs", [("LinearExploration-v0", 5.0, {}), ("LaneKeeping-v0", 0.1, {}),
-                                                   ("MultiRobotSwap-v0", 1.0, {"max_episode_steps": 50})])
+                                                   ("MultiRobotSwap-v0", 1.0, {"max_episode_steps": 50}),
+                                                   ("UrbanCrossing-v0", 4.0, {"scenario": 3, "max_episode_steps": 80})])
 def test_the_sb3_adapter_is_dummy_vec_env_bit_for_bit(env_id, bound, kwargs):
     from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -230,3 +231,98 @@ def test_vector_shield_on_the_native_swap_keeps_every_robot_apart_and_the_bare_s
         violations[name] = total
     # 4 sub-envs x 120 steps each way
     assert violations["shielded"] == 0 and violations["bare"] > 0, violations
+
+
+URBAN_KEYS = KEYS + ("vehicle_2_visible", "vehicle_2_in_lane", "agent_states")
+
+
+def assert_same_spec(mine, theirs):
+    """Two SafetySpecs field by field, arrays bit for bit (the barriers, their offsets ahead, the sensed agents)."""
+    np.testing.assert_array_equal(mine.state, theirs.state)
+    assert mine.time == theirs.time and mine.measurements is None and theirs.measurements is None
+    for a, b in zip(mine.barriers + mine.agents, theirs.barriers + theirs.agents, strict=True):
+        assert type(a) is type(b)
+        fields_a, fields_b = vars(a), vars(b)
+        assert fields_a.keys() == fields_b.keys()
+        for key in fields_a:
+            np.testing.assert_array_equal(fields_a[key], fields_b[key], err_msg=key)
+    assert len(mine.barriers) == len(theirs.barriers)
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+@pytest.mark.parametrize("scenario", [1, 2, 3])
+def test_the_urban_crossing_is_the_single_env_bit_for_bit(mode, scenario):
+    """UrbanCrossing-v0's native vector env against SyncVectorEnv in each scenario (3: the (4.41) agent's RK4 over
+    arrays): observations, rewards, crashes, every info array, and each sub-env's safety spec (the oracle's moving
+    barriers with d_next, vehicle 2's from first sight, the sensed agents), through crashes and resets."""
+    count = 4
+    kwargs = dict(scenario=scenario, max_episode_steps=60)
+    ours = native(count, "UrbanCrossing-v0", autoreset_mode=mode, **kwargs)
+    reference = gym.make_vec("UrbanCrossing-v0", num_envs=count, vectorization_mode="sync",
+                             vector_kwargs={"autoreset_mode": mode}, **kwargs)
+    first, second = ours.reset(seed=5), reference.reset(seed=5)
+    np.testing.assert_array_equal(first[0], second[0])
+    for key in URBAN_KEYS:
+        np.testing.assert_array_equal(first[1][key], second[1][key])
+        assert first[1][key].dtype == second[1][key].dtype, key
+    rng = np.random.default_rng(0)
+    ended = crashed = guarded = 0
+    for _ in range(160):
+        throttle = rng.uniform(-1.0, 4.0, size=(count, 1))  # mostly forward: the ego crashes, then resets
+        mine, theirs = ours.step(throttle.astype(np.float32)), reference.step(throttle.astype(np.float32))
+        for a, b in zip(mine[:4], theirs[:4]):
+            np.testing.assert_array_equal(a, b)
+        for key in URBAN_KEYS:
+            np.testing.assert_array_equal(mine[4][key], theirs[4][key])
+            np.testing.assert_array_equal(mine[4][f"_{key}"], theirs[4][f"_{key}"])
+        if "final_info" in theirs[4]:
+            for i in np.flatnonzero(theirs[4]["_final_info"]):
+                np.testing.assert_array_equal(mine[4]["final_obs"][i], theirs[4]["final_obs"][i])
+                for key in URBAN_KEYS:
+                    np.testing.assert_array_equal(mine[4]["final_info"][key][i], theirs[4]["final_info"][key][i])
+        for spec_a, spec_b in zip(ours.get_attr("safety"), reference.get_attr("safety"), strict=True):
+            assert_same_spec(spec_a, spec_b)
+            guarded += len(spec_a.barriers) == 2
+        ended += int(np.sum(mine[2] | mine[3]))
+        crashed += int(np.sum(mine[2]))
+    assert ended >= 2 * count and crashed > 0  # through crashes (terminations) and time limits
+    assert (guarded > 0) == (scenario != 3)  # vehicle 2's headway was listed in the scenarios that have it
+
+
+def test_the_urban_crossing_has_no_static_barriers():
+    envs = native(2, "UrbanCrossing-v0")
+    with pytest.raises(AttributeError, match="move"):
+        _ = envs.unwrapped.barriers
+    with pytest.raises(AttributeError, match="no barrier offsets"):
+        _ = envs.unwrapped.barrier_offsets
+    with pytest.raises(AttributeError):
+        envs.get_attr("barriers")
+    assert envs.get_attr("x_min") == (3.5, 3.5)
+    with pytest.raises(AttributeError, match="known"):
+        envs.get_attr("_y3")
+
+
+@pytest.mark.parametrize("scenario", [1, 3])
+def test_vector_shield_on_the_native_urban_crossing_is_the_sync_one_and_the_bare_ego_crashes(scenario):
+    """VectorCBFShield on the native env answers as on SyncVectorEnv, bit for bit (it reads the same specs), with 0
+    crashes; the bare ego under the same mostly-full-throttle agent crashes."""
+    count, steps = 6, 250
+    results = {}
+    for name in ("native", "sync", "bare"):
+        envs = (gym.make_vec("UrbanCrossing-v0", num_envs=count, vectorization_mode="sync", scenario=scenario)
+                if name == "sync" else native(count, "UrbanCrossing-v0", scenario=scenario))
+        if name != "bare":
+            envs = VectorCBFShield(envs)
+        envs.reset(seed=0)
+        rng = np.random.default_rng(1)
+        observations, crashes, infeasible = [], 0, 0
+        for step in range(steps):
+            actions = rng.uniform(-4.0, 4.0, size=(count, 1)) if step % 3 == 0 else np.full((count, 1), 4.0)
+            obs, _, _, _, info = envs.step(actions.astype(np.float32))
+            observations.append(obs)
+            crashes += int(np.sum(info["violation"]))
+            infeasible += int(np.sum(~info["shield"]["feasible"])) if "shield" in info else 0
+        results[name] = (crashes, infeasible, np.array(observations))
+    np.testing.assert_array_equal(results["native"][2], results["sync"][2])
+    assert results["native"][:2] == (0, 0) and results["sync"][:2] == (0, 0)
+    assert results["bare"][0] >= count  # 6 sub-envs x 250 steps: every bare sub-env crashed at least once
