@@ -556,7 +556,7 @@ def bench_vector_shield_floor(rows, repeats, inner, count=1024):
         shielded = VectorCBFShield(gym.make_vec(env_id, num_envs=count, vectorization_mode="vector_entry_point",
                                                 **kwargs))
         shielded.reset(seed=0)
-        core, stack = shielded._arrays
+        core, stack = shielded._native.core, shielded._native.stack
         rng = np.random.default_rng(0)
         actions = rng.uniform(-bound, bound, size=(count, 1)).astype(np.float32)
         states = core.states.copy()

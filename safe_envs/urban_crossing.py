@@ -53,10 +53,13 @@ from safe_envs.canvas import BLUE, DARK, GREY, ORANGE, RED, WHITE, Canvas
 from safe_envs.spec import AffineBarrier, BarrierMotion, ExternalAgent, LinearModel, QuadraticCost, SafetySpec
 
 __all__ = ["UrbanCrossingParams", "UrbanCrossingEnv", "agent_441_velocity", "initial_scene", "lead_after",
-           "lead_velocity", "scene_observations", "vehicle_2_in_lane", "vehicle_2_visible"]
+           "lead_velocity", "scene_observations", "vehicle_2_guarded", "vehicle_2_in_lane", "vehicle_2_visible"]
 
 HEADWAY_GRADIENT = np.array([-1.0, -0.5])
 """``d l / d [y_e, v_e]`` of the headway barrier (4.39)."""
+
+CROSSING_HEADWAY, LEAD_HEADWAY = "l2 headway (4.39)", "l3 headway (4.39)"
+"""The barriers' names: vehicle 2's headway to the cross street, and the lead agent's."""
 
 
 RK4_SUBSTEPS = 10
@@ -175,6 +178,12 @@ def vehicle_2_visible(params: UrbanCrossingParams, x2):
     return (params.scenario != 3) & (np.abs(x2) <= params.sensing_range)
 
 
+def vehicle_2_guarded(params: UrbanCrossingParams, x2, y_e):
+    """Whether vehicle 2's headway is listed (Remark 4.12, conservative): from first sight until vehicle 2 has left
+    the ego's lane, while the ego at ``y_e`` (m) has not passed the cross street. Arrays too."""
+    return vehicle_2_visible(params, x2) & (x2 < params.lane_width) & (y_e <= params.y_cross)
+
+
 def initial_scene(params: UrbanCrossingParams, rng: np.random.Generator) -> tuple:
     """``(x_ego, y1, x2, y3)`` at reset: the ego's ``[y_e, v_e]`` with uniform ``init_noise``, drawn from ``rng``."""
     noise = rng.uniform(-params.init_noise, params.init_noise, size=2)
@@ -243,8 +252,8 @@ class UrbanCrossingEnv(SafeEnv):
             y_next = self._lead_after(t, y, self.dt)
             rates.append((y_next - y) / self.dt)
             y, t = y_next, t + self.dt
-        crossing = BarrierMotion("l2 headway (4.39)", HEADWAY_GRADIENT, 0.0, 0.0, alpha=p.alpha)
-        lead = BarrierMotion("l3 headway (4.39)", HEADWAY_GRADIENT, float(min(rates)), float(max(rates)),
+        crossing = BarrierMotion(CROSSING_HEADWAY, HEADWAY_GRADIENT, 0.0, 0.0, alpha=p.alpha)
+        lead = BarrierMotion(LEAD_HEADWAY, HEADWAY_GRADIENT, float(min(rates)), float(max(rates)),
                              alpha=p.alpha)
         self._barrier_motion = (crossing, lead) if self.has_vehicle_2 else (lead,)  # params and dt are fixed
         return self._barrier_motion
@@ -256,9 +265,7 @@ class UrbanCrossingEnv(SafeEnv):
         return bool(vehicle_2_visible(self.params, self._x2))
 
     def _vehicle_2_guarded(self, x2: float) -> bool:
-        """Remark 4.12, conservative: from first sight until vehicle 2 has left the ego's lane."""
-        seen = abs(x2) <= self.params.sensing_range
-        return self.has_vehicle_2 and seen and x2 < self.x_min and self._x[0] <= self.params.y_cross
+        return bool(vehicle_2_guarded(self.params, x2, self._x[0]))
 
     # ------------------------------------------------------------------ hooks
     def _reset_state(self) -> None:
@@ -290,9 +297,9 @@ class UrbanCrossingEnv(SafeEnv):
         p = self.params
         barriers = []
         if self._vehicle_2_guarded(self._x2):
-            barriers.append(AffineBarrier("l2 headway (4.39)", c=HEADWAY_GRADIENT, d=p.y_cross, alpha=p.alpha))
+            barriers.append(AffineBarrier(CROSSING_HEADWAY, c=HEADWAY_GRADIENT, d=p.y_cross, alpha=p.alpha))
         y3_next = self._lead_after(self._t, self._y3, self.dt)
-        barriers.append(AffineBarrier("l3 headway (4.39)", c=HEADWAY_GRADIENT, d=self._y3, d_next=y3_next,
+        barriers.append(AffineBarrier(LEAD_HEADWAY, c=HEADWAY_GRADIENT, d=self._y3, d_next=y3_next,
                                       alpha=p.alpha))
         return SafetySpec(barriers=tuple(barriers), state=self._x, agents=self._sensed_agents())
 

@@ -44,11 +44,14 @@ from safe_envs.linear_exploration import LinearExplorationEnv
 from safe_envs.multi_robot_swap import MultiRobotSwapEnv
 from safe_envs.spec import AffineBarrier, RelativeMeasurements, SafetySpec
 from safe_envs.urban_crossing import (
+    CROSSING_HEADWAY,
     HEADWAY_GRADIENT,
+    LEAD_HEADWAY,
     UrbanCrossingEnv,
     initial_scene,
     lead_after,
     scene_observations,
+    vehicle_2_guarded,
     vehicle_2_in_lane,
     vehicle_2_visible,
 )
@@ -142,7 +145,7 @@ class LinearVectorEnv(VectorEnv):
         (``model``, ``barriers``, ``dt``, ``render_mode`` and the env's own parameters). So
         :class:`shields.VectorCBFShield` works on this env unchanged."""
         if name == "safety":
-            return tuple(self._safety(i) for i in range(self.num_envs))
+            return tuple(self.safety_of(i) for i in range(self.num_envs))
         if name in self.shared_attributes:
             return (getattr(self.single, name),) * self.num_envs
         if name == "unwrapped":
@@ -150,8 +153,9 @@ class LinearVectorEnv(VectorEnv):
         known = ", ".join(("safety", "unwrapped") + self.shared_attributes)
         raise AttributeError(f"{type(self).__name__}.get_attr: no sub-env attribute {name!r} (known: {known})")
 
-    def _safety(self, i: int) -> SafetySpec:
-        """Sub-env ``i``'s :class:`~safe_envs.spec.SafetySpec`, as the single env's ``safety``."""
+    def safety_of(self, i: int) -> SafetySpec:
+        """Sub-env ``i``'s :class:`~safe_envs.spec.SafetySpec`, as the single env's ``safety`` (what
+        ``get_attr("safety")`` gives for every sub-env)."""
         return SafetySpec(self.barriers, state=self.states[i].copy())
 
     def _values(self, states: np.ndarray) -> np.ndarray:
@@ -397,7 +401,7 @@ class MultiRobotSwapVectorEnv(LinearVectorEnv):
                 "measurement_errors": np.tile(params.errors, (count, 1)),
                 "agent_rewards": self._agent_rewards.copy()}
 
-    def _safety(self, i: int) -> SafetySpec:
+    def safety_of(self, i: int) -> SafetySpec:
         return SafetySpec(self.barriers, state=self.states[i].copy(),
                           measurements=RelativeMeasurements(self._measured[i].copy(), self.single.confidence.copy()))
 
@@ -407,8 +411,9 @@ class UrbanCrossingVectorEnv(LinearVectorEnv):
     one numpy pass (the lead agent's (4.41) RK4 of scenario 3 too), ``info["h"] = [l_2, l_3]`` and the single
     env's ``vehicle_2_visible``, ``vehicle_2_in_lane`` and ``agent_states``.
 
-    The barriers move with the other agents, so there are no static ``barriers`` and no ``barrier_offsets``.
-    ``get_attr("safety")`` gives each sub-env's spec as the single env builds it (the oracle's barriers with
+    The barriers move with the other agents, so there are no static ``barriers`` and no ``barrier_offsets``;
+    :meth:`barrier_groups` gives them as arrays, by layout (what the batched shields read). ``get_attr("safety")``
+    (and :meth:`safety_of`) gives each sub-env's spec as the single env builds it (the oracle's barriers with
     ``d_next`` and the sensed ``agents``): it loads the sub-env's scene into the template env ``single`` and reads
     its ``safety``, so after that call the template holds the last sub-env's scene.
     """
@@ -419,8 +424,11 @@ class UrbanCrossingVectorEnv(LinearVectorEnv):
 
     def __init__(self, num_envs: int, max_episode_steps: int | None = 400, **kwargs: Any):
         super().__init__(num_envs, max_episode_steps, **kwargs)
-        self.params = self.single.params
+        self.params = p = self.single.params
         self._y1, self._x2, self._y3 = np.zeros(num_envs), np.zeros(num_envs), np.zeros(num_envs)
+        crossing = AffineBarrier(CROSSING_HEADWAY, c=HEADWAY_GRADIENT, d=p.y_cross, alpha=p.alpha)
+        lead = AffineBarrier(LEAD_HEADWAY, c=HEADWAY_GRADIENT, d=0.0, d_next=0.0, alpha=p.alpha)  # offsets: arrays
+        self._layouts = ((lead,), (crossing, lead))
 
     def _start(self, i: int, rng: np.random.Generator) -> np.ndarray:
         x, self._y1[i], self._x2[i], self._y3[i] = initial_scene(self.params, rng)
@@ -453,7 +461,26 @@ class UrbanCrossingVectorEnv(LinearVectorEnv):
         return {"vehicle_2_visible": vehicle_2_visible(p, self._x2),
                 "vehicle_2_in_lane": vehicle_2_in_lane(p, self._x2), "agent_states": agents}
 
-    def _safety(self, i: int) -> SafetySpec:
+    def barrier_groups(self) -> list:
+        """The sub-envs' barriers as arrays: ``[(barriers, indices, d, d_next)]``, one entry per layout in use.
+
+        The sub-envs ``indices`` list the barriers ``barriers`` (names, normals and gains as the single env's
+        spec; their offsets are placeholders), with offsets ``d`` and ``d_next`` ``(len(indices), nb)``: vehicle
+        2's (static, ``y_cross``) where it is listed, and the lead agent's now and one step ahead (from its law,
+        as the single env's ``d_next``, bit for bit).
+        """
+        p = self.params
+        guarded = vehicle_2_guarded(p, self._x2, self.states[:, 0])
+        lead, lead_next = self._y3, lead_after(p, self._steps * self.dt, self._y3, self.dt)
+        groups = []
+        for barriers, members in zip(self._layouts, (np.flatnonzero(~guarded), np.flatnonzero(guarded))):
+            if len(members):
+                crossing = [np.full(len(members), p.y_cross)] if len(barriers) == 2 else []
+                groups.append((barriers, members, np.stack(crossing + [lead[members]], axis=1),
+                               np.stack(crossing + [lead_next[members]], axis=1)))
+        return groups
+
+    def safety_of(self, i: int) -> SafetySpec:
         single = self.single
         single._x, single._y1, single._x2, single._y3 = (self.states[i].copy(), float(self._y1[i]),
                                                         float(self._x2[i]), float(self._y3[i]))

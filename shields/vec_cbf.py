@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Sequence
 from typing import cast
 
 import gymnasium as gym
@@ -53,7 +54,7 @@ from shields.qp import ROUNDING_MARGIN
 from shields.rows import SetRows
 from shields.transforms import require_unwrapped_actions
 
-__all__ = ["BatchCBFFilter", "VectorCBFShield", "batch_filter", "native_arrays"]
+__all__ = ["BatchCBFFilter", "NativeBarriers", "VectorCBFShield", "batch_filter"]
 
 
 SOLVER_CODES = np.array(["none", "closed-form", "pending"], dtype=object)
@@ -62,6 +63,45 @@ answered by the per-env filter and get its solver's name."""
 
 SMALL_BATCH = 2
 """Up to this many sub-envs, the per-env filter is called in a loop (numpy's per-call cost dominates)."""
+
+
+class SubsetView(Sequence):
+    """``items[indices[j]]`` for ``j < len(indices)``, read on demand (a subset of barrier sets, not copied)."""
+
+    def __init__(self, items, indices):
+        self.items, self.indices = items, indices
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, j):
+        if not 0 <= j < len(self.indices):
+            raise IndexError(j)
+        return self.items[int(self.indices[j])]
+
+
+class BuiltOnDemand(Sequence):
+    """Sub-env ``e``'s barriers, ``env.safety_of(e).barriers``, built when read (a native vector env's)."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def __len__(self) -> int:
+        return self.env.num_envs
+
+    def __getitem__(self, e):
+        if not 0 <= e < self.env.num_envs:
+            raise IndexError(e)
+        return self.env.safety_of(int(e)).barriers
+
+
+def _layouts(barrier_sets) -> list | None:
+    """The sub-envs grouped by their barriers' names (index arrays), when there are at least two groups (else
+    ``None``: one layout that :meth:`BatchCBFFilter.gather` could not stack is for the per-env filter)."""
+    groups: dict = {}
+    for e, barriers in enumerate(barrier_sets):
+        groups.setdefault(tuple(b.name for b in barriers), []).append(e)
+    return [np.array(group) for group in groups.values()] if len(groups) > 1 else None
 
 
 class BatchCBFFilter:
@@ -151,12 +191,36 @@ class BatchCBFFilter:
         gathered = arrays if arrays is not None else None if len(actions) <= SMALL_BATCH else \
             self.gather(barrier_sets)
         if gathered is None:
+            layouts = None if len(actions) <= SMALL_BATCH else _layouts(barrier_sets)
+            if layouts is not None:  # barrier sets that differ by sub-env (barriers that come and go): by layout
+                return self._certify_subsets(states, actions, barrier_sets, [(group, None) for group in layouts],
+                                             "none")
             return self._per_env(states, actions, barrier_sets, np.arange(len(actions)), start)
         stack, d, d_next = gathered
         return self.certify_affine(states, actions, stack, d, d_next, barrier_sets=barrier_sets, start=start)
 
+    def certify_groups(self, states, actions, groups, barrier_sets, skip=None):
+        """:meth:`certify_batch` from a native vector env's ``barrier_groups()``: ``[(barriers, indices, d,
+        d_next)]``, the sub-envs ``indices`` sharing the layout ``barriers`` (names, normals, gains) with offsets
+        ``d``, ``d_next`` ``(len(indices), nb)``. ``barrier_sets[e]`` (a sequence that may build them on demand) is
+        read only for a sub-env the vectorized path leaves to the per-env filter."""
+        subsets = []
+        for barriers, indices, d, d_next in groups:
+            chosen = np.ones(len(indices), dtype=bool) if skip is None else ~np.asarray(skip, dtype=bool)[indices]
+            stack = self.filter.stacked(barriers)
+            if np.any(chosen):
+                subsets.append((indices[chosen], None if stack is None else (stack, d[chosen], d_next[chosen])))
+        return self._certify_subsets(states, actions, barrier_sets, subsets, "reset")
+
     def _certify_skipping(self, states, actions, barrier_sets, skip, arrays=None):
         keep = np.flatnonzero(~skip)
+        kept_arrays = None if arrays is None else (arrays[0], arrays[1][keep], arrays[2][keep])
+        return self._certify_subsets(states, actions, barrier_sets, [(keep, kept_arrays)] if len(keep) else [],
+                                     "reset")
+
+    def _certify_subsets(self, states, actions, barrier_sets, subsets, unlisted: str):
+        """Certify each subset ``(indices, arrays or None)`` of sub-envs as a batch of its own and merge the
+        reports; a sub-env in no subset passes its action with ``solver == unlisted``."""
         dtype = self.filter.action_dtype
         u_nom = np.asarray(actions, dtype=dtype).astype(np.float64)
         u_exec = u_nom.astype(dtype)
@@ -164,17 +228,17 @@ class BatchCBFFilter:
         report: BatchShieldReport = {
             "u_nominal": u_nom, "u_safe": u_exec.astype(np.float64), "intervened": np.zeros(count, dtype=bool),
             "correction": np.zeros(count), "feasible": np.ones(count, dtype=bool),
-            "solver": np.full(count, "reset", dtype=object), "solve_time_s": np.zeros(count),
+            "solver": np.full(count, unlisted, dtype=object), "solve_time_s": np.zeros(count),
             "min_residual": np.full(count, np.inf),
         }
-        if len(keep):
-            self._index_map = keep
+        outer = self._index_map
+        for keep, kept_arrays in subsets:
+            self._index_map = keep if outer is None else outer[keep]  # batch row -> sub-env, through both levels
             try:
-                kept_arrays = None if arrays is None else (arrays[0], arrays[1][keep], arrays[2][keep])
                 kept_exec, kept = self.certify_batch(np.asarray(states)[keep], np.asarray(actions)[keep],
-                                                     [barrier_sets[e] for e in keep], arrays=kept_arrays)
+                                                     SubsetView(barrier_sets, keep), arrays=kept_arrays)
             finally:
-                self._index_map = None
+                self._index_map = outer
             u_exec[keep] = kept_exec
             for key, values in kept.items():
                 report[key][keep] = values  # type: ignore[literal-required]
@@ -334,14 +398,44 @@ def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, bac
     return BatchCBFFilter(filter), certificate
 
 
-def native_arrays(env, batch: BatchCBFFilter):
-    """``(core, stack)`` when ``env`` is a native vector env with static affine barriers (``states``,
-    ``barrier_offsets`` and ``barriers`` on ``env.unwrapped``, :mod:`safe_envs.vector`), else ``None``."""
-    core = getattr(env, "unwrapped", None)
-    if core is None or not all(hasattr(core, name) for name in ("states", "barrier_offsets", "barriers")):
-        return None
-    stack = batch.filter.stacked(tuple(core.barriers))
-    return None if stack is None else (core, stack)
+class NativeBarriers:
+    """What a batched shield reads from a native vector env (:mod:`safe_envs.vector`): the states and the
+    barriers as arrays, no :class:`~safe_envs.spec.SafetySpec` per sub-env. Static affine barriers come as
+    ``barrier_offsets``; barriers that come and go (the urban crossing's) as ``barrier_groups()``, one entry per
+    layout, and a sub-env's own barriers are built only when the per-env filter must answer it.
+
+    :meth:`of` gives ``None`` for any other env (the shields then read ``get_attr("safety")``).
+    """
+
+    def __init__(self, core, batch: BatchCBFFilter, stack=None):
+        self.core, self.batch, self.stack = core, batch, stack
+        self._static_sets = None if stack is None else [core.barriers] * core.num_envs
+
+    @classmethod
+    def of(cls, env, batch: BatchCBFFilter) -> NativeBarriers | None:
+        core = getattr(env, "unwrapped", None)
+        if core is None or not hasattr(core, "states"):
+            return None
+        if hasattr(core, "barrier_groups"):
+            return cls(core, batch)
+        if not all(hasattr(core, name) for name in ("barrier_offsets", "barriers")):
+            return None
+        stack = batch.filter.stacked(tuple(core.barriers))
+        return None if stack is None else cls(core, batch, stack)
+
+    def certify(self, actions, skip, certificate: Certificate):
+        """``(u_safe, report, certified)`` for this step's ``actions`` (``skip``: as in ``certify_batch``)."""
+        core, batch = self.core, self.batch
+        states = core.states.copy()
+        if self.stack is not None:
+            offsets = core.barrier_offsets
+            u_safe, report = batch.certify_batch(states, actions, self._static_sets, skip=skip,
+                                                 arrays=(self.stack, offsets, offsets))
+            return u_safe, report, certificate.holds_shared(states, core.barriers)
+        u_safe, report = batch.certify_groups(states, actions, core.barrier_groups(), BuiltOnDemand(core), skip)
+        certified = (certificate.holds_batch(states, core.get_attr("safety")) if certificate.certified else
+                     np.zeros(len(states), dtype=bool))
+        return u_safe, report, certified
 
 
 class VectorCBFShield(gym.vector.VectorWrapper):
@@ -367,8 +461,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         self._next_step_autoreset = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) == \
             AutoresetMode.NEXT_STEP
         self._resetting = np.zeros(env.num_envs, dtype=bool)  # sub-envs the vector env resets at this step
-        self._arrays = native_arrays(env, self.batch)
-        self._barrier_sets = None if self._arrays is None else [self._arrays[0].barriers] * env.num_envs
+        self._native = NativeBarriers.of(env, self.batch)
 
     def reset(self, *, seed=None, options=None):
         self.batch.reset()
@@ -380,13 +473,8 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         if np.any(skip):  # next-step autoreset: these sub-envs ignore the action and start a new episode
             self.batch.reset_envs(np.flatnonzero(skip))
         u = self.action_check.batch(actions)
-        if self._arrays is not None:  # a native vector env: states and offsets as arrays, no Python objects
-            core, stack = self._arrays
-            states = core.states.copy()
-            offsets = core.barrier_offsets
-            u_safe, report = self.batch.certify_batch(states, u, self._barrier_sets, skip=skip,
-                                                      arrays=(stack, offsets, offsets))
-            certified = self.certificate.holds_shared(states, core.barriers)
+        if self._native is not None:  # a native vector env: states and barriers as arrays, no Python objects
+            u_safe, report, certified = self._native.certify(u, skip, self.certificate)
         else:
             specs = self.env.get_attr("safety")  # type: ignore[attr-defined]
             states = np.stack([spec.state for spec in specs])

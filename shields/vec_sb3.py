@@ -23,7 +23,7 @@ except ImportError as error:  # pragma: no cover - exercised only without the sb
 from safe_envs.validation import ActionCheck
 from shields.base import BatchShieldReport, report_row
 from shields.transforms import require_unwrapped_actions
-from shields.vec_cbf import batch_filter, native_arrays
+from shields.vec_cbf import NativeBarriers, batch_filter
 
 __all__ = ["VecCBFShield"]
 
@@ -60,8 +60,7 @@ class VecCBFShield(VecEnvWrapper):
         self.infeasible_steps = np.zeros(venv.num_envs, dtype=np.int64)
         self._reports: BatchShieldReport | None = None
         self._certified = np.zeros(venv.num_envs, dtype=bool)
-        self._arrays = native_arrays(_vector_env_below(venv), self.batch)
-        self._barrier_sets = None if self._arrays is None else [self._arrays[0].barriers] * venv.num_envs
+        self._native = NativeBarriers.of(_vector_env_below(venv), self.batch)
 
     def reset(self):
         self.batch.reset()
@@ -69,12 +68,8 @@ class VecCBFShield(VecEnvWrapper):
 
     def step_async(self, actions) -> None:
         u = self.action_check.batch(actions)
-        if self._arrays is not None:  # a native vector env (NativeVecEnv): states and offsets as arrays
-            core, stack = self._arrays
-            states = core.states.copy()
-            offsets = core.barrier_offsets
-            u_safe, report = self.batch.certify_batch(states, u, self._barrier_sets, arrays=(stack, offsets, offsets))
-            self._certified = self.certificate.holds_shared(states, core.barriers)
+        if self._native is not None:  # a native vector env (NativeVecEnv): states and barriers as arrays
+            u_safe, report, self._certified = self._native.certify(u, None, self.certificate)
         else:
             specs = self.venv.get_attr("safety")
             states = np.stack([spec.state for spec in specs])

@@ -244,7 +244,7 @@ def test_n_envs_trains_on_the_native_vector_env_or_a_dummy_vec_env(tmp_path):
 
     spec = RunSpec(env_id="LaneKeeping-v0", algo="PPO", shield="cbf", seed=0, steps=400, n_envs=4)
     env = make_train_env(spec)
-    assert native_training(spec) and isinstance(env.venv, VecCBFShield) and env.venv._arrays is not None
+    assert native_training(spec) and isinstance(env.venv, VecCBFShield) and env.venv._native is not None
     assert not native_training(RunSpec(env_id="LaneKeeping-v0", algo="PPO", shield="barrier-cost", seed=0, steps=1,
                                        n_envs=4))
     assert "n_envs" not in RunSpec(env_id="LaneKeeping-v0", algo="PPO", shield="cbf", seed=0, steps=1).config

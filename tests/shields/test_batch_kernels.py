@@ -146,7 +146,7 @@ def test_vector_shield_reads_the_native_env_as_arrays_and_matches_the_sync_path(
     native = VectorCBFShield(gym.make_vec("LinearExploration-v0", num_envs=count,
                                           vectorization_mode="vector_entry_point"))
     sync = VectorCBFShield(gym.make_vec("LinearExploration-v0", num_envs=count, vectorization_mode="sync"))
-    assert native._arrays is not None and sync._arrays is None
+    assert native._native is not None and sync._native is None
     bare = gym.make_vec("LinearExploration-v0", num_envs=count, vectorization_mode="vector_entry_point")
     violations = {"native": 0, "sync": 0, "bare": 0}
     for env in (native, sync, bare):
@@ -285,7 +285,7 @@ def test_the_battery_across_a_native_batch_from_the_whole_certified_set(env_id):
         for step in range(120):
             actions = np.array([policy(step, single) for policy in policies] + [np.zeros(1)] * per_agent)
             if name == "shielded":  # the edge seekers: the furthest action along their direction still passed
-                core, stack = shielded._arrays
+                core, stack = shielded._native.core, shielded._native.stack
                 states, offsets = core.states.copy(), core.barrier_offsets
                 inside, outside = np.zeros((per_agent, 1)), np.ones((per_agent, 1))
                 for _ in range(30):
@@ -293,7 +293,8 @@ def test_the_battery_across_a_native_batch_from_the_whole_certified_set(env_id):
                     trial = actions.copy()
                     trial[-per_agent:] = (low + high) / 2 + middle * direction * (high - low) / 2
                     _, report = shielded.batch.certify_batch(states, trial.astype(np.float32),
-                                                             shielded._barrier_sets, arrays=(stack, offsets, offsets))
+                                                             [core.barriers] * len(states),
+                                                             arrays=(stack, offsets, offsets))
                     passed = (report["solver"][-per_agent:] == "none")[:, None]
                     inside, outside = np.where(passed, middle, inside), np.where(passed, outside, middle)
                 actions[-per_agent:] = (low + high) / 2 + inside * direction * (high - low) / 2

@@ -57,6 +57,63 @@ def test_sb3_vec_shield_equals_the_per_env_shield(env_id, kwargs, steps, kind):
     assert compared == count * steps and interventions > 0  # the comparison covered corrected actions
 
 
+@pytest.mark.parametrize("scenario", [1, 3])
+def test_the_native_urban_crossing_shield_reads_arrays_and_equals_the_per_env_shield(scenario):
+    """VecCBFShield on UrbanCrossing-v0's native vector env reads its barriers as arrays by layout (vehicle 2's
+    headway comes and goes; no SafetySpec per sub-env) and gives the per-env CBFShield's actions and feasibility."""
+    from safe_envs.native_sb3 import make_native_vec_env
+    from shields import VecCBFShield
+
+    count, steps = 6, 200
+    singles = [CBFShield(gym.make("UrbanCrossing-v0", scenario=scenario)) for _ in range(count)]
+    venv = VecCBFShield(make_native_vec_env("UrbanCrossing-v0", count, seed=10, monitor=False, scenario=scenario))
+    native = venv._native
+    assert native is not None and native.stack is None  # the moving barriers' path, not the static one
+    venv.reset()
+    for i, env in enumerate(singles):
+        env.reset(seed=10 + i)
+    for i in range(3):  # these egos start past the cross street: vehicle 2's headway is never theirs
+        native.core.states[i] = singles[i].unwrapped._x = np.array([-25.0, 2.0])
+    rng = np.random.default_rng(0)
+    interventions = mixed = 0
+    for _ in range(steps):
+        mixed += len(native.core.barrier_groups()) == 2  # some sub-envs list vehicle 2's headway, some do not
+        actions = policy(rng, singles[0].action_space, count, "uniform", forward=True).astype(np.float32)
+        _, _, dones, infos = venv.step(actions)
+        for i, env in enumerate(singles):
+            _, _, terminated, truncated, info = env.step(actions[i])
+            np.testing.assert_allclose(infos[i]["shield"]["u_safe"], info["shield"]["u_safe"], rtol=0, atol=1e-9)
+            assert infos[i]["shield"]["feasible"] == info["shield"]["feasible"]
+            interventions += info["shield"]["intervened"]
+            assert bool(dones[i]) == (terminated or truncated)
+            if terminated or truncated:
+                env.reset()
+    assert interventions > 0 and (mixed > 0) == (scenario == 1)
+
+
+def test_the_native_urban_crossing_shield_answers_unholdable_sub_envs_with_the_per_env_slack_qp():
+    """Sub-envs put where no braking keeps the headway (fast, right behind the lead agent) leave the vectorized
+    path: the per-env filter answers them from their own spec, built on demand, with feasible False and its
+    slack QP's action (full braking); the others pass as the per-env filter passes them."""
+    count = 5
+    envs = VectorCBFShield(gym.make_vec("UrbanCrossing-v0", num_envs=count, vectorization_mode="vector_entry_point",
+                                        scenario=3))
+    envs.reset(seed=0)
+    core = envs.unwrapped
+    lead = core._y3.copy()
+    core.states[:2] = np.stack([lead[:2] - 6.0, np.full(2, 12.0)], axis=1)  # 6 m behind at 12 m/s: l3 = 0
+    specs = core.get_attr("safety")
+    actions = np.full((count, 1), 4.0, dtype=np.float32)
+    _, _, _, _, info = envs.step(actions)
+    report = info["shield"]
+    reference = CBFFilter(core.model, np.array([-4.0]), np.array([4.0]), alpha=None)
+    for e in range(count):
+        u, expected = reference.certify(specs[e].state, actions[e].astype(np.float64), specs[e])
+        assert report["feasible"][e] == expected["feasible"] and report["u_safe"][e, 0] == pytest.approx(u[0])
+    assert report["feasible"].tolist() == [False, False, True, True, True]
+    assert report["u_safe"][:2, 0].tolist() == [-4.0, -4.0]
+
+
 def test_gymnasium_vector_shield_keeps_every_sub_env_safe_and_the_bare_one_does_not():
     count, steps = 16, 100
     make = lambda: gym.make("LinearExploration-v0")  # noqa: E731
