@@ -510,7 +510,7 @@ def bench_vector(rows, repeats, inner, counts):
 
     for env_id, bound, kwargs, count in [(e, b, k, n) for e, b, k in (
             ("LinearExploration-v0", 5.0, {}), ("LaneKeeping-v0", 0.1, {"terminate_on_violation": False}),
-            ("MultiRobotSwap-v0", 1.0, {})) for n in counts]:
+            ("MultiRobotSwap-v0", 1.0, {}), ("UrbanCrossing-v0", 4.0, {"scenario": 1})) for n in counts]:
         rng = np.random.default_rng(0)
         size = gym.make(env_id).action_space.shape[0]
         actions = rng.uniform(-bound, bound, size=(97, count, size)).astype(np.float32)
@@ -585,6 +585,35 @@ def bench_vector_shield_floor(rows, repeats, inner, count=1024):
         result = compare_timings(lambda: torch_filter.certify(states_t, actions_t), certify, repeats, inner)
         rows.append(Row("13 vector", f"{env_id}, {count} envs, CPU torch", "TorchCBFFilter.certify",
                         "numpy certification (arrays in)", *result, repeats))
+    bench_two_input_floor(rows, repeats, inner, count)
+
+
+def bench_two_input_floor(rows, repeats, inner, count):
+    """#18's multi-input target (<= 0.2 us per env-step at 1024 envs): a 2-input LinearExploration-v0 (B with
+    cross terms), its box's 4 rows, certified from the native env's arrays, the corrected sub-envs by the batched
+    active-set projection (shields.projection); against the numpy product ``K @ X.T``."""
+    from shields import VectorCBFShield
+
+    kwargs = {"B": ((1.0, 0.3), (0.2, 1.0))}
+    shielded = VectorCBFShield(gym.make_vec("LinearExploration-v0", num_envs=count,
+                                            vectorization_mode="vector_entry_point", **kwargs))
+    shielded.reset(seed=0)
+    native = shielded._native
+    core, stack, batch = native.core, native.stack, shielded.batch
+    states, offsets, sets = core.states.copy(), core.barrier_offsets, [core.barriers] * count
+    for label, bound in (("uniform in the bounds", 5.0), ("full actions", None)):
+        rng = np.random.default_rng(0)
+        actions = (rng.uniform(-bound, bound, size=(count, 2)) if bound else
+                   np.where(rng.random((count, 2)) < 0.5, -5.0, 5.0)).astype(np.float32)
+
+        def certify(actions=actions):
+            return batch.certify_batch(states, actions, sets, arrays=(stack, offsets, offsets))
+
+        corrected = int(certify()[1]["intervened"].sum())
+        result = compare_timings(certify, lambda: stack.K @ states.T, repeats, inner)
+        rows.append(Row("13 vector", f"LinearExploration-v0, 2 inputs, {count} envs, {label} ({corrected} corrected), "
+                        f"certify us/env-step {result[0] / count:.3f} (target <= 0.2)",
+                        "VectorCBFShield certification (arrays in)", "numpy K @ X.T", *result, repeats))
 
 
 def render(rows) -> str:

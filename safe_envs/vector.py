@@ -1,8 +1,8 @@
 """Native vector envs: every sub-env stepped in one numpy pass (``gym.make_vec(..., "vector_entry_point")``).
 
-:class:`LinearExplorationVectorEnv`, :class:`LaneKeepingVectorEnv` and :class:`MultiRobotSwapVectorEnv` (all on
-:class:`LinearVectorEnv`) are the ``vector_entry_point`` of ``LinearExploration-v0``, ``LaneKeeping-v0`` and
-``MultiRobotSwap-v0``:
+:class:`LinearExplorationVectorEnv`, :class:`LaneKeepingVectorEnv`, :class:`UrbanCrossingVectorEnv` and
+:class:`MultiRobotSwapVectorEnv` (all on :class:`LinearVectorEnv`) are the ``vector_entry_point`` of
+``LinearExploration-v0``, ``LaneKeeping-v0``, ``UrbanCrossing-v0`` and ``MultiRobotSwap-v0``:
 
     >>> import gymnasium as gym, safe_envs
     >>> envs = gym.make_vec("LinearExploration-v0", num_envs=4, vectorization_mode="vector_entry_point")
@@ -26,7 +26,8 @@ caller resets with ``reset(options={"reset_mask": mask})``. ``infos`` holds one 
 each with its ``"_key"`` mask, as gymnasium's vector envs give them.
 
 **For shields**: ``barrier_offsets`` (``(E, 2n)``) and ``barrier_normals`` (``(2n, n)``) are the affine barriers as
-arrays, ``states`` the true states ``(E, n)``; the contract's ``model`` and ``barriers`` are the single env's.
+arrays, ``states`` the true states ``(E, n)``; the contract's ``model`` and ``barriers`` are the single env's. The
+urban crossing's barriers move and come and go: ``barrier_groups()`` gives them by layout instead.
 """
 
 from __future__ import annotations

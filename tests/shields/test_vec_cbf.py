@@ -57,27 +57,46 @@ def test_sb3_vec_shield_equals_the_per_env_shield(env_id, kwargs, steps, kind):
     assert compared == count * steps and interventions > 0  # the comparison covered corrected actions
 
 
+@pytest.mark.parametrize("backend", ["native", "dummy"])
 @pytest.mark.parametrize("scenario", [1, 3])
-def test_the_native_urban_crossing_shield_reads_arrays_and_equals_the_per_env_shield(scenario):
-    """VecCBFShield on UrbanCrossing-v0's native vector env reads its barriers as arrays by layout (vehicle 2's
-    headway comes and goes; no SafetySpec per sub-env) and gives the per-env CBFShield's actions and feasibility."""
+def test_the_urban_crossing_shield_batches_by_barrier_layout_and_equals_the_per_env_shield(scenario, backend,
+                                                                                            monkeypatch):
+    """VecCBFShield where vehicle 2's headway comes and goes: on the native vector env it reads the barriers as
+    arrays by layout (no SafetySpec per sub-env); on a DummyVecEnv it groups the sub-envs' specs by layout. Either
+    way it gives the per-env CBFShield's actions and feasibility."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
     from safe_envs.native_sb3 import make_native_vec_env
     from shields import VecCBFShield
 
     count, steps = 6, 200
+    batches = []  # the sizes of the vectorized certifications: one per layout in a step
+    original = BatchCBFFilter.certify_affine
+    monkeypatch.setattr(BatchCBFFilter, "certify_affine",
+                        lambda self, states, *args, **kwargs: batches.append(len(states)) or
+                        original(self, states, *args, **kwargs))
     singles = [CBFShield(gym.make("UrbanCrossing-v0", scenario=scenario)) for _ in range(count)]
-    venv = VecCBFShield(make_native_vec_env("UrbanCrossing-v0", count, seed=10, monitor=False, scenario=scenario))
-    native = venv._native
-    assert native is not None and native.stack is None  # the moving barriers' path, not the static one
+    if backend == "native":
+        venv = VecCBFShield(make_native_vec_env("UrbanCrossing-v0", count, seed=10, monitor=False, scenario=scenario))
+        assert venv._native is not None and venv._native.stack is None  # the moving barriers' path
+    else:
+        venv = VecCBFShield(DummyVecEnv([lambda: gym.make("UrbanCrossing-v0", scenario=scenario)] * count))
+        venv.seed(10)
+        assert venv._native is None
     venv.reset()
     for i, env in enumerate(singles):
         env.reset(seed=10 + i)
     for i in range(3):  # these egos start past the cross street: vehicle 2's headway is never theirs
-        native.core.states[i] = singles[i].unwrapped._x = np.array([-25.0, 2.0])
+        singles[i].unwrapped._x = np.array([-25.0, 2.0])
+        if backend == "native":
+            venv._native.core.states[i] = np.array([-25.0, 2.0])
+        else:
+            venv.venv.envs[i].unwrapped._x = np.array([-25.0, 2.0])
     rng = np.random.default_rng(0)
     interventions = mixed = 0
     for _ in range(steps):
-        mixed += len(native.core.barrier_groups()) == 2  # some sub-envs list vehicle 2's headway, some do not
+        layouts = {tuple(b.name for b in spec.barriers) for spec in venv.get_attr("safety")}
+        mixed += len(layouts) == 2  # some sub-envs list vehicle 2's headway, some do not
         actions = policy(rng, singles[0].action_space, count, "uniform", forward=True).astype(np.float32)
         _, _, dones, infos = venv.step(actions)
         for i, env in enumerate(singles):
@@ -89,6 +108,7 @@ def test_the_native_urban_crossing_shield_reads_arrays_and_equals_the_per_env_sh
             if terminated or truncated:
                 env.reset()
     assert interventions > 0 and (mixed > 0) == (scenario == 1)
+    assert len(batches) >= steps + mixed and sum(batches) == count * steps  # every sub-env in a vectorized batch
 
 
 def test_the_native_urban_crossing_shield_answers_unholdable_sub_envs_with_the_per_env_slack_qp():
