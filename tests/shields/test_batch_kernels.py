@@ -305,3 +305,36 @@ def test_the_battery_across_a_native_batch_from_the_whole_certified_set(env_id):
         counts[name] = (violations, infeasible)
     # count sub-envs x 120 steps each way
     assert counts["shielded"] == (0, 0) and counts["bare"][0] > 0, counts
+
+
+@pytest.mark.parametrize("scenario", [1, 3])
+def test_the_battery_across_a_native_urban_batch(scenario):
+    """The battery's open-loop agents (uniform, bang-bang, constant pushes), six sub-envs each, on the urban
+    crossing's native vector env: under VectorCBFShield (moving barriers read by layout) no sub-env crashes and
+    every step is feasible; the same agents on the bare batch crash."""
+    from safeshield.stress import AGENTS, open_loop
+
+    single = gym.make("UrbanCrossing-v0", scenario=scenario)
+    single.reset(seed=0)
+    open_agents = [name for name in AGENTS if name not in ("edge", "search")]
+    per_agent = 6
+    count = per_agent * len(open_agents)
+    counts = {}
+    for name in ("shielded", "bare"):
+        env = gym.make_vec("UrbanCrossing-v0", num_envs=count, vectorization_mode="vector_entry_point",
+                           scenario=scenario)
+        if name == "shielded":
+            env = VectorCBFShield(env)
+        policies = [open_loop(single, agent, np.random.default_rng(k)) for agent in open_agents
+                    for k in range(per_agent)]
+        env.reset(seed=0)
+        violations = infeasible = 0
+        for step in range(150):
+            actions = np.array([policy(step, single) for policy in policies], dtype=np.float32)
+            _, _, _, _, info = env.step(actions)
+            violations += int(np.sum(info["violation"]))
+            if name == "shielded":
+                infeasible += int(np.sum(~info["shield"]["feasible"]))
+        counts[name] = (violations, infeasible)
+    # count sub-envs x 150 steps each way
+    assert counts["shielded"] == (0, 0) and counts["bare"][0] > 0, counts
