@@ -170,12 +170,12 @@ class UrbanCrossingParams:
 
 def vehicle_2_in_lane(params: UrbanCrossingParams, x2):
     """Whether vehicle 2 at ``x2`` (m) is in the ego's lane, ``|x2| < x_min`` (never in scenario 3). Arrays too."""
-    return (params.scenario != 3) & (np.abs(x2) < params.lane_width)
+    return (params.scenario != 3) & (abs(x2) < params.lane_width)  # builtin abs: fast on a float, and arrays
 
 
 def vehicle_2_visible(params: UrbanCrossingParams, x2):
     """Whether vehicle 2 at ``x2`` (m) is within ``sensing_range`` of the ego (never in scenario 3). Arrays too."""
-    return (params.scenario != 3) & (np.abs(x2) <= params.sensing_range)
+    return (params.scenario != 3) & (abs(x2) <= params.sensing_range)
 
 
 def vehicle_2_guarded(params: UrbanCrossingParams, x2, y_e):
@@ -281,8 +281,16 @@ class UrbanCrossingEnv(SafeEnv):
         return reward
 
     def _observation(self) -> np.ndarray:
-        return scene_observations(self.params, np.array([self._t]), self._x[None], np.array([self._y1]),
-                                  np.array([self._x2]), np.array([self._y3]))[0]
+        """One scene's observation; :func:`scene_observations` is the same layout for many (as arrays, which cost
+        one scene 8x more here; the native vector env's test checks the two agree bit for bit)."""
+        p = self.params
+        obs = np.zeros(17)
+        obs[:2] = self._x
+        obs[2:7] = [p.lane_width, self._y1, 0.0, p.v1, 1.0]
+        if self._vehicle_2_visible():
+            obs[7:12] = [self._x2, p.y_cross, p.v2, 0.0, 1.0]
+        obs[12:17] = [0.0, self._y3, 0.0, self._lead_velocity(self._t, self._y3), 1.0]
+        return obs.astype(np.float32)
 
     def _headway(self, y_other: float) -> float:
         return float(y_other + HEADWAY_GRADIENT @ self._x)
