@@ -17,6 +17,37 @@ def native(num_envs, env_id="LinearExploration-v0", **kwargs):
     return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point", **kwargs)
 
 
+def paired(env_id, count, mode, seed, keys, **kwargs):
+    """The native vector env and gymnasium's SyncVectorEnv of ``gym.make`` envs, both reset with ``seed``; their
+    first observations and info arrays ``keys`` (values and dtypes) checked equal."""
+    ours = native(count, env_id, autoreset_mode=mode, **kwargs)
+    reference = gym.make_vec(env_id, num_envs=count, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode},
+                             **kwargs)
+    first, second = ours.reset(seed=seed), reference.reset(seed=seed)
+    np.testing.assert_array_equal(first[0], second[0])
+    for key in keys:
+        np.testing.assert_array_equal(first[1][key], second[1][key])
+        assert first[1][key].dtype == second[1][key].dtype, key
+    return ours, reference
+
+
+def assert_same_step(mine, theirs, keys):
+    """Two vector steps bit for bit: observations, rewards, ends, the info arrays ``keys`` and their masks, and
+    (SAME_STEP) the ended sub-envs' final observations and final infos."""
+    for a, b in zip(mine[:4], theirs[:4]):
+        np.testing.assert_array_equal(a, b)
+    for key in keys:
+        np.testing.assert_array_equal(mine[4][key], theirs[4][key], err_msg=key)
+        np.testing.assert_array_equal(mine[4][f"_{key}"], theirs[4][f"_{key}"], err_msg=key)
+    assert ("final_info" in mine[4]) == ("final_info" in theirs[4])
+    if "final_info" in theirs[4]:
+        np.testing.assert_array_equal(mine[4]["_final_obs"], theirs[4]["_final_obs"])
+        for i in np.flatnonzero(theirs[4]["_final_info"]):
+            np.testing.assert_array_equal(mine[4]["final_obs"][i], theirs[4]["final_obs"][i])
+            for key in keys:
+                np.testing.assert_array_equal(mine[4]["final_info"][key][i], theirs[4]["final_info"][key][i])
+
+
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
 @pytest.mark.parametrize("env_id, scale", [
     ("LinearExploration-v0", 5.0),  # large actions diverge (truncation)
@@ -26,26 +57,13 @@ def native(num_envs, env_id="LinearExploration-v0", **kwargs):
 ])
 def test_every_sub_env_is_the_single_env_bit_for_bit(mode, env_id, scale):
     count = 5
-    ours = native(count, env_id, autoreset_mode=mode)
-    reference = gym.make_vec(env_id, num_envs=count, vectorization_mode="sync",
-                             vector_kwargs={"autoreset_mode": mode})  # gymnasium's loop over gym.make envs
+    ours, reference = paired(env_id, count, mode, 7, KEYS + EXTRA[env_id])
     rng = np.random.default_rng(0)
-    first, second = ours.reset(seed=7), reference.reset(seed=7)
-    assert np.array_equal(first[0], second[0]) and np.array_equal(first[1]["h"], second[1]["h"])
     ended = 0
     for _ in range(450):
         actions = rng.uniform(-scale, scale, size=(count, 1)).astype(np.float32)
         mine, theirs = ours.step(actions), reference.step(actions)
-        for a, b in zip(mine[:4], theirs[:4]):
-            np.testing.assert_array_equal(a, b)
-        for key in KEYS + EXTRA[env_id]:
-            np.testing.assert_array_equal(mine[4][key], theirs[4][key])
-            np.testing.assert_array_equal(mine[4][f"_{key}"], theirs[4][f"_{key}"])
-        if "final_obs" in theirs[4]:
-            np.testing.assert_array_equal(mine[4]["_final_obs"], theirs[4]["_final_obs"])
-            for i in np.flatnonzero(theirs[4]["_final_obs"]):
-                np.testing.assert_array_equal(mine[4]["final_obs"][i], theirs[4]["final_obs"][i])
-                np.testing.assert_array_equal(mine[4]["final_info"]["h"][i], theirs[4]["final_info"]["h"][i])
+        assert_same_step(mine, theirs, KEYS + EXTRA[env_id])
         ended += int(np.sum(mine[2] | mine[3]))
     assert ended >= count  # the comparison went through episode ends and resets
 
@@ -187,27 +205,14 @@ def test_the_swap_is_the_single_env_bit_for_bit(mode, direction):
     """MultiRobotSwap-v0's native vector env against SyncVectorEnv: observations, rewards, ends and every info
     array (measurements drawn from each sub-env's own generator in "random" mode), through episode ends."""
     count = 3
-    kwargs = dict(error_direction=direction, max_episode_steps=40)
-    ours = native(count, "MultiRobotSwap-v0", autoreset_mode=mode, **kwargs)
-    reference = gym.make_vec("MultiRobotSwap-v0", num_envs=count, vectorization_mode="sync",
-                             vector_kwargs={"autoreset_mode": mode}, **kwargs)
-    first, second = ours.reset(seed=7), reference.reset(seed=7)
-    np.testing.assert_array_equal(first[0], second[0])
-    for key in SWAP_KEYS:
-        np.testing.assert_array_equal(first[1][key], second[1][key])
+    ours, reference = paired("MultiRobotSwap-v0", count, mode, 7, SWAP_KEYS, error_direction=direction,
+                             max_episode_steps=40)
     rng = np.random.default_rng(0)
     ended = 0
     for _ in range(100):
         actions = rng.uniform(-1.0, 1.0, size=(count, 10)).astype(np.float32)
         mine, theirs = ours.step(actions), reference.step(actions)
-        for a, b in zip(mine[:4], theirs[:4]):
-            np.testing.assert_array_equal(a, b)
-        for key in SWAP_KEYS:
-            np.testing.assert_array_equal(mine[4][key], theirs[4][key])
-        if "final_info" in theirs[4]:
-            for i in np.flatnonzero(theirs[4]["_final_info"]):
-                for key in SWAP_KEYS:
-                    np.testing.assert_array_equal(mine[4]["final_info"][key][i], theirs[4]["final_info"][key][i])
+        assert_same_step(mine, theirs, SWAP_KEYS)
         ended += int(np.sum(mine[2] | mine[3]))
     assert ended >= 2 * count  # two episode ends per sub-env
     specs = ours.get_attr("safety")
@@ -256,30 +261,14 @@ def test_the_urban_crossing_is_the_single_env_bit_for_bit(mode, scenario):
     arrays): observations, rewards, crashes, every info array, and each sub-env's safety spec (the oracle's moving
     barriers with d_next, vehicle 2's from first sight, the sensed agents), through crashes and resets."""
     count = 4
-    kwargs = dict(scenario=scenario, max_episode_steps=60)
-    ours = native(count, "UrbanCrossing-v0", autoreset_mode=mode, **kwargs)
-    reference = gym.make_vec("UrbanCrossing-v0", num_envs=count, vectorization_mode="sync",
-                             vector_kwargs={"autoreset_mode": mode}, **kwargs)
-    first, second = ours.reset(seed=5), reference.reset(seed=5)
-    np.testing.assert_array_equal(first[0], second[0])
-    for key in URBAN_KEYS:
-        np.testing.assert_array_equal(first[1][key], second[1][key])
-        assert first[1][key].dtype == second[1][key].dtype, key
+    ours, reference = paired("UrbanCrossing-v0", count, mode, 5, URBAN_KEYS, scenario=scenario,
+                             max_episode_steps=60)
     rng = np.random.default_rng(0)
     ended = crashed = guarded = 0
     for _ in range(160):
         throttle = rng.uniform(-1.0, 4.0, size=(count, 1))  # mostly forward: the ego crashes, then resets
         mine, theirs = ours.step(throttle.astype(np.float32)), reference.step(throttle.astype(np.float32))
-        for a, b in zip(mine[:4], theirs[:4]):
-            np.testing.assert_array_equal(a, b)
-        for key in URBAN_KEYS:
-            np.testing.assert_array_equal(mine[4][key], theirs[4][key])
-            np.testing.assert_array_equal(mine[4][f"_{key}"], theirs[4][f"_{key}"])
-        if "final_info" in theirs[4]:
-            for i in np.flatnonzero(theirs[4]["_final_info"]):
-                np.testing.assert_array_equal(mine[4]["final_obs"][i], theirs[4]["final_obs"][i])
-                for key in URBAN_KEYS:
-                    np.testing.assert_array_equal(mine[4]["final_info"][key][i], theirs[4]["final_info"][key][i])
+        assert_same_step(mine, theirs, URBAN_KEYS)
         for spec_a, spec_b in zip(ours.get_attr("safety"), reference.get_attr("safety"), strict=True):
             assert_same_spec(spec_a, spec_b)
             guarded += len(spec_a.barriers) == 2
