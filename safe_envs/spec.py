@@ -386,12 +386,13 @@ class SafetySpec:
         object.__setattr__(self, "agents", tuple(self.agents))
 
     def values(self, x: np.ndarray | None = None) -> np.ndarray:
-        """Barrier values ``h_i(x)`` at ``x`` (default: the spec's own state); distance barriers all at once."""
+        """Barrier values ``h_i(x)`` at ``x`` (default: the spec's own state); two or more distance barriers all at
+        once, and then for states ``(E, n)`` too (``(E, nb)``, each row as for its state alone)."""
         x = self.state if x is None else np.asarray(x, dtype=np.float64)
         pairs = _distance_pairs(self.barriers)
         if pairs is not None:
-            delta = x[pairs[0]] - x[pairs[1]]
-            return np.sqrt((delta * delta).sum(axis=1)) - pairs[2]
+            delta = x[..., pairs[0]] - x[..., pairs[1]]
+            return np.sqrt((delta * delta).sum(axis=-1)) - pairs[2]
         return np.array([b.value(x, self.time) if isinstance(b, Barrier) else b.value(x) for b in self.barriers],
                         dtype=np.float64)
 

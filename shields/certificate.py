@@ -245,7 +245,10 @@ class Certificate:
         if self.set is not None and not self.method.endswith("(moving)"):
             return self._inside(states)
         spec = SafetySpec(tuple(barriers))
-        return np.array([bool(np.all(spec.values(x) >= 0)) for x in np.asarray(states, dtype=np.float64)])
+        states = np.asarray(states, dtype=np.float64)
+        if len(barriers) > 1 and all(isinstance(b, DistanceBarrier) for b in barriers):  # all sub-envs at once
+            return np.all(spec.values(states) >= 0, axis=1)
+        return np.array([bool(np.all(spec.values(x) >= 0)) for x in states])
 
     def _inside(self, states: np.ndarray) -> np.ndarray:
         polytope = cast(Polytope, self.set)

@@ -309,16 +309,7 @@ class CBFRows:
         rows returned.
         """
         model = self.model
-        if barriers is self._distance_set[0]:
-            layout = self._distance_set[1]
-        else:
-            key = ("distance",) + tuple((b.name, b.i, b.j) for b in barriers)
-            layout = self._stacks.get(key)
-            if layout is None:
-                layout = self._stacks[key] = self._distance_layout(barriers)
-            if isinstance(barriers, tuple):  # immutable: the next step's identical tuple skips the key
-                self._distance_set = (barriers, layout)
-        i, j, keep, distance, reach = layout
+        i, j, keep, distance, reach = self._layout_of(barriers)
         self.distance_kept = np.arange(len(i))
         delta = x[i] - x[j]  # (P, dim)
         norm = np.sqrt((delta * delta).sum(axis=1))
@@ -349,6 +340,52 @@ class CBFRows:
         robust = (np.abs(np.einsum("pk,pkm->pm", unit, model.Ed[i] - model.Ed[j])) @ bound if bound.size
                   else np.zeros(len(h)))
         return G, keep * h - h - (unit * moved).sum(axis=1) + robust
+
+    def _layout_of(self, barriers: Sequence[Any]) -> tuple:
+        """:meth:`_distance_layout`, cached by the barriers' names and position blocks."""
+        if barriers is self._distance_set[0]:
+            return self._distance_set[1]
+        key = ("distance",) + tuple((b.name, b.i, b.j) for b in barriers)
+        layout = self._stacks.get(key)
+        if layout is None:
+            layout = self._stacks[key] = self._distance_layout(barriers)
+        if isinstance(barriers, tuple):  # immutable: the next step's identical tuple skips the key
+            self._distance_set = (barriers, layout)
+        return layout
+
+    def distance_slacks(self, states: np.ndarray, actions: np.ndarray, barriers: Sequence[Any]) -> tuple:
+        """:meth:`distance_rows` for states ``(E, n)`` and actions ``(E, m)`` at once, as what the actions leave:
+        ``(slack, size, kept, checked, blind)``, each ``(E, P)`` over all pairs.
+
+        ``slack = G u - b`` and ``size = 1 + |G| |u| + |b|`` are each pair's row as :func:`shields.qp.holds` reads
+        it (batched products: equal to the per-state rows up to rounding). ``kept`` is :meth:`distance_rows`' pair
+        test (margin ``1e-9 (1 + |h|)``), the rows it builds up to rounding at that margin; ``checked`` the same
+        test with ``1e-6 (1 + |h|)``, a superset of them whatever the rounding. A NaN keeps its row in both.
+        ``blind``: a pair with a direction but no input along it (:meth:`distance_rows` raises there).
+        """
+        i, j, keep, distance, reach = self._layout_of(barriers)
+        model = self.model
+        states = np.asarray(states, dtype=np.float64)
+        delta = states[:, i] - states[:, j]  # (E, P, dim)
+        norm = np.sqrt((delta * delta).sum(axis=2))
+        h = norm - distance
+        moved = (states @ model.Ad.T - states)[:, i] - (states @ model.Ad.T - states)[:, j]
+        unit = np.divide(delta, norm[..., None], out=np.zeros_like(delta), where=norm[..., None] > 0)
+        G = np.einsum("epk,pkm->epm", unit, model.Bd[i] - model.Bd[j])
+        bound = np.asarray(model.disturbance_bound, dtype=np.float64).reshape(-1)
+        robust = (np.abs(np.einsum("epk,pkm->epm", unit, model.Ed[i] - model.Ed[j])) @ bound if bound.size
+                  else 0.0)
+        b = keep * h - h - (unit * moved).sum(axis=2) + robust
+        slack = np.einsum("epm,em->ep", G, actions) - b
+        size = 1.0 + np.einsum("epm,em->ep", np.abs(G), np.abs(actions)) + np.abs(b)
+        blind = np.any(unit != 0.0, axis=2) & ~np.any(G != 0.0, axis=2)
+        if reach is None:
+            everything = np.ones_like(h, dtype=bool)
+            return slack, size, everything, everything, blind
+        reachable = (keep - 1.0) * h + np.sqrt((moved * moved).sum(axis=2)) + reach
+        kept = ~(reachable <= -1e-9 * (1.0 + np.abs(h)))
+        checked = ~(reachable <= -1e-6 * (1.0 + np.abs(h)))
+        return slack, size, kept, checked, blind
 
     def _distance_layout(self, barriers: Sequence[Any]) -> tuple:
         """Index arrays, ``keep``, distances and (with :attr:`action_bound`) each pair's reach bound."""

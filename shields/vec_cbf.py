@@ -43,7 +43,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from safe_envs.spec import LinearModel, SafetySpec
+from safe_envs.spec import DistanceBarrier, LinearModel, SafetySpec
 from safe_envs.validation import ActionCheck
 from shields.base import BatchShieldReport, float_margin, warn_uncertified
 from shields.batch_kernels import PENDING, IntervalKernel
@@ -60,6 +60,11 @@ __all__ = ["BatchCBFFilter", "NativeBarriers", "VectorCBFShield", "batch_filter"
 SOLVER_CODES = np.array(["none", "closed-form", "pending"], dtype=object)
 """``report["solver"]`` of the vectorized paths by :mod:`shields.batch_kernels` code; sub-envs left pending are
 answered by the per-env filter and get its solver's name."""
+
+PASS_MARGIN = 1e-9
+"""What a batched check asks beyond the rounding margin before it passes an action the per-env filter would pass
+(relative to the size of the row's terms): far more than the last-bit rounding between batched and per-state
+products, far less than any tolerance a QP works to."""
 
 SMALL_BATCH = 2
 """Up to this many sub-envs, the per-env filter is called in a loop (numpy's per-call cost dominates)."""
@@ -211,6 +216,30 @@ class BatchCBFFilter:
             if np.any(chosen):
                 subsets.append((indices[chosen], None if stack is None else (stack, d[chosen], d_next[chosen])))
         return self._certify_subsets(states, actions, barrier_sets, subsets, "reset")
+
+    def certify_distances(self, states, actions, barriers, barrier_sets, skip=None):
+        """:meth:`certify_batch` for sub-envs that share static distance barriers (the robots).
+
+        Every sub-env's distance rows are built at once (:meth:`CBFRows.distance_slacks
+        <shields.rows.CBFRows.distance_slacks>`). A sub-env whose nominal action, in the bounds, satisfies each
+        row that the per-env filter could build with :data:`PASS_MARGIN` more than the rounding margin passes it
+        unchanged: the per-env filter would pass it too, whatever the batched products' rounding. Its
+        ``min_residual`` is over the rows the per-env filter builds, up to rounding. The others go to the per-env
+        filter, their barriers read from ``barrier_sets`` only then."""
+        start = time.perf_counter()
+        states = np.asarray(states, dtype=np.float64)
+        dtype = self.filter.action_dtype
+        u_nom = np.asarray(actions, dtype=dtype).astype(np.float64)
+        skip = np.zeros(len(states), dtype=bool) if skip is None else np.asarray(skip, dtype=bool)
+        slack, size, kept, checked, blind = self.filter.rows.distance_slacks(states, u_nom, barriers)
+        inside = np.all((u_nom >= self.low) & (u_nom <= self.high), axis=1)
+        clear = (slack >= (ROUNDING_MARGIN + PASS_MARGIN) * size) & ~blind
+        passing = inside & np.all(clear | ~checked, axis=1) & ~skip
+        pending = np.flatnonzero(~passing & ~skip)
+        u_exec, report = self._per_env(states, u_nom, barrier_sets, pending, start)
+        report["min_residual"][passing] = np.min(np.where(kept, slack, np.inf), axis=1, initial=np.inf)[passing]
+        report["solver"][skip] = "reset"
+        return u_exec, report
 
     def _certify_skipping(self, states, actions, barrier_sets, skip, arrays=None):
         keep = np.flatnonzero(~skip)
@@ -407,9 +436,9 @@ class NativeBarriers:
     :meth:`of` gives ``None`` for any other env (the shields then read ``get_attr("safety")``).
     """
 
-    def __init__(self, core, batch: BatchCBFFilter, stack=None):
-        self.core, self.batch, self.stack = core, batch, stack
-        self._static_sets = None if stack is None else [core.barriers] * core.num_envs
+    def __init__(self, core, batch: BatchCBFFilter, stack=None, distances: bool = False):
+        self.core, self.batch, self.stack, self.distances = core, batch, stack, distances
+        self._static_sets = None if stack is None and not distances else [core.barriers] * core.num_envs
 
     @classmethod
     def of(cls, env, batch: BatchCBFFilter) -> NativeBarriers | None:
@@ -418,15 +447,21 @@ class NativeBarriers:
             return None
         if hasattr(core, "barrier_groups"):
             return cls(core, batch)
-        if not all(hasattr(core, name) for name in ("barrier_offsets", "barriers")):
+        barriers = tuple(getattr(core, "barriers", ()))
+        if barriers and all(isinstance(b, DistanceBarrier) for b in barriers):
+            return cls(core, batch, distances=True)
+        if not hasattr(core, "barrier_offsets"):
             return None
-        stack = batch.filter.stacked(tuple(core.barriers))
+        stack = batch.filter.stacked(barriers)
         return None if stack is None else cls(core, batch, stack)
 
     def certify(self, actions, skip, certificate: Certificate):
         """``(u_safe, report, certified)`` for this step's ``actions`` (``skip``: as in ``certify_batch``)."""
         core, batch = self.core, self.batch
         states = core.states.copy()
+        if self.distances:  # the robots: far-apart sub-envs pass, the per-env filter answers the others
+            u_safe, report = batch.certify_distances(states, actions, core.barriers, self._static_sets, skip)
+            return u_safe, report, certificate.holds_shared(states, core.barriers)
         if self.stack is not None:
             offsets = core.barrier_offsets
             u_safe, report = batch.certify_batch(states, actions, self._static_sets, skip=skip,

@@ -134,6 +134,47 @@ def test_the_native_urban_crossing_shield_answers_unholdable_sub_envs_with_the_p
     assert report["u_safe"][:2, 0].tolist() == [-4.0, -4.0]
 
 
+def test_the_native_swap_shield_passes_clear_sub_envs_at_once_and_equals_the_per_env_shield(monkeypatch):
+    """VecCBFShield on MultiRobotSwap-v0's native vector env: every sub-env's distance rows at once; a sub-env whose
+    nominal clears them passes without the per-env filter, the others go through it. Actions, feasibility, solver
+    and min_residual are the per-env CBFShield's, through the robots' meeting at the centre."""
+    from safe_envs.native_sb3 import make_native_vec_env
+    from shields import VecCBFShield
+
+    count, steps = 6, 120
+    answered = []  # the sub-envs the per-env filter answered, per step
+    original = BatchCBFFilter._answer_pending
+    monkeypatch.setattr(BatchCBFFilter, "_answer_pending",
+                        lambda self, states, u_nom, sets, pending, *rest: answered.append(len(pending)) or
+                        original(self, states, u_nom, sets, pending, *rest))
+    singles = [CBFShield(gym.make("MultiRobotSwap-v0")) for _ in range(count)]
+    venv = VecCBFShield(make_native_vec_env("MultiRobotSwap-v0", count, seed=10, monitor=False))
+    assert venv._native is not None and venv._native.distances
+    obs = venv.reset()
+    for i, env in enumerate(singles):
+        env.reset(seed=10 + i)
+    lqr = LQR.from_env(singles[0])
+    space = singles[0].action_space
+    rng = np.random.default_rng(0)
+    interventions = 0
+    for _ in range(steps):  # toward the goals across the centre, with noise: the robots meet
+        actions = np.clip(lqr.predict(obs)[0] + rng.uniform(-0.3, 0.3, (count,) + space.shape), space.low,
+                          space.high).astype(np.float32)
+        answered.append(-1)  # marks a step
+        obs, _, dones, infos = venv.step(actions)
+        for i, env in enumerate(singles):
+            _, _, terminated, truncated, info = env.step(actions[i])
+            mine, theirs = infos[i]["shield"], info["shield"]
+            np.testing.assert_allclose(mine["u_safe"], theirs["u_safe"], rtol=0, atol=1e-9)
+            assert (mine["feasible"], mine["solver"]) == (theirs["feasible"], theirs["solver"])
+            assert mine["min_residual"] == pytest.approx(theirs["min_residual"], rel=1e-9, abs=1e-12)
+            interventions += theirs["intervened"]
+            if terminated or truncated:
+                env.reset()
+    per_env = sum(n for n in answered if n > 0)
+    assert interventions > 0 and 0 < per_env < count * steps  # some by the per-env filter, most at once
+
+
 def test_gymnasium_vector_shield_keeps_every_sub_env_safe_and_the_bare_one_does_not():
     count, steps = 16, 100
     make = lambda: gym.make("LinearExploration-v0")  # noqa: E731
