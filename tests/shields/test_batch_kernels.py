@@ -336,5 +336,53 @@ def test_the_battery_across_a_native_urban_batch(scenario):
             if name == "shielded":
                 infeasible += int(np.sum(~info["shield"]["feasible"]))
         counts[name] = (violations, infeasible)
-    # count sub-envs x 150 steps each way
+    # 32 sub-envs x 60 steps each way
+    assert counts["shielded"] == (0, 0) and counts["bare"][0] > 0, counts
+
+
+def test_the_battery_and_edge_seekers_across_a_native_swap_batch():
+    """The battery's open-loop agents (2 sub-envs each) and edge seekers (4 sub-envs: the largest action along a
+    random direction that the batched check still passes unchanged, by bisection) on MultiRobotSwap-v0's native
+    vector env, every robot pushed toward the centre: under VectorCBFShield no pair comes within D_s and every step
+    is feasible; the same actions on the bare batch collide."""
+    from safeshield.stress import AGENTS, open_loop
+
+    single = gym.make("MultiRobotSwap-v0")
+    single.reset(seed=0)
+    open_agents = [name for name in AGENTS if name not in ("edge", "search")]
+    per_agent, seekers = 2, 4
+    count = per_agent * len(open_agents) + seekers
+    policies = [open_loop(single, agent, np.random.default_rng(k)) for agent in open_agents for k in range(per_agent)]
+    start = single.unwrapped.start.reshape(-1)
+    directions = np.random.default_rng(5).normal(size=(seekers, start.size))
+    counts = {}
+    for name in ("shielded", "bare"):
+        env = gym.make_vec("MultiRobotSwap-v0", num_envs=count, vectorization_mode="vector_entry_point")
+        shielded = VectorCBFShield(env) if name == "shielded" else None
+        run = shielded if shielded is not None else env
+        run.reset(seed=0)
+        violations = infeasible = 0
+        for step in range(60):
+            states = env.unwrapped.states
+            inward = np.clip(-2.0 * states, -1.0, 1.0)  # every robot toward the centre: they meet there
+            actions = np.clip(inward + 0.5 * np.array([policy(step, single) for policy in policies]
+                                                      + [np.zeros(start.size)] * seekers), -1.0, 1.0)
+            if shielded is not None:  # the edge seekers: the furthest scale along their direction still passed
+                inside, outside = np.zeros((seekers, 1)), np.ones((seekers, 1))
+                for _ in range(20):
+                    middle = (inside + outside) / 2
+                    trial = actions.copy()
+                    trial[-seekers:] = np.clip(inward[-seekers:] + middle * directions, -1.0, 1.0)
+                    _, report = shielded.batch.certify_distances(states.copy(), trial.astype(np.float32),
+                                                                 env.unwrapped.barriers,
+                                                                 [env.unwrapped.barriers] * count)
+                    passed = (report["solver"][-seekers:] == "none")[:, None]
+                    inside, outside = np.where(passed, middle, inside), np.where(passed, outside, middle)
+                actions[-seekers:] = np.clip(inward[-seekers:] + inside * directions, -1.0, 1.0)
+            _, _, _, _, info = run.step(actions.astype(np.float32))
+            violations += int(np.sum(info["violation"]))
+            if shielded is not None:
+                infeasible += int(np.sum(~info["shield"]["feasible"]))
+        counts[name] = (violations, infeasible)
+    # 32 sub-envs x 60 steps each way
     assert counts["shielded"] == (0, 0) and counts["bare"][0] > 0, counts
