@@ -427,6 +427,7 @@ class UrbanCrossingVectorEnv(LinearVectorEnv):
         super().__init__(num_envs, max_episode_steps, **kwargs)
         self.params = p = self.single.params
         self._y1, self._x2, self._y3 = np.zeros(num_envs), np.zeros(num_envs), np.zeros(num_envs)
+        self._lead_cache: tuple | None = None  # (steps, y3, the lead agents one step ahead)
         crossing = AffineBarrier(CROSSING_HEADWAY, c=HEADWAY_GRADIENT, d=p.y_cross, alpha=p.alpha)
         lead = AffineBarrier(LEAD_HEADWAY, c=HEADWAY_GRADIENT, d=0.0, d_next=0.0, alpha=p.alpha)  # offsets: arrays
         self._layouts = ((lead,), (crossing, lead))
@@ -438,8 +439,7 @@ class UrbanCrossingVectorEnv(LinearVectorEnv):
     def _advance(self, stepping: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The single env's order: the reward on the ego's state, then the agents, then the ego."""
         p, dt = self.params, self.dt
-        t = self._steps[stepping] * dt
-        self._y3[stepping] = lead_after(p, t, self._y3[stepping], dt)
+        self._y3[stepping] = self._lead_next()[stepping]
         self._x2[stepping] += p.v2 * dt
         self._y1[stepping] += p.v1 * dt
         return super()._advance(stepping, u)
@@ -462,6 +462,15 @@ class UrbanCrossingVectorEnv(LinearVectorEnv):
         return {"vehicle_2_visible": vehicle_2_visible(p, self._x2),
                 "vehicle_2_in_lane": vehicle_2_in_lane(p, self._x2), "agent_states": agents}
 
+    def _lead_next(self) -> np.ndarray:
+        """Every sub-env's lead agent one step ahead (:func:`~safe_envs.urban_crossing.lead_after`), computed once
+        per state: the shield's ``d_next`` and the step share it (scenario 3's RK4 is most of a step)."""
+        cached = self._lead_cache
+        if cached is None or not (np.array_equal(cached[0], self._steps) and np.array_equal(cached[1], self._y3)):
+            cached = self._lead_cache = (self._steps.copy(), self._y3.copy(),
+                                         lead_after(self.params, self._steps * self.dt, self._y3, self.dt))
+        return cached[2]
+
     def barrier_groups(self) -> list:
         """The sub-envs' barriers as arrays: ``[(barriers, indices, d, d_next)]``, one entry per layout in use.
 
@@ -472,7 +481,7 @@ class UrbanCrossingVectorEnv(LinearVectorEnv):
         """
         p = self.params
         guarded = vehicle_2_guarded(p, self._x2, self.states[:, 0])
-        lead, lead_next = self._y3, lead_after(p, self._steps * self.dt, self._y3, self.dt)
+        lead, lead_next = self._y3, self._lead_next()
         groups = []
         for barriers, members in zip(self._layouts, (np.flatnonzero(~guarded), np.flatnonzero(guarded))):
             if len(members):

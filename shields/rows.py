@@ -369,7 +369,8 @@ class CBFRows:
         delta = states[:, i] - states[:, j]  # (E, P, dim)
         norm = np.sqrt((delta * delta).sum(axis=2))
         h = norm - distance
-        moved = (states @ model.Ad.T - states)[:, i] - (states @ model.Ad.T - states)[:, j]
+        drift = states @ model.Ad.T - states
+        moved = drift[:, i] - drift[:, j]
         unit = np.divide(delta, norm[..., None], out=np.zeros_like(delta), where=norm[..., None] > 0)
         G = np.einsum("epk,pkm->epm", unit, model.Bd[i] - model.Bd[j])
         bound = np.asarray(model.disturbance_bound, dtype=np.float64).reshape(-1)
