@@ -316,9 +316,7 @@ class CBFRows:
         h = norm - distance
         drift = model.Ad @ x - x
         if reach is not None:
-            moved = drift[i] - drift[j]
-            bound = (keep - 1.0) * h + np.sqrt((moved * moved).sum(axis=1)) + reach
-            near = np.flatnonzero(~(bound <= -1e-9 * (1.0 + np.abs(h))))  # a NaN keeps its row
+            near = np.flatnonzero(_may_bind(keep, h, drift[i] - drift[j], reach, PRUNE_MARGIN))
             self.distance_kept = near
             if len(near) < len(h):
                 i, j, keep, h, delta, norm = i[near], j[near], keep[near], h[near], delta[near], norm[near]
@@ -327,7 +325,7 @@ class CBFRows:
         # grad_k M for a matrix M is unit_k (M[i_k] - M[j_k]): the pair's two position blocks, never all n states
         # Coincident positions have no direction: their row is 0 u >= b with b > 0 (h = -D < 0), which the QP
         # cannot meet, so it goes to the least-violating action and reports the step infeasible.
-        blind = np.any(unit, axis=1) & ~np.any(np.einsum("pk,pkm->pm", unit, model.B[i] - model.B[j]), axis=1)
+        blind = _blind(unit, np.einsum("pk,pkm->pm", unit, model.B[i] - model.B[j]))
         if np.any(blind):
             bad = barriers[int(np.flatnonzero(blind)[0])]
             raise ValueError(
@@ -339,7 +337,7 @@ class CBFRows:
         bound = np.asarray(model.disturbance_bound)
         robust = (np.abs(np.einsum("pk,pkm->pm", unit, model.Ed[i] - model.Ed[j])) @ bound if bound.size
                   else np.zeros(len(h)))
-        return G, keep * h - h - (unit * moved).sum(axis=1) + robust
+        return G, _distance_offsets(keep, h, unit, moved, robust)
 
     def _layout_of(self, barriers: Sequence[Any]) -> tuple:
         """:meth:`_distance_layout`, cached by the barriers' names and position blocks."""
@@ -359,8 +357,8 @@ class CBFRows:
 
         ``slack = G u - b`` and ``size = 1 + |G| |u| + |b|`` are each pair's row as :func:`shields.qp.holds` reads
         it (batched products: equal to the per-state rows up to rounding). ``kept`` is :meth:`distance_rows`' pair
-        test (margin ``1e-9 (1 + |h|)``), the rows it builds up to rounding at that margin; ``checked`` the same
-        test with ``1e-6 (1 + |h|)``, a superset of them whatever the rounding. A NaN keeps its row in both.
+        test (margin :data:`PRUNE_MARGIN`), the rows it builds up to rounding at that margin; ``checked`` the same
+        test with a margin 1000 times wider, a superset of them whatever the rounding. A NaN keeps its row in both.
         ``blind``: a pair with a direction but no input along it (:meth:`distance_rows` raises there).
         """
         i, j, keep, distance, reach = self._layout_of(barriers)
@@ -376,16 +374,15 @@ class CBFRows:
         bound = np.asarray(model.disturbance_bound, dtype=np.float64).reshape(-1)
         robust = (np.abs(np.einsum("epk,pkm->epm", unit, model.Ed[i] - model.Ed[j])) @ bound if bound.size
                   else 0.0)
-        b = keep * h - h - (unit * moved).sum(axis=2) + robust
+        b = _distance_offsets(keep, h, unit, moved, robust)
         slack = np.einsum("epm,em->ep", G, actions) - b
         size = 1.0 + np.einsum("epm,em->ep", np.abs(G), np.abs(actions)) + np.abs(b)
-        blind = np.any(unit != 0.0, axis=2) & ~np.any(G != 0.0, axis=2)
+        blind = _blind(unit, np.einsum("epk,pkm->epm", unit, model.B[i] - model.B[j]))
         if reach is None:
             everything = np.ones_like(h, dtype=bool)
             return slack, size, everything, everything, blind
-        reachable = (keep - 1.0) * h + np.sqrt((moved * moved).sum(axis=2)) + reach
-        kept = ~(reachable <= -1e-9 * (1.0 + np.abs(h)))
-        checked = ~(reachable <= -1e-6 * (1.0 + np.abs(h)))
+        kept = _may_bind(keep, h, moved, reach, PRUNE_MARGIN)
+        checked = _may_bind(keep, h, moved, reach, 1e3 * PRUNE_MARGIN)
         return slack, size, kept, checked, blind
 
     def _distance_layout(self, barriers: Sequence[Any]) -> tuple:
@@ -405,6 +402,27 @@ class CBFRows:
                 reach = reach + np.sqrt((relative * relative).sum(axis=1)) @ bound
             reach = reach * (1.0 + 1e-12)  # the norms' own rounding, on the safe side
         return i, j, keep, distance, reach
+
+
+PRUNE_MARGIN = 1e-9
+"""A distance pair's row is left out when its bound on what the step can do is below ``-PRUNE_MARGIN (1 + |h|)``."""
+
+
+def _may_bind(keep, h, moved, reach, margin: float) -> np.ndarray:
+    """Whether each pair's row can bind within the step: ``(keep - 1) h + |Delta drift| + reach`` is not below
+    ``-margin (1 + |h|)`` (a NaN can bind). Pairs over the last axis, any leading axes."""
+    bound = (keep - 1.0) * h + np.sqrt((moved * moved).sum(axis=-1)) + reach
+    return ~(bound <= -margin * (1.0 + np.abs(h)))
+
+
+def _blind(unit, unit_B) -> np.ndarray:
+    """Pairs with a direction but no input along it (relative degree > 1): ``unit`` and ``unit (B_i - B_j)``."""
+    return np.any(unit != 0.0, axis=-1) & ~np.any(unit_B != 0.0, axis=-1)
+
+
+def _distance_offsets(keep, h, unit, moved, robust) -> np.ndarray:
+    """The rows' right-hand sides ``keep h - h - unit . Delta drift + robust`` (:meth:`CBFRows.distance_rows`)."""
+    return keep * h - h - (unit * moved).sum(axis=-1) + robust
 
 
 def set_rows(model: LinearModel, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
