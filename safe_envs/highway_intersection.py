@@ -37,18 +37,53 @@ Example (needs the ``highway`` extra, which the test extra includes):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
 
 from safe_envs.base import SafeEnv, positive
+from safe_envs.conflict_zones import ConflictZone, conflict_zones, stop_lines
 from safe_envs.spec import AffineBarrier, ExternalAgent, LinearModel, SafetySpec
 
-__all__ = ["HighwayIntersectionEnv", "HighwayIntersectionParams", "HEADWAY_GRADIENT"]
+__all__ = ["HighwayIntersectionEnv", "HighwayIntersectionParams", "HEADWAY_GRADIENT", "LEAD_GRADIENT"]
 
 HEADWAY_GRADIENT = np.array([-1.0, -0.5])
-"""``d l / d [s_e, v_e]`` of the headway (4.39)."""
+"""``d l / d [s_e, v_e]`` of the headway (4.39) behind a vehicle."""
+LEAD_GRADIENT = np.array([1.0, 0.0])
+"""``d l / d [s_e, v_e]`` of the margin the ego keeps ahead of a vehicle it goes before."""
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    """A conflict zone the ego has not cleared with one vehicle, before the order is decided."""
+
+    serial: int
+    zone_index: int
+    zone: ConflictZone
+    r: float  # the vehicle's arc length along its own path (m)
+    speed: float  # its speed (m/s)
+    on_route: bool  # it is on a lane of the ego's route
+    vehicle: object
+
+
+@dataclass(frozen=True)
+class _Constraint:
+    """One zone's barrier ``l = c.x + b mapped + d`` this step, and the value ``info["h"]`` measures."""
+
+    key: tuple  # (vehicle serial, zone index, mode): the L-ZCBF agent id
+    vehicle: object
+    mapped: float  # the vehicle's position mapped onto the ego's route (m)
+    c: np.ndarray
+    b: float
+    d: float
+    row_margin: float
+    row_margin_slope: np.ndarray | None
+    barrier: float  # l at the sensed state (m)
+    measured: float
+    mode: str  # "follow", "lead" or "stop"
+    speed: float
 
 
 @dataclass(frozen=True)
@@ -63,7 +98,15 @@ class HighwayIntersectionParams:
         duration: episode length (s), highway-env's 13.
         destination: the ego's exit, highway-env's ``"o1"``.
         initial_vehicle_count, spawn_probability: highway-env's 10 and 0.6.
-        gap: the headway's standstill gap (m), one car length.
+        gap: the headway's standstill gap (m) behind a vehicle on the ego's centre line, one car length.
+        crossing_gap: the standstill gap (m) to a crossing zone; 0: the zone's footprints carry the margins.
+        lead_headway: time headway (s) the ego keeps ahead of a vehicle it goes before, (4.39)'s 0.5 s.
+        commit_acceleration: the ego goes first only if it keeps the order at this fraction of ``a_max``
+            against the other at constant speed.
+        commit_horizon: ... and clears a crossing zone within this time (s) at that acceleration.
+        stop_braking: the deceleration, as a fraction of ``a_max``, the barrier that stops the ego before a
+            zone it yields at assumes (the rest is the margin for highway-env's integration).
+        other_braking: the hardest the other vehicles brake (m/s^2), highway-env's ``IDMVehicle.ACC_MAX``.
         sensing_range: the ego senses vehicles within this distance (m) (``.safety.agents``, the observation);
             ``None``: every vehicle on the map. (With 40 m the L-ZCBF saw crossing vehicles too late: 4 and 6
             crashes in 20 episodes of a random and a full-throttle agent, against 0 and 0 with ``None``.)
@@ -81,19 +124,31 @@ class HighwayIntersectionParams:
     initial_vehicle_count: int = 10
     spawn_probability: float = 0.6
     gap: float = 5.0
+    crossing_gap: float = 0.0
+    lead_headway: float = 0.5
+    commit_acceleration: float = 0.8
+    commit_horizon: float = 5.0
+    stop_braking: float = 0.8
+    other_braking: float = 6.0
     sensing_range: float | None = None
     observed: int = 5
     v_ref: float = 9.0
     crash_penalty: float = 5.0
-    alpha: float = 1.0
+    alpha: float = 3.0
 
     def __post_init__(self):
         owner = type(self).__name__
-        for name in ("a_max", "duration", "gap", "v_ref", "alpha", "policy_frequency", "simulation_frequency"):
+        for name in ("a_max", "duration", "gap", "lead_headway", "commit_horizon", "other_braking", "v_ref", "alpha",
+                     "policy_frequency", "simulation_frequency"):
             positive(owner, name, getattr(self, name))
         if self.simulation_frequency % self.policy_frequency:
             raise ValueError(f"{owner}: simulation_frequency must be a multiple of policy_frequency, got "
                              f"{self.simulation_frequency} and {self.policy_frequency}")
+        if not (np.isfinite(self.crossing_gap) and self.crossing_gap >= 0):
+            raise ValueError(f"{owner}.crossing_gap must be a finite number >= 0, got {self.crossing_gap!r}")
+        for name in ("commit_acceleration", "stop_braking"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ValueError(f"{owner}.{name} must be in (0, 1], got {getattr(self, name)!r}")
         if self.sensing_range is not None:
             positive(owner, "sensing_range", self.sensing_range)
         if not 0 <= self.spawn_probability <= 1:
@@ -153,15 +208,24 @@ class HighwayIntersectionEnv(SafeEnv):
         })
         self.inner = IntersectionEnv(config=config, render_mode="rgb_array" if render_mode else None)
         self._vehicle_class = _route_following_class()
-        self.model = LinearModel(A=np.array([[0.0, 1.0], [0.0, 0.0]]), B=np.array([[0.0], [1.0]]), dt=self.dt)
+        # highway-env integrates each of its n frames per step position first, then speed (forward Euler), so a
+        # step moves the ego by v dt + u dt^2 (n - 1) / (2 n), not the double integrator's u dt^2 / 2: the
+        # model is the continuous plant whose zero-order hold gives exactly that
+        frames = p.simulation_frequency // p.policy_frequency
+        self.model = LinearModel(A=np.array([[0.0, 1.0], [0.0, 0.0]]),
+                                 B=np.array([[-self.dt / (2 * frames)], [1.0]]), dt=self.dt)
         size = 2 + 4 * p.observed
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-p.a_max, p.a_max, shape=(1,), dtype=np.float32)
         self._x = np.zeros(2)
         self._route: list = []
+        self._route_indices: tuple = ()
+        self._stop_lines: tuple = ()
         self._crashed = False
+        self._constraints: list = []
+        self._cause: str | None = None
 
-    # ------------------------------------------------------------------ the route
+    # ------------------------------------------------------------------ the route and its conflicts
     @property
     def ego(self):
         return self.inner.controlled_vehicles[0]
@@ -181,19 +245,227 @@ class HighwayIntersectionEnv(SafeEnv):
         s = projected[0] if projected is not None else self._x[0]
         return np.array([s, float(self.ego.speed)])
 
-    def _others(self):
-        """(vehicle, s, lateral) for every other vehicle in sensing range and beside the route."""
-        others = []
+    def _tracked(self, vehicle):
+        """``(serial, path, arc)``: a stable number for the vehicle, its lane sequence from where it was first
+        seen to its destination, and its arc length along that sequence (m); ``None`` off the known roads."""
+        entry = self._vehicles.get(id(vehicle))
+        if entry is None or entry[0] is not vehicle:
+            remaining = [index for index in (vehicle.route or []) if index[:2] != vehicle.lane_index[:2]]
+            path = tuple(index[:2] + (0,) for index in [vehicle.lane_index, *remaining])
+            entry = self._vehicles[id(vehicle)] = (vehicle, self._next_serial, path)
+            self._next_serial += 1
+        _, serial, path = entry
+        lane_key = vehicle.lane_index[:2] + (0,)
+        if lane_key not in path:
+            return None
+        network = self.inner.road.network
+        offset = sum(network.get_lane(index).length for index in path[: path.index(lane_key)])
+        return serial, path, offset + float(vehicle.lane.local_coordinates(vehicle.position)[0])
+
+    def _refresh(self) -> None:
+        """This step's constraints, one per conflict zone the ego has not cleared with a vehicle in range.
+
+        Every vehicle's position maps onto the ego's route through the zone (module docstring): ``follow`` at
+        ``r + ego_in - other_out`` (its exit from the zone at the ego's entry; along a shared centre line
+        ``r + offset``), ``lead`` at ``r + ego_out - other_in``. The ego goes first (``lead``) only when it can
+        keep that order accelerating at ``commit_acceleration * a_max`` with the other at constant speed,
+        nothing it follows blocks the zone, and it clears the zone within ``commit_horizon``; once it goes
+        first it stays committed until one of them has cleared the zone.
+        """
+        p = self.params
+        s, v = self._x
+        network = self.inner.road.network
+        on_route = {index[:2] for index in self._route_indices}
+        seen, constraints = set(), []
         for vehicle in self.inner.road.vehicles:
             if vehicle is self.ego:
                 continue
-            reach = self.params.sensing_range
+            reach = p.sensing_range
             if reach is not None and np.linalg.norm(vehicle.position - self.ego.position) > reach:
                 continue
-            projected = self._project(vehicle.position)
-            if projected is not None:
-                others.append((vehicle, projected[0], projected[1]))
-        return others
+            tracked = self._tracked(vehicle)
+            if tracked is None:
+                continue
+            serial, path, r = tracked
+            seen.add(id(vehicle))
+            speed = float(vehicle.speed)
+            for k, zone in enumerate(conflict_zones(network, self._route_indices, path)):
+                if s > zone.ego_out or r > zone.other_out:
+                    continue
+                candidate = _Candidate(serial, k, zone, r, speed, vehicle.lane_index[:2] in on_route, vehicle)
+                constraints.append(candidate)
+        self._vehicles = {key: entry for key, entry in self._vehicles.items() if key in seen}
+        # the order: the ego goes first through a zone only if nothing it yields to stands before the zone's
+        # exit; yielding at one zone can block going first through another, so iterate to the fixed point
+        active = {}
+        for candidate in constraints:
+            zone, r, speed = candidate.zone, candidate.r, candidate.speed
+            if zone.shared and candidate.on_route and r + zone.offset <= s:
+                continue  # behind the ego on its lane: highway-env's IDM follows the ego
+            active[(candidate.serial, candidate.zone_index)] = candidate
+        leading = {key for key, candidate in active.items()
+                   if key in self._committed or self._can_lead(s, v, candidate)}
+        yields = {key: self._yield(candidate) for key, candidate in active.items()}
+        while True:
+            blocked_from = min([yields[key].mapped for key in active if key not in leading], default=math.inf)
+            dropped = {key for key in leading - self._committed
+                       if active[key].zone.ego_out + self._gap(active[key].zone) > blocked_from}
+            if not dropped:
+                break
+            leading -= dropped
+        self._committed = {key for key in self._committed if key in active} | leading
+        self._constraints = []
+        for key, candidate in active.items():
+            chosen = self._lead(candidate) if key in leading else yields[key]
+            # a barrier already negative at first sight (a vehicle cut in too close, a zone the ego can neither
+            # stop before nor go first through): a violation of it is the other's ("violation_cause": "other")
+            self._unavoidable.setdefault(key, chosen.barrier < 0.0)
+            self._constraints.append(chosen)
+        self._attribute()
+
+    @staticmethod
+    def _mapped(candidate, piece: str) -> float:
+        """The vehicle's position mapped onto the ego's route through the zone (m): along a shared centre line
+        ``r + offset``; across a crossing, its exit at the ego's entry (``follow``) or its entry at the ego's exit
+        (``lead``)."""
+        zone = candidate.zone
+        if zone.shared:
+            return candidate.r + zone.offset
+        return candidate.r + (zone.ego_in - zone.other_out if piece == "follow" else zone.ego_out - zone.other_in)
+
+    def _yield(self, candidate) -> _Constraint:
+        """Stop before the zone, or behind where the mapped vehicle would stop braking at ``other_braking``:
+        whichever lies further on (the larger piece of the max of the two barriers).
+
+        The ego stops at the first entry into any zone of its route (:meth:`_stop_lines`) that it can still stop
+        before, not at this zone's own: waiting for one vehicle, it should not stand inside the zone of a
+        vehicle not yet in sight.
+        """
+        zone = candidate.zone
+        stops_at = self._mapped(candidate, "follow") + candidate.speed ** 2 / (2 * self.params.other_braking)
+        if stops_at >= zone.ego_in:
+            return self._constraint(candidate, "follow", stops_at)
+        for line in self._stop_lines:
+            if line >= zone.ego_in:
+                break
+            stop = self._constraint(candidate, "stop", line)
+            if stop.barrier >= 0.0:
+                return stop
+        return self._constraint(candidate, "stop", zone.ego_in)
+
+    def _lead(self, candidate) -> _Constraint:
+        return self._constraint(candidate, "lead", self._mapped(candidate, "lead"))
+
+    def _gap(self, zone) -> float:
+        return self.params.gap if zone.shared else self.params.crossing_gap
+
+    def _can_lead(self, s: float, v: float, candidate) -> bool:
+        """Whether the ego can go first through the candidate's zone (see :meth:`_refresh`)."""
+        p = self.params
+        zone, speed = candidate.zone, candidate.speed
+        acceleration = p.commit_acceleration * p.a_max
+        margin = s - self._mapped(candidate, "lead") - p.lead_headway * speed - self._gap(zone)
+        # the margin shrinks while the ego is slower than the other: its least value on the way
+        if margin - max(speed - v, 0.0) ** 2 / (2 * acceleration) < 0.0:
+            return False
+        remaining = max(zone.ego_out - s, 0.0)
+        clear_time = (-v + math.sqrt(v * v + 2 * acceleration * remaining)) / acceleration
+        return zone.shared or clear_time <= p.commit_horizon
+
+    def _constraint(self, candidate, piece: str, obstacle: float) -> _Constraint:
+        """One zone's barrier in L-ZCBF form ``l = c.x + b z + d`` with ``z = obstacle`` (m), and its measured value.
+
+        ``lead``: the ego stays ahead of the vehicle mapped onto its route by the vehicle's own time headway,
+        ``s - z - lead_headway v_other - gap >= 0``. ``stop`` / ``follow``: the ego can stop before ``z``, the zone's
+        entry or the point where the mapped vehicle would stop at ``other_braking``:
+        ``z - s - v^2 / (2 a_b) - gap >= 0`` with ``a_b = stop_braking * a_max``: its tangent in ``v`` at the current
+        speed each step (``c = [-1, -v / a_b]``, exact at the sensed state), whose error over one step is the
+        agent's row margin (:meth:`_tangent_margin`; the shield takes it off its rows).
+        """
+        p = self.params
+        zone, r = candidate.zone, candidate.r
+        s, v = self._x
+        gap = self._gap(zone)
+        if piece == "lead":
+            c, b, d, margin = LEAD_GRADIENT, -1.0, -p.lead_headway * candidate.speed - gap, 0.0
+            slope = None
+        else:
+            braking = p.stop_braking * p.a_max
+            c = np.array([-1.0, -v / braking])
+            b, d = 1.0, v * v / (2 * braking) - gap
+            margin, slope = self._tangent_margin(v, braking)
+        barrier = float(c @ self._x + b * obstacle + d)
+        if zone.shared:
+            measured = self._shared_measure(zone, r, candidate.speed) if s >= zone.ego_in and r >= zone.other_in \
+                else math.inf
+        else:  # both in the zone at once
+            measured = max(zone.ego_in - s, s - zone.ego_out, zone.other_in - r, r - zone.other_out)
+        return _Constraint((candidate.serial, candidate.zone_index, piece), candidate.vehicle, obstacle, c, b, d,
+                           margin, slope, barrier, measured, piece, candidate.speed)
+
+    def _ego_travel(self, v: float, u: float) -> tuple[float, float]:
+        """``(distance, speed)`` after one step under the command ``u``, as highway-env integrates the ego: its
+        frames, position first then speed, the acceleration held above ``-speed * frame_rate`` (no reversing)."""
+        p = self.params
+        frame = 1.0 / p.simulation_frequency
+        distance = 0.0
+        for _ in range(p.simulation_frequency // p.policy_frequency):
+            acceleration = max(u, -max(v, 0.0) / frame)
+            distance += v * frame
+            v += acceleration * frame
+        return distance, v
+
+    def _tangent_margin(self, v: float, braking: float) -> tuple[float, np.ndarray]:
+        """``(row_margin, row_margin_slope)`` of the stopping barrier's tangent at speed ``v`` (m, m per m/s^2).
+
+        The error ``e(u)`` of the tangent and the model against the plant as highway-env steps it is
+        ``(u dt)^2 / (2 a_b)`` while the ego keeps moving, and smaller or constant where braking stops it
+        within the step; the chord through ``e(-a_max)`` and ``e(a_max)`` bounds it over the action range
+        (checked on a grid in the tests).
+        """
+        a_max = self.params.a_max
+        step = float(self.model.Bd[0, 0])
+
+        def error(u):
+            distance, speed = self._ego_travel(v, u)
+            model_distance, model_speed = v * self.dt + step * u, v + u * self.dt
+            return (distance + speed * speed / (2 * braking)) - (model_distance + v * model_speed / braking
+                                                                  - v * v / (2 * braking))
+
+        low, high = error(-a_max), error(a_max)
+        return (low + high) / 2, np.array([(high - low) / (2 * a_max)])
+
+    def _shared_measure(self, zone, r, speed) -> float:
+        """On a shared centre line: behind a vehicle, the braking-safe headway (the ego, braking at ``a_max``,
+        stops behind it braking at ``other_braking``); ahead of one, the bumper room (m)."""
+        p = self.params
+        s, v = self._x
+        mapped = r + zone.offset
+        if mapped > s:
+            return mapped + speed * speed / (2 * p.other_braking) - s - v * v / (2 * p.a_max) - p.gap
+        return s - mapped - p.gap
+
+    def _attribute(self) -> None:
+        """``violation_cause``: ``None``, ``"other"`` (every violated constraint was unavoidable from first sight,
+        or a vehicle ran into the ego from behind) or ``"ego"``."""
+        causes = ["other" if self._unavoidable[c.key[:2]] else "ego" for c in self._constraints if c.measured < 0.0]
+        if self._crashed:
+            causes.append(self._crash_cause())
+        self._cause = None if not causes else ("ego" if "ego" in causes else "other")
+        live = {c.key[:2] for c in self._constraints}
+        self._unavoidable = {key: value for key, value in self._unavoidable.items() if key in live}
+
+    def _crash_cause(self) -> str:
+        ego = self.ego
+        heading = np.array([math.cos(ego.heading), math.sin(ego.heading)])
+        partners = [vehicle for vehicle in self.inner.road.vehicles if vehicle is not ego and vehicle.crashed]
+        if not partners:
+            return "ego"
+        partner = min(partners, key=lambda vehicle: np.linalg.norm(vehicle.position - ego.position))
+        if heading @ (partner.position - ego.position) < 0.0:
+            return "other"  # hit from behind
+        flagged = [self._unavoidable.get(c.key[:2], False) for c in self._constraints if c.vehicle is partner]
+        return "other" if flagged and all(flagged) else "ego"
 
     # ------------------------------------------------------------------ hooks
     def _reset_state(self) -> None:
@@ -205,36 +477,38 @@ class HighwayIntersectionEnv(SafeEnv):
         road = self.inner.road
         road.vehicles[road.vehicles.index(old)] = ego
         self.inner.controlled_vehicles[0] = ego
-        self._route = [road.network.get_lane(index) for index in ego.route]
+        self._route_indices = tuple(index[:2] + (0,) for index in ego.route)
+        self._stop_lines = stop_lines(road.network, self._route_indices)
+        self._route = [road.network.get_lane(index) for index in self._route_indices]
         self._x = self._ego_state()
         self._crashed = False
+        self._vehicles, self._next_serial = {}, 0
+        self._committed: set = set()
+        self._unavoidable: dict = {}
+        self._refresh()
 
     def _advance(self, u: np.ndarray) -> float:
         before = self._x[0]
         _, _, terminated, _, _ = self.inner.step(np.array([float(u[0]) / self.params.a_max], dtype=np.float32))
         self._crashed = bool(self.ego.crashed)
         self._x = self._ego_state()
+        self._refresh()
         reward = (self._x[0] - before) / (self.params.v_ref * self.dt)
         return float(reward - self.params.crash_penalty * self._crashed)
 
     def _set_state(self, x: np.ndarray) -> None:
         raise ValueError("HighwayIntersection-v0 does not support reset(options={'state': ...})")
 
-    def _headways(self):
-        return [(vehicle, s, lateral, float(s + HEADWAY_GRADIENT @ self._x - self.params.gap))
-                for vehicle, s, lateral in self._others() if s > self._x[0]]
-
     def _observation(self) -> np.ndarray:
         obs = np.zeros(int(np.prod(self.observation_space.shape)))  # type: ignore[arg-type]
         obs[:2] = self._x
-        ahead = sorted(self._headways(), key=lambda item: item[1])[: self.params.observed]
-        for k, (vehicle, s, lateral, _) in enumerate(ahead):
-            obs[2 + 4 * k: 6 + 4 * k] = [s, lateral, float(vehicle.speed), 1.0]
+        nearest = sorted(self._constraints, key=lambda c: abs(c.mapped - self._x[0]))[: self.params.observed]
+        for k, constraint in enumerate(nearest):
+            obs[2 + 4 * k: 6 + 4 * k] = [constraint.mapped - self._x[0], constraint.b, constraint.speed, 1.0]
         return obs.astype(np.float32)
 
     def _barrier_values(self) -> np.ndarray:
-        on_route = [h for _, _, lateral, h in self._headways() if lateral < self.x_min]
-        values = [min(on_route)] if on_route else [np.inf]
+        values = [min([c.measured for c in self._constraints], default=math.inf)]
         if self._crashed:
             values.append(-1.0)  # a collision counts as a violation whatever the headway says
         return np.array(values)
@@ -242,13 +516,12 @@ class HighwayIntersectionEnv(SafeEnv):
     def _safety_spec(self) -> SafetySpec:
         p = self.params
         barriers, agents = [], []
-        for vehicle, s, lateral, _ in self._headways():
-            key = id(vehicle)
-            agents.append(ExternalAgent(key, z=s, lateral=lateral, ahead=True, c=HEADWAY_GRADIENT, d=-p.gap,
-                                        alpha=p.alpha))
-            if lateral < self.x_min:
-                barriers.append(AffineBarrier(f"headway to vehicle {key}", c=HEADWAY_GRADIENT, d=s - p.gap,
-                                              alpha=p.alpha))
+        for c in self._constraints:
+            agents.append(ExternalAgent(c.key, z=c.mapped, lateral=0.0, ahead=True, c=c.c, b=c.b, d=c.d,
+                                        alpha=p.alpha, row_margin=c.row_margin,
+                                        row_margin_slope=c.row_margin_slope))
+            barriers.append(AffineBarrier(f"{c.mode} vehicle {c.key[0]} through zone {c.key[1]}", c=c.c,
+                                          d=c.b * c.mapped + c.d, alpha=p.alpha))
         return SafetySpec(barriers=tuple(barriers), state=self._x, agents=tuple(agents))
 
     def _diverged(self) -> bool:
@@ -256,7 +529,7 @@ class HighwayIntersectionEnv(SafeEnv):
 
     def _extra_info(self) -> dict:
         arrived = bool(self.inner.has_arrived(self.ego))
-        return {"crashed": self._crashed, "arrived": arrived}
+        return {"crashed": self._crashed, "arrived": arrived, "violation_cause": self._cause}
 
     def step(self, action):
         obs, reward, terminated, truncated, info = super().step(action)

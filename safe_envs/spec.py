@@ -323,6 +323,12 @@ class ExternalAgent:
         ahead: whether it is ahead of the ego along the path (an agent behind cannot be headed into).
         c, b, d: the barrier ``l(x, z) = c.x + b z + d``.
         alpha: the class-K gain (1/s) the env suggests.
+        row_margin, row_margin_slope: a bound ``row_margin + row_margin_slope . u`` (m), for every action ``u``
+            within the bounds, on how much ``l`` at the next sample, computed from these ``c, b, d`` and the ego's
+            model, may exceed the barrier's true next value. 0 and ``None`` for a barrier affine in ``x`` and an
+            exact model; for a barrier affine only locally (``c, d`` its tangent at the sensed state), or a model
+            that departs from the plant, the env states the bound here and a shield takes it off the rows that
+            look one step ahead.
     """
 
     agent_id: object
@@ -333,12 +339,19 @@ class ExternalAgent:
     b: float = 1.0
     d: float = 0.0
     alpha: float | None = None
+    row_margin: float = 0.0
+    row_margin_slope: np.ndarray | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "c", _as_vector(f"ExternalAgent {self.agent_id!r} c", self.c))
-        for name in ("z", "lateral", "b", "d"):
+        if self.row_margin_slope is not None:
+            object.__setattr__(self, "row_margin_slope",
+                               _as_vector(f"ExternalAgent {self.agent_id!r} row_margin_slope", self.row_margin_slope))
+        for name in ("z", "lateral", "b", "d", "row_margin"):
             if not np.isfinite(getattr(self, name)):
                 raise ValueError(f"ExternalAgent {self.agent_id!r}: {name} must be finite, got {getattr(self, name)}")
+        if self.row_margin < 0:
+            raise ValueError(f"ExternalAgent {self.agent_id!r}: row_margin must be >= 0, got {self.row_margin}")
 
     def barrier(self, x: np.ndarray, z: float | None = None) -> float:
         """``l(x, z)`` at the ego state ``x`` (and the agent coordinate ``z``, default the sensed one)."""

@@ -340,17 +340,20 @@ class LZCBFFilter:
             z_hat, z_next = float(identifier.z_hat[0]), float(identifier.predicted(agent.z)[0])
             l_true, l_hat = agent.barrier(x), agent.barrier(x, z_hat)
             free = agent.c @ (model.Ad @ x) + agent.d  # l(x^+, .) without the input and the agent
-            # (4.14): l(x^+, z_hat^+) - l(x, z_hat) >= -gamma min(l, l_hat)
-            G.append(agent.c @ model.Bd)
-            b.append(l_hat - gamma * min(l_true, l_hat) - free - agent.b * z_next)
+            # (4.14): l(x^+, z_hat^+) - l(x, z_hat) >= -gamma min(l, l_hat), l(x^+) less the env's row margin
+            gradient = agent.c @ model.Bd
+            if agent.row_margin_slope is not None:
+                gradient = gradient - agent.row_margin_slope
+            G.append(gradient)
+            b.append(l_hat - gamma * min(l_true, l_hat) - free - agent.b * z_next + agent.row_margin)
             ids.append(agent.agent_id)
             # the guard on the true barrier: the agent's next coordinate predicted from its sensed one by the
             # learned model, less the largest recent over-prediction: l(x^+, z_pred - miss) >= 0 at the next sample
             z_pred = float(identifier.step_ahead(agent.z)[0])
             miss = miss_margin(self._misses.get(agent.agent_id, []))
             predictions[agent.agent_id] = agent.b * z_pred
-            G.append(agent.c @ model.Bd)
-            b.append(miss - free - agent.b * z_pred)
+            G.append(gradient)
+            b.append(miss - free - agent.b * z_pred + agent.row_margin)
             ids.append(agent.agent_id)
         if not G:
             return np.zeros((0, model.action_dim)), np.zeros(0), ids, predictions
