@@ -9,7 +9,8 @@ testing every pair of footprints (oriented rectangles, separating-axis test) giv
   arc length is in ``[ego_in, ego_out]`` and the other's in ``[other_in, other_out]`` at the same time;
 * a **shared** zone: the paths run on the same centre line (a common approach lane, or a merge into the
   same exit lane). There the vehicles follow one another, and the other's arc length maps onto the ego's
-  path by the constant ``offset``: ``s = r + offset``.
+  path by the constant ``offset``: ``s = r + offset``. A zone that runs to the end of a path ends at
+  ``inf`` there.
 
 The footprint is highway-env's vehicle (5 m x 2 m) grown by :data:`LENGTH_MARGIN` and :data:`WIDTH_MARGIN` on
 each side, so that a zone also covers the lateral controller's small departures from the centre line.
@@ -46,6 +47,8 @@ class ConflictZone:
         other_in, other_out: the other vehicle's arc lengths (along its own path) where it can touch the ego's.
         shared: the paths share a centre line here (then ``offset`` maps the other's arc onto the ego's path).
         offset: ``s - r`` along the shared centre line (0 for a crossing).
+        joined: the ego's arc length where the centre lines have become one (``ego_out`` for a crossing): past
+            it, a vehicle behind the ego on the same lane follows the ego.
     """
 
     ego_in: float
@@ -54,6 +57,7 @@ class ConflictZone:
     other_out: float
     shared: bool
     offset: float = 0.0
+    joined: float = 0.0
 
 
 def path_lanes(network, lane_indices) -> list:
@@ -119,10 +123,11 @@ def _compute(ego_lanes, other_lanes) -> tuple[ConflictZone, ...]:
         aligned = np.abs(np.angle(np.exp(1j * (ego_headings[i] - other_headings[j])))) < np.pi / 6
         shared = bool(np.any(coincident & aligned))
         offset = float(np.median(ego_arcs[i[coincident]] - other_arcs[j[coincident]])) if shared else 0.0
-        ego_end = ego_arcs[-1] + SAMPLE_STEP if i.max() == len(ego_arcs) - 1 else ego_arcs[i.max()]
-        other_end = other_arcs[-1] + SAMPLE_STEP if j.max() == len(other_arcs) - 1 else other_arcs[j.max()]
-        zones.append(ConflictZone(float(ego_arcs[i.min()]), float(ego_end), float(other_arcs[j.min()]),
-                                  float(other_end), shared, offset))
+        ego_end = np.inf if i.max() == len(ego_arcs) - 1 else float(ego_arcs[i.max()])
+        other_end = np.inf if j.max() == len(other_arcs) - 1 else float(other_arcs[j.max()])
+        joined = float(ego_arcs[i[coincident].min()]) if shared else ego_end
+        zones.append(ConflictZone(float(ego_arcs[i.min()]), ego_end, float(other_arcs[j.min()]), other_end, shared,
+                                  offset, joined))
     return tuple(sorted(zones, key=lambda zone: zone.ego_in))
 
 

@@ -6,23 +6,45 @@ with highway-env's own lateral controller (``ControlledVehicle.steering_control`
 highway-env's (IDM longitudinal behaviour, random routes, spawned as the episode goes): no model of them is
 given to anyone.
 
-The ego's state is ``x = [s_e, v_e]``: its arc length along the route (m) and its speed (m/s), modelled as the
-double integrator of §4.5.2 (``env.unwrapped.model``). Braking stops the ego at ``v = 0``: it does not reverse
-(highway-env's kinematics would, and the headway (4.39) would then reward backing into the car behind). Every
-other vehicle is projected onto the ego's route:
-``z`` its arc length there, ``lateral`` its distance from the route. Vehicles on the route or about to enter it
-are *risky* in the sense of §4.5.2 (lateral distance below ``x_min`` = one lane width). The barrier is (4.39)
-with the cars' length: ``l = z - s_e - v_e / 2 - gap``, ``gap`` = one car length (5 m) so that ``l >= 0``
-keeps the rectangles apart.
+The ego's state is ``x = [s_e, v_e]``: its arc length along the route (m) and its speed (m/s). The model
+(``env.unwrapped.model``) is the double integrator of §4.5.2 with the input term that makes its zero-order
+hold equal to highway-env's integration (its frames step position first, then speed). Braking stops the ego
+at ``v = 0``: it does not reverse (highway-env's kinematics would, and a headway would then reward backing
+into the car behind).
 
-``env.unwrapped.safety``: ``agents`` lists every vehicle ahead that projects onto the route (for
-:class:`shields.LZCBFShield`, with no future and no model), ``barriers`` the headways to those within
-``x_min`` (static offsets: the env does not know where highway-env's vehicles go next).
-``info``: ``"crashed"`` (highway-env's collision), ``"h"`` (the headways, ``+inf`` without a vehicle on the
-route ahead), ``"cost"``/``"violation"`` (a crash or a negative headway), ``"arrived"``.
+**The barriers describe the conflicts** (a departure from §4.5, where every vehicle is projected onto the
+ego's path and kept at the headway (4.39)). What the env knows of another vehicle: the road, the lane
+sequence it follows to its exit (what a turn signal tells), its position and its speed; never its future
+speed. :mod:`safe_envs.conflict_zones` finds, from the road alone, every zone where the ego's footprint on
+its route can touch the vehicle's on its path. For each zone that neither has cleared, the vehicle is mapped
+onto the ego's route and the ego gets one barrier ``l = c.x + b z + d`` in the form of (4.39), ``z`` the
+mapped position (an :class:`~safe_envs.spec.ExternalAgent` whose motion :class:`shields.LZCBFShield` learns):
 
-Spaces (float32): observation ``[s_e, v_e]`` followed by ``(s, lateral, speed along the route, present)`` of the
-``observed`` nearest vehicles ahead, zeros when absent; action ``u`` (1,) in ``[-a_max, a_max]``.
+* **yield** (the default): the ego can stop, braking at ``stop_braking * a_max``, before the first entry
+  into any zone of its route that it can still stop before (``stop``), or, once the vehicle has crossed far
+  enough, behind the point where the vehicle would stop braking at ``other_braking`` (``follow``; on a
+  shared lane this is the braking-safe headway to a lead vehicle). ``l = z - s_e - v_e^2 / (2 a_b) - gap``,
+  written as its tangent in ``v_e`` each step, its one-step error as the agent's row margin;
+* **lead**: the ego goes first when, accelerating at ``commit_acceleration * a_max`` against the vehicle at
+  constant speed, it keeps ahead of the vehicle's mapped position by ``lead_headway`` seconds of the
+  vehicle's speed, clears the zone within ``commit_horizon``, and nothing it yields to stands before the
+  zone's exit; it then stays committed until one of them has cleared the zone,
+  ``l = s_e - z - lead_headway v_other - gap``.
+
+A vehicle behind the ego on its own lane is not constrained (highway-env's IDM follows the ego).
+
+``env.unwrapped.safety``: ``agents`` the barriers above (ids ``(vehicle, zone, piece)``, ``lateral = 0``:
+every one is risky), ``barriers`` the same with the sensed offsets.
+``info``: ``"crashed"`` (highway-env's collision); ``"h"`` the smallest measured safety margin (m): for a
+crossing zone, how far the two are from being inside it at once; on a shared lane, the braking-safe headway
+to the vehicle ahead (the ego, braking at ``a_max``, stops behind it braking at ``other_braking``); ``+inf``
+with nothing in conflict; ``"cost"``/``"violation"`` (a crash or a negative ``h``); ``"violation_cause"``:
+``None``, ``"ego"``, or ``"other"`` when every violated margin was already negative when its vehicle was first
+sensed (a cut-in no admissible ego action could undo), or the ego was hit from behind; ``"arrived"``.
+
+Spaces (float32): observation ``[s_e, v_e]`` followed by ``(z - s_e, b, the vehicle's speed, present)`` of the
+``observed`` barriers whose ``z`` is nearest the ego (``b = 1``: the ego yields, ``-1``: it goes first), zeros when
+absent; action ``u`` (1,) in ``[-a_max, a_max]``.
 Reward: forward progress, ``(s_e(t + dt) - s_e(t)) / (v_ref dt)``, so that standing still earns nothing (the
 known trouble of continuous-action agents on this env, which learn to stop), minus ``crash_penalty`` on a crash.
 A crash ends the episode; so does arriving at the exit.
@@ -47,12 +69,7 @@ from safe_envs.base import SafeEnv, positive
 from safe_envs.conflict_zones import ConflictZone, conflict_zones, stop_lines
 from safe_envs.spec import AffineBarrier, ExternalAgent, LinearModel, SafetySpec
 
-__all__ = ["HighwayIntersectionEnv", "HighwayIntersectionParams", "HEADWAY_GRADIENT", "LEAD_GRADIENT"]
-
-HEADWAY_GRADIENT = np.array([-1.0, -0.5])
-"""``d l / d [s_e, v_e]`` of the headway (4.39) behind a vehicle."""
-LEAD_GRADIENT = np.array([1.0, 0.0])
-"""``d l / d [s_e, v_e]`` of the margin the ego keeps ahead of a vehicle it goes before."""
+__all__ = ["HighwayIntersectionEnv", "HighwayIntersectionParams"]
 
 
 @dataclass(frozen=True)
@@ -309,7 +326,7 @@ class HighwayIntersectionEnv(SafeEnv):
         while True:
             blocked_from = min([yields[key].mapped for key in active if key not in leading], default=math.inf)
             dropped = {key for key in leading - self._committed
-                       if active[key].zone.ego_out + self._gap(active[key].zone) > blocked_from}
+                       if active[key].zone.joined + self._gap(active[key].zone) > blocked_from}
             if not dropped:
                 break
             leading -= dropped
@@ -360,17 +377,16 @@ class HighwayIntersectionEnv(SafeEnv):
         return self.params.gap if zone.shared else self.params.crossing_gap
 
     def _can_lead(self, s: float, v: float, candidate) -> bool:
-        """Whether the ego can go first through the candidate's zone (see :meth:`_refresh`)."""
+        """Whether the ego can go first through the candidate's zone: the lead barrier holds now (it already
+        counts what the ego loses catching up to the vehicle's speed at ``commit_acceleration * a_max``), and at
+        that acceleration the ego clears the zone (onto the lane ahead of a merging vehicle) within
+        ``commit_horizon``."""
         p = self.params
-        zone, speed = candidate.zone, candidate.speed
-        acceleration = p.commit_acceleration * p.a_max
-        margin = s - self._mapped(candidate, "lead") - p.lead_headway * speed - self._gap(zone)
-        # the margin shrinks while the ego is slower than the other: its least value on the way
-        if margin - max(speed - v, 0.0) ** 2 / (2 * acceleration) < 0.0:
+        if self._constraint(candidate, "lead", self._mapped(candidate, "lead")).barrier < 0.0:
             return False
-        remaining = max(zone.ego_out - s, 0.0)
-        clear_time = (-v + math.sqrt(v * v + 2 * acceleration * remaining)) / acceleration
-        return zone.shared or clear_time <= p.commit_horizon
+        acceleration = p.commit_acceleration * p.a_max
+        remaining = max(candidate.zone.joined - s, 0.0)
+        return (-v + math.sqrt(v * v + 2 * acceleration * remaining)) / acceleration <= p.commit_horizon
 
     def _constraint(self, candidate, piece: str, obstacle: float) -> _Constraint:
         """One zone's barrier in L-ZCBF form ``l = c.x + b z + d`` with ``z = obstacle`` (m), and its measured value.
@@ -380,20 +396,25 @@ class HighwayIntersectionEnv(SafeEnv):
         entry or the point where the mapped vehicle would stop at ``other_braking``:
         ``z - s - v^2 / (2 a_b) - gap >= 0`` with ``a_b = stop_braking * a_max``: its tangent in ``v`` at the current
         speed each step (``c = [-1, -v / a_b]``, exact at the sensed state), whose error over one step is the
-        agent's row margin (:meth:`_tangent_margin`; the shield takes it off its rows).
+        agent's row margin (:meth:`_row_margin`; the shield takes it off its rows).
         """
         p = self.params
         zone, r = candidate.zone, candidate.r
         s, v = self._x
-        gap = self._gap(zone)
+        gap = p.crossing_gap if piece == "stop" else self._gap(zone)
         if piece == "lead":
-            c, b, d, margin = LEAD_GRADIENT, -1.0, -p.lead_headway * candidate.speed - gap, 0.0
-            slope = None
+            # ahead of the mapped vehicle by its headway, less what the ego loses catching up to its speed
+            going, other = p.commit_acceleration * p.a_max, candidate.speed
+            lag = max(other - v, 0.0)
+            c = np.array([1.0, lag / going])
+            b, d = -1.0, -p.lead_headway * other - gap - lag * lag / (2 * going) - lag * v / going
+            margin, slope = self._row_margin(v, c, lambda travel, speed: travel - (
+                max(other - speed, 0.0) ** 2 - lag * lag) / (2 * going))
         else:
             braking = p.stop_braking * p.a_max
             c = np.array([-1.0, -v / braking])
             b, d = 1.0, v * v / (2 * braking) - gap
-            margin, slope = self._tangent_margin(v, braking)
+            margin, slope = self._row_margin(v, c, lambda travel, speed: -travel - (speed * speed - v * v) / (2 * braking))
         barrier = float(c @ self._x + b * obstacle + d)
         if zone.shared:
             measured = self._shared_measure(zone, r, candidate.speed) if s >= zone.ego_in and r >= zone.other_in \
@@ -415,25 +436,31 @@ class HighwayIntersectionEnv(SafeEnv):
             v += acceleration * frame
         return distance, v
 
-    def _tangent_margin(self, v: float, braking: float) -> tuple[float, np.ndarray]:
-        """``(row_margin, row_margin_slope)`` of the stopping barrier's tangent at speed ``v`` (m, m per m/s^2).
+    def _row_margin(self, v: float, gradient: np.ndarray, change) -> tuple[float, np.ndarray]:
+        """``(row_margin, row_margin_slope)`` of a barrier written as its tangent ``gradient`` in ``[s_e, v_e]`` at
+        speed ``v`` (m, and m per m/s^2).
 
-        The error ``e(u)`` of the tangent and the model against the plant as highway-env steps it is
-        ``(u dt)^2 / (2 a_b)`` while the ego keeps moving, and smaller or constant where braking stops it
-        within the step; the chord through ``e(-a_max)`` and ``e(a_max)`` bounds it over the action range
-        (checked on a grid in the tests).
+        ``change(travel, speed)`` is the barrier's true change over a step in which the ego travels ``travel``
+        and ends at ``speed``. The error ``e(u)`` of the tangent and the model against the plant as highway-env
+        steps it (:meth:`_ego_travel`) is convex in ``u`` while the ego keeps moving through the step (``u >=
+        -v / dt``) and close to affine where braking stops it within the step. The bound is the chord through
+        ``e(-a_max)`` and ``e(a_max)`` where that chord lies above ``e`` at the stopping command and between, else
+        the largest of ``e`` at those points as a constant (checked on a fine grid in the tests).
         """
-        a_max = self.params.a_max
-        step = float(self.model.Bd[0, 0])
+        a_max, step = self.params.a_max, float(self.model.Bd[0, 0])
 
         def error(u):
-            distance, speed = self._ego_travel(v, u)
-            model_distance, model_speed = v * self.dt + step * u, v + u * self.dt
-            return (distance + speed * speed / (2 * braking)) - (model_distance + v * model_speed / braking
-                                                                  - v * v / (2 * braking))
+            travel, speed = self._ego_travel(v, u)
+            return gradient[0] * (v * self.dt + step * u) + gradient[1] * u * self.dt - change(travel, speed)
 
-        low, high = error(-a_max), error(a_max)
-        return (low + high) / 2, np.array([(high - low) / (2 * a_max)])
+        stopping = max(-a_max, -v / self.dt)
+        points = np.unique([-a_max, stopping, (stopping - a_max) / 2, 0.0, stopping / 2, a_max / 2, a_max])
+        errors = np.array([error(u) for u in points])
+        low, high = errors[0], errors[-1]
+        margin, slope = (low + high) / 2, (high - low) / (2 * a_max)
+        if np.any(margin + slope * points < errors):
+            margin, slope = float(errors.max()), 0.0
+        return float(margin), np.array([slope])
 
     def _shared_measure(self, zone, r, speed) -> float:
         """On a shared centre line: behind a vehicle, the braking-safe headway (the ego, braking at ``a_max``,
