@@ -337,32 +337,44 @@ def bench_stress_counts(rows, budget):
 
 
 def bench_highway_counts(rows, episodes):
-    """Not a timing: crashes in ``episodes`` seeded HighwayIntersection-v0 episodes, bare and under LZCBFShield.
+    """Not a timing: ``episodes`` seeded HighwayIntersection-v0 episodes per agent, bare and under LZCBFShield.
 
-    The row's subject / reference columns hold the crash counts (shielded / bare) and the ratio their quotient;
-    the wall time of the shielded episodes per bare one is in the case text.
+    Per agent, rows of counts (the subject / reference columns: shielded / bare): crashes, episodes with a
+    violation of the ego's own making (``info["violation_cause"] == "ego"``), episodes with one attributed to
+    another vehicle, and arrivals at the exit. The case text holds the shielded infeasible steps and the wall
+    time of the shielded episodes per bare one.
     """
     from shields import LZCBFShield
 
     for policy in ("random", "full throttle"):
         counts, times = {}, {}
         for shielded in (False, True):
-            start, crashes = time.perf_counter(), 0
+            start, tally = time.perf_counter(), {"crashes": 0, "ego": 0, "other": 0, "arrivals": 0, "infeasible": 0}
             for seed in range(episodes):
                 env = gym.make("HighwayIntersection-v0")
                 env = LZCBFShield(env) if shielded else env
                 env.reset(seed=seed)
                 rng = np.random.default_rng(seed)
+                causes = set()
                 while True:
                     action = rng.uniform(-5, 5, 1) if policy == "random" else np.array([5.0])
                     _, _, terminated, truncated, info = env.step(action.astype(np.float32))
-                    if info["crashed"] or terminated or truncated:
-                        crashes += int(info["crashed"])
+                    causes.add(info["violation_cause"])
+                    tally["infeasible"] += int(shielded and not info["shield"]["feasible"])
+                    if terminated or truncated:
+                        tally["crashes"] += int(info["crashed"])
+                        tally["arrivals"] += int(info["arrived"])
                         break
-            counts[shielded], times[shielded] = crashes, time.perf_counter() - start
-        rows.append(Row("8 highway crashes", f"{policy}, {episodes} episodes, time x{times[True] / times[False]:.1f}",
-                        "crashes with LZCBFShield", "crashes bare", float(counts[True]), float(counts[False]),
-                        counts[True] / max(counts[False], 1), 0.0, 1))
+                tally["ego"] += int("ego" in causes)
+                tally["other"] += int("other" in causes)
+            counts[shielded], times[shielded] = tally, time.perf_counter() - start
+        case = (f"{policy}, {episodes} episodes, {counts[True]['infeasible']} infeasible steps shielded, "
+                f"time x{times[True] / times[False]:.1f}")
+        for key, what in (("crashes", "crashes"), ("ego", "episodes violated by the ego"),
+                          ("other", "episodes violated by another vehicle"), ("arrivals", "arrivals")):
+            rows.append(Row("8 highway counts", case, f"{what} with LZCBFShield", f"{what} bare",
+                            float(counts[True][key]), float(counts[False][key]),
+                            counts[True][key] / max(counts[False][key], 1), 0.0, 1))
 
 
 def bench_learner(rows, repeats):

@@ -241,6 +241,10 @@ class HighwayIntersectionEnv(SafeEnv):
         self._crashed = False
         self._constraints: list = []
         self._cause: str | None = None
+        self._vehicles: dict = {}  # id(vehicle) -> (vehicle, serial, lane sequence)
+        self._next_serial = 0
+        self._committed: set = set()  # (serial, zone index) the ego goes first through
+        self._unavoidable: dict = {}  # (serial, zone index) -> its barrier was negative at first sight
 
     # ------------------------------------------------------------------ the route and its conflicts
     @property
@@ -414,7 +418,8 @@ class HighwayIntersectionEnv(SafeEnv):
             braking = p.stop_braking * p.a_max
             c = np.array([-1.0, -v / braking])
             b, d = 1.0, v * v / (2 * braking) - gap
-            margin, slope = self._row_margin(v, c, lambda travel, speed: -travel - (speed * speed - v * v) / (2 * braking))
+            margin, slope = self._row_margin(v, c, lambda travel, speed: -travel - (speed * speed - v * v) / (
+                2 * braking))
         barrier = float(c @ self._x + b * obstacle + d)
         if zone.shared:
             measured = self._shared_measure(zone, r, candidate.speed) if s >= zone.ego_in and r >= zone.other_in \
@@ -510,8 +515,8 @@ class HighwayIntersectionEnv(SafeEnv):
         self._x = self._ego_state()
         self._crashed = False
         self._vehicles, self._next_serial = {}, 0
-        self._committed: set = set()
-        self._unavoidable: dict = {}
+        self._committed = set()
+        self._unavoidable = {}
         self._refresh()
 
     def _advance(self, u: np.ndarray) -> float:

@@ -80,7 +80,7 @@ def test_highway_gif(tmp_path):
     from examples.highway_gif import main as gif
 
     numbers = gif(GifArgs(out=tmp_path / "intersection.gif"))
-    assert numbers["bare_crashed"] and not numbers["shielded_crashed"]
+    assert numbers["bare_crashed"] and not numbers["shielded_crashed"] and numbers["shielded_arrived"]
     assert (tmp_path / "intersection.gif").stat().st_size > 10_000
 
 

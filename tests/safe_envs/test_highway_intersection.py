@@ -1,37 +1,46 @@
-"""HighwayIntersection-v0 (highway-env): the unchanged L-ZCBF shield gives zero crashes where agents crash."""
+"""HighwayIntersection-v0 (highway-env): conflict-zone barriers; under LZCBFShield no crash and no violation of the
+ego's own making where agents crash, and the ego still gets through."""
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
 import safe_envs  # noqa: F401
+from safe_envs.spec import ExternalAgent
 from shields import LZCBFShield
+from shields.lzcbf import LZCBFFilter
 
 pytest.importorskip("highway_env")
 
 
 def episode(shield: bool, policy: str, seed: int):
+    """``(crashed, arrived, violation causes)`` of one seeded episode."""
     env = gym.make("HighwayIntersection-v0")
     env = LZCBFShield(env) if shield else env
-    obs, _ = env.reset(seed=seed)
+    env.reset(seed=seed)
     rng = np.random.default_rng(seed)
-    crashed = False
+    crashed, causes = False, []
     while True:
         action = rng.uniform(-5, 5, 1) if policy == "random" else np.array([5.0])
-        obs, _, terminated, truncated, info = env.step(action.astype(np.float32))
+        _, _, terminated, truncated, info = env.step(action.astype(np.float32))
         crashed |= info["crashed"]
+        assert (info["violation_cause"] is None) == (not info["violation"])
+        if info["violation"]:
+            causes.append(info["violation_cause"])
         if terminated or truncated:
-            return crashed, info
+            return crashed, info["arrived"], causes
 
 
-@pytest.mark.parametrize("policy, bare_crashes", [("random", 3), ("full-throttle", 2)])
-def test_lzcbf_gives_zero_crashes_where_the_agent_crashes(policy, bare_crashes):
-    """5 seeded episodes each (the 20-episode count is `benchmarks/run.py --only highway`)."""
-    seeds = range(5)
-    bare = [episode(False, policy, s)[0] for s in seeds]
-    shielded = [episode(True, policy, s)[0] for s in seeds]
-    assert sum(bare) == bare_crashes  # measured: 3 of 5 (random), 2 of 5 (full throttle)
-    assert sum(shielded) == 0
+@pytest.mark.parametrize("policy, bare_crashes, arrivals", [("random", 3, (2, 1)), ("full-throttle", 2, (3, 3))])
+def test_lzcbf_gives_no_crash_and_no_violation_of_its_own_and_gets_through(policy, bare_crashes, arrivals):
+    """5 seeded episodes each (the 20-episode counts are `benchmarks/run.py --only highway`)."""
+    bare = [episode(False, policy, s) for s in range(5)]
+    shielded = [episode(True, policy, s) for s in range(5)]
+    assert sum(crashed for crashed, _, _ in bare) == bare_crashes  # measured
+    assert any("ego" in causes for _, _, causes in bare)  # the bare agent's own violations are counted as such
+    assert sum(crashed for crashed, _, _ in shielded) == 0
+    assert all("ego" not in causes for _, _, causes in shielded)
+    assert (sum(arrived for _, arrived, _ in bare), sum(arrived for _, arrived, _ in shielded)) == arrivals
 
 
 def test_route_coordinates_and_info():
@@ -57,3 +66,78 @@ def test_bad_parameters_are_named():
         gym.make("HighwayIntersection-v0", destination="o7")
     with pytest.raises(ValueError, match="multiple of policy_frequency"):
         gym.make("HighwayIntersection-v0", policy_frequency=4)
+
+
+@pytest.fixture(scope="module")
+def base():
+    env = gym.make("HighwayIntersection-v0").unwrapped
+    env.reset(seed=0)
+    return env
+
+
+def test_the_model_is_highway_env_integration_of_the_ego(base):
+    """The model's zero-order hold equals highway-env's frames (position first, then speed) while the ego moves."""
+    for v, u in [(8.0, 5.0), (8.0, -5.0), (3.0, 2.0), (10.0, -1.0)]:
+        travel, speed = base._ego_travel(v, u)
+        predicted = base.model.Ad @ np.array([0.0, v]) + base.model.Bd[:, 0] * u
+        assert predicted == pytest.approx([travel, speed], abs=1e-12)
+    travel, speed = base._ego_travel(0.5, -5.0)  # braking stops the ego within the step, it does not reverse
+    assert speed == 0.0 and travel > 0.0
+    env = gym.make("HighwayIntersection-v0").unwrapped
+    env.reset(seed=3)
+    before = env._x.copy()
+    env.step(np.array([-2.0], dtype=np.float32))  # on the straight approach lane: the plant as stepped
+    assert env._x == pytest.approx(env.model.Ad @ before + env.model.Bd[:, 0] * -2.0, abs=2e-3)
+
+
+@pytest.mark.parametrize("piece", ["stop", "lead"])
+def test_the_row_margins_bound_the_tangent_error_over_every_action(base, piece):
+    """Against highway-env's integration of the ego, on a grid of speeds, other speeds and actions (1001)."""
+    going = braking = 0.8 * base.params.a_max
+    worst = -np.inf
+    for v in np.linspace(0.0, 15.0, 61):
+        for other in (0.0, 2.0, 8.0, 12.0):
+            lag = max(other - v, 0.0)
+            if piece == "stop":
+                gradient = np.array([-1.0, -v / braking])
+                change = lambda travel, speed: -travel - (speed * speed - v * v) / (2 * braking)  # noqa: E731
+            else:
+                gradient = np.array([1.0, lag / going])
+                change = lambda travel, speed: travel - (max(other - speed, 0.0) ** 2 - lag * lag) / (2 * going)  # noqa: E731
+            margin, slope = base._row_margin(v, gradient, change)
+            for u in np.linspace(-5.0, 5.0, 1001):
+                travel, speed = base._ego_travel(v, u)
+                predicted = gradient[0] * (v * base.dt + base.model.Bd[0, 0] * u) + gradient[1] * u * base.dt
+                worst = max(worst, predicted - change(travel, speed) - (margin + slope[0] * u))
+    assert worst <= 1e-12
+
+
+def test_the_ego_waits_outside_every_zone():
+    """Full throttle under the shield, seed 0: the ego comes to rest before the first stop line of its route."""
+    env = LZCBFShield(gym.make("HighwayIntersection-v0"))
+    env.reset(seed=0)
+    base = env.unwrapped
+    rests = []
+    for _ in range(40):
+        env.step(np.array([5.0], dtype=np.float32))
+        if base._x[1] == 0.0:
+            rests.append(base._x[0])
+    assert rests and max(rests) <= base._stop_lines[0]
+
+
+def test_the_lzcbf_rows_take_off_the_env_row_margin():
+    model = gym.make("HighwayIntersection-v0").unwrapped.model
+    state = np.array([80.0, 6.0])
+
+    def rows(**margin):
+        agent = ExternalAgent("zone", z=100.0, lateral=0.0, ahead=True, c=np.array([-1.0, -1.5]), d=-1.0, **margin)
+        filt = LZCBFFilter(model, np.array([-5.0]), np.array([5.0]), x_min=4.0)
+        status, _, identifiers = filt._assess((agent,))
+        G, b, _, _ = filt.rows(state, (agent,), status, identifiers)
+        return G, b
+
+    G0, b0 = rows()
+    G1, b1 = rows(row_margin=0.3, row_margin_slope=[0.01])
+    assert b1 - b0 == pytest.approx([0.3, 0.3]) and (G1 - G0)[:, 0] == pytest.approx([-0.01, -0.01])
+    with pytest.raises(ValueError, match="row_margin must be >= 0"):
+        ExternalAgent("zone", z=100.0, lateral=0.0, ahead=True, c=np.array([-1.0, 0.0]), row_margin=-0.1)
