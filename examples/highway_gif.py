@@ -78,5 +78,6 @@ if __name__ == "__main__":
     numbers = main(parse())
     print(f"without the shield: {'crash' if numbers['bare_crashed'] else 'no crash'}; with the L-ZCBF: "
           f"{'crash' if numbers['shielded_crashed'] else 'no crash'}, "
-          f"{'reached the exit' if numbers['shielded_arrived'] else 'did not reach the exit'} ({numbers['frames']} frames)")
+          f"{'reached the exit' if numbers['shielded_arrived'] else 'did not reach the exit'} "
+          f"({numbers['frames']} frames)")
     sys.exit(0)

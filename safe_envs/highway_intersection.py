@@ -284,14 +284,12 @@ class HighwayIntersectionEnv(SafeEnv):
         return serial, path, offset + float(vehicle.lane.local_coordinates(vehicle.position)[0])
 
     def _refresh(self) -> None:
-        """This step's constraints, one per conflict zone the ego has not cleared with a vehicle in range.
+        """This step's constraints, one per conflict zone that neither the ego nor a vehicle in range has cleared.
 
-        Every vehicle's position maps onto the ego's route through the zone (module docstring): ``follow`` at
-        ``r + ego_in - other_out`` (its exit from the zone at the ego's entry; along a shared centre line
-        ``r + offset``), ``lead`` at ``r + ego_out - other_in``. The ego goes first (``lead``) only when it can
-        keep that order accelerating at ``commit_acceleration * a_max`` with the other at constant speed,
-        nothing it follows blocks the zone, and it clears the zone within ``commit_horizon``; once it goes
-        first it stays committed until one of them has cleared the zone.
+        Each zone's vehicle is mapped onto the ego's route (:meth:`_mapped`). The ego goes first through a zone
+        (:meth:`_lead`) when :meth:`_can_lead` says it can and nothing it yields to (:meth:`_yield`) stands before
+        the zone's exit; yielding at one zone can block going first through another, so the choice is iterated
+        to its fixed point. Once the ego goes first it stays committed until one of them has cleared the zone.
         """
         p = self.params
         s, v = self._x
@@ -358,9 +356,9 @@ class HighwayIntersectionEnv(SafeEnv):
         """Stop before the zone, or behind where the mapped vehicle would stop braking at ``other_braking``:
         whichever lies further on (the larger piece of the max of the two barriers).
 
-        The ego stops at the first entry into any zone of its route (:meth:`_stop_lines`) that it can still stop
-        before, not at this zone's own: waiting for one vehicle, it should not stand inside the zone of a
-        vehicle not yet in sight.
+        The ego stops at the first entry into any zone of its route
+        (:func:`~safe_envs.conflict_zones.stop_lines`) that it can still stop before, not at this zone's own:
+        waiting for one vehicle, it should not stand inside the zone of a vehicle not yet in sight.
         """
         zone = candidate.zone
         stops_at = self._mapped(candidate, "follow") + candidate.speed ** 2 / (2 * self.params.other_braking)
@@ -395,8 +393,9 @@ class HighwayIntersectionEnv(SafeEnv):
     def _constraint(self, candidate, piece: str, obstacle: float) -> _Constraint:
         """One zone's barrier in L-ZCBF form ``l = c.x + b z + d`` with ``z = obstacle`` (m), and its measured value.
 
-        ``lead``: the ego stays ahead of the vehicle mapped onto its route by the vehicle's own time headway,
-        ``s - z - lead_headway v_other - gap >= 0``. ``stop`` / ``follow``: the ego can stop before ``z``, the zone's
+        ``lead``: the ego stays ahead of the vehicle mapped onto its route by the vehicle's own time headway, less
+        what it loses catching up to the vehicle's speed at ``a_go = commit_acceleration * a_max``:
+        ``s - z - lead_headway v_other - gap - max(v_other - v, 0)^2 / (2 a_go) >= 0``. ``stop`` / ``follow``: the ego can stop before ``z``, the zone's
         entry or the point where the mapped vehicle would stop at ``other_braking``:
         ``z - s - v^2 / (2 a_b) - gap >= 0`` with ``a_b = stop_braking * a_max``: its tangent in ``v`` at the current
         speed each step (``c = [-1, -v / a_b]``, exact at the sensed state), whose error over one step is the

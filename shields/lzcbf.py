@@ -22,7 +22,9 @@ a (z_hat - z))`` (the estimator's own motion, (4.23) differentiated),
 
     l(x^+, z_hat^+) - l(x, z_hat) >= -gamma min(l(x, z), l(x, z_hat)),   gamma = 1 - exp(-alpha dt),
 
-so the invariant set is ``C n C_hat`` (Lemma 4.2). Like the thesis' Theorem 4.2, this certifies the true
+so the invariant set is ``C n C_hat`` (Lemma 4.2). Where the env says the barrier is affine only locally
+(``ExternalAgent.row_margin``, ``row_margin_slope``: a bound on how much ``l(x^+)`` from ``c, b, d`` and the model
+may exceed the true next value), the bound is taken off both rows. Like the thesis' Theorem 4.2, this certifies the true
 barrier only as far as ``z_hat^+`` does not run ahead of the agent. A second row per agent guards the true
 barrier: ``l(x^+, z_pred - miss) >= 0`` at the next sample, with ``z_pred`` the agent's next coordinate predicted
 from its *sensed* one by the learned model, and ``miss`` the largest one-step over-prediction ``b (z_pred - z^+)``
