@@ -395,11 +395,15 @@ class HighwayIntersectionEnv(SafeEnv):
 
         ``lead``: the ego stays ahead of the vehicle mapped onto its route by the vehicle's own time headway, less
         what it loses catching up to the vehicle's speed at ``a_go = commit_acceleration * a_max``:
-        ``s - z - lead_headway v_other - gap - max(v_other - v, 0)^2 / (2 a_go) >= 0``. ``stop`` / ``follow``: the ego can stop before ``z``, the zone's
-        entry or the point where the mapped vehicle would stop at ``other_braking``:
-        ``z - s - v^2 / (2 a_b) - gap >= 0`` with ``a_b = stop_braking * a_max``: its tangent in ``v`` at the current
-        speed each step (``c = [-1, -v / a_b]``, exact at the sensed state), whose error over one step is the
-        agent's row margin (:meth:`_row_margin`; the shield takes it off its rows).
+        ``s - z - lead_headway v_other - gap - max(v_other - v, 0)^2 / (2 a_go) >= 0``.
+
+        ``stop`` / ``follow``: the ego can stop before ``z``, the zone's entry or the point where the mapped
+        vehicle would stop at ``other_braking``: ``z - s - v^2 / (2 a_b) - gap >= 0`` with
+        ``a_b = stop_braking * a_max``.
+
+        Both are quadratic in ``v``: ``c, d`` are the tangent at the current speed (exact at the sensed state),
+        and its error over one step is the agent's row margin (:meth:`_row_margin`; the shield takes it off its
+        rows).
         """
         p = self.params
         zone, r = candidate.zone, candidate.r
