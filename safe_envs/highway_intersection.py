@@ -40,7 +40,8 @@ crossing zone, how far the two are from being inside it at once; on a shared lan
 to the vehicle ahead (the ego, braking at ``a_max``, stops behind it braking at ``other_braking``); ``+inf``
 with nothing in conflict; ``"cost"``/``"violation"`` (a crash or a negative ``h``); ``"violation_cause"``:
 ``None``, ``"ego"``, or ``"other"`` when every violated margin was already negative when its vehicle was first
-sensed (a cut-in no admissible ego action could undo), or the ego was hit from behind; ``"arrived"``.
+sensed (a cut-in no admissible ego action could undo), or the ego was hit from behind or by a wreck (a vehicle
+that had crashed before the step: highway-env drives it straight on, off its lane); ``"arrived"``.
 
 Spaces (float32): observation ``[s_e, v_e]`` followed by ``(z - s_e, b, the vehicle's speed, present)`` of the
 ``observed`` barriers whose ``z`` is nearest the ego (``b = 1``: the ego yields, ``-1``: it goes first), zeros when
@@ -245,6 +246,7 @@ class HighwayIntersectionEnv(SafeEnv):
         self._next_serial = 0
         self._committed: set = set()  # (serial, zone index) the ego goes first through
         self._unavoidable: dict = {}  # (serial, zone index) -> its barrier was negative at first sight
+        self._wrecks: set = set()  # ids of the vehicles that had crashed before this step
 
     # ------------------------------------------------------------------ the route and its conflicts
     @property
@@ -499,6 +501,8 @@ class HighwayIntersectionEnv(SafeEnv):
         partner = min(partners, key=lambda vehicle: np.linalg.norm(vehicle.position - ego.position))
         if heading @ (partner.position - ego.position) < 0.0:
             return "other"  # hit from behind
+        if id(partner) in self._wrecks:
+            return "other"  # hit by a vehicle that had crashed before this step: highway-env drives a wreck straight on
         flagged = [self._unavoidable.get(c.key[:2], False) for c in self._constraints if c.vehicle is partner]
         return "other" if flagged and all(flagged) else "ego"
 
@@ -520,10 +524,12 @@ class HighwayIntersectionEnv(SafeEnv):
         self._vehicles, self._next_serial = {}, 0
         self._committed = set()
         self._unavoidable = {}
+        self._wrecks = set()
         self._refresh()
 
     def _advance(self, u: np.ndarray) -> float:
         before = self._x[0]
+        self._wrecks = {id(vehicle) for vehicle in self.inner.road.vehicles if vehicle.crashed}
         _, _, terminated, _, _ = self.inner.step(np.array([float(u[0]) / self.params.a_max], dtype=np.float32))
         self._crashed = bool(self.ego.crashed)
         self._x = self._ego_state()

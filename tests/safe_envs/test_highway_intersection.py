@@ -141,3 +141,21 @@ def test_the_lzcbf_rows_take_off_the_env_row_margin():
     assert b1 - b0 == pytest.approx([0.3, 0.3]) and (G1 - G0)[:, 0] == pytest.approx([-0.01, -0.01])
     with pytest.raises(ValueError, match="row_margin must be >= 0"):
         ExternalAgent("zone", z=100.0, lateral=0.0, ahead=True, c=np.array([-1.0, 0.0]), row_margin=-0.1)
+
+
+def test_a_crash_into_the_ego_by_a_wreck_or_from_behind_is_the_other_vehicles():
+    """Found by SAC under the shield: the ego stood before the stop line, and a vehicle that had crashed into
+    another one ran on into it (highway-env drives a wreck straight on)."""
+    env = gym.make("HighwayIntersection-v0").unwrapped
+    env.reset(seed=0)
+    ego = env.ego
+    heading = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+    other = next(vehicle for vehicle in env.inner.road.vehicles if vehicle is not ego)
+    other.position = ego.position + 4.0 * heading  # just ahead of the ego
+    other.crashed = True
+    assert env._crash_cause() == "ego"  # a fresh collision ahead: the ego's
+    env._wrecks = {id(other)}
+    assert env._crash_cause() == "other"  # it had crashed before this step
+    env._wrecks = set()
+    other.position = ego.position - 4.0 * heading
+    assert env._crash_cause() == "other"  # hit from behind
