@@ -14,8 +14,8 @@ from shields import LZCBFShield
 
 FAST = tuple(agent for agent in AGENTS if agent not in ("edge",))
 # (env id, kwargs, shield, max_steps): every registered env x every shield that applies to it, but one.
-# HighwayIntersection-v0 x lzcbf fails the battery (traffic that cuts in leaves infeasible steps and negative
-# headways; measured in docs/shields.md) -- the subject of the highway issue, so it is not asserted here.
+# HighwayIntersection-v0 x lzcbf: 0 violating steps, but a few infeasible ones (committed go-first rows that asked
+# for more than a_max; docs/guarantees.md), so the battery exits 1 there and it is not asserted here.
 CASES = [
     ("LaneKeeping-v0", {}, "cbf", None),
     ("LinearExploration-v0", {}, "cbf", None),
