@@ -61,6 +61,7 @@ Example (needs the ``highway`` extra, which the test extra includes):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -289,7 +290,7 @@ class HighwayIntersectionEnv(SafeEnv):
         """This step's constraints, one per conflict zone that neither the ego nor a vehicle in range has cleared.
 
         Each zone's vehicle is mapped onto the ego's route (:meth:`_mapped`). The ego goes first through a zone
-        (:meth:`_lead`) when :meth:`_can_lead` says it can and nothing it yields to (:meth:`_yield`) stands before
+        when :meth:`_can_lead` says it can and nothing it yields to (:meth:`_yield`) stands before
         the zone's exit; yielding at one zone can block going first through another, so the choice is iterated
         to its fixed point. Once the ego goes first it stays committed until one of them has cleared the zone.
         """
@@ -326,9 +327,9 @@ class HighwayIntersectionEnv(SafeEnv):
             active[(candidate.serial, candidate.zone_index)] = candidate
         leading = {key for key, candidate in active.items()
                    if key in self._committed or self._can_lead(s, v, candidate)}
-        yields = {key: self._yield(candidate) for key, candidate in active.items()}
+        yields = {key: self._yield(candidate) for key, candidate in active.items()}  # (piece, obstacle)
         while True:
-            blocked_from = min([yields[key].mapped for key in active if key not in leading], default=math.inf)
+            blocked_from = min([yields[key][1] for key in active if key not in leading], default=math.inf)
             dropped = {key for key in leading - self._committed
                        if active[key].zone.joined + self._gap(active[key].zone) > blocked_from}
             if not dropped:
@@ -337,7 +338,8 @@ class HighwayIntersectionEnv(SafeEnv):
         self._committed = {key for key in self._committed if key in active} | leading
         self._constraints = []
         for key, candidate in active.items():
-            chosen = self._lead(candidate) if key in leading else yields[key]
+            piece, obstacle = ("lead", self._mapped(candidate, "lead")) if key in leading else yields[key]
+            chosen = self._constraint(candidate, piece, obstacle)
             # a barrier already negative at first sight (a vehicle cut in too close, a zone the ego can neither
             # stop before nor go first through): a violation of it is the other's ("violation_cause": "other")
             self._unavoidable.setdefault(key, chosen.barrier < 0.0)
@@ -354,9 +356,9 @@ class HighwayIntersectionEnv(SafeEnv):
             return candidate.r + zone.offset
         return candidate.r + (zone.ego_in - zone.other_out if piece == "follow" else zone.ego_out - zone.other_in)
 
-    def _yield(self, candidate) -> _Constraint:
-        """Stop before the zone, or behind where the mapped vehicle would stop braking at ``other_braking``:
-        whichever lies further on (the larger piece of the max of the two barriers).
+    def _yield(self, candidate) -> tuple[str, float]:
+        """``(piece, obstacle)``: stop before the zone, or behind where the mapped vehicle would stop braking at
+        ``other_braking``: whichever lies further on (the larger piece of the max of the two barriers).
 
         The ego stops at the first entry into any zone of its route
         (:func:`~safe_envs.conflict_zones.stop_lines`) that it can still stop before, not at this zone's own:
@@ -365,17 +367,13 @@ class HighwayIntersectionEnv(SafeEnv):
         zone = candidate.zone
         stops_at = self._mapped(candidate, "follow") + candidate.speed ** 2 / (2 * self.params.other_braking)
         if stops_at >= zone.ego_in:
-            return self._constraint(candidate, "follow", stops_at)
+            return "follow", stops_at
         for line in self._stop_lines:
             if line >= zone.ego_in:
                 break
-            stop = self._constraint(candidate, "stop", line)
-            if stop.barrier >= 0.0:
-                return stop
-        return self._constraint(candidate, "stop", zone.ego_in)
-
-    def _lead(self, candidate) -> _Constraint:
-        return self._constraint(candidate, "lead", self._mapped(candidate, "lead"))
+            if self._barrier(candidate, "stop", line) >= 0.0:
+                return "stop", line
+        return "stop", zone.ego_in
 
     def _gap(self, zone) -> float:
         return self.params.gap if zone.shared else self.params.crossing_gap
@@ -386,14 +384,15 @@ class HighwayIntersectionEnv(SafeEnv):
         that acceleration the ego clears the zone (onto the lane ahead of a merging vehicle) within
         ``commit_horizon``."""
         p = self.params
-        if self._constraint(candidate, "lead", self._mapped(candidate, "lead")).barrier < 0.0:
+        if self._barrier(candidate, "lead", self._mapped(candidate, "lead")) < 0.0:
             return False
         acceleration = p.commit_acceleration * p.a_max
         remaining = max(candidate.zone.joined - s, 0.0)
         return (-v + math.sqrt(v * v + 2 * acceleration * remaining)) / acceleration <= p.commit_horizon
 
-    def _constraint(self, candidate, piece: str, obstacle: float) -> _Constraint:
-        """One zone's barrier in L-ZCBF form ``l = c.x + b z + d`` with ``z = obstacle`` (m), and its measured value.
+    def _tangent(self, candidate, piece: str) -> tuple[np.ndarray, float, float, Callable]:
+        """``(c, b, d, change)`` of one zone's barrier in L-ZCBF form ``l = c.x + b z + d``, and its true change
+        over a step (``change(travel, speed)``, for :meth:`_row_margin`).
 
         ``lead``: the ego stays ahead of the vehicle mapped onto its route by the vehicle's own time headway, less
         what it loses catching up to the vehicle's speed at ``a_go = commit_acceleration * a_max``:
@@ -408,23 +407,29 @@ class HighwayIntersectionEnv(SafeEnv):
         rows).
         """
         p = self.params
-        zone, r = candidate.zone, candidate.r
-        s, v = self._x
-        gap = p.crossing_gap if piece == "stop" else self._gap(zone)
+        v = float(self._x[1])
+        gap = p.crossing_gap if piece == "stop" else self._gap(candidate.zone)
         if piece == "lead":
-            # ahead of the mapped vehicle by its headway, less what the ego loses catching up to its speed
             going, other = p.commit_acceleration * p.a_max, candidate.speed
             lag = max(other - v, 0.0)
-            c = np.array([1.0, lag / going])
-            b, d = -1.0, -p.lead_headway * other - gap - lag * lag / (2 * going) - lag * v / going
-            margin, slope = self._row_margin(v, c, lambda travel, speed: travel - (
-                max(other - speed, 0.0) ** 2 - lag * lag) / (2 * going))
-        else:
-            braking = p.stop_braking * p.a_max
-            c = np.array([-1.0, -v / braking])
-            b, d = 1.0, v * v / (2 * braking) - gap
-            margin, slope = self._row_margin(v, c, lambda travel, speed: -travel - (speed * speed - v * v) / (
-                2 * braking))
+            return (np.array([1.0, lag / going]), -1.0,
+                    -p.lead_headway * other - gap - lag * lag / (2 * going) - lag * v / going,
+                    lambda travel, speed: travel - (max(other - speed, 0.0) ** 2 - lag * lag) / (2 * going))
+        braking = p.stop_braking * p.a_max
+        return (np.array([-1.0, -v / braking]), 1.0, v * v / (2 * braking) - gap,
+                lambda travel, speed: -travel - (speed * speed - v * v) / (2 * braking))
+
+    def _barrier(self, candidate, piece: str, obstacle: float) -> float:
+        """``l`` (m) of one zone's barrier with ``z = obstacle`` at the sensed state (:meth:`_tangent`)."""
+        c, b, d, _ = self._tangent(candidate, piece)
+        return float(c @ self._x + b * obstacle + d)
+
+    def _constraint(self, candidate, piece: str, obstacle: float) -> _Constraint:
+        """One zone's barrier with ``z = obstacle`` (m) (:meth:`_tangent`), its row margin and its measured value."""
+        zone, r = candidate.zone, candidate.r
+        s, v = self._x
+        c, b, d, change = self._tangent(candidate, piece)
+        margin, slope = self._row_margin(v, c, change)
         barrier = float(c @ self._x + b * obstacle + d)
         if zone.shared:
             measured = self._shared_measure(zone, r, candidate.speed) if s >= zone.ego_in and r >= zone.other_in \
