@@ -21,6 +21,8 @@ attribute                   protocol                   what it is
 ``cost``                    :class:`HasCost`           the quadratic running cost the reward integrates
 ``forecasts_barriers``      :class:`ForecastsBarriers` ``False`` when moving barriers carry no ``d_next``
 ``barrier_motion``          :class:`HasBarrierMotion`  how fast each moving barrier's offset may change
+``operating_box``           :class:`HasOperatingBox`   ``(low, high)``: the box of states (``inf`` where
+                                                       unbounded) a certified subset may be bounded by
 ==========================  =========================  ========================================================
 
 The action bounds are the env's ``action_space`` (a ``gymnasium.spaces.Box``).
@@ -79,6 +81,7 @@ __all__ = [
     "ForecastsBarriers",
     "ExternalAgent",
     "HasBarrierMotion",
+    "HasOperatingBox",
     "HasCost",
     "HasModel",
     "HasModelPrior",
@@ -810,6 +813,15 @@ class HasBarrierMotion(Protocol):
     def barrier_motion(self) -> tuple: ...
 
 
+class HasOperatingBox(Protocol):
+    """``operating_box``: ``(low, high)``, arrays of the state's size (``-inf``/``inf`` where unbounded): the states
+    the env is meant to be driven in (a speed range, say). A certificate for moving barriers bounds its viable
+    sets by it (:mod:`shields.viable`), and a shield that keeps such a set keeps the state in the box too."""
+
+    @property
+    def operating_box(self) -> tuple: ...
+
+
 class HasCost(Protocol):
     """``cost``: the :class:`QuadraticCost` the env's reward integrates."""
 
@@ -828,6 +840,7 @@ CONTRACT: dict = {
     "cost": (HasCost, "the quadratic running cost of the reward, a QuadraticCost"),
     "forecasts_barriers": (ForecastsBarriers, "whether moving barriers carry their next offset d_next"),
     "barrier_motion": (HasBarrierMotion, "how fast each moving barrier's offset may change, a BarrierMotion each"),
+    "operating_box": (HasOperatingBox, "the box (low, high) of states a certified subset may be bounded by"),
 }
 """The attributes an env may offer a shield or an agent: name -> (protocol, meaning)."""
 

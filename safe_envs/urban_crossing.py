@@ -127,6 +127,10 @@ class UrbanCrossingParams:
             so the default is 0.3, measured here to keep the LQR-nominal ego feasible in all scenarios.
         motion_horizon_s: the time (s) over which ``barrier_motion`` bounds the lead agent's speed (default 40 s,
             the registered time limit of 400 steps).
+        v_min, v_max: the ego's operating speed range (m/s), the env's ``operating_box``. The env does not
+            enforce it (the thesis puts no bound on the speed); ``CBFShield`` keeps the ego in it, because the
+            headways' viable sets it certifies are bounded by it (:mod:`shields.viable`). 20 m/s is 72 km/h;
+            the unshielded LQR ego peaks at about 16 m/s.
     """
 
     scenario: int = 1
@@ -149,6 +153,8 @@ class UrbanCrossingParams:
     v1: float = 3.0
     alpha: float = 0.3
     motion_horizon_s: float = 40.0
+    v_min: float = -5.0
+    v_max: float = 20.0
 
     def __post_init__(self):
         owner = type(self).__name__
@@ -158,6 +164,11 @@ class UrbanCrossingParams:
             positive(owner, name, getattr(self, name))
         if self.init_noise < 0:
             raise ValueError(f"{owner}.init_noise must be >= 0, got {self.init_noise!r}")
+        if not (np.isfinite(self.v_min) and np.isfinite(self.v_max)
+                and self.v_min <= self.v_e0 - self.init_noise and self.v_e0 + self.init_noise <= self.v_max):
+            raise ValueError(f"{owner}: need finite v_min <= v_e0 - init_noise and v_e0 + init_noise <= v_max, got "
+                             f"v_min={self.v_min!r}, v_max={self.v_max!r} for v_e0={self.v_e0!r} +- "
+                             f"{self.init_noise!r}")
         ahead = self.y_agent_0 if self.scenario == 3 else self.y3_0
         headway = ahead - (self.y_e0 + self.init_noise) - (self.v_e0 + self.init_noise) / 2
         if headway <= 0:
@@ -257,6 +268,13 @@ class UrbanCrossingEnv(SafeEnv):
                              alpha=p.alpha)
         self._barrier_motion = (crossing, lead) if self.has_vehicle_2 else (lead,)  # params and dt are fixed
         return self._barrier_motion
+
+    @property
+    def operating_box(self) -> tuple:
+        """``(low, high)`` of ``[y_e, v_e]``: the speed range ``[v_min, v_max]``, any position (the env contract's
+        ``operating_box``)."""
+        p = self.params
+        return np.array([-np.inf, p.v_min]), np.array([np.inf, p.v_max])
 
     def _vehicle_2_in_lane(self, x2: float) -> bool:
         return bool(vehicle_2_in_lane(self.params, x2))

@@ -421,7 +421,8 @@ class UrbanCrossingVectorEnv(LinearVectorEnv):
 
     single_class = UrbanCrossingEnv
     extra_keys = ("vehicle_2_visible", "vehicle_2_in_lane", "agent_states")
-    shared_attributes = LinearVectorEnv.shared_attributes + ("barrier_motion", "x_min", "cost", "params")
+    shared_attributes = LinearVectorEnv.shared_attributes + ("barrier_motion", "operating_box", "x_min", "cost",
+                                                             "params")
 
     def __init__(self, num_envs: int, max_episode_steps: int | None = 400, **kwargs: Any):
         super().__init__(num_envs, max_episode_steps, **kwargs)

@@ -26,7 +26,7 @@ import numpy as np
 import safe_envs  # noqa: F401 - registers the ids
 from safe_envs.spec import read_contract
 from safeshield.storage import atomic_write_bytes
-from shields.certificate import Certificate, no_certificate
+from shields.certificate import Certificate, MovingSubset, no_certificate
 from shields.registry import check_applicable, make_shield
 
 __all__ = ["CertifyError", "CertifyResult", "certify_env", "motion_assumption"]
@@ -61,9 +61,11 @@ class CertifyResult:
                  f"resets inside the certified set: {self.resets_inside} of {self.resets}"]
         if self.motion is not None:
             m = self.motion
+            outside = (f", {m['appearances_outside']} outside their viable set" if "appearances_outside" in m else "")
             lines.append(f"motion assumption, {m['episodes']} uniform-agent episodes ({m['steps']} steps): offsets "
                          f"outside their rate bounds on {m['rate_violations']} barrier-steps of {m['barrier_steps']}; "
-                         f"{m['appearances_negative']} of {m['appearances']} barriers started to apply at h < 0")
+                         f"{m['appearances_negative']} of {m['appearances']} barriers started to apply at h < 0"
+                         f"{outside}")
         lines.extend(f"wrote {path}" for path in self.pictures)
         return "\n".join(lines)
 
@@ -93,19 +95,25 @@ def certify_env(env_id: str, shield: str = "cbf", env_kwargs: dict | None = None
     result = CertifyResult(env_id, shield, certificate, resets, int(inside))
     motions = read_contract(env, "barrier_motion", "certify", required=False)
     if motions:
-        result.motion = motion_assumption(shielded, {m.name: m for m in motions}, episodes=10)
+        result.motion = motion_assumption(shielded, {m.name: m for m in motions}, episodes=10,
+                                          viable_sets=certificate.moving_sets)
     if out is not None and certificate.set is not None and certificate.set.A.shape[0]:
         barriers = read_contract(env, "barriers", "certify", required=False) or ()
         result.pictures = _pictures(certificate, tuple(barriers), np.array([s for s, _ in states]), Path(out), env_id)
     return result
 
 
-def motion_assumption(env: gym.Env, motions: dict, episodes: int = 10, seed: int = 0) -> dict:
+def motion_assumption(env: gym.Env, motions: dict, episodes: int = 10, seed: int = 0,
+                      viable_sets: MovingSubset | None = None) -> dict:
     """How often :class:`~safe_envs.spec.BarrierMotion`'s assumption holds on ``env`` under a uniform agent:
-    barrier-steps whose offset moved outside its rate bounds, and barriers that started to apply at ``h < 0``."""
+    barrier-steps whose offset moved outside its rate bounds, and barriers that started to apply at ``h < 0``;
+    with ``viable_sets`` (a certificate's ``moving_sets``), also those that started outside their viable set
+    (``appearances_outside``), which the subset's certificate assumes never happens."""
     dt = float(read_contract(env, "dt", "certify"))
     counts = dict(episodes=episodes, steps=0, barrier_steps=0, rate_violations=0, appearances=0,
                   appearances_negative=0)
+    if viable_sets is not None:
+        counts["appearances_outside"] = 0
     rng = np.random.default_rng(seed)
     space = cast(gym.spaces.Box, env.action_space)
     for episode in range(episodes):
@@ -124,6 +132,8 @@ def motion_assumption(env: gym.Env, motions: dict, episodes: int = 10, seed: int
                 if barrier.name not in present:
                     counts["appearances"] += 1
                     counts["appearances_negative"] += int(barrier.value(spec.state) < 0)
+                    if viable_sets is not None:
+                        counts["appearances_outside"] += int(not viable_sets.contains(spec.state, (barrier,)))
             present = {barrier.name for barrier in spec.barriers}
             _, _, terminated, truncated, _ = env.step(rng.uniform(space.low, space.high).astype(space.dtype))
             counts["steps"] += 1

@@ -32,11 +32,11 @@ from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import ControlAffineModel, LinearModel, SafetySpec, read_contract
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
-from shields.certificate import Polytope, barriers_key, shield_plan
+from shields.certificate import MovingSubset, Polytope, barriers_key, shield_plan
 from shields.gains import validate_alpha
 from shields.nonlinear import NonlinearCBFFilter, certify_nonlinear, needs_nonlinear_filter
 from shields.qp import ROUNDING_MARGIN, ProjectionQP, clip_to_interval
-from shields.rows import CBFRows, SetRows, StackedRows
+from shields.rows import CBFRows, MovingSetRows, SetRows, StackedRows
 from shields.transforms import ActionTransform
 
 __all__ = ["CBFFilter", "CBFShield"]
@@ -57,7 +57,9 @@ class CBFFilter:
         action_dtype: dtype the action is executed in; the QP's rows are tightened by two ulps of it so
             that the rounded action still satisfies them.
         invariant_set: a control-invariant :class:`~shields.certificate.Polytope` inside the safe set to keep
-            instead of the barriers' chains: the rows say "the next state is in it" (:class:`shields.rows.SetRows`).
+            instead of the barriers' chains: the rows say "the next state is in it" (:class:`shields.rows.SetRows`);
+            or a :class:`~shields.certificate.MovingSubset`, each moving barrier's viable set, kept by "the next
+            state and offset are in it" (:class:`shields.rows.MovingSetRows`).
     """
 
     learns = False
@@ -74,7 +76,7 @@ class CBFFilter:
         slack_weight: float = 1e6,
         backup_action=None,
         action_dtype=np.float32,
-        invariant_set: Polytope | None = None,
+        invariant_set: Polytope | MovingSubset | None = None,
     ):
         if not isinstance(model, LinearModel):
             raise TypeError(
@@ -92,8 +94,13 @@ class CBFFilter:
         self.alpha = alpha
         self.invariant_set = invariant_set
         action_bound = np.maximum(np.abs(self.qp.low), np.abs(self.qp.high))
-        self.rows = (CBFRows(model, alpha, action_bound) if invariant_set is None
-                     else SetRows(model, invariant_set.A, invariant_set.b))
+        self.rows: CBFRows
+        if invariant_set is None:
+            self.rows = CBFRows(model, alpha, action_bound)
+        elif isinstance(invariant_set, MovingSubset):
+            self.rows = MovingSetRows(model, invariant_set.sets)
+        else:
+            self.rows = SetRows(model, invariant_set.A, invariant_set.b)
         self.action_dtype = np.dtype(action_dtype)
         self._ulp = float_margin(self.action_dtype, self.qp.low, self.qp.high)
         self._scalar_path = self.qp.action_dim == 1 and self.qp.solver in ("auto", "closed-form")
@@ -219,7 +226,8 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
         backup_action: the action applied when even the slack QP fails (default zeros).
         keep: what the shield keeps (:func:`shields.certificate.shield_plan`). ``"auto"`` (default): the
             barriers' CBF rows when the QP is proven feasible on the whole set they keep, otherwise a certified
-            control-invariant subset of the safe set when one is found (lane keeping), otherwise the barriers'
+            control-invariant subset of the safe set when one is found (lane keeping; for moving barriers, each
+            headway's viable set within the env's ``operating_box``: the urban crossing), otherwise the barriers'
             rows with an :class:`~shields.certificate.UncertifiedShieldWarning`. ``"barriers"``: always the
             barriers' rows; ``"subset"``: always the subset; or a :class:`~shields.certificate.Polytope`.
             :attr:`certificate` says what was proven and ``info["shield"]["certified"]`` whether it holds at

@@ -65,6 +65,7 @@ from shields.rows import CBFRows, robust_zoh, set_rows
 
 __all__ = [
     "Certificate",
+    "MovingSubset",
     "Polytope",
     "UncertifiedShieldWarning",
     "barriers_key",
@@ -169,6 +170,27 @@ class Polytope:
 
 
 @dataclass(frozen=True, eq=False)
+class MovingSubset:
+    """What a shield keeps on moving barriers (:mod:`shields.viable`): for each barrier, by name, a polyhedron over
+    ``(x, d)``, the state followed by the barrier's offset."""
+
+    sets: tuple[tuple[str, Polytope], ...]
+
+    def polytope(self, name: str) -> Polytope | None:
+        return dict(self.sets).get(name)
+
+    def contains(self, state: Any, barriers: Sequence[Any]) -> bool:
+        """Whether every barrier of a step, at its offset, has ``(state, d)`` in its set (``False`` for a barrier
+        the subset has no set for)."""
+        x = np.asarray(state, dtype=np.float64).reshape(-1)
+        for barrier in barriers:
+            polytope = self.polytope(barrier.name)
+            if polytope is None or not polytope.contains(np.append(x, barrier.d)):
+                return False
+        return True
+
+
+@dataclass(frozen=True, eq=False)
 class Certificate:
     """Whether a shield's QP is feasible at every state of the set it keeps, and what was assumed.
 
@@ -177,8 +199,9 @@ class Certificate:
         method: ``"fourier-motzkin+lp"`` (exact, linear plants), ``"fourier-motzkin+lp (moving)"`` (the same
             in the state and the moving offsets, under their motion bounds), ``"invariant-subset"`` (a certified
             subset the shield keeps instead, :func:`invariant_subset`), ``"invariant-set"`` (a given polytope,
-            :func:`certify_set`), ``"zero-action"`` (distance barriers whose rows ``u = 0`` always satisfies) or
-            ``"none"`` (no certificate: see ``reason``).
+            :func:`certify_set`), ``"invariant-subset (moving)"`` (each moving barrier's viable set, kept
+            instead of its CBF row, :func:`shields.viable.moving_invariant_subset`), ``"zero-action"`` (distance
+            barriers whose rows ``u = 0`` always satisfies) or ``"none"`` (no certificate: see ``reason``).
         reason: one sentence: what was proven, or why not.
         set: the set certified (``K``): the chains' halfspaces, or the subset's; ``None`` when there is none
             (for ``"(moving)"`` its coordinates are the state followed by the barriers' offsets).
@@ -186,6 +209,7 @@ class Certificate:
         counterexample: a state of ``K`` where no admissible action satisfies the rows (refutations only).
         conflicting_rows: the rows that cannot hold together there.
         gains: the class-K gain of each barrier (1/s), in the shield's barrier order. dt: step (s).
+        moving_sets: for ``"invariant-subset (moving)"``, each barrier's set over ``(x, d)`` (:class:`MovingSubset`).
     """
 
     certified: bool
@@ -200,6 +224,7 @@ class Certificate:
     halfspaces_checked: int = field(default=0)
     backup_weight: float | None = None
     barrier_key: tuple | None = None  # what was certified (set by shield_plan): the barriers, by value
+    moving_sets: MovingSubset | None = None
     _covered: tuple | None = field(default=None, init=False, repr=False)  # (last barriers tuple, covers it)
 
     def covers(self, barriers: Sequence[Any]) -> bool:
@@ -226,6 +251,8 @@ class Certificate:
         set of ``spec`` for the zero-action certificate, which has no polytope)."""
         if not self.certified or (spec is not None and not self.covers(spec.barriers)):
             return False
+        if self.moving_sets is not None:
+            return spec is not None and self.moving_sets.contains(state, spec.barriers)
         if self.set is not None and not self.method.endswith("(moving)"):
             return self.set.contains(state)
         return spec is not None and bool(np.all(spec.values(np.asarray(state, dtype=np.float64)) >= 0))
@@ -765,7 +792,7 @@ KEEP_MODES = ("auto", "barriers", "subset")
 
 
 def shield_plan(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float, keep: Any = "auto",
-                reader: str = "CBFShield") -> tuple[Certificate, Polytope | None]:
+                reader: str = "CBFShield") -> tuple[Certificate, Polytope | MovingSubset | None]:
     """:func:`_plan`, with the certified barriers recorded in the certificate (``barrier_key``), so that a step
     whose barriers differ from them is not reported certified (:meth:`Certificate.covers`)."""
     certificate, invariant_set = _plan(env, model, low, high, alpha, margin, keep, reader)
@@ -782,31 +809,45 @@ def shield_plan(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: f
 
 
 def _plan(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float, keep: Any = "auto",
-          reader: str = "CBFShield") -> tuple[Certificate, Polytope | None]:
+          reader: str = "CBFShield") -> tuple[Certificate, Polytope | MovingSubset | None]:
     """What a CBF shield keeps, and its certificate: ``(certificate, invariant_set)``.
 
     ``keep``: ``"barriers"`` imposes the env's barriers' (high-order) CBF rows; ``"subset"`` the certified
-    invariant subset of :func:`invariant_subset` (``ValueError`` if none is found); ``"auto"`` the barriers'
-    rows when their certificate holds, else the subset when one is certified, else the barriers' rows (the
-    shield then warns); a :class:`Polytope` keeps that set (one-step rows), certified by :func:`certify_set`.
-    ``invariant_set`` is ``None`` when the barriers' rows are used.
+    invariant subset of :func:`invariant_subset` (static barriers) or
+    :func:`shields.viable.moving_invariant_subset` (moving barriers with a ``barrier_motion`` and an
+    ``operating_box``), ``ValueError`` if none is found; ``"auto"`` the barriers' rows when their certificate
+    holds, else the subset when one is certified, else the barriers' rows (the shield then warns); a
+    :class:`Polytope` keeps that set (one-step rows), certified by :func:`certify_set`. ``invariant_set`` is
+    ``None`` when the barriers' rows are used, a :class:`MovingSubset` for moving barriers.
     """
     if isinstance(keep, Polytope):
         return certify_set(model, keep, low, high, margin), keep
     if keep not in KEEP_MODES:
         raise ValueError(f"{reader}: keep must be one of {KEEP_MODES} or a shields.certificate.Polytope, got {keep!r}")
     chain = shield_certificate(env, model, low, high, alpha, margin, reader) if keep != "subset" else None
-    if chain is not None and (keep == "barriers" or chain.certified or chain.method != "fourier-motzkin+lp"):
+    if chain is not None and (keep == "barriers" or chain.certified or
+                              chain.method not in ("fourier-motzkin+lp", "fourier-motzkin+lp (moving)")):
         return chain, None
     barriers = tuple(env) if isinstance(env, (list, tuple)) else (
         tuple(read_contract(env, "barriers", reader)) if has_contract(env, "barriers") else ())
+    motions = () if barriers or isinstance(env, (list, tuple)) else tuple(
+        read_contract(env, "barrier_motion", reader, required=False) or ())
     if barriers and all(getattr(b, "affine", False) and b.d_next is None for b in barriers) and \
             isinstance(model, LinearModel):
         subset = invariant_subset(model, barriers, low, high, margin)
         if subset.certified:
             return subset, subset.set
+    elif motions and isinstance(model, LinearModel):
+        from shields.viable import moving_invariant_subset  # viable builds on this module
+
+        box = read_contract(env, "operating_box", reader, required=False)
+        subset = (no_certificate("the env gives no operating_box of states to bound the moving barriers' viable sets")
+                  if box is None else moving_invariant_subset(model, motions, low, high, box, margin))
+        if subset.certified:
+            return subset, subset.moving_sets
     else:
-        subset = no_certificate("an invariant subset needs static affine barriers and a LinearModel")
+        subset = no_certificate("an invariant subset needs affine barriers (static, or moving with a barrier_motion) "
+                                "and a LinearModel")
     if keep == "subset":
         raise ValueError(f"{reader}: keep='subset' but no certified invariant subset was found: {subset.reason}")
     return cast(Certificate, chain), None
@@ -915,13 +956,45 @@ def _normal(barrier: Any) -> bytes | None:
     return None if c is None else np.asarray(c, dtype=np.float64).tobytes()
 
 
+@dataclass(frozen=True)
+class _MovingContract:
+    """The contract entries the sub-envs of a vector env share for moving barriers (:func:`batch_plan`)."""
+
+    barrier_motion: tuple
+    operating_box: tuple | None
+
+
+def _shared_moving_contract(get_attr: Any) -> _MovingContract | None:
+    """The sub-envs' ``barrier_motion`` and ``operating_box`` when every sub-env has the same, else ``None``."""
+    try:
+        motions = [tuple(m) for m in get_attr("barrier_motion")]
+    except (AttributeError, TypeError):
+        return None
+    try:
+        boxes = list(get_attr("operating_box"))
+    except (AttributeError, TypeError):
+        boxes = [None] * len(motions)
+    if not motions or not motions[0]:
+        return None
+    key = [tuple((m.name, _normal(m), m.rate_low, m.rate_high) for m in sub) for sub in motions]
+    box_key = [None if box is None else tuple(np.asarray(b, dtype=np.float64).tobytes() for b in box)
+               for box in boxes]
+    if any(k != key[0] for k in key[1:]) or any(k != box_key[0] for k in box_key[1:]):
+        return None
+    return _MovingContract(motions[0], boxes[0])
+
+
 def batch_plan(get_attr: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float, keep: Any = "auto",
-               reader: str = "VectorCBFShield") -> tuple[Certificate, Polytope | None]:
+               reader: str = "VectorCBFShield") -> tuple[Certificate, Polytope | MovingSubset | None]:
     """:func:`shield_plan` for a batched shield (``get_attr`` is the vector env's): on the sub-envs' static
-    barriers, when they share them."""
+    barriers, when they share them; on their moving barriers' ``barrier_motion`` and ``operating_box``, when
+    they share those."""
     try:
         barrier_sets = list(get_attr("barriers"))
     except (AttributeError, TypeError):
+        moving = _shared_moving_contract(get_attr)
+        if moving is not None:
+            return shield_plan(moving, model, low, high, alpha, margin, keep, reader)
         if keep == "subset" or isinstance(keep, Polytope):
             return shield_plan((), model, low, high, alpha, margin, keep, reader)
         return no_certificate("the sub-envs' barriers are not static (no `barriers` before reset)"), None

@@ -37,7 +37,8 @@ import scipy.linalg
 from safe_envs.spec import DistanceBarrier, LinearModel
 from shields.gains import barrier_gain
 
-__all__ = ["AffineChain", "CBFRows", "SetRows", "StackedRows", "relative_degree", "robust_zoh", "set_rows"]
+__all__ = ["AffineChain", "CBFRows", "MovingSetRows", "SetRows", "StackedRows", "relative_degree", "robust_zoh",
+           "set_rows"]
 
 
 def robust_zoh(centre: np.ndarray, radius: np.ndarray, dt: float):
@@ -461,3 +462,53 @@ class SetRows(CBFRows):
                              "for them, or use keep='barriers'")
         self._remember(barriers, self.stack)
         return self.stack
+
+
+class MovingSetRows(CBFRows):
+    """The rows of "the next ``(x, d_next)`` lies in the barrier's set" for each moving barrier of a step: for a
+    shield that keeps each headway's certified viable set (:mod:`shields.viable`) instead of its CBF row.
+
+    ``sets`` maps a barrier's name to its polyhedron ``{F_x x + f_d d <= g}`` over the state and the barrier's
+    offset. With the forecast offset ``d_next`` the rows are exact: ``-F_x Bd u >= F_x Ad x + f_d d_next - g +
+    |F_x Ed| w_bar``, in the stacked layout (``f_next = f_d``), so the closed-form and batched paths work
+    unchanged (a barrier without ``d_next`` stands still: ``d_next = d``). A barrier without a set is a
+    ``ValueError``."""
+
+    def __init__(self, model: LinearModel, sets: Any):
+        super().__init__(model, None)
+        self.sets = dict(sets)
+        bound = np.asarray(model.disturbance_bound)
+        self._blocks = {}
+        n = model.state_dim
+        for name, polytope in self.sets.items():
+            Fx, fd = polytope.A[:, :n], polytope.A[:, n]
+            robust = np.abs(Fx @ model.Ed) @ bound if bound.size else np.zeros(len(polytope.b))
+            self._blocks[name] = (-Fx @ model.Bd, Fx @ model.Ad, fd, robust - polytope.b)
+
+    def stacked(self, barriers: Sequence[Any]) -> StackedRows | None:
+        if barriers is self._last[0]:
+            return self._last[1]
+        unknown = [getattr(b, "name", repr(b)) for b in barriers
+                   if not getattr(b, "affine", False) or b.name not in self._blocks]
+        if unknown:
+            raise ValueError(f"CBFShield: the viable sets were certified for the moving barriers "
+                             f"{sorted(self._blocks)}, and the env now gives {unknown}; build the shield again for "
+                             f"them, or use keep='barriers'")
+        key = ("moving-set",) + tuple(b.name for b in barriers)
+        stack = self._stacks.get(key)
+        if stack is None:
+            blocks = [self._blocks[b.name] for b in barriers]
+            m, n = self.model.action_dim, self.model.state_dim
+            stack = StackedRows(
+                a=np.vstack([blk[0] for blk in blocks]) if blocks else np.zeros((0, m)),
+                K=np.vstack([blk[1] for blk in blocks]) if blocks else np.zeros((0, n)),
+                f_d=np.zeros(sum(len(blk[2]) for blk in blocks)),
+                f_next=np.concatenate([blk[2] for blk in blocks]) if blocks else np.zeros(0),
+                robust=np.concatenate([blk[3] for blk in blocks]) if blocks else np.zeros(0),
+                owner=(np.concatenate([np.full(len(blk[2]), i) for i, blk in enumerate(blocks)]).astype(int)
+                       if blocks else np.zeros(0, int)),
+            )
+            _fill_scalar(stack)
+            self._stacks[key] = stack
+        self._remember(barriers, stack)
+        return stack

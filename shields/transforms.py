@@ -33,7 +33,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import ClipAction, RescaleAction
 
-__all__ = ["ActionTransform", "AffineActionWrapper", "find_action_transform", "require_unwrapped_actions"]
+__all__ = ["ActionTransform", "AffineActionWrapper", "find_action_transform", "map_margin", "require_unwrapped_actions"]
 
 
 class AffineActionWrapper(Protocol):
@@ -62,6 +62,17 @@ def _layer_map(layer: gym.ActionWrapper) -> tuple[np.ndarray, np.ndarray] | None
     return None
 
 
+def map_margin(dtypes: list, low: np.ndarray, high: np.ndarray, offset: np.ndarray | None = None) -> float:
+    """:attr:`ActionTransform.margin` for a map through ``len(dtypes) - 1`` wrappers whose action dtypes are
+    ``dtypes`` (the shield's first), onto the model's bounds ``low``, ``high``: with ``[space.dtype]``, the margin of
+    a shield with no wrapper below it (the vector shields certify with it too, so their sets are the per-env
+    shield's)."""
+    eps = max(float(np.finfo(d).eps) if np.dtype(d).kind == "f" else 0.0 for d in dtypes)
+    size = float(max(np.max(np.abs(low)), np.max(np.abs(high)),
+                     np.max(np.abs(offset)) if offset is not None and offset.size else 0.0, 1.0))
+    return 4.0 * len(dtypes) * eps * size
+
+
 class ActionTransform:
     """The composed affine map ``u = S a + o`` from the shield's action ``a`` to the model's ``u``.
 
@@ -88,10 +99,7 @@ class ActionTransform:
         self._model_low = model_space.low.reshape(-1).astype(np.float64)
         self._model_high = model_space.high.reshape(-1).astype(np.float64)
         dtypes = [np.dtype(outer_space.dtype)] + [np.dtype(layer.env.action_space.dtype) for layer in layers]
-        eps = max(float(np.finfo(d).eps) if d.kind == "f" else 0.0 for d in dtypes)
-        size = float(max(np.max(np.abs(self._model_low)), np.max(np.abs(self._model_high)),
-                         np.max(np.abs(self.offset)) if self.offset.size else 0.0, 1.0))
-        self.margin = 4.0 * (len(layers) + 1) * eps * size
+        self.margin = map_margin(dtypes, self._model_low, self._model_high, self.offset)
         self._last: tuple | None = None
 
     def to_model(self, a: np.ndarray) -> np.ndarray:

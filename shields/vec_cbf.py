@@ -52,7 +52,7 @@ from shields.certificate import Certificate, batch_plan, no_certificate
 from shields.projection import project_two_inputs
 from shields.qp import ROUNDING_MARGIN
 from shields.rows import SetRows
-from shields.transforms import require_unwrapped_actions
+from shields.transforms import map_margin, require_unwrapped_actions
 
 __all__ = ["BatchCBFFilter", "NativeBarriers", "VectorCBFShield", "batch_filter"]
 
@@ -417,7 +417,8 @@ def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, bac
         certificate, invariant_set = no_certificate("no sub-env barriers were given"), None
     else:
         certificate, invariant_set = batch_plan(get_attr, model, low, high, alpha,
-                                                float_margin(space.dtype, low, high), keep, name)
+                                                max(float_margin(space.dtype, low, high),
+                                                    map_margin([space.dtype], low, high)), keep, name)
     backup = None if backup_action is None else np.asarray(backup_action).reshape(-1)
     filter = CBFFilter(model, low, high, alpha=alpha, solver=solver, slack_weight=slack_weight,
                        backup_action=backup, action_dtype=space.dtype, invariant_set=invariant_set)

@@ -18,6 +18,8 @@ import pytest
         ("UrbanCrossing-v0", {"scenario": 4}, "scenario"),
         ("UrbanCrossing-v0", {"y_e0": -12.5, "y3_0": -12.0}, "unsafe"),
         ("UrbanCrossing-v0", {"y_cross": 10.0}, "y_cross"),
+        ("UrbanCrossing-v0", {"v_max": 2.5}, "v_max"),
+        ("UrbanCrossing-v0", {"v_min": float("nan")}, "v_min"),
         ("MultiRobotSwap-v0", {"n_agents": 1}, "n_agents"),
         ("MultiRobotSwap-v0", {"measurement_errors": (0.1, 0.2)}, "measurement_errors"),
         ("MultiRobotSwap-v0", {"error_direction": "sideways"}, "error_direction"),

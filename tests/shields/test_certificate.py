@@ -138,10 +138,12 @@ def test_moving_headways_are_refuted_under_their_motion_bounds_by_a_truly_infeas
     """Under BarrierMotion's assumption (the crossing point still, the lead within its speed range), the
     (4.39) headway's CBF row cannot be met at h = 0 with the ego closing at 2.75 m/s: the braking bound is too
     small (#15's scenario-1 infeasible steps). An independent LP on the shield's own rows, with the lead at
-    the slow end of its range, agrees."""
+    the slow end of its range, agrees. (By default the shield keeps the headways' viable sets instead:
+    tests/shields/test_viable.py.)"""
     from safe_envs.spec import AffineBarrier
 
-    shield = CBFShield(gym.make("UrbanCrossing-v0", scenario=1))
+    with pytest.warns(UncertifiedShieldWarning, match="l2 headway"):
+        shield = CBFShield(gym.make("UrbanCrossing-v0", scenario=1), keep="barriers")
     certificate = shield.certificate
     assert not certificate.certified and certificate.method == "fourier-motzkin+lp (moving)"
     motions = shield.unwrapped.barrier_motion
@@ -202,6 +204,16 @@ class MovingWall(gym.Env):
         return self.x.astype(np.float32), 0.0, False, False, {"h": np.array([h]), "violation": h < 0}
 
 
+class BoundedMovingWall(MovingWall):
+    """The wall with its motion bounded, but no operating box to bound the viable set by."""
+
+    @property
+    def barrier_motion(self):
+        from safe_envs.spec import BarrierMotion
+
+        return (BarrierMotion("x <= wall", np.array([-1.0]), 0.5, 0.5),)
+
+
 def test_moving_barriers_without_motion_bounds_have_no_certificate_and_say_why():
     shield = CBFShield(MovingWall())
     assert not shield.certificate.certified and shield.certificate.method == "none"
@@ -209,8 +221,8 @@ def test_moving_barriers_without_motion_bounds_have_no_certificate_and_say_why()
     shield.reset(seed=0)
     _, _, _, _, info = shield.step(np.zeros(1, dtype=np.float32))
     assert info["shield"]["certified"] is False
-    with pytest.raises(ValueError, match="no certified invariant subset"):
-        CBFShield(gym.make("UrbanCrossing-v0"), keep="subset")
+    with pytest.raises(ValueError, match="no certified invariant subset.*operating_box"):
+        CBFShield(BoundedMovingWall(), keep="subset")
     with pytest.raises(ValueError, match="keep must be one of"):
         CBFShield(gym.make("LaneKeeping-v0"), keep="everything")
 
