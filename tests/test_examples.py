@@ -119,3 +119,13 @@ def test_nonlinear_figures(tmp_path):
     for env_name in ("pendulum", "unicycle"):
         assert numbers[env_name]["bare"]["violating_steps"] > 0
         assert numbers[env_name]["cbf"]["violating_steps"] == 0 and numbers[env_name]["cbf"]["infeasible_steps"] == 0
+
+
+def test_viable_set_figure_shows_the_rows_failing_and_the_set_holding(tmp_path):
+    from examples.viable_set_figure import main as figure
+    from examples.viable_set_figure import trajectory
+
+    rows, kept = trajectory("barriers"), trajectory("auto")
+    assert rows["h"].min() < 0 and not rows["feasible"].all()  # what the figure shows in red
+    assert kept["h"].min() >= 0 and kept["feasible"].all() and kept["speed"].max() <= 20.0 + 1e-6
+    assert figure(["--out", str(tmp_path)]).stat().st_size > 10_000
