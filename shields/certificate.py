@@ -655,6 +655,10 @@ def _backup_gain(model: LinearModel, normals: np.ndarray, weight: float) -> np.n
     return np.linalg.solve(R + model.Bd.T @ P @ model.Bd, model.Bd.T @ P @ model.Ad)
 
 
+MPI_CHECK_EVERY = 8
+"""Steps of :func:`_robust_mpi` between its termination tests (after the first few)."""
+
+
 def _robust_mpi(model: LinearModel, gain: np.ndarray, F: np.ndarray, g: np.ndarray, names: list,
                 max_steps: int, margin: float) -> Polytope | None:
     """The maximal robust positively invariant set of ``x+ = (Ad - Bd gain) x + Ed w`` in ``{F x <= g}``
@@ -664,8 +668,10 @@ def _robust_mpi(model: LinearModel, gain: np.ndarray, F: np.ndarray, g: np.ndarr
     tolerance) leaves the backup action that much slack in every row of "the next state is in the set"."""
     closed = model.Ad - model.Bd @ gain
     bound = np.asarray(model.disturbance_bound)
-    H, k, labels = [F], [g], [f"{name}" for name in names]
+    H, k = [F], [g]
     Fk, gk = F.copy(), g.copy()
+    box = Polytope(F, g, tuple(names)).bounds()  # contains every later set (each is inside this one): a row that
+    # holds on it needs no LP
     for step in range(1, max_steps + 1):
         # the slack the backup action leaves in the row F A_cl^(k-1): the shield's float margin and the proof's
         # tolerance, twice over, plus the contraction
@@ -673,27 +679,54 @@ def _robust_mpi(model: LinearModel, gain: np.ndarray, F: np.ndarray, g: np.ndarr
                  + CONTRACTION * (1.0 + np.abs(g)))
         gk = gk - slack - (np.abs(Fk @ model.Ed) @ bound if bound.size else 0.0)
         Fk = Fk @ closed
-        A, b = np.vstack(H), np.concatenate(k)
-        if step % 10 == 0 and _lp(np.zeros(model.state_dim), A, b).status != 0:
-            return None
-        if all(_implied(Fk[j], gk[j], A, b) for j in range(len(gk))):
-            return Polytope(A, b, tuple(labels)) if _lp(np.zeros(model.state_dim), A, b).status == 0 else None
         H.append(Fk.copy())
         k.append(gk.copy())
-        labels.extend(f"{name} after {step} steps of the backup controller" for name in names)
+        if step % 10 == 0 and _lp(np.zeros(model.state_dim), np.vstack(H[:-1]), np.concatenate(k[:-1])).status != 0:
+            return None
+        # Once one step's rows are implied by the earlier ones, so are every later step's (the set is then
+        # invariant). So the test runs every MPI_CHECK_EVERY steps, and when it passes the steps since the last
+        # test are tested in order: the first that passes ends the set, the one a test at every step would find.
+        if step % MPI_CHECK_EVERY == 0 or step == max_steps:
+            if not _step_implied(H, k, step, box):
+                continue
+            first = next(s for s in range(max(1, step - MPI_CHECK_EVERY + 1), step + 1) if _step_implied(H, k, s, box))
+            A, b = np.vstack(H[:first]), np.concatenate(k[:first])
+            names_kept = [f"{name}" for name in names] + [f"{name} after {s} steps of the backup controller"
+                                                          for s in range(1, first) for name in names]
+            return Polytope(A, b, tuple(names_kept)) if _lp(np.zeros(model.state_dim), A, b).status == 0 else None
     return None
 
 
-def _implied(row: np.ndarray, bound: float, A: np.ndarray, b: np.ndarray) -> bool:
-    """Whether ``{A x <= b}`` implies ``row x <= bound`` (an LP)."""
+def _step_implied(H: list, k: list, step: int, box: tuple) -> bool:
+    """Whether the rows of ``step`` (``H[step] x <= k[step]``) are implied by those of the steps before it."""
+    A, b = np.vstack(H[:step]), np.concatenate(k[:step])
+    return all(_implied(H[step][j], k[step][j], A, b, box) for j in range(len(k[step])))
+
+
+def _implied(row: np.ndarray, bound: float, A: np.ndarray, b: np.ndarray,
+             box: tuple[np.ndarray, np.ndarray] | None = None) -> bool:
+    """Whether ``{A x <= b}`` implies ``row x <= bound``: without an LP when it holds on ``box``, a box known to
+    contain the set (:func:`_box_max`), else by an LP."""
+    if box is not None and _box_max(row[None], *box)[0] <= bound + TOLERANCE * (1 + abs(bound)):
+        return True
     result = _lp(-row, A, b)
     return bool(result.status == 0 and -result.fun <= bound + TOLERANCE * (1 + abs(bound)))
 
 
+def _box_max(rows: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """``max rows x`` over the box ``low <= x <= high``, per row (``inf`` where the box is unbounded along it)."""
+    with np.errstate(invalid="ignore"):
+        return np.where(rows > 0, rows * high, np.where(rows < 0, rows * low, 0.0)).sum(axis=1)
+
+
 def _irredundant(polytope: Polytope) -> Polytope:
-    """``polytope`` without the halfspaces the others imply (one LP each)."""
-    keep = np.ones(len(polytope.b), bool)
-    for r in range(len(polytope.b)):
+    """``polytope`` without the halfspaces the others imply. The halfspaces that are slack on the whole of the set's
+    bounding box (``2 n`` LPs) are never active on the set, so they go at once, together (a halfspace strictly
+    slack on a convex set is implied by the others); the rest take one LP each."""
+    low, high = polytope.bounds()
+    slack = _box_max(polytope.A, low, high) < polytope.b - TOLERANCE * (1.0 + np.abs(polytope.b))
+    keep = ~slack
+    for r in np.flatnonzero(keep):
         keep[r] = False
         keep[r] = not _implied(polytope.A[r], polytope.b[r], polytope.A[keep], polytope.b[keep])
     return Polytope(polytope.A[keep], polytope.b[keep], tuple(n for n, k in zip(polytope.names, keep) if k))
@@ -764,8 +797,9 @@ def _prove_by_witness(model: LinearModel, polytope: Polytope, gain: np.ndarray, 
         [f"u{k + 1} <= {h:g}" for k, h in enumerate(high)] + [f"u{k + 1} >= {lo:g}" for k, lo in enumerate(low)]
     common: dict[str, Any] = dict(set=polytope, assumptions=ASSUMPTIONS, dt=model.dt, backup_weight=weight,
                                   halfspaces_checked=len(rhs))
+    box = polytope.bounds()
     for j in range(len(rhs)):
-        if not _implied(lhs[j], rhs[j], polytope.A, polytope.b):
+        if not _implied(lhs[j], rhs[j], polytope.A, polytope.b, box):
             result = _lp(-lhs[j], polytope.A, polytope.b)
             x = np.asarray(result.x) if result.status == 0 else None
             return Certificate(False, "invariant-subset", "the backup action fails a row of the set it was built for",
