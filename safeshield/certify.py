@@ -49,6 +49,7 @@ class CertifyResult:
     resets: int
     resets_inside: int
     pictures: list = field(default_factory=list)
+    no_pictures: str = ""  # why --out wrote none
     motion: dict | None = None  # how often the moving barriers' assumption held (envs with barrier_motion)
 
     @property
@@ -67,6 +68,8 @@ class CertifyResult:
                          f"{m['appearances_negative']} of {m['appearances']} barriers started to apply at h < 0"
                          f"{outside}")
         lines.extend(f"wrote {path}" for path in self.pictures)
+        if self.no_pictures:
+            lines.append(f"no pictures written: {self.no_pictures}")
         return "\n".join(lines)
 
 
@@ -100,6 +103,10 @@ def certify_env(env_id: str, shield: str = "cbf", env_kwargs: dict | None = None
     if out is not None and certificate.set is not None and certificate.set.A.shape[0]:
         barriers = read_contract(env, "barriers", "certify", required=False) or ()
         result.pictures = _pictures(certificate, tuple(barriers), np.array([s for s, _ in states]), Path(out), env_id)
+    if out is not None and not result.pictures:
+        result.no_pictures = ("the certified set is unbounded (moving barriers: examples/viable_set_figure.py draws "
+                              "the urban crossing's)" if certificate.set is not None and certificate.set.A.shape[0]
+                              else "there is no certified set")
     return result
 
 

@@ -146,8 +146,7 @@ def viable_set(model: LinearModel, motion: Any, low: Any, high: Any, box_low: An
             if not np.any(same) and not _implied(F_new[j], g_new[j], F, g):
                 fresh.append(j)
         if not fresh:
-            polytope = _irredundant(Polytope(F, g, tuple(names)))
-            return polytope
+            return _irredundant(Polytope(F, g, tuple(names)))
         added = set(range(len(g), len(g) + len(fresh)))
         F, g = np.vstack([F, F_new[fresh]]), np.concatenate([g, g_new[fresh]])
         names.extend(f"{motion.name}: viable after {step} steps" for _ in fresh)

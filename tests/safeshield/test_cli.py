@@ -133,9 +133,10 @@ def test_certify_exits_0_certified_1_not_and_2_on_bad_arguments(tmp_path, capsys
     out = capsys.readouterr().out
     assert "CERTIFIED (fourier-motzkin+lp)" in out and "20 of 20" in out
     assert (tmp_path / "certified_set_x1_x2.png").stat().st_size > 1000
-    assert main(["certify", "--env", "UrbanCrossing-v0", "--resets", "2"]) == 0  # the headways' viable sets
-    out = capsys.readouterr().out
+    assert main(["certify", "--env", "UrbanCrossing-v0", "--resets", "2", "--out", str(tmp_path / "urban")]) == 0
+    out = capsys.readouterr().out  # the headways' viable sets: certified, unbounded along the road (no slices)
     assert "CERTIFIED (invariant-subset (moving))" in out and "0 outside their viable set" in out
+    assert "no pictures written: the certified set is unbounded" in out
     with pytest.warns(UserWarning, match="headway"):
         assert main(["certify", "--env", "UrbanCrossing-v0", "--resets", "2", "--keep", "barriers"]) == 1
     out = capsys.readouterr().out
