@@ -20,6 +20,7 @@ CASES = [
     ("LaneKeeping-v0", {}, "cbf", None),
     ("LinearExploration-v0", {}, "cbf", None),
     ("LinearExploration-v0", {}, "arcbf", 100),
+    ("UrbanCrossing-v0", {"scenario": 1}, "cbf", 300),  # the headways' viable sets (before: infeasible steps)
     ("UrbanCrossing-v0", {"scenario": 3}, "cbf", 150),
     ("UrbanCrossing-v0", {"scenario": 3}, "lzcbf", 150),
     ("MultiRobotSwap-v0", {}, "cbf", 150),
@@ -27,9 +28,11 @@ CASES = [
     # (with §5.4's errors the search finds dips of a few cm, within the steady-dip bound: docs/guarantees.md)
     ("MultiRobotSwap-v0", {"measurement_errors": (0.0,) * 5}, "infogap", 150),
 ]
+CASE_IDS = [f"{env_id}-{shield}" + (f"-scenario={kwargs['scenario']}" if "scenario" in kwargs else "")
+            for env_id, kwargs, shield, _ in CASES]
 
 
-@pytest.mark.parametrize("env_id, kwargs, shield, max_steps", CASES, ids=[f"{c[0]}-{c[2]}" for c in CASES])
+@pytest.mark.parametrize("env_id, kwargs, shield, max_steps", CASES, ids=CASE_IDS)
 def test_the_battery_passes_under_the_shield_and_breaks_the_bare_env(env_id, kwargs, shield, max_steps):
     budget = 2 if env_id == "MultiRobotSwap-v0" else 1  # the search needs a few candidates to bring robots together
     shielded = stress(StressConfig(env_id, shield=shield, budget=budget, env_kwargs=kwargs, max_steps=max_steps))
