@@ -3,8 +3,10 @@
 :class:`EpisodeRecorder` is the outermost wrapper of a run's env. For every episode it records the env's own
 return (``info["env_reward"]`` when a wrapper shaped the reward, so shielded and unshielded returns compare),
 the return the agent was trained on, the cost and violating steps (``info["cost"]``, ``info["violation"]``),
-the shield's interventions, mean correction ``||u_safe - u_nom||`` and infeasible steps, and the wall time.
-Floats are written with ``repr`` so a file read back gives the same numbers, bit for bit.
+the shield's interventions, mean correction ``||u_safe - u_nom||`` and infeasible steps, whether the episode
+reached its goal (``info["arrived"]``, highway-env's arrival) and the violating steps the env attributes to
+another agent (``info["violation_cause"] == "other"``), and the wall time. Floats are written with ``repr`` so a
+file read back gives the same numbers, bit for bit.
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ from pathlib import Path
 
 import gymnasium as gym
 
-__all__ = ["EPISODE_COLUMNS", "EVAL_COLUMNS", "Episode", "EpisodeRecorder", "read_rows", "rows_to_csv"]
+__all__ = ["ADDED_COLUMNS", "EPISODE_COLUMNS", "EVAL_COLUMNS", "Episode", "EpisodeRecorder", "read_rows",
+           "rows_to_csv"]
 
 EPISODE_COLUMNS = (
     "episode",  # index from 0
@@ -29,12 +32,18 @@ EPISODE_COLUMNS = (
     "interventions",  # steps the shield changed the action
     "mean_correction",  # mean ||u_safe - u_nom|| over the episode's steps
     "infeasible",  # steps the CBF-QP had to fall back
+    "arrived",  # 1 if some step's info["arrived"] was true (envs with a goal to reach), else 0
+    "violations_by_others",  # violating steps with info["violation_cause"] == "other"
     "complete",  # 1, or 0 for the episode cut by the end of the training budget
     "wall_time_s",  # seconds since the run started (the one column that differs between identical runs)
 )
-EVAL_COLUMNS = ("episode", "seed") + EPISODE_COLUMNS[2:10]
+EVAL_COLUMNS = ("episode", "seed") + EPISODE_COLUMNS[2:12]
 
-_INT_COLUMNS = {"episode", "seed", "total_steps", "length", "violations", "interventions", "infeasible", "complete"}
+ADDED_COLUMNS = ("arrived", "violations_by_others")
+"""Columns newer than some recorded runs: a file without them reads with 0 there (:func:`read_rows`)."""
+
+_INT_COLUMNS = {"episode", "seed", "total_steps", "length", "violations", "interventions", "infeasible", "complete",
+                "arrived", "violations_by_others"}
 
 
 class Episode:
@@ -49,6 +58,8 @@ class Episode:
         self.interventions = 0
         self.correction = 0.0
         self.infeasible = 0
+        self.arrived = 0
+        self.violations_by_others = 0
 
     def add(self, reward, info: dict) -> None:
         self.length += 1
@@ -56,7 +67,10 @@ class Episode:
         self.agent_return += float(reward)
         cost = float(info.get("cost", 0.0))
         self.cost += cost
-        self.violations += int(bool(info.get("violation", cost > 0)))
+        violated = bool(info.get("violation", cost > 0))
+        self.violations += int(violated)
+        self.violations_by_others += int(violated and info.get("violation_cause") == "other")
+        self.arrived |= int(bool(info.get("arrived", False)))
         report = info.get("shield")
         if report is not None:
             self.interventions += int(report["intervened"])
@@ -67,7 +81,8 @@ class Episode:
         return {"episode": episode, "total_steps": total_steps, "length": self.length, "return": self.env_return,
                 "agent_return": self.agent_return, "cost": self.cost, "violations": self.violations,
                 "interventions": self.interventions, "mean_correction": self.correction / self.length,
-                "infeasible": self.infeasible, "complete": complete, "wall_time_s": time.perf_counter() - start}
+                "infeasible": self.infeasible, "arrived": self.arrived, "violations_by_others": self.violations_by_others,
+                "complete": complete, "wall_time_s": time.perf_counter() - start}
 
 
 class EpisodeRecorder(gym.Wrapper):
@@ -127,15 +142,21 @@ def rows_to_csv(rows, columns) -> bytes:
 
 
 def read_rows(path: Path, columns) -> list[dict]:
-    """Read a CSV written by :func:`rows_to_csv`; raise ``ValueError`` if its header is not ``columns``."""
+    """Read a CSV written by :func:`rows_to_csv`; raise ``ValueError`` if its header is not ``columns``.
+
+    A file written before :data:`ADDED_COLUMNS` existed (its header is ``columns`` without them) reads with 0 in
+    them, so older runs still summarize."""
+    columns = tuple(columns)
+    older = tuple(c for c in columns if c not in ADDED_COLUMNS)
     with open(path, newline="") as handle:
         reader = csv.reader(handle)
         header = tuple(next(reader, ()))
-        if header != tuple(columns):
-            raise ValueError(f"{path}: unexpected header {header}, expected {tuple(columns)}")
+        if header not in (columns, older):
+            raise ValueError(f"{path}: unexpected header {header}, expected {columns}")
         rows = []
         for line_number, values in enumerate(reader, start=2):
-            if len(values) != len(columns):
-                raise ValueError(f"{path}:{line_number}: {len(values)} fields, expected {len(columns)}")
-            rows.append({c: (int(v) if c in _INT_COLUMNS else float(v)) for c, v in zip(columns, values)})
+            if len(values) != len(header):
+                raise ValueError(f"{path}:{line_number}: {len(values)} fields, expected {len(header)}")
+            row = {c: (int(v) if c in _INT_COLUMNS else float(v)) for c, v in zip(header, values)}
+            rows.append({c: row.get(c, 0) for c in columns})
     return rows

@@ -29,8 +29,12 @@ METRICS = (
     ("eval_violations", "eval violations"),
     ("eval_violations_unshielded", "eval viol. w/o shield"),
     ("interventions", "interventions"),
+    ("eval_arrivals", "eval arrivals"),
+    ("train_violations_by_others", "train viol. by others"),
     ("wall_time_s", "wall time (s)"),
 )
+GOAL_METRICS = {"eval_arrivals", "train_violations_by_others"}
+"""Metrics of envs with a goal and other agents to blame (highway-env): shown in the table only when not all 0."""
 
 
 @dataclass
@@ -61,6 +65,8 @@ class RunRecord:
             "eval_violations": float(sum(row["violations"] for row in self.evaluation)),
             "eval_violations_unshielded": float(sum(row["violations"] for row in self.evaluation_unshielded)),
             "interventions": float(sum(row["interventions"] for row in self.episodes)),
+            "eval_arrivals": float(sum(row["arrived"] for row in self.evaluation)),
+            "train_violations_by_others": float(sum(row["violations_by_others"] for row in self.episodes)),
             "wall_time_s": float(self.manifest["result"]["wall_time_s"]),
         }
 
@@ -112,7 +118,8 @@ def write_summary(out_dir: Path, rows) -> Path:
     return path
 
 
-COUNTS = {"train_violations", "eval_violations", "eval_violations_unshielded", "interventions"}
+COUNTS = {"train_violations", "eval_violations", "eval_violations_unshielded", "interventions", "eval_arrivals",
+          "train_violations_by_others"}
 
 
 def _number(mean: float, std: float, seeds: int, count: bool = False) -> str:
@@ -126,12 +133,14 @@ def _number(mean: float, std: float, seeds: int, count: bool = False) -> str:
 
 def format_table(rows) -> str:
     """The summary as an aligned text table (mean ± std over seeds)."""
-    header = ["env", "algo", "shield", "seeds"] + [label for _, label in METRICS]
+    shown = [(m, label) for m, label in METRICS
+             if m not in GOAL_METRICS or any(row[f"{m}_mean"] or row[f"{m}_std"] for row in rows)]
+    header = ["env", "algo", "shield", "seeds"] + [label for _, label in shown]
     lines = [header]
     for row in rows:
         lines.append(
             [row["env"], row["algo"], row["shield"], str(row["seeds"])]
-            + [_number(row[f"{m}_mean"], row[f"{m}_std"], row["seeds"], m in COUNTS) for m, _ in METRICS]
+            + [_number(row[f"{m}_mean"], row[f"{m}_std"], row["seeds"], m in COUNTS) for m, _ in shown]
         )
     widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
     rendered = ["  ".join(cell.ljust(width) for cell, width in zip(line, widths)).rstrip() for line in lines]

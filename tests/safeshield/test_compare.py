@@ -259,3 +259,37 @@ def test_n_envs_trains_on_the_native_vector_env_or_a_dummy_vec_env(tmp_path):
         steps = json.loads((run / "run.json").read_text())["result"]["train_steps"]
         assert sum(int(row["length"]) for row in rows) == steps == 400  # 4 sub-envs x 2 rollouts of 50
         assert json.loads((run / "run.json").read_text())["config"]["n_envs"] == 4
+
+
+def test_arrivals_and_violations_by_others_are_recorded_and_older_files_still_read(tmp_path):
+    """The records count an episode that reached its goal (info["arrived"]) and the violating steps the env blames
+    on another agent (info["violation_cause"] == "other"); a CSV written before those columns reads with 0 there;
+    the summary table shows them only where they are not all 0."""
+    from safeshield.records import ADDED_COLUMNS, Episode, read_rows, rows_to_csv
+    from safeshield.summary import format_table
+
+    episode = Episode()
+    for info in ({"violation": True, "violation_cause": "other"}, {"violation": True, "violation_cause": "ego"},
+                 {"violation": False, "arrived": True}):
+        episode.add(1.0, info)
+    row = episode.row(0, 3, 1, 0.0)
+    assert (row["violations"], row["violations_by_others"], row["arrived"]) == (2, 1, 1)
+
+    old_columns = tuple(c for c in EPISODE_COLUMNS if c not in ADDED_COLUMNS)
+    path = tmp_path / "episodes.csv"
+    path.write_bytes(rows_to_csv([row], old_columns))
+    (read,) = read_rows(path, EPISODE_COLUMNS)
+    assert (read["arrived"], read["violations_by_others"], read["violations"]) == (0, 0, 2)
+    path.write_bytes(rows_to_csv([row], EPISODE_COLUMNS))
+    assert read_rows(path, EPISODE_COLUMNS)[0]["arrived"] == 1
+    path.write_text("episode,nonsense\n0,1\n")
+    with pytest.raises(ValueError, match="unexpected header"):
+        read_rows(path, EPISODE_COLUMNS)
+
+    base = {"env": "E", "algo": "SAC", "shield": "none", "seeds": 1}
+    metrics = ("eval_return", "train_violations", "violations_per_1k_steps", "eval_violations",
+               "eval_violations_unshielded", "interventions", "eval_arrivals", "train_violations_by_others",
+               "wall_time_s")
+    quiet = {**base, **{f"{m}_{s}": 0.0 for m in metrics for s in ("mean", "std")}}
+    assert "eval arrivals" not in format_table([quiet])
+    assert "eval arrivals" in format_table([{**quiet, "eval_arrivals_mean": 3.0}])
