@@ -81,8 +81,9 @@ class Episode:
         return {"episode": episode, "total_steps": total_steps, "length": self.length, "return": self.env_return,
                 "agent_return": self.agent_return, "cost": self.cost, "violations": self.violations,
                 "interventions": self.interventions, "mean_correction": self.correction / self.length,
-                "infeasible": self.infeasible, "arrived": self.arrived, "violations_by_others": self.violations_by_others,
-                "complete": complete, "wall_time_s": time.perf_counter() - start}
+                "infeasible": self.infeasible, "arrived": self.arrived,
+                "violations_by_others": self.violations_by_others, "complete": complete,
+                "wall_time_s": time.perf_counter() - start}
 
 
 class EpisodeRecorder(gym.Wrapper):
