@@ -175,9 +175,13 @@ class MovingSubset:
     ``(x, d)``, the state followed by the barrier's offset."""
 
     sets: tuple[tuple[str, Polytope], ...]
+    _by_name: dict = field(init=False, repr=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "_by_name", dict(self.sets))
 
     def polytope(self, name: str) -> Polytope | None:
-        return dict(self.sets).get(name)
+        return self._by_name.get(name)
 
     def contains(self, state: Any, barriers: Sequence[Any]) -> bool:
         """Whether every barrier of a step, at its offset, has ``(state, d)`` in its set (``False`` for a barrier

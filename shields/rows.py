@@ -95,6 +95,21 @@ class StackedRows:
     rows_scalar: list = field(default_factory=list)  # per row (K row, f_d, f_next, robust, owner) as floats
 
 
+def _stack(model: LinearModel, blocks: list) -> StackedRows:
+    """The barriers' row blocks ``(a, K, f_d, f_next, robust)`` stacked in order, each row owned by its block's
+    barrier, with the one-input fast path's float copies."""
+    m, n = model.action_dim, model.state_dim
+    parts = list(zip(*blocks)) if blocks else [(np.zeros((0, m)),), (np.zeros((0, n)),)] + [(np.zeros(0),)] * 3
+    stack = StackedRows(
+        a=np.vstack(parts[0]), K=np.vstack(parts[1]), f_d=np.concatenate(parts[2]),
+        f_next=np.concatenate(parts[3]), robust=np.concatenate(parts[4]),
+        owner=np.concatenate([np.full(len(block[4]), i, dtype=int) for i, block in enumerate(blocks)]
+                             or [np.zeros(0, int)]),
+    )
+    _fill_scalar(stack)
+    return stack
+
+
 def _fill_scalar(stack: StackedRows) -> None:
     """The plain-float copies of a one-input stack (the closed-form fast path reads them)."""
     if stack.a.shape[1] == 1:
@@ -213,17 +228,7 @@ class CBFRows:
         chains = [self.affine_chain(b, self.gain(i, b)) for i, b in enumerate(barriers)]
         for barrier, chain in zip(barriers, chains):
             _check_moving(barrier, chain)
-        m, n = self.model.action_dim, self.model.state_dim
-        stack = StackedRows(
-            a=np.vstack([c.a for c in chains]) if chains else np.zeros((0, m)),
-            K=np.vstack([c.K for c in chains]) if chains else np.zeros((0, n)),
-            f_d=np.concatenate([c.f_d for c in chains]) if chains else np.zeros(0),
-            f_next=np.concatenate([c.f_next for c in chains]) if chains else np.zeros(0),
-            robust=np.concatenate([c.robust for c in chains]) if chains else np.zeros(0),
-            owner=(np.concatenate([np.full(c.degree, i) for i, c in enumerate(chains)]).astype(int)
-                   if chains else np.zeros(0, int)),
-        )
-        _fill_scalar(stack)
+        stack = _stack(self.model, [(c.a, c.K, c.f_d, c.f_next, c.robust) for c in chains])
         self._stacks[key] = stack
         self._remember(barriers, stack)
         return stack
@@ -477,13 +482,11 @@ class MovingSetRows(CBFRows):
     def __init__(self, model: LinearModel, sets: Any):
         super().__init__(model, None)
         self.sets = dict(sets)
-        bound = np.asarray(model.disturbance_bound)
         self._blocks = {}
         n = model.state_dim
         for name, polytope in self.sets.items():
-            Fx, fd = polytope.A[:, :n], polytope.A[:, n]
-            robust = np.abs(Fx @ model.Ed) @ bound if bound.size else np.zeros(len(polytope.b))
-            self._blocks[name] = (-Fx @ model.Bd, Fx @ model.Ad, fd, robust - polytope.b)
+            a, K, q = set_rows(model, polytope.A[:, :n], polytope.b)
+            self._blocks[name] = (a, K, np.zeros(len(q)), polytope.A[:, n], q)
 
     def stacked(self, barriers: Sequence[Any]) -> StackedRows | None:
         if barriers is self._last[0]:
@@ -497,18 +500,6 @@ class MovingSetRows(CBFRows):
         key = ("moving-set",) + tuple(b.name for b in barriers)
         stack = self._stacks.get(key)
         if stack is None:
-            blocks = [self._blocks[b.name] for b in barriers]
-            m, n = self.model.action_dim, self.model.state_dim
-            stack = StackedRows(
-                a=np.vstack([blk[0] for blk in blocks]) if blocks else np.zeros((0, m)),
-                K=np.vstack([blk[1] for blk in blocks]) if blocks else np.zeros((0, n)),
-                f_d=np.zeros(sum(len(blk[2]) for blk in blocks)),
-                f_next=np.concatenate([blk[2] for blk in blocks]) if blocks else np.zeros(0),
-                robust=np.concatenate([blk[3] for blk in blocks]) if blocks else np.zeros(0),
-                owner=(np.concatenate([np.full(len(blk[2]), i) for i, blk in enumerate(blocks)]).astype(int)
-                       if blocks else np.zeros(0, int)),
-            )
-            _fill_scalar(stack)
-            self._stacks[key] = stack
+            stack = self._stacks[key] = _stack(self.model, [self._blocks[b.name] for b in barriers])
         self._remember(barriers, stack)
         return stack

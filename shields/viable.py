@@ -49,6 +49,7 @@ from shields.certificate import (
     _Rows,
     no_certificate,
 )
+from shields.rows import set_rows
 
 __all__ = ["MAX_VIABLE_STEPS", "moving_invariant_subset", "viable_set"]
 
@@ -72,16 +73,13 @@ def _step_rows(model: LinearModel, F: np.ndarray, g: np.ndarray, rates: np.ndarr
     ``z = (x, d)``, tightened by the float ``margin`` (``margin |Pu|``) and, with ``contract``, by the
     construction's slack (twice the proof's tolerance and the contraction); the action bounds are added later."""
     n = model.state_dim
-    Fx, fd = F[:, :n], F[:, n]
-    bound = np.asarray(model.disturbance_bound)
-    robust = np.abs(Fx @ model.Ed) @ bound if bound.size else np.zeros(len(g))
-    Pu = -Fx @ model.Bd
-    Pz = -np.hstack([Fx @ model.Ad, fd[:, None]])
+    fd = F[:, n]
+    Pu, K, q = set_rows(model, F[:, :n], g)  # the state's part: -Fx Bd u >= Fx Ad x + |Fx Ed| w_bar - g
     worst_move = np.max(np.outer(fd, rates * model.dt), axis=1)
     slack = margin * np.abs(Pu).sum(axis=1)
     if contract:
         slack = 2.0 * slack + (2.0 * TOLERANCE + CONTRACTION) * (1.0 + np.abs(g))
-    return _Rows(Pz, Pu, worst_move + robust - g + slack, [frozenset([i]) for i in range(len(g))])
+    return _Rows(-np.hstack([K, fd[:, None]]), Pu, worst_move + q + slack, [frozenset([i]) for i in range(len(g))])
 
 
 def _pre(model: LinearModel, F: np.ndarray, g: np.ndarray, rates: np.ndarray, low: np.ndarray, high: np.ndarray,
