@@ -46,6 +46,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -58,10 +59,11 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import SafetySpec, read_contract
 from safe_envs.validation import require_positive
 from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
-from shields.certificate import certify_robust, no_certificate
+from shields.certificate import KEEP_MODES, Certificate, certify_robust, no_certificate
 from shields.gains import barrier_gain, validate_alpha
 from shields.identifier import ExperienceReplayIdentifier
 from shields.qp import DAQP_PRIMAL_TOL, ROUNDING_MARGIN
+from shields.robust_subset import robust_invariant_subset, subset_barriers
 from shields.rows import relative_degree, robust_zoh
 from shields.transforms import ActionTransform
 
@@ -122,6 +124,9 @@ class ARCBFFilter:
     learns = True
     executor: ActionTransform | None = None
     """Set by the shield when action wrappers lie below it (:mod:`shields.transforms`)."""
+    kept_barriers: tuple | None = None
+    """Set by the shield when it keeps a certified subset (:mod:`shields.robust_subset`): the subset's halfspaces,
+    imposed instead of the env's barriers as "the next state is in the subset" for every model of the box."""
 
     def __init__(self, identifier: ExperienceReplayIdentifier, low, high, alpha=None, bound: str = "data",
                  schedule_rate: float = 0.5, clf: bool = False, clf_weight: float = 10.0, Q=None, R=None,
@@ -217,14 +222,18 @@ class ARCBFFilter:
                     f"model, or a barrier that the input moves directly")
 
     def _barrier_rows(self, barriers):
-        """Stacked normals ``C``, ``|C|`` and ``1 - gamma`` per barrier (cached by names, normals and gains)."""
-        key = tuple((b.name, b.c.tobytes(), barrier_gain(self.alpha, i, b)) if getattr(b, "affine", False) else None
+        """Stacked normals ``C``, ``|C|`` and ``1 - gamma`` per barrier (cached by names, normals and gains). The
+        kept subset's halfspaces carry their own gain (``inf``) and are one-step rows, of any relative degree."""
+        subset = barriers is self.kept_barriers
+        alpha = None if subset else self.alpha
+        key = tuple((b.name, b.c.tobytes(), barrier_gain(alpha, i, b)) if getattr(b, "affine", False) else None
                     for i, b in enumerate(barriers))
         cached = self._rows_cache.get(key)
         if cached is None:
-            self.check_barriers(barriers)
+            if not subset:
+                self.check_barriers(barriers)
             C = np.array([np.asarray(b.c, dtype=np.float64) for b in barriers])
-            keep = np.array([math.exp(-barrier_gain(self.alpha, i, b) * self.identifier.dt)
+            keep = np.array([math.exp(-barrier_gain(alpha, i, b) * self.identifier.dt)
                              for i, b in enumerate(barriers)])
             cached = self._rows_cache[key] = (C, np.abs(C), keep)
         return cached
@@ -262,7 +271,7 @@ class ARCBFFilter:
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest to ``action`` under the AR-CBF rows (and the CLF row), and a report."""
         start = time.perf_counter()
-        barriers = spec.barriers
+        barriers = spec.barriers if self.kept_barriers is None else self.kept_barriers
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
         a, b_t, r = self.rows(state, barriers)
         clf = self.clf_row(state) if self.clf else None
@@ -378,6 +387,11 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         beta, beta_psi1, beta_psi2, stack_size: the identifier's gains (Table 3.1: ``beta_psi1 = beta_psi2 = 10``).
         learn: update the identifier from every step (default); ``False`` freezes the model.
         intervention_penalty, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
+        keep: ``"auto"`` (default) imposes the barriers' rows where their certificate over the prior's box holds,
+            else a certified robust control-invariant subset (:mod:`shields.robust_subset`) where one is found,
+            else the barriers' rows (the shield then warns); ``"barriers"`` always the barriers' rows;
+            ``"subset"`` always the subset (``ValueError`` when none is found). The subset's rows are "the next
+            state is in the subset" for every model of the box, in the same robust form (3.39).
 
     ``info["shield"]`` has :class:`~shields.CBFShield`'s keys plus ``error_bound`` (``||psi_tilde||`` bound in
     use), ``bound``, ``identifier_rank``, ``identifier_rank_ok`` (3.27), ``identifier_stack``,
@@ -396,14 +410,16 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
                  schedule_rate: float = 0.5, clf: bool = False, clf_weight: float = 10.0, Q=None, R=None,
                  beta: float = 1.0, beta_psi1: float = 10.0, beta_psi2: float = 10.0,
                  stack_size: int | None = None, learn: bool = True, intervention_penalty: float = 0.0,
-                 slack_weight: float = 1e6, backup_action=None):
+                 slack_weight: float = 1e6, backup_action=None, keep: str = "auto"):
         RecordConstructorArgs.__init__(
             self, A0=A0, B0=B0, prior_bound=prior_bound, alpha=alpha, bound=bound, schedule_rate=schedule_rate,
             clf=clf, clf_weight=clf_weight, Q=Q, R=R, beta=beta, beta_psi1=beta_psi1, beta_psi2=beta_psi2,
             stack_size=stack_size, learn=learn, intervention_penalty=intervention_penalty,
-            slack_weight=slack_weight, backup_action=backup_action,
+            slack_weight=slack_weight, backup_action=backup_action, keep=keep,
         )
         name = type(self).__name__
+        if keep not in KEEP_MODES:
+            raise ValueError(f"{name}: keep must be one of {KEEP_MODES}, got {keep!r}")
         transform = ShieldWrapper.check_env(env, name)
         if A0 is None or B0 is None or prior_bound is None:
             prior = read_contract(env, "model_prior", name, required=False)
@@ -435,18 +451,36 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         if static is not None:  # else the first step checks them
             filter.check_barriers(static)
         ShieldWrapper.__init__(self, env, filter, intervention_penalty,
-                               certificate=self._certificate(static, space, alpha, bound, filter))
+                               certificate=self._certificate(static, space, alpha, bound, filter, keep))
 
-    def _certificate(self, static, space, alpha, bound: str, filter: ARCBFFilter):
-        """The robust QP certified over the prior's box (:func:`~shields.certificate.certify_robust`), or why not."""
+    def _certificate(self, static, space, alpha, bound: str, filter: ARCBFFilter, keep: str) -> Certificate:
+        """The robust QP certified over the prior's box (:func:`~shields.certificate.certify_robust`); where that is
+        refuted (or ``keep="subset"``), a certified subset (:func:`~shields.robust_subset.robust_invariant_subset`),
+        which the filter then keeps instead of the barriers; or why there is none."""
         if bound == "schedule":
-            return no_certificate("bound='schedule' uses an error bound nothing checks (Table 3.1's w_bar e^{-rate t} "
-                                  "around the estimate); only the data bound is certified")
-        if static is None:
-            return no_certificate("the env's barriers are not static (no `barriers` before reset)")
+            reason = ("bound='schedule' uses an error bound nothing checks (Table 3.1's w_bar e^{-rate t} around the "
+                      "estimate); only the data bound is certified")
+        elif static is None:
+            reason = "the env's barriers are not static (no `barriers` before reset)"
+        else:
+            reason = ""
+        if reason:
+            if keep == "subset":
+                raise ValueError(f"ARCBFShield: keep='subset' needs a certificate: {reason}")
+            return no_certificate(reason)
         ident = self.identifier
-        return certify_robust(ident.W0[:, :ident.n], ident.W0[:, ident.n:], ident.prior_bound, ident.dt, static,
-                              space.low, space.high, alpha=alpha, margin=filter._ulp)
+        prior = (ident.W0[:, :ident.n], ident.W0[:, ident.n:], ident.prior_bound, ident.dt)
+        whole = None if keep == "subset" else certify_robust(*prior, static, space.low, space.high, alpha=alpha,
+                                                             margin=filter._ulp)
+        if whole is not None and (keep == "barriers" or whole.certified or whole.method == "none"):
+            return whole
+        subset = robust_invariant_subset(*prior, static, space.low, space.high, margin=filter._ulp)
+        if subset.certified and subset.set is not None:
+            filter.kept_barriers = subset_barriers(subset.set)
+            return subset
+        if whole is None:
+            raise ValueError(f"ARCBFShield: keep='subset' but no certified subset was found: {subset.reason}")
+        return dataclasses.replace(whole, reason=f"{whole.reason}; and {subset.reason}")
 
     @property
     def learn(self) -> bool:

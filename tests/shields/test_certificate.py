@@ -402,20 +402,22 @@ def test_arcbf_at_the_default_prior_is_refuted_by_a_state_where_no_action_is_adm
     assert robust_action_exists(shield, np.zeros(2))  # the check itself can say yes
 
 
-def arcbf_with_prior(env, offset, bound, learn=True):
+def arcbf_with_prior(env, offset, bound, learn=True, keep="auto"):
     from shields import ARCBFShield
 
     model = env.unwrapped.model
-    return ARCBFShield(env, A0=model.A + offset, B0=model.B + offset, prior_bound=bound, learn=learn)
+    return ARCBFShield(env, A0=model.A + offset, B0=model.B + offset, prior_bound=bound, learn=learn, keep=keep)
 
 
 def test_arcbf_certified_prior_holds_from_every_sampled_start_while_it_learns_and_a_refuted_one_does_not():
     """A prior box of half-width 0.01 around a guess 0.005 off the true plant: certified. From 20 states drawn
     over the whole box and 4 at the refuted prior's counterexample, bang-bang and uniform agents, learning on:
     no violation, no infeasible step. With the half-width 0.1 (refuted), the starts at its counterexample are
-    infeasible."""
+    infeasible (on the box's rows, ``keep="barriers"``: by default the shield keeps a certified subset there,
+    tests/shields/test_robust_subset.py)."""
     with pytest.warns(UncertifiedShieldWarning):
-        refuted = arcbf_with_prior(gym.make("LinearExploration-v0", max_episode_steps=100), 0.005, 0.1)
+        refuted = arcbf_with_prior(gym.make("LinearExploration-v0", max_episode_steps=100), 0.005, 0.1,
+                                   keep="barriers")
     corner = refuted.certificate.counterexample
     certified = arcbf_with_prior(gym.make("LinearExploration-v0", max_episode_steps=100), 0.005, 0.01)
     assert certified.certificate.certified, certified.certificate.summary()

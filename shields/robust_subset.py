@@ -1,0 +1,274 @@
+"""A certified subset for the AR-CBF: a robust control-invariant polytope of the prior's one-step model.
+
+:func:`shields.certificate.certify_robust` asks whether the AR-CBF's rows have a solution at every state of
+the box the shield keeps, for every model of the prior's box. When they do not (``LinearExploration-v0`` at
+Table 3.1's prior), this module looks for a smaller set that is certified.
+
+The model. For every plant in the prior's box, the next state of the ZOH step lies in
+
+    x+ in Ad x + Bd u + [-e, e],   e = Dx |x| + Du |u|
+
+(``rows.robust_zoh``, the bound the AR-CBF's rows (3.39) are built on). "The next state is in ``{F x <= g}``
+for every such plant" is ``F (Ad x + Bd u) + |F| (Dx |x| + Du |u|) <= g``, which is convex in ``(x, u)``: with
+``t >= |x|`` and ``s >= |u|`` lifted (their coefficients are non-negative, so the lift is exact) it is a
+polyhedron in ``(x, u, t, s)``. Its projection onto ``x`` is the robust pre-set ``Pre(S)``.
+
+The iteration (Blanchini & Miani 2015, §5.4, with the contraction of their λ-contractive sets):
+``S_0`` is the set the barriers bound, and ``S_(k+1) = S_k ∩ Pre(λ S_k)`` with ``λ =``
+:data:`CONTRACTION_FACTOR`. ``Pre`` is computed exactly, by the convex-hull method of projection (Lassez &
+Lassez 1992): support LPs in the lifted polyhedron, one per facet of the hull of the points found so far,
+until every facet is confirmed. After each step the set is tested, independently of its construction, by
+:func:`shields.certificate.certify_robust`'s vertex proof on the rows "the next state is in ``S_k``" (the
+AR-CBF's rows with ``γ = 1``). The first set that passes is the certified subset.
+
+When none exists. The model is positively homogeneous: ``Pre_∞(μ S) = μ Pre_∞(S)`` for ``μ > 0``, with
+``Pre_∞`` the pre-set for unbounded inputs. If one step of the iteration with unbounded inputs maps ``S_k``
+into ``μ S_k`` with ``μ < 1`` (0 inside it), every later step shrinks by ``μ`` again, so the iteration shrinks
+to the origin. Every robust control-invariant subset of ``S_0`` lies in every ``S_k``, for any input bound,
+hence there is none with an interior: no shield with these rows can be certified on any set, and the
+certificate says so (:data:`COLLAPSE_STEPS` steps are tried).
+
+Needs the origin inside the barriers' set and ``u = 0`` admissible (the equilibrium of every model of the
+box); the projection runs qhull in ``n`` dimensions, so it is meant for the small plants of chapter 3.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linprog
+from scipy.spatial import ConvexHull, QhullError
+
+from safe_envs.spec import AffineBarrier
+from shields.certificate import (
+    _CACHE,
+    TOLERANCE,
+    Certificate,
+    Polytope,
+    _certify_robust,
+    barriers_key,
+    no_certificate,
+)
+from shields.rows import robust_zoh
+
+__all__ = ["COLLAPSE_STEPS", "CONTRACTION_FACTOR", "METHOD", "robust_invariant_subset", "subset_barriers"]
+
+METHOD = "invariant-subset (robust)"
+CONTRACTION_FACTOR = 0.98
+"""``λ`` of the iteration: each step asks for a next state in ``λ S_k``, so that a set ``S`` with
+``S ⊆ Pre(S)`` is reached in finitely many steps (without it the iteration converges only in the limit)."""
+COLLAPSE_STEPS = 10
+"""Steps of the unbounded-input iteration tried for the proof that no invariant set exists."""
+MAX_STEPS = 60
+"""Steps of the bounded iteration before giving up."""
+MAX_FACETS = 200
+"""A set with more facets than this ends the search (the projection's cost grows with them)."""
+TIME_BUDGET = 10.0
+"""Seconds the search may take (the certificate is cached per process)."""
+_SHRUNK = 1e-6
+"""``μ < 1 - _SHRUNK`` counts as a strict shrink (the LPs' own accuracy is about 1e-9)."""
+
+
+def subset_barriers(polytope: Polytope) -> tuple[AffineBarrier, ...]:
+    """The halfspaces ``A x <= b`` of ``polytope`` as barriers ``h = b - A x`` with gain ``inf`` (``γ = 1``: the
+    AR-CBF row of each reads "the next state is in the halfspace", for every model of the box)."""
+    return tuple(AffineBarrier(f"subset: {name}", c=-row, d=float(offset), alpha=math.inf)
+                 for name, row, offset in zip(polytope.names, polytope.A, polytope.b))
+
+
+def robust_invariant_subset(A0: Any, B0: Any, prior_bound: Any, dt: float, barriers: Sequence[Any], low: Any,
+                            high: Any, margin: float = 0.0, contraction: float = CONTRACTION_FACTOR,
+                            max_steps: int = MAX_STEPS, time_budget: float = TIME_BUDGET) -> Certificate:
+    """A robust control-invariant subset of the barriers' set for every model of the prior's box (module
+    docstring), certified by the AR-CBF's own vertex proof; or a certificate that says why there is none.
+
+    Args:
+        A0, B0, prior_bound: the prior (:class:`~safe_envs.spec.ModelPrior`'s fields).
+        dt: the sampling period (s).
+        barriers: static affine barriers bounding a polytope with the origin inside.
+        low, high: the action bounds, in the model's units (``u = 0`` inside them).
+        margin: the shield's float margin per unit of ``|a| + |b|``.
+        contraction: ``λ`` in ``(0, 1]``.
+        max_steps, time_budget: when to give up.
+
+    Returns:
+        A :class:`~shields.certificate.Certificate` of method :data:`METHOD`. When certified, ``set`` is the
+        subset; a shield keeps it with the rows of :func:`subset_barriers`.
+    """
+    if not 0.0 < contraction <= 1.0:
+        raise ValueError(f"robust_invariant_subset: contraction must be in (0, 1], got {contraction!r}")
+    centre = np.hstack([np.atleast_2d(np.asarray(A0, dtype=np.float64)),
+                        np.asarray(B0, dtype=np.float64).reshape(np.atleast_2d(A0).shape[0], -1)])
+    n = centre.shape[0]
+    radius = np.broadcast_to(np.asarray(prior_bound, dtype=np.float64), centre.shape)
+    low = np.asarray(low, dtype=np.float64).reshape(-1)
+    high = np.asarray(high, dtype=np.float64).reshape(-1)
+    if low.shape != (centre.shape[1] - n,) or high.shape != low.shape or np.any(low > high):
+        raise ValueError(f"robust_invariant_subset: action bounds must be {centre.shape[1] - n} pairs low <= high, "
+                         f"got {low}, {high}")
+    key = ("robust-subset", centre.tobytes(), radius.tobytes(), float(dt), low.tobytes(), high.tobytes(),
+           tuple((b.name, np.asarray(b.c).tobytes(), b.d) for b in barriers), margin, contraction, max_steps)
+    if key not in _CACHE:
+        _CACHE[key] = _search(centre, radius, float(dt), tuple(barriers), low, high, margin, contraction, max_steps,
+                              time_budget)
+    return _CACHE[key]
+
+
+def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_steps, time_budget) -> Certificate:
+    n = centre.shape[0]
+    for barrier in barriers:
+        if not getattr(barrier, "affine", False) or barrier.d_next is not None:
+            return _none(f"barrier {barrier.name!r} is not a static affine barrier")
+    F = -np.array([np.asarray(b.c, dtype=np.float64) for b in barriers]).reshape(-1, n)
+    g = np.array([b.d for b in barriers], dtype=np.float64)
+    if np.any(g <= 0.0):
+        return _none("the origin is not inside the barriers' set (the search scales sets about it)")
+    if np.any(low > 0.0) or np.any(high < 0.0):
+        return _none("u = 0 is not admissible (the search needs the equilibrium x = 0, u = 0)")
+    Ad, Bd, Dx, Du = robust_zoh(centre, radius, dt)
+    step = _RobustStep(Ad, Bd, Dx, Du, deadline=time.perf_counter() + time_budget)
+    collapse = _collapse(step, F, g)
+    if collapse is not None:
+        return _none(collapse)
+    for k in range(1, max_steps + 1):
+        projected = step.pre(F, g, contraction * g, low, high)
+        if isinstance(projected, str):
+            return _none(f"the robust pre-set iteration {projected} at step {k}: no subset found")
+        F, g = projected
+        names = tuple(f"facet {j + 1}" for j in range(len(g)))
+        proof = _certify_robust(centre, radius, dt, subset_barriers(Polytope(F, g, names)), low, high,
+                                (math.inf,) * len(g), margin)
+        if proof.certified:
+            return dataclasses.replace(
+                proof, method=METHOD, barrier_key=barriers_key(barriers), halfspaces_checked=len(g),
+                reason=f"a robust control-invariant subset ({len(g)} facets, {k} steps of the robust pre-set "
+                       f"iteration with λ = {contraction:g}): {proof.reason}, for every model of the prior's box")
+    return _none(f"the robust pre-set iteration did not reach an invariant set within {max_steps} steps")
+
+
+def _none(reason: str) -> Certificate:
+    return dataclasses.replace(no_certificate(f"no robust invariant subset: {reason}"), method=METHOD)
+
+
+def _collapse(step: _RobustStep, F: np.ndarray, g: np.ndarray) -> str | None:
+    """The proof that no robust control-invariant set with an interior exists (module docstring), or ``None``."""
+    free = np.full(step.m, np.inf)
+    for k in range(1, COLLAPSE_STEPS + 1):
+        projected = step.pre(F, g, g, -free, free)
+        if isinstance(projected, str):
+            proof = projected.startswith(("became empty", "became flat"))
+            return (f"the pre-set iteration with unbounded inputs {projected} at step {k}" +
+                    (": no set with an interior is invariant for every model of the prior's box" if proof else
+                     ": no subset found"))
+        F_next, g_next = projected
+        shrink = max(float(-_support_value(F_next, g_next, row)) / offset for row, offset in zip(F, g))
+        if shrink < 1.0 - _SHRUNK:
+            return (f"with unbounded inputs, step {k} of the robust pre-set iteration maps the set into {shrink:.4g} "
+                    f"times itself, so the iteration shrinks to the origin: no set with an interior is invariant "
+                    f"for every model of the prior's box, whatever the action bound")
+        F, g = F_next, g_next
+    return None
+
+
+def _support_value(F: np.ndarray, g: np.ndarray, direction: np.ndarray) -> float:
+    """``-max direction.x`` over ``F x <= g`` (the LP's objective value)."""
+    result = linprog(-direction, A_ub=F, b_ub=g, bounds=[(None, None)] * F.shape[1], method="highs")
+    if result.status != 0:
+        raise RuntimeError(f"robust_invariant_subset: the LP solver failed ({result.message})")
+    return float(result.fun)
+
+
+class _RobustStep:
+    """The prior's one-step model ``x+ in Ad x + Bd u + [-e, e]``, ``e = Dx |x| + Du |u|``, and its pre-set."""
+
+    def __init__(self, Ad: np.ndarray, Bd: np.ndarray, Dx: np.ndarray, Du: np.ndarray, deadline: float = math.inf):
+        self.Ad, self.Bd, self.Dx, self.Du = Ad, Bd, Dx, Du
+        self.n, self.m = Bd.shape
+        self.deadline = deadline  # time.perf_counter() after which the projection gives up
+
+    def pre(self, F: np.ndarray, g: np.ndarray, target: np.ndarray, low: np.ndarray, high: np.ndarray):
+        """``{F x <= g} ∩ Pre({F x <= target})`` as ``(F', g')`` (irredundant), or a string: why there is none (no
+        interior, more than :data:`MAX_FACETS` facets, past the deadline)."""
+        n, m = self.n, self.m
+        k = len(g)
+        eye, zeros = np.eye(n), np.zeros
+        # z = (x, u, t, s) with t >= |x|, s >= |u|
+        A = np.vstack([
+            np.hstack([F @ self.Ad, F @ self.Bd, np.abs(F) @ self.Dx, np.abs(F) @ self.Du]),
+            np.hstack([eye, zeros((n, m)), -eye, zeros((n, m))]),
+            np.hstack([-eye, zeros((n, m)), -eye, zeros((n, m))]),
+            np.hstack([zeros((m, n)), np.eye(m), zeros((m, n)), -np.eye(m)]),
+            np.hstack([zeros((m, n)), -np.eye(m), zeros((m, n)), -np.eye(m)]),
+            np.hstack([F, zeros((k, 2 * m + n))]),
+        ])
+        b = np.concatenate([target, zeros(2 * n + 2 * m), g])
+        bounds = ([(None, None)] * n + [(None if math.isinf(lo) else lo, None if math.isinf(hi) else hi)
+                                        for lo, hi in zip(low, high)] + [(0.0, None)] * (n + m))
+        return _project(A, b, n, bounds, self.deadline)
+
+
+def _project(A: np.ndarray, b: np.ndarray, n: int, bounds: list, deadline: float = math.inf):
+    """The projection of ``{z : A z <= b}`` (within ``bounds``) onto its first ``n`` coordinates, by the
+    convex-hull method: ``(F, g)``, or a string when it is empty or flat (its width along some direction is 0),
+    has more than :data:`MAX_FACETS` facets, or is not done by ``deadline``."""
+    def support(direction: np.ndarray) -> np.ndarray | None:
+        cost = np.concatenate([-direction, np.zeros(A.shape[1] - n)])
+        result = linprog(cost, A_ub=A, b_ub=b, bounds=bounds, method="highs")
+        if result.status == 2:
+            return None
+        if result.status != 0:
+            raise RuntimeError(f"robust_invariant_subset: the LP solver failed ({result.message})")
+        return np.asarray(result.x[:n])
+
+    points: list[np.ndarray] = []
+    for direction in np.vstack([np.eye(n), -np.eye(n)]):
+        point = support(direction)
+        if point is None:
+            return "became empty"
+        points.append(point)
+    # until the points span n dimensions: the support points along the normal of their affine hull, or the
+    # proof that the set is flat (no width along that normal)
+    for _ in range(n + 1):
+        cloud = np.array(points)
+        scale = 1.0 + float(np.max(np.abs(cloud)))
+        _, singular, directions = np.linalg.svd(cloud - cloud.mean(axis=0))
+        if np.sum(singular > 1e-7 * scale) == n:
+            break
+        normal = directions[-1]
+        far, near = support(normal), support(-normal)
+        if far is None or near is None or float(normal @ (far - near)) <= 1e-7 * scale:
+            return "became flat (no interior)"
+        points += [far, near]
+    if n == 1:
+        values = sorted(float(point[0]) for point in points)
+        return np.array([[1.0], [-1.0]]), np.array([values[-1], -values[0]])
+    confirmed: set = set()
+    while True:
+        if time.perf_counter() > deadline:
+            return "ran out of its time budget"
+        try:
+            hull = ConvexHull(np.unique(np.round(np.array(points), 12), axis=0))
+        except (QhullError, ValueError):
+            return "failed numerically (qhull)"
+        facets = np.unique(np.round(hull.equations, 9), axis=0)  # the triangles of one facet are one row
+        if len(facets) > MAX_FACETS:
+            return f"grew past {MAX_FACETS} facets"
+        added = False
+        for equation in facets:
+            if tuple(equation) in confirmed:
+                continue
+            point = support(equation[:n])
+            if point is None:
+                return "became empty"
+            if equation[:n] @ point + equation[n] > TOLERANCE * (1.0 + abs(equation[n])):
+                points.append(point)
+                added = True
+            else:
+                confirmed.add(tuple(equation))
+        if not added:
+            return facets[:, :n], -facets[:, n]
