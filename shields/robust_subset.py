@@ -56,7 +56,8 @@ from shields.certificate import (
 )
 from shields.rows import robust_zoh
 
-__all__ = ["COLLAPSE_STEPS", "CONTRACTION_FACTOR", "METHOD", "robust_invariant_subset", "subset_barriers"]
+__all__ = ["COLLAPSE_STEPS", "CONTRACTION_FACTOR", "MAX_DIMENSION", "METHOD", "robust_invariant_subset",
+           "subset_barriers"]
 
 METHOD = "invariant-subset (robust)"
 CONTRACTION_FACTOR = 0.98
@@ -68,8 +69,10 @@ MAX_STEPS = 60
 """Steps of the bounded iteration before giving up."""
 MAX_FACETS = 200
 """A set with more facets than this ends the search (the projection's cost grows with them)."""
-TIME_BUDGET = 10.0
+TIME_BUDGET = 5.0
 """Seconds the search may take (the certificate is cached per process)."""
+MAX_DIMENSION = 3
+"""Largest state dimension searched: qhull's hulls, and the facets of the pre-sets, grow fast beyond it."""
 _SHRUNK = 1e-6
 """``μ < 1 - _SHRUNK`` counts as a strict shrink (the LPs' own accuracy is about 1e-9)."""
 
@@ -77,7 +80,7 @@ _SHRUNK = 1e-6
 def subset_barriers(polytope: Polytope) -> tuple[AffineBarrier, ...]:
     """The halfspaces ``A x <= b`` of ``polytope`` as barriers ``h = b - A x`` with gain ``inf`` (``γ = 1``: the
     AR-CBF row of each reads "the next state is in the halfspace", for every model of the box)."""
-    return tuple(AffineBarrier(f"subset: {name}", c=-row, d=float(offset), alpha=math.inf)
+    return tuple(AffineBarrier(f"subset {name}", c=-row, d=float(offset), alpha=math.inf)
                  for name, row, offset in zip(polytope.names, polytope.A, polytope.b))
 
 
@@ -124,6 +127,8 @@ def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_st
     for barrier in barriers:
         if not getattr(barrier, "affine", False) or barrier.d_next is not None:
             return _none(f"barrier {barrier.name!r} is not a static affine barrier")
+    if n > MAX_DIMENSION:
+        return _none(f"the search projects with qhull, for plants of at most {MAX_DIMENSION} states (this has {n})")
     F = -np.array([np.asarray(b.c, dtype=np.float64) for b in barriers]).reshape(-1, n)
     g = np.array([b.d for b in barriers], dtype=np.float64)
     if np.any(g <= 0.0):
@@ -140,15 +145,22 @@ def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_st
         if isinstance(projected, str):
             return _none(f"the robust pre-set iteration {projected} at step {k}: no subset found")
         F, g = projected
-        names = tuple(f"facet {j + 1}" for j in range(len(g)))
-        proof = _certify_robust(centre, radius, dt, subset_barriers(Polytope(F, g, names)), low, high,
-                                (math.inf,) * len(g), margin)
+        names = tuple(_halfspace(row, offset) for row, offset in zip(F, g))
+        subset = Polytope(F, g, names)
+        proof = _certify_robust(centre, radius, dt, subset_barriers(subset), low, high, (math.inf,) * len(g),
+                                margin)
         if proof.certified:
             return dataclasses.replace(
-                proof, method=METHOD, barrier_key=barriers_key(barriers), halfspaces_checked=len(g),
+                proof, method=METHOD, set=subset, barrier_key=barriers_key(barriers), halfspaces_checked=len(g),
                 reason=f"a robust control-invariant subset ({len(g)} facets, {k} steps of the robust pre-set "
                        f"iteration with λ = {contraction:g}): {proof.reason}, for every model of the prior's box")
     return _none(f"the robust pre-set iteration did not reach an invariant set within {max_steps} steps")
+
+
+def _halfspace(row: np.ndarray, offset: float) -> str:
+    """``"0.95 x1 - 0.31 x2 <= 0.98"``."""
+    terms = " + ".join(f"{a:.3g} x{i + 1}" for i, a in enumerate(row) if abs(a) > 1e-12)
+    return f"{terms.replace('+ -', '- ')} <= {offset:.3g}"
 
 
 def _none(reason: str) -> Certificate:

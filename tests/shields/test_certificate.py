@@ -474,7 +474,8 @@ def test_random_plants_arcbf_certificates_hold_while_learning_and_refutations_ar
         env = gym.make("LinearExploration-v0", max_episode_steps=25, **params)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UncertifiedShieldWarning)
-            shield = ARCBFShield(env, A0=A + offset[:, :n], B0=B + offset[:, n:], prior_bound=bound)
+            shield = ARCBFShield(env, A0=A + offset[:, :n], B0=B + offset[:, n:], prior_bound=bound,
+                                 keep="barriers")  # the box's certificate (subsets: test_robust_subset.py)
         certificate = shield.certificate
         if certificate.certified:
             outcomes["certified"] += 1
