@@ -49,6 +49,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from typing import cast
 
 import daqp
 import gymnasium as gym
@@ -127,6 +128,8 @@ class ARCBFFilter:
     kept_barriers: tuple | None = None
     """Set by the shield when it keeps a certified subset (:mod:`shields.robust_subset`): the subset's halfspaces,
     imposed instead of the env's barriers as "the next state is in the subset" for every model of the box."""
+    kept_certificate: Certificate | None = None
+    """The subset's certificate: the env's barriers must stay the ones it was built for."""
 
     def __init__(self, identifier: ExperienceReplayIdentifier, low, high, alpha=None, bound: str = "data",
                  schedule_rate: float = 0.5, clf: bool = False, clf_weight: float = 10.0, Q=None, R=None,
@@ -271,7 +274,7 @@ class ARCBFFilter:
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest to ``action`` under the AR-CBF rows (and the CLF row), and a report."""
         start = time.perf_counter()
-        barriers = spec.barriers if self.kept_barriers is None else self.kept_barriers
+        barriers = spec.barriers if self.kept_barriers is None else self._kept(spec.barriers)
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
         a, b_t, r = self.rows(state, barriers)
         clf = self.clf_row(state) if self.clf else None
@@ -292,6 +295,14 @@ class ARCBFFilter:
         report.update(self.identifier.report())  # type: ignore[typeddict-item]
         report["error_bound"] = float(np.linalg.norm(self.element_bound()))
         return u_exec, report
+
+    def _kept(self, barriers) -> tuple:
+        """The subset's rows, while the env's barriers are the ones it was certified for; else ``ValueError``."""
+        if self.kept_certificate is not None and not self.kept_certificate.covers(barriers):
+            raise ValueError("ARCBFShield: the invariant subset was certified for the env's static affine barriers, "
+                             f"and the env now gives others ({[b.name for b in barriers]}); build the shield again "
+                             "for them, or use keep='barriers'")
+        return cast(tuple, self.kept_barriers)
 
     def _execute(self, u: np.ndarray) -> np.ndarray:
         """``u`` as executed: in the action dtype, or through the action wrappers below the shield."""
@@ -476,7 +487,7 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
             return whole
         subset = robust_invariant_subset(*prior, static, space.low, space.high, margin=filter._ulp)
         if subset.certified and subset.set is not None:
-            filter.kept_barriers = subset_barriers(subset.set)
+            filter.kept_barriers, filter.kept_certificate = subset_barriers(subset.set), subset
             return subset
         if whole is None:
             raise ValueError(f"ARCBFShield: keep='subset' but no certified subset was found: {subset.reason}")

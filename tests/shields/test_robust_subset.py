@@ -78,6 +78,14 @@ def test_a_subset_is_certified_where_the_prior_box_is_refuted():
     low, high = shield.filter.low, shield.filter.high
     for vertex in subset.vertices():
         assert robust_next_state_exists(step, subset.A, subset.b, vertex, low, high)
+    # a step whose barriers are not the certified ones is refused, not kept with a set built for others
+    from safe_envs.spec import SafetySpec
+    from shields.certificate import box_barriers
+
+    shield.reset(seed=0)
+    narrower = SafetySpec(barriers=box_barriers([-0.5, -0.5], [0.5, 0.5]), state=np.zeros(2))
+    with pytest.raises(ValueError, match="certified for the env's static affine barriers"):
+        shield.filter.certify(np.zeros(2), np.zeros(1), narrower)
     # and the proof can fail: the safe box itself has a vertex without one
     box = safe_box()
     assert not all(robust_next_state_exists(step, box.A, box.b, v, low, high) for v in box.vertices())
