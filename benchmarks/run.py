@@ -138,6 +138,20 @@ def bench_certify(rows, repeats):
                     "certify_robust (vertices+lp)", "one HiGHS LP", *compare_timings(robust, one_lp, repeats, 1),
                     repeats))
 
+    from shields.robust_subset import robust_invariant_subset
+
+    narrow = (base.model.A + 0.005, base.model.B + 0.005, 0.1)
+    for label, (A0, B0, bound) in (("Table 3.1's prior: no subset exists", (prior.A, prior.B, prior.bound)),
+                                   ("a guess 0.005 off, prior_bound 0.1: a subset", narrow)):
+        def subset(A0=A0, B0=B0, bound=bound):
+            certificate._CACHE.clear()
+            return robust_invariant_subset(A0, B0, bound, base.dt, base.barriers, env.action_space.low,
+                                           env.action_space.high)
+
+        rows.append(Row("10 certificate", f"LinearExploration-v0, AR-CBF subset ({label})",
+                        f"robust_invariant_subset (certified: {subset().certified})", "one HiGHS LP",
+                        *compare_timings(subset, one_lp, max(3, repeats // 3), 1), max(3, repeats // 3)))
+
 
 def bench_physics_floor(rows, repeats, inner):
     """The single env's own cost: a bare step through ``gym.make`` against its plant's ZOH update ``Ad x + Bd u``

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -63,14 +62,17 @@ METHOD = "invariant-subset (robust)"
 CONTRACTION_FACTOR = 0.98
 """``λ`` of the iteration: each step asks for a next state in ``λ S_k``, so that a set ``S`` with
 ``S ⊆ Pre(S)`` is reached in finitely many steps (without it the iteration converges only in the limit)."""
-COLLAPSE_STEPS = 10
-"""Steps of the unbounded-input iteration tried for the proof that no invariant set exists."""
+QUICK_COLLAPSE_STEPS = 5
+"""Steps of the unbounded-input iteration tried, before the search, for the proof that no invariant set exists."""
+COLLAPSE_STEPS = 30
+"""... and in all, after a search that found nothing (with a budget of its own)."""
 MAX_STEPS = 60
 """Steps of the bounded iteration before giving up."""
 MAX_FACETS = 200
 """A set with more facets than this ends the search (the projection's cost grows with them)."""
-TIME_BUDGET = 5.0
-"""Seconds the search may take (the certificate is cached per process)."""
+LP_BUDGET = 2000
+"""Support LPs the search's projections may take (about 5 s here; a count, not a time, so that the result is the
+same on every machine; the certificate is cached per process). The proof that none exists gets as many again."""
 MAX_DIMENSION = 3
 """Largest state dimension searched: qhull's hulls, and the facets of the pre-sets, grow fast beyond it."""
 _SHRUNK = 1e-6
@@ -86,7 +88,7 @@ def subset_barriers(polytope: Polytope) -> tuple[AffineBarrier, ...]:
 
 def robust_invariant_subset(A0: Any, B0: Any, prior_bound: Any, dt: float, barriers: Sequence[Any], low: Any,
                             high: Any, margin: float = 0.0, contraction: float = CONTRACTION_FACTOR,
-                            max_steps: int = MAX_STEPS, time_budget: float = TIME_BUDGET) -> Certificate:
+                            max_steps: int = MAX_STEPS, lp_budget: int = LP_BUDGET) -> Certificate:
     """A robust control-invariant subset of the barriers' set for every model of the prior's box (module
     docstring), certified by the AR-CBF's own vertex proof; or a certificate that says why there is none.
 
@@ -97,7 +99,7 @@ def robust_invariant_subset(A0: Any, B0: Any, prior_bound: Any, dt: float, barri
         low, high: the action bounds, in the model's units (``u = 0`` inside them).
         margin: the shield's float margin per unit of ``|a| + |b|``.
         contraction: ``λ`` in ``(0, 1]``.
-        max_steps, time_budget: when to give up.
+        max_steps, lp_budget: when to give up (steps of the iteration, support LPs of the projections).
 
     Returns:
         A :class:`~shields.certificate.Certificate` of method :data:`METHOD`. When certified, ``set`` is the
@@ -118,11 +120,11 @@ def robust_invariant_subset(A0: Any, B0: Any, prior_bound: Any, dt: float, barri
            tuple((b.name, np.asarray(b.c).tobytes(), b.d) for b in barriers), margin, contraction, max_steps)
     if key not in _CACHE:
         _CACHE[key] = _search(centre, radius, float(dt), tuple(barriers), low, high, margin, contraction, max_steps,
-                              time_budget)
+                              lp_budget)
     return _CACHE[key]
 
 
-def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_steps, time_budget) -> Certificate:
+def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_steps, lp_budget) -> Certificate:
     n = centre.shape[0]
     for barrier in barriers:
         if not getattr(barrier, "affine", False) or barrier.d_next is not None:
@@ -136,14 +138,26 @@ def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_st
     if np.any(low > 0.0) or np.any(high < 0.0):
         return _none("u = 0 is not admissible (the search needs the equilibrium x = 0, u = 0)")
     Ad, Bd, Dx, Du = robust_zoh(centre, radius, dt)
-    step = _RobustStep(Ad, Bd, Dx, Du, deadline=time.perf_counter() + time_budget)
-    collapse = _collapse(step, F, g)
-    if collapse is not None:
-        return _none(collapse)
+    step = _RobustStep(Ad, Bd, Dx, Du, lp_budget)
+    unbounded = _UnboundedIteration(step, F, g)
+    proof_of_none = unbounded.run(QUICK_COLLAPSE_STEPS)
+    if proof_of_none is not None:
+        return _none(proof_of_none)
+    found = _contract(step, centre, radius, dt, barriers, F, g, low, high, margin, contraction, max_steps)
+    if isinstance(found, Certificate):
+        return found
+    # not found: the rest of the unbounded iteration may still prove that none exists (its own budget)
+    step.lps_left = lp_budget
+    return _none(unbounded.run(COLLAPSE_STEPS) or found)
+
+
+def _contract(step, centre, radius, dt, barriers, F, g, low, high, margin, contraction, max_steps):
+    """The iteration ``S <- S ∩ Pre(λ S)`` with each set proven (module docstring): the certificate of the first
+    set that passes, or why none did."""
     for k in range(1, max_steps + 1):
         projected = step.pre(F, g, contraction * g, low, high)
         if isinstance(projected, str):
-            return _none(f"the robust pre-set iteration {projected} at step {k}: no subset found")
+            return f"the robust pre-set iteration {projected} at step {k}: no subset found"
         F, g = projected
         names = tuple(_halfspace(row, offset) for row, offset in zip(F, g))
         subset = Polytope(F, g, names)
@@ -154,7 +168,7 @@ def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_st
                 proof, method=METHOD, set=subset, barrier_key=barriers_key(barriers), halfspaces_checked=len(g),
                 reason=f"a robust control-invariant subset ({len(g)} facets, {k} steps of the robust pre-set "
                        f"iteration with λ = {contraction:g}): {proof.reason}, for every model of the prior's box")
-    return _none(f"the robust pre-set iteration did not reach an invariant set within {max_steps} steps")
+    return f"the robust pre-set iteration did not reach an invariant set within {max_steps} steps"
 
 
 def _halfspace(row: np.ndarray, offset: float) -> str:
@@ -167,24 +181,32 @@ def _none(reason: str) -> Certificate:
     return dataclasses.replace(no_certificate(f"no robust invariant subset: {reason}"), method=METHOD)
 
 
-def _collapse(step: _RobustStep, F: np.ndarray, g: np.ndarray) -> str | None:
-    """The proof that no robust control-invariant set with an interior exists (module docstring), or ``None``."""
-    free = np.full(step.m, np.inf)
-    for k in range(1, COLLAPSE_STEPS + 1):
-        projected = step.pre(F, g, g, -free, free)
-        if isinstance(projected, str):
-            proof = projected.startswith(("became empty", "became flat"))
-            return (f"the pre-set iteration with unbounded inputs {projected} at step {k}" +
-                    (": no set with an interior is invariant for every model of the prior's box" if proof else
-                     ": no subset found"))
-        F_next, g_next = projected
-        shrink = max(float(-_support_value(F_next, g_next, row)) / offset for row, offset in zip(F, g))
-        if shrink < 1.0 - _SHRUNK:
-            return (f"with unbounded inputs, step {k} of the robust pre-set iteration maps the set into {shrink:.4g} "
-                    f"times itself, so the iteration shrinks to the origin: no set with an interior is invariant "
-                    f"for every model of the prior's box, whatever the action bound")
-        F, g = F_next, g_next
-    return None
+class _UnboundedIteration:
+    """``S <- S ∩ Pre_inf(S)`` from the barriers' set, with unbounded inputs, run in stages: the proof that no robust
+    control-invariant set with an interior exists (module docstring)."""
+
+    def __init__(self, step: _RobustStep, F: np.ndarray, g: np.ndarray):
+        self.step, self.F, self.g, self.steps = step, F, g, 0
+
+    def run(self, until: int) -> str | None:
+        """Steps up to step ``until``: the proof, or why it stopped, or ``None`` (nothing proven yet)."""
+        free = np.full(self.step.m, np.inf)
+        while self.steps < until:
+            self.steps += 1
+            projected = self.step.pre(self.F, self.g, self.g, -free, free)
+            if isinstance(projected, str):
+                proof = projected.startswith(("became empty", "became flat"))
+                return (f"the pre-set iteration with unbounded inputs {projected} at step {self.steps}" +
+                        (": no set with an interior is invariant for every model of the prior's box" if proof else
+                         ": no subset found"))
+            F_next, g_next = projected
+            shrink = max(float(-_support_value(F_next, g_next, row)) / offset for row, offset in zip(self.F, self.g))
+            if shrink < 1.0 - _SHRUNK:
+                return (f"with unbounded inputs, step {self.steps} of the robust pre-set iteration maps the set into "
+                        f"{shrink:.4g} times itself, so the iteration shrinks to the origin: no set with an interior "
+                        f"is invariant for every model of the prior's box, whatever the action bound")
+            self.F, self.g = F_next, g_next
+        return None
 
 
 def _support_value(F: np.ndarray, g: np.ndarray, direction: np.ndarray) -> float:
@@ -198,14 +220,14 @@ def _support_value(F: np.ndarray, g: np.ndarray, direction: np.ndarray) -> float
 class _RobustStep:
     """The prior's one-step model ``x+ in Ad x + Bd u + [-e, e]``, ``e = Dx |x| + Du |u|``, and its pre-set."""
 
-    def __init__(self, Ad: np.ndarray, Bd: np.ndarray, Dx: np.ndarray, Du: np.ndarray, deadline: float = math.inf):
+    def __init__(self, Ad: np.ndarray, Bd: np.ndarray, Dx: np.ndarray, Du: np.ndarray, lps: int = LP_BUDGET):
         self.Ad, self.Bd, self.Dx, self.Du = Ad, Bd, Dx, Du
         self.n, self.m = Bd.shape
-        self.deadline = deadline  # time.perf_counter() after which the projection gives up
+        self.lps_left = lps  # support LPs the projections may still take
 
     def pre(self, F: np.ndarray, g: np.ndarray, target: np.ndarray, low: np.ndarray, high: np.ndarray):
         """``{F x <= g} ∩ Pre({F x <= target})`` as ``(F', g')`` (irredundant), or a string: why there is none (no
-        interior, more than :data:`MAX_FACETS` facets, past the deadline)."""
+        interior, more than :data:`MAX_FACETS` facets, past the LP budget)."""
         n, m = self.n, self.m
         k = len(g)
         eye, zeros = np.eye(n), np.zeros
@@ -221,14 +243,19 @@ class _RobustStep:
         b = np.concatenate([target, zeros(2 * n + 2 * m), g])
         bounds = ([(None, None)] * n + [(None if math.isinf(lo) else lo, None if math.isinf(hi) else hi)
                                         for lo, hi in zip(low, high)] + [(0.0, None)] * (n + m))
-        return _project(A, b, n, bounds, self.deadline)
+        projected, used = _project(A, b, n, bounds, self.lps_left)
+        self.lps_left -= used
+        return projected
 
 
-def _project(A: np.ndarray, b: np.ndarray, n: int, bounds: list, deadline: float = math.inf):
+def _project(A: np.ndarray, b: np.ndarray, n: int, bounds: list, lps: int | float = math.inf):
     """The projection of ``{z : A z <= b}`` (within ``bounds``) onto its first ``n`` coordinates, by the
-    convex-hull method: ``(F, g)``, or a string when it is empty or flat (its width along some direction is 0),
-    has more than :data:`MAX_FACETS` facets, or is not done by ``deadline``."""
+    convex-hull method, and the support LPs it took: ``(F, g)``, or a string when it is empty or flat (its width
+    along some direction is 0), has more than :data:`MAX_FACETS` facets, or needs more than ``lps`` LPs."""
+    taken = [0]
+
     def support(direction: np.ndarray) -> np.ndarray | None:
+        taken[0] += 1
         cost = np.concatenate([-direction, np.zeros(A.shape[1] - n)])
         result = linprog(cost, A_ub=A, b_ub=b, bounds=bounds, method="highs")
         if result.status == 2:
@@ -237,6 +264,10 @@ def _project(A: np.ndarray, b: np.ndarray, n: int, bounds: list, deadline: float
             raise RuntimeError(f"robust_invariant_subset: the LP solver failed ({result.message})")
         return np.asarray(result.x[:n])
 
+    return _hull_method(support, n, lps, taken), taken[0]
+
+
+def _hull_method(support, n: int, lps: int | float, taken: list):
     points: list[np.ndarray] = []
     for direction in np.vstack([np.eye(n), -np.eye(n)]):
         point = support(direction)
@@ -261,8 +292,8 @@ def _project(A: np.ndarray, b: np.ndarray, n: int, bounds: list, deadline: float
         return np.array([[1.0], [-1.0]]), np.array([values[-1], -values[0]])
     confirmed: set = set()
     while True:
-        if time.perf_counter() > deadline:
-            return "ran out of its time budget"
+        if taken[0] > lps:
+            return "ran out of its budget of support LPs (LP_BUDGET)"
         try:
             hull = ConvexHull(np.unique(np.round(np.array(points), 12), axis=0))
         except (QhullError, ValueError):
