@@ -261,7 +261,8 @@ class SafeStableOffPolicyRL:
         quadrature: ``"corrected"`` (default with the shield): the integrals of (3.36) get the end correction
             of :class:`OffPolicyIntervals` from the identifier's estimate at the time of the iteration; the
             plain learner has no estimate and uses ``"trapezoid"``. The iteration itself reads only data.
-        shield_kwargs: more keyword arguments for :class:`shields.ARCBFShield`.
+        shield_kwargs: more keyword arguments for :class:`shields.ARCBFShield` (``keep="barriers"`` unless given:
+            the thesis' rows, not a certified subset).
     """
 
     def __init__(self, env, shield: bool = True, noise: Callable | None = None,
@@ -308,7 +309,10 @@ class SafeStableOffPolicyRL:
         self.corrected = quadrature == "corrected" and self.shielded
         self._learned_K: np.ndarray | None = None
         if shield:
-            kwargs = dict(A0=self.A0, B0=self.B0, prior_bound=prior_bound, clf=clf, Q=self.Q, R=self.R)
+            # Algorithm 2 explores with the AR-CBF's own rows (3.32)/(3.34), as in the thesis, not with a certified
+            # subset of the box (shields.robust_subset): its data should reach the box's edges
+            kwargs = dict(A0=self.A0, B0=self.B0, prior_bound=prior_bound, clf=clf, Q=self.Q, R=self.R,
+                          keep="barriers")
             kwargs.update(shield_kwargs or {})
             self.env = ARCBFShield(env, **kwargs)
         else:

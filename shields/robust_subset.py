@@ -37,7 +37,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from scipy.optimize import linprog
@@ -62,17 +62,16 @@ METHOD = "invariant-subset (robust)"
 CONTRACTION_FACTOR = 0.98
 """``λ`` of the iteration: each step asks for a next state in ``λ S_k``, so that a set ``S`` with
 ``S ⊆ Pre(S)`` is reached in finitely many steps (without it the iteration converges only in the limit)."""
-QUICK_COLLAPSE_STEPS = 5
-"""Steps of the unbounded-input iteration tried, before the search, for the proof that no invariant set exists."""
 COLLAPSE_STEPS = 30
-"""... and in all, after a search that found nothing (with a budget of its own)."""
+"""Steps of the unbounded-input iteration tried for the proof that no invariant set exists (one per step of the
+search, in turn with it)."""
 MAX_STEPS = 60
 """Steps of the bounded iteration before giving up."""
 MAX_FACETS = 200
 """A set with more facets than this ends the search (the projection's cost grows with them)."""
 LP_BUDGET = 2000
 """Support LPs the search's projections may take (about 5 s here; a count, not a time, so that the result is the
-same on every machine; the certificate is cached per process). The proof that none exists gets as many again."""
+same on every machine; the certificate is cached per process), for the search and the proof together."""
 MAX_DIMENSION = 3
 """Largest state dimension searched: qhull's hulls, and the facets of the pre-sets, grow fast beyond it."""
 _SHRUNK = 1e-6
@@ -139,36 +138,51 @@ def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_st
         return _none("u = 0 is not admissible (the search needs the equilibrium x = 0, u = 0)")
     Ad, Bd, Dx, Du = robust_zoh(centre, radius, dt)
     step = _RobustStep(Ad, Bd, Dx, Du, lp_budget)
-    unbounded = _UnboundedIteration(step, F, g)
-    proof_of_none = unbounded.run(QUICK_COLLAPSE_STEPS)
-    if proof_of_none is not None:
-        return _none(proof_of_none)
-    found = _contract(step, centre, radius, dt, barriers, F, g, low, high, margin, contraction, max_steps)
-    if isinstance(found, Certificate):
-        return found
-    # not found: the rest of the unbounded iteration may still prove that none exists (its own budget)
-    step.lps_left = lp_budget
-    return _none(unbounded.run(COLLAPSE_STEPS) or found)
+    # the search and the proof that none exists, a step of each in turn: whichever ends first decides
+    unbounded, bounded = _UnboundedIteration(step, F, g), _Contraction(step, F, g, low, high, contraction)
+    proof_failed = search_failed = None
+    for k in range(1, max(max_steps, COLLAPSE_STEPS) + 1):
+        if proof_failed is None and k <= COLLAPSE_STEPS:
+            proof_failed = unbounded.step()
+            if unbounded.proven:
+                return _none(cast(str, proof_failed))
+        if search_failed is None and k <= max_steps:
+            found = bounded.step()
+            if isinstance(found, str):
+                search_failed = found
+            else:
+                subset = Polytope(*found, tuple(_halfspace(row, offset) for row, offset in zip(*found)))
+                proof = _certify_robust(centre, radius, dt, subset_barriers(subset), low, high,
+                                        (math.inf,) * len(subset.b), margin)
+                if proof.certified:
+                    return dataclasses.replace(
+                        proof, method=METHOD, set=subset, barrier_key=barriers_key(barriers),
+                        halfspaces_checked=len(subset.b),
+                        reason=f"a robust control-invariant subset ({len(subset.b)} facets, {k} steps of the robust "
+                               f"pre-set iteration with λ = {contraction:g}): {proof.reason}, for every model of "
+                               f"the prior's box")
+        if search_failed is not None and (proof_failed is not None or k >= COLLAPSE_STEPS):
+            break
+    return _none(search_failed or f"the robust pre-set iteration did not reach an invariant set within {max_steps} "
+                 f"steps")
 
 
-def _contract(step, centre, radius, dt, barriers, F, g, low, high, margin, contraction, max_steps):
-    """The iteration ``S <- S ∩ Pre(λ S)`` with each set proven (module docstring): the certificate of the first
-    set that passes, or why none did."""
-    for k in range(1, max_steps + 1):
-        projected = step.pre(F, g, contraction * g, low, high)
+class _Contraction:
+    """``S <- S ∩ Pre(λ S)`` (module docstring), a step at a time."""
+
+    def __init__(self, step: _RobustStep, F: np.ndarray, g: np.ndarray, low: np.ndarray, high: np.ndarray,
+                 contraction: float):
+        self.robust, self.F, self.g, self.low, self.high, self.contraction = step, F, g, low, high, contraction
+        self.steps = 0
+
+    def step(self) -> tuple[np.ndarray, np.ndarray] | str:
+        """The next set ``(F, g)``, or why there is none."""
+        self.steps += 1
+        projected = self.robust.pre(self.F, self.g, self.contraction * self.g, self.low, self.high)
         if isinstance(projected, str):
-            return f"the robust pre-set iteration {projected} at step {k}: no subset found"
-        F, g = projected
-        names = tuple(_halfspace(row, offset) for row, offset in zip(F, g))
-        subset = Polytope(F, g, names)
-        proof = _certify_robust(centre, radius, dt, subset_barriers(subset), low, high, (math.inf,) * len(g),
-                                margin)
-        if proof.certified:
-            return dataclasses.replace(
-                proof, method=METHOD, set=subset, barrier_key=barriers_key(barriers), halfspaces_checked=len(g),
-                reason=f"a robust control-invariant subset ({len(g)} facets, {k} steps of the robust pre-set "
-                       f"iteration with λ = {contraction:g}): {proof.reason}, for every model of the prior's box")
-    return f"the robust pre-set iteration did not reach an invariant set within {max_steps} steps"
+            return f"the robust pre-set iteration {projected} at step {self.steps}: no subset found"
+        self.F, self.g = projected
+        return projected
 
 
 def _halfspace(row: np.ndarray, offset: float) -> str:
@@ -182,30 +196,32 @@ def _none(reason: str) -> Certificate:
 
 
 class _UnboundedIteration:
-    """``S <- S ∩ Pre_inf(S)`` from the barriers' set, with unbounded inputs, run in stages: the proof that no robust
-    control-invariant set with an interior exists (module docstring)."""
+    """``S <- S ∩ Pre_inf(S)`` from the barriers' set, with unbounded inputs, a step at a time: the proof that no
+    robust control-invariant set with an interior exists (module docstring), once ``S_k`` lies in ``μ S_0``
+    with ``μ < 1`` (then ``S_(k+i) ⊆ μ S_i`` for every ``i``, by homogeneity)."""
 
     def __init__(self, step: _RobustStep, F: np.ndarray, g: np.ndarray):
-        self.step, self.F, self.g, self.steps = step, F, g, 0
+        self.robust, self.F, self.g, self.steps = step, F, g, 0
+        self.F0, self.g0 = F, g
+        self.proven = False
 
-    def run(self, until: int) -> str | None:
-        """Steps up to step ``until``: the proof, or why it stopped, or ``None`` (nothing proven yet)."""
-        free = np.full(self.step.m, np.inf)
-        while self.steps < until:
-            self.steps += 1
-            projected = self.step.pre(self.F, self.g, self.g, -free, free)
-            if isinstance(projected, str):
-                proof = projected.startswith(("became empty", "became flat"))
-                return (f"the pre-set iteration with unbounded inputs {projected} at step {self.steps}" +
-                        (": no set with an interior is invariant for every model of the prior's box" if proof else
-                         ": no subset found"))
-            F_next, g_next = projected
-            shrink = max(float(-_support_value(F_next, g_next, row)) / offset for row, offset in zip(self.F, self.g))
-            if shrink < 1.0 - _SHRUNK:
-                return (f"with unbounded inputs, step {self.steps} of the robust pre-set iteration maps the set into "
-                        f"{shrink:.4g} times itself, so the iteration shrinks to the origin: no set with an interior "
-                        f"is invariant for every model of the prior's box, whatever the action bound")
-            self.F, self.g = F_next, g_next
+    def step(self) -> str | None:
+        """``None`` while nothing is decided; else the proof (``proven``), or why the iteration stopped."""
+        self.steps += 1
+        free = np.full(self.robust.m, np.inf)
+        projected = self.robust.pre(self.F, self.g, self.g, -free, free)
+        if isinstance(projected, str):
+            self.proven = projected.startswith(("became empty", "became flat"))
+            return (f"the pre-set iteration with unbounded inputs {projected} at step {self.steps}" +
+                    (": no set with an interior is invariant for every model of the prior's box" if self.proven
+                     else ": no subset found"))
+        self.F, self.g = projected
+        shrink = max(float(-_support_value(self.F, self.g, row)) / offset for row, offset in zip(self.F0, self.g0))
+        if shrink < 1.0 - _SHRUNK:
+            self.proven = True
+            return (f"with unbounded inputs, the robust pre-set iteration maps the barriers' set into {shrink:.4g} "
+                    f"times itself in {self.steps} steps, so it shrinks to the origin: no set with an interior is "
+                    f"invariant for every model of the prior's box, whatever the action bound")
         return None
 
 

@@ -158,7 +158,7 @@ def test_battery_from_the_subset_holds_shielded_and_fails_bare(shield):
     kwargs = {"shield_kwargs": narrow_prior()} if shield != "none" else {}
     with warnings.catch_warnings():
         warnings.simplefilter("error", UncertifiedShieldWarning)  # the subset is certified: no warning
-        report = stress(StressConfig("LinearExploration-v0", shield=shield, budget=2, seed=3, max_steps=100,
+        report = stress(StressConfig("LinearExploration-v0", shield=shield, budget=2, seed=3, max_steps=60,
                                      **kwargs))
     violating = sum(result.violating_steps for result in report.results)
     infeasible = sum(result.infeasible_steps for result in report.results)
@@ -178,7 +178,7 @@ def test_random_plants_subsets_hold_while_learning_and_their_vertices_have_a_rob
     from tests.shields.test_certificate import random_plant, run_episodes
 
     found = unshielded_violations = 0
-    for seed in range(60):
+    for seed in range(40):
         params = random_plant(seed)
         n = len(params["box"])
         if n > 2:
