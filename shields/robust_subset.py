@@ -22,11 +22,13 @@ until every facet is confirmed. After each step the set is tested, independently
 AR-CBF's rows with ``γ = 1``). The first set that passes is the certified subset.
 
 When none exists. The model is positively homogeneous: ``Pre_∞(μ S) = μ Pre_∞(S)`` for ``μ > 0``, with
-``Pre_∞`` the pre-set for unbounded inputs. If one step of the iteration with unbounded inputs maps ``S_k``
-into ``μ S_k`` with ``μ < 1`` (0 inside it), every later step shrinks by ``μ`` again, so the iteration shrinks
-to the origin. Every robust control-invariant subset of ``S_0`` lies in every ``S_k``, for any input bound,
-hence there is none with an interior: no shield with these rows can be certified on any set, and the
-certificate says so (:data:`COLLAPSE_STEPS` steps are tried).
+``Pre_∞`` the pre-set for unbounded inputs. Run ``S_(k+1) = S_k ∩ Pre_∞(S_k)`` from ``S_0``, the barriers' set.
+Once some ``S_k`` lies in ``μ S_0`` with ``μ < 1`` (0 inside it), ``S_(k+i) ⊆ μ S_i`` for every ``i``, so the
+iterates shrink to the origin. Every robust control-invariant subset of ``S_0`` lies in every ``S_k``, for any
+input bound, hence there is none with an interior: no shield with these rows (which bound every model of the
+box by the same element-wise spread) can be certified on any set, and the certificate says so. The search
+and this proof take a step each in turn (at most :data:`COLLAPSE_STEPS` for the proof), under one budget of
+support LPs (:data:`LP_BUDGET`); the search ends when its own iteration fails.
 
 Needs the origin inside the barriers' set and ``u = 0`` admissible (the equilibrium of every model of the
 box); the projection runs qhull in ``n`` dimensions, so it is meant for the small plants of chapter 3.
@@ -138,33 +140,27 @@ def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_st
         return _none("u = 0 is not admissible (the search needs the equilibrium x = 0, u = 0)")
     Ad, Bd, Dx, Du = robust_zoh(centre, radius, dt)
     step = _RobustStep(Ad, Bd, Dx, Du, lp_budget)
-    # the search and the proof that none exists, a step of each in turn: whichever ends first decides
+    # the search and the proof that none exists, a step of each in turn: whichever ends first decides (the proof
+    # stops after COLLAPSE_STEPS, or when its sets grow past the caps)
     unbounded, bounded = _UnboundedIteration(step, F, g), _Contraction(step, F, g, low, high, contraction)
-    proof_failed = search_failed = None
-    for k in range(1, max(max_steps, COLLAPSE_STEPS) + 1):
+    proof_failed = None
+    for k in range(1, max_steps + 1):
         if proof_failed is None and k <= COLLAPSE_STEPS:
             proof_failed = unbounded.step()
             if unbounded.proven:
                 return _none(cast(str, proof_failed))
-        if search_failed is None and k <= max_steps:
-            found = bounded.step()
-            if isinstance(found, str):
-                search_failed = found
-            else:
-                subset = Polytope(*found, tuple(_halfspace(row, offset) for row, offset in zip(*found)))
-                proof = _certify_robust(centre, radius, dt, subset_barriers(subset), low, high,
-                                        (math.inf,) * len(subset.b), margin)
-                if proof.certified:
-                    return dataclasses.replace(
-                        proof, method=METHOD, set=subset, barrier_key=barriers_key(barriers),
-                        halfspaces_checked=len(subset.b),
-                        reason=f"a robust control-invariant subset ({len(subset.b)} facets, {k} steps of the robust "
-                               f"pre-set iteration with λ = {contraction:g}): {proof.reason}, for every model of "
-                               f"the prior's box")
-        if search_failed is not None and (proof_failed is not None or k >= COLLAPSE_STEPS):
-            break
-    return _none(search_failed or f"the robust pre-set iteration did not reach an invariant set within {max_steps} "
-                 f"steps")
+        found = bounded.step()
+        if isinstance(found, str):
+            return _none(found)
+        subset = Polytope(*found, tuple(_halfspace(row, offset) for row, offset in zip(*found)))
+        proof = _certify_robust(centre, radius, dt, subset_barriers(subset), low, high, (math.inf,) * len(subset.b),
+                                margin)
+        if proof.certified:
+            return dataclasses.replace(
+                proof, method=METHOD, set=subset, barrier_key=barriers_key(barriers), halfspaces_checked=len(subset.b),
+                reason=f"a robust control-invariant subset ({len(subset.b)} facets, {k} steps of the robust pre-set "
+                       f"iteration with λ = {contraction:g}): {proof.reason}, for every model of the prior's box")
+    return _none(f"the robust pre-set iteration did not reach an invariant set within {max_steps} steps")
 
 
 class _Contraction:
@@ -213,7 +209,7 @@ class _UnboundedIteration:
         if isinstance(projected, str):
             self.proven = projected.startswith(("became empty", "became flat"))
             return (f"the pre-set iteration with unbounded inputs {projected} at step {self.steps}" +
-                    (": no set with an interior is invariant for every model of the prior's box" if self.proven
+                    (": no set with an interior is kept by the robust rows (3.39) of the prior's box" if self.proven
                      else ": no subset found"))
         self.F, self.g = projected
         shrink = max(float(-_support_value(self.F, self.g, row)) / offset for row, offset in zip(self.F0, self.g0))
@@ -221,7 +217,7 @@ class _UnboundedIteration:
             self.proven = True
             return (f"with unbounded inputs, the robust pre-set iteration maps the barriers' set into {shrink:.4g} "
                     f"times itself in {self.steps} steps, so it shrinks to the origin: no set with an interior is "
-                    f"invariant for every model of the prior's box, whatever the action bound")
+                    f"kept by the robust rows (3.39) of the prior's box, whatever the action bound")
         return None
 
 
