@@ -566,15 +566,7 @@ def certify_robust(A0: Any, B0: Any, prior_bound: Any, dt: float, barriers: Sequ
         alpha: the shield's class-K gain(s).
         margin: the shield's float margin per unit of ``|a| + |b|``.
     """
-    centre = np.hstack([np.atleast_2d(np.asarray(A0, dtype=np.float64)),
-                        np.asarray(B0, dtype=np.float64).reshape(np.atleast_2d(A0).shape[0], -1)])
-    n = centre.shape[0]
-    m = centre.shape[1] - n
-    radius = np.broadcast_to(np.asarray(prior_bound, dtype=np.float64), centre.shape)
-    low = np.asarray(low, dtype=np.float64).reshape(-1)
-    high = np.asarray(high, dtype=np.float64).reshape(-1)
-    if low.shape != (m,) or high.shape != low.shape or np.any(low > high):
-        raise ValueError(f"certify_robust: action bounds must be {m} pairs low <= high, got {low}, {high}")
+    centre, radius, low, high = prior_box(A0, B0, prior_bound, low, high, "certify_robust")
     validate_alpha(alpha, "certify")
     for barrier in barriers:
         if not getattr(barrier, "affine", False) or barrier.d_next is not None:
@@ -586,6 +578,20 @@ def certify_robust(A0: Any, B0: Any, prior_bound: Any, dt: float, barriers: Sequ
     if key not in _CACHE:
         _CACHE[key] = _certify_robust(centre, radius, float(dt), tuple(barriers), low, high, gains, margin)
     return _CACHE[key]
+
+
+def prior_box(A0: Any, B0: Any, prior_bound: Any, low: Any, high: Any, reader: str) -> tuple:
+    """``(centre, radius, low, high)`` as float arrays: the prior's box of models ``[A0, B0] ± prior_bound``
+    (``n x (n + m)``) and the action bounds, checked (``ValueError`` naming ``reader``)."""
+    centre = np.hstack([np.atleast_2d(np.asarray(A0, dtype=np.float64)),
+                        np.asarray(B0, dtype=np.float64).reshape(np.atleast_2d(A0).shape[0], -1)])
+    m = centre.shape[1] - centre.shape[0]
+    radius = np.broadcast_to(np.asarray(prior_bound, dtype=np.float64), centre.shape)
+    low = np.asarray(low, dtype=np.float64).reshape(-1)
+    high = np.asarray(high, dtype=np.float64).reshape(-1)
+    if low.shape != (m,) or high.shape != low.shape or np.any(low > high):
+        raise ValueError(f"{reader}: action bounds must be {m} pairs low <= high, got {low}, {high}")
+    return centre, radius, low, high
 
 
 def _certify_robust(centre: np.ndarray, radius: np.ndarray, dt: float, barriers: tuple, low: np.ndarray,

@@ -54,6 +54,7 @@ from shields.certificate import (
     _certify_robust,
     barriers_key,
     no_certificate,
+    prior_box,
 )
 from shields.rows import robust_zoh
 
@@ -108,15 +109,7 @@ def robust_invariant_subset(A0: Any, B0: Any, prior_bound: Any, dt: float, barri
     """
     if not 0.0 < contraction <= 1.0:
         raise ValueError(f"robust_invariant_subset: contraction must be in (0, 1], got {contraction!r}")
-    centre = np.hstack([np.atleast_2d(np.asarray(A0, dtype=np.float64)),
-                        np.asarray(B0, dtype=np.float64).reshape(np.atleast_2d(A0).shape[0], -1)])
-    n = centre.shape[0]
-    radius = np.broadcast_to(np.asarray(prior_bound, dtype=np.float64), centre.shape)
-    low = np.asarray(low, dtype=np.float64).reshape(-1)
-    high = np.asarray(high, dtype=np.float64).reshape(-1)
-    if low.shape != (centre.shape[1] - n,) or high.shape != low.shape or np.any(low > high):
-        raise ValueError(f"robust_invariant_subset: action bounds must be {centre.shape[1] - n} pairs low <= high, "
-                         f"got {low}, {high}")
+    centre, radius, low, high = prior_box(A0, B0, prior_bound, low, high, "robust_invariant_subset")
     key = ("robust-subset", centre.tobytes(), radius.tobytes(), float(dt), low.tobytes(), high.tobytes(),
            tuple((b.name, np.asarray(b.c).tobytes(), b.d) for b in barriers), margin, contraction, max_steps)
     if key not in _CACHE:
