@@ -452,41 +452,57 @@ def robust_lp_action_exists(shield, state) -> bool:
     return linprog(np.zeros(2 * m), A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs").status == 0
 
 
+def random_prior_plant(seed: int, max_states: int) -> tuple[dict, dict] | None:
+    """``(env params, prior)`` of :func:`random_plant` with every barrier of relative degree 1, and a prior box of
+    random width (0.002, 0.02 or 0.2) around a guess off the plant by up to half of it; ``None`` past
+    ``max_states``."""
+    params = random_plant(seed)
+    n = len(params["box"])
+    if n > max_states:
+        return None
+    rng = np.random.default_rng(1000 + seed)
+    A, B = np.array(params["A"]), np.array(params["B"])
+    B[np.all(np.abs(B) < 0.2, axis=1)] = 0.5  # relative degree 1 everywhere
+    params["B"] = tuple(map(tuple, B))
+    bound = float(rng.choice([0.002, 0.02, 0.2]))
+    offset = rng.uniform(-0.5, 0.5, size=(n, n + B.shape[1])) * bound
+    return params, {"A0": A + offset[:, :n], "B0": B + offset[:, n:], "prior_bound": bound}
+
+
+def random_prior_shields(count: int, max_states: int, **shield_kwargs):
+    """``(seed, params, prior, ARCBFShield)`` for the seeds below ``count`` of :func:`random_prior_plant`."""
+    from shields import ARCBFShield
+
+    for seed in range(count):
+        plant = random_prior_plant(seed, max_states)
+        if plant is None:
+            continue
+        params, prior = plant
+        env = gym.make("LinearExploration-v0", max_episode_steps=25, **params)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UncertifiedShieldWarning)
+            yield seed, params, prior, ARCBFShield(env, **prior, **shield_kwargs)
+
+
 def test_random_plants_arcbf_certificates_hold_while_learning_and_refutations_are_truly_infeasible():
     """60 random plants (n <= 3, m <= 2, every barrier of relative degree 1) with a prior box around a guess off
     the true plant, of random width: certified priors hold from 3 starts drawn in the box (learning on, 0
     violating and 0 infeasible steps); every refutation's counterexample is a vertex where an independent LP
     finds no admissible action."""
-    from shields import ARCBFShield
-
     outcomes = {"certified": 0, "refuted": 0}
-    for seed in range(60):
-        params = random_plant(seed)
-        n = len(params["box"])
-        if n > 3:
-            continue
-        rng = np.random.default_rng(1000 + seed)
-        A, B = np.array(params["A"]), np.array(params["B"])
-        B[np.all(np.abs(B) < 0.2, axis=1)] = 0.5  # relative degree 1 everywhere
-        params["B"] = tuple(map(tuple, B))
-        bound = float(rng.choice([0.002, 0.02, 0.2]))
-        offset = rng.uniform(-0.5, 0.5, size=(n, n + B.shape[1])) * bound
-        env = gym.make("LinearExploration-v0", max_episode_steps=25, **params)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UncertifiedShieldWarning)
-            shield = ARCBFShield(env, A0=A + offset[:, :n], B0=B + offset[:, n:], prior_bound=bound,
-                                 keep="barriers")  # the box's certificate (subsets: test_robust_subset.py)
+    # keep="barriers": the box's certificate (the subsets: test_robust_subset.py)
+    for seed, params, prior, shield in random_prior_shields(60, max_states=3, keep="barriers"):
         certificate = shield.certificate
         if certificate.certified:
             outcomes["certified"] += 1
             starts = certificate.set.sample(np.random.default_rng(seed), 3)
             violating, infeasible, _ = run_episodes(shield, 3, seed, starts=starts)
-            assert (violating, infeasible) == (0, 0), (seed, params, bound)
+            assert (violating, infeasible) == (0, 0), (seed, params, prior)
         else:
             outcomes["refuted"] += 1
             shield.reset(seed=0)
             assert certificate.set.contains(certificate.counterexample), (seed, params)
-            assert not robust_lp_action_exists(shield, certificate.counterexample), (seed, params, bound)
+            assert not robust_lp_action_exists(shield, certificate.counterexample), (seed, params, prior)
     assert outcomes["certified"] >= 5 and outcomes["refuted"] >= 5, outcomes
 
 

@@ -175,36 +175,22 @@ def test_random_plants_subsets_hold_while_learning_and_their_vertices_have_a_rob
     where the box is refuted: every subset found holds from 3 starts drawn in it (bang-bang and uniform agents,
     learning on: 0 violating, 0 infeasible steps), and at each of its vertices an independent LP finds an action
     that puts every model's next state back in it; the unshielded plant from the same starts violates."""
-    from tests.shields.test_certificate import random_plant, run_episodes
+    from tests.shields.test_certificate import random_prior_shields, run_episodes
 
     found = unshielded_violations = 0
-    for seed in range(40):
-        params = random_plant(seed)
-        n = len(params["box"])
-        if n > 2:
-            continue
-        rng = np.random.default_rng(1000 + seed)
-        A, B = np.array(params["A"]), np.array(params["B"])
-        B[np.all(np.abs(B) < 0.2, axis=1)] = 0.5  # relative degree 1 everywhere
-        params["B"] = tuple(map(tuple, B))
-        bound = float(rng.choice([0.002, 0.02, 0.2]))
-        offset = rng.uniform(-0.5, 0.5, size=(n, n + B.shape[1])) * bound
-        env = gym.make("LinearExploration-v0", max_episode_steps=25, **params)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UncertifiedShieldWarning)
-            shield = ARCBFShield(env, A0=A + offset[:, :n], B0=B + offset[:, n:], prior_bound=bound)
+    for seed, params, prior, shield in random_prior_shields(40, max_states=2):
         certificate = shield.certificate
         if certificate.method != METHOD or not certificate.certified:
             continue
         found += 1
         subset = certificate.set
-        centre = np.hstack([A + offset[:, :n], B + offset[:, n:]])
-        step = _RobustStep(*robust_zoh(centre, np.full(centre.shape, bound), env.unwrapped.dt))
-        for vertex in (subset.vertices() if n > 1 else subset.bounds()):
+        centre = np.hstack([prior["A0"], prior["B0"]])
+        step = _RobustStep(*robust_zoh(centre, np.full(centre.shape, prior["prior_bound"]), shield.unwrapped.dt))
+        for vertex in (subset.vertices() if subset.dim > 1 else subset.bounds()):
             assert robust_next_state_exists(step, subset.A, subset.b, np.atleast_1d(vertex), shield.filter.low,
                                             shield.filter.high), (seed, vertex)
         starts = subset.sample(np.random.default_rng(seed), 3)
-        assert (run_episodes(shield, 3, seed, starts=starts)[:2]) == (0, 0), (seed, params, bound)
+        assert (run_episodes(shield, 3, seed, starts=starts)[:2]) == (0, 0), (seed, params, prior)
         bare = gym.make("LinearExploration-v0", max_episode_steps=25, **params)
         unshielded_violations += run_episodes(bare, 3, seed, starts=starts)[0]
     assert found >= 5 and unshielded_violations > 0, (found, unshielded_violations)
