@@ -41,6 +41,7 @@ import math
 from collections.abc import Sequence
 from typing import Any, cast
 
+import daqp
 import numpy as np
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, QhullError
@@ -68,13 +69,14 @@ CONTRACTION_FACTOR = 0.98
 COLLAPSE_STEPS = 30
 """Steps of the unbounded-input iteration tried for the proof that no invariant set exists (one per step of the
 search, in turn with it)."""
-MAX_STEPS = 60
+MAX_STEPS = 100
 """Steps of the bounded iteration before giving up."""
 MAX_FACETS = 200
 """A set with more facets than this ends the search (the projection's cost grows with them)."""
-LP_BUDGET = 2000
-"""Support LPs the search's projections may take (about 5 s here; a count, not a time, so that the result is the
-same on every machine; the certificate is cached per process), for the search and the proof together."""
+LP_BUDGET = 10_000
+"""Support LPs the search's projections may take, for the search and the proof together (about 1 s for a plane
+here; a count, not a time, so that the result is the same on every machine; the certificate is cached per
+process)."""
 MAX_DIMENSION = 3
 """Largest state dimension searched: qhull's hulls, and the facets of the pre-sets, grow fast beyond it."""
 _SHRUNK = 1e-6
@@ -146,6 +148,8 @@ def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_st
         if isinstance(found, str):
             return _none(found)
         subset = Polytope(*found, tuple(_halfspace(row, offset) for row, offset in zip(*found)))
+        if not step.invariant_at_vertices(subset, low, high):  # a quick screen; the proof below decides
+            continue
         proof = _certify_robust(centre, radius, dt, subset_barriers(subset), low, high, (math.inf,) * len(subset.b),
                                 margin)
         if proof.certified:
@@ -230,6 +234,28 @@ class _RobustStep:
         self.n, self.m = Bd.shape
         self.lps_left = lps  # support LPs the projections may still take
 
+    def invariant_at_vertices(self, polytope: Polytope, low: np.ndarray, high: np.ndarray) -> bool:
+        """Whether at every vertex of ``polytope`` some admissible action puts every next state in it, by DAQP
+        (a screen before the proof: an answer it gets wrong costs a step, never a certificate)."""
+        F, g = polytope.A, polytope.b
+        m = self.m
+        try:
+            vertices = polytope.vertices()
+        except (ValueError, QhullError):
+            return False
+        # z = (u, s), s >= |u|:  F Bd u + |F| Du s <= g - F Ad x - |F| Dx |x|
+        A = np.vstack([np.hstack([F @ self.Bd, np.abs(F) @ self.Du]),
+                       np.hstack([np.eye(m), -np.eye(m)]), np.hstack([-np.eye(m), -np.eye(m)])])
+        lower = np.concatenate([low, np.zeros(m), np.full(len(g) + 2 * m, -1e30)])
+        upper = np.concatenate([high, np.maximum(np.abs(low), np.abs(high)), np.zeros(len(g) + 2 * m)])
+        sense = np.zeros(len(lower), dtype=np.int32)
+        hessian, cost = np.zeros((2 * m, 2 * m)), np.zeros(2 * m)
+        for x in vertices:
+            upper[2 * m:2 * m + len(g)] = g - F @ (self.Ad @ x) - np.abs(F) @ (self.Dx @ np.abs(x))
+            if daqp.solve(hessian, cost, A, upper, lower, sense)[2] != 1:
+                return False
+        return True
+
     def pre(self, F: np.ndarray, g: np.ndarray, target: np.ndarray, low: np.ndarray, high: np.ndarray):
         """``{F x <= g} ∩ Pre({F x <= target})`` as ``(F', g')`` (irredundant), or a string: why there is none (no
         interior, more than :data:`MAX_FACETS` facets, past the LP budget)."""
@@ -256,12 +282,28 @@ class _RobustStep:
 def _project(A: np.ndarray, b: np.ndarray, n: int, bounds: list, lps: int | float = math.inf):
     """The projection of ``{z : A z <= b}`` (within ``bounds``) onto its first ``n`` coordinates, by the
     convex-hull method, and the support LPs it took: ``(F, g)``, or a string when it is empty or flat (its width
-    along some direction is 0), has more than :data:`MAX_FACETS` facets, or needs more than ``lps`` LPs."""
+    along some direction is 0), has more than :data:`MAX_FACETS` facets, or needs more than ``lps`` LPs.
+
+    Each support LP goes to DAQP (an active-set method: its answer is a vertex, like the simplex's, and about 25
+    times faster than HiGHS through scipy on these sizes). An answer that is not optimal (its exit flag) or that
+    leaves the polyhedron by more than :data:`~shields.certificate.TOLERANCE` is solved again by HiGHS, which also
+    decides emptiness."""
     taken = [0]
+    size = A.shape[1]
+    lower = np.array([-1e30 if lo is None else lo for lo, _ in bounds] + [-1e30] * len(b))
+    upper = np.array([1e30 if hi is None else hi for _, hi in bounds] + list(b))
+    sense = np.zeros(size + len(b), dtype=np.int32)
+    hessian = np.zeros((size, size))
+    scale = 1.0 + np.abs(b)
 
     def support(direction: np.ndarray) -> np.ndarray | None:
         taken[0] += 1
-        cost = np.concatenate([-direction, np.zeros(A.shape[1] - n)])
+        cost = np.concatenate([-direction, np.zeros(size - n)])
+        z, _, exitflag, _ = daqp.solve(hessian, cost, A, upper, lower, sense)
+        z = np.asarray(z)
+        if exitflag == 1 and np.all(np.isfinite(z)) and np.all(A @ z - b <= TOLERANCE * scale) and \
+                np.all(z >= lower[:size] - TOLERANCE) and np.all(z <= upper[:size] + TOLERANCE):
+            return z[:n]
         result = linprog(cost, A_ub=A, b_ub=b, bounds=bounds, method="highs")
         if result.status == 2:
             return None

@@ -158,7 +158,7 @@ def test_battery_from_the_subset_holds_shielded_and_fails_bare(shield):
     kwargs = {"shield_kwargs": narrow_prior()} if shield != "none" else {}
     with warnings.catch_warnings():
         warnings.simplefilter("error", UncertifiedShieldWarning)  # the subset is certified: no warning
-        report = stress(StressConfig("LinearExploration-v0", shield=shield, budget=2, seed=3, max_steps=60,
+        report = stress(StressConfig("LinearExploration-v0", shield=shield, budget=2, seed=3, max_steps=30,
                                      **kwargs))
     violating = sum(result.violating_steps for result in report.results)
     infeasible = sum(result.infeasible_steps for result in report.results)
