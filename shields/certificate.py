@@ -53,6 +53,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
 
+import daqp
 import gymnasium as gym
 import numpy as np
 import scipy.linalg
@@ -111,12 +112,17 @@ class Polytope:
             raise ValueError(f"Polytope.contains: expected a state of shape ({self.dim},), got {x.shape}")
         return bool(np.all(self.A @ x - self.b <= tol * (1.0 + np.abs(self.b))))
 
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """The smallest box around the set, ``(low, high)`` (``-inf``/``inf`` where it is unbounded)."""
+    def bounds(self, fast: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """The smallest box around the set, ``(low, high)`` (``-inf``/``inf`` where it is unbounded). ``fast``: by
+        DAQP first, for the constructions (:func:`_implied`)."""
         n = self.dim
         low, high = np.full(n, -np.inf), np.full(n, np.inf)
         for k in range(n):
             for sign, out in ((1.0, low), (-1.0, high)):
+                value = _daqp_max(-sign * np.eye(n)[k], self.A, self.b) if fast else None
+                if value is not None:
+                    out[k] = -sign * value
+                    continue
                 result = _lp(sign * np.eye(n)[k], self.A, self.b)
                 if result.status == 0:
                     out[k] = sign * result.fun
@@ -680,8 +686,8 @@ def _robust_mpi(model: LinearModel, gain: np.ndarray, F: np.ndarray, g: np.ndarr
     bound = np.asarray(model.disturbance_bound)
     H, k = [F], [g]
     Fk, gk = F.copy(), g.copy()
-    box = Polytope(F, g, tuple(names)).bounds()  # contains every later set (each is inside this one): a row that
-    # holds on it needs no LP
+    # contains every later set (each is inside this one): a row that holds on it needs no LP
+    box = Polytope(F, g, tuple(names)).bounds(fast=True)
     for step in range(1, max_steps + 1):
         # the slack the backup action leaves in the row F A_cl^(k-1): the shield's float margin and the proof's
         # tolerance, twice over, plus the contraction
@@ -710,17 +716,39 @@ def _robust_mpi(model: LinearModel, gain: np.ndarray, F: np.ndarray, g: np.ndarr
 def _step_implied(H: list, k: list, step: int, box: tuple) -> bool:
     """Whether the rows of ``step`` (``H[step] x <= k[step]``) are implied by those of the steps before it."""
     A, b = np.vstack(H[:step]), np.concatenate(k[:step])
-    return all(_implied(H[step][j], k[step][j], A, b, box) for j in range(len(k[step])))
+    return all(_implied(H[step][j], k[step][j], A, b, box, fast=True) for j in range(len(k[step])))
 
 
 def _implied(row: np.ndarray, bound: float, A: np.ndarray, b: np.ndarray,
-             box: tuple[np.ndarray, np.ndarray] | None = None) -> bool:
+             box: tuple[np.ndarray, np.ndarray] | None = None, fast: bool = False) -> bool:
     """Whether ``{A x <= b}`` implies ``row x <= bound``: without an LP when it holds on ``box``, a box known to
-    contain the set (:func:`_box_max`), else by an LP."""
-    if box is not None and _box_max(row[None], *box)[0] <= bound + TOLERANCE * (1 + abs(bound)):
+    contain the set (:func:`_box_max`), else by an LP.
+
+    ``fast``: the LP goes to DAQP first (:func:`_daqp_max`), for the constructions, whose sets are proven again
+    afterwards by HiGHS; the proofs themselves keep ``fast=False``."""
+    tolerance = TOLERANCE * (1 + abs(bound))
+    if box is not None and _box_max(row[None], *box)[0] <= bound + tolerance:
         return True
+    if fast:
+        value = _daqp_max(row, A, b)
+        if value is not None:
+            return value <= bound + tolerance
     result = _lp(-row, A, b)
-    return bool(result.status == 0 and -result.fun <= bound + TOLERANCE * (1 + abs(bound)))
+    return bool(result.status == 0 and -result.fun <= bound + tolerance)
+
+
+def _daqp_max(row: np.ndarray, A: np.ndarray, b: np.ndarray) -> float | None:
+    """``max row x`` over ``{A x <= b}`` by DAQP (an active-set method with a zero Hessian: its answer is a vertex,
+    about 25 times faster than HiGHS through scipy on these sizes), or ``None`` when it does not report an optimum
+    inside the set (then HiGHS decides)."""
+    n = A.shape[1]
+    upper = b
+    lower = np.full(len(b), -1e30)
+    x, _, exitflag, _ = daqp.solve(np.zeros((n, n)), -row, A, upper, lower, np.zeros(len(b), dtype=np.int32))
+    x = np.asarray(x)
+    if exitflag != 1 or not np.all(np.isfinite(x)) or np.any(A @ x - b > TOLERANCE * (1.0 + np.abs(b))):
+        return None
+    return float(row @ x)
 
 
 def _box_max(rows: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
@@ -733,12 +761,12 @@ def _irredundant(polytope: Polytope) -> Polytope:
     """``polytope`` without the halfspaces the others imply. The halfspaces that are slack on the whole of the set's
     bounding box (``2 n`` LPs) are never active on the set, so they go at once, together (a halfspace strictly
     slack on a convex set is implied by the others); the rest take one LP each."""
-    low, high = polytope.bounds()
+    low, high = polytope.bounds(fast=True)
     slack = _box_max(polytope.A, low, high) < polytope.b - TOLERANCE * (1.0 + np.abs(polytope.b))
     keep = ~slack
     for r in np.flatnonzero(keep):
         keep[r] = False
-        keep[r] = not _implied(polytope.A[r], polytope.b[r], polytope.A[keep], polytope.b[keep])
+        keep[r] = not _implied(polytope.A[r], polytope.b[r], polytope.A[keep], polytope.b[keep], fast=True)
     return Polytope(polytope.A[keep], polytope.b[keep], tuple(n for n, k in zip(polytope.names, keep) if k))
 
 
@@ -786,7 +814,7 @@ def invariant_subset(model: LinearModel, barriers: Sequence[Any], low: Any, high
             candidates.append((weight, gain, polytope))
     if not candidates:
         return no_certificate("no backup controller tried has a nonempty robust invariant set in the safe set")
-    extents = np.array([np.subtract(*reversed(p.bounds())) for _, _, p in candidates])
+    extents = np.array([np.subtract(*reversed(p.bounds(fast=True))) for _, _, p in candidates])
     scale = np.max(np.where(np.isfinite(extents), extents, 0.0), axis=0)
     scale = np.where(scale > 0, scale, 1.0)
     weight, gain, best = max(candidates, key=lambda c: _normalized_radius(c[2], scale))

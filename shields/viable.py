@@ -141,7 +141,7 @@ def viable_set(model: LinearModel, motion: Any, low: Any, high: Any, box_low: An
             if parents[j] and not parents[j] & added:
                 continue  # built from rows tested at an earlier step: implied by the set, or in it
             same = np.all(np.abs(F - F_new[j]) <= 1e-12, axis=1) & (g <= g_new[j] + TOLERANCE * (1 + abs(g_new[j])))
-            if not np.any(same) and not _implied(F_new[j], g_new[j], F, g):
+            if not np.any(same) and not _implied(F_new[j], g_new[j], F, g, fast=True):
                 fresh.append(j)
         if not fresh:
             return _irredundant(Polytope(F, g, tuple(names)))
