@@ -738,17 +738,28 @@ def _implied(row: np.ndarray, bound: float, A: np.ndarray, b: np.ndarray,
 
 
 def _daqp_max(row: np.ndarray, A: np.ndarray, b: np.ndarray) -> float | None:
-    """``max row x`` over ``{A x <= b}`` by DAQP (an active-set method with a zero Hessian: its answer is a vertex,
-    about 25 times faster than HiGHS through scipy on these sizes), or ``None`` when it does not report an optimum
-    inside the set (then HiGHS decides)."""
+    """``max row x`` over ``{A x <= b}`` by DAQP (:func:`daqp_argmax`), or ``None`` (then HiGHS decides)."""
+    x = daqp_argmax(row, A, b)
+    return None if x is None else float(row @ x)
+
+
+def daqp_argmax(row: np.ndarray, A: np.ndarray, b: np.ndarray, low: np.ndarray | None = None,
+                high: np.ndarray | None = None) -> np.ndarray | None:
+    """A maximizer of ``row z`` over ``{A z <= b}`` (and ``low <= z <= high``, ``±1e30`` for none) by DAQP, an
+    active-set method with a zero Hessian: its answer is a vertex, about 25 times faster than HiGHS through
+    scipy on these sizes. ``None`` when it reports no optimum, or one outside the set by more than
+    :data:`TOLERANCE` (the caller then asks HiGHS, which also decides emptiness and unboundedness)."""
     n = A.shape[1]
-    upper = b
-    lower = np.full(len(b), -1e30)
-    x, _, exitflag, _ = daqp.solve(np.zeros((n, n)), -row, A, upper, lower, np.zeros(len(b), dtype=np.int32))
-    x = np.asarray(x)
-    if exitflag != 1 or not np.all(np.isfinite(x)) or np.any(A @ x - b > TOLERANCE * (1.0 + np.abs(b))):
+    rows_low = np.full(len(b), -1e30)
+    upper = b if high is None else np.concatenate([high, b])
+    lower = rows_low if low is None else np.concatenate([low, rows_low])
+    z, _, exitflag, _ = daqp.solve(np.zeros((n, n)), -row, A, upper, lower, np.zeros(len(upper), dtype=np.int32))
+    z = np.asarray(z)
+    if exitflag != 1 or not np.all(np.isfinite(z)) or np.any(A @ z - b > TOLERANCE * (1.0 + np.abs(b))):
         return None
-    return float(row @ x)
+    if low is not None and (np.any(z < low - TOLERANCE) or np.any(z > cast(np.ndarray, high) + TOLERANCE)):
+        return None
+    return z
 
 
 def _box_max(rows: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:

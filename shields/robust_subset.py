@@ -41,7 +41,6 @@ import math
 from collections.abc import Sequence
 from typing import Any, cast
 
-import daqp
 import numpy as np
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, QhullError
@@ -53,7 +52,9 @@ from shields.certificate import (
     Certificate,
     Polytope,
     _certify_robust,
+    _lp,
     barriers_key,
+    daqp_argmax,
     no_certificate,
     prior_box,
 )
@@ -209,7 +210,7 @@ class _UnboundedIteration:
                     (": no set with an interior is kept by the robust rows (3.39) of the prior's box" if self.proven
                      else ": no subset found"))
         self.F, self.g = projected
-        shrink = max(float(-_support_value(self.F, self.g, row)) / offset for row, offset in zip(self.F0, self.g0))
+        shrink = max(_support_value(self.F, self.g, row) / offset for row, offset in zip(self.F0, self.g0))
         if shrink < 1.0 - _SHRUNK:
             self.proven = True
             return (f"with unbounded inputs, the robust pre-set iteration maps the barriers' set into {shrink:.4g} "
@@ -219,11 +220,11 @@ class _UnboundedIteration:
 
 
 def _support_value(F: np.ndarray, g: np.ndarray, direction: np.ndarray) -> float:
-    """``-max direction.x`` over ``F x <= g`` (the LP's objective value)."""
-    result = linprog(-direction, A_ub=F, b_ub=g, bounds=[(None, None)] * F.shape[1], method="highs")
+    """``max direction.x`` over ``F x <= g`` (HiGHS: the proof that none exists rests on it)."""
+    result = _lp(-direction, F, g)
     if result.status != 0:
         raise RuntimeError(f"robust_invariant_subset: the LP solver failed ({result.message})")
-    return float(result.fun)
+    return float(-result.fun)
 
 
 class _RobustStep:
@@ -246,13 +247,12 @@ class _RobustStep:
         # z = (u, s), s >= |u|:  F Bd u + |F| Du s <= g - F Ad x - |F| Dx |x|
         A = np.vstack([np.hstack([F @ self.Bd, np.abs(F) @ self.Du]),
                        np.hstack([np.eye(m), -np.eye(m)]), np.hstack([-np.eye(m), -np.eye(m)])])
-        lower = np.concatenate([low, np.zeros(m), np.full(len(g) + 2 * m, -1e30)])
-        upper = np.concatenate([high, np.maximum(np.abs(low), np.abs(high)), np.zeros(len(g) + 2 * m)])
-        sense = np.zeros(len(lower), dtype=np.int32)
-        hessian, cost = np.zeros((2 * m, 2 * m)), np.zeros(2 * m)
+        z_low = np.concatenate([low, np.zeros(m)])
+        z_high = np.concatenate([high, np.maximum(np.abs(low), np.abs(high))])
+        rhs = np.zeros(len(g) + 2 * m)
         for x in vertices:
-            upper[2 * m:2 * m + len(g)] = g - F @ (self.Ad @ x) - np.abs(F) @ (self.Dx @ np.abs(x))
-            if daqp.solve(hessian, cost, A, upper, lower, sense)[2] != 1:
+            rhs[:len(g)] = g - F @ (self.Ad @ x) - np.abs(F) @ (self.Dx @ np.abs(x))
+            if daqp_argmax(np.zeros(2 * m), A, rhs, z_low, z_high) is None:
                 return False
         return True
 
@@ -290,21 +290,16 @@ def _project(A: np.ndarray, b: np.ndarray, n: int, bounds: list, lps: int | floa
     decides emptiness."""
     taken = [0]
     size = A.shape[1]
-    lower = np.array([-1e30 if lo is None else lo for lo, _ in bounds] + [-1e30] * len(b))
-    upper = np.array([1e30 if hi is None else hi for _, hi in bounds] + list(b))
-    sense = np.zeros(size + len(b), dtype=np.int32)
-    hessian = np.zeros((size, size))
-    scale = 1.0 + np.abs(b)
+    low = np.array([-1e30 if lo is None else lo for lo, _ in bounds])
+    high = np.array([1e30 if hi is None else hi for _, hi in bounds])
 
     def support(direction: np.ndarray) -> np.ndarray | None:
         taken[0] += 1
-        cost = np.concatenate([-direction, np.zeros(size - n)])
-        z, _, exitflag, _ = daqp.solve(hessian, cost, A, upper, lower, sense)
-        z = np.asarray(z)
-        if exitflag == 1 and np.all(np.isfinite(z)) and np.all(A @ z - b <= TOLERANCE * scale) and \
-                np.all(z >= lower[:size] - TOLERANCE) and np.all(z <= upper[:size] + TOLERANCE):
+        cost = np.concatenate([direction, np.zeros(size - n)])
+        z = daqp_argmax(cost, A, b, low, high)
+        if z is not None:
             return z[:n]
-        result = linprog(cost, A_ub=A, b_ub=b, bounds=bounds, method="highs")
+        result = linprog(-cost, A_ub=A, b_ub=b, bounds=bounds, method="highs")
         if result.status == 2:
             return None
         if result.status != 0:
