@@ -91,6 +91,7 @@ class ShieldReport(TypedDict):
     # LZCBFShield
     agents: NotRequired[dict]
     watched: NotRequired[list]
+    relaxed: NotRequired[list]  # agents whose (4.14) rows were dropped for their viable sets' rows
     # InfoGapCBFShield
     renegotiations: NotRequired[int]
     neighbour_pairs: NotRequired[int]
@@ -313,7 +314,8 @@ class ShieldWrapper(gym.Wrapper):
         self.infeasible_steps += int(not report["feasible"])
         report["interventions"] = self.interventions
         report["infeasible_steps"] = self.infeasible_steps
-        report["certified"] = self.certificate.holds(state, spec)
+        if "certified" not in report:  # a filter that tracks its own certificate's conditions reports them itself
+            report["certified"] = self.certificate.holds(state, spec)
         sent = u_safe if self.transform.identity else self.transform.outer(u_safe)
         obs, reward, terminated, truncated, info = self.env.step(sent.reshape(self.action_space.shape))
         if self.filter.learns:

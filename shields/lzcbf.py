@@ -69,10 +69,12 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import LinearModel, SafetySpec, read_contract
 from safe_envs.validation import is_positive, require_positive
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
-from shields.certificate import no_certificate
+from shields.certificate import MovingSubset, no_certificate
 from shields.qp import ProjectionQP
 from shields.replay import best_swap, exact_step, filter_weights
+from shields.rows import set_rows
 from shields.transforms import ActionTransform
+from shields.viable import agent_set_name, agent_viable_sets
 
 __all__ = ["LZCBFFilter", "LZCBFShield", "MISS_WINDOW", "SafetyAwareIdentifier", "miss_margin", "polynomial_basis"]
 
@@ -263,7 +265,8 @@ class LZCBFFilter:
     def __init__(self, model: LinearModel, low, high, x_min: float, W0=0.0, conservative: bool = True,
                  alpha: float | None = None, a: float = 0.7, learning_rate: float = 0.01,
                  basis: Callable = polynomial_basis, safety_aware: bool = True, replay: bool = True,
-                 stack_size: int = 20, slack_weight: float = 1e6, backup_action=None, action_dtype=np.float32):
+                 stack_size: int = 20, slack_weight: float = 1e6, backup_action=None, action_dtype=np.float32,
+                 viable_sets: MovingSubset | None = None, min_rate: float = 0.0):
         if not isinstance(model, LinearModel):
             raise TypeError(f"LZCBFShield needs the ego's safe_envs.spec.LinearModel as the env's model, "
                             f"got {type(model).__name__}")
@@ -281,6 +284,12 @@ class LZCBFFilter:
                                backup_action=None if backup_action is None else np.asarray(backup_action).reshape(-1))
         self.action_dtype = np.dtype(action_dtype)
         self._ulp = float_margin(self.action_dtype, low, high)
+        self.viable_sets, self.min_rate = viable_sets, float(min_rate)
+        self._set_rows: dict = {}  # set name -> (a, K, f_w, q, polytope): "the next (x, w) is in the set"
+        for name, polytope in (viable_sets.sets if viable_sets is not None else ()):
+            n = model.state_dim
+            gradient, K, q = set_rows(model, polytope.A[:, :n], polytope.b)
+            self._set_rows[name] = (gradient, K, polytope.A[:, n], q, polytope)
         self.reset()
 
     def reset(self) -> None:
@@ -290,6 +299,7 @@ class LZCBFFilter:
         self._predictions: dict = {}  # agent id -> b z_hat^+ used in this step's row
         self._misses: dict = {}  # agent id -> the last MISS_WINDOW one-step over-predictions b (z_hat^+ - z^+) >= 0
         self._pending: tuple | None = None  # the last certify's bookkeeping, committed by observe
+        self._inside = self.viable_sets is not None
         self.qp.reset()
 
     # ------------------------------------------------------------------ Algorithm 3 bookkeeping
@@ -328,10 +338,11 @@ class LZCBFFilter:
 
     # ------------------------------------------------------------------ the filter
     def rows(self, x: np.ndarray, agents, status, identifiers) -> tuple:
-        """``(G, b, ids, predictions)``: the rows ``G u >= b`` of (4.14) for the constrained agents, and per agent
-        the guard row's prediction ``b z_pred`` (compared with the agent's next coordinate in :meth:`observe`)."""
+        """``(G, b, ids, predictions, decay)``: the rows ``G u >= b`` of (4.14) and the guards for the constrained
+        agents, the agent of each row, per agent the guard's prediction ``b z_pred`` (compared with the agent's
+        next coordinate in :meth:`observe`), and which rows are (4.14)'s decay rows (the others are guards)."""
         model = self.model
-        G, b, ids, predictions = [], [], [], {}
+        G, b, ids, predictions, decay = [], [], [], {}, []
         for agent in agents:
             risky, watched = status[agent.agent_id]
             if not (risky or (self.conservative and watched)) or agent.agent_id not in identifiers:
@@ -349,17 +360,43 @@ class LZCBFFilter:
             G.append(gradient)
             b.append(l_hat - gamma * min(l_true, l_hat) - free - agent.b * z_next + agent.row_margin)
             ids.append(agent.agent_id)
+            decay.append(True)
             # the guard on the true barrier: the agent's next coordinate predicted from its sensed one by the
             # learned model, less the largest recent over-prediction: l(x^+, z_pred - miss) >= 0 at the next sample
             z_pred = float(identifier.step_ahead(agent.z)[0])
             miss = miss_margin(self._misses.get(agent.agent_id, []))
             predictions[agent.agent_id] = agent.b * z_pred
-            G.append(gradient)
-            b.append(miss - free - agent.b * z_pred + agent.row_margin)
-            ids.append(agent.agent_id)
+            if self.viable_sets is None:
+                G.append(gradient)
+                b.append(miss - free - agent.b * z_pred + agent.row_margin)
+                ids.append(agent.agent_id)
+                decay.append(False)
+                continue
+            # with viable sets the guard is "the next (x, w) is in the agent's viable set", w = b z + d at the
+            # same forecast: its facet l >= 0 is the guard row, the others keep a speed the ego can brake from
+            a_set, K_set, f_w, q_set, polytope = self._agent_set(agent)
+            w, w_next = agent.b * agent.z + agent.d, agent.b * z_pred + agent.d - miss
+            G.extend(a_set)
+            b.extend(K_set @ x + f_w * w_next + q_set)
+            ids.extend([agent.agent_id] * len(q_set))
+            decay.extend([False] * len(q_set))
+            inside = polytope.contains(np.append(x, w)) and w_next >= w + self.min_rate * model.dt
+            self._inside = self._inside and inside
         if not G:
-            return np.zeros((0, model.action_dim)), np.zeros(0), ids, predictions
-        return np.array(G).reshape(len(G), -1), np.array(b), ids, predictions
+            return np.zeros((0, model.action_dim)), np.zeros(0), ids, predictions, np.zeros(0, dtype=bool)
+        return np.array(G).reshape(len(G), -1), np.array(b), ids, predictions, np.array(decay)
+
+    def _agent_set(self, agent) -> tuple:
+        """The rows of the viable set that keeps ``agent`` (:func:`shields.viable.agent_viable_sets`); a
+        ``ValueError`` for an agent the sets were not built for, or whose barrier the model does not give exactly."""
+        name = agent_set_name(agent.c)
+        if name not in self._set_rows:
+            raise ValueError(f"LZCBFShield: the viable sets were built for the barriers {sorted(self._set_rows)}, "
+                             f"and agent {agent.agent_id!r} has {name}; use keep='barriers'")
+        if agent.row_margin != 0.0 or agent.row_margin_slope is not None:
+            raise ValueError(f"LZCBFShield: agent {agent.agent_id!r}'s barrier is affine only locally (row_margin "
+                             f"{agent.row_margin:g}), so its viable set does not apply; use keep='barriers'")
+        return self._set_rows[name]
 
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest to ``action`` at the ego ``state`` given the agents ``spec.agents`` senses.
@@ -373,18 +410,33 @@ class LZCBFFilter:
         x = np.asarray(state, dtype=np.float64)
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
         status, lateral, identifiers = self._assess(agents)
-        G, b, ids, predictions = self.rows(x, agents, status, identifiers)
+        self._inside = self.viable_sets is not None
+        G, b, ids, predictions, decay = self.rows(x, agents, status, identifiers)
         self._pending = (lateral, identifiers, predictions)
         u_exec, feasible, solver = verified_action(self.qp, u_nom, G, b, self._ulp, self.action_dtype, self.executor)
+        relaxed: list = []
+        if not feasible and self.viable_sets is not None and decay.any():
+            # (4.14) asks l to decay no faster than gamma l, which under |u| <= u_max can ask for more braking than
+            # there is far from the agent at speed; the viable set's rows alone keep l >= 0 from then on
+            guards = ~decay
+            u_guard, guard_feasible, guard_solver = verified_action(self.qp, u_nom, G[guards], b[guards], self._ulp,
+                                                                    self.action_dtype, self.executor)
+            if guard_feasible:
+                u_exec, feasible, solver = u_guard, True, guard_solver
+                relaxed = sorted({ids[i] for i in np.flatnonzero(decay)}, key=str)
+                G, b = G[guards], b[guards]
         u_safe = u_exec.astype(np.float64)
         residual = float(np.min(G @ u_safe - b)) if len(b) else math.inf
         report = make_report(u_nom, u_safe, feasible, start, solver, residual)
+        if self.viable_sets is not None:  # every constrained agent in its viable set, its forecast within min_rate
+            report["certified"] = self._inside
         report["agents"] = {
             agent_id: {"W": identifiers[agent_id].W.copy(), "z_hat": float(identifiers[agent_id].z_hat[0]),
                        "set_error": identifiers[agent_id].set_error, "rank_ok": identifiers[agent_id].rank_ok}
             for agent_id in ids
         }
         report["watched"] = sorted(identifiers, key=str)
+        report["relaxed"] = relaxed
         return u_exec, report
 
     def observe(self, state: np.ndarray, action: np.ndarray, next_spec: SafetySpec) -> None:
@@ -419,12 +471,33 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
         a, learning_rate, basis, safety_aware, replay, stack_size: each identifier's, see
             :class:`SafetyAwareIdentifier`.
         intervention_penalty, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
+        keep: the guard on the true barrier. ``"auto"`` (default): each agent's viable set where the env states
+            how the others can move (``barrier_motion``) and an ``operating_box`` of ego states, and the set is
+            certified; else the guard row ``l(x^+, z_pred - miss) >= 0``. ``"viable"``: the viable sets, or a
+            ``ValueError`` saying why there are none; ``"barriers"``: the guard row (the thesis' (4.14) alone).
+        min_rate: with viable sets, the slowest the shield assumes an agent's offset ``b z + d`` moves (per
+            second; a headway's: the other vehicle's speed, m/s); default the least ``rate_low`` of the env's
+            ``barrier_motion``.
 
-    Reads of the env: ``model`` and ``x_min`` (at construction; ``x_min`` unless given), ``safety`` (the ego
-    state and ``agents``, every step), the action space.
+    With viable sets (:func:`shields.viable.agent_viable_sets`) the guard row becomes "the next ``(x, w)`` is in
+    the agent's viable set" at the same learned forecast ``w = b (z_pred - miss) + d``. The (4.39) headway alone,
+    at ``|u| <= u_max``, lets the ego reach speeds it cannot brake from in time (``safeshield stress`` found 42
+    infeasible steps in one bang-bang/20 episode on ``UrbanCrossing-v0`` scenario 1); the set's other facets
+    bound the speed by the gap. Safety still rests on the forecast only; the set makes every step feasible while
+    the forecast moves the offset at ``min_rate`` or faster. ``info["shield"]["certified"]`` says, each step,
+    whether every constrained agent is inside its set with such a forecast.
+
+    Reads of the env: ``model`` and ``x_min`` (at construction; ``x_min`` unless given), ``barrier_motion`` and
+    ``operating_box`` (at construction, for the viable sets), ``safety`` (the ego state and ``agents``, every
+    step), the action space.
 
     ``info["shield"]`` has :class:`~shields.CBFShield`'s keys plus ``agents``: per constrained agent id its
-    ``W``, ``z_hat``, ``set_error`` and ``rank_ok``; and ``watched`` (ids with an identifier).
+    ``W``, ``z_hat``, ``set_error`` and ``rank_ok``; ``watched`` (ids with an identifier); and ``relaxed``: the
+    agents whose (4.14) rows were dropped this step. That happens only with viable sets, where (4.14) and the sets'
+    rows have no common solution and the sets' rows alone do: (4.14) lets ``l`` shrink no faster than ``gamma l``,
+    which far from the agent at speed asks for more braking than ``u_max`` (the battery's search found such
+    states at 18-19.5 m/s, 62 m behind vehicle 3, inside the viable set). The chapter-4 runs of the LQR nominal
+    never relax a row, and their trajectories are the guard row's, bit for bit.
     """
 
     filter: LZCBFFilter
@@ -433,27 +506,57 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
                  alpha: float | None = None, a: float = 0.7, learning_rate: float = 0.01,
                  basis: Callable = polynomial_basis, safety_aware: bool = True, replay: bool = True,
                  stack_size: int = 20, intervention_penalty: float = 0.0, slack_weight: float = 1e6,
-                 backup_action=None):
+                 backup_action=None, keep: str = "auto", min_rate: float | None = None):
         RecordConstructorArgs.__init__(self, W0=W0, x_min=x_min, conservative=conservative, alpha=alpha, a=a,
                                        learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
                                        replay=replay, stack_size=stack_size,
                                        intervention_penalty=intervention_penalty, slack_weight=slack_weight,
-                                       backup_action=backup_action)
+                                       backup_action=backup_action, keep=keep, min_rate=min_rate)
         name = type(self).__name__
         transform = ShieldWrapper.check_env(env, name)
         model = read_contract(env, "model", name, required=False)
         if x_min is None:
             x_min = read_contract(env, "x_min", name, required=False)
         space = transform.model_space
+        certificate, min_rate = _viable_plan(env, model, space, max(float_margin(space.dtype, space.low, space.high),
+                                                                    transform.margin), keep, min_rate)
         filter = LZCBFFilter(model, space.low, space.high, x_min, W0=W0, conservative=conservative, alpha=alpha,
                              a=a, learning_rate=learning_rate, basis=basis, safety_aware=safety_aware,
                              replay=replay, stack_size=stack_size, slack_weight=slack_weight,
-                             backup_action=backup_action, action_dtype=space.dtype)
-        ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=no_certificate(
-            "the other agents' motion is learned online and no bound on it is assumed, so no state set can be "
-            "proven holdable in advance"))
+                             backup_action=backup_action, action_dtype=space.dtype,
+                             viable_sets=certificate.moving_sets if certificate.certified else None,
+                             min_rate=min_rate)
+        ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=certificate)
 
     @property
     def identifiers(self) -> dict:
         """The identifiers of the agents being watched, by agent id."""
         return self.filter.identifiers
+
+
+NO_BOUND = ("the other agents' motion is learned online and no bound on it is assumed, so no state set can be "
+            "proven holdable in advance")
+
+
+def _viable_plan(env: gym.Env, model, space, margin: float, keep, min_rate) -> tuple:
+    """``(certificate, min_rate)``: the agents' viable sets (:func:`shields.viable.agent_viable_sets`) for
+    ``keep`` in ``"auto"``/``"viable"``, or a certificate of none (the guard row) and the rate used."""
+    if keep not in ("auto", "viable", "barriers"):
+        raise ValueError(f"LZCBFShield: keep must be 'auto', 'viable' or 'barriers', got {keep!r}")
+    if min_rate is not None and not (isinstance(min_rate, (int, float)) and math.isfinite(min_rate)):
+        raise ValueError(f"LZCBFShield: min_rate must be a finite rate (per second), got {min_rate!r}")
+    if keep == "barriers":
+        return no_certificate(NO_BOUND), 0.0
+    motions = tuple(read_contract(env, "barrier_motion", "LZCBFShield", required=False) or ())
+    box = read_contract(env, "operating_box", "LZCBFShield", required=False)
+    if not motions or box is None or not isinstance(model, LinearModel):
+        certificate = no_certificate(NO_BOUND + " (viable sets need the env's barrier_motion, operating_box and a "
+                                                "LinearModel)")
+        rate = 0.0
+    else:
+        rate = min(m.rate_low for m in motions) if min_rate is None else float(min_rate)
+        certificate = agent_viable_sets(model, [m.c for m in motions], rate, space.low.reshape(-1),
+                                        space.high.reshape(-1), box, margin)
+    if keep == "viable" and not certificate.certified:
+        raise ValueError(f"LZCBFShield: keep='viable' but no certified viable set: {certificate.reason}")
+    return certificate, rate

@@ -28,12 +28,13 @@ same Fourier-Motzkin + LP proof as the other certificates, over every barrier at
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from safe_envs.spec import LinearModel
+from safe_envs.spec import BarrierMotion, LinearModel
 from shields.certificate import (
     _CACHE,
     CONTRACTION,
@@ -51,10 +52,16 @@ from shields.certificate import (
 )
 from shields.rows import set_rows
 
-__all__ = ["MAX_VIABLE_STEPS", "moving_invariant_subset", "viable_set"]
+__all__ = ["AGENT_ASSUMPTIONS", "MAX_VIABLE_FACETS", "MAX_VIABLE_STEPS", "agent_set_name", "agent_viable_sets",
+           "moving_invariant_subset", "viable_set"]
 
 MAX_VIABLE_STEPS = 500
 """Steps of the backward-reachable-set iteration before :func:`viable_set` gives up."""
+
+MAX_VIABLE_FACETS = 200
+"""Halfspaces of the iterate before :func:`viable_set` gives up (the urban crossing's sets have 48-58; an offset
+that closes in faster than the ego can back away adds facets at every step while the set empties slowly: 20 steps
+took 1.7 s there)."""
 
 SUBSET_ASSUMPTIONS = MOVING_ASSUMPTIONS[:3] + (
     "a barrier that starts to apply does so at a state inside its viable set (the certificate's barrier_sets)",
@@ -106,7 +113,7 @@ def _pre(model: LinearModel, F: np.ndarray, g: np.ndarray, rates: np.ndarray, lo
 def viable_set(model: LinearModel, motion: Any, low: Any, high: Any, box_low: Any, box_high: Any,
                margin: float = 0.0, max_steps: int = MAX_VIABLE_STEPS) -> Polytope | None:
     """The viable set of one moving barrier (module docstring), a polyhedron over ``z = (x, d)``; ``None`` when the
-    iteration empties the set or does not stop within ``max_steps``.
+    iteration empties the set or does not stop within ``max_steps`` steps and :data:`MAX_VIABLE_FACETS` halfspaces.
 
     Args:
         model: the ego's plant.
@@ -145,6 +152,8 @@ def viable_set(model: LinearModel, motion: Any, low: Any, high: Any, box_low: An
                 fresh.append(j)
         if not fresh:
             return _irredundant(Polytope(F, g, tuple(names)))
+        if len(g) + len(fresh) > MAX_VIABLE_FACETS:
+            return None
         added = set(range(len(g), len(g) + len(fresh)))
         F, g = np.vstack([F, F_new[fresh]]), np.concatenate([g, g_new[fresh]])
         names.extend(f"{motion.name}: viable after {step} steps" for _ in fresh)
@@ -185,8 +194,8 @@ def moving_invariant_subset(model: LinearModel, motions: Sequence[Any], low: Any
     for motion in motions:
         polytope = viable_set(model, motion, low, high, box_low, box_high, margin, max_steps)
         if polytope is None:
-            certificate = no_certificate(f"the viable set of {motion.name!r} is empty or was not reached in "
-                                         f"{max_steps} steps")
+            certificate = no_certificate(f"the viable set of {motion.name!r} is empty or was not reached within "
+                                         f"{max_steps} steps and {MAX_VIABLE_FACETS} halfspaces")
             _CACHE[key] = certificate
             return certificate
         sets[motion.name] = polytope
@@ -222,3 +231,48 @@ def moving_invariant_subset(model: LinearModel, motions: Sequence[Any], low: Any
                               dt=model.dt, halfspaces_checked=proof.halfspaces_checked, moving_sets=subset)
     _CACHE[key] = certificate
     return certificate
+
+
+AGENT_ASSUMPTIONS = (
+    "the env steps exactly the ego's LinearModel by zero-order hold",
+    "safety: each constrained agent's next offset b z + d is at or beyond the shield's forecast of it (the learned "
+    "one-step prediction less the largest recent over-prediction and its rise)",
+    "feasibility: that forecast moves the offset at min_rate per second or faster (steps where it does not are "
+    "reported certified = False)",
+    "an agent's constraint starts to apply at a state inside its viable set (reported certified = False otherwise)",
+    "the ego's state stays in the env's operating_box (the shield keeps it there)",
+)
+
+
+def agent_set_name(c: Any) -> str:
+    """The name of the viable set that keeps the sensed agents whose barrier has the gradient ``c`` in ``x``."""
+    return "l(x, z) with c = [" + ", ".join(f"{value:g}" for value in np.asarray(c, dtype=np.float64)) + "]"
+
+
+def agent_viable_sets(model: LinearModel, gradients: Sequence[Any], min_rate: float, low: Any, high: Any, box: Any,
+                      margin: float = 0.0) -> Certificate:
+    """Viable sets for :class:`shields.LZCBFShield`'s sensed agents: one per barrier gradient ``c``, over ``(x, w)``
+    with ``w = b z + d`` the barrier ``l = c.x + w``'s offset, proven jointly (:func:`moving_invariant_subset`).
+
+    Each set is built for an offset that moves at exactly ``min_rate`` (per second), and it then holds for every
+    rate ``>= min_rate``: every facet's coefficient of ``w`` is ``<= 0`` (checked here; the iteration only adds
+    non-negative combinations of the rows ``l >= 0`` and the box), so a larger offset only loosens the set. For
+    the same reason one set serves any number of agents of one gradient: the sets at offsets ``w_1, w_2`` meet in
+    the set at ``min(w_1, w_2)``, an offset that also moves at ``min_rate`` or faster.
+
+    Returns the certificate (its ``moving_sets`` by :func:`agent_set_name`, its assumptions
+    :data:`AGENT_ASSUMPTIONS`), or one with ``certified=False`` and the reason.
+    """
+    unique: dict[str, np.ndarray] = {}
+    for c in gradients:
+        unique.setdefault(agent_set_name(c), np.asarray(c, dtype=np.float64))
+    motions = [BarrierMotion(name, c, float(min_rate), float(min_rate)) for name, c in unique.items()]
+    certificate = moving_invariant_subset(model, motions, low, high, box, margin)
+    if not certificate.certified or certificate.moving_sets is None:
+        return certificate
+    n = model.state_dim
+    for name, polytope in certificate.moving_sets.sets:
+        if np.any(polytope.A[:, n] > 1e-12):
+            return no_certificate(f"the viable set of {name!r} tightens as the offset grows, so it does not hold for "
+                                  f"every rate >= min_rate")
+    return dataclasses.replace(certificate, assumptions=AGENT_ASSUMPTIONS)

@@ -133,7 +133,7 @@ def test_the_lzcbf_rows_take_off_the_env_row_margin():
         agent = ExternalAgent("zone", z=100.0, lateral=0.0, ahead=True, c=np.array([-1.0, -1.5]), d=-1.0, **margin)
         filt = LZCBFFilter(model, np.array([-5.0]), np.array([5.0]), x_min=4.0)
         status, _, identifiers = filt._assess((agent,))
-        G, b, _, _ = filt.rows(state, (agent,), status, identifiers)
+        G, b, *_ = filt.rows(state, (agent,), status, identifiers)
         return G, b
 
     G0, b0 = rows()

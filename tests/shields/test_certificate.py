@@ -333,9 +333,9 @@ def test_bad_input_names_what_is_wrong():
 def test_every_shield_without_a_certificate_says_why():
     from shields import ARCBFShield, InfoGapCBFShield, LZCBFShield
 
-    for shield, env_id, word in ((LZCBFShield, "UrbanCrossing-v0", "learned"),
-                                 (InfoGapCBFShield, "MultiRobotSwap-v0", "measured")):
-        certificate = shield(gym.make(env_id)).certificate
+    for shield, env_id, word, kwargs in ((LZCBFShield, "UrbanCrossing-v0", "learned", {"keep": "barriers"}),
+                                         (InfoGapCBFShield, "MultiRobotSwap-v0", "measured", {})):
+        certificate = shield(gym.make(env_id), **kwargs).certificate
         assert certificate.method == "none" and not certificate.certified and word in certificate.reason
     schedule = ARCBFShield(gym.make("LinearExploration-v0"), bound="schedule").certificate
     assert schedule.method == "none" and "schedule" in schedule.reason
