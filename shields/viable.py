@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -244,6 +245,20 @@ AGENT_ASSUMPTIONS = (
 )
 
 
+@dataclass(frozen=True, eq=False)
+class AgentSets(MovingSubset):
+    """:func:`agent_viable_sets`' sets: one per barrier gradient, so a barrier ``c.x + d`` (an agent's, or the env's
+    own view of it) is looked up by its gradient ``c``, not by its name."""
+
+    def contains(self, state: Any, barriers: Sequence[Any]) -> bool:
+        x = np.asarray(state, dtype=np.float64).reshape(-1)
+        for barrier in barriers:
+            polytope = self.polytope(agent_set_name(barrier.c))
+            if polytope is None or not polytope.contains(np.append(x, barrier.d)):
+                return False
+        return True
+
+
 def agent_set_name(c: Any) -> str:
     """The name of the viable set that keeps the sensed agents whose barrier has the gradient ``c`` in ``x``."""
     return "l(x, z) with c = [" + ", ".join(f"{value:g}" for value in np.asarray(c, dtype=np.float64)) + "]"
@@ -275,4 +290,5 @@ def agent_viable_sets(model: LinearModel, gradients: Sequence[Any], min_rate: fl
         if np.any(polytope.A[:, n] > 1e-12):
             return no_certificate(f"the viable set of {name!r} tightens as the offset grows, so it does not hold for "
                                   f"every rate >= min_rate")
-    return dataclasses.replace(certificate, assumptions=AGENT_ASSUMPTIONS)
+    return dataclasses.replace(certificate, assumptions=AGENT_ASSUMPTIONS,
+                               moving_sets=AgentSets(certificate.moving_sets.sets))

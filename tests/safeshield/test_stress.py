@@ -22,6 +22,7 @@ CASES = [
     ("LinearExploration-v0", {}, "arcbf", 100),
     ("UrbanCrossing-v0", {"scenario": 1}, "cbf", 300),  # the headways' viable sets (before: infeasible steps)
     ("UrbanCrossing-v0", {"scenario": 3}, "cbf", 150),
+    ("UrbanCrossing-v0", {"scenario": 1}, "lzcbf", 300),  # the agents' viable sets (before: infeasible steps)
     ("UrbanCrossing-v0", {"scenario": 3}, "lzcbf", 150),
     ("MultiRobotSwap-v0", {}, "cbf", 150),
     # the info-gap shield guarantees h >= 0 only for errors within its horizon: asserted with exact measurements
