@@ -296,8 +296,8 @@ class LZCBFFilter:
         """A new episode: no identifier, no remembered agent, no warm start."""
         self.identifiers: dict = {}
         self._lateral: dict = {}
-        self._predictions: dict = {}  # agent id -> b z_hat^+ used in this step's row
-        self._misses: dict = {}  # agent id -> the last MISS_WINDOW one-step over-predictions b (z_hat^+ - z^+) >= 0
+        self._predictions: dict = {}  # agent id -> z_pred used in this step's guard
+        self._errors: dict = {}  # agent id -> the last MISS_WINDOW one-step prediction errors z_pred - z^+ (signed)
         self._pending: tuple | None = None  # the last certify's bookkeeping, committed by observe
         self._inside = self.viable_sets is not None
         self.qp.reset()
@@ -339,7 +339,7 @@ class LZCBFFilter:
     # ------------------------------------------------------------------ the filter
     def rows(self, x: np.ndarray, agents, status, identifiers) -> tuple:
         """``(G, b, ids, predictions, decay)``: the rows ``G u >= b`` of (4.14) and the guards for the constrained
-        agents, the agent of each row, per agent the guard's prediction ``b z_pred`` (compared with the agent's
+        agents, the agent of each row, per agent the guard's prediction ``z_pred`` (compared with the agent's
         next coordinate in :meth:`observe`), and which rows are (4.14)'s decay rows (the others are guards)."""
         model = self.model
         G, b, ids, predictions, decay = [], [], [], {}, []
@@ -364,8 +364,9 @@ class LZCBFFilter:
             # the guard on the true barrier: the agent's next coordinate predicted from its sensed one by the
             # learned model, less the largest recent over-prediction: l(x^+, z_pred - miss) >= 0 at the next sample
             z_pred = float(identifier.step_ahead(agent.z)[0])
-            miss = miss_margin(self._misses.get(agent.agent_id, []))
-            predictions[agent.agent_id] = agent.b * z_pred
+            # over-predictions on the barrier's unsafe side, b (z_pred - z^+) > 0 (kept signed: an env may flip b)
+            miss = miss_margin([max(0.0, agent.b * error) for error in self._errors.get(agent.agent_id, [])])
+            predictions[agent.agent_id] = z_pred
             if self.viable_sets is None:
                 G.append(gradient)
                 b.append(miss - free - agent.b * z_pred + agent.row_margin)
@@ -449,13 +450,13 @@ class LZCBFFilter:
         for agent_id, identifier in self.identifiers.items():
             if agent_id in agents:
                 identifier.update(agents[agent_id].z, K=[agents[agent_id].b])
-                if agent_id in self._predictions:  # how far the row's prediction ran ahead of the agent
-                    miss = max(0.0, self._predictions[agent_id] - agents[agent_id].b * agents[agent_id].z)
-                    self._misses[agent_id] = (self._misses.get(agent_id, []) + [miss])[-MISS_WINDOW:]
+                if agent_id in self._predictions:  # how far the guard's prediction ran ahead of the agent
+                    error = self._predictions[agent_id] - agents[agent_id].z
+                    self._errors[agent_id] = (self._errors.get(agent_id, []) + [error])[-MISS_WINDOW:]
         self._predictions = {}
-        for agent_id in list(self._misses):
+        for agent_id in list(self._errors):
             if agent_id not in self.identifiers:
-                del self._misses[agent_id]
+                del self._errors[agent_id]
 
 
 class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
