@@ -733,8 +733,39 @@ def _implied(row: np.ndarray, bound: float, A: np.ndarray, b: np.ndarray,
         value = _daqp_max(row, A, b)
         if value is not None:
             return value <= bound + tolerance
+    elif box is not None and _dual_certificate(row, bound + tolerance, A, b, box):
+        return True
     result = _lp(-row, A, b)
     return bool(result.status == 0 and -result.fun <= bound + tolerance)
+
+
+def _dual_certificate(row: np.ndarray, bound: float, A: np.ndarray, b: np.ndarray,
+                      box: tuple[np.ndarray, np.ndarray]) -> bool:
+    """Whether multipliers prove that ``{A x <= b}`` (inside ``box``) implies ``row x <= bound``: ``y >= 0`` on the
+    rows DAQP finds active at the maximizer of ``row x``, solved from ``A_S' y = row`` by least squares, with
+    ``b_S' y`` plus the residual's worst case over the box within ``bound``. Farkas' lemma: for every ``x`` of the
+    set, ``row x = y' A_S x + e x <= y' b_S + |e|' max(|low|, |high|)``. Where the least-squares ``y`` has a
+    negative entry (fewer active rows than states), DAQP's own multipliers are tried, whose residual ``e`` is
+    about 1e-6. The check is numpy's arithmetic on the multipliers, so the proof rests on no solver's status;
+    ``False`` (HiGHS then decides) when DAQP finds no optimum, neither ``y`` passes (an implication tighter than
+    the residual allows) or the box is unbounded."""
+    reach = np.maximum(np.abs(box[0]), np.abs(box[1]))
+    if not np.all(np.isfinite(reach)):
+        return False
+    n = A.shape[1]
+    _, _, exitflag, info = daqp.solve(np.zeros((n, n)), -row, A, b, np.full(len(b), -1e30),
+                                      np.zeros(len(b), dtype=np.int32))
+    if exitflag != 1:
+        return False
+    multipliers = np.asarray(info["lam"])
+    active = multipliers > 0.0
+    if not np.any(active):
+        return bool(np.abs(row) @ reach <= bound)
+    refined = np.linalg.lstsq(A[active].T, row, rcond=None)[0]
+    for y in (refined, multipliers[active]):  # the least-squares multipliers, else DAQP's own (residual ~1e-6)
+        if np.all(y >= 0.0) and b[active] @ y + np.abs(row - A[active].T @ y) @ reach <= bound:
+            return True
+    return False
 
 
 def _daqp_max(row: np.ndarray, A: np.ndarray, b: np.ndarray) -> float | None:

@@ -516,3 +516,32 @@ def test_arcbf_certificate_does_not_cover_barriers_other_than_the_certified_ones
     assert shield.certificate.holds(np.zeros(2), spec)
     narrower = box_barriers([-0.5, -0.5], [0.5, 0.5])
     assert not shield.certificate.holds(np.zeros(2), SafetySpec(barriers=narrower, state=np.zeros(2)))
+
+
+def test_the_dual_certificate_proves_only_true_implications():
+    """``_dual_certificate`` (the subset proof's implication test before HiGHS): on random polytopes it never
+    proves a bound that the LP's maximum exceeds, and it proves the true ones the multipliers can show: the
+    tight ones on the unit box, and most random rows with some slack."""
+    from shields.certificate import _dual_certificate
+
+    unit = (np.vstack([np.eye(2), -np.eye(2)]), np.ones(4))
+    box = (-np.ones(2), np.ones(2))
+    assert _dual_certificate(np.array([1.0, 1.0]), 2.0, *unit, box)  # tight: x1 + x2 <= 2 on the unit box
+    assert not _dual_certificate(np.array([1.0, 1.0]), 1.99, *unit, box)
+    assert not _dual_certificate(np.array([1.0, 0.0]), 1.0, *unit, (-np.ones(2), np.array([1.0, np.inf])))
+    rng = np.random.default_rng(7)
+    proven = with_slack = 0
+    for _ in range(300):
+        n = int(rng.integers(2, 6))
+        A = rng.normal(size=(3 * n, n))
+        A = np.vstack([A, np.eye(n), -np.eye(n)])
+        b = np.concatenate([rng.uniform(0.5, 2.0, 3 * n), np.full(2 * n, 3.0)])
+        row = rng.normal(size=n)
+        maximum = -linprog(-row, A_ub=A, b_ub=b, bounds=[(None, None)] * n, method="highs").fun
+        bound = maximum + rng.choice([-0.1, -1e-6, 0.0, 1e-6, 0.1])
+        low, high = -np.full(n, 3.0), np.full(n, 3.0)
+        if _dual_certificate(row, bound, A, b, (low, high)):
+            assert maximum <= bound + 1e-9
+            proven += 1
+        with_slack += bound >= maximum + 0.1
+    assert proven >= 0.9 * with_slack
