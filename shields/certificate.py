@@ -697,7 +697,7 @@ def _robust_mpi(model: LinearModel, gain: np.ndarray, F: np.ndarray, g: np.ndarr
         Fk = Fk @ closed
         H.append(Fk.copy())
         k.append(gk.copy())
-        if step % 10 == 0 and _lp(np.zeros(model.state_dim), np.vstack(H[:-1]), np.concatenate(k[:-1])).status != 0:
+        if step % 10 == 0 and not _nonempty(np.vstack(H[:-1]), np.concatenate(k[:-1])):
             return None
         # Once one step's rows are implied by the earlier ones, so are every later step's (the set is then
         # invariant). So the test runs every MPI_CHECK_EVERY steps, and when it passes the steps since the last
@@ -709,8 +709,16 @@ def _robust_mpi(model: LinearModel, gain: np.ndarray, F: np.ndarray, g: np.ndarr
             A, b = np.vstack(H[:first]), np.concatenate(k[:first])
             names_kept = [f"{name}" for name in names] + [f"{name} after {s} steps of the backup controller"
                                                           for s in range(1, first) for name in names]
-            return Polytope(A, b, tuple(names_kept)) if _lp(np.zeros(model.state_dim), A, b).status == 0 else None
+            return Polytope(A, b, tuple(names_kept)) if _nonempty(A, b) else None
     return None
+
+
+def _nonempty(A: np.ndarray, b: np.ndarray) -> bool:
+    """Whether ``{A x <= b}`` has a point: one DAQP finds and that checks (within :data:`TOLERANCE`), else HiGHS's
+    answer."""
+    if daqp_argmax(np.zeros(A.shape[1]), A, b) is not None:
+        return True
+    return bool(_lp(np.zeros(A.shape[1]), A, b).status == 0)
 
 
 def _step_implied(H: list, k: list, step: int, box: tuple) -> bool:
