@@ -33,6 +33,12 @@ prediction errs on the safe side).
 Without it, the identifier's O(dt^2) filter bias (W_3 = -0.100005 for -0.1) let the headway cross 0 by 4 micrometres
 after 41 s. The tests count crashes over many seeds.
 
+Where the env bounds how fast the others move (``barrier_motion``) and gives an ``operating_box`` of ego states,
+the guard is instead "the next ``(x, w)`` is in the agent's viable set" at the same forecast ``w = b (z_pred - miss)
++ d`` (:func:`shields.viable.agent_viable_sets`; a departure from the thesis, whose (4.39) rows let the ego reach
+speeds it cannot brake from under ``|u| <= u_max``). Where (4.14) then conflicts with the set's rows, (4.14) is
+dropped for that step and reported (``info["shield"]["relaxed"]``).
+
 Algorithm 3's bookkeeping, per step:
 
 * the initial safety assessment (§4.5.2): an agent is *risky* when it is ahead and its lateral distance is below
@@ -61,6 +67,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -241,6 +248,17 @@ class SafetyAwareIdentifier:
         return int(np.linalg.matrix_rank(Z)) == self.o
 
 
+class AgentRows(NamedTuple):
+    """One step's rows of :meth:`LZCBFFilter.rows`."""
+
+    G: np.ndarray  # the rows G u >= b: per constrained agent its (4.14) row and its guard (one row, or a set's)
+    b: np.ndarray
+    ids: list  # the agent of each row
+    predictions: dict  # per agent the guard's forecast z_pred, compared with its next coordinate in observe
+    decay: np.ndarray  # which rows are (4.14)'s (the others are guards)
+    inside: bool  # with viable sets: every constrained agent inside its set, its forecast within min_rate
+
+
 class LZCBFFilter:
     """The L-ZCBF of (4.14) with Algorithm 3's bookkeeping as a plain object (module docstring).
 
@@ -299,7 +317,6 @@ class LZCBFFilter:
         self._predictions: dict = {}  # agent id -> z_pred used in this step's guard
         self._errors: dict = {}  # agent id -> the last MISS_WINDOW one-step prediction errors z_pred - z^+ (signed)
         self._pending: tuple | None = None  # the last certify's bookkeeping, committed by observe
-        self._inside = self.viable_sets is not None
         self.qp.reset()
 
     # ------------------------------------------------------------------ Algorithm 3 bookkeeping
@@ -337,12 +354,11 @@ class LZCBFFilter:
         return status, lateral, identifiers
 
     # ------------------------------------------------------------------ the filter
-    def rows(self, x: np.ndarray, agents, status, identifiers) -> tuple:
-        """``(G, b, ids, predictions, decay)``: the rows ``G u >= b`` of (4.14) and the guards for the constrained
-        agents, the agent of each row, per agent the guard's prediction ``z_pred`` (compared with the agent's
-        next coordinate in :meth:`observe`), and which rows are (4.14)'s decay rows (the others are guards)."""
+    def rows(self, x: np.ndarray, agents, status, identifiers) -> AgentRows:
+        """The rows ``G u >= b`` of (4.14) and the guards for the constrained agents (:class:`AgentRows`)."""
         model = self.model
         G, b, ids, predictions, decay = [], [], [], {}, []
+        inside = self.viable_sets is not None
         for agent in agents:
             risky, watched = status[agent.agent_id]
             if not (risky or (self.conservative and watched)) or agent.agent_id not in identifiers:
@@ -381,11 +397,11 @@ class LZCBFFilter:
             b.extend(K_set @ x + f_w * w_next + q_set)
             ids.extend([agent.agent_id] * len(q_set))
             decay.extend([False] * len(q_set))
-            inside = polytope.contains(np.append(x, w)) and w_next >= w + self.min_rate * model.dt
-            self._inside = self._inside and inside
+            inside = inside and polytope.contains(np.append(x, w)) and w_next >= w + self.min_rate * model.dt
         if not G:
-            return np.zeros((0, model.action_dim)), np.zeros(0), ids, predictions, np.zeros(0, dtype=bool)
-        return np.array(G).reshape(len(G), -1), np.array(b), ids, predictions, np.array(decay)
+            return AgentRows(np.zeros((0, model.action_dim)), np.zeros(0), ids, predictions, np.zeros(0, dtype=bool),
+                             inside)
+        return AgentRows(np.array(G).reshape(len(G), -1), np.array(b), ids, predictions, np.array(decay), inside)
 
     def _agent_set(self, agent) -> tuple:
         """The rows of the viable set that keeps ``agent`` (:func:`shields.viable.agent_viable_sets`); a
@@ -411,8 +427,7 @@ class LZCBFFilter:
         x = np.asarray(state, dtype=np.float64)
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
         status, lateral, identifiers = self._assess(agents)
-        self._inside = self.viable_sets is not None
-        G, b, ids, predictions, decay = self.rows(x, agents, status, identifiers)
+        G, b, ids, predictions, decay, inside = self.rows(x, agents, status, identifiers)
         self._pending = (lateral, identifiers, predictions)
         u_exec, feasible, solver = verified_action(self.qp, u_nom, G, b, self._ulp, self.action_dtype, self.executor)
         relaxed: list = []
@@ -430,7 +445,7 @@ class LZCBFFilter:
         residual = float(np.min(G @ u_safe - b)) if len(b) else math.inf
         report = make_report(u_nom, u_safe, feasible, start, solver, residual)
         if self.viable_sets is not None:  # every constrained agent in its viable set, its forecast within min_rate
-            report["certified"] = self._inside
+            report["certified"] = inside
         report["agents"] = {
             agent_id: {"W": identifiers[agent_id].W.copy(), "z_hat": float(identifiers[agent_id].z_hat[0]),
                        "set_error": identifiers[agent_id].set_error, "rank_ok": identifiers[agent_id].rank_ok}
