@@ -760,12 +760,9 @@ def _dual_certificate(row: np.ndarray, bound: float, A: np.ndarray, b: np.ndarra
     reach = np.maximum(np.abs(box[0]), np.abs(box[1]))
     if not np.all(np.isfinite(reach)):
         return False
-    n = A.shape[1]
-    _, _, exitflag, info = daqp.solve(np.zeros((n, n)), -row, A, b, np.full(len(b), -1e30),
-                                      np.zeros(len(b), dtype=np.int32))
+    _, multipliers, exitflag = _daqp_lp(row, A, b)
     if exitflag != 1:
         return False
-    multipliers = np.asarray(info["lam"])
     active = multipliers > 0.0
     if not np.any(active):
         return bool(np.abs(row) @ reach <= bound)
@@ -788,17 +785,24 @@ def daqp_argmax(row: np.ndarray, A: np.ndarray, b: np.ndarray, low: np.ndarray |
     active-set method with a zero Hessian: its answer is a vertex, about 25 times faster than HiGHS through
     scipy on these sizes. ``None`` when it reports no optimum, or one outside the set by more than
     :data:`TOLERANCE` (the caller then asks HiGHS, which also decides emptiness and unboundedness)."""
-    n = A.shape[1]
-    rows_low = np.full(len(b), -1e30)
-    upper = b if high is None else np.concatenate([high, b])
-    lower = rows_low if low is None else np.concatenate([low, rows_low])
-    z, _, exitflag, _ = daqp.solve(np.zeros((n, n)), -row, A, upper, lower, np.zeros(len(upper), dtype=np.int32))
-    z = np.asarray(z)
+    z, _, exitflag = _daqp_lp(row, A, b, low, high)
     if exitflag != 1 or not np.all(np.isfinite(z)) or np.any(A @ z - b > TOLERANCE * (1.0 + np.abs(b))):
         return None
     if low is not None and (np.any(z < low - TOLERANCE) or np.any(z > cast(np.ndarray, high) + TOLERANCE)):
         return None
     return z
+
+
+def _daqp_lp(row: np.ndarray, A: np.ndarray, b: np.ndarray, low: np.ndarray | None = None,
+             high: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """DAQP on ``max row z`` over ``{A z <= b}`` (and ``low <= z <= high``): ``(z, multipliers, exitflag)``, the
+    multipliers of the bounds (if any) first, then of the rows; unchecked (:func:`daqp_argmax` checks)."""
+    n = A.shape[1]
+    rows_low = np.full(len(b), -1e30)
+    upper = b if high is None else np.concatenate([high, b])
+    lower = rows_low if low is None else np.concatenate([low, rows_low])
+    z, _, exitflag, info = daqp.solve(np.zeros((n, n)), -row, A, upper, lower, np.zeros(len(upper), dtype=np.int32))
+    return np.asarray(z), np.asarray(info["lam"]), int(exitflag)
 
 
 def _box_max(rows: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
