@@ -62,6 +62,12 @@ def test_the_certificate_and_what_it_assumes():
     assert np.all(polytope.A[:, 2] <= 0)  # a larger offset only loosens the set: it holds for every rate >= min_rate
     barriers = LZCBFShield(gym.make("UrbanCrossing-v0"), keep="barriers").certificate
     assert barriers.method == "none" and "learned" in barriers.reason
+    # the sets are looked up by gradient, so the env's own barriers (what safeshield certify reads) are checked too
+    for kwargs, inside in (({}, True), ({"v_e0": 18.0, "y3_0": -25.0}, False)):  # 18 m/s, 34 m behind: no stopping
+        shield = LZCBFShield(gym.make("UrbanCrossing-v0", **kwargs))
+        shield.reset(seed=0)
+        spec = shield.unwrapped.safety
+        assert shield.certificate.holds(spec.state, spec) == inside
 
 
 def test_the_lqr_nominal_of_chapter_4_is_unchanged():
