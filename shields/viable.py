@@ -24,6 +24,9 @@ The shield keeps it with the one-step rows "the next ``(x, d_next)`` is in the s
 (:class:`shields.rows.MovingSetRows`). The set is proven again, independently of its construction, by the
 same Fourier-Motzkin + LP proof as the other certificates, over every barrier at once (the joint state
 ``(x, d_1, ..., d_k)``), with each offset's rate at its worst: :func:`moving_invariant_subset`.
+
+For :class:`shields.LZCBFShield`, which learns the others' motion instead of reading ``d_next``,
+:func:`agent_viable_sets` builds the same sets per barrier gradient, for offsets that move at ``min_rate`` or faster.
 """
 
 from __future__ import annotations
