@@ -189,12 +189,16 @@ class MovingSubset:
     def polytope(self, name: str) -> Polytope | None:
         return self._by_name.get(name)
 
+    def polytope_for(self, barrier: Any) -> Polytope | None:
+        """The set that keeps ``barrier`` (looked up by its name)."""
+        return self.polytope(barrier.name)
+
     def contains(self, state: Any, barriers: Sequence[Any]) -> bool:
         """Whether every barrier of a step, at its offset, has ``(state, d)`` in its set (``False`` for a barrier
         the subset has no set for)."""
         x = np.asarray(state, dtype=np.float64).reshape(-1)
         for barrier in barriers:
-            polytope = self.polytope(barrier.name)
+            polytope = self.polytope_for(barrier)
             if polytope is None or not polytope.contains(np.append(x, barrier.d)):
                 return False
         return True
@@ -486,7 +490,7 @@ def _prove(dt: float, Px: np.ndarray, Pu: np.ndarray, q: np.ndarray, names: list
         if j < m - 1:
             rows = _prune(rows, kept, low, high)
     common: dict[str, Any] = dict(set=kept, assumptions=assumptions, dt=dt, **extra)
-    if _lp(np.zeros(n), kept.A, kept.b).status != 0:
+    if not _nonempty(kept.A, kept.b):
         return Certificate(False, method, "the set the shield keeps is empty", **common)
     worst: tuple = (0.0, None, -1)
     screened = _screen_pairs(rows, Pu, Px, q, kept) if m == 1 else np.ones(len(rows.q), bool)
@@ -763,9 +767,9 @@ def _dual_certificate(row: np.ndarray, bound: float, A: np.ndarray, b: np.ndarra
     _, multipliers, exitflag = _daqp_lp(row, A, b)
     if exitflag != 1:
         return False
-    active = multipliers > 0.0
+    active = multipliers > 0.0  # none active: row is 0 or unbounded above, and _implied's box test has decided
     if not np.any(active):
-        return bool(np.abs(row) @ reach <= bound)
+        return False
     refined = np.linalg.lstsq(A[active].T, row, rcond=None)[0]
     for y in (refined, multipliers[active]):  # the least-squares multipliers, else DAQP's own (residual ~1e-6)
         if np.all(y >= 0.0) and b[active] @ y + np.abs(row - A[active].T @ y) @ reach <= bound:

@@ -304,8 +304,8 @@ class LZCBFFilter:
         self._ulp = float_margin(self.action_dtype, low, high)
         self.viable_sets, self.min_rate = viable_sets, float(min_rate)
         self._set_rows: dict = {}  # set name -> (a, K, f_w, q, polytope): "the next (x, w) is in the set"
+        n = model.state_dim
         for name, polytope in (viable_sets.sets if viable_sets is not None else ()):
-            n = model.state_dim
             gradient, K, q = set_rows(model, polytope.A[:, :n], polytope.b)
             self._set_rows[name] = (gradient, K, polytope.A[:, n], q, polytope)
         self.reset()

@@ -253,13 +253,8 @@ class AgentSets(MovingSubset):
     """:func:`agent_viable_sets`' sets: one per barrier gradient, so a barrier ``c.x + d`` (an agent's, or the env's
     own view of it) is looked up by its gradient ``c``, not by its name."""
 
-    def contains(self, state: Any, barriers: Sequence[Any]) -> bool:
-        x = np.asarray(state, dtype=np.float64).reshape(-1)
-        for barrier in barriers:
-            polytope = self.polytope(agent_set_name(barrier.c))
-            if polytope is None or not polytope.contains(np.append(x, barrier.d)):
-                return False
-        return True
+    def polytope_for(self, barrier: Any) -> Polytope | None:
+        return self.polytope(agent_set_name(barrier.c))
 
 
 def agent_set_name(c: Any) -> str:
