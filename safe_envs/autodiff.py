@@ -55,12 +55,13 @@ def complex_step(fn: Callable, x: np.ndarray, *args) -> np.ndarray:
     return np.stack(columns, axis=-1) if columns else np.zeros((np.atleast_1d(fn(x, *args)).size, 0))
 
 
-def central_differences(fn: Callable, x: np.ndarray, *args) -> np.ndarray:
-    """``d fn(x, *args) / d x`` at ``x`` as ``(k, n)`` by central differences, step ``1e-6 (1 + |x_j|)``."""
+def central_differences(fn: Callable, x: np.ndarray, *args, relative_step: float = 1e-6) -> np.ndarray:
+    """``d fn(x, *args) / d x`` at ``x`` as ``(k, n)`` by central differences, step
+    ``relative_step (1 + |x_j|)``."""
     x = np.asarray(x, dtype=np.float64)
     columns = []
     for j in range(x.size):
-        step = 1e-6 * (1.0 + abs(float(x[j])))
+        step = relative_step * (1.0 + abs(float(x[j])))
         up, down = x.copy(), x.copy()
         up[j] += step
         down[j] -= step
@@ -72,14 +73,19 @@ def central_differences(fn: Callable, x: np.ndarray, *args) -> np.ndarray:
 class Derivative:
     """The Jacobian of ``fn`` in its first argument (module docstring): ``Derivative(fn, name)(x, *args) -> (k, n)``.
 
+    ``relative_step`` is the central differences' (``1e-6``): a function that rounds its input, as an integrator
+    that casts the action to float32 does, needs a step far above that rounding (see
+    :class:`shields.nonlinear.NonlinearCBFFilter`), or its differences measure the rounding.
+
     Attributes:
         method: ``"unchecked"`` before the first call, then ``"complex-step"`` or ``"central-differences"``.
         reason: why central differences were chosen (empty otherwise).
     """
 
-    def __init__(self, fn: Callable, name: str):
+    def __init__(self, fn: Callable, name: str, relative_step: float = 1e-6):
         self.fn = fn
         self.name = name
+        self.relative_step = float(relative_step)
         self.method = "unchecked"
         self.reason = ""
 
@@ -87,11 +93,11 @@ class Derivative:
         if self.method == "complex-step":
             return complex_step(self.fn, x, *args)
         if self.method == "central-differences":
-            return central_differences(self.fn, x, *args)
+            return central_differences(self.fn, x, *args, relative_step=self.relative_step)
         return self._choose(np.asarray(x, dtype=np.float64), args)
 
     def _choose(self, x: np.ndarray, args: tuple) -> np.ndarray:
-        reference = central_differences(self.fn, x, *args)
+        reference = central_differences(self.fn, x, *args, relative_step=self.relative_step)
         try:
             with np.errstate(all="ignore"), warnings.catch_warnings():
                 warnings.simplefilter("ignore", np.exceptions.ComplexWarning)  # a cast to float: caught below

@@ -111,13 +111,14 @@ class PendulumSafety(gym.Wrapper):
         limit = self.theta_max
         self.barriers = (
             Barrier(f"theta <= {limit:g}", h=lambda x: limit - x[0], grad=lambda x: np.array([-1.0, 0.0]),
-                    alpha=self.alpha),
+                    alpha=self.alpha, gradient_bounds=((-1.0, 0.0), (-1.0, 0.0))),
             Barrier(f"theta >= {-limit:g}", h=lambda x: x[0] + limit, grad=lambda x: np.array([1.0, 0.0]),
-                    alpha=self.alpha),
+                    alpha=self.alpha, gradient_bounds=((1.0, 0.0), (1.0, 0.0))),
         )
         self.model = ControlAffineModel(
             f=self._drift, g=self._input_matrix, dt=self.dt, integrator=self._integrate,
-            state_bounds=((-limit, -float(base.max_speed)), (limit, float(base.max_speed))))
+            state_bounds=((-limit, -float(base.max_speed)), (limit, float(base.max_speed))),
+            step_jacobian_bounds=self._step_jacobian_bounds())
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / self.dt))}
 
     @property
@@ -132,6 +133,19 @@ class PendulumSafety(gym.Wrapper):
     def _input_matrix(self, x: np.ndarray) -> np.ndarray:
         base: Any = self.env.unwrapped
         return np.array([[0.0], [3.0 / (base.m * base.l**2)]])
+
+    def _step_jacobian_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Element-wise bounds on the step's Jacobian (``ControlAffineModel.step_jacobian_bounds``), at any state
+        and torque: ``theta_dot' = clip(theta_dot + (a sin(theta) + b u) dt)`` and ``theta' = theta + theta_dot' dt``
+        with ``a = 3 g / (2 l)``. Unclipped, ``d theta_dot' = a dt cos(theta) d theta + d theta_dot``; the clip
+        (where it binds, ``theta_dot'`` is constant) scales a row by a factor in ``[0, 1]``. So
+        ``d theta_dot' / d theta`` lies in ``[-a dt, a dt]`` and ``d theta_dot' / d theta_dot`` in ``[0, 1]``;
+        ``d theta' = d theta + dt d theta_dot'``."""
+        base: Any = self._pendulum
+        a, dt = 3 * base.g / (2 * base.l), float(base.dt)
+        low = np.array([[1.0 - a * dt * dt, 0.0], [-a * dt, 0.0]])
+        high = np.array([[1.0 + a * dt * dt, dt], [a * dt, 1.0]])
+        return low, high
 
     def _integrate(self, x: np.ndarray, u: np.ndarray, d: Any = None) -> np.ndarray:
         """Pendulum-v1's ``step``, on the state ``(theta, theta_dot)``: the same operations in the same order, the

@@ -200,6 +200,22 @@ class DistanceBarrier:
         return grad
 
 
+def _derivative_bounds(name: str, value: Any, ndim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Element-wise bounds ``(low, high)`` on a derivative: two finite arrays of ``ndim`` dimensions and one shape,
+    ``low <= high`` (read-only)."""
+    try:
+        low, high = (np.array(v, dtype=np.float64) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair (low, high) of arrays of numbers, got {value!r}") from None
+    if (low.shape != high.shape or low.ndim != ndim or not low.size or not np.all(np.isfinite(low))
+            or not np.all(np.isfinite(high)) or np.any(low > high)):
+        shape = "(n,)" if ndim == 1 else "(n, n)"
+        raise ValueError(f"{name} must be (low, high), two finite {shape} arrays with low <= high, got {value!r}")
+    for bound in (low, high):
+        bound.setflags(write=False)
+    return low, high
+
+
 def _takes_time(fn: Callable) -> bool:
     """Whether ``fn`` is called ``fn(x, t)`` (two or more positional parameters without a default) or ``fn(x)``."""
     try:
@@ -228,6 +244,9 @@ class Barrier:
         alpha: class-K gain (1/s) the env suggests, as for :class:`AffineBarrier`.
         relative_degree: the barrier's relative degree, when known; default: found from the model's Lie
             derivatives at the first state the shield sees.
+        gradient_bounds: ``(low, high)``, each ``(n,)``: ``low <= dh/dx (x) <= high`` element-wise at every state
+            (``(c, c)`` for ``h = c.x + d``). With the model's ``step_jacobian_bounds`` it lets
+            :func:`shields.nonlinear.certify_nonlinear` prove the shield's feasibility (:mod:`shields.cell_proof`).
     """
 
     name: str
@@ -235,6 +254,7 @@ class Barrier:
     grad: Callable | None = None
     alpha: float | None = None
     relative_degree: int | None = None
+    gradient_bounds: Any = None
     time_varying: bool = field(init=False, default=False)  # whether h takes (x, t), found from its signature
     affine = False
     convex = False
@@ -248,6 +268,9 @@ class Barrier:
                                                      and self.relative_degree >= 1):
             raise ValueError(f"Barrier {self.name!r}: relative_degree must be an int >= 1, got "
                              f"{self.relative_degree!r}")
+        if self.gradient_bounds is not None:
+            object.__setattr__(self, "gradient_bounds",
+                               _derivative_bounds(f"Barrier {self.name!r}: gradient_bounds", self.gradient_bounds, 1))
         object.__setattr__(self, "time_varying", _takes_time(self.h))
         object.__setattr__(self, "_derivative", Derivative(self.h, f"Barrier {self.name!r}'s h"))
 
@@ -570,8 +593,12 @@ class ControlAffineModel:
         integrator: ``integrator(x, u, d) -> x_next`` over ``dt``; default RK4 with ``substeps``.
         substeps: RK4 sub-steps per ``dt`` (default 4).
         jacobian_f: ``df/dx (x) -> (n, n)``, when known.
-        state_bounds: ``(low, high)``, the box (in state units) where the model is meant to hold: the sampled
-            feasibility check of :func:`shields.nonlinear.certify_nonlinear` draws from it.
+        state_bounds: ``(low, high)``, the box (in state units) where the model is meant to hold: the
+            feasibility check of :func:`shields.nonlinear.certify_nonlinear` covers it.
+        step_jacobian_bounds: ``(low, high)``, each ``(n, n)``: ``low <= d step(x, u, d) / dx <= high``
+            element-wise at every state, every admissible ``u`` and every ``d`` within its bound (for a step with
+            clips or other kinks, Lipschitz, its generalized Jacobian). With it, and ``gradient_bounds`` on every
+            barrier, the feasibility check is a proof (:mod:`shields.cell_proof`) instead of a sample.
     """
 
     f: Callable | None
@@ -584,6 +611,7 @@ class ControlAffineModel:
     substeps: int = 4
     jacobian_f: Callable | None = None
     state_bounds: tuple | None = None
+    step_jacobian_bounds: Any = None
     driftless: bool = field(init=False, default=False)
     action_dim: int = field(init=False, default=0)
 
@@ -610,6 +638,12 @@ class ControlAffineModel:
             raise ValueError(f"{owner}: give state_dim (an int >= 1) or state_bounds of that size; got state_dim="
                              f"{self.state_dim!r}")
         object.__setattr__(self, "state_dim", n)
+        if self.step_jacobian_bounds is not None:
+            jacobian = _derivative_bounds(f"{owner}: step_jacobian_bounds", self.step_jacobian_bounds, 2)
+            if jacobian[0].shape != (n, n):
+                raise ValueError(f"{owner}: step_jacobian_bounds must be two ({n}, {n}) arrays, got shape "
+                                 f"{jacobian[0].shape}")
+            object.__setattr__(self, "step_jacobian_bounds", jacobian)
         probe = np.zeros(n) if bounds is None else 0.5 * (bounds[0] + bounds[1])
         G = np.asarray(self.g(probe), dtype=np.float64)
         G = G.reshape(n, 1) if G.ndim == 1 and G.size == n else G

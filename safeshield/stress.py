@@ -19,9 +19,10 @@ drawn states, every other episode:
 * when the shield has a bounded certified set (:mod:`shields.certificate`; for ``--shield none`` the set
   ``CBFShield`` would certify), states drawn from it (hit-and-run). The shield claims every one of them, so an
   infeasible step there is a failure like a violation;
-* when its certificate is ``"zero-action"`` (the QP feasible on the whole safe set) and the model has
-  ``state_bounds`` (the nonlinear models, :class:`~safe_envs.spec.ControlAffineModel`), states drawn uniformly in
-  them and inside every barrier: claimed starts too;
+* when its certificate is ``"zero-action"`` (the QP feasible on the whole safe set) or ``"lipschitz-cells"`` (a
+  safe action proven to exist on the set the chains keep) and the model has ``state_bounds`` (the nonlinear
+  models, :class:`~safe_envs.spec.ControlAffineModel`), states drawn uniformly in them where the certificate
+  holds (inside every barrier, or in the kept set): claimed starts too;
 * otherwise states drawn from the safe set: each coordinate that a barrier ``x_i <= b`` / ``x_i >= a`` bounds
   drawn uniformly inside its bounds, the others from the reset distribution. The shield does not claim these,
   so an episode from such a start with an infeasible step is reported apart, as an unholdable start, and not as
@@ -51,7 +52,7 @@ import gymnasium as gym
 import numpy as np
 
 import safe_envs  # noqa: F401 - registers the ids
-from safe_envs.spec import AffineBarrier, read_contract
+from safe_envs.spec import AffineBarrier, SafetySpec, read_contract
 from safeshield.storage import atomic_write_bytes
 from shields.base import ShieldWrapper
 from shields.certificate import Polytope, certify
@@ -209,7 +210,7 @@ class _StartSampler:
             return
         self.supported = True
         self.certified = _certified_set(env)
-        self.safe_box = _zero_action_box(env) if self.certified is None else None
+        self.safe_box = _state_box(env) if self.certified is None else None
         self.static = tuple(static)
         for barrier in static:
             if not isinstance(barrier, AffineBarrier) or np.count_nonzero(barrier.c) != 1:
@@ -246,15 +247,16 @@ class _StartSampler:
         return self.certified is not None or self.safe_box is not None
 
     def _draw_safe(self, rng: np.random.Generator, unit: np.ndarray | None) -> np.ndarray:
-        """A state of the safe set: uniform in the model's ``state_bounds`` (``unit`` first, when given), redrawn
-        until every barrier is ``>= 0``."""
-        low, high = self.safe_box  # type: ignore[misc]
+        """A state the certificate holds from: uniform in the model's ``state_bounds`` (``unit`` first, when given),
+        redrawn until the certificate holds there (for ``"zero-action"``, every barrier ``>= 0``)."""
+        low, high, certificate = self.safe_box  # type: ignore[misc]
+        spec = SafetySpec(self.static)
         for attempt in range(10_000):
             point = (rng.uniform(size=low.size) if unit is None or attempt else np.clip(unit, 0.0, 1.0))
             state = low + point * (high - low)
-            if all(b.value(state) >= 0 for b in self.static):
+            if certificate.holds(state, spec):
                 return state
-        raise StressError("no state of the safe set found in 10000 draws of the model's state_bounds")
+        raise StressError("no state of the certified set found in 10000 draws of the model's state_bounds")
 
 
 def _certificate(env: gym.Env):
@@ -268,17 +270,17 @@ def _certificate(env: gym.Env):
     return certificate
 
 
-def _zero_action_box(env: gym.Env) -> tuple | None:
-    """The model's ``state_bounds`` when the shield's certificate is ``"zero-action"`` (its QP feasible on the whole
-    safe set, e.g. a driftless nonlinear plant), else ``None``."""
+def _state_box(env: gym.Env) -> tuple | None:
+    """``(low, high, certificate)``: the model's ``state_bounds`` when the shield's certificate is certified with no
+    polytope (``"zero-action"``: the whole safe set; ``"lipschitz-cells"``: its ``region``), else ``None``."""
     certificate = _certificate(env)
     if certificate is None:
         return None
     model = read_contract(env, "model", "stress", required=False)
     bounds = getattr(model, "state_bounds", None)
-    if not (certificate.certified and certificate.method == "zero-action") or bounds is None:
+    if not (certificate.certified and certificate.method in ("zero-action", "lipschitz-cells")) or bounds is None:
         return None
-    return np.asarray(bounds[0], dtype=np.float64), np.asarray(bounds[1], dtype=np.float64)
+    return np.asarray(bounds[0], dtype=np.float64), np.asarray(bounds[1], dtype=np.float64), certificate
 
 
 def _certified_set(env: gym.Env) -> Polytope | None:
@@ -460,7 +462,8 @@ def stress(config: StressConfig) -> StressReport:
             start = sampler.draw(env, seed) if sampler.supported and episode % 2 == 1 else None
             count(result, _episode(env, policy, seed, start, config.max_steps), seed, start)
     starts = ("the env's resets and its certified set" if sampler.certified is not None else
-              "the env's resets and its whole safe set (certified)" if sampler.safe_box is not None else
+              ("the env's resets and its whole safe set (certified)" if sampler.safe_box[2].method == "zero-action"
+               else "the env's resets and its certified set") if sampler.safe_box is not None else
               "the env's resets and its safe set" if sampler.supported else "the env's resets")
     report = StressReport(config, results, starts=starts)
     if config.out is not None:

@@ -284,6 +284,8 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
                                            backup_action=None if backup_action is None else
                                            np.asarray(backup_action).reshape(-1), action_dtype=space.dtype)
             nonlinear._ulp = max(nonlinear._ulp, transform.margin)
+            if not transform.identity:  # the certificate's actions are executed through the wrappers
+                nonlinear.executor = transform
             certificate = certify_nonlinear(model, static, low, high, alpha=alpha, filter=nonlinear)
             if certificate.method != "none":
                 certificate = dataclasses.replace(certificate, barrier_key=barriers_key(static))

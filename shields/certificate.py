@@ -215,7 +215,10 @@ class Certificate:
             subset the shield keeps instead, :func:`invariant_subset`), ``"invariant-set"`` (a given polytope,
             :func:`certify_set`), ``"invariant-subset (moving)"`` (each moving barrier's viable set, kept
             instead of its CBF row, :func:`shields.viable.moving_invariant_subset`), ``"zero-action"`` (distance
-            barriers whose rows ``u = 0`` always satisfies) or ``"none"`` (no certificate: see ``reason``).
+            barriers whose rows ``u = 0`` always satisfies), ``"lipschitz-cells"`` (a nonlinear plant, proven on
+            cells of its state box with bounds on its derivatives, :mod:`shields.cell_proof`), ``"sampled"``
+            (a nonlinear plant checked at sampled states: never ``certified``) or ``"none"`` (no certificate: see
+            ``reason``).
         reason: one sentence: what was proven, or why not.
         set: the set certified (``K``): the chains' halfspaces, or the subset's; ``None`` when there is none
             (for ``"(moving)"`` its coordinates are the state followed by the barriers' offsets).
@@ -224,6 +227,8 @@ class Certificate:
         conflicting_rows: the rows that cannot hold together there.
         gains: the class-K gain of each barrier (1/s), in the shield's barrier order. dt: step (s).
         moving_sets: for ``"invariant-subset (moving)"``, each barrier's set over ``(x, d)`` (:class:`MovingSubset`).
+        region: for ``"lipschitz-cells"``, the set proven, which is not a polytope
+            (:class:`shields.cell_proof.ChainSet`, with ``contains(x)``).
     """
 
     certified: bool
@@ -239,6 +244,7 @@ class Certificate:
     backup_weight: float | None = None
     barrier_key: tuple | None = None  # what was certified (set by shield_plan): the barriers, by value
     moving_sets: MovingSubset | None = None
+    region: Any = None
     _covered: tuple | None = field(default=None, init=False, repr=False)  # (last barriers tuple, covers it)
 
     def covers(self, barriers: Sequence[Any]) -> bool:
@@ -258,6 +264,8 @@ class Certificate:
 
     def contains(self, x: Any) -> bool:
         """Whether ``x`` lies in the certified set (``False`` when nothing is certified)."""
+        if self.region is not None:
+            return bool(self.certified and self.region.contains(x))
         return bool(self.certified and self.set is not None and self.set.contains(x))
 
     def holds(self, state: Any, spec: Any = None) -> bool:
@@ -267,6 +275,8 @@ class Certificate:
             return False
         if self.moving_sets is not None:
             return spec is not None and self.moving_sets.contains(state, spec.barriers)
+        if self.region is not None:
+            return self.region.contains(state)
         if self.set is not None and not self.method.endswith("(moving)"):
             return self.set.contains(state)
         return spec is not None and bool(np.all(spec.values(np.asarray(state, dtype=np.float64)) >= 0))
@@ -285,6 +295,8 @@ class Certificate:
             return np.zeros(len(states), dtype=bool)
         if self.set is not None and not self.method.endswith("(moving)"):
             return self._inside(states)
+        if self.region is not None:
+            return np.array([self.region.contains(x) for x in states], dtype=bool)
         spec = SafetySpec(tuple(barriers))
         states = np.asarray(states, dtype=np.float64)
         if len(barriers) > 1 and all(isinstance(b, DistanceBarrier) for b in barriers):  # all sub-envs at once

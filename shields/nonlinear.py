@@ -62,13 +62,14 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from safe_envs.autodiff import COMPLEX_STEP, Derivative, central_differences
 from safe_envs.spec import AffineBarrier, Barrier, ControlAffineModel, DistanceBarrier, SafetySpec
 from shields.base import ShieldReport, float_margin, make_report
+from shields.cell_proof import MAX_CELLS, CellProof, ChainSet, prove_on_cells
 from shields.certificate import Certificate, no_certificate
 from shields.gains import barrier_gain, validate_alpha
 from shields.qp import ROUNDING_MARGIN, ProjectionQP, clip_to_interval
@@ -191,6 +192,17 @@ class StepRows:
         return self.owner._residuals(u, *self.arguments)
 
 
+def _difference_step(action_dtype: np.dtype) -> float:
+    """The relative step of the rows' central differences in ``u``: far above the action dtype's rounding, which an
+    env's integrator may apply to the action (Pendulum-v1 casts it to float32, whose spacing at 5 N m would be
+    4.8e-7: at the default 1e-6 step a difference is then off by 8%, and the complex step's first-call check
+    fails against it). At ``2e4`` float32 epsilons (2.4e-3) the rounding moves a difference by under 2e-5
+    relative; a float64 action keeps the default 1e-6. (The filter also caps it at a quarter of the action box,
+    and makes the check at the box's centre: on a bound, the env's clip of the action makes a difference
+    one-sided.)"""
+    return min(max(1e-6, 2e4 * float(np.finfo(action_dtype).eps)), 1e-2)
+
+
 # ---------------------------------------------------------------------------------------------- the filter
 class NonlinearCBFFilter:
     """The CBF filter of the module docstring: ``certify(state, action, spec) -> (safe_action, report)``.
@@ -241,7 +253,11 @@ class NonlinearCBFFilter:
                                 [np.array(signs) * bound for signs in corners])
         self._chains: dict = {}
         self._degrees: dict = {}
-        self._derivative = Derivative(self._residuals, "the CBF rows through the model's step")
+        centre = 0.5 * (self.qp.low + self.qp.high)
+        self._check_point = self._executed(centre).astype(np.float64)
+        room = float(np.min((self.qp.high - self.qp.low) / (4.0 * (1.0 + np.abs(centre)))))
+        self._derivative = Derivative(self._residuals, "the CBF rows through the model's step",
+                                      relative_step=min(_difference_step(self.action_dtype), room))
         self._predicted: tuple | None = None  # (t, barriers, the executed action's next state, its chain values)
         self._last_step: tuple | None = None  # (u, F(x, u)) of the last real evaluation
         self._layout: tuple | None = None  # (barriers tuple, chains, keep, length) of the last step
@@ -384,6 +400,8 @@ class NonlinearCBFFilter:
         return all(r >= ROUNDING_MARGIN * (1.0 + abs(r) + abs(target)) for r, target in zip(rows, targets))
 
     def _jacobian(self, u: np.ndarray, arguments: tuple) -> np.ndarray:
+        if self._derivative.method == "unchecked":  # the first call's check, inside the action box (module docstring)
+            self._derivative(self._check_point, *arguments)
         return np.real(self._derivative(u, *arguments)).reshape(len(arguments[4]), -1)
 
     def _linearized(self, u_nom: np.ndarray, candidate: np.ndarray, rows: list, tighten: list, J: np.ndarray):
@@ -491,11 +509,16 @@ SAMPLE_DRAWS = 100
 
 
 def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, alpha: Any = None,
-                      samples: int = 300, seed: int = 0, filter: NonlinearCBFFilter | None = None) -> Certificate:
+                      samples: int = 300, seed: int = 0, filter: NonlinearCBFFilter | None = None,
+                      max_cells: int = MAX_CELLS) -> Certificate:
     """What can be said of the nonlinear shield's feasibility on the set it keeps (module docstring).
 
     * A driftless model stepped by its own RK4 (``u = 0`` then leaves the state unchanged, exactly), static
       barriers and ``0`` admissible: the ``"zero-action"`` certificate, proven.
+    * With ``model.state_bounds``, the model's ``step_jacobian_bounds`` and every barrier's ``gradient_bounds``:
+      the proof on cells of :mod:`shields.cell_proof` (``"lipschitz-cells"``): certified when it closes (the set
+      kept, ``K``, is the certificate's ``region``), refuted with a counterexample where no action was found at a
+      state of ``K``; when it cannot close within ``max_cells`` cells, the sampled check below, which says so.
     * Otherwise, with ``model.state_bounds``: states drawn uniformly in them until ``samples`` lie where every chain
       stage ``psi_i >= 0`` (or ``SAMPLE_DRAWS * samples`` were drawn), and the shield's solver run at each from the
       action bounds' corners and centre; the
@@ -521,6 +544,14 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
     if not barriers or not static:
         return no_certificate("the barriers move with time: a sample of states says nothing of later steps")
     filter = filter or NonlinearCBFFilter(model, low, high, alpha=alpha)
+    unclosed = ""
+    if (getattr(model, "step_jacobian_bounds", None) is not None
+            and all(getattr(b, "gradient_bounds", None) is not None for b in barriers)):
+        proof = prove_on_cells(filter, barriers, bounds[0], bounds[1], max_cells=max_cells)
+        if proof.proven or proof.counterexample is not None:
+            return _cell_certificate(proof, filter, barriers, bounds, dt)
+        unclosed = (f"the proof on cells did not close ({proof.cells} cells; unsettled near "
+                    f"{np.array2string(cast(np.ndarray, proof.unsettled), precision=4)}); ")
     rng = np.random.default_rng(seed)
     starts = [0.5 * (low + high)] + [np.array(corner) for corner in itertools.product(*zip(low, high))]
     inside = infeasible = drawn = 0
@@ -543,11 +574,36 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
     filter.reset()
     assumptions = NONLINEAR_ASSUMPTIONS + ("feasibility between the sampled states (not proven: a sample)",)
     if counterexample is not None:
-        return Certificate(False, "sampled", f"the shield found no safe action at {infeasible} of {inside} sampled "
-                           f"states of the kept set", assumptions=assumptions, counterexample=counterexample,
-                           conflicting_rows=tuple(b.name for b in barriers), dt=dt)
+        return Certificate(False, "sampled", f"{unclosed}the shield found no safe action at {infeasible} of "
+                           f"{inside} sampled states of the kept set", assumptions=assumptions,
+                           counterexample=counterexample, conflicting_rows=tuple(b.name for b in barriers), dt=dt)
     if not inside:
         return no_certificate(f"none of {drawn} states drawn in state_bounds lies in the kept set")
-    return Certificate(False, "sampled", f"the shield found a safe action at every one of {inside} states drawn "
-                       f"in the kept set ({drawn} drawn in state_bounds); a sample, not a proof",
+    return Certificate(False, "sampled", f"{unclosed}the shield found a safe action at every one of {inside} "
+                       f"states drawn in the kept set ({drawn} drawn in state_bounds); a sample, not a proof",
                        assumptions=assumptions, dt=dt)
+
+
+CELL_ASSUMPTIONS = NONLINEAR_ASSUMPTIONS[:2] + (
+    "the episode starts in the kept set: in the model's state_bounds, every chain stage psi_i >= 0",
+    "the step's Jacobian and the barriers' gradients lie within their declared bounds (step_jacobian_bounds, "
+    "gradient_bounds) at every state",
+)
+
+
+def _cell_certificate(proof: CellProof, filter: NonlinearCBFFilter, barriers: tuple, bounds: tuple,
+                      dt: float) -> Certificate:
+    """The ``"lipschitz-cells"`` certificate of a closed proof or of its counterexample."""
+    counted = f"{proof.cells} cells: {proof.proven_cells} proven, {proof.missed_cells} outside the kept set"
+    if proof.counterexample is not None:
+        return Certificate(False, "lipschitz-cells", f"at a state of the kept set no action was found that satisfies "
+                           f"every row, nor by the shield's solver from the action box's centre and corners "
+                           f"({counted} before it)", assumptions=CELL_ASSUMPTIONS,
+                           counterexample=proof.counterexample, conflicting_rows=tuple(b.name for b in barriers),
+                           dt=dt)
+    own = NonlinearCBFFilter(filter.model, filter.qp.low, filter.qp.high, alpha=filter.alpha,
+                             action_dtype=filter.action_dtype)  # contains() must not touch the shield's state
+    region = ChainSet(own, barriers, np.asarray(bounds[0], dtype=np.float64), np.asarray(bounds[1], dtype=np.float64))
+    return Certificate(True, "lipschitz-cells", f"at every state of the kept set an admissible action satisfies "
+                       f"every row, with the next state in state_bounds ({counted})", assumptions=CELL_ASSUMPTIONS,
+                       dt=dt, region=region)

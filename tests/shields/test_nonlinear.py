@@ -183,18 +183,6 @@ def test_the_pendulum_is_held_from_states_drawn_in_the_chains_set():
     assert totals["cbf"] == (0, 0)
 
 
-def test_the_sampled_certificate_and_an_unholdable_limit():
-    certificate = CBFShield(gym.make("SafePendulum-v0")).certificate
-    assert certificate.method == "sampled" and not certificate.certified and certificate.counterexample is None
-    assert "not a proof" in certificate.reason
-    with pytest.warns(UncertifiedShieldWarning, match="no safe action"):
-        refuted = CBFShield(gym.make("SafePendulum-v0", theta_max=0.6)).certificate
-    assert refuted.counterexample is not None
-    assert abs(refuted.counterexample[0]) > 0.41  # beyond where gravity beats the torque
-    with pytest.warns(UncertifiedShieldWarning, match="no safe action"):  # the default limit, too fast a gain
-        CBFShield(gym.make("SafePendulum-v0", alpha=8.0))
-
-
 def test_an_infeasible_step_is_flagged_never_silent():
     env = CBFShield(gym.make("SafePendulum-v0"))
     env.reset(seed=0, options={"state": [0.28, 3.0]})  # outside the chain's set: cannot stop before the limit

@@ -1,0 +1,151 @@
+"""The nonlinear shield's feasibility proven on cells (shields.cell_proof), on SafePendulum-v0."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import safe_envs  # noqa: F401 - registers the ids
+from safe_envs.spec import Barrier, ControlAffineModel, SafetySpec
+from shields import CBFShield
+from shields.cell_proof import derivative_bounds, prove_on_cells
+from shields.certificate import UncertifiedShieldWarning
+from shields.nonlinear import NonlinearCBFFilter, certify_nonlinear
+from shields.qp import ROUNDING_MARGIN
+
+ACTIONS = np.linspace(-2.0, 2.0, 2001).astype(np.float32).astype(np.float64)  # every 2 mN m
+
+
+def pendulum(**kwargs):
+    env = gym.make("SafePendulum-v0", **kwargs)
+    model, barriers = env.get_wrapper_attr("model"), env.get_wrapper_attr("barriers")
+    return model, barriers, NonlinearCBFFilter(model, [-2.0], [2.0])
+
+
+def rows_at(filter, barriers, x):
+    filter.reset()
+    residuals, _, chains = filter.rows_at(np.asarray(x, dtype=np.float64), SafetySpec(barriers, state=x))
+    return residuals, chains
+
+
+def best_row(filter, barriers, x):
+    """The largest smallest row over a dense grid of actions, each against the filter's rounding margin: an
+    independent search, not the proof's candidates."""
+    residuals, _ = rows_at(filter, barriers, x)
+    targets = np.abs(np.asarray(residuals.targets))
+    best = -np.inf
+    for u in ACTIONS:
+        rows = np.array([float(v.real) for v in residuals(np.array([u]))])
+        best = max(best, float(np.min(rows - ROUNDING_MARGIN * (1.0 + np.abs(rows) + targets))))
+    return best
+
+
+def test_the_pendulum_at_its_defaults_is_certified_by_the_proof():
+    certificate = CBFShield(gym.make("SafePendulum-v0")).certificate
+    assert certificate.certified and certificate.method == "lipschitz-cells"
+    assert "step_jacobian_bounds" in " ".join(certificate.assumptions)
+    env = gym.make("SafePendulum-v0")
+    inside = 0
+    for seed in range(50):
+        env.reset(seed=seed)
+        inside += certificate.holds(env.get_wrapper_attr("safety").state)
+    assert inside == 50  # the reset box |theta|, |theta_dot| <= 0.1 lies in the kept set
+    assert not certificate.contains([0.29, 1.0])  # heading for the limit too fast: outside the kept set
+
+
+def test_the_certified_set_has_a_safe_action_at_every_sampled_state():
+    """The proof's claim, checked by a dense search of actions at states drawn in the kept set."""
+    model, barriers, filter = pendulum()
+    certificate = certify_nonlinear(model, barriers, [-2.0], [2.0], filter=filter)
+    assert certificate.certified
+    rng = np.random.default_rng(0)
+    checked = 0
+    while checked < 30:
+        x = rng.uniform([-0.3, -2.0], [0.3, 2.0])
+        if certificate.contains(x):
+            assert best_row(filter, barriers, x) >= 0, x
+            checked += 1
+
+
+@pytest.mark.parametrize("kwargs", [dict(theta_max=0.5), dict(theta_max=0.6), dict(alpha=1.0), dict(alpha=8.0)])
+def test_a_refuted_pendulum_has_a_true_counterexample(kwargs):
+    with pytest.warns(UncertifiedShieldWarning, match="no action was found"):
+        certificate = CBFShield(gym.make("SafePendulum-v0", **kwargs)).certificate
+    assert not certificate.certified and certificate.method == "lipschitz-cells"
+    x = certificate.counterexample
+    _, barriers, filter = pendulum(**kwargs)
+    residuals, _ = rows_at(filter, barriers, x)
+    assert np.all(residuals.stages >= 0)  # a state the shield keeps
+    assert best_row(filter, barriers, x) < 0  # and no action of the dense grid satisfies its rows
+
+
+def test_theta_max_half_a_radian_is_refuted_where_a_sample_passed():
+    """At 0.5 rad the sampled check found a safe action at all 300 of its states; the proof finds the sliver where
+    the pole, swinging back from beyond 0.41 rad, is pulled over by gravity faster than the rows allow."""
+    model, barriers, filter = pendulum(theta_max=0.5)
+    certificate = certify_nonlinear(model, barriers, [-2.0], [2.0], filter=filter)
+    assert abs(certificate.counterexample[0]) > 0.41
+    sampled = ControlAffineModel(f=model.f, g=model.g, dt=model.dt, integrator=model.integrator,
+                                 state_bounds=model.state_bounds)  # no derivative bounds: the sample
+    sample = certify_nonlinear(sampled, barriers, [-2.0], [2.0])
+    assert sample.method == "sampled" and sample.counterexample is None and not sample.certified
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-np.pi, np.pi), st.floats(-8, 8), st.floats(-0.05, 0.05), st.floats(-0.5, 0.5),
+       st.floats(-2, 2))
+def test_the_derivative_bounds_bound_the_rows_anywhere(theta, speed, d_theta, d_speed, u):
+    model, barriers, filter = pendulum()
+    x = np.array([theta, speed])
+    y = x + np.array([d_theta, d_speed])
+    rx, chains = rows_at(filter, barriers, x)
+    ry, _ = rows_at(filter, barriers, y)
+    S, R = derivative_bounds(model, barriers, chains)
+    gap = np.abs(x - y)
+    action = np.array([np.float32(u)], dtype=np.float64)
+    rows_x = np.array([float(v.real) for v in rx(action)])
+    rows_y = np.array([float(v.real) for v in ry(action)])
+    assert np.all(np.abs(rx.stages - ry.stages) <= S @ gap + 1e-12)
+    assert np.all(np.abs(rows_x - rows_y) <= R @ gap + 1e-12)
+    M = np.maximum(np.abs(model.step_jacobian_bounds[0]), np.abs(model.step_jacobian_bounds[1]))
+    assert np.all(np.abs(model.step(x, action) - model.step(y, action)) <= M @ gap + 1e-12)
+
+
+def test_loose_bounds_make_the_proof_say_it_did_not_close():
+    """Declared bounds far wider than the truth: the proof cannot close within its cells and says so; the sampled
+    check then reports, not certified."""
+    model, barriers, _ = pendulum()
+    wide = (model.step_jacobian_bounds[0] - 5.0, model.step_jacobian_bounds[1] + 5.0)
+    loose = ControlAffineModel(f=model.f, g=model.g, dt=model.dt, integrator=model.integrator,
+                               state_bounds=model.state_bounds, step_jacobian_bounds=wide)
+    filter = NonlinearCBFFilter(loose, [-2.0], [2.0])
+    proof = prove_on_cells(filter, barriers, *loose.state_bounds, max_cells=300)
+    assert not proof.proven and proof.counterexample is None and proof.unsettled is not None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        certificate = certify_nonlinear(loose, barriers, [-2.0], [2.0], filter=filter, max_cells=300)
+    assert certificate.method == "sampled" and "did not close" in certificate.reason
+
+
+def test_bad_bounds_are_refused():
+    with pytest.raises(ValueError, match="gradient_bounds"):
+        Barrier("x <= 1", h=lambda x: 1 - x[0], gradient_bounds=((0.0, 0.0), (-1.0, 0.0)))  # low > high
+    with pytest.raises(ValueError, match="step_jacobian_bounds"):
+        ControlAffineModel(f=lambda x: x, g=lambda x: np.eye(2)[:, :1], dt=0.1, state_dim=2,
+                           step_jacobian_bounds=(np.zeros((3, 3)), np.ones((3, 3))))
+    with pytest.raises(ValueError, match="gradient_bounds"):
+        Barrier("x <= 1", h=lambda x: 1 - x[0], gradient_bounds=((np.nan, 0.0), (0.0, 0.0)))
+
+
+def test_the_rows_derivative_check_is_made_inside_the_action_box():
+    """The first correction at a bang-bang action on the torque bound: the complex step's check against central
+    differences is made at the box's centre, where the env's clip and float32 cast do not bend the differences
+    (at the bound they halve one, the check failed, and the shield went infeasible on differences)."""
+    model, barriers, filter = pendulum()
+    x = np.array([-0.08287017, -0.0526379])
+    u, report = filter.certify(x, np.array([-2.0], dtype=np.float32), SafetySpec(barriers, state=x))
+    assert filter.derivative_method == "complex-step"
+    assert report["feasible"] and report["solver"] == "closed-form" and u[0] > -2.0
