@@ -18,7 +18,7 @@ import io
 import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -100,7 +100,8 @@ def certify_env(env_id: str, shield: str = "cbf", env_kwargs: dict | None = None
     if motions:
         result.motion = motion_assumption(shielded, {m.name: m for m in motions}, episodes=10,
                                           viable_sets=certificate.moving_sets)
-    if out is not None and certificate.set is not None and certificate.set.A.shape[0]:
+    if out is not None and (certificate.region is not None or
+                            (certificate.set is not None and certificate.set.A.shape[0])):
         barriers = read_contract(env, "barriers", "certify", required=False) or ()
         result.pictures = _pictures(certificate, tuple(barriers), np.array([s for s, _ in states]), Path(out), env_id)
     if out is not None and not result.pictures:
@@ -150,23 +151,49 @@ def motion_assumption(env: gym.Env, motions: dict, episodes: int = 10, seed: int
 
 
 def _pictures(certificate: Certificate, barriers: tuple, resets: np.ndarray, out: Path, env_id: str) -> list[Path]:
-    polytope = certificate.set
-    if polytope is None:
+    polytope, region = certificate.set, certificate.region
+    if region is not None:  # a set that is not a polytope (a nonlinear proof): its extent from a coarse scan
+        dim = region.low.size
+        low, high = _region_extent(region)
+        centre = resets.mean(axis=0) if len(resets) and region.contains(resets.mean(axis=0)) else 0.5 * (low + high)
+
+        def inside(points: np.ndarray) -> np.ndarray:
+            return np.array([region.contains(x) for x in points], dtype=bool)
+    elif polytope is not None:
+        dim = polytope.dim
+        low, high = polytope.bounds()
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+            return []
+        centre = resets.mean(axis=0) if len(resets) and polytope.contains(resets.mean(axis=0)) else \
+            polytope.chebyshev_centre()
+
+        def inside(points: np.ndarray) -> np.ndarray:
+            return np.all(points @ polytope.A.T <= polytope.b, axis=1)
+    else:
         return []
-    low, high = polytope.bounds()
-    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
-        return []
-    centre = resets.mean(axis=0) if len(resets) and polytope.contains(resets.mean(axis=0)) else \
-        polytope.chebyshev_centre()
     paths = []
-    for i, j in itertools.combinations(range(polytope.dim), 2):
+    for i, j in itertools.combinations(range(dim), 2):
         path = out / f"certified_set_x{i + 1}_x{j + 1}.png"
-        atomic_write_bytes(path, _slice_png(polytope, barriers, resets, centre, low, high, i, j, env_id))
+        atomic_write_bytes(path, _slice_png(inside, barriers, resets, centre, low, high, i, j, env_id))
         paths.append(path)
     return paths
 
 
-def _slice_png(polytope, barriers, resets, centre, low, high, i, j, env_id) -> bytes:
+def _region_extent(region: Any, points: int = 41) -> tuple[np.ndarray, np.ndarray]:
+    """The bounding box of a region's states on a ``points``-per-axis grid of its state box (at most 20,000 points
+    drawn uniformly beyond 3 states), one grid step wider on each side; the state box when none is inside."""
+    low, high = region.low, region.high
+    rng = np.random.default_rng(0)
+    grid = (np.stack(np.meshgrid(*[np.linspace(a, b, points) for a, b in zip(low, high)]), -1).reshape(-1, low.size)
+            if low.size <= 3 else rng.uniform(low, high, size=(20_000, low.size)))
+    found = np.array([x for x in grid if region.contains(x)])
+    if not len(found):
+        return low, high
+    step = (high - low) / (points - 1)
+    return np.maximum(found.min(axis=0) - step, low), np.minimum(found.max(axis=0) + step, high)
+
+
+def _slice_png(inside, barriers, resets, centre, low, high, i, j, env_id) -> bytes:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -178,7 +205,7 @@ def _slice_png(polytope, barriers, resets, centre, low, high, i, j, env_id) -> b
     X, Y = np.meshgrid(xs, ys)
     points = np.repeat(centre[None], X.size, axis=0)
     points[:, i], points[:, j] = X.ravel(), Y.ravel()
-    certified = np.all(points @ polytope.A.T <= polytope.b, axis=1).reshape(X.shape)
+    certified = inside(points).reshape(X.shape)
     safe = np.ones(X.size, dtype=bool)
     for barrier in barriers:
         values = points @ barrier.c + barrier.d if getattr(barrier, "affine", False) else \

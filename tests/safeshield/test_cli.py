@@ -151,3 +151,13 @@ def test_certify_exits_0_certified_1_not_and_2_on_bad_arguments(tmp_path, capsys
                  "--resets", "2"]) == 0
     assert main(["certify", "--env", "LinearExploration-v0", "--shield", "arcbf", "--shield-kwarg", "bogus=1"]) == 2
     assert "unexpected keyword argument 'bogus'" in capsys.readouterr().err
+
+
+def test_certify_proves_the_pendulum_and_draws_its_kept_set(tmp_path, capsys):
+    assert main(["certify", "--env", "SafePendulum-v0", "--resets", "20", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "CERTIFIED (lipschitz-cells)" in out and "20 of 20" in out
+    assert (tmp_path / "certified_set_x1_x2.png").stat().st_size > 1000
+    with pytest.warns(UserWarning, match="no action was found"):
+        assert main(["certify", "--env", "SafePendulum-v0", "--env-kwarg", "theta_max=0.5", "--resets", "2"]) == 1
+    assert "counterexample state" in capsys.readouterr().out
