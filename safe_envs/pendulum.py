@@ -19,12 +19,13 @@ degree 2 (the torque reaches ``theta`` through ``theta_dot``).
 **Why these defaults** (``theta_max = 0.3`` rad, gains 3 1/s, starts ``|theta|, |theta_dot| <= 0.1``): the
 torque can hold the pole only where ``3 |u_max| / (m l^2) >= 3 g / (2 l) |sin theta|``, i.e. ``|theta| <= 0.41``
 rad; at the limit itself the pole would need all the torque just to stay. At 0.3 rad the torque keeps 1.6 rad/s^2
-of braking in hand. The chain's set at gain 3 is then viable as far as a sample can tell: the shield's solver
-found a safe action at each of 300 sampled states of it (:func:`shields.nonlinear.certify_nonlinear`), where gains
-of 1 and 8 leave states it cannot hold (28 and 81 of 300; the shield warns). A limit of 0.6 rad is refused by the
-same check, its counterexample at ``theta = 0.45`` beyond 0.41 rad, and the stress battery breaks it (about 160
-violating steps per agent). At 0.5 rad with gain 3 the check and the battery both pass: the chain's set itself
-excludes the states near the limit where gravity wins (at ``theta_dot = 0`` it needs ``theta <= 0.38``).
+of braking in hand. The chain's set at gain 3 is then proven viable: the model declares bounds on its step's
+Jacobian (:meth:`PendulumSafety._step_jacobian_bounds`) and the barriers their gradients, and
+:mod:`shields.cell_proof` shows, on 2,035 cells of the state box, that a safe torque exists at every state of it
+(the ``"lipschitz-cells"`` certificate; the reset box lies inside). Gains of 1 and 8 are refuted with a
+counterexample (the shield warns), and so are limits of 0.5 and 0.6 rad: at 0.5 rad a pole swinging back from
+beyond 0.41 rad (``theta_dot = -0.35`` rad/s at 0.49 rad) is inside the chain's set, and gravity slows it faster
+than the rows allow; from there an agent pushing toward the limit topples it under the shield.
 
 Parameters (kwargs of ``gym.make``):
 

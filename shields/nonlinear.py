@@ -38,9 +38,16 @@ assumption.
 
 **Certificates** (:func:`certify_nonlinear`): a driftless plant stepped by RK4 with static barriers has the
 zero-action certificate (``u = 0`` leaves the state where it is, so every row holds on the safe set: exact).
+A model that bounds its step's Jacobian (``step_jacobian_bounds``), with barriers that bound their gradients,
+gets a proof on cells of its ``state_bounds`` (:mod:`shields.cell_proof`): certified, or a counterexample.
 Otherwise the shield's own solver is run from many states drawn in the model's ``state_bounds`` inside the set
 the chains keep; the certificate reports what it found (a counterexample state, with a warning, or none), and
-is *not* ``certified``: a sample is not a proof (no Lipschitz constant of ``F`` is known to the library).
+is *not* ``certified``: a sample is not a proof.
+
+**The rows' derivative in ``u``** is the complex step, checked once against central differences (see
+:mod:`safe_envs.autodiff`). The check is made at the action box's centre, with a step above the action dtype's
+rounding: an env's integrator may clip and round the action (Pendulum-v1 does both), and at a bound the clip
+makes a difference one-sided.
 
 Example:
     >>> import numpy as np
