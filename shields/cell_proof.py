@@ -82,19 +82,30 @@ class ChainSet:
     low: np.ndarray
     high: np.ndarray
 
+    def __post_init__(self):
+        object.__setattr__(self, "_bounds", (self.low.tolist(), self.high.tolist()))
+
     def stages(self, x: Any) -> np.ndarray:
         """Every ``psi_i(x)``, barrier by barrier (the filter's row order)."""
         x = np.asarray(x, dtype=np.float64).reshape(-1)
-        self.filter.reset()
-        residuals, _, _ = self.filter.rows_at(x, SafetySpec(self.barriers, state=x))
-        self.filter.reset()
-        return np.asarray(residuals.stages, dtype=np.float64)
+        layout = self.__dict__.get("_layout")
+        if layout is None:  # the chains, once (the filter's rows at the first state asked)
+            self.filter.reset()
+            _, _, chains = self.filter.rows_at(x, SafetySpec(self.barriers, state=x))
+            self.filter.reset()
+            layout = (chains, max(chain.degree for chain in chains))
+            object.__setattr__(self, "_layout", layout)
+        chains, length = layout
+        return np.array(self.filter._stage_values(self.barriers, chains, x, length, None, False), dtype=np.float64)
 
     def contains(self, x: Any) -> bool:
         x = np.asarray(x, dtype=np.float64).reshape(-1)
-        if x.shape != self.low.shape or not np.all(np.isfinite(x)):
+        if x.shape != self.low.shape:
             return False
-        return bool(np.all((x >= self.low) & (x <= self.high)) and np.all(self.stages(x) >= 0))
+        state = x.tolist()  # (plain floats: a few states, checked every step)
+        if not all(lo <= v <= hi for v, lo, hi in zip(state, *self.__dict__["_bounds"])):  # NaN fails too
+            return False
+        return min(self.stages(x).tolist()) >= 0
 
 
 @dataclass(frozen=True)
