@@ -100,12 +100,13 @@ class ChainSet:
 
     def contains(self, x: Any) -> bool:
         x = np.asarray(x, dtype=np.float64).reshape(-1)
-        if x.shape != self.low.shape:
+        return x.shape == self.low.shape and self.holds_at(x, self.stages(x))
+
+    def holds_at(self, x: np.ndarray, stages: np.ndarray) -> bool:
+        """Whether ``x``, whose chain stages are ``stages``, lies in the set (plain floats: checked every step)."""
+        if not all(lo <= v <= hi for v, lo, hi in zip(x.tolist(), *self.__dict__["_bounds"])):  # NaN fails too
             return False
-        state = x.tolist()  # (plain floats: a few states, checked every step)
-        if not all(lo <= v <= hi for v, lo, hi in zip(state, *self.__dict__["_bounds"])):  # NaN fails too
-            return False
-        return min(self.stages(x).tolist()) >= 0
+        return not stages.size or min(stages.tolist()) >= 0
 
 
 @dataclass(frozen=True)

@@ -229,6 +229,9 @@ class NonlinearCBFFilter:
     learns = False
     executor: ActionTransform | None = None
     """Set by the shield when action wrappers lie below it (:mod:`shields.transforms`)."""
+    region_certificate: Certificate | None = None
+    """Set by the shield when its certificate is a proven ``region`` (``"lipschitz-cells"``): each step's report then
+    says whether the state is in it (``certified``), from the stages the step computes anyway."""
 
     def __init__(self, model: Any, low, high, alpha=None, solver: str = "auto", slack_weight: float = 1e6,
                  backup_action=None, action_dtype=np.float32, max_iterations: int = MAX_ITERATIONS):
@@ -269,6 +272,7 @@ class NonlinearCBFFilter:
         self._last_step: tuple | None = None  # (u, F(x, u)) of the last real evaluation
         self._layout: tuple | None = None  # (barriers tuple, chains, keep, length) of the last step
         self._corrected_last = False  # the last step's action was corrected (the next is likely corrected too)
+        self._stages = np.zeros(0)  # the chain stages at the last step's state
 
     def reset(self) -> None:
         """Forget solver warm starts and the last prediction."""
@@ -452,10 +456,21 @@ class NonlinearCBFFilter:
         return self._jacobian(u, arguments)
 
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
-        """The safe action nearest ``action`` at ``state`` under ``spec``'s barriers, and the step's report."""
-        start = time.perf_counter()
+        """The safe action nearest ``action`` at ``state`` under ``spec``'s barriers, and the step's report (with
+        ``certified`` when the shield's certificate has a region: the step's state in it, read from the stages
+        the step computed)."""
         x = state if isinstance(state, np.ndarray) and state.dtype == np.float64 else np.asarray(state, np.float64)
+        u, report = self._certify(x, action, spec)
+        certificate = self.region_certificate
+        if certificate is not None:
+            report["certified"] = bool(certificate.covers(spec.barriers)
+                                       and certificate.region.holds_at(x, self._stages))
+        return u, report
+
+    def _certify(self, x: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
+        start = time.perf_counter()
         residuals, barriers, chains = self.rows_at(x, spec)
+        self._stages = residuals.stages
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
         passed = self._executed(u_nom)
         if not barriers:

@@ -149,3 +149,19 @@ def test_the_rows_derivative_check_is_made_inside_the_action_box():
     u, report = filter.certify(x, np.array([-2.0], dtype=np.float32), SafetySpec(barriers, state=x))
     assert filter.derivative_method == "complex-step"
     assert report["feasible"] and report["solver"] == "closed-form" and u[0] > -2.0
+
+
+def test_each_step_reports_whether_its_state_is_in_the_proven_set():
+    """info['shield']['certified'] (read from the step's own stages) against the certificate's holds(), from
+    starts inside the kept set and outside it."""
+    env = CBFShield(gym.make("SafePendulum-v0"))
+    certificate = env.certificate
+    seen = {True: 0, False: 0}
+    for start in ([0.0, 0.0], [0.28, 3.0], [-0.2, 1.0]):
+        env.reset(seed=0, options={"state": start})
+        for step in range(40):
+            state = env.get_wrapper_attr("safety").state
+            _, _, _, _, info = env.step(np.array([2.0 if step % 7 < 3 else -2.0], dtype=np.float32))
+            assert info["shield"]["certified"] == certificate.holds(state)
+            seen[info["shield"]["certified"]] += 1
+    assert seen[True] > 20 and seen[False] > 3
