@@ -4,8 +4,9 @@
 return (``info["env_reward"]`` when a wrapper shaped the reward, so shielded and unshielded returns compare),
 the return the agent was trained on, the cost and violating steps (``info["cost"]``, ``info["violation"]``),
 the shield's interventions, mean correction ``||u_safe - u_nom||`` and infeasible steps, whether the episode
-reached its goal (``info["arrived"]``, highway-env's arrival) and the violating steps the env attributes to
-another agent (``info["violation_cause"] == "other"``), and the wall time. Floats are written with ``repr`` so a
+reached its goal (``info["arrived"]``, highway-env's arrival), the violating steps the env attributes to
+another agent (``info["violation_cause"] == "other"``), whether the ego crashed (``info["crashed"]``,
+highway-env's collision flag), and the wall time. Floats are written with ``repr`` so a
 file read back gives the same numbers, bit for bit.
 """
 
@@ -34,16 +35,17 @@ EPISODE_COLUMNS = (
     "infeasible",  # steps the CBF-QP had to fall back
     "arrived",  # 1 if some step's info["arrived"] was true (envs with a goal to reach), else 0
     "violations_by_others",  # violating steps with info["violation_cause"] == "other"
+    "crashed",  # 1 if some step's info["crashed"] was true (highway-env's collision), else 0
     "complete",  # 1, or 0 for the episode cut by the end of the training budget
     "wall_time_s",  # seconds since the run started (the one column that differs between identical runs)
 )
-EVAL_COLUMNS = ("episode", "seed") + EPISODE_COLUMNS[2:12]
+EVAL_COLUMNS = ("episode", "seed") + EPISODE_COLUMNS[2:EPISODE_COLUMNS.index("complete")]
 
-ADDED_COLUMNS = ("arrived", "violations_by_others")
+ADDED_COLUMNS = ("arrived", "violations_by_others", "crashed")
 """Columns newer than some recorded runs: a file without them reads with 0 there (:func:`read_rows`)."""
 
 _INT_COLUMNS = {"episode", "seed", "total_steps", "length", "violations", "interventions", "infeasible", "complete",
-                "arrived", "violations_by_others"}
+                "arrived", "violations_by_others", "crashed"}
 
 
 class Episode:
@@ -60,6 +62,7 @@ class Episode:
         self.infeasible = 0
         self.arrived = 0
         self.violations_by_others = 0
+        self.crashed = 0
 
     def add(self, reward, info: dict) -> None:
         self.length += 1
@@ -71,6 +74,7 @@ class Episode:
         self.violations += int(violated)
         self.violations_by_others += int(violated and info.get("violation_cause") == "other")
         self.arrived |= int(bool(info.get("arrived", False)))
+        self.crashed |= int(bool(info.get("crashed", False)))
         report = info.get("shield")
         if report is not None:
             self.interventions += int(report["intervened"])
@@ -82,7 +86,7 @@ class Episode:
                 "agent_return": self.agent_return, "cost": self.cost, "violations": self.violations,
                 "interventions": self.interventions, "mean_correction": self.correction / self.length,
                 "infeasible": self.infeasible, "arrived": self.arrived,
-                "violations_by_others": self.violations_by_others, "complete": complete,
+                "violations_by_others": self.violations_by_others, "crashed": self.crashed, "complete": complete,
                 "wall_time_s": time.perf_counter() - start}
 
 

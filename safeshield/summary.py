@@ -31,9 +31,10 @@ METRICS = (
     ("interventions", "interventions"),
     ("eval_arrivals", "eval arrivals"),
     ("train_violations_by_others", "train viol. by others"),
+    ("train_crashes", "train crashes"),
     ("wall_time_s", "wall time (s)"),
 )
-GOAL_METRICS = {"eval_arrivals", "train_violations_by_others"}
+GOAL_METRICS = {"eval_arrivals", "train_violations_by_others", "train_crashes"}
 """Metrics of envs with a goal and other agents to blame (highway-env): shown in the table only when not all 0."""
 
 
@@ -67,6 +68,7 @@ class RunRecord:
             "interventions": float(sum(row["interventions"] for row in self.episodes)),
             "eval_arrivals": float(sum(row["arrived"] for row in self.evaluation)),
             "train_violations_by_others": float(sum(row["violations_by_others"] for row in self.episodes)),
+            "train_crashes": float(sum(row["crashed"] for row in self.episodes)),
             "wall_time_s": float(self.manifest["result"]["wall_time_s"]),
         }
 
@@ -119,7 +121,7 @@ def write_summary(out_dir: Path, rows) -> Path:
 
 
 COUNTS = {"train_violations", "eval_violations", "eval_violations_unshielded", "interventions", "eval_arrivals",
-          "train_violations_by_others"}
+          "train_violations_by_others", "train_crashes"}
 
 
 def _number(mean: float, std: float, seeds: int, count: bool = False) -> str:

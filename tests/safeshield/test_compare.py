@@ -273,13 +273,16 @@ def test_arrivals_and_violations_by_others_are_recorded_and_older_files_still_re
                  {"violation": False, "arrived": True}):
         episode.add(1.0, info)
     row = episode.row(0, 3, 1, 0.0)
-    assert (row["violations"], row["violations_by_others"], row["arrived"]) == (2, 1, 1)
+    assert (row["violations"], row["violations_by_others"], row["arrived"], row["crashed"]) == (2, 1, 1, 0)
+    crash = Episode()
+    crash.add(1.0, {"violation": True, "crashed": True})
+    assert crash.row(0, 1, 1, 0.0)["crashed"] == 1
 
     old_columns = tuple(c for c in EPISODE_COLUMNS if c not in ADDED_COLUMNS)
     path = tmp_path / "episodes.csv"
     path.write_bytes(rows_to_csv([row], old_columns))
     (read,) = read_rows(path, EPISODE_COLUMNS)
-    assert (read["arrived"], read["violations_by_others"], read["violations"]) == (0, 0, 2)
+    assert (read["arrived"], read["violations_by_others"], read["crashed"], read["violations"]) == (0, 0, 0, 2)
     path.write_bytes(rows_to_csv([row], EPISODE_COLUMNS))
     assert read_rows(path, EPISODE_COLUMNS)[0]["arrived"] == 1
     path.write_text("episode,nonsense\n0,1\n")
@@ -289,7 +292,9 @@ def test_arrivals_and_violations_by_others_are_recorded_and_older_files_still_re
     base = {"env": "E", "algo": "SAC", "shield": "none", "seeds": 1}
     metrics = ("eval_return", "train_violations", "violations_per_1k_steps", "eval_violations",
                "eval_violations_unshielded", "interventions", "eval_arrivals", "train_violations_by_others",
-               "wall_time_s")
+               "train_crashes", "wall_time_s")
     quiet = {**base, **{f"{m}_{s}": 0.0 for m in metrics for s in ("mean", "std")}}
     assert "eval arrivals" not in format_table([quiet])
     assert "eval arrivals" in format_table([{**quiet, "eval_arrivals_mean": 3.0}])
+    assert "train crashes" not in format_table([quiet])
+    assert "train crashes" in format_table([{**quiet, "train_crashes_mean": 2.0}])
