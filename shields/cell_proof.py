@@ -74,8 +74,9 @@ FLOAT_SLACK = 1e-12
 class ChainSet:
     """The set the nonlinear shield keeps: states in ``low <= x <= high`` where every chain stage ``psi_i >= 0``.
 
-    ``contains(x)`` evaluates the stages with a filter of the shield's model (the same arithmetic as its rows); give
-    it one of its own, as :func:`shields.nonlinear.certify_nonlinear` does: evaluating resets the filter."""
+    ``contains(x)`` evaluates the stages with a filter of the shield's model, the same arithmetic as the shield's
+    rows. Give it a filter of its own, as :func:`shields.nonlinear.certify_nonlinear` does: the first call finds
+    the chains through ``rows_at``, which resets the filter."""
 
     filter: Any  # a shields.nonlinear.NonlinearCBFFilter, not the shield's
     barriers: tuple
@@ -100,13 +101,14 @@ class ChainSet:
 
     def contains(self, x: Any) -> bool:
         x = np.asarray(x, dtype=np.float64).reshape(-1)
-        return x.shape == self.low.shape and self.holds_at(x, self.stages(x))
+        return x.shape == self.low.shape and self._in_box(x) and self.holds_at(x, self.stages(x))
 
     def holds_at(self, x: np.ndarray, stages: np.ndarray) -> bool:
         """Whether ``x``, whose chain stages are ``stages``, lies in the set (plain floats: checked every step)."""
-        if not all(lo <= v <= hi for v, lo, hi in zip(x.tolist(), *self.__dict__["_bounds"])):  # NaN fails too
-            return False
-        return not stages.size or min(stages.tolist()) >= 0
+        return self._in_box(x) and (not stages.size or min(stages.tolist()) >= 0)
+
+    def _in_box(self, x: np.ndarray) -> bool:
+        return all(lo <= v <= hi for v, lo, hi in zip(x.tolist(), *self.__dict__["_bounds"]))  # NaN fails too
 
 
 @dataclass(frozen=True)

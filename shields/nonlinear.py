@@ -625,6 +625,7 @@ def _cell_certificate(proof: CellProof, filter: NonlinearCBFFilter, barriers: tu
                            dt=dt)
     own = NonlinearCBFFilter(filter.model, filter.qp.low, filter.qp.high, alpha=filter.alpha,
                              action_dtype=filter.action_dtype)  # contains() must not touch the shield's state
+    own._degrees = dict(filter._degrees)  # the relative degrees the proof used
     region = ChainSet(own, barriers, np.asarray(bounds[0], dtype=np.float64), np.asarray(bounds[1], dtype=np.float64))
     return Certificate(True, "lipschitz-cells", f"at every state of the kept set an admissible action satisfies "
                        f"every row, with the next state in state_bounds ({counted})", assumptions=CELL_ASSUMPTIONS,
