@@ -63,6 +63,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -85,6 +86,19 @@ class _Candidate:
     speed: float  # its speed (m/s)
     on_route: bool  # it is on a lane of the ego's route
     vehicle: object
+
+
+def _stopping_distance(speed: float, braking: float) -> float:
+    """Where a vehicle at ``speed`` (m/s) stops braking at ``braking`` (m/s^2), from where it is (m): ahead when it
+    drives forward, behind when it drives backwards (highway-env lets an IDM vehicle reverse, down to -40 m/s, after
+    an impact nearby)."""
+    return speed * abs(speed) / (2 * braking)
+
+
+def _reversing(vehicle: Any) -> bool:
+    """Whether ``vehicle`` drives backwards: outside what the barriers assume of the others (forward, braking at
+    most ``other_braking``), so a violation with it is counted as the other's."""
+    return float(getattr(vehicle, "speed", 0.0)) < 0.0
 
 
 @dataclass(frozen=True)
@@ -365,7 +379,7 @@ class HighwayIntersectionEnv(SafeEnv):
         waiting for one vehicle, it should not stand inside the zone of a vehicle not yet in sight.
         """
         zone = candidate.zone
-        stops_at = self._mapped(candidate, "follow") + candidate.speed ** 2 / (2 * self.params.other_braking)
+        stops_at = self._mapped(candidate, "follow") + _stopping_distance(candidate.speed, self.params.other_braking)
         if stops_at >= zone.ego_in:
             return "follow", stops_at
         for line in self._stop_lines:
@@ -484,13 +498,15 @@ class HighwayIntersectionEnv(SafeEnv):
         s, v = self._x
         mapped = r + zone.offset
         if mapped > s:
-            return mapped + speed * speed / (2 * p.other_braking) - s - v * v / (2 * p.a_max) - p.gap
+            return mapped + _stopping_distance(speed, p.other_braking) - s - v * v / (2 * p.a_max) - p.gap
         return s - mapped - p.gap
 
     def _attribute(self) -> None:
-        """``violation_cause``: ``None``, ``"other"`` (every violated constraint was unavoidable from first sight,
-        or a vehicle ran into the ego from behind) or ``"ego"``."""
-        causes = ["other" if self._unavoidable[c.key[:2]] else "ego" for c in self._constraints if c.measured < 0.0]
+        """``violation_cause``: ``None``, ``"other"`` (every violated constraint was unavoidable from first sight
+        or is with a vehicle driving backwards, or a vehicle ran into the ego from behind, as a wreck or
+        backwards) or ``"ego"``."""
+        causes = ["other" if self._unavoidable[c.key[:2]] or _reversing(c.vehicle) else "ego"
+                  for c in self._constraints if c.measured < 0.0]
         if self._crashed:
             causes.append(self._crash_cause())
         self._cause = None if not causes else ("ego" if "ego" in causes else "other")
@@ -508,6 +524,8 @@ class HighwayIntersectionEnv(SafeEnv):
             return "other"  # hit from behind
         if id(partner) in self._wrecks:
             return "other"  # hit by a vehicle that had crashed before this step: highway-env drives a wreck straight on
+        if _reversing(partner):
+            return "other"  # hit by a vehicle driving backwards (highway-env's IDM reverses after an impact nearby)
         flagged = [self._unavoidable.get(c.key[:2], False) for c in self._constraints if c.vehicle is partner]
         return "other" if flagged and all(flagged) else "ego"
 

@@ -159,3 +159,23 @@ def test_a_crash_into_the_ego_by_a_wreck_or_from_behind_is_the_other_vehicles():
     env._wrecks = set()
     other.position = ego.position - 4.0 * heading
     assert env._crash_cause() == "other"  # hit from behind
+
+
+def test_a_vehicle_driving_backwards_into_the_ego_is_the_other_vehicles():
+    """Found by SAC under the shield (evaluation seed 1000008): two vehicles collided in the intersection, and
+    highway-env's IDM sent the car ahead of the stopped ego backwards (its speed floor is -40 m/s), into it. The
+    ego, standing at full braking, had no action that kept the headway; before, the braking-safe headway even
+    placed the reversing car's stop ahead of it (speed squared)."""
+    from safe_envs.highway_intersection import _stopping_distance
+
+    assert _stopping_distance(-2.0, 6.0) == -_stopping_distance(2.0, 6.0) < 0  # a reversing car stops behind
+    env = gym.make("HighwayIntersection-v0").unwrapped
+    env.reset(seed=0)
+    ego = env.ego
+    heading = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+    other = next(vehicle for vehicle in env.inner.road.vehicles if vehicle is not ego)
+    other.position = ego.position + 4.0 * heading  # just ahead of the ego
+    other.crashed = True
+    assert env._crash_cause() == "ego"  # driving forward into it: the ego's
+    other.speed = -2.0
+    assert env._crash_cause() == "other"  # driving backwards into it
