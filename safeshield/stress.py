@@ -278,7 +278,8 @@ def _state_box(env: gym.Env) -> tuple | None:
         return None
     model = read_contract(env, "model", "stress", required=False)
     bounds = getattr(model, "state_bounds", None)
-    if not (certificate.certified and certificate.method in ("zero-action", "lipschitz-cells")) or bounds is None:
+    polytope_free = certificate.set is None and certificate.moving_sets is None
+    if not (certificate.certified and polytope_free) or bounds is None:
         return None
     return np.asarray(bounds[0], dtype=np.float64), np.asarray(bounds[1], dtype=np.float64), certificate
 
@@ -462,7 +463,7 @@ def stress(config: StressConfig) -> StressReport:
             start = sampler.draw(env, seed) if sampler.supported and episode % 2 == 1 else None
             count(result, _episode(env, policy, seed, start, config.max_steps), seed, start)
     starts = ("the env's resets and its certified set" if sampler.certified is not None else
-              ("the env's resets and its whole safe set (certified)" if sampler.safe_box[2].method == "zero-action"
+              ("the env's resets and its whole safe set (certified)" if sampler.safe_box[2].region is None
                else "the env's resets and its certified set") if sampler.safe_box is not None else
               "the env's resets and its safe set" if sampler.supported else "the env's resets")
     report = StressReport(config, results, starts=starts)

@@ -143,16 +143,22 @@ def test_the_lzcbf_rows_take_off_the_env_row_margin():
         ExternalAgent("zone", z=100.0, lateral=0.0, ahead=True, c=np.array([-1.0, 0.0]), row_margin=-0.1)
 
 
-def test_a_crash_into_the_ego_by_a_wreck_or_from_behind_is_the_other_vehicles():
-    """Found by SAC under the shield: the ego stood before the stop line, and a vehicle that had crashed into
-    another one ran on into it (highway-env drives a wreck straight on)."""
+def crashed_just_ahead():
+    """``(env, ego, heading, other)``: a reset intersection with another vehicle crashed 4 m ahead of the ego."""
     env = gym.make("HighwayIntersection-v0").unwrapped
     env.reset(seed=0)
     ego = env.ego
     heading = np.array([np.cos(ego.heading), np.sin(ego.heading)])
     other = next(vehicle for vehicle in env.inner.road.vehicles if vehicle is not ego)
-    other.position = ego.position + 4.0 * heading  # just ahead of the ego
+    other.position = ego.position + 4.0 * heading
     other.crashed = True
+    return env, ego, heading, other
+
+
+def test_a_crash_into_the_ego_by_a_wreck_or_from_behind_is_the_other_vehicles():
+    """Found by SAC under the shield: the ego stood before the stop line, and a vehicle that had crashed into
+    another one ran on into it (highway-env drives a wreck straight on)."""
+    env, ego, heading, other = crashed_just_ahead()
     assert env._crash_cause() == "ego"  # a fresh collision ahead: the ego's
     env._wrecks = {id(other)}
     assert env._crash_cause() == "other"  # it had crashed before this step
@@ -169,13 +175,7 @@ def test_a_vehicle_driving_backwards_into_the_ego_is_the_other_vehicles():
     from safe_envs.highway_intersection import _stopping_distance
 
     assert _stopping_distance(-2.0, 6.0) == -_stopping_distance(2.0, 6.0) < 0  # a reversing car stops behind
-    env = gym.make("HighwayIntersection-v0").unwrapped
-    env.reset(seed=0)
-    ego = env.ego
-    heading = np.array([np.cos(ego.heading), np.sin(ego.heading)])
-    other = next(vehicle for vehicle in env.inner.road.vehicles if vehicle is not ego)
-    other.position = ego.position + 4.0 * heading  # just ahead of the ego
-    other.crashed = True
+    env, _, _, other = crashed_just_ahead()
     assert env._crash_cause() == "ego"  # driving forward into it: the ego's
     other.speed = -2.0
     assert env._crash_cause() == "other"  # driving backwards into it
