@@ -222,7 +222,9 @@ interval, errs."""
 @given(NORMAL_SIZED, NORMAL_SIZED.map(abs), NORMAL_SIZED)
 def test_robust_interval_is_the_superlevel_set(a, b, r):
     grid = np.linspace(-20, 20, 4001)
-    inside = grid[a * grid - b * np.abs(grid) >= r]
+    value = a * grid - b * np.abs(grid) - r
+    rounding = 1e-12 * (np.abs(a * grid) + np.abs(b * grid) + abs(r))  # the grid's own rounding, not the set's
+    inside = grid[value >= rounding]
     interval = robust_interval(a, b, r)
     if interval is None:
         assert len(inside) == 0 or np.ptp(a * inside - b * np.abs(inside) - r) < 1e-9
