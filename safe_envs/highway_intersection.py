@@ -69,7 +69,7 @@ import gymnasium as gym
 import numpy as np
 
 from safe_envs.base import SafeEnv, positive
-from safe_envs.conflict_zones import ConflictZone, conflict_zones, stop_lines
+from safe_envs.conflict_zones import ConflictZone, conflict_zones, path_lanes, stop_lines
 from safe_envs.spec import AffineBarrier, ExternalAgent, LinearModel, SafetySpec
 
 __all__ = ["HighwayIntersectionEnv", "HighwayIntersectionParams"]
@@ -84,6 +84,7 @@ class _Candidate:
     zone: ConflictZone
     r: float  # the vehicle's arc length along its own path (m)
     speed: float  # its speed (m/s)
+    speed_bound: float  # the fastest it can drive from now on (m/s): :func:`_speed_bound`
     on_route: bool  # it is on a lane of the ego's route
     vehicle: object
 
@@ -93,6 +94,20 @@ def _stopping_distance(speed: float, braking: float) -> float:
     drives forward, behind when it drives backwards (highway-env lets an IDM vehicle reverse, down to -40 m/s, after
     an impact nearby)."""
     return speed * abs(speed) / (2 * braking)
+
+
+def _speed_bound(speed: float, lanes) -> float:
+    """The fastest (m/s) a vehicle at ``speed`` can drive from now on along ``lanes``: its speed or the lanes'
+    highest speed limit, whichever is higher. highway-env's IDM holds that: its target speed is clipped to the
+    lane's limit and its free-road acceleration ``3 (1 - (v / v_target)^delta)`` is ``<= 0`` above the target
+    (a vehicle ahead only lowers it); a lane without a limit bounds nothing but the kinematics' 40 m/s."""
+    limits = [lane.speed_limit for lane in lanes]
+    limit = _KINEMATIC_SPEED_MAX if any(value is None for value in limits) else max(limits, default=0.0)
+    return max(speed, float(limit))
+
+
+_KINEMATIC_SPEED_MAX = 40.0
+"""highway-env's ``Vehicle.MAX_SPEED`` (m/s)."""
 
 
 def _reversing(vehicle: Any) -> bool:
@@ -117,6 +132,7 @@ class _Constraint:
     measured: float
     mode: str  # "follow", "lead" or "stop"
     speed: float
+    speed_bound: float
 
 
 @dataclass(frozen=True)
@@ -325,10 +341,11 @@ class HighwayIntersectionEnv(SafeEnv):
             serial, path, r = tracked
             seen.add(id(vehicle))
             speed = float(vehicle.speed)
+            bound = _speed_bound(speed, path_lanes(network, path))
             for k, zone in enumerate(conflict_zones(network, self._route_indices, path)):
                 if s > zone.ego_out or r > zone.other_out:
                     continue
-                candidate = _Candidate(serial, k, zone, r, speed, vehicle.lane_index[:2] in on_route, vehicle)
+                candidate = _Candidate(serial, k, zone, r, speed, bound, vehicle.lane_index[:2] in on_route, vehicle)
                 constraints.append(candidate)
         self._vehicles = {key: entry for key, entry in self._vehicles.items() if key in seen}
         # the order: the ego goes first through a zone only if nothing it yields to stands before the zone's
@@ -394,8 +411,8 @@ class HighwayIntersectionEnv(SafeEnv):
 
     def _can_lead(self, s: float, v: float, candidate) -> bool:
         """Whether the ego can go first through the candidate's zone: the lead barrier holds now (it already
-        counts what the ego loses catching up to the vehicle's speed at ``commit_acceleration * a_max``), and at
-        that acceleration the ego clears the zone (onto the lane ahead of a merging vehicle) within
+        counts what the ego loses catching up to the vehicle's speed bound at ``commit_acceleration * a_max``),
+        and at that acceleration the ego clears the zone (onto the lane ahead of a merging vehicle) within
         ``commit_horizon``."""
         p = self.params
         if self._barrier(candidate, "lead", self._mapped(candidate, "lead")) < 0.0:
@@ -424,7 +441,7 @@ class HighwayIntersectionEnv(SafeEnv):
         v = float(self._x[1])
         gap = p.crossing_gap if piece == "stop" else self._gap(candidate.zone)
         if piece == "lead":
-            going, other = p.commit_acceleration * p.a_max, candidate.speed
+            going, other = p.commit_acceleration * p.a_max, candidate.speed_bound
             lag = max(other - v, 0.0)
             return (np.array([1.0, lag / going]), -1.0,
                     -p.lead_headway * other - gap - lag * lag / (2 * going) - lag * v / going,
@@ -451,7 +468,7 @@ class HighwayIntersectionEnv(SafeEnv):
         else:  # both in the zone at once
             measured = max(zone.ego_in - s, s - zone.ego_out, zone.other_in - r, r - zone.other_out)
         return _Constraint((candidate.serial, candidate.zone_index, piece), candidate.vehicle, obstacle, c, b, d,
-                           margin, slope, barrier, measured, piece, candidate.speed)
+                           margin, slope, barrier, measured, piece, candidate.speed, candidate.speed_bound)
 
     def _ego_travel(self, v: float, u: float) -> tuple[float, float]:
         """``(distance, speed)`` after one step under the command ``u``, as highway-env integrates the ego: its
@@ -471,24 +488,39 @@ class HighwayIntersectionEnv(SafeEnv):
 
         ``change(travel, speed)`` is the barrier's true change over a step in which the ego travels ``travel``
         and ends at ``speed``. The error ``e(u)`` of the tangent and the model against the plant as highway-env
-        steps it (:meth:`_ego_travel`) is convex in ``u`` while the ego keeps moving through the step (``u >=
-        -v / dt``) and close to affine where braking stops it within the step. The bound is the chord through
-        ``e(-a_max)`` and ``e(a_max)`` where that chord lies above ``e`` at the stopping command and between, else
-        the largest of ``e`` at those points as a constant (checked on a fine grid in the tests).
+        steps it (:meth:`_ego_travel`, ``n`` frames of ``f`` s) is piecewise: where braking stops the ego in frame
+        ``k`` (``u`` between ``-v / ((k - 1) f)`` and ``-v / (k f)``) travel and final speed are affine in ``u``, so
+        ``e`` is; where the ego keeps moving (``u >= -v / (n f)``) the speed is affine and ``e`` convex (the
+        barriers' terms in the final speed are). So ``e`` lies below the polyline through its values at ``+-a_max``
+        and at those kinks, and a line above those points is above ``e`` on the whole action range (tested on a
+        fine grid). Of those lines the bound is the one exact at the end of the range where the row binds: the
+        action that raises the barrier most (``+a_max`` for a barrier that grows with ``u``, the lead; ``-a_max``
+        for the stop and the follow). At a standstill ``e`` bends down at ``u = 0`` (the model reverses, highway-env
+        does not), and a line exact at both ends overstates the lead's error at ``+a_max`` by metres.
+
+        (It used to be the chord through ``+-a_max``, checked at a few points other than the kinks, else the largest
+        ``e`` as a constant; a rounding of ``1e-17`` at the chord's ends took that fall-back at most speeds, and near
+        a stop line the constant asked for braking beyond ``a_max``: infeasible steps found by ``safeshield
+        stress``.)
         """
         a_max, step = self.params.a_max, float(self.model.Bd[0, 0])
+        frames = self.params.simulation_frequency // self.params.policy_frequency
+        frame = 1.0 / self.params.simulation_frequency
 
         def error(u):
             travel, speed = self._ego_travel(v, u)
             return gradient[0] * (v * self.dt + step * u) + gradient[1] * u * self.dt - change(travel, speed)
 
-        stopping = max(-a_max, -v / self.dt)
-        points = np.unique([-a_max, stopping, (stopping - a_max) / 2, 0.0, stopping / 2, a_max / 2, a_max])
+        kinks = [-max(v, 0.0) / (k * frame) for k in range(1, frames + 1)]  # all 0 at a standstill
+        points = np.unique(np.clip([-a_max, *kinks, a_max], -a_max, a_max))
         errors = np.array([error(u) for u in points])
-        low, high = errors[0], errors[-1]
-        margin, slope = (low + high) / 2, (high - low) / (2 * a_max)
-        if np.any(margin + slope * points < errors):
-            margin, slope = float(errors.max()), 0.0
+        if gradient[0] * step + gradient[1] * self.dt >= 0.0:  # binds at +a_max: the line through the last point
+            slope = float(np.min((errors[-1] - errors[:-1]) / (points[-1] - points[:-1])))
+            margin = errors[-1] - slope * points[-1]
+        else:  # binds at -a_max: the line through the first point
+            slope = float(np.max((errors[1:] - errors[0]) / (points[1:] - points[0])))
+            margin = errors[0] - slope * points[0]
+        margin = max(float(margin), 0.0)  # e(0) = 0, so the line is >= 0 there but for rounding
         return float(margin), np.array([slope])
 
     def _shared_measure(self, zone, r, speed) -> float:
@@ -583,7 +615,8 @@ class HighwayIntersectionEnv(SafeEnv):
         for c in self._constraints:
             agents.append(ExternalAgent(c.key, z=c.mapped, lateral=0.0, ahead=True, c=c.c, b=c.b, d=c.d,
                                         alpha=p.alpha, row_margin=c.row_margin,
-                                        row_margin_slope=c.row_margin_slope))
+                                        row_margin_slope=c.row_margin_slope,
+                                        approach_bound=c.speed_bound if c.mode == "lead" else None))
             barriers.append(AffineBarrier(f"{c.mode} vehicle {c.key[0]} through zone {c.key[1]}", c=c.c,
                                           d=c.b * c.mapped + c.d, alpha=p.alpha))
         return SafetySpec(barriers=tuple(barriers), state=self._x, agents=tuple(agents))

@@ -355,6 +355,9 @@ class ExternalAgent:
             exact model; for a barrier affine only locally (``c, d`` its tangent at the sensed state), or a model
             that departs from the plant, the env states the bound here and a shield takes it off the rows that
             look one step ahead.
+        approach_bound: a bound (m/s) on how fast ``z`` can move towards the barrier's unsafe side,
+            ``-sign(b) z' <= approach_bound``, that the env knows of the agent (a stated assumption, e.g. a speed
+            limit the agent keeps); ``None`` (default): none, the shield relies on what it learns.
     """
 
     agent_id: object
@@ -367,9 +370,13 @@ class ExternalAgent:
     alpha: float | None = None
     row_margin: float = 0.0
     row_margin_slope: np.ndarray | None = None
+    approach_bound: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "c", _as_vector(f"ExternalAgent {self.agent_id!r} c", self.c))
+        if self.approach_bound is not None and not (np.isfinite(self.approach_bound) and self.approach_bound >= 0):
+            raise ValueError(f"ExternalAgent {self.agent_id!r}: approach_bound must be a finite number >= 0 (m/s) "
+                             f"or None, got {self.approach_bound!r}")
         if self.row_margin_slope is not None:
             object.__setattr__(self, "row_margin_slope",
                                _as_vector(f"ExternalAgent {self.agent_id!r} row_margin_slope", self.row_margin_slope))

@@ -368,6 +368,13 @@ class LZCBFFilter:
             gamma = -math.expm1(-alpha * model.dt)
             z_hat, z_next = float(identifier.z_hat[0]), float(identifier.predicted(agent.z)[0])
             l_true, l_hat = agent.barrier(x), agent.barrier(x, z_hat)
+            z_pred = float(identifier.step_ahead(agent.z)[0])
+            if agent.approach_bound is not None:
+                # the env bounds the agent's approach (a stated assumption): both rows read the sensed coordinate,
+                # and no forecast puts the agent further towards the unsafe side than the bound allows in a step
+                z_worst = agent.z - math.copysign(agent.approach_bound * model.dt, agent.b)
+                z_hat, l_hat = agent.z, l_true
+                z_next = z_worst if agent.b * (z_pred - z_worst) < 0 else z_pred
             free = agent.c @ (model.Ad @ x) + agent.d  # l(x^+, .) without the input and the agent
             # (4.14): l(x^+, z_hat^+) - l(x, z_hat) >= -gamma min(l, l_hat), l(x^+) less the env's row margin
             gradient = agent.c @ model.Bd
@@ -379,10 +386,13 @@ class LZCBFFilter:
             decay.append(True)
             # the guard on the true barrier: the agent's next coordinate predicted from its sensed one by the
             # learned model, less the largest recent over-prediction: l(x^+, z_pred - miss) >= 0 at the next sample
-            z_pred = float(identifier.step_ahead(agent.z)[0])
             # over-predictions on the barrier's unsafe side, b (z_pred - z^+) > 0 (kept signed: an env may flip b)
             miss = miss_margin([max(0.0, agent.b * error) for error in self._errors.get(agent.agent_id, [])])
             predictions[agent.agent_id] = z_pred
+            if agent.approach_bound is not None:
+                # ... and the guard holds for every motion within the bound, from the first step on (when the
+                # learned model has seen one sample and forecasts the agent standing)
+                z_pred, miss = z_worst, 0.0
             if self.viable_sets is None:
                 G.append(gradient)
                 b.append(miss - free - agent.b * z_pred + agent.row_margin)

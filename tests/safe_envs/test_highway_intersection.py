@@ -31,7 +31,7 @@ def episode(shield: bool, policy: str, seed: int):
             return crashed, info["arrived"], causes
 
 
-@pytest.mark.parametrize("policy, bare_crashes, arrivals", [("random", 3, (2, 1)), ("full-throttle", 2, (3, 3))])
+@pytest.mark.parametrize("policy, bare_crashes, arrivals", [("random", 3, (2, 1)), ("full-throttle", 2, (3, 2))])
 def test_lzcbf_gives_no_crash_and_no_violation_of_its_own_and_gets_through(policy, bare_crashes, arrivals):
     """5 seeded episodes each (the 20-episode counts are `benchmarks/run.py --only highway`)."""
     bare = [episode(False, policy, s) for s in range(5)]
@@ -179,3 +179,66 @@ def test_a_vehicle_driving_backwards_into_the_ego_is_the_other_vehicles():
     assert env._crash_cause() == "ego"  # driving forward into it: the ego's
     other.speed = -2.0
     assert env._crash_cause() == "other"  # driving backwards into it
+
+
+@pytest.mark.parametrize("agent, seed", [("sine/0.5", 1300000), ("bang-bang/1", 200000)])
+def test_the_battery_agents_that_found_infeasible_steps_get_none(agent, seed):
+    """``safeshield stress --env HighwayIntersection-v0 --shield lzcbf --budget 1`` found 10 and 3 infeasible steps
+    here: the ego waited at a stop line, then went first before a vehicle (the lead barrier) whose speed rose
+    after the commitment, and whose motion the new barrier's identifier had not yet seen (it forecast the vehicle
+    standing for a step). The lead barrier now assumes the vehicle's speed bound and the guard the bound's motion."""
+    from safeshield.stress import StressConfig, _episode, _make_env, open_loop
+
+    env = _make_env(StressConfig("HighwayIntersection-v0", shield="lzcbf", budget=1))
+    outcome = _episode(env, open_loop(env, agent, np.random.default_rng(seed)), seed, None, None)
+    assert outcome.infeasible == 0 and outcome.violations == 0
+
+
+def test_the_others_keep_the_speed_bound_the_lead_barrier_assumes():
+    """The bound (the lanes' speed limit, or a faster vehicle's own speed) holds for highway-env's IDM: over
+    every step of 4 shielded episodes, no vehicle drove faster than its bound of the step before, nor moved
+    further along the ego's route than the bound allows in a step."""
+    worst_speed, worst_travel, pairs = -np.inf, -np.inf, 0
+    for seed in range(4):
+        env = LZCBFShield(gym.make("HighwayIntersection-v0"))
+        env.reset(seed=seed)
+        base = env.unwrapped
+        while True:
+            before = {c.key: c for c in base._constraints if c.mode == "lead"}
+            _, _, terminated, truncated, _ = env.step(np.array([5.0], dtype=np.float32))
+            for constraint in base._constraints:
+                previous = before.get(constraint.key)
+                if previous is not None and previous.speed >= 0.0:
+                    pairs += 1
+                    worst_speed = max(worst_speed, constraint.speed - previous.speed_bound)
+                    travel = (constraint.mapped - previous.mapped) / (previous.speed_bound * base.dt)
+                    worst_travel = max(worst_travel, travel)
+            if terminated or truncated:
+                break
+    assert pairs > 50
+    assert worst_speed <= 0.0 and worst_travel <= 1.0
+
+
+def test_the_guard_of_an_agent_with_an_approach_bound_holds_for_its_first_step():
+    """A lead barrier (the ego standing, l = 1.2 m) of a vehicle first seen closing at 9 m/s: the learned model has
+    no sample yet and forecasts it standing, so without a bound the rows let the ego brake and l goes negative; with
+    the env's bound of 10 m/s the guard asks for enough acceleration that l stays >= 0 after the vehicle's step."""
+    model = gym.make("HighwayIntersection-v0").unwrapped.model
+    state = np.array([100.0, 0.0])
+
+    def next_barrier(bound):
+        agent = ExternalAgent("lead", z=96.0, lateral=0.0, ahead=True, c=np.array([1.0, 2.5]), b=-1.0, d=-2.8,
+                              approach_bound=bound)
+        filt = LZCBFFilter(model, np.array([-5.0]), np.array([5.0]), x_min=4.0)
+        status, _, identifiers = filt._assess((agent,))
+        G, b, *_ = filt.rows(state, (agent,), status, identifiers)
+        assert np.all(G[:, 0] > 0)  # every row bounds u from below
+        u = float(np.max(b / G[:, 0]))  # the least action the rows allow
+        assert -5.0 <= u <= 5.0
+        x_next = model.Ad @ state + model.Bd[:, 0] * u
+        return agent.barrier(x_next, agent.z + 9.0 * model.dt)
+
+    assert next_barrier(None) < 0.0
+    assert next_barrier(10.0) >= 0.0
+    with pytest.raises(ValueError, match="approach_bound"):
+        ExternalAgent("zone", z=1.0, lateral=0.0, ahead=True, c=np.array([1.0, 0.0]), approach_bound=-1.0)

@@ -13,9 +13,8 @@ from safeshield.stress import AGENTS, StressConfig, StressError, replay, stress
 from shields import LZCBFShield
 
 FAST = tuple(agent for agent in AGENTS if agent not in ("edge",))
-# (env id, kwargs, shield, max_steps): every registered env x every shield that applies to it, but one.
-# HighwayIntersection-v0 x lzcbf: 0 violating steps, but a few infeasible ones (committed go-first rows that asked
-# for more than a_max; docs/guarantees.md), so the battery exits 1 there and it is not asserted here.
+# (env id, kwargs, shield, max_steps): every registered env x every shield that applies to it; HighwayIntersection-v0
+# x lzcbf (its battery takes about 90 s) is the slow test below.
 CASES = [
     ("LaneKeeping-v0", {}, "cbf", None),
     ("LinearExploration-v0", {}, "cbf", None),
@@ -43,6 +42,16 @@ def test_the_battery_passes_under_the_shield_and_breaks_the_bare_env(env_id, kwa
     assert not bare.passed, bare.table()
     assert sum(result.violating_steps for result in bare.results) > 0
     assert sum(result.episodes for result in shielded.results) >= len(AGENTS) - 1 + 4  # every agent ran
+
+
+@pytest.mark.slow
+def test_the_battery_passes_on_the_highway_under_lzcbf_and_breaks_it_bare():
+    """Before the lead barrier assumed the others' speed bound: 0 violating steps but 13 infeasible ones (a go-first
+    commitment the shield could not keep when the vehicle behind sped up), so the battery exited 1."""
+    shielded = stress(StressConfig("HighwayIntersection-v0", shield="lzcbf", budget=1))
+    bare = stress(StressConfig("HighwayIntersection-v0", shield="none", budget=1, agents=FAST))
+    assert shielded.passed, shielded.table()
+    assert not bare.passed and sum(result.violating_steps for result in bare.results) > 0
 
 
 def test_full_throttle_behind_scenario_3s_agent_no_longer_crashes():
