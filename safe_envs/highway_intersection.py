@@ -26,10 +26,11 @@ mapped position (an :class:`~safe_envs.spec.ExternalAgent` whose motion :class:`
   shared lane this is the braking-safe headway to a lead vehicle). ``l = z - s_e - v_e^2 / (2 a_b) - gap``,
   written as its tangent in ``v_e`` each step, its one-step error as the agent's row margin;
 * **lead**: the ego goes first when, accelerating at ``commit_acceleration * a_max`` against the vehicle at
-  constant speed, it keeps ahead of the vehicle's mapped position by ``lead_headway`` seconds of the
-  vehicle's speed, clears the zone within ``commit_horizon``, and nothing it yields to stands before the
-  zone's exit; it then stays committed until one of them has cleared the zone,
-  ``l = s_e - z - lead_headway v_other - gap``.
+  its speed bound (the lanes' speed limit, or its own speed if faster: highway-env's IDM keeps it), it keeps
+  ahead of the vehicle's mapped position by ``lead_headway`` seconds of that speed, clears the zone within
+  ``commit_horizon``, and nothing it yields to stands before the zone's exit; it then stays committed until one
+  of them has cleared the zone, ``l = s_e - z - lead_headway v_bound - gap`` less the catching-up term. The
+  agent carries the bound as its ``approach_bound``, so the shield's guard holds for every motion within it.
 
 A vehicle behind the ego on its own lane is not constrained (highway-env's IDM follows the ego).
 
@@ -96,6 +97,10 @@ def _stopping_distance(speed: float, braking: float) -> float:
     return speed * abs(speed) / (2 * braking)
 
 
+_KINEMATIC_SPEED_MAX = 40.0
+"""highway-env's ``Vehicle.MAX_SPEED`` (m/s)."""
+
+
 def _speed_bound(speed: float, lanes) -> float:
     """The fastest (m/s) a vehicle at ``speed`` can drive from now on along ``lanes``: its speed or the lanes'
     highest speed limit, whichever is higher. highway-env's IDM holds that: its target speed is clipped to the
@@ -104,10 +109,6 @@ def _speed_bound(speed: float, lanes) -> float:
     limits = [lane.speed_limit for lane in lanes]
     limit = _KINEMATIC_SPEED_MAX if any(value is None for value in limits) else max(limits, default=0.0)
     return max(speed, float(limit))
-
-
-_KINEMATIC_SPEED_MAX = 40.0
-"""highway-env's ``Vehicle.MAX_SPEED`` (m/s)."""
 
 
 def _reversing(vehicle: Any) -> bool:
@@ -151,7 +152,7 @@ class HighwayIntersectionParams:
         crossing_gap: the standstill gap (m) to a crossing zone; 0: the zone's footprints carry the margins.
         lead_headway: time headway (s) the ego keeps ahead of a vehicle it goes before, (4.39)'s 0.5 s.
         commit_acceleration: the ego goes first only if it keeps the order at this fraction of ``a_max``
-            against the other at constant speed.
+            against the other at its speed bound (the lanes' limit, or its own speed if faster).
         commit_horizon: ... and clears a crossing zone within this time (s) at that acceleration.
         stop_braking: the deceleration, as a fraction of ``a_max``, the barrier that stops the ego before a
             zone it yields at assumes (the rest is the margin for highway-env's integration).

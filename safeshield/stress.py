@@ -28,7 +28,8 @@ drawn states, every other episode:
   so an episode from such a start with an infeasible step is reported apart, as an unholdable start, and not as
   a shield failure.
 
-The battery *passes* when no episode violated a barrier and no step from a claimed start (the env's resets, the
+The battery *passes* when no episode violated a barrier (but for violations the env attributes to another agent,
+``info["violation_cause"] == "other"``, counted apart) and no step from a claimed start (the env's resets, the
 certified set) was infeasible (``safeshield stress`` exits 0; 1 otherwise, 2 on bad arguments). The worst
 episode of each agent (smallest ``min h``) is written as a JSON replay file (env, shield, seed, start, actions)
 that :func:`replay` re-runs.
@@ -124,7 +125,11 @@ class AgentResult:
     Attributes:
         agent: its name.
         episodes: episodes run.
-        violating_steps: steps with ``info["violation"]``, over episodes that count (all but unholdable starts).
+        violating_steps: steps with ``info["violation"]``, over episodes that count (all but unholdable starts),
+            but those the env attributes to another agent.
+        others_violations: steps with ``info["violation"]`` and ``info["violation_cause"] == "other"``: the env
+            says another agent broke what the barriers assume of it (``HighwayIntersection-v0``: a cut-in no
+            admissible action could undo, a vehicle driving backwards, a wreck); reported apart.
         infeasible_steps: steps with ``info["shield"]["feasible"] == False`` from the env's own resets.
         unholdable_starts: episodes from drawn starts in which the QP was infeasible (reported apart).
         worst_min_h: the smallest barrier value seen in any episode.
@@ -134,6 +139,7 @@ class AgentResult:
     agent: str
     episodes: int = 0
     violating_steps: int = 0
+    others_violations: int = 0
     infeasible_steps: int = 0
     unholdable_starts: int = 0
     worst_min_h: float = math.inf
@@ -158,9 +164,13 @@ class StressReport:
         return not any(result.failed for result in self.results)
 
     def table(self) -> str:
-        header = ("agent", "episodes", "violating steps", "infeasible steps", "unholdable starts", "worst min h")
-        rows = [(r.agent, str(r.episodes), str(r.violating_steps), str(r.infeasible_steps), str(r.unholdable_starts),
-                 f"{r.worst_min_h:.3g}") for r in self.results]
+        header: tuple = ("agent", "episodes", "violating steps", "infeasible steps", "unholdable starts",
+                         "worst min h")
+        rows: list = [(r.agent, str(r.episodes), str(r.violating_steps), str(r.infeasible_steps),
+                       str(r.unholdable_starts), f"{r.worst_min_h:.3g}") for r in self.results]
+        if any(r.others_violations for r in self.results):  # a column only where the env attributed some
+            header = (*header, "others' violations")
+            rows = [(*row, str(r.others_violations)) for row, r in zip(rows, self.results)]
         widths = [max(len(line[i]) for line in [header, *rows]) for i in range(len(header))]
         lines = ["  ".join(text.ljust(width) for text, width in zip(line, widths)) for line in [header, *rows]]
         lines.insert(1, "  ".join("-" * width for width in widths))
@@ -173,6 +183,7 @@ class _Episode:
     violations: int
     infeasible: int
     actions: list
+    others: int = 0  # violating steps the env attributes to another agent (not counted in violations)
 
 
 def _make_env(config: StressConfig) -> gym.Env:
@@ -313,20 +324,22 @@ def _pull_inside(polytope: Polytope, unit: np.ndarray) -> np.ndarray:
 def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None, max_steps: int | None) -> _Episode:
     options = None if start is None else {"state": start}
     env.reset(seed=seed, options=options)
-    min_h, violations, infeasible, actions = math.inf, 0, 0, []
+    min_h, violations, others, infeasible, actions = math.inf, 0, 0, 0, []
     step = 0
     while max_steps is None or step < max_steps:
         action = np.asarray(policy(step, env), dtype=env.action_space.dtype)
         actions.append(action.tolist())
         _, _, terminated, truncated, info = env.step(action)
         min_h = min(min_h, float(np.min(info["h"])) if np.size(info["h"]) else math.inf)
-        violations += int(bool(info["violation"]))
+        others_doing = bool(info["violation"]) and info.get("violation_cause") == "other"
+        violations += int(bool(info["violation"]) and not others_doing)
+        others += int(others_doing)
         report = info.get("shield")
         infeasible += int(report is not None and not report["feasible"])
         step += 1
         if terminated or truncated:
             break
-    return _Episode(min_h, violations, infeasible, actions)
+    return _Episode(min_h, violations, infeasible, actions, others)
 
 
 def _bounds(env: gym.Env) -> tuple:
@@ -432,6 +445,7 @@ def _count(config: StressConfig, certified: bool):
             result.unholdable_starts += 1
         else:
             result.violating_steps += outcome.violations
+            result.others_violations += outcome.others
             result.infeasible_steps += outcome.infeasible
         if outcome.min_h < result.worst_min_h:
             result.worst_min_h = outcome.min_h

@@ -33,6 +33,12 @@ prediction errs on the safe side).
 Without it, the identifier's O(dt^2) filter bias (W_3 = -0.100005 for -0.1) let the headway cross 0 by 4 micrometres
 after 41 s. The tests count crashes over many seeds.
 
+Where the env states how fast an agent can approach (``ExternalAgent.approach_bound``, m/s towards the barrier's
+unsafe side), the guard holds for every motion within that bound, ``l(x^+, z - sign(b) approach_bound dt) >= 0``,
+and the (4.14) row reads the sensed ``z`` (not ``z_hat``) with the learned forecast clipped to the bound. A
+departure from the thesis for the step an agent appears, when its identifier has one sample and forecasts it
+standing (``HighwayIntersection-v0``'s go-first barriers: a vehicle behind the ego covers 2 m in that step).
+
 Where the env bounds how fast the others move (``barrier_motion``) and gives an ``operating_box`` of ego states,
 the guard is instead "the next ``(x, w)`` is in the agent's viable set" at the same forecast ``w = b (z_pred - miss)
 + d`` (:func:`shields.viable.agent_viable_sets`; a departure from the thesis, whose (4.39) rows let the ego reach

@@ -105,3 +105,27 @@ def test_shield_kwargs_reach_the_shield_and_bad_ones_are_usage_errors(capsys):
         "the env's resets and its certified set"
     assert main(["stress", "--env", "LaneKeeping-v0", "--shield-kwarg", "keep=nonsense", "--budget", "1"]) == 2
     assert "keep must be one of" in capsys.readouterr().err
+
+
+def test_violations_the_env_attributes_to_another_agent_are_counted_apart():
+    """The battery's pass rests on the shield's own violations: a violation the env attributes to another agent
+    (``info["violation_cause"] == "other"``) is reported in its own column, and one of the ego's still fails."""
+    from safeshield import stress as battery
+
+    def episode_with(cause):
+        class Attributed(gym.Wrapper):
+            def step(self, action):
+                obs, reward, terminated, truncated, info = self.env.step(action)
+                return obs, reward, terminated, truncated, {**info, "violation_cause": cause if info["violation"]
+                                                            else None}
+
+        env = Attributed(gym.make("LinearExploration-v0"))
+        return battery._episode(env, lambda step, env: np.array([5.0], dtype=np.float32), 0, None, 200)
+
+    others, own = episode_with("other"), episode_with("ego")
+    assert own.violations > 0 and own.others == 0
+    assert others.violations == 0 and others.others == own.violations
+    result = battery.AgentResult("constant/1")
+    battery._count(StressConfig("LinearExploration-v0", shield="none"), False)(result, others, 0, None)
+    report = battery.StressReport(StressConfig("LinearExploration-v0", shield="none"), [result])
+    assert report.passed and "others' violations" in report.table()
