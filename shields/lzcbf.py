@@ -379,7 +379,7 @@ class LZCBFFilter:
                 # the env bounds the agent's approach (a stated assumption): both rows read the sensed coordinate,
                 # and no forecast puts the agent further towards the unsafe side than the bound allows in a step
                 z_worst = agent.z - math.copysign(agent.approach_bound * model.dt, agent.b)
-                z_hat, l_hat = agent.z, l_true
+                l_hat = l_true
                 z_next = z_worst if agent.b * (z_pred - z_worst) < 0 else z_pred
             free = agent.c @ (model.Ad @ x) + agent.d  # l(x^+, .) without the input and the agent
             # (4.14): l(x^+, z_hat^+) - l(x, z_hat) >= -gamma min(l, l_hat), l(x^+) less the env's row margin
