@@ -42,7 +42,14 @@ to the vehicle ahead (the ego, braking at ``a_max``, stops behind it braking at 
 with nothing in conflict; ``"cost"``/``"violation"`` (a crash or a negative ``h``); ``"violation_cause"``:
 ``None``, ``"ego"``, or ``"other"`` when every violated margin was already negative when its vehicle was first
 sensed (a cut-in no admissible ego action could undo), or the ego was hit from behind or by a wreck (a vehicle
-that had crashed before the step: highway-env drives it straight on, off its lane); ``"arrived"``.
+that had crashed before the step: highway-env drives it straight on, off its lane); ``"assumption_breaches"``:
+the constraints (by agent id, as in ``safety.agents``) whose vehicle is outside what the barriers assume of it,
+each with a sentence saying how (empty when every assumption holds): a wreck, a vehicle driving backwards, one
+that braked harder than ``other_braking`` or drove above its speed bound over the last step, or a barrier
+negative since first sight (a cut-in). A constraint of such a vehicle stays listed while its barrier is
+negative, and a violation of it is the other's. ``safeshield stress`` counts an infeasible step apart when every
+agent whose rows the shield could not meet (``info["shield"]["unmet"]``) was listed at the state it certified
+at; ``"arrived"``.
 
 Spaces (float32): observation ``[s_e, v_e]`` followed by ``(z - s_e, b, the vehicle's speed, present)`` of the
 ``observed`` barriers whose ``z`` is nearest the ego (``b = 1``: the ego yields, ``-1``: it goes first), zeros when
@@ -148,7 +155,10 @@ class HighwayIntersectionParams:
         duration: episode length (s), highway-env's 13.
         destination: the ego's exit, highway-env's ``"o1"``.
         initial_vehicle_count, spawn_probability: highway-env's 10 and 0.6.
-        gap: the headway's standstill gap (m) behind a vehicle on the ego's centre line, one car length.
+        gap: the headway's standstill gap (m), centre to centre, behind a vehicle on the ego's centre line: one car
+            length and 1 m. On the ego's left turn (13 m radius) two of highway-env's 5 m x 2 m cars centred on the
+            lane touch at 5.34 m of arc, and the lateral controller does not keep them centred; with one car length
+            (the default before) the ego touched a standing car ahead at ``h = +0.07`` m.
         crossing_gap: the standstill gap (m) to a crossing zone; 0: the zone's footprints carry the margins.
         lead_headway: time headway (s) the ego keeps ahead of a vehicle it goes before, (4.39)'s 0.5 s.
         commit_acceleration: the ego goes first only if it keeps the order at this fraction of ``a_max``
@@ -173,7 +183,7 @@ class HighwayIntersectionParams:
     destination: str = "o1"
     initial_vehicle_count: int = 10
     spawn_probability: float = 0.6
-    gap: float = 5.0
+    gap: float = 6.0
     crossing_gap: float = 0.0
     lead_headway: float = 0.5
     commit_acceleration: float = 0.8
@@ -278,6 +288,8 @@ class HighwayIntersectionEnv(SafeEnv):
         self._next_serial = 0
         self._committed: set = set()  # (serial, zone index) the ego goes first through
         self._unavoidable: dict = {}  # (serial, zone index) -> its barrier was negative at first sight
+        self._breached: dict = {}  # (serial, zone index) -> how its vehicle breaks what the barriers assume
+        self._motion: dict = {}  # serial -> (speed, speed bound) at the last step
         self._wrecks: set = set()  # ids of the vehicles that had crashed before this step
 
     # ------------------------------------------------------------------ the route and its conflicts
@@ -376,7 +388,45 @@ class HighwayIntersectionEnv(SafeEnv):
             # stop before nor go first through): a violation of it is the other's ("violation_cause": "other")
             self._unavoidable.setdefault(key, chosen.barrier < 0.0)
             self._constraints.append(chosen)
+        self._find_breaches(constraints)
         self._attribute()
+
+    def _find_breaches(self, candidates) -> None:
+        """Which constraints' vehicles are outside what the barriers assume of them (``info["assumption_breaches"]``).
+
+        The barriers assume that every other vehicle drives forward, brakes at most ``other_braking`` and keeps
+        within its speed bound (:func:`_speed_bound`), and that each barrier is non-negative when its vehicle is
+        first sensed. A vehicle that broke one of them over the last step (a wreck slowing at its speed per second,
+        a vehicle highway-env's IDM drives backwards, a cut-in) taints its constraints, and a tainted constraint
+        stays so while its barrier is negative: the shield's guarantee does not cover it then, and a violation of
+        it is the other's.
+        """
+        p = self.params
+        reasons = {}
+        for candidate in candidates:
+            serial, speed = candidate.serial, candidate.speed
+            before = self._motion.get(serial)
+            if getattr(candidate.vehicle, "crashed", False):
+                reasons[serial] = f"vehicle {serial} has crashed (highway-env drives a wreck straight on)"
+            elif speed < 0.0:
+                reasons[serial] = f"vehicle {serial} drives backwards at {speed:.2f} m/s"
+            elif before is not None and before[0] - speed > p.other_braking * self.dt * (1 + 1e-9) + 1e-9:
+                reasons[serial] = (f"vehicle {serial} braked at {(before[0] - speed) / self.dt:.2f} m/s^2 "
+                                   f"(other_braking: {p.other_braking:g})")
+            elif before is not None and speed > before[1] * (1 + 1e-9) + 1e-9:
+                reasons[serial] = f"vehicle {serial} drives at {speed:.2f} m/s, above its speed bound {before[1]:.2f}"
+        self._motion = {candidate.serial: (candidate.speed, candidate.speed_bound) for candidate in candidates}
+        breached = {}
+        for constraint in self._constraints:
+            key = constraint.key[:2]
+            if key[0] in reasons:
+                breached[key] = reasons[key[0]]
+            elif constraint.barrier < 0.0 and self._unavoidable.get(key, False):
+                breached[key] = f"vehicle {key[0]} cut in: its barrier through zone {key[1]} was negative at first " \
+                                "sight"
+            elif constraint.barrier < 0.0 and key in self._breached:
+                breached[key] = self._breached[key]
+        self._breached = breached
 
     @staticmethod
     def _mapped(candidate, piece: str) -> float:
@@ -538,7 +588,8 @@ class HighwayIntersectionEnv(SafeEnv):
         """``violation_cause``: ``None``, ``"other"`` (every violated constraint was unavoidable from first sight
         or is with a vehicle driving backwards, or a vehicle ran into the ego from behind, as a wreck or
         backwards) or ``"ego"``."""
-        causes = ["other" if self._unavoidable[c.key[:2]] or _reversing(c.vehicle) else "ego"
+        causes = ["other" if self._unavoidable[c.key[:2]] or _reversing(c.vehicle) or c.key[:2] in self._breached
+                  else "ego"
                   for c in self._constraints if c.measured < 0.0]
         if self._crashed:
             causes.append(self._crash_cause())
@@ -580,6 +631,7 @@ class HighwayIntersectionEnv(SafeEnv):
         self._vehicles, self._next_serial = {}, 0
         self._committed = set()
         self._unavoidable = {}
+        self._breached, self._motion = {}, {}
         self._wrecks = set()
         self._refresh()
 
@@ -617,7 +669,7 @@ class HighwayIntersectionEnv(SafeEnv):
             agents.append(ExternalAgent(c.key, z=c.mapped, lateral=0.0, ahead=True, c=c.c, b=c.b, d=c.d,
                                         alpha=p.alpha, row_margin=c.row_margin,
                                         row_margin_slope=c.row_margin_slope,
-                                        approach_bound=c.speed_bound if c.mode == "lead" else None))
+                                        approach_bound=c.speed_bound if c.mode == "lead" else 0.0))
             barriers.append(AffineBarrier(f"{c.mode} vehicle {c.key[0]} through zone {c.key[1]}", c=c.c,
                                           d=c.b * c.mapped + c.d, alpha=p.alpha))
         return SafetySpec(barriers=tuple(barriers), state=self._x, agents=tuple(agents))
@@ -627,7 +679,9 @@ class HighwayIntersectionEnv(SafeEnv):
 
     def _extra_info(self) -> dict:
         arrived = bool(self.inner.has_arrived(self.ego))
-        return {"crashed": self._crashed, "arrived": arrived, "violation_cause": self._cause}
+        return {"crashed": self._crashed, "arrived": arrived, "violation_cause": self._cause,
+                "assumption_breaches": {c.key: self._breached[c.key[:2]] for c in self._constraints
+                                        if c.key[:2] in self._breached}}
 
     def step(self, action):
         obs, reward, terminated, truncated, info = super().step(action)

@@ -30,7 +30,11 @@ drawn states, every other episode:
 
 The battery *passes* when no episode violated a barrier (but for violations the env attributes to another agent,
 ``info["violation_cause"] == "other"``, counted apart) and no step from a claimed start (the env's resets, the
-certified set) was infeasible (``safeshield stress`` exits 0; 1 otherwise, 2 on bad arguments). The worst
+certified set) was infeasible (``safeshield stress`` exits 0; 1 otherwise, 2 on bad arguments). An infeasible step
+is counted apart too, as the others' doing, when every agent whose rows the shield could not meet (its report's
+``"unmet"``, :class:`~shields.LZCBFShield`) was outside what the barriers assume of it at the state the step was
+certified at: a key of ``info["assumption_breaches"]`` in the info that described that state
+(``HighwayIntersection-v0``'s wrecks, reversing vehicles, cut-ins). The worst
 episode of each agent (smallest ``min h``) is written as a JSON replay file (env, shield, seed, start, actions)
 that :func:`replay` re-runs.
 
@@ -130,7 +134,11 @@ class AgentResult:
         others_violations: steps with ``info["violation"]`` and ``info["violation_cause"] == "other"``: the env
             says another agent broke what the barriers assume of it (``HighwayIntersection-v0``: a cut-in no
             admissible action could undo, a vehicle driving backwards, a wreck); reported apart.
-        infeasible_steps: steps with ``info["shield"]["feasible"] == False`` from the env's own resets.
+        infeasible_steps: steps with ``info["shield"]["feasible"] == False`` from the env's own resets, but for
+            those certified where the env reported an assumption breach.
+        breach_infeasible_steps: infeasible steps whose unmet rows (``info["shield"]["unmet"]``) are all of agents the
+            env reported outside what the barriers assume of them at the certified state
+            (``info["assumption_breaches"]``); reported apart.
         unholdable_starts: episodes from drawn starts in which the QP was infeasible (reported apart).
         worst_min_h: the smallest barrier value seen in any episode.
         worst: the episode that reached it, as a replay record.
@@ -141,6 +149,7 @@ class AgentResult:
     violating_steps: int = 0
     others_violations: int = 0
     infeasible_steps: int = 0
+    breach_infeasible_steps: int = 0
     unholdable_starts: int = 0
     worst_min_h: float = math.inf
     worst: dict = field(default_factory=dict)
@@ -171,6 +180,9 @@ class StressReport:
         if any(r.others_violations for r in self.results):  # a column only where the env attributed some
             header = (*header, "others' violations")
             rows = [(*row, str(r.others_violations)) for row, r in zip(rows, self.results)]
+        if any(r.breach_infeasible_steps for r in self.results):  # likewise for the env's assumption breaches
+            header = (*header, "infeasible at others' breaches")
+            rows = [(*row, str(r.breach_infeasible_steps)) for row, r in zip(rows, self.results)]
         widths = [max(len(line[i]) for line in [header, *rows]) for i in range(len(header))]
         lines = ["  ".join(text.ljust(width) for text, width in zip(line, widths)) for line in [header, *rows]]
         lines.insert(1, "  ".join("-" * width for width in widths))
@@ -184,6 +196,7 @@ class _Episode:
     infeasible: int
     actions: list
     others: int = 0  # violating steps the env attributes to another agent (not counted in violations)
+    breach_infeasible: int = 0  # infeasible steps whose unmet rows are all of breaching agents (not in infeasible)
 
 
 def _make_env(config: StressConfig) -> gym.Env:
@@ -323,10 +336,11 @@ def _pull_inside(polytope: Polytope, unit: np.ndarray) -> np.ndarray:
 
 def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None, max_steps: int | None) -> _Episode:
     options = None if start is None else {"state": start}
-    env.reset(seed=seed, options=options)
-    min_h, violations, others, infeasible, actions = math.inf, 0, 0, 0, []
+    _, info = env.reset(seed=seed, options=options)
+    min_h, violations, others, infeasible, breach_infeasible, actions = math.inf, 0, 0, 0, 0, []
     step = 0
     while max_steps is None or step < max_steps:
+        breached = info.get("assumption_breaches") or {}  # at the state the shield certifies this step's action at
         action = np.asarray(policy(step, env), dtype=env.action_space.dtype)
         actions.append(action.tolist())
         _, _, terminated, truncated, info = env.step(action)
@@ -335,11 +349,15 @@ def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None
         violations += int(bool(info["violation"]) and not others_doing)
         others += int(others_doing)
         report = info.get("shield")
-        infeasible += int(report is not None and not report["feasible"])
+        if report is not None and not report["feasible"]:
+            unmet = report.get("unmet") or ()
+            explained = bool(unmet) and all(agent_id in breached for agent_id in unmet)
+            breach_infeasible += int(explained)
+            infeasible += int(not explained)
         step += 1
         if terminated or truncated:
             break
-    return _Episode(min_h, violations, infeasible, actions, others)
+    return _Episode(min_h, violations, infeasible, actions, others, breach_infeasible)
 
 
 def _bounds(env: gym.Env) -> tuple:
@@ -447,6 +465,7 @@ def _count(config: StressConfig, certified: bool):
             result.violating_steps += outcome.violations
             result.others_violations += outcome.others
             result.infeasible_steps += outcome.infeasible
+            result.breach_infeasible_steps += outcome.breach_infeasible
         if outcome.min_h < result.worst_min_h:
             result.worst_min_h = outcome.min_h
             result.worst = {"env_id": config.env_id, "env_kwargs": config.env_kwargs, "shield": config.shield,

@@ -92,6 +92,7 @@ class ShieldReport(TypedDict):
     agents: NotRequired[dict]
     watched: NotRequired[list]
     relaxed: NotRequired[list]  # agents whose (4.14) rows were dropped for their viable sets' rows
+    unmet: NotRequired[list]  # on an infeasible step, the agents whose rows the executed action does not meet
     # InfoGapCBFShield
     renegotiations: NotRequired[int]
     neighbour_pairs: NotRequired[int]

@@ -469,6 +469,8 @@ class LZCBFFilter:
         }
         report["watched"] = sorted(identifiers, key=str)
         report["relaxed"] = relaxed
+        # an infeasible step: the agents whose rows the executed (least-violating) action does not meet
+        report["unmet"] = [] if feasible else sorted({ids[i] for i in np.flatnonzero(G @ u_safe - b < 0.0)}, key=str)
         return u_exec, report
 
     def observe(self, state: np.ndarray, action: np.ndarray, next_spec: SafetySpec) -> None:

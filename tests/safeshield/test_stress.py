@@ -129,3 +129,47 @@ def test_violations_the_env_attributes_to_another_agent_are_counted_apart():
     battery._count(StressConfig("LinearExploration-v0", shield="none"), False)(result, others, 0, None)
     report = battery.StressReport(StressConfig("LinearExploration-v0", shield="none"), [result])
     assert report.passed and "others' violations" in report.table()
+
+
+def test_infeasible_steps_certified_at_an_assumption_breach_are_counted_apart():
+    """An infeasible step is reported in its own column when every agent whose rows the shield could not meet
+    (``info["shield"]["unmet"]``) was outside what the barriers assume of it at the state the step was certified at
+    (``info["assumption_breaches"]`` of that state). It still fails when the state had no breach, when the breach is
+    reported only after the step (it cannot explain it), and when an unmet agent was within the assumptions."""
+    from safeshield import stress as battery
+
+    def episode_with(breach_at, unmet=("car 1",)):  # breach_at(step): the breaches in the info *after* ``step``
+        class Reported(gym.Wrapper):
+            steps = 0
+
+            def reset(self, **kwargs):
+                self.steps = 0
+                obs, info = self.env.reset(**kwargs)
+                return obs, {**info, "assumption_breaches": breach_at(-1)}
+
+            def step(self, action):
+                obs, reward, terminated, truncated, info = self.env.step(action)
+                feasible = self.steps % 2 == 1  # the 1st, 3rd and 5th steps are infeasible
+                report = {"feasible": feasible, "unmet": [] if feasible else list(unmet)}
+                info = {**info, "shield": report, "assumption_breaches": breach_at(self.steps)}
+                self.steps += 1
+                return obs, reward, terminated, truncated, info
+
+        env = Reported(gym.make("LinearExploration-v0"))
+        return battery._episode(env, lambda step, env: np.zeros(1, dtype=np.float32), 0, None, 6)
+
+    reversing = {"car 1": "vehicle 1 drives backwards"}
+    always = episode_with(lambda step: reversing)
+    never = episode_with(lambda step: {})
+    late = episode_with(lambda step: reversing if step % 2 == 0 else {})  # reported after each infeasible step
+    another = episode_with(lambda step: reversing, unmet=("car 1", "car 2"))  # car 2 keeps to the assumptions
+    assert (always.infeasible, always.breach_infeasible) == (0, 3)
+    for own in (never, late, another):
+        assert (own.infeasible, own.breach_infeasible) == (3, 0)
+    config = StressConfig("LinearExploration-v0", shield="none")
+    explained, failed = battery.AgentResult("constant/0"), battery.AgentResult("constant/0")
+    battery._count(config, False)(explained, always, 0, None)
+    battery._count(config, False)(failed, another, 0, None)
+    assert battery.StressReport(config, [explained]).passed
+    assert "infeasible at others' breaches" in battery.StressReport(config, [explained]).table()
+    assert not battery.StressReport(config, [failed]).passed
