@@ -47,9 +47,8 @@ the constraints (by agent id, as in ``safety.agents``) whose vehicle is outside 
 each with a sentence saying how (empty when every assumption holds): a wreck, a vehicle driving backwards, one
 that braked harder than ``other_braking`` or drove above its speed bound over the last step, or a barrier
 negative since first sight (a cut-in). A constraint of such a vehicle stays listed while its barrier is
-negative, and a violation of it is the other's. ``safeshield stress`` counts an infeasible step apart when every
-agent whose rows the shield could not meet (``info["shield"]["unmet"]``) was listed at the state it certified
-at; ``"arrived"``.
+negative, and a violation of it is the other's. ``safeshield stress`` counts an infeasible step apart when the
+shield is feasible at the certified state without the agents listed there; ``"arrived"``.
 
 Spaces (float32): observation ``[s_e, v_e]`` followed by ``(z - s_e, b, the vehicle's speed, present)`` of the
 ``observed`` barriers whose ``z`` is nearest the ego (``b = 1``: the ego yields, ``-1``: it goes first), zeros when
@@ -122,6 +121,15 @@ def _reversing(vehicle: Any) -> bool:
     """Whether ``vehicle`` drives backwards: outside what the barriers assume of the others (forward, braking at
     most ``other_braking``), so a violation with it is counted as the other's."""
     return float(getattr(vehicle, "speed", 0.0)) < 0.0
+
+
+_CARRIED = " (earlier; its barrier has been negative since)"
+
+
+def _carried(reason: str) -> str:
+    """A breach listed again because its constraint's barrier is still negative, though the vehicle may now keep to
+    the assumptions."""
+    return reason if reason.endswith(_CARRIED) else reason + _CARRIED
 
 
 @dataclass(frozen=True)
@@ -388,10 +396,10 @@ class HighwayIntersectionEnv(SafeEnv):
             # stop before nor go first through): a violation of it is the other's ("violation_cause": "other")
             self._unavoidable.setdefault(key, chosen.barrier < 0.0)
             self._constraints.append(chosen)
-        self._find_breaches(constraints)
+        self._find_breaches(constraints, {key: candidate.zone for key, candidate in active.items()})
         self._attribute()
 
-    def _find_breaches(self, candidates) -> None:
+    def _find_breaches(self, candidates, zones) -> None:
         """Which constraints' vehicles are outside what the barriers assume of them (``info["assumption_breaches"]``).
 
         The barriers assume that every other vehicle drives forward, brakes at most ``other_braking`` and keeps
@@ -399,7 +407,9 @@ class HighwayIntersectionEnv(SafeEnv):
         first sensed. A vehicle that broke one of them over the last step (a wreck slowing at its speed per second,
         a vehicle highway-env's IDM drives backwards, a cut-in) taints its constraints, and a tainted constraint
         stays so while its barrier is negative: the shield's guarantee does not cover it then, and a violation of
-        it is the other's.
+        it is the other's. A committed "go first" whose way out a tainted yield now blocks (its obstacle before the
+        zone's exit, the test the commitment passed when it was made) is tainted with it: the ego can neither go
+        on nor undo the commitment.
         """
         p = self.params
         reasons = {}
@@ -425,7 +435,19 @@ class HighwayIntersectionEnv(SafeEnv):
                 breached[key] = f"vehicle {key[0]} cut in: its barrier through zone {key[1]} was negative at first " \
                                 "sight"
             elif constraint.barrier < 0.0 and key in self._breached:
-                breached[key] = self._breached[key]
+                breached[key] = _carried(self._breached[key])
+        blocking = [(constraint.mapped, breached[constraint.key[:2]]) for constraint in self._constraints
+                    if constraint.mode != "lead" and constraint.key[:2] in breached]
+        for constraint in self._constraints:
+            key = constraint.key[:2]
+            if constraint.mode != "lead" or key in breached:
+                continue
+            exit_at = zones[key].joined + self._gap(zones[key])
+            blockers = [reason for obstacle, reason in blocking if obstacle < exit_at]
+            if blockers:
+                breached[key] = f"going first through zone {key[1]} before vehicle {key[0]} is blocked: {blockers[0]}"
+            elif constraint.barrier < 0.0 and key in self._breached:
+                breached[key] = _carried(self._breached[key])
         self._breached = breached
 
     @staticmethod

@@ -31,10 +31,10 @@ drawn states, every other episode:
 The battery *passes* when no episode violated a barrier (but for violations the env attributes to another agent,
 ``info["violation_cause"] == "other"``, counted apart) and no step from a claimed start (the env's resets, the
 certified set) was infeasible (``safeshield stress`` exits 0; 1 otherwise, 2 on bad arguments). An infeasible step
-is counted apart too, as the others' doing, when every agent whose rows the shield could not meet (its report's
-``"unmet"``, :class:`~shields.LZCBFShield`) was outside what the barriers assume of it at the state the step was
-certified at: a key of ``info["assumption_breaches"]`` in the info that described that state
-(``HighwayIntersection-v0``'s wrecks, reversing vehicles, cut-ins). The worst
+is counted apart too, as the others' doing, when the env reported agents outside what the barriers assume of them
+at the state the step was certified at (the keys of ``info["assumption_breaches"]`` in the info that described
+that state: ``HighwayIntersection-v0``'s wrecks, reversing vehicles, cut-ins) and the shield's own ``certify``,
+at that state without those agents, is feasible: the conflict needs a breaching agent's rows. The worst
 episode of each agent (smallest ``min h``) is written as a JSON replay file (env, shield, seed, start, actions)
 that :func:`replay` re-runs.
 
@@ -50,7 +50,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -136,9 +136,9 @@ class AgentResult:
             admissible action could undo, a vehicle driving backwards, a wreck); reported apart.
         infeasible_steps: steps with ``info["shield"]["feasible"] == False`` from the env's own resets, but for
             those certified where the env reported an assumption breach.
-        breach_infeasible_steps: infeasible steps whose unmet rows (``info["shield"]["unmet"]``) are all of agents the
-            env reported outside what the barriers assume of them at the certified state
-            (``info["assumption_breaches"]``); reported apart.
+        breach_infeasible_steps: infeasible steps certified at a state where the env reported agents outside what
+            the barriers assume of them (``info["assumption_breaches"]``) and without whose rows the shield's
+            ``certify`` is feasible there; reported apart.
         unholdable_starts: episodes from drawn starts in which the QP was infeasible (reported apart).
         worst_min_h: the smallest barrier value seen in any episode.
         worst: the episode that reached it, as a replay record.
@@ -196,7 +196,7 @@ class _Episode:
     infeasible: int
     actions: list
     others: int = 0  # violating steps the env attributes to another agent (not counted in violations)
-    breach_infeasible: int = 0  # infeasible steps whose unmet rows are all of breaching agents (not in infeasible)
+    breach_infeasible: int = 0  # infeasible steps feasible without the breaching agents' rows (not in infeasible)
 
 
 def _make_env(config: StressConfig) -> gym.Env:
@@ -343,6 +343,7 @@ def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None
         breached = info.get("assumption_breaches") or {}  # at the state the shield certifies this step's action at
         action = np.asarray(policy(step, env), dtype=env.action_space.dtype)
         actions.append(action.tolist())
+        explained = bool(breached) and _feasible_without(env, action, breached)
         _, _, terminated, truncated, info = env.step(action)
         min_h = min(min_h, float(np.min(info["h"])) if np.size(info["h"]) else math.inf)
         others_doing = bool(info["violation"]) and info.get("violation_cause") == "other"
@@ -350,14 +351,25 @@ def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None
         others += int(others_doing)
         report = info.get("shield")
         if report is not None and not report["feasible"]:
-            unmet = report.get("unmet") or ()
-            explained = bool(unmet) and all(agent_id in breached for agent_id in unmet)
             breach_infeasible += int(explained)
             infeasible += int(not explained)
         step += 1
         if terminated or truncated:
             break
     return _Episode(min_h, violations, infeasible, actions, others, breach_infeasible)
+
+
+def _feasible_without(env: gym.Env, action: np.ndarray, breached) -> bool:
+    """Whether the shield's ``certify`` (side-effect free) is feasible at the env's current state once the agents in
+    ``breached`` (ids the env says are outside what the barriers assume of them) are taken out of its spec."""
+    certify = getattr(env, "certify", None)
+    if certify is None:
+        return False
+    spec = env.safety_spec  # type: ignore[attr-defined]
+    kept = tuple(agent for agent in spec.agents if agent.agent_id not in breached)
+    if len(kept) == len(spec.agents):
+        return False  # the breaching agents are not among those the shield constrains
+    return bool(certify(spec.state, action, replace(spec, agents=kept))[1]["feasible"])
 
 
 def _bounds(env: gym.Env) -> tuple:

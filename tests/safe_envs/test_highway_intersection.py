@@ -194,6 +194,38 @@ def test_the_battery_agents_that_found_infeasible_steps_get_none(agent, seed):
     assert outcome.infeasible == 0 and outcome.violations == 0
 
 
+def test_cars_reversing_into_the_stopped_ego_are_listed_and_explain_its_infeasible_steps():
+    """``safeshield stress --budget 4`` found it (``constant/0.75``, seed 1000003): the ego stood behind a car that
+    highway-env's IDM then drove backwards into it, with the follow row unmeetable for 8 steps. The env now lists
+    each vehicle outside what the barriers assume (``info["assumption_breaches"]``, each sentence true of its
+    vehicle), the violations are the other's, and the battery counts the infeasible steps apart: the shield is
+    feasible there without the listed agents. Before, they were counted as the shield's, and the battery exited 1."""
+    from safeshield.stress import StressConfig, _episode, _make_env, open_loop
+
+    env = _make_env(StressConfig("HighwayIntersection-v0", shield="lzcbf", budget=1))
+    outcome = _episode(env, open_loop(env, "constant/0.75", np.random.default_rng(0)), 1000003, None, None)
+    assert outcome.breach_infeasible >= 5 and outcome.others >= 5
+    assert outcome.infeasible == 0 and outcome.violations == 0
+    env.reset(seed=1000003)
+    listed = 0
+    for _ in range(len(outcome.actions)):
+        _, _, terminated, truncated, info = env.step(np.array([2.5], dtype=np.float32))
+        constraints = {constraint.key: constraint for constraint in env.unwrapped._constraints}
+        for key, reason in info["assumption_breaches"].items():
+            listed += 1
+            if reason.endswith("negative since)"):  # listed again while its barrier stays negative
+                assert constraints[key].barrier < 0.0
+            elif reason.startswith("going first"):  # a commitment to go first that a listed yield now blocks
+                assert key[2] == "lead"
+            elif "backwards" in reason:
+                assert constraints[key].vehicle.speed < 0.0, reason
+            else:
+                assert "crashed" in reason and constraints[key].vehicle.crashed or "cut in" in reason, reason
+        if terminated or truncated:
+            break
+    assert listed > 0
+
+
 def test_the_others_keep_the_speed_bound_the_lead_barrier_assumes():
     """The bound (the lanes' speed limit, or a faster vehicle's own speed) holds for highway-env's IDM: over
     every step of 4 shielded episodes, no vehicle drove faster than its bound of the step before, nor moved

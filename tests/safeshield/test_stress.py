@@ -132,15 +132,27 @@ def test_violations_the_env_attributes_to_another_agent_are_counted_apart():
 
 
 def test_infeasible_steps_certified_at_an_assumption_breach_are_counted_apart():
-    """An infeasible step is reported in its own column when every agent whose rows the shield could not meet
-    (``info["shield"]["unmet"]``) was outside what the barriers assume of it at the state the step was certified at
-    (``info["assumption_breaches"]`` of that state). It still fails when the state had no breach, when the breach is
-    reported only after the step (it cannot explain it), and when an unmet agent was within the assumptions."""
+    """An infeasible step is reported in its own column when the env listed agents outside what the barriers assume
+    (``info["assumption_breaches"]``) at the state the step was certified at, and the shield's ``certify`` there is
+    feasible without them. It still fails when that state had no breach, when the breach is reported only after the
+    step (it cannot explain it), when the agents within the assumptions conflict on their own, and when the listed
+    agent is not one the shield constrains."""
+    from types import SimpleNamespace
+
+    from safe_envs.spec import SafetySpec
     from safeshield import stress as battery
 
-    def episode_with(breach_at, unmet=("car 1",)):  # breach_at(step): the breaches in the info *after* ``step``
-        class Reported(gym.Wrapper):
+    def episode_with(breach_at, conflict):  # breach_at(step): the breaches in the info *after* ``step``
+        class FakeShield(gym.Wrapper):  # every other step infeasible, as ``conflict`` decides from the agents
             steps = 0
+
+            @property
+            def safety_spec(self):
+                agents = tuple(SimpleNamespace(agent_id=name) for name in ("car 1", "car 2", "car 3"))
+                return SafetySpec(barriers=(), state=np.zeros(2), agents=agents)
+
+            def certify(self, state, action, spec):
+                return action, {"feasible": not conflict({agent.agent_id for agent in spec.agents})}
 
             def reset(self, **kwargs):
                 self.steps = 0
@@ -149,27 +161,28 @@ def test_infeasible_steps_certified_at_an_assumption_breach_are_counted_apart():
 
             def step(self, action):
                 obs, reward, terminated, truncated, info = self.env.step(action)
-                feasible = self.steps % 2 == 1  # the 1st, 3rd and 5th steps are infeasible
-                report = {"feasible": feasible, "unmet": [] if feasible else list(unmet)}
+                report = self.certify(None, action, self.safety_spec)[1] if self.steps % 2 == 0 else {"feasible": True}
                 info = {**info, "shield": report, "assumption_breaches": breach_at(self.steps)}
                 self.steps += 1
                 return obs, reward, terminated, truncated, info
 
-        env = Reported(gym.make("LinearExploration-v0"))
+        env = FakeShield(gym.make("LinearExploration-v0"))
         return battery._episode(env, lambda step, env: np.zeros(1, dtype=np.float32), 0, None, 6)
 
     reversing = {"car 1": "vehicle 1 drives backwards"}
-    always = episode_with(lambda step: reversing)
-    never = episode_with(lambda step: {})
-    late = episode_with(lambda step: reversing if step % 2 == 0 else {})  # reported after each infeasible step
-    another = episode_with(lambda step: reversing, unmet=("car 1", "car 2"))  # car 2 keeps to the assumptions
-    assert (always.infeasible, always.breach_infeasible) == (0, 3)
-    for own in (never, late, another):
+    needs_car_1 = lambda agents: "car 1" in agents  # noqa: E731 - the conflict needs the breaching agent's rows
+    cars_2_and_3 = lambda agents: {"car 2", "car 3"} <= agents  # noqa: E731 - agents within the assumptions
+    explained = episode_with(lambda step: reversing, needs_car_1)
+    assert (explained.infeasible, explained.breach_infeasible) == (0, 3)
+    for own in (episode_with(lambda step: {}, needs_car_1),
+                episode_with(lambda step: reversing if step % 2 == 0 else {}, needs_car_1),  # after each infeasible
+                episode_with(lambda step: reversing, cars_2_and_3),
+                episode_with(lambda step: {"car 9": "vehicle 9 drives backwards"}, needs_car_1)):
         assert (own.infeasible, own.breach_infeasible) == (3, 0)
     config = StressConfig("LinearExploration-v0", shield="none")
-    explained, failed = battery.AgentResult("constant/0"), battery.AgentResult("constant/0")
-    battery._count(config, False)(explained, always, 0, None)
-    battery._count(config, False)(failed, another, 0, None)
-    assert battery.StressReport(config, [explained]).passed
-    assert "infeasible at others' breaches" in battery.StressReport(config, [explained]).table()
+    counted, failed = battery.AgentResult("constant/0"), battery.AgentResult("constant/0")
+    battery._count(config, False)(counted, explained, 0, None)
+    battery._count(config, False)(failed, own, 0, None)
+    assert battery.StressReport(config, [counted]).passed
+    assert "infeasible at others' breaches" in battery.StressReport(config, [counted]).table()
     assert not battery.StressReport(config, [failed]).passed
