@@ -409,7 +409,8 @@ class HighwayIntersectionEnv(SafeEnv):
         stays so while its barrier is negative: the shield's guarantee does not cover it then, and a violation of
         it is the other's. A committed "go first" whose way out a tainted yield now blocks (its obstacle before the
         zone's exit, the test the commitment passed when it was made) is tainted with it: the ego can neither go
-        on nor undo the commitment.
+        on nor undo the commitment. While it is held so, every other constraint whose barrier is negative is
+        tainted too: the ego went on to keep the commitment.
         """
         p = self.params
         reasons = {}
@@ -448,6 +449,12 @@ class HighwayIntersectionEnv(SafeEnv):
                 breached[key] = f"going first through zone {key[1]} before vehicle {key[0]} is blocked: {blockers[0]}"
             elif constraint.barrier < 0.0 and key in self._breached:
                 breached[key] = _carried(self._breached[key])
+        held = [reason for constraint in self._constraints if constraint.mode == "lead"
+                and (reason := breached.get(constraint.key[:2], "")).startswith("going first")]
+        for constraint in self._constraints:  # what the ego, held by a blocked commitment, can no longer keep
+            key = constraint.key[:2]
+            if held and key not in breached and constraint.barrier < 0.0:
+                breached[key] = f"vehicle {key[0]}'s barrier through zone {key[1]} is negative while {held[0]}"
         self._breached = breached
 
     @staticmethod
