@@ -355,15 +355,17 @@ def bench_highway_counts(rows, episodes):
 
     Per agent, rows of counts (the subject / reference columns: shielded / bare): crashes, episodes with a
     violation of the ego's own making (``info["violation_cause"] == "ego"``), episodes with one attributed to
-    another vehicle, and arrivals at the exit. The case text holds the shielded infeasible steps and the wall
-    time of the shielded episodes per bare one.
+    another vehicle, arrivals at the exit, steps, and steps at which the env listed another vehicle outside what
+    the barriers assume of it (``info["assumption_breaches"]``: how often the assumptions hold). The case text
+    holds the shielded infeasible steps and the wall time of the shielded episodes per bare one.
     """
     from shields import LZCBFShield
 
     for policy in ("random", "full throttle"):
         counts, times = {}, {}
         for shielded in (False, True):
-            start, tally = time.perf_counter(), {"crashes": 0, "ego": 0, "other": 0, "arrivals": 0, "infeasible": 0}
+            start = time.perf_counter()
+            tally = {"crashes": 0, "ego": 0, "other": 0, "arrivals": 0, "infeasible": 0, "steps": 0, "breaches": 0}
             for seed in range(episodes):
                 env = gym.make("HighwayIntersection-v0")
                 env = LZCBFShield(env) if shielded else env
@@ -375,6 +377,8 @@ def bench_highway_counts(rows, episodes):
                     _, _, terminated, truncated, info = env.step(action.astype(np.float32))
                     causes.add(info["violation_cause"])
                     tally["infeasible"] += int(shielded and not info["shield"]["feasible"])
+                    tally["steps"] += 1
+                    tally["breaches"] += int(bool(info["assumption_breaches"]))
                     if terminated or truncated:
                         tally["crashes"] += int(info["crashed"])
                         tally["arrivals"] += int(info["arrived"])
@@ -385,7 +389,8 @@ def bench_highway_counts(rows, episodes):
         case = (f"{policy}, {episodes} episodes, {counts[True]['infeasible']} infeasible steps shielded, "
                 f"time x{times[True] / times[False]:.1f}")
         for key, what in (("crashes", "crashes"), ("ego", "episodes violated by the ego"),
-                          ("other", "episodes violated by another vehicle"), ("arrivals", "arrivals")):
+                          ("other", "episodes violated by another vehicle"), ("arrivals", "arrivals"),
+                          ("steps", "steps"), ("breaches", "steps with an assumption breach listed")):
             rows.append(Row("8 highway counts", case, f"{what} with LZCBFShield", f"{what} bare",
                             float(counts[True][key]), float(counts[False][key]),
                             counts[True][key] / max(counts[False][key], 1), 0.0, 1))

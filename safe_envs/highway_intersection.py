@@ -404,29 +404,14 @@ class HighwayIntersectionEnv(SafeEnv):
 
         The barriers assume that every other vehicle drives forward, brakes at most ``other_braking`` and keeps
         within its speed bound (:func:`_speed_bound`), and that each barrier is non-negative when its vehicle is
-        first sensed. A vehicle that broke one of them over the last step (a wreck slowing at its speed per second,
-        a vehicle highway-env's IDM drives backwards, a cut-in) taints its constraints, and a tainted constraint
-        stays so while its barrier is negative: the shield's guarantee does not cover it then, and a violation of
-        it is the other's. A committed "go first" whose way out a tainted yield now blocks (its obstacle before the
-        zone's exit, the test the commitment passed when it was made) is tainted with it: the ego can neither go
-        on nor undo the commitment. While it is held so, every other constraint whose barrier is negative is
-        tainted too: the ego went on to keep the commitment.
+        first sensed. A vehicle that broke one of them (:meth:`_breaking_vehicles`; a cut-in) taints its
+        constraints, and a tainted constraint stays so while its barrier is negative: the shield's guarantee does
+        not cover it then, and a violation of it is the other's. A committed "go first" whose way out a tainted
+        yield now blocks (its obstacle before the zone's exit, the test the commitment passed when it was made) is
+        tainted with it: the ego can neither go on nor undo the commitment. While it is held so, every other
+        constraint whose barrier is negative is tainted too: the ego went on to keep the commitment.
         """
-        p = self.params
-        reasons = {}
-        for candidate in candidates:
-            serial, speed = candidate.serial, candidate.speed
-            before = self._motion.get(serial)
-            if getattr(candidate.vehicle, "crashed", False):
-                reasons[serial] = f"vehicle {serial} has crashed (highway-env drives a wreck straight on)"
-            elif speed < 0.0:
-                reasons[serial] = f"vehicle {serial} drives backwards at {speed:.2f} m/s"
-            elif before is not None and before[0] - speed > p.other_braking * self.dt * (1 + 1e-9) + 1e-9:
-                reasons[serial] = (f"vehicle {serial} braked at {(before[0] - speed) / self.dt:.2f} m/s^2 "
-                                   f"(other_braking: {p.other_braking:g})")
-            elif before is not None and speed > before[1] * (1 + 1e-9) + 1e-9:
-                reasons[serial] = f"vehicle {serial} drives at {speed:.2f} m/s, above its speed bound {before[1]:.2f}"
-        self._motion = {candidate.serial: (candidate.speed, candidate.speed_bound) for candidate in candidates}
+        reasons = self._breaking_vehicles(candidates)
         breached = {}
         for constraint in self._constraints:
             key = constraint.key[:2]
@@ -449,13 +434,33 @@ class HighwayIntersectionEnv(SafeEnv):
                 breached[key] = f"going first through zone {key[1]} before vehicle {key[0]} is blocked: {blockers[0]}"
             elif constraint.barrier < 0.0 and key in self._breached:
                 breached[key] = _carried(self._breached[key])
-        held = [reason for constraint in self._constraints if constraint.mode == "lead"
-                and (reason := breached.get(constraint.key[:2], "")).startswith("going first")]
+        held = next((reason for reason in breached.values() if reason.startswith("going first")), None)
         for constraint in self._constraints:  # what the ego, held by a blocked commitment, can no longer keep
             key = constraint.key[:2]
-            if held and key not in breached and constraint.barrier < 0.0:
-                breached[key] = f"vehicle {key[0]}'s barrier through zone {key[1]} is negative while {held[0]}"
+            if held is not None and key not in breached and constraint.barrier < 0.0:
+                breached[key] = f"vehicle {key[0]}'s barrier through zone {key[1]} is negative while {held}"
         self._breached = breached
+
+    def _breaking_vehicles(self, candidates) -> dict:
+        """``{serial: sentence}`` of the vehicles outside what the barriers assume of them now or over the last step:
+        a wreck (highway-env slows a crashed vehicle at its speed per second and drives it straight on), a vehicle
+        driving backwards, one that braked harder than ``other_braking`` or drove above its speed bound."""
+        p = self.params
+        reasons = {}
+        for candidate in candidates:
+            serial, speed = candidate.serial, candidate.speed
+            before = self._motion.get(serial)
+            if candidate.vehicle.crashed:
+                reasons[serial] = f"vehicle {serial} has crashed (highway-env drives a wreck straight on)"
+            elif speed < 0.0:
+                reasons[serial] = f"vehicle {serial} drives backwards at {speed:.2f} m/s"
+            elif before is not None and before[0] - speed > p.other_braking * self.dt * (1 + 1e-9) + 1e-9:
+                reasons[serial] = (f"vehicle {serial} braked at {(before[0] - speed) / self.dt:.2f} m/s^2 "
+                                   f"(other_braking: {p.other_braking:g})")
+            elif before is not None and speed > before[1] * (1 + 1e-9) + 1e-9:
+                reasons[serial] = f"vehicle {serial} drives at {speed:.2f} m/s, above its speed bound {before[1]:.2f}"
+        self._motion = {candidate.serial: (candidate.speed, candidate.speed_bound) for candidate in candidates}
+        return reasons
 
     @staticmethod
     def _mapped(candidate, piece: str) -> float:
@@ -615,10 +620,9 @@ class HighwayIntersectionEnv(SafeEnv):
 
     def _attribute(self) -> None:
         """``violation_cause``: ``None``, ``"other"`` (every violated constraint was unavoidable from first sight
-        or is with a vehicle driving backwards, or a vehicle ran into the ego from behind, as a wreck or
-        backwards) or ``"ego"``."""
-        causes = ["other" if self._unavoidable[c.key[:2]] or _reversing(c.vehicle) or c.key[:2] in self._breached
-                  else "ego"
+        or is listed in the breaches, :meth:`_find_breaches`, or a vehicle ran into the ego from behind, as a wreck
+        or backwards) or ``"ego"``."""
+        causes = ["other" if self._unavoidable[c.key[:2]] or c.key[:2] in self._breached else "ego"
                   for c in self._constraints if c.measured < 0.0]
         if self._crashed:
             causes.append(self._crash_cause())

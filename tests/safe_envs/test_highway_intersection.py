@@ -226,6 +226,42 @@ def test_cars_reversing_into_the_stopped_ego_are_listed_and_explain_its_infeasib
     assert listed > 0
 
 
+# the actions a SAC policy (trained through safeshield compare, seed 0) proposed on evaluation seed 2000002
+_SAC_ACTIONS_2000002 = [
+    4.851, 4.824, 1.895, 4.577, 0.401, -3.723, -3.919, -4.117, -4.133, -3.885, -3.593, -3.292, -2.982, -2.689, -2.309,
+    -1.569, -0.461, -4.251, -4.09, -2.803, -2.161, -1.378, -1.435, -1.505, -1.583, -1.666, -1.749, -1.828, -1.879,
+    3.428, 3.476, 3.451, 3.516, 3.638, 3.773, 3.098, 2.88, 2.652, 2.478, 4.851, -2.166, -2.244, -2.269, 0.11, 0.354,
+    0.515, 0.723, 0.738, -3.219, -1.804, -0.834, -0.167, 4.651, 4.611, 4.584, 4.078, 4.139]
+
+
+def test_a_wreck_that_blocks_a_committed_go_first_explains_what_follows():
+    """Found by the SAC policies: the ego had committed to go first through the crossing when two vehicles
+    collided on its way out; the wreck then stood before the zone's exit, and the next vehicle of the crossing
+    stream came on. The ego could neither go on nor stop before the line. The env lists the blocked commitment
+    and the barriers that go negative while it holds, so the infeasible steps are explained (the shield is
+    feasible without the listed agents) and the crash is the other's. Before the blocked-commitment rule, 10 of
+    those steps were counted as the shield's own."""
+    from safeshield.stress import _feasible_without
+
+    env = LZCBFShield(gym.make("HighwayIntersection-v0"))
+    _, info = env.reset(seed=2000002)
+    explained, own, sentences = 0, 0, set()
+    for proposed in _SAC_ACTIONS_2000002:
+        action = np.array([proposed], dtype=np.float32)
+        breaches = info["assumption_breaches"]
+        sentences |= set(breaches.values())
+        feasible_without = bool(breaches) and _feasible_without(env, action, breaches)
+        _, _, terminated, truncated, info = env.step(action)
+        if not info["shield"]["feasible"]:
+            explained, own = explained + feasible_without, own + (not feasible_without)
+        assert info["violation_cause"] != "ego"
+        if terminated or truncated:
+            break
+    assert info["crashed"] and info["violation_cause"] == "other"
+    assert explained >= 5 and own == 0
+    assert any(sentence.startswith("going first") and "crashed" in sentence for sentence in sentences)
+
+
 def test_the_others_keep_the_speed_bound_the_lead_barrier_assumes():
     """The bound (the lanes' speed limit, or a faster vehicle's own speed) holds for highway-env's IDM: over
     every step of 4 shielded episodes, no vehicle drove faster than its bound of the step before, nor moved
