@@ -135,7 +135,7 @@ class AgentResult:
             says another agent broke what the barriers assume of it (``HighwayIntersection-v0``: a cut-in no
             admissible action could undo, a vehicle driving backwards, a wreck); reported apart.
         infeasible_steps: steps with ``info["shield"]["feasible"] == False`` from the env's own resets, but for
-            those certified where the env reported an assumption breach.
+            those counted in ``breach_infeasible_steps``.
         breach_infeasible_steps: infeasible steps certified at a state where the env reported agents outside what
             the barriers assume of them (``info["assumption_breaches"]``) and without whose rows the shield's
             ``certify`` is feasible there; reported apart.
