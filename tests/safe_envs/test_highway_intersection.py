@@ -226,6 +226,35 @@ def test_cars_reversing_into_the_stopped_ego_are_listed_and_explain_its_infeasib
     assert listed > 0
 
 
+def test_each_vehicle_breach_is_named_at_its_threshold():
+    """A vehicle is listed when it has crashed, drives backwards, brakes harder than ``other_braking`` or drives
+    above its speed bound of the step before; braking at exactly ``other_braking`` (highway-env's IDM clips at
+    it) and keeping the bound are within the assumptions."""
+    from types import SimpleNamespace
+
+    from safe_envs.highway_intersection import _Candidate
+
+    env = gym.make("HighwayIntersection-v0").unwrapped
+    env.reset(seed=0)
+    dt, braking = env.dt, env.params.other_braking
+
+    def candidate(serial, speed, bound=10.0, crashed=False):
+        return _Candidate(serial, 0, None, 0.0, speed, bound, False, SimpleNamespace(crashed=crashed))
+
+    env._motion = {}
+    env._breaking_vehicles([candidate(serial, 8.0) for serial in range(5)])  # the step before: all at 8 m/s
+    reasons = env._breaking_vehicles([
+        candidate(0, 8.0 - braking * dt),  # braking at exactly other_braking
+        candidate(1, 8.0 - 1.01 * braking * dt),  # beyond it
+        candidate(2, 10.0),  # at its bound of the step before
+        candidate(3, 10.5),  # above it
+        candidate(4, 7.0, crashed=True),
+    ])
+    assert set(reasons) == {1, 3, 4}
+    assert "braked at 6.06" in reasons[1] and "above its speed bound" in reasons[3] and "crashed" in reasons[4]
+    assert "backwards" in env._breaking_vehicles([candidate(0, -0.01)])[0]
+
+
 # the actions a SAC policy (trained through safeshield compare, seed 0) proposed on evaluation seed 2000002
 _SAC_ACTIONS_2000002 = [
     4.851, 4.824, 1.895, 4.577, 0.401, -3.723, -3.919, -4.117, -4.133, -3.885, -3.593, -3.292, -2.982, -2.689, -2.309,
