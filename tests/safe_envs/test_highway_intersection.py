@@ -226,6 +226,24 @@ def test_cars_reversing_into_the_stopped_ego_are_listed_and_explain_its_infeasib
     assert listed > 0
 
 
+def test_the_follow_gap_keeps_two_cars_apart_on_the_left_turn():
+    """Two of highway-env's 5 m x 2 m cars centred on the ego's left turn (13 m radius), one behind the other along
+    the arc: they touch at one car length of arc (the gap before), and not at the default gap of 6 m."""
+    from highway_env import utils
+
+    from safe_envs.highway_intersection import HighwayIntersectionParams
+
+    def touching(arc, radius=13.0):
+        angle = arc / radius
+        ahead = radius * np.array([np.sin(angle), 1.0 - np.cos(angle)])
+        first = utils.rect_corners(np.zeros(2), 5.0, 2.0, 0.0)
+        second = utils.rect_corners(ahead, 5.0, 2.0, angle)
+        return utils.are_polygons_intersecting(first, second, np.zeros(2), np.zeros(2))[0]
+
+    assert touching(5.0) and touching(5.3) and not touching(5.4)
+    assert not touching(HighwayIntersectionParams().gap)
+
+
 def test_each_vehicle_breach_is_named_at_its_threshold():
     """A vehicle is listed when it has crashed, drives backwards, brakes harder than ``other_braking`` or drives
     above its speed bound of the step before; braking at exactly ``other_braking`` (highway-env's IDM clips at
