@@ -186,7 +186,12 @@ class StressReport:
         widths = [max(len(line[i]) for line in [header, *rows]) for i in range(len(header))]
         lines = ["  ".join(text.ljust(width) for text, width in zip(line, widths)) for line in [header, *rows]]
         lines.insert(1, "  ".join("-" * width for width in widths))
-        return "\n".join(lines + [f"starts: {self.starts}"])
+        legend = {"others' violations": "violating steps the env attributes to another agent (not the shield's)",
+                  "infeasible at others' breaches": "infeasible steps where the env listed agents outside what the "
+                                                    "barriers assume and the shield is feasible without them "
+                                                    "(not the shield's)"}
+        notes = [f"{column}: {legend[column]}" for column in header if column in legend]
+        return "\n".join(lines + notes + [f"starts: {self.starts}"])
 
 
 @dataclass
