@@ -43,7 +43,8 @@ Where the env bounds how fast the others move (``barrier_motion``) and gives an 
 the guard is instead "the next ``(x, w)`` is in the agent's viable set" at the same forecast ``w = b (z_pred - miss)
 + d`` (:func:`shields.viable.agent_viable_sets`; a departure from the thesis, whose (4.39) rows let the ego reach
 speeds it cannot brake from under ``|u| <= u_max``). Where (4.14) then conflicts with the set's rows, (4.14) is
-dropped for that step and reported (``info["shield"]["relaxed"]``).
+dropped for that step and reported (``info["shield"]["relaxed"]``). On an infeasible step the report names the
+agents whose rows the executed (least-violating) action does not meet (``info["shield"]["unmet"]``).
 
 Algorithm 3's bookkeeping, per step:
 
