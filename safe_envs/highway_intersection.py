@@ -447,8 +447,10 @@ class HighwayIntersectionEnv(SafeEnv):
         driving backwards, one that braked harder than ``other_braking`` or drove above its speed bound."""
         p = self.params
         reasons = {}
-        for candidate in candidates:
+        for candidate in candidates:  # one per zone of a vehicle: the first of each vehicle decides
             serial, speed = candidate.serial, candidate.speed
+            if serial in reasons:
+                continue
             before = self._motion.get(serial)
             if candidate.vehicle.crashed:
                 reasons[serial] = f"vehicle {serial} has crashed (highway-env drives a wreck straight on)"
