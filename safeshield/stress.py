@@ -34,7 +34,11 @@ certified set) was infeasible (``safeshield stress`` exits 0; 1 otherwise, 2 on 
 is counted apart too, as the others' doing, when the env reported agents outside what the barriers assume of them
 at the state the step was certified at (the keys of ``info["assumption_breaches"]`` in the info that described
 that state: ``HighwayIntersection-v0``'s wrecks, reversing vehicles, cut-ins) and the shield's own ``certify``,
-at that state without those agents, is feasible: the conflict needs a breaching agent's rows. The worst
+at that state without those agents, is feasible: the conflict needs a breaching agent's rows. A violating step
+is counted apart when the shield's guarantee made no claim for any barrier it violates, judged with the
+simulator's truth at the state the step was certified at (:meth:`shields.ShieldWrapper.uncovered`;
+``InfoGapCBFShield``: a pair whose true measurement errors lay beyond the info-gap horizon it reported for
+them), or while such a barrier stays negative. The worst
 episode of each agent (smallest ``min h``) is written as a JSON replay file (env, shield, seed, start, actions)
 that :func:`replay` re-runs.
 
@@ -139,6 +143,9 @@ class AgentResult:
         breach_infeasible_steps: infeasible steps certified at a state where the env reported agents outside what
             the barriers assume of them (``info["assumption_breaches"]``) and without whose rows the shield's
             ``certify`` is feasible there; reported apart.
+        uncovered_violations: violating steps at which every violated barrier was one the shield's guarantee did
+            not cover at the certified state (:meth:`shields.ShieldWrapper.uncovered`: the info-gap shield's
+            true errors beyond its horizon), or had been uncovered since it went negative; reported apart.
         unholdable_starts: episodes from drawn starts in which the QP was infeasible (reported apart).
         worst_min_h: the smallest barrier value seen in any episode.
         worst: the episode that reached it, as a replay record.
@@ -150,6 +157,7 @@ class AgentResult:
     others_violations: int = 0
     infeasible_steps: int = 0
     breach_infeasible_steps: int = 0
+    uncovered_violations: int = 0
     unholdable_starts: int = 0
     worst_min_h: float = math.inf
     worst: dict = field(default_factory=dict)
@@ -183,13 +191,19 @@ class StressReport:
         if any(r.breach_infeasible_steps for r in self.results):  # likewise for the env's assumption breaches
             header = (*header, "infeasible at others' breaches")
             rows = [(*row, str(r.breach_infeasible_steps)) for row, r in zip(rows, self.results)]
+        if any(r.uncovered_violations for r in self.results):  # likewise for steps the guarantee did not cover
+            header = (*header, "violations beyond the guarantee")
+            rows = [(*row, str(r.uncovered_violations)) for row, r in zip(rows, self.results)]
         widths = [max(len(line[i]) for line in [header, *rows]) for i in range(len(header))]
         lines = ["  ".join(text.ljust(width) for text, width in zip(line, widths)) for line in [header, *rows]]
         lines.insert(1, "  ".join("-" * width for width in widths))
         legend = {"others' violations": "violating steps the env attributes to another agent (not the shield's)",
                   "infeasible at others' breaches": "infeasible steps where the env listed agents outside what the "
                                                     "barriers assume and the shield is feasible without them "
-                                                    "(not the shield's)"}
+                                                    "(not the shield's)",
+                  "violations beyond the guarantee": "violating steps whose violated barriers the shield's "
+                                                     "guarantee did not cover at the certified state (info-gap: "
+                                                     "true errors beyond the horizon it reported)"}
         notes = [f"{column}: {legend[column]}" for column in header if column in legend]
         return "\n".join(lines + notes + [f"starts: {self.starts}"])
 
@@ -202,6 +216,7 @@ class _Episode:
     actions: list
     others: int = 0  # violating steps the env attributes to another agent (not counted in violations)
     breach_infeasible: int = 0  # infeasible steps feasible without the breaching agents' rows (not in infeasible)
+    uncovered: int = 0  # violating steps of barriers the shield's guarantee did not cover (not in violations)
 
 
 def _make_env(config: StressConfig) -> gym.Env:
@@ -343,25 +358,46 @@ def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None
     options = None if start is None else {"state": start}
     _, info = env.reset(seed=seed, options=options)
     min_h, violations, others, infeasible, breach_infeasible, actions = math.inf, 0, 0, 0, 0, []
+    uncovered_of = getattr(env, "uncovered", None)  # shields only
+    uncovered, carried = 0, None  # carried: barriers negative since a step that did not cover them
     step = 0
     while max_steps is None or step < max_steps:
         breached = info.get("assumption_breaches") or {}  # at the state the shield certifies this step's action at
+        certified_at = env.safety_spec if uncovered_of is not None else None  # type: ignore[attr-defined]
         action = np.asarray(policy(step, env), dtype=env.action_space.dtype)
         actions.append(action.tolist())
         explained = bool(breached) and _feasible_without(env, action, breached)
         _, _, terminated, truncated, info = env.step(action)
         min_h = min(min_h, float(np.min(info["h"])) if np.size(info["h"]) else math.inf)
         others_doing = bool(info["violation"]) and info.get("violation_cause") == "other"
-        violations += int(bool(info["violation"]) and not others_doing)
-        others += int(others_doing)
         report = info.get("shield")
+        beyond, carried = _beyond_guarantee(uncovered_of, certified_at, report, info, carried)
+        beyond = beyond and bool(info["violation"]) and not others_doing
+        violations += int(bool(info["violation"]) and not others_doing and not beyond)
+        others += int(others_doing)
+        uncovered += int(beyond)
         if report is not None and not report["feasible"]:
             breach_infeasible += int(explained)
             infeasible += int(not explained)
         step += 1
         if terminated or truncated:
             break
-    return _Episode(min_h, violations, infeasible, actions, others, breach_infeasible)
+    return _Episode(min_h, violations, infeasible, actions, others, breach_infeasible, uncovered)
+
+
+def _beyond_guarantee(uncovered_of: Callable | None, certified_at: SafetySpec | None, report, info: dict,
+                      carried: np.ndarray | None) -> tuple[bool, np.ndarray | None]:
+    """Whether every negative barrier after the step is one the step's guarantee did not cover (or one negative
+    since a step that did not), and the barriers carried so; ``(False, None)`` where the shield has no such
+    conditions."""
+    if uncovered_of is None or certified_at is None or report is None:
+        return False, None
+    mask = uncovered_of(certified_at, report)
+    if mask is None:
+        return False, None
+    negative = np.asarray(info["h"], dtype=np.float64).reshape(-1) < 0.0
+    excused = negative & (mask | (carried if carried is not None else False))
+    return bool(negative.any() and np.all(excused[negative])), excused
 
 
 def _feasible_without(env: gym.Env, action: np.ndarray, breached) -> bool:
@@ -483,6 +519,7 @@ def _count(config: StressConfig, certified: bool):
             result.others_violations += outcome.others
             result.infeasible_steps += outcome.infeasible
             result.breach_infeasible_steps += outcome.breach_infeasible
+            result.uncovered_violations += outcome.uncovered
         if outcome.min_h < result.worst_min_h:
             result.worst_min_h = outcome.min_h
             result.worst = {"env_id": config.env_id, "env_kwargs": config.env_kwargs, "shield": config.shield,

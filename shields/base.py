@@ -97,6 +97,7 @@ class ShieldReport(TypedDict):
     renegotiations: NotRequired[int]
     neighbour_pairs: NotRequired[int]
     horizon: NotRequired[float]
+    pair_horizons: NotRequired[np.ndarray]  # (N, N): each pair's horizon; inf for pairs with no rows
 
 
 REPORT_KEYS = ("u_nominal", "u_safe", "intervened", "correction", "feasible", "solve_time_s", "solver",
@@ -299,6 +300,14 @@ class ShieldWrapper(gym.Wrapper):
         """
         return self.filter.certify(state, self._to_model(self.action_check(action)),
                                    self.safety_spec if spec is None else spec)
+
+    def uncovered(self, spec: SafetySpec, report: ShieldReport) -> np.ndarray | None:
+        """Which of ``spec.barriers`` the step certified at ``spec`` (with ``report``) made no claim for, judged
+        with what only the simulator knows (true states, true errors): booleans, one per barrier, or ``None``
+        where every condition of the guarantee is in the report itself (``feasible``, ``certified``).
+        :class:`~shields.InfoGapCBFShield` overrides it: errors beyond its horizon. ``safeshield stress`` counts
+        a violation of uncovered barriers apart."""
+        return None
 
     def _to_model(self, action: np.ndarray) -> np.ndarray:
         return action if self.transform.identity else self.transform.to_model(action)

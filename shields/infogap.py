@@ -59,7 +59,7 @@ from shields.certificate import no_certificate
 from shields.projection import project_two_inputs
 from shields.qp import ROUNDING_MARGIN, ProjectionQP
 
-__all__ = ["ALLOCATIONS", "InfoGapCBFShield", "InfoGapFilter", "share", "steady_dip"]
+__all__ = ["ALLOCATIONS", "InfoGapCBFShield", "InfoGapFilter", "errors_beyond_horizon", "share", "steady_dip"]
 
 ALLOCATIONS = ("info-gap", "equal", "worst-case")
 
@@ -211,7 +211,9 @@ class InfoGapFilter:
         report = make_report(flat_nominal, flat_safe, feasible, start, "per-agent", worst)
         report["renegotiations"] = self.renegotiations
         report["neighbour_pairs"] = len(pairs)
-        report["horizon"] = self.horizon(pairs, slacks, confidence)
+        horizons = self.pair_horizons(pairs, slacks, confidence)
+        report["pair_horizons"] = horizons
+        report["horizon"] = float(horizons.min()) if horizons.size else math.inf
         return flat_safe.astype(self.action_dtype), report
 
     def _solve_each(self, u_nom, measurements, pairs, agents, rows=None) -> tuple:
@@ -297,10 +299,10 @@ class InfoGapFilter:
         gamma_agent = self._gamma * own_share / self.alpha
         return agents, others, measured / distance[:, None], -gamma_agent * h / self.dt
 
-    def horizon(self, pairs, slacks: dict, confidence: np.ndarray) -> float:
-        """Smallest info-gap horizon ``s*`` (5.24)-(5.25) over the neighbour pairs (module docstring); ``inf`` if
-        none."""
-        smallest = math.inf
+    def pair_horizons(self, pairs, slacks: dict, confidence: np.ndarray) -> np.ndarray:
+        """``(n, n)`` info-gap horizons ``s*`` (5.24)-(5.25) of the step (module docstring): entry ``[i, j]`` is
+        pair ``(i, j)``'s, symmetric; ``inf`` on the diagonal and for pairs with no rows (not neighbours)."""
+        horizons = np.full((self.n, self.n), math.inf)
         for i, j in pairs:
             if (i, j) not in slacks or (j, i) not in slacks:
                 continue
@@ -309,8 +311,39 @@ class InfoGapFilter:
             phi_j = 1.0 / confidence[j] if confidence[j] > 0 else math.inf
             weight = self._gamma / self.alpha * (a_i * phi_i + a_j * phi_j)
             v = slacks[(i, j)] + slacks[(j, i)]
-            smallest = min(smallest, v / weight if weight > 0 else math.inf)
-        return smallest
+            horizons[i, j] = horizons[j, i] = v / weight if weight > 0 else math.inf
+        return horizons
+
+
+def errors_beyond_horizon(spec: SafetySpec, pair_horizons: np.ndarray) -> np.ndarray:
+    """Which of ``spec.barriers`` a step's info-gap guarantee did not cover: ``(len(spec.barriers),)`` booleans.
+
+    Judged with the simulator's truth, which no agent has: ``spec.state`` (the true positions) and
+    ``spec.measurements`` at the state the step was certified at, ``pair_horizons`` from that step's report.
+    A distance barrier between agents ``i`` and ``j`` is uncovered when one of their true errors
+    ``e_i = dp_i - (p_i - p_j)`` needs a larger horizon than the pair had, ``max(c_i ||e_i||, c_j ||e_j||) >
+    max(s*_ij, 0)`` (``c = 1/phi``, the confidence: ``||e|| <= phi s`` is the info-gap model's ball). Exact
+    measurements need no horizon and are always covered. Other barriers are covered (``False``).
+
+    A simulation-side check (``safeshield stress`` uses it): it tells a violation within the stated guarantee,
+    a defect, from one the guarantee never claimed to prevent.
+    """
+    if spec.measurements is None:
+        raise ValueError("errors_beyond_horizon: the safety spec carries no measurements")
+    relative = np.asarray(spec.measurements.relative, dtype=np.float64)
+    confidence = np.asarray(spec.measurements.confidence, dtype=np.float64).reshape(-1)
+    n, dim = relative.shape[0], relative.shape[2]
+    positions = np.asarray(spec.state, dtype=np.float64).reshape(n, dim)
+    true = positions[:, None, :] - positions[None, :, :]
+    error = np.linalg.norm(relative - true, axis=2)  # [i, j]: agent i's error on its measurement of j
+    needed = np.where(error > 0, error * confidence[:, None], 0.0)
+    uncovered = np.zeros(len(spec.barriers), dtype=bool)
+    for k, barrier in enumerate(spec.barriers):
+        if not hasattr(barrier, "distance"):
+            continue
+        i, j = barrier.i[0] // dim, barrier.j[0] // dim
+        uncovered[k] = max(needed[i, j], needed[j, i]) > max(float(pair_horizons[i, j]), 0.0)
+    return uncovered
 
 
 class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
@@ -332,8 +365,8 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
         intervention_penalty, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
 
     ``info["shield"]`` has :class:`~shields.CBFShield`'s keys (``feasible``: every agent's QP verified) plus
-    ``renegotiations`` (share recomputations so far this episode), ``neighbour_pairs`` and ``horizon``
-    (the smallest info-gap horizon ``s*`` of the step).
+    ``renegotiations`` (share recomputations so far this episode), ``neighbour_pairs``, ``horizon`` (the
+    smallest info-gap horizon ``s*`` of the step) and ``pair_horizons`` (each pair's, ``(N, N)``).
     """
 
     filter: InfoGapFilter
@@ -372,3 +405,8 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
         ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=no_certificate(
             "each robot's rows are built on its measured distances; the zero action satisfies them only where "
             "every measured distance is safe, which measurement errors make less than the whole safe set"))
+
+    def uncovered(self, spec: SafetySpec, report: ShieldReport) -> np.ndarray:
+        """The barriers whose agents' true errors at ``spec`` lay beyond the step's horizons
+        (:func:`errors_beyond_horizon`): there the info-gap split claims nothing."""
+        return errors_beyond_horizon(spec, report["pair_horizons"])

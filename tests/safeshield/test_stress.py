@@ -24,9 +24,10 @@ CASES = [
     ("UrbanCrossing-v0", {"scenario": 1}, "lzcbf", 300),  # the agents' viable sets (before: infeasible steps)
     ("UrbanCrossing-v0", {"scenario": 3}, "lzcbf", 150),
     ("MultiRobotSwap-v0", {}, "cbf", 150),
-    # the info-gap shield guarantees h >= 0 only for errors within its horizon: asserted with exact measurements
-    # (with §5.4's errors the search finds dips of a few cm, within the steady-dip bound: docs/guarantees.md)
+    # the info-gap shield guarantees h >= 0 only for errors within its horizon: with exact measurements every
+    # violation would be its own; with §5.4's errors the battery counts those beyond the horizon apart (below)
     ("MultiRobotSwap-v0", {"measurement_errors": (0.0,) * 5}, "infogap", 150),
+    ("MultiRobotSwap-v0", {}, "infogap", 150),
 ]
 CASE_IDS = [f"{env_id}-{shield}" + (f"-scenario={kwargs['scenario']}" if "scenario" in kwargs else "")
             for env_id, kwargs, shield, _ in CASES]
@@ -186,3 +187,45 @@ def test_infeasible_steps_certified_at_an_assumption_breach_are_counted_apart():
     assert battery.StressReport(config, [counted]).passed
     assert "infeasible at others' breaches" in battery.StressReport(config, [counted]).table()
     assert not battery.StressReport(config, [failed]).passed
+
+
+def test_violations_beyond_the_info_gap_horizon_are_counted_apart_and_those_within_it_fail():
+    """The info-gap shield claims a pair only for true errors within the horizon it reports (docs/guarantees.md).
+    With §5.4's harmful errors the search finds dips of a few cm, each at a pair whose errors lay beyond its horizon:
+    counted apart, the battery passes. The same search episode with exact measurements, under a shield that
+    certifies and then executes the agent's action anyway, violates with every pair covered: the shield's own."""
+    from safeshield import stress as battery
+    from shields import InfoGapCBFShield
+
+    report = stress(StressConfig("MultiRobotSwap-v0", shield="infogap", budget=6, agents=("search",)))
+    (search,) = report.results
+    assert report.passed and search.violating_steps == 0, report.table()
+    assert search.uncovered_violations > 0 and search.worst_min_h < 0
+    assert "violations beyond the guarantee" in report.table()
+
+    env = InfoGapCBFShield(gym.make("MultiRobotSwap-v0", measurement_errors=(0.0,) * 5))
+    certify = env.filter.certify
+    env.filter.certify = lambda state, action, spec: (action, certify(state, action, spec)[1])  # type: ignore
+    actions = search.worst["actions"]
+    replayed = battery._episode(env, lambda step, env: np.asarray(actions[min(step, len(actions) - 1)]),
+                                search.worst["seed"], None, len(actions))
+    assert replayed.violations > 0 and replayed.uncovered == 0
+
+
+def test_a_step_beyond_the_guarantee_excuses_only_the_barriers_it_did_not_cover():
+    """Per barrier: a violation counts apart only when every negative barrier was uncovered at the certified step, or
+    has been negative since such a step."""
+    from safeshield.stress import _beyond_guarantee
+
+    def judge(mask, h, carried):
+        return _beyond_guarantee(lambda spec, report: np.array(mask), object(), {}, {"h": np.array(h)}, carried)
+
+    beyond, carried = judge([True, False], [-1.0, 1.0], None)
+    assert beyond and carried.tolist() == [True, False]
+    assert not judge([True, False], [-1.0, -1.0], None)[0]  # the covered pair's violation is the shield's
+    beyond, carried = judge([False, False], [-0.5, 1.0], carried)  # still negative: carried
+    assert beyond and carried.tolist() == [True, False]
+    beyond, carried = judge([False, False], [1.0, 1.0], carried)  # recovered: no longer carried
+    assert not beyond and carried.tolist() == [False, False]
+    assert not judge([False, False], [-1.0, 1.0], carried)[0]
+    assert _beyond_guarantee(None, object(), {}, {"h": np.array([-1.0])}, None) == (False, None)

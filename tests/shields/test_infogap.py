@@ -12,7 +12,7 @@ import safe_envs  # noqa: F401
 from agents.info_gap_swarm import InfoGapSwarmController
 from safe_envs.spec import RelativeMeasurements, SafetySpec
 from shields import InfoGapCBFShield
-from shields.infogap import InfoGapFilter, share, steady_dip
+from shields.infogap import InfoGapFilter, errors_beyond_horizon, share, steady_dip
 
 
 def measured(relative, confidence) -> SafetySpec:
@@ -104,6 +104,43 @@ def test_outside_the_horizon_a_counterexample_exists():
     # and the same step with exact measurements stays safe
     report, true_condition, _, h_next, _ = pair_step(0.301, 0.3, (0.2, 0.1), 0.0, [-1, -0.3, 1, 0.3])
     assert true_condition >= -1e-12 and h_next >= 0
+
+
+def test_errors_beyond_the_horizon_are_judged_per_pair_with_the_truth():
+    """``errors_beyond_horizon`` (what ``safeshield stress`` counts apart): pair (0, 1) measured with radial errors
+    ``phi_i * 1`` needs ``s* >= 1``; covered at 1.5, not at 0.5; exact measurements are covered at any horizon, a
+    negative (infeasible) one included; a pair with no errors stays covered beside one that is not."""
+    from safe_envs.spec import DistanceBarrier
+
+    phi = np.array([0.2, 0.1, 0.05])
+    positions = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]])
+    true = positions[:, None, :] - positions[None, :, :]
+    relative = true.copy()
+    n01 = true[0, 1] / np.linalg.norm(true[0, 1])
+    relative[0, 1] += phi[0] * n01  # agent 0 measures agent 1 too far, by phi_0 * 1
+    relative[1, 0] -= phi[1] * n01
+    barriers = tuple(DistanceBarrier(f"{i}{j}", (2 * i, 2 * i + 1), (2 * j, 2 * j + 1), 0.3)
+                     for i, j in ((0, 1), (0, 2), (1, 2)))
+
+    def judged(horizon_01, other=5.0):
+        horizons = np.full((3, 3), other)
+        horizons[0, 1] = horizons[1, 0] = horizon_01
+        spec = SafetySpec(barriers=barriers, state=positions.reshape(-1),
+                          measurements=RelativeMeasurements(relative, 1.0 / phi))
+        return errors_beyond_horizon(spec, horizons).tolist()
+
+    assert judged(0.5) == [True, False, False]
+    assert judged(1.5) == [False, False, False]
+    assert judged(1.0 - 1e-9) == [True, False, False]
+    relative[:] = true  # exact measurements
+    assert judged(-1.0, other=-1.0) == [False, False, False]
+
+
+def test_the_shield_reports_each_pairs_horizon():
+    report, *_ = pair_step(0.5, 0.3, (0.2, 0.1), 0.0, [-1, -0.3, 1, 0.3])
+    horizons = report["pair_horizons"]
+    assert horizons.shape == (2, 2) and horizons[0, 1] == horizons[1, 0] == report["horizon"]
+    assert np.isinf(np.diag(horizons)).all()
 
 
 def test_steady_dip_bound_orders_the_allocations():
