@@ -23,8 +23,10 @@ mapped position (an :class:`~safe_envs.spec.ExternalAgent` whose motion :class:`
 * **yield** (the default): the ego can stop, braking at ``stop_braking * a_max``, before the first entry
   into any zone of its route that it can still stop before (``stop``), or, once the vehicle has crossed far
   enough, behind the point where the vehicle would stop braking at ``other_braking`` (``follow``; on a
-  shared lane this is the braking-safe headway to a lead vehicle). ``l = z - s_e - v_e^2 / (2 a_b) - gap``,
-  written as its tangent in ``v_e`` each step, its one-step error as the agent's row margin;
+  shared lane this is the braking-safe headway to a lead vehicle). ``l = z - s_e - D(v_e) - gap``, with
+  ``D`` the distance the ego travels braking at ``a_b`` in highway-env's frames (about ``v_e^2 / (2 a_b) +
+  v_e f / 2``, ``f`` the frame), written as its tangent in ``v_e`` each step, its one-step error as the agent's
+  row margin;
 * **lead**: the ego goes first when, accelerating at ``commit_acceleration * a_max`` against the vehicle at
   its speed bound (the lanes' speed limit, or its own speed if faster: highway-env's IDM keeps it), it keeps
   ahead of the vehicle's mapped position by ``lead_headway`` seconds of that speed, clears the zone within
@@ -101,6 +103,24 @@ def _stopping_distance(speed: float, braking: float) -> float:
     drives forward, behind when it drives backwards (highway-env lets an IDM vehicle reverse, down to -40 m/s, after
     an impact nearby)."""
     return speed * abs(speed) / (2 * braking)
+
+
+def _frame_stopping_distance(speed: float, braking: float, frame: float) -> tuple[float, float]:
+    """``(D, dD/dv)``: how far (m) the ego at ``speed`` (m/s) travels until it stands, braking at ``braking`` (m/s^2)
+    in highway-env's frames of ``frame`` s (position first, then speed; the last frame's braking held to
+    ``speed / frame``, so it stops at 0), and the slope of ``D`` in ``speed`` (s).
+
+    With ``K = floor(v / (a f)) + 1`` frames, ``D = f (K v - a f K (K - 1) / 2)``: piecewise linear in ``v``,
+    through the continuous ``v^2 / (2 a) + v f / 2`` at ``v = k a f``, above it in between (by at most
+    ``a f^2 / 8``). It obeys ``D(v) = v f + D(v - a f)``, so from any speed a frame of braking at ``a`` or harder
+    moves the ego no closer to where it would stop than ``D`` said. The continuous ``v^2 / (2 a)`` (used before)
+    does not, because a frame moves the ego ``v f`` before it slows: at the defaults, a step of full braking from
+    below 1.17 m/s lost up to 1.3 cm (from 0.8 m/s) of a stop or follow barrier, whatever the ego did (an
+    infeasible step of the shield's own in the SAC evaluation of #19).
+    """
+    v = max(float(speed), 0.0)
+    frames = math.floor(v / (braking * frame)) + 1
+    return frame * (frames * v - braking * frame * frames * (frames - 1) / 2), frame * frames
 
 
 _KINEMATIC_SPEED_MAX = 40.0
@@ -517,8 +537,9 @@ class HighwayIntersectionEnv(SafeEnv):
         ``s - z - lead_headway v_other - gap - max(v_other - v, 0)^2 / (2 a_go) >= 0``.
 
         ``stop`` / ``follow``: the ego can stop before ``z``, the zone's entry or the point where the mapped
-        vehicle would stop at ``other_braking``: ``z - s - v^2 / (2 a_b) - gap >= 0`` with
-        ``a_b = stop_braking * a_max``.
+        vehicle would stop at ``other_braking``: ``z - s - D(v) - gap >= 0`` with ``D`` the distance the ego
+        travels braking at ``a_b = stop_braking * a_max`` in highway-env's frames (:func:`_frame_stopping_distance`,
+        about ``v^2 / (2 a_b) + v f / 2``).
 
         Both are quadratic in ``v``: ``c, d`` are the tangent at the current speed (exact at the sensed state),
         and its error over one step is the agent's row margin (:meth:`_row_margin`; the shield takes it off its
@@ -533,9 +554,10 @@ class HighwayIntersectionEnv(SafeEnv):
             return (np.array([1.0, lag / going]), -1.0,
                     -p.lead_headway * other - gap - lag * lag / (2 * going) - lag * v / going,
                     lambda travel, speed: travel - (max(other - speed, 0.0) ** 2 - lag * lag) / (2 * going))
-        braking = p.stop_braking * p.a_max
-        return (np.array([-1.0, -v / braking]), 1.0, v * v / (2 * braking) - gap,
-                lambda travel, speed: -travel - (speed * speed - v * v) / (2 * braking))
+        braking, frame = p.stop_braking * p.a_max, 1.0 / p.simulation_frequency
+        stopping, slope = _frame_stopping_distance(v, braking, frame)
+        return (np.array([-1.0, -slope]), 1.0, slope * v - stopping - gap,
+                lambda travel, speed: -travel - _frame_stopping_distance(speed, braking, frame)[0] + stopping)
 
     def _barrier(self, candidate, piece: str, obstacle: float) -> float:
         """``l`` (m) of one zone's barrier with ``z = obstacle`` at the sensed state (:meth:`_tangent`)."""

@@ -99,8 +99,8 @@ def test_the_row_margins_bound_the_tangent_error_over_every_action(base, piece):
         for other in (0.0, 2.0, 8.0, 12.0):
             lag = max(other - v, 0.0)
             if piece == "stop":
-                gradient = np.array([-1.0, -v / braking])
-                change = lambda travel, speed: -travel - (speed * speed - v * v) / (2 * braking)  # noqa: E731
+                base._x = np.array([0.0, v])
+                gradient, _, _, change = base._tangent(None, "stop")
             else:
                 gradient = np.array([1.0, lag / going])
                 change = lambda travel, speed: travel - (max(other - speed, 0.0) ** 2 - lag * lag) / (2 * going)  # noqa: E731
@@ -110,6 +110,28 @@ def test_the_row_margins_bound_the_tangent_error_over_every_action(base, piece):
                 predicted = gradient[0] * (v * base.dt + base.model.Bd[0, 0] * u) + gradient[1] * u * base.dt
                 worst = max(worst, predicted - change(travel, speed) - (margin + slope[0] * u))
     assert worst <= 1e-12
+
+
+def test_full_braking_never_loses_the_stop_barrier_at_low_speed(base):
+    """The stop and follow barriers' stopping term is the distance the ego travels braking at ``a_b`` in highway-env's
+    frames, so a step of full braking never lowers them (a static ``z``). With the continuous ``v^2 / (2 a_b)`` a step
+    of full braking from 0.8 m/s lost 1.3 cm: the one infeasible step of the shield's own in #19's SAC evaluation."""
+    a_b, frame = base.params.stop_braking * base.params.a_max, 1.0 / base.params.simulation_frequency
+    continuous, frames = [], []
+    for v in np.linspace(0.0, 15.0, 1501):
+        travel, speed = base._ego_travel(v, -base.params.a_max)
+        continuous.append(-travel - (speed * speed - v * v) / (2 * a_b))
+        base._x = np.array([0.0, v])
+        frames.append(base._tangent(None, "stop")[3](travel, speed))
+    assert min(continuous) < -0.01
+    assert min(frames) >= -1e-12
+    for v in (0.1, 0.8, 3.3, 14.0):  # the term is where braking at a_b frame by frame stops the ego
+        travel, speed = 0.0, v
+        while speed > 0:
+            travel, speed = travel + speed * frame, speed + max(-a_b, -speed / frame) * frame
+        base._x = np.array([0.0, v])
+        c, b, d, _ = base._tangent(None, "stop")
+        assert -(c @ base._x + d + base.params.crossing_gap) == pytest.approx(travel, abs=1e-12)
 
 
 def test_the_ego_waits_outside_every_zone():
@@ -286,8 +308,10 @@ def test_a_wreck_that_blocks_a_committed_go_first_explains_what_follows():
     collided on its way out; the wreck then stood before the zone's exit, and the next vehicle of the crossing
     stream came on. The ego could neither go on nor stop before the line. The env lists the blocked commitment
     and the barriers that go negative while it holds, so the infeasible steps are explained (the shield is
-    feasible without the listed agents) and the crash is the other's. Before the blocked-commitment rule, 10 of
-    those steps were counted as the shield's own."""
+    feasible without the listed agents) and the violations are the other's (the recorded episode ended in a crash;
+    since the stopping term counts highway-env's frames the shield's actions differ a little, and the recorded
+    actions run out with the ego up to 2.7 m inside a margin of the wreck's, uncrashed). Before the blocked-commitment
+    rule, 10 of those steps were counted as the shield's own."""
     from safeshield.stress import _feasible_without
 
     env = LZCBFShield(gym.make("HighwayIntersection-v0"))
@@ -304,7 +328,7 @@ def test_a_wreck_that_blocks_a_committed_go_first_explains_what_follows():
         assert info["violation_cause"] != "ego"
         if terminated or truncated:
             break
-    assert info["crashed"] and info["violation_cause"] == "other"
+    assert info["violation"] and info["violation_cause"] == "other"
     assert explained >= 5 and own == 0
     assert any(sentence.startswith("going first") and "crashed" in sentence for sentence in sentences)
 
