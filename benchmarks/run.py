@@ -331,7 +331,8 @@ def bench_stress_counts(rows, budget):
     """Not a timing: ``safeshield stress`` at ``budget`` episodes per agent, under each shield and bare.
 
     The row's subject / reference columns hold the violating steps (shielded / bare); the case text holds the
-    episodes, the infeasible steps from resets and the unholdable drawn starts of the shielded battery.
+    episodes, the infeasible steps from resets and the unholdable drawn starts of the shielded battery, and the
+    steps it counts apart where there are any (the others', and those beyond the shield's guarantee).
     """
     from safeshield.stress import StressConfig, stress
 
@@ -339,13 +340,17 @@ def bench_stress_counts(rows, budget):
         counts = {}
         for name in (shield, "none"):
             report = stress(StressConfig(env_id, shield=name, budget=budget, env_kwargs=kwargs))
-            counts[name] = (sum(r.episodes for r in report.results), sum(r.violating_steps for r in report.results),
-                            sum(r.infeasible_steps for r in report.results),
-                            sum(r.unholdable_starts for r in report.results))
-        episodes, violating, infeasible, unholdable = counts[shield]
+            counts[name] = tuple(sum(getattr(r, key) for r in report.results)
+                                 for key in ("episodes", "violating_steps", "infeasible_steps", "unholdable_starts",
+                                             "others_violations", "breach_infeasible_steps",
+                                             "uncovered_violations"))
+        episodes, violating, infeasible, unholdable, others, at_breaches, uncovered = counts[shield]
         scenario = f" scenario {kwargs['scenario']}" if "scenario" in kwargs else ""
+        apart = "".join(f", {count} {what}" for count, what in (
+            (others, "others' violations"), (at_breaches, "infeasible at others' breaches"),
+            (uncovered, "violations beyond the guarantee")) if count)
         rows.append(Row("9 stress battery", f"{env_id}{scenario} {shield}: {episodes} episodes, {infeasible} "
-                        f"infeasible steps, {unholdable} unholdable starts; bare {counts['none'][0]} episodes",
+                        f"infeasible steps, {unholdable} unholdable starts{apart}; bare {counts['none'][0]} episodes",
                         "violating steps shielded", "violating steps bare", float(violating),
                         float(counts["none"][1]), violating / max(counts["none"][1], 1), 0.0, 1))
 

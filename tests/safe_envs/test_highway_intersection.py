@@ -93,7 +93,7 @@ def test_the_model_is_highway_env_integration_of_the_ego(base):
 @pytest.mark.parametrize("piece", ["stop", "lead"])
 def test_the_row_margins_bound_the_tangent_error_over_every_action(base, piece):
     """Against highway-env's integration of the ego, on a grid of speeds, other speeds and actions (1001)."""
-    going = braking = 0.8 * base.params.a_max
+    going = 0.8 * base.params.a_max
     worst = -np.inf
     for v in np.linspace(0.0, 15.0, 61):
         for other in (0.0, 2.0, 8.0, 12.0):
