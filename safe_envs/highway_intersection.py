@@ -31,8 +31,9 @@ mapped position (an :class:`~safe_envs.spec.ExternalAgent` whose motion :class:`
   its speed bound (the lanes' speed limit, or its own speed if faster: highway-env's IDM keeps it), it keeps
   ahead of the vehicle's mapped position by ``lead_headway`` seconds of that speed, clears the zone within
   ``commit_horizon``, and nothing it yields to stands before the zone's exit; it then stays committed until one
-  of them has cleared the zone, ``l = s_e - z - lead_headway v_bound - gap`` less the catching-up term. The
-  agent carries the bound as its ``approach_bound``, so the shield's guard holds for every motion within it.
+  of them has cleared the zone, ``l = s_e - z - lead_headway v_bound - gap`` less the catching-up term (in
+  highway-env's frames too). The agent carries the bound as its ``approach_bound``, so the shield's guard
+  holds for every motion within it.
 
 A vehicle behind the ego on its own lane is not constrained (highway-env's IDM follows the ego).
 
@@ -534,7 +535,10 @@ class HighwayIntersectionEnv(SafeEnv):
 
         ``lead``: the ego stays ahead of the vehicle mapped onto its route by the vehicle's own time headway, less
         what it loses catching up to the vehicle's speed at ``a_go = commit_acceleration * a_max``:
-        ``s - z - lead_headway v_other - gap - max(v_other - v, 0)^2 / (2 a_go) >= 0``.
+        ``s - z - lead_headway v_other - gap - C(v_other - v) >= 0``. ``C`` counts highway-env's frames, as ``D``
+        below does (:func:`_frame_stopping_distance` of the lag at ``a_go``; 0 for a lag <= 0; about
+        ``lag^2 / (2 a_go) + lag f / 2``). With the continuous ``lag^2 / (2 a_go)`` (used before) a step of full
+        throttle against the vehicle at its bound lost up to 1.3 cm (at a lag of 0.8 m/s).
 
         ``stop`` / ``follow``: the ego can stop before ``z``, the zone's entry or the point where the mapped
         vehicle would stop at ``other_braking``: ``z - s - D(v) - gap >= 0`` with ``D`` the distance the ego
@@ -548,13 +552,17 @@ class HighwayIntersectionEnv(SafeEnv):
         p = self.params
         v = float(self._x[1])
         gap = p.crossing_gap if piece == "stop" else self._gap(candidate.zone)
+        frame = 1.0 / p.simulation_frequency
         if piece == "lead":
             going, other = p.commit_acceleration * p.a_max, candidate.speed_bound
-            lag = max(other - v, 0.0)
-            return (np.array([1.0, lag / going]), -1.0,
-                    -p.lead_headway * other - gap - lag * lag / (2 * going) - lag * v / going,
-                    lambda travel, speed: travel - (max(other - speed, 0.0) ** 2 - lag * lag) / (2 * going))
-        braking, frame = p.stop_braking * p.a_max, 1.0 / p.simulation_frequency
+
+            def catch_up(speed):  # (loss, its slope in the ego's speed): C(v_other - v) of the docstring
+                return _frame_stopping_distance(other - speed, going, frame) if other > speed else (0.0, 0.0)
+
+            lost, slope = catch_up(v)
+            return (np.array([1.0, slope]), -1.0, -p.lead_headway * other - gap - lost - slope * v,
+                    lambda travel, speed: travel - (catch_up(speed)[0] - lost))
+        braking = p.stop_braking * p.a_max
         stopping, slope = _frame_stopping_distance(v, braking, frame)
         return (np.array([-1.0, -slope]), 1.0, slope * v - stopping - gap,
                 lambda travel, speed: -travel - _frame_stopping_distance(speed, braking, frame)[0] + stopping)

@@ -90,20 +90,21 @@ def test_the_model_is_highway_env_integration_of_the_ego(base):
     assert env._x == pytest.approx(env.model.Ad @ before + env.model.Bd[:, 0] * -2.0, abs=2e-3)
 
 
+def lead_candidate(speed_bound):
+    """What ``_tangent`` reads of a vehicle the ego goes first before, on a crossing zone."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(speed_bound=speed_bound, zone=SimpleNamespace(shared=False))
+
+
 @pytest.mark.parametrize("piece", ["stop", "lead"])
 def test_the_row_margins_bound_the_tangent_error_over_every_action(base, piece):
     """Against highway-env's integration of the ego, on a grid of speeds, other speeds and actions (1001)."""
-    going = 0.8 * base.params.a_max
     worst = -np.inf
     for v in np.linspace(0.0, 15.0, 61):
         for other in (0.0, 2.0, 8.0, 12.0):
-            lag = max(other - v, 0.0)
-            if piece == "stop":
-                base._x = np.array([0.0, v])
-                gradient, _, _, change = base._tangent(None, "stop")
-            else:
-                gradient = np.array([1.0, lag / going])
-                change = lambda travel, speed: travel - (max(other - speed, 0.0) ** 2 - lag * lag) / (2 * going)  # noqa: E731
+            base._x = np.array([0.0, v])
+            gradient, _, _, change = base._tangent(lead_candidate(other), piece)
             margin, slope = base._row_margin(v, gradient, change)
             for u in np.linspace(-5.0, 5.0, 1001):
                 travel, speed = base._ego_travel(v, u)
@@ -132,6 +133,32 @@ def test_full_braking_never_loses_the_stop_barrier_at_low_speed(base):
         base._x = np.array([0.0, v])
         c, b, d, _ = base._tangent(None, "stop")
         assert -(c @ base._x + d + base.params.crossing_gap) == pytest.approx(travel, abs=1e-12)
+
+
+def test_full_throttle_never_loses_the_lead_barrier_against_the_vehicle_at_its_bound(base):
+    """The lead barrier's catching-up term counts highway-env's frames too, so a step of full throttle keeps it
+    against the vehicle at its speed bound. With the continuous ``lag^2 / (2 a_go)`` it lost 1.3 cm at a lag of
+    0.8 m/s."""
+    p = base.params
+    a_go, frame = p.commit_acceleration * p.a_max, 1.0 / p.simulation_frequency
+    continuous, frames = [], []
+    for other in (3.0, 6.0, 9.0, 12.0):
+        for v in np.linspace(max(other - 6.0, 0.0), other + 1.0, 701):
+            travel, speed = base._ego_travel(v, p.a_max)
+            continuous.append(travel - other * base.dt
+                              - (max(other - speed, 0.0) ** 2 - max(other - v, 0.0) ** 2) / (2 * a_go))
+            base._x = np.array([0.0, v])
+            frames.append(base._tangent(lead_candidate(other), "lead")[3](travel, speed) - other * base.dt)
+    assert min(continuous) < -0.01
+    assert min(frames) >= -1e-12
+    for lag in (0.3, 0.8, 2.5, 7.0):  # the term is what the ego loses catching up at a_go frame by frame
+        other, v, lost = 9.0, 9.0 - lag, 0.0
+        while v < other:
+            lost, v = lost + (other - v) * frame, v + a_go * frame
+        base._x = np.array([0.0, other - lag])
+        c, b, d, _ = base._tangent(lead_candidate(other), "lead")
+        standing = -(c @ base._x + d) - p.lead_headway * other - p.crossing_gap  # s = 0, z = 0
+        assert standing == pytest.approx(lost, abs=1e-12)
 
 
 def test_the_ego_waits_outside_every_zone():
