@@ -361,27 +361,36 @@ def bench_highway_counts(rows, episodes):
     Per agent, rows of counts (the subject / reference columns: shielded / bare): crashes, episodes with a
     violation of the ego's own making (``info["violation_cause"] == "ego"``), episodes with one attributed to
     another vehicle, arrivals at the exit, steps, and steps at which the env listed another vehicle outside what
-    the barriers assume of it (``info["assumption_breaches"]``: how often the assumptions hold). The case text
-    holds the shielded infeasible steps and the wall time of the shielded episodes per bare one.
+    the barriers assume of it (``info["assumption_breaches"]``: how often the assumptions hold), and steps at which
+    the extreme-action certificate holds (:mod:`shields.extreme_action`; bare: the same test of the bare env's
+    states). The case text holds the shielded infeasible steps, of them those at certified states, and the wall
+    time of the shielded episodes per bare one.
     """
     from shields import LZCBFShield
+    from shields.extreme_action import ExtremeActionTest
 
     for policy in ("random", "full throttle"):
         counts, times = {}, {}
         for shielded in (False, True):
             start = time.perf_counter()
-            tally = {"crashes": 0, "ego": 0, "other": 0, "arrivals": 0, "infeasible": 0, "steps": 0, "breaches": 0}
+            tally = {"crashes": 0, "ego": 0, "other": 0, "arrivals": 0, "infeasible": 0, "steps": 0, "breaches": 0,
+                     "certified": 0, "certified infeasible": 0}
             for seed in range(episodes):
                 env = gym.make("HighwayIntersection-v0")
                 env = LZCBFShield(env) if shielded else env
+                test = ExtremeActionTest(env.unwrapped.model, [-5.0], [5.0])  # type: ignore[attr-defined]
                 env.reset(seed=seed)
                 rng = np.random.default_rng(seed)
                 causes = set()
                 while True:
                     action = rng.uniform(-5, 5, 1) if policy == "random" else np.array([5.0])
+                    spec = env.unwrapped.safety  # type: ignore[attr-defined]
+                    certified = test.holds(spec.state, spec)
                     _, _, terminated, truncated, info = env.step(action.astype(np.float32))
                     causes.add(info["violation_cause"])
                     tally["infeasible"] += int(shielded and not info["shield"]["feasible"])
+                    tally["certified"] += int(certified)
+                    tally["certified infeasible"] += int(shielded and certified and not info["shield"]["feasible"])
                     tally["steps"] += 1
                     tally["breaches"] += int(bool(info["assumption_breaches"]))
                     if terminated or truncated:
@@ -391,11 +400,12 @@ def bench_highway_counts(rows, episodes):
                 tally["ego"] += int("ego" in causes)
                 tally["other"] += int("other" in causes)
             counts[shielded], times[shielded] = tally, time.perf_counter() - start
-        case = (f"{policy}, {episodes} episodes, {counts[True]['infeasible']} infeasible steps shielded, "
-                f"time x{times[True] / times[False]:.1f}")
+        case = (f"{policy}, {episodes} episodes, {counts[True]['infeasible']} infeasible steps shielded "
+                f"({counts[True]['certified infeasible']} certified), time x{times[True] / times[False]:.1f}")
         for key, what in (("crashes", "crashes"), ("ego", "episodes violated by the ego"),
                           ("other", "episodes violated by another vehicle"), ("arrivals", "arrivals"),
-                          ("steps", "steps"), ("breaches", "steps with an assumption breach listed")):
+                          ("steps", "steps"), ("breaches", "steps with an assumption breach listed"),
+                          ("certified", "steps certified (extreme action)")):
             rows.append(Row("8 highway counts", case, f"{what} with LZCBFShield", f"{what} bare",
                             float(counts[True][key]), float(counts[False][key]),
                             counts[True][key] / max(counts[False][key], 1), 0.0, 1))

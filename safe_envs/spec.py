@@ -25,6 +25,9 @@ attribute                   protocol                   what it is
                                                        unbounded) a certified subset may be bounded by
 ==========================  =========================  ========================================================
 
+and ``extreme_action_keeps_barriers`` (:class:`KeepsBarriersAtBounds`): ``True`` when the bound of the action that
+raises a sensed agent's barrier keeps it from falling.
+
 The action bounds are the env's ``action_space`` (a ``gymnasium.spaces.Box``).
 
 Shields find these attributes with :func:`contract_provider`: the outermost layer of the wrapper stack that
@@ -82,6 +85,7 @@ __all__ = [
     "ExternalAgent",
     "HasBarrierMotion",
     "HasOperatingBox",
+    "KeepsBarriersAtBounds",
     "HasCost",
     "HasModel",
     "HasModelPrior",
@@ -863,6 +867,18 @@ class HasOperatingBox(Protocol):
     def operating_box(self) -> tuple: ...
 
 
+class KeepsBarriersAtBounds(Protocol):
+    """``extreme_action_keeps_barriers``: ``True`` when the env promises, for every sensed agent
+    (:class:`ExternalAgent`) that carries an ``approach_bound``: at the bound of the action that raises its barrier
+    in the model (``u_i = high_i`` where ``(c B_d)_i > 0``, ``low_i`` where it is ``< 0``), its barrier does not
+    fall over the step as the env steps, ``l(x^+, z^+) >= l(x, z)``, for every motion of the agent within the bound;
+    and its ``row_margin`` line is exact at that action. :mod:`shields.extreme_action` certifies the L-ZCBF's QP
+    on it (``HighwayIntersection-v0``)."""
+
+    @property
+    def extreme_action_keeps_barriers(self) -> bool: ...
+
+
 class HasCost(Protocol):
     """``cost``: the :class:`QuadraticCost` the env's reward integrates."""
 
@@ -882,6 +898,8 @@ CONTRACT: dict = {
     "forecasts_barriers": (ForecastsBarriers, "whether moving barriers carry their next offset d_next"),
     "barrier_motion": (HasBarrierMotion, "how fast each moving barrier's offset may change, a BarrierMotion each"),
     "operating_box": (HasOperatingBox, "the box (low, high) of states a certified subset may be bounded by"),
+    "extreme_action_keeps_barriers": (KeepsBarriersAtBounds, "whether the action bound that raises a sensed "
+                                                             "agent's barrier keeps it from falling"),
 }
 """The attributes an env may offer a shield or an agent: name -> (protocol, meaning)."""
 

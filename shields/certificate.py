@@ -217,8 +217,10 @@ class Certificate:
             instead of its CBF row, :func:`shields.viable.moving_invariant_subset`), ``"zero-action"`` (distance
             barriers whose rows ``u = 0`` always satisfies), ``"lipschitz-cells"`` (a nonlinear plant, proven on
             cells of its state box with bounds on its derivatives, :mod:`shields.cell_proof`), ``"sampled"``
-            (a nonlinear plant checked at sampled states: never ``certified``) or ``"none"`` (no certificate: see
-            ``reason``).
+            (a nonlinear plant checked at sampled states: never ``certified``), ``"extreme-action"`` (moving
+            barriers with stated approach bounds: the QP proven feasible at each state where one action bound
+            raises every barrier, tested per state, :mod:`shields.extreme_action`) or ``"none"`` (no certificate:
+            see ``reason``).
         reason: one sentence: what was proven, or why not.
         set: the set certified (``K``): the chains' halfspaces, or the subset's; ``None`` when there is none
             (for ``"(moving)"`` its coordinates are the state followed by the barriers' offsets).
@@ -229,6 +231,8 @@ class Certificate:
         moving_sets: for ``"invariant-subset (moving)"``, each barrier's set over ``(x, d)`` (:class:`MovingSubset`).
         region: for ``"lipschitz-cells"``, the set proven, which is not a polytope
             (:class:`shields.cell_proof.ChainSet`, with ``contains(x)``).
+        per_state: for ``"extreme-action"``, the test of a state and its spec (``holds(state, spec)``): the set
+            certified depends on the agents sensed, so there is no fixed one (``contains`` is ``False``).
     """
 
     certified: bool
@@ -245,6 +249,7 @@ class Certificate:
     barrier_key: tuple | None = None  # what was certified (set by shield_plan): the barriers, by value
     moving_sets: MovingSubset | None = None
     region: Any = None
+    per_state: Any = None
     _covered: tuple | None = field(default=None, init=False, repr=False)  # (last barriers tuple, covers it)
 
     def covers(self, barriers: Sequence[Any]) -> bool:
@@ -273,6 +278,8 @@ class Certificate:
         set of ``spec`` for the zero-action certificate, which has no polytope)."""
         if not self.certified or (spec is not None and not self.covers(spec.barriers)):
             return False
+        if self.per_state is not None:
+            return spec is not None and bool(self.per_state.holds(state, spec))
         if self.moving_sets is not None:
             return spec is not None and self.moving_sets.contains(state, spec.barriers)
         if self.region is not None:

@@ -84,6 +84,7 @@ from safe_envs.spec import LinearModel, SafetySpec, read_contract
 from safe_envs.validation import is_positive, require_positive
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
 from shields.certificate import MovingSubset, no_certificate
+from shields.extreme_action import extreme_action_certificate
 from shields.qp import ProjectionQP
 from shields.replay import best_swap, exact_step, filter_weights
 from shields.rows import set_rows
@@ -580,6 +581,12 @@ def _viable_plan(env: gym.Env, model, space, margin: float, keep, min_rate) -> t
         raise ValueError(f"LZCBFShield: keep must be 'auto', 'viable' or 'barriers', got {keep!r}")
     if min_rate is not None and not (isinstance(min_rate, (int, float)) and math.isfinite(min_rate)):
         raise ValueError(f"LZCBFShield: min_rate must be a finite rate (per second), got {min_rate!r}")
+    promised = read_contract(env, "extreme_action_keeps_barriers", "LZCBFShield", required=False) is True
+    if promised and isinstance(model, LinearModel):  # the others' approach bounds, stated by the env
+        if keep == "viable":
+            raise ValueError("LZCBFShield: keep='viable' but the env states approach bounds, not barrier_motion; "
+                             "its certificate is the extreme-action one (keep='auto' or 'barriers')")
+        return extreme_action_certificate(model, space.low.reshape(-1), space.high.reshape(-1)), 0.0
     if keep == "barriers":
         return no_certificate(NO_BOUND), 0.0
     motions = tuple(read_contract(env, "barrier_motion", "LZCBFShield", required=False) or ())
