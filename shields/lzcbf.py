@@ -523,6 +523,11 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
     the forecast moves the offset at ``min_rate`` or faster. ``info["shield"]["certified"]`` says, each step,
     whether every constrained agent is inside its set with such a forecast.
 
+    On an env that states bounds on the others instead (each agent's ``approach_bound``) and promises that the action
+    bound raising a barrier keeps it from falling (``extreme_action_keeps_barriers``: ``HighwayIntersection-v0``),
+    the certificate is the extreme-action one (:mod:`shields.extreme_action`): ``certified`` at each state where
+    every sensed barrier is ``>= 0`` and one bound of the action raises them all, which then meets every row.
+
     Reads of the env: ``model`` and ``x_min`` (at construction; ``x_min`` unless given), ``barrier_motion`` and
     ``operating_box`` (at construction, for the viable sets), ``safety`` (the ego state and ``agents``, every
     step), the action space.
