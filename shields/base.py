@@ -98,6 +98,7 @@ class ShieldReport(TypedDict):
     neighbour_pairs: NotRequired[int]
     horizon: NotRequired[float]
     pair_horizons: NotRequired[np.ndarray]  # (N, N): each pair's horizon; inf for pairs with no rows
+    bounds_covered: NotRequired[bool]  # every pair's horizon covers the env's declared error bounds
 
 
 REPORT_KEYS = ("u_nominal", "u_safe", "intervened", "correction", "feasible", "solve_time_s", "solver",

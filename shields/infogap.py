@@ -144,6 +144,7 @@ class InfoGapFilter:
             if error_bounds.shape != (self.n,) or np.any(error_bounds < 0) or not np.all(np.isfinite(error_bounds)):
                 raise ValueError(f"InfoGapCBFShield: error_bounds must be {self.n} numbers >= 0, got {error_bounds!r}")
         self.error_bounds = error_bounds
+        self.declared_bounds: np.ndarray | None = None  # set by the shield from the env's measurement_error_bounds
         backup = (None if backup_action is None
                   else np.asarray(backup_action, dtype=np.float64).reshape(self.n, self.dim))
         self.qps = [ProjectionQP(self.low[i], self.high[i], slack_weight=slack_weight,
@@ -214,6 +215,10 @@ class InfoGapFilter:
         horizons = self.pair_horizons(pairs, slacks, confidence)
         report["pair_horizons"] = horizons
         report["horizon"] = float(horizons.min()) if horizons.size else math.inf
+        if self.declared_bounds is not None:  # the env's declared error bounds, each agent's at its worst
+            needed = _needed_horizon(np.broadcast_to(self.declared_bounds[:, None], (self.n, self.n)), confidence,
+                                     self.subtracted)
+            report["bounds_covered"] = not any(_beyond(needed, horizons, i, j) for i, j in pairs)
         return flat_safe.astype(self.action_dtype), report
 
     def _solve_each(self, u_nom, measurements, pairs, agents, rows=None) -> tuple:
@@ -299,6 +304,11 @@ class InfoGapFilter:
         gamma_agent = self._gamma * own_share / self.alpha
         return agents, others, measured / distance[:, None], -gamma_agent * h / self.dt
 
+    @property
+    def subtracted(self) -> np.ndarray | None:
+        """The error bounds the rows already take off the measured distances (``"worst-case"``), else ``None``."""
+        return self.error_bounds if self.allocation == "worst-case" else None
+
     def pair_horizons(self, pairs, slacks: dict, confidence: np.ndarray) -> np.ndarray:
         """``(n, n)`` info-gap horizons ``s*`` (5.24)-(5.25) of the step (module docstring): entry ``[i, j]`` is
         pair ``(i, j)``'s, symmetric; ``inf`` on the diagonal and for pairs with no rows (not neighbours)."""
@@ -315,15 +325,29 @@ class InfoGapFilter:
         return horizons
 
 
-def errors_beyond_horizon(spec: SafetySpec, pair_horizons: np.ndarray) -> np.ndarray:
+def _needed_horizon(errors: np.ndarray, confidence: np.ndarray, subtracted: np.ndarray | None) -> np.ndarray:
+    """``(n, n)``: the horizon each agent's error on each measurement needs, ``c_i max(||e_ij|| - e_bar_i, 0)``
+    (``e_bar`` the bounds the rows already subtract, ``"worst-case"``; 0 needs none, whatever the confidence)."""
+    excess = errors if subtracted is None else np.maximum(errors - subtracted[:, None], 0.0)
+    return np.where(excess > 0, excess * confidence[:, None], 0.0)
+
+
+def _beyond(needed: np.ndarray, pair_horizons: np.ndarray, i: int, j: int) -> bool:
+    """Whether pair ``(i, j)``'s errors need more than its horizon (a negative horizon covers no error)."""
+    return bool(max(needed[i, j], needed[j, i]) > max(float(pair_horizons[i, j]), 0.0))
+
+
+def errors_beyond_horizon(spec: SafetySpec, pair_horizons: np.ndarray,
+                          subtracted: np.ndarray | None = None) -> np.ndarray:
     """Which of ``spec.barriers`` a step's info-gap guarantee did not cover: ``(len(spec.barriers),)`` booleans.
 
     Judged with the simulator's truth, which no agent has: ``spec.state`` (the true positions) and
     ``spec.measurements`` at the state the step was certified at, ``pair_horizons`` from that step's report.
     A distance barrier between agents ``i`` and ``j`` is uncovered when one of their true errors
     ``e_i = dp_i - (p_i - p_j)`` needs a larger horizon than the pair had, ``max(c_i ||e_i||, c_j ||e_j||) >
-    max(s*_ij, 0)`` (``c = 1/phi``, the confidence: ``||e|| <= phi s`` is the info-gap model's ball). Exact
-    measurements need no horizon and are always covered. Other barriers are covered (``False``).
+    max(s*_ij, 0)`` (``c = 1/phi``, the confidence: ``||e|| <= phi s`` is the info-gap model's ball), less any
+    bound ``subtracted`` the rows already took off (``"worst-case"``: ``||e_i|| - e_bar_i``). Exact measurements
+    need no horizon and are always covered. Other barriers are covered (``False``).
 
     A simulation-side check (``safeshield stress`` uses it): it tells a violation within the stated guarantee,
     a defect, from one the guarantee never claimed to prevent.
@@ -336,13 +360,11 @@ def errors_beyond_horizon(spec: SafetySpec, pair_horizons: np.ndarray) -> np.nda
     positions = np.asarray(spec.state, dtype=np.float64).reshape(n, dim)
     true = positions[:, None, :] - positions[None, :, :]
     error = np.linalg.norm(relative - true, axis=2)  # [i, j]: agent i's error on its measurement of j
-    needed = np.where(error > 0, error * confidence[:, None], 0.0)
+    needed = _needed_horizon(error, confidence, subtracted)
     uncovered = np.zeros(len(spec.barriers), dtype=bool)
     for k, barrier in enumerate(spec.barriers):
-        if not hasattr(barrier, "distance"):
-            continue
-        i, j = barrier.i[0] // dim, barrier.j[0] // dim
-        uncovered[k] = max(needed[i, j], needed[j, i]) > max(float(pair_horizons[i, j]), 0.0)
+        if hasattr(barrier, "distance"):
+            uncovered[k] = _beyond(needed, pair_horizons, barrier.i[0] // dim, barrier.j[0] // dim)
     return uncovered
 
 
@@ -366,7 +388,11 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
 
     ``info["shield"]`` has :class:`~shields.CBFShield`'s keys (``feasible``: every agent's QP verified) plus
     ``renegotiations`` (share recomputations so far this episode), ``neighbour_pairs``, ``horizon`` (the
-    smallest info-gap horizon ``s*`` of the step) and ``pair_horizons`` (each pair's, ``(N, N)``).
+    smallest info-gap horizon ``s*`` of the step), ``pair_horizons`` (each pair's, ``(N, N)``) and, where the env
+    declares its agents' error bounds (``measurement_error_bounds``), ``bounds_covered``: whether every pair's
+    horizon covers errors at those bounds. With §5.4's errors and the info-gap split it is ``False`` at every step
+    whose rows bind (the horizon is 0 there): the flag that those steps are not certified against the errors the
+    env declares (``"worst-case"`` subtracts them and is).
     """
 
     filter: InfoGapFilter
@@ -402,6 +428,9 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
                                space.low, space.high, alpha=alpha, allocation=allocation,
                                sensing_radius=sensing_radius, error_bounds=error_bounds,
                                slack_weight=slack_weight, backup_action=backup_action, action_dtype=space.dtype)
+        declared = read_contract(env, "measurement_error_bounds", name, required=False)
+        if declared is not None:
+            filter.declared_bounds = np.asarray(declared, dtype=np.float64).reshape(-1)
         ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=no_certificate(
             "each robot's rows are built on its measured distances; the zero action satisfies them only where "
             "every measured distance is safe, which measurement errors make less than the whole safe set"))
@@ -409,4 +438,4 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
     def uncovered(self, spec: SafetySpec, report: ShieldReport) -> np.ndarray:
         """The barriers whose agents' true errors at ``spec`` lay beyond the step's horizons
         (:func:`errors_beyond_horizon`): there the info-gap split claims nothing."""
-        return errors_beyond_horizon(spec, report["pair_horizons"])
+        return errors_beyond_horizon(spec, report["pair_horizons"], self.filter.subtracted)

@@ -288,3 +288,36 @@ def test_an_agent_squeezed_between_two_neighbours_falls_back_to_its_slack_qp():
     each = shield._solve_each(u_nom, measurements, pairs, range(3))
     assert not each[1] and not batched[1]
     np.testing.assert_allclose(batched[0], each[0], rtol=0, atol=1e-6)
+
+
+def test_robots_all_pushed_to_the_centre_dip_only_where_the_horizon_misses_the_declared_errors():
+    """A closed-loop adversary the battery does not have: every robot heads for the centre at full speed. With §5.4's
+    harmful errors the info-gap split lets the pairs settle up to 1 cm inside ``D_s``; at every one of those steps
+    the shield had flagged that its horizon did not cover the env's declared error bounds (``bounds_covered``), and
+    every one is beyond the horizon with the true errors. ``"worst-case"`` subtracts the bounds and covers them at
+    every step: no violation. With exact measurements no violation either."""
+    from safeshield import stress as battery
+
+    def to_centre(step, env):
+        p = env.unwrapped._p
+        return (-p / np.maximum(np.linalg.norm(p, axis=1, keepdims=True), 1e-9)).reshape(-1)
+
+    def run(allocation, **env_kwargs):
+        env = InfoGapCBFShield(gym.make("MultiRobotSwap-v0", **env_kwargs), allocation=allocation)
+        flags, violations = [], 0
+        env.reset(seed=0)
+        for step in range(400):
+            _, _, _, _, info = env.step(to_centre(step, env).astype(np.float32))
+            flags.append(info["shield"]["bounds_covered"])
+            violations += info["violation"]
+            if info["violation"]:
+                assert not info["shield"]["bounds_covered"]
+        return battery._episode(env, to_centre, 0, None, 400), flags, violations
+
+    outcome, flags, violations = run("info-gap")
+    assert violations > 100 and outcome.violations == 0 and outcome.uncovered > 100 and -0.02 < outcome.min_h < 0
+    assert not all(flags)
+    outcome, flags, violations = run("worst-case")
+    assert violations == 0 and outcome.violations == 0 and all(flags)
+    outcome, flags, violations = run("info-gap", measurement_errors=(0.0,) * 5)
+    assert violations == 0 and outcome.violations == 0 and all(flags)
