@@ -122,14 +122,16 @@ def test_errors_beyond_the_horizon_are_judged_per_pair_with_the_truth():
     barriers = tuple(DistanceBarrier(f"{i}{j}", (2 * i, 2 * i + 1), (2 * j, 2 * j + 1), 0.3)
                      for i, j in ((0, 1), (0, 2), (1, 2)))
 
-    def judged(horizon_01, other=5.0):
+    def judged(horizon_01, other=5.0, subtracted=None):
         horizons = np.full((3, 3), other)
         horizons[0, 1] = horizons[1, 0] = horizon_01
         spec = SafetySpec(barriers=barriers, state=positions.reshape(-1),
                           measurements=RelativeMeasurements(relative, 1.0 / phi))
-        return errors_beyond_horizon(spec, horizons).tolist()
+        return errors_beyond_horizon(spec, horizons, subtracted).tolist()
 
     assert judged(0.5) == [True, False, False]
+    assert judged(0.0, subtracted=phi) == [False, False, False]  # "worst-case" rows took the errors off already
+    assert judged(0.4, subtracted=phi / 2) == [True, False, False]  # half taken off: needs 0.5
     assert judged(1.5) == [False, False, False]
     assert judged(1.0 - 1e-9) == [True, False, False]
     relative[:] = true  # exact measurements
