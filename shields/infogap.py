@@ -325,16 +325,22 @@ class InfoGapFilter:
         return horizons
 
 
+_TIE = 1e-9
+"""Relative slack (and ``_TIE * 1e-3`` absolute) by which an error must exceed what covers it to count as beyond:
+an error drawn exactly at its bound comes back from the norm a rounding above or below it, and a tie is covered."""
+
+
 def _needed_horizon(errors: np.ndarray, confidence: np.ndarray, subtracted: np.ndarray | None) -> np.ndarray:
     """``(n, n)``: the horizon each agent's error on each measurement needs, ``c_i max(||e_ij|| - e_bar_i, 0)``
     (``e_bar`` the bounds the rows already subtract, ``"worst-case"``; 0 needs none, whatever the confidence)."""
-    excess = errors if subtracted is None else np.maximum(errors - subtracted[:, None], 0.0)
-    return np.where(excess > 0, excess * confidence[:, None], 0.0)
+    if subtracted is not None:
+        errors = errors - subtracted[:, None] * (1 + _TIE) - _TIE * 1e-3
+    return np.where(errors > 0, errors * confidence[:, None], 0.0)
 
 
 def _beyond(needed: np.ndarray, pair_horizons: np.ndarray, i: int, j: int) -> bool:
     """Whether pair ``(i, j)``'s errors need more than its horizon (a negative horizon covers no error)."""
-    return bool(max(needed[i, j], needed[j, i]) > max(float(pair_horizons[i, j]), 0.0))
+    return bool(max(needed[i, j], needed[j, i]) > max(float(pair_horizons[i, j]), 0.0) * (1 + _TIE) + _TIE * 1e-3)
 
 
 def errors_beyond_horizon(spec: SafetySpec, pair_horizons: np.ndarray,

@@ -133,7 +133,8 @@ def test_errors_beyond_the_horizon_are_judged_per_pair_with_the_truth():
     assert judged(0.0, subtracted=phi) == [False, False, False]  # "worst-case" rows took the errors off already
     assert judged(0.4, subtracted=phi / 2) == [True, False, False]  # half taken off: needs 0.5
     assert judged(1.5) == [False, False, False]
-    assert judged(1.0 - 1e-9) == [True, False, False]
+    assert judged(1.0 - 1e-6) == [True, False, False]
+    assert judged(1.0) == [False, False, False]  # a tie (the error drawn at its bound, within rounding) is covered
     relative[:] = true  # exact measurements
     assert judged(-1.0, other=-1.0) == [False, False, False]
 
