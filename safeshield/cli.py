@@ -166,8 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     stress = commands.add_parser(
         "stress", help="adversarial battery against a shielded env (or the bare env with --shield none)",
-        description="Uniform, bang-bang, constant, sinusoidal, edge-seeking and searching agents against the env "
-                    "under the shield, from its resets and from states drawn in its certified set (else its safe set). "
+        description="Uniform, bang-bang, constant, sinusoidal, edge-seeking, searching and greedy agents against the "
+                    "env under the shield, from its resets and from states drawn in its certified set (else its safe "
+                    "set). "
                     "Exit 0 when no episode violated and no step from a claimed start was infeasible, 1 otherwise.")
     _add_env_options(stress)
     stress.add_argument("--shield", default="cbf", choices=tuple(SHIELDS), help="(default: %(default)s)")

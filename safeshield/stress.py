@@ -11,7 +11,11 @@ Agents (open loop, on the action space the shield's agent sees):
   the boundary of what the shield lets through (shielded envs only);
 * ``search``: the cross-entropy method over open-loop, piecewise-constant action sequences (8 pieces) and,
   where the env takes ``reset(options={"state": x})``, start states, minimizing the episode's smallest
-  barrier value ``min h``.
+  barrier value ``min h``;
+* ``greedy``: closed loop, the one-step worst case: each step, of the corners of the action bounds (or 64 of
+  them, drawn) and 16 uniform actions, the one whose next state in the env's ``model`` has the smallest barrier
+  value, the sensed agents held where they are (envs with a ``model`` only). It drives robots into each other and
+  states onto the barriers, where the open-loop agents mostly do not.
 
 Starts: the env's own reset distribution, and -- where the env takes a start state and has static barriers --
 drawn states, every other episode:
@@ -73,8 +77,11 @@ BANG_BANG_PERIODS = (1, 2, 5, 10, 20)
 CONSTANT_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
 SINE_FREQUENCIES = (0.1, 0.5, 2.0)
 AGENTS = ("uniform", *(f"bang-bang/{p}" for p in BANG_BANG_PERIODS), *(f"constant/{lv:g}" for lv in CONSTANT_LEVELS),
-          *(f"sine/{f:g}" for f in SINE_FREQUENCIES), "edge", "search")
+          *(f"sine/{f:g}" for f in SINE_FREQUENCIES), "edge", "search", "greedy")
 """Every agent of the battery, by name."""
+GREEDY_CANDIDATES = 64
+"""Actions at the bounds the greedy agent weighs each step (all the corners when there are fewer), and a quarter
+as many uniform ones."""
 SEARCH_PIECES = 8
 SEARCH_ITERATIONS = 3
 
@@ -478,6 +485,34 @@ def _edge(env: gym.Env, rng: np.random.Generator) -> Callable:
     return edge
 
 
+def _greedy(env: gym.Env, rng: np.random.Generator) -> Callable | None:
+    """The greedy agent (module docstring); ``None`` for an env without a ``model``."""
+    model = read_contract(env, "model", "stress", required=False)
+    if model is None:
+        return None
+    low, high = _bounds(env)
+    m = low.size
+
+    def greedy(step, env):
+        spec = read_contract(env, "safety", "stress")
+        x = np.asarray(spec.state, dtype=np.float64)
+        corners = (np.array(np.meshgrid(*[[0.0, 1.0]] * m)).reshape(m, -1).T if 2 ** m <= GREEDY_CANDIDATES
+                   else rng.integers(0, 2, size=(GREEDY_CANDIDATES, m)).astype(np.float64))
+        candidates = np.vstack([low + corners * (high - low),
+                                rng.uniform(low, high, size=(GREEDY_CANDIDATES // 4, m))])
+        worst, chosen = math.inf, candidates[0]
+        for action in candidates:
+            following = model.step(x, action)
+            values = [*(spec.values(following) if spec.barriers else ()),
+                      *(agent.barrier(following) for agent in spec.agents)]
+            smallest = min(values, default=math.inf)
+            if smallest < worst:
+                worst, chosen = smallest, action
+        return chosen
+
+    return greedy
+
+
 def _search(env: gym.Env, config: StressConfig, sampler: _StartSampler, result: AgentResult, count: Callable):
     """Cross-entropy method over piecewise-constant action sequences (and drawn starts) minimizing min h."""
     rng = np.random.default_rng([config.seed, 7])
@@ -546,7 +581,10 @@ def stress(config: StressConfig) -> StressReport:
         for episode in range(config.budget):
             seed = config.seed + 100_000 * (number + 1) + episode
             rng = np.random.default_rng(seed)
-            policy = _edge(env, rng) if agent == "edge" else open_loop(env, agent, rng)
+            policy = (_edge(env, rng) if agent == "edge" else _greedy(env, rng) if agent == "greedy"
+                      else open_loop(env, agent, rng))
+            if policy is None:
+                break  # the greedy agent on an env without a model
             start = sampler.draw(env, seed) if sampler.supported and episode % 2 == 1 else None
             count(result, _episode(env, policy, seed, start, config.max_steps), seed, start)
     starts = ("the env's resets and its certified set" if sampler.certified is not None else
