@@ -549,7 +549,8 @@ class HighwayIntersectionEnv(SafeEnv):
         travels braking at ``a_b = stop_braking * a_max`` in highway-env's frames (:func:`_frame_stopping_distance`,
         about ``v^2 / (2 a_b) + v f / 2``).
 
-        Both are quadratic in ``v``: ``c, d`` are the tangent at the current speed (exact at the sensed state),
+        Both are convex in ``v`` (piecewise linear): ``c, d`` are the tangent at the current speed (exact at the
+        sensed state; the slope of the piece the speed is on),
         and its error over one step is the agent's row margin (:meth:`_row_margin`; the shield takes it off its
         rows).
         """

@@ -529,8 +529,8 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
     every sensed barrier is ``>= 0`` and one bound of the action raises them all, which then meets every row.
 
     Reads of the env: ``model`` and ``x_min`` (at construction; ``x_min`` unless given), ``barrier_motion`` and
-    ``operating_box`` (at construction, for the viable sets), ``safety`` (the ego state and ``agents``, every
-    step), the action space.
+    ``operating_box`` (at construction, for the viable sets), ``extreme_action_keeps_barriers`` (at construction,
+    for the extreme-action certificate), ``safety`` (the ego state and ``agents``, every step), the action space.
 
     ``info["shield"]`` has :class:`~shields.CBFShield`'s keys plus ``agents``: per constrained agent id its
     ``W``, ``z_hat``, ``set_error`` and ``rank_ok``; ``watched`` (ids with an identifier); and ``relaxed``: the
@@ -580,8 +580,9 @@ NO_BOUND = ("the other agents' motion is learned online and no bound on it is as
 
 
 def _viable_plan(env: gym.Env, model, space, margin: float, keep, min_rate) -> tuple:
-    """``(certificate, min_rate)``: the agents' viable sets (:func:`shields.viable.agent_viable_sets`) for
-    ``keep`` in ``"auto"``/``"viable"``, or a certificate of none (the guard row) and the rate used."""
+    """``(certificate, min_rate)``: the extreme-action certificate where the env promises it (the guard row, whatever
+    ``keep`` but ``"viable"``); else the agents' viable sets (:func:`shields.viable.agent_viable_sets`) for ``keep``
+    in ``"auto"``/``"viable"``, or a certificate of none (the guard row); and the rate used."""
     if keep not in ("auto", "viable", "barriers"):
         raise ValueError(f"LZCBFShield: keep must be 'auto', 'viable' or 'barriers', got {keep!r}")
     if min_rate is not None and not (isinstance(min_rate, (int, float)) and math.isfinite(min_rate)):

@@ -63,3 +63,9 @@ def test_on_the_highway_the_certified_action_passes_unchanged_at_every_certified
             if terminated or truncated:
                 break
     assert certified > 100 and uncertified > 0, (certified, uncertified)
+
+
+def test_viable_sets_are_refused_where_the_env_states_approach_bounds():
+    with pytest.raises(ValueError, match="extreme-action"):
+        LZCBFShield(gym.make("HighwayIntersection-v0"), keep="viable")
+    assert LZCBFShield(gym.make("HighwayIntersection-v0"), keep="barriers").certificate.method == "extreme-action"
