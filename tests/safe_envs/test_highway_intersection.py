@@ -335,10 +335,9 @@ def test_a_wreck_that_blocks_a_committed_go_first_explains_what_follows():
     collided on its way out; the wreck then stood before the zone's exit, and the next vehicle of the crossing
     stream came on. The ego could neither go on nor stop before the line. The env lists the blocked commitment
     and the barriers that go negative while it holds, so the infeasible steps are explained (the shield is
-    feasible without the listed agents) and the violations are the other's (the recorded episode ended in a crash;
-    since the stopping term counts highway-env's frames the shield's actions differ a little, and the recorded
-    actions run out with the ego up to 2.7 m inside a margin of the wreck's, uncrashed). Before the blocked-commitment
-    rule, 10 of those steps were counted as the shield's own."""
+    feasible without the listed agents) and the crash is the other's (the barriers now count highway-env's frames,
+    and the shield's actions differ a little from the recorded run's; the crash still comes, at the last step).
+    Before the blocked-commitment rule, 10 of those steps were counted as the shield's own."""
     from safeshield.stress import _feasible_without
 
     env = LZCBFShield(gym.make("HighwayIntersection-v0"))
@@ -355,7 +354,7 @@ def test_a_wreck_that_blocks_a_committed_go_first_explains_what_follows():
         assert info["violation_cause"] != "ego"
         if terminated or truncated:
             break
-    assert info["violation"] and info["violation_cause"] == "other"
+    assert info["crashed"] and info["violation_cause"] == "other"
     assert explained >= 5 and own == 0
     assert any(sentence.startswith("going first") and "crashed" in sentence for sentence in sentences)
 
