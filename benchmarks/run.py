@@ -331,8 +331,9 @@ def bench_stress_counts(rows, budget):
     """Not a timing: ``safeshield stress`` at ``budget`` episodes per agent, under each shield and bare.
 
     The row's subject / reference columns hold the violating steps (shielded / bare); the case text holds the
-    episodes, the infeasible steps from resets and the unholdable drawn starts of the shielded battery, and the
-    steps it counts apart where there are any (the others', and those beyond the shield's guarantee).
+    episodes, the infeasible steps from resets and the unholdable drawn starts of the shielded battery, the steps
+    it counts apart where there are any (the others', and those beyond the shield's guarantee), and its smallest
+    barrier value.
     """
     from safeshield.stress import StressConfig, stress
 
@@ -343,14 +344,15 @@ def bench_stress_counts(rows, budget):
             counts[name] = tuple(sum(getattr(r, key) for r in report.results)
                                  for key in ("episodes", "violating_steps", "infeasible_steps", "unholdable_starts",
                                              "others_violations", "breach_infeasible_steps",
-                                             "uncovered_violations"))
-        episodes, violating, infeasible, unholdable, others, at_breaches, uncovered = counts[shield]
+                                             "uncovered_violations")) + (min(r.worst_min_h for r in report.results),)
+        episodes, violating, infeasible, unholdable, others, at_breaches, uncovered, worst = counts[shield]
         scenario = f" scenario {kwargs['scenario']}" if "scenario" in kwargs else ""
         apart = "".join(f", {count} {what}" for count, what in (
             (others, "others' violations"), (at_breaches, "infeasible at others' breaches"),
             (uncovered, "violations beyond the guarantee")) if count)
         rows.append(Row("9 stress battery", f"{env_id}{scenario} {shield}: {episodes} episodes, {infeasible} "
-                        f"infeasible steps, {unholdable} unholdable starts{apart}; bare {counts['none'][0]} episodes",
+                        f"infeasible steps, {unholdable} unholdable starts{apart}, worst min h {worst:.2g}; bare "
+                        f"{counts['none'][0]} episodes",
                         "violating steps shielded", "violating steps bare", float(violating),
                         float(counts["none"][1]), violating / max(counts["none"][1], 1), 0.0, 1))
 
