@@ -48,10 +48,11 @@ sensed (a cut-in no admissible ego action could undo), or the ego was hit from b
 that had crashed before the step: highway-env drives it straight on, off its lane); ``"assumption_breaches"``:
 the constraints (by agent id, as in ``safety.agents``) whose vehicle is outside what the barriers assume of it,
 each with a sentence saying how (empty when every assumption holds): a wreck, a vehicle driving backwards, one
-that braked harder than ``other_braking`` or drove above its speed bound over the last step, or a barrier
-negative since first sight (a cut-in). A constraint of such a vehicle stays listed while its barrier is
-negative, and a violation of it is the other's. ``safeshield stress`` counts an infeasible step apart when the
-shield is feasible at the certified state without the agents listed there; ``"arrived"``.
+that braked harder than ``other_braking`` or drove above its speed bound over the last step, a barrier
+negative since first sight (a cut-in), or a vehicle first sensed after a go-first commitment that it blocks. A
+constraint of such a vehicle stays listed while its barrier is negative, and a violation of it is the other's.
+``safeshield stress`` counts an infeasible step apart when the shield is feasible at the certified state without
+the agents listed there; ``"arrived"``.
 
 Spaces (float32): observation ``[s_e, v_e]`` followed by ``(z - s_e, b, the vehicle's speed, present)`` of the
 ``observed`` barriers whose ``z`` is nearest the ego (``b = 1``: the ego yields, ``-1``: it goes first), zeros when
@@ -320,6 +321,7 @@ class HighwayIntersectionEnv(SafeEnv):
         self._vehicles: dict = {}  # id(vehicle) -> (vehicle, serial, lane sequence)
         self._next_serial = 0
         self._committed: set = set()  # (serial, zone index) the ego goes first through
+        self._committed_before: dict = {}  # (serial, zone index) -> the first serial sensed after the commitment
         self._unavoidable: dict = {}  # (serial, zone index) -> its barrier was negative at first sight
         self._breached: dict = {}  # (serial, zone index) -> how its vehicle breaks what the barriers assume
         self._motion: dict = {}  # serial -> (speed, speed bound) at the last step
@@ -413,6 +415,7 @@ class HighwayIntersectionEnv(SafeEnv):
                 break
             leading -= dropped
         self._committed = {key for key in self._committed if key in active} | leading
+        self._committed_before = {key: self._committed_before.get(key, self._next_serial) for key in self._committed}
         self._constraints = []
         for key, candidate in active.items():
             piece, obstacle = ("lead", self._mapped(candidate, "lead")) if key in leading else yields[key]
@@ -433,7 +436,9 @@ class HighwayIntersectionEnv(SafeEnv):
         constraints, and a tainted constraint stays so while its barrier is negative: the shield's guarantee does
         not cover it then, and a violation of it is the other's. A committed "go first" whose way out a tainted
         yield now blocks (its obstacle before the zone's exit, the test the commitment passed when it was made) is
-        tainted with it: the ego can neither go on nor undo the commitment. While it is held so, every other
+        tainted with it: the ego can neither go on nor undo the commitment. So is a yield to a vehicle first sensed
+        after the commitment whose obstacle stands before the committed zone's exit: the commitment's test passed
+        without it (highway-env spawns vehicles as the episode goes). While a commitment is held so, every other
         constraint whose barrier is negative is tainted too: the ego went on to keep the commitment.
         """
         reasons = self._breaking_vehicles(candidates)
@@ -449,11 +454,19 @@ class HighwayIntersectionEnv(SafeEnv):
                 breached[key] = _carried(self._breached[key])
         blocking = [(constraint.mapped, breached[constraint.key[:2]]) for constraint in self._constraints
                     if constraint.mode != "lead" and constraint.key[:2] in breached]
+        late = [constraint for constraint in self._constraints if constraint.mode != "lead"]
         for constraint in self._constraints:
             key = constraint.key[:2]
             if constraint.mode != "lead" or key in breached:
                 continue
             exit_at = zones[key].joined + self._gap(zones[key])
+            for other in late:  # a vehicle first sensed after the commitment, its yield now in the way out
+                other_key = other.key[:2]
+                if other.key[0] >= self._committed_before.get(key, math.inf) and other.mapped < exit_at:
+                    breached.setdefault(other_key, f"vehicle {other_key[0]} was first sensed after the ego committed "
+                                                   f"to go first through zone {key[1]} before vehicle {key[0]}, and "
+                                                   "it must yield to it before that zone's exit")
+                    blocking.append((other.mapped, breached[other_key]))
             blockers = [reason for obstacle, reason in blocking if obstacle < exit_at]
             if blockers:
                 breached[key] = f"going first through zone {key[1]} before vehicle {key[0]} is blocked: {blockers[0]}"
@@ -699,7 +712,7 @@ class HighwayIntersectionEnv(SafeEnv):
         self._x = self._ego_state()
         self._crashed = False
         self._vehicles, self._next_serial = {}, 0
-        self._committed = set()
+        self._committed, self._committed_before = set(), {}
         self._unavoidable = {}
         self._breached, self._motion = {}, {}
         self._wrecks = set()

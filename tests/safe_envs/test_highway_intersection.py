@@ -407,3 +407,28 @@ def test_the_guard_of_an_agent_with_an_approach_bound_holds_for_its_first_step()
     assert next_barrier(10.0) >= 0.0
     with pytest.raises(ValueError, match="approach_bound"):
         ExternalAgent("zone", z=1.0, lateral=0.0, ahead=True, c=np.array([1.0, 0.0]), approach_bound=-1.0)
+
+
+def test_a_vehicle_sensed_after_a_go_first_commitment_that_blocks_it_is_listed():
+    """Found by the battery's greedy agent (seed 100021): full throttle for 21 steps, then full braking. The ego
+    committed to go first through the crossing before four vehicles; a step later highway-env spawned vehicle 10,
+    which merges onto the ego's exit lane behind a car the ego must follow, so the ego must yield to it before the
+    committed zone's exit, where it can no longer stop. The commitment's test (nothing it yields to stands before
+    the zone's exit) passed without vehicle 10. The env lists the late vehicle and the commitment it blocks, and the
+    3 infeasible steps are explained (the shield is feasible without them); before, they were the shield's own."""
+    from safeshield.stress import _feasible_without
+
+    env = LZCBFShield(gym.make("HighwayIntersection-v0"))
+    _, info = env.reset(seed=100021)
+    explained, own, sentences = 0, 0, set()
+    for proposed in [5.0] * 21 + [-5.0] * 5:
+        action = np.array([proposed], dtype=np.float32)
+        breaches = info["assumption_breaches"]
+        sentences |= set(breaches.values())
+        feasible_without = bool(breaches) and _feasible_without(env, action, breaches)
+        _, _, terminated, truncated, info = env.step(action)
+        if not info["shield"]["feasible"]:
+            explained, own = explained + feasible_without, own + (not feasible_without)
+        assert not info["violation"]
+    assert (explained, own) == (3, 0)
+    assert any("vehicle 10 was first sensed after the ego committed" in sentence for sentence in sentences)
