@@ -4,7 +4,7 @@ Run ``python examples/shield_video.py --env LaneKeeping-v0 --shield cbf --agent 
 It writes ``videos/none/`` and ``videos/<shield>/``, one ``rl-video-episode-0.mp4`` each (gymnasium's
 ``RecordVideo``), and prints each episode's steps and violating steps. The episodes do not end at the first
 violation (``terminate_on_violation=False``), so the bare video shows where the agent takes the system.
-``--agent`` takes any open-loop agent of the stress battery (:data:`safeshield.stress.AGENTS`).
+``--agent`` takes any open-loop agent of the stress battery (:data:`safeshield.stress.OPEN_LOOP_AGENTS`).
 """
 
 from __future__ import annotations

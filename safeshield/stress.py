@@ -71,7 +71,7 @@ from shields.base import ShieldWrapper
 from shields.certificate import Polytope, certify
 from shields.registry import SHIELDS, check_applicable, make_shield
 
-__all__ = ["AGENTS", "AgentResult", "StressConfig", "StressReport", "open_loop", "replay", "stress"]
+__all__ = ["AGENTS", "OPEN_LOOP_AGENTS", "AgentResult", "StressConfig", "StressReport", "open_loop", "replay", "stress"]
 
 BANG_BANG_PERIODS = (1, 2, 5, 10, 20)
 CONSTANT_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -79,6 +79,8 @@ SINE_FREQUENCIES = (0.1, 0.5, 2.0)
 AGENTS = ("uniform", *(f"bang-bang/{p}" for p in BANG_BANG_PERIODS), *(f"constant/{lv:g}" for lv in CONSTANT_LEVELS),
           *(f"sine/{f:g}" for f in SINE_FREQUENCIES), "edge", "search", "greedy")
 """Every agent of the battery, by name."""
+OPEN_LOOP_AGENTS = tuple(agent for agent in AGENTS if agent not in ("edge", "search", "greedy"))
+"""The agents :func:`open_loop` makes (the others need the shield or the env's model)."""
 GREEDY_CANDIDATES = 64
 """Actions at the bounds the greedy agent weighs each step (all the corners when there are fewer), and a quarter
 as many uniform ones."""

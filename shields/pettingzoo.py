@@ -22,7 +22,7 @@ Example:
     >>> observations, infos = env.reset(seed=0)
     >>> actions = {agent: env.action_space(agent).sample() for agent in env.agents}
     >>> observations, rewards, terminations, truncations, infos = env.step(actions)
-    >>> sorted(infos["robot_0"]["shield"])[:4]
+    >>> [key for key in ("certified", "correction", "feasible", "horizon") if key in infos["robot_0"]["shield"]]
     ['certified', 'correction', 'feasible', 'horizon']
 """
 

@@ -250,12 +250,12 @@ def test_the_battery_across_a_native_batch_from_the_whole_certified_set(env_id):
     """The stress battery's open-loop agents, one per sub-env, and a batched edge seeker (bisection on what the
     batch passes unchanged), from starts drawn across the whole certified set, 120 steps: 0 violations and 0
     infeasible steps under VectorCBFShield on the native env; the same open-loop agents bare violate."""
-    from safeshield.stress import AGENTS, open_loop
+    from safeshield.stress import OPEN_LOOP_AGENTS, open_loop
 
     kwargs = {"terminate_on_violation": False} if env_id == "LaneKeeping-v0" else {}
     single = gym.make(env_id, **kwargs)
     single.reset(seed=0)
-    open_agents = [name for name in AGENTS if name not in ("edge", "search")]
+    open_agents = list(OPEN_LOOP_AGENTS)
     per_agent = 6
     count = per_agent * (len(open_agents) + 1)  # the last block: edge seekers
     shielded = VectorCBFShield(gym.make_vec(env_id, num_envs=count, vectorization_mode="vector_entry_point",
@@ -312,11 +312,11 @@ def test_the_battery_across_a_native_urban_batch(scenario):
     """The battery's open-loop agents (uniform, bang-bang, constant pushes), six sub-envs each, on the urban
     crossing's native vector env: under VectorCBFShield (moving barriers read by layout) no sub-env crashes and
     every step is feasible; the same agents on the bare batch crash."""
-    from safeshield.stress import AGENTS, open_loop
+    from safeshield.stress import OPEN_LOOP_AGENTS, open_loop
 
     single = gym.make("UrbanCrossing-v0", scenario=scenario)
     single.reset(seed=0)
-    open_agents = [name for name in AGENTS if name not in ("edge", "search")]
+    open_agents = list(OPEN_LOOP_AGENTS)
     per_agent = 6
     count = per_agent * len(open_agents)
     counts = {}
@@ -345,11 +345,11 @@ def test_the_battery_and_edge_seekers_across_a_native_swap_batch():
     random direction that the batched check still passes unchanged, by bisection) on MultiRobotSwap-v0's native
     vector env, every robot pushed toward the centre: under VectorCBFShield no pair comes within D_s and every step
     is feasible; the same actions on the bare batch collide."""
-    from safeshield.stress import AGENTS, open_loop
+    from safeshield.stress import OPEN_LOOP_AGENTS, open_loop
 
     single = gym.make("MultiRobotSwap-v0")
     single.reset(seed=0)
-    open_agents = [name for name in AGENTS if name not in ("edge", "search")]
+    open_agents = list(OPEN_LOOP_AGENTS)
     per_agent, seekers = 2, 4
     count = per_agent * len(open_agents) + seekers
     policies = [open_loop(single, agent, np.random.default_rng(k)) for agent in open_agents for k in range(per_agent)]
