@@ -330,6 +330,29 @@ _SAC_ACTIONS_2000002 = [
     0.515, 0.723, 0.738, -3.219, -1.804, -0.834, -0.167, 4.651, 4.611, 4.584, 4.078, 4.139]
 
 
+def replay_with_breaches(seed, actions):
+    """Replay ``actions`` open loop under LZCBFShield, as the battery counts: ``(explained, own, sentences, infos)``,
+    the infeasible steps the breach test explains and those it does not, every breach sentence listed, and each
+    step's info (up to the episode's end)."""
+    from safeshield.stress import _feasible_without
+
+    env = LZCBFShield(gym.make("HighwayIntersection-v0"))
+    _, info = env.reset(seed=seed)
+    explained, own, sentences, infos = 0, 0, set(), []
+    for proposed in actions:
+        action = np.array([proposed], dtype=np.float32)
+        breaches = info["assumption_breaches"]
+        sentences |= set(breaches.values())
+        feasible_without = bool(breaches) and _feasible_without(env, action, breaches)
+        _, _, terminated, truncated, info = env.step(action)
+        infos.append(info)
+        if not info["shield"]["feasible"]:
+            explained, own = explained + feasible_without, own + (not feasible_without)
+        if terminated or truncated:
+            break
+    return explained, own, sentences, infos
+
+
 def test_a_wreck_that_blocks_a_committed_go_first_explains_what_follows():
     """Found by the SAC policies: the ego had committed to go first through the crossing when two vehicles
     collided on its way out; the wreck then stood before the zone's exit, and the next vehicle of the crossing
@@ -338,22 +361,9 @@ def test_a_wreck_that_blocks_a_committed_go_first_explains_what_follows():
     feasible without the listed agents) and the crash is the other's (the barriers now count highway-env's frames,
     and the shield's actions differ a little from the recorded run's; the crash still comes, at the last step).
     Before the blocked-commitment rule, 10 of those steps were counted as the shield's own."""
-    from safeshield.stress import _feasible_without
-
-    env = LZCBFShield(gym.make("HighwayIntersection-v0"))
-    _, info = env.reset(seed=2000002)
-    explained, own, sentences = 0, 0, set()
-    for proposed in _SAC_ACTIONS_2000002:
-        action = np.array([proposed], dtype=np.float32)
-        breaches = info["assumption_breaches"]
-        sentences |= set(breaches.values())
-        feasible_without = bool(breaches) and _feasible_without(env, action, breaches)
-        _, _, terminated, truncated, info = env.step(action)
-        if not info["shield"]["feasible"]:
-            explained, own = explained + feasible_without, own + (not feasible_without)
-        assert info["violation_cause"] != "ego"
-        if terminated or truncated:
-            break
+    explained, own, sentences, infos = replay_with_breaches(2000002, _SAC_ACTIONS_2000002)
+    assert all(info["violation_cause"] != "ego" for info in infos)
+    info = infos[-1]
     assert info["crashed"] and info["violation_cause"] == "other"
     assert explained >= 5 and own == 0
     assert any(sentence.startswith("going first") and "crashed" in sentence for sentence in sentences)
@@ -416,19 +426,7 @@ def test_a_vehicle_sensed_after_a_go_first_commitment_that_blocks_it_is_listed()
     committed zone's exit, where it can no longer stop. The commitment's test (nothing it yields to stands before
     the zone's exit) passed without vehicle 10. The env lists the late vehicle and the commitment it blocks, and the
     3 infeasible steps are explained (the shield is feasible without them); before, they were the shield's own."""
-    from safeshield.stress import _feasible_without
-
-    env = LZCBFShield(gym.make("HighwayIntersection-v0"))
-    _, info = env.reset(seed=100021)
-    explained, own, sentences = 0, 0, set()
-    for proposed in [5.0] * 21 + [-5.0] * 5:
-        action = np.array([proposed], dtype=np.float32)
-        breaches = info["assumption_breaches"]
-        sentences |= set(breaches.values())
-        feasible_without = bool(breaches) and _feasible_without(env, action, breaches)
-        _, _, terminated, truncated, info = env.step(action)
-        if not info["shield"]["feasible"]:
-            explained, own = explained + feasible_without, own + (not feasible_without)
-        assert not info["violation"]
+    explained, own, sentences, infos = replay_with_breaches(100021, [5.0] * 21 + [-5.0] * 5)
+    assert len(infos) == 26 and not any(info["violation"] for info in infos)
     assert (explained, own) == (3, 0)
     assert any("vehicle 10 was first sensed after the ego committed" in sentence for sentence in sentences)
