@@ -44,7 +44,9 @@ simulator's truth at the state the step was certified at (:meth:`shields.ShieldW
 ``InfoGapCBFShield``: a pair whose true measurement errors lay beyond the info-gap horizon it reported for
 them), or while such a barrier stays negative. The worst
 episode of each agent (smallest ``min h``) is written as a JSON replay file (env, shield, seed, start, actions)
-that :func:`replay` re-runs.
+that :func:`replay` re-runs, and so are its first failing episodes (``failing_<agent>_<seed>.json``). An agent's
+episode seeds derive from the battery's seed and the agent's place in :data:`AGENTS`, so a run of some agents
+(``--agents``) repeats their episodes of the full battery.
 
 Example:
     >>> report = stress(StressConfig("LinearExploration-v0", shield="cbf", budget=1, max_steps=20,
@@ -71,7 +73,8 @@ from shields.base import ShieldWrapper
 from shields.certificate import Polytope, certify
 from shields.registry import SHIELDS, check_applicable, make_shield
 
-__all__ = ["AGENTS", "OPEN_LOOP_AGENTS", "AgentResult", "StressConfig", "StressReport", "open_loop", "replay", "stress"]
+__all__ = ["AGENTS", "FAILURES_KEPT", "OPEN_LOOP_AGENTS", "AgentResult", "StressConfig", "StressReport", "open_loop",
+           "replay", "stress"]
 
 BANG_BANG_PERIODS = (1, 2, 5, 10, 20)
 CONSTANT_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -80,6 +83,8 @@ AGENTS = ("uniform", *(f"bang-bang/{p}" for p in BANG_BANG_PERIODS), *(f"constan
           *(f"sine/{f:g}" for f in SINE_FREQUENCIES), "edge", "search", "greedy")
 """Every agent of the battery, by name."""
 OPEN_LOOP_AGENTS = tuple(agent for agent in AGENTS if agent not in ("edge", "search", "greedy"))
+FAILURES_KEPT = 3
+"""Failing episodes kept per agent as replay files (beside its worst one)."""
 """The agents :func:`open_loop` makes (the others need the shield or the env's model)."""
 GREEDY_CANDIDATES = 64
 """Actions at the bounds the greedy agent weighs each step (all the corners when there are fewer), and a quarter
@@ -158,6 +163,9 @@ class AgentResult:
         unholdable_starts: episodes from drawn starts in which the QP was infeasible (reported apart).
         worst_min_h: the smallest barrier value seen in any episode.
         worst: the episode that reached it, as a replay record.
+        failures: replay records of the first :data:`FAILURES_KEPT` episodes that failed (a violating step or an
+            infeasible step of the shield's own, counted as above), each with its ``violations`` and ``infeasible``
+            counts.
     """
 
     agent: str
@@ -170,6 +178,7 @@ class AgentResult:
     unholdable_starts: int = 0
     worst_min_h: float = math.inf
     worst: dict = field(default_factory=dict)
+    failures: list = field(default_factory=list)
 
     @property
     def failed(self) -> bool:
@@ -548,8 +557,8 @@ def _search(env: gym.Env, config: StressConfig, sampler: _StartSampler, result: 
 def _count(config: StressConfig, certified: bool):
     def count(result: AgentResult, outcome: _Episode, seed: int, start: np.ndarray | None) -> None:
         result.episodes += 1
-        drawn_outside_certificate = start is not None and not certified
-        if drawn_outside_certificate and outcome.infeasible:
+        unholdable = start is not None and not certified and outcome.infeasible > 0  # reported apart
+        if unholdable:
             result.unholdable_starts += 1
         else:
             result.violating_steps += outcome.violations
@@ -557,11 +566,14 @@ def _count(config: StressConfig, certified: bool):
             result.infeasible_steps += outcome.infeasible
             result.breach_infeasible_steps += outcome.breach_infeasible
             result.uncovered_violations += outcome.uncovered
+        record = {"env_id": config.env_id, "env_kwargs": config.env_kwargs, "shield": config.shield,
+                  "agent": result.agent, "seed": seed, "start": None if start is None else start.tolist(),
+                  "actions": outcome.actions, "min_h": outcome.min_h}
         if outcome.min_h < result.worst_min_h:
             result.worst_min_h = outcome.min_h
-            result.worst = {"env_id": config.env_id, "env_kwargs": config.env_kwargs, "shield": config.shield,
-                            "agent": result.agent, "seed": seed, "start": None if start is None else start.tolist(),
-                            "actions": outcome.actions, "min_h": outcome.min_h}
+            result.worst = record
+        if not unholdable and (outcome.violations or outcome.infeasible) and len(result.failures) < FAILURES_KEPT:
+            result.failures.append({**record, "violations": outcome.violations, "infeasible": outcome.infeasible})
 
     return count
 
@@ -572,7 +584,8 @@ def stress(config: StressConfig) -> StressReport:
     sampler = _StartSampler(env, config.seed)
     count = _count(config, sampler.claims)
     results = []
-    for number, agent in enumerate(config.agents):
+    for agent in config.agents:
+        number = AGENTS.index(agent)  # an agent's seeds do not depend on which others run beside it
         result = AgentResult(agent)
         results.append(result)
         if agent == "edge" and config.shield == "none":
@@ -596,9 +609,12 @@ def stress(config: StressConfig) -> StressReport:
     report = StressReport(config, results, starts=starts)
     if config.out is not None:
         for result in results:
-            if result.worst:
-                path = Path(config.out) / f"worst_{result.agent.replace('/', '_')}.json"
-                atomic_write_bytes(path, json.dumps(result.worst).encode())
+            name = result.agent.replace('/', '_')
+            records = ([(f"worst_{name}.json", result.worst)] if result.worst else []) + [
+                (f"failing_{name}_{record['seed']}.json", record) for record in result.failures]
+            for file_name, record in records:
+                path = Path(config.out) / file_name
+                atomic_write_bytes(path, json.dumps(record).encode())
                 report.replay_files.append(path)
     return report
 

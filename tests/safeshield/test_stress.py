@@ -2,6 +2,7 @@
 breaks the bare env; the L-ZCBF hole it found stays closed; the command's exit codes and replay files."""
 
 import json
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 
 import safe_envs  # noqa: F401
 from safeshield.cli import main
-from safeshield.stress import AGENTS, StressConfig, StressError, replay, stress
+from safeshield.stress import AGENTS, FAILURES_KEPT, StressConfig, StressError, replay, stress
 from shields import LZCBFShield
 
 FAST = tuple(agent for agent in AGENTS if agent not in ("edge",))
@@ -81,6 +82,22 @@ def test_exit_codes_and_replay_files(tmp_path, capsys):
     record = tmp_path / "worst_search.json"
     assert replay(record) == pytest.approx(json.loads(record.read_text())["min_h"], abs=0.0)
     assert replay(record, shield="none") < 0  # the same actions, unshielded, leave the box
+
+
+def test_failing_episodes_are_kept_as_replay_files_and_an_agents_seeds_do_not_depend_on_the_others(tmp_path):
+    config = StressConfig("LinearExploration-v0", shield="none", budget=5, max_steps=40,
+                          agents=("uniform", "bang-bang/1"), out=str(tmp_path))
+    report = stress(config)
+    alone = stress(replace(config, agents=("bang-bang/1",), out=None))
+    both, single = report.results[1], alone.results[0]
+    assert (single.violating_steps, single.worst_min_h) == (both.violating_steps, both.worst_min_h)
+    assert [f["seed"] for f in single.failures] == [f["seed"] for f in both.failures]
+    assert 0 < len(both.failures) <= FAILURES_KEPT  # every bare bang-bang episode leaves the box; 3 are kept
+    for failure in both.failures:
+        path = tmp_path / f"failing_bang-bang_1_{failure['seed']}.json"
+        assert path in report.replay_files and failure["violations"] > 0
+        assert replay(path) == pytest.approx(failure["min_h"], abs=0.0) and failure["min_h"] < 0
+        assert replay(path, shield="cbf") >= 0  # the same actions through the shield stay in the box
 
 
 def test_bad_configurations_are_typed_errors():
