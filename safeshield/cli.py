@@ -171,7 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "set). "
                     "Exit 0 when no episode violated and no step from a claimed start was infeasible, 1 otherwise.")
     _add_env_options(stress)
-    stress.add_argument("--shield", default="cbf", choices=tuple(SHIELDS), help="(default: %(default)s)")
+    stress.add_argument("--shield", default=None, choices=tuple(SHIELDS),
+                        help="(default: the first filter that applies to the env: cbf, lzcbf on the highway)")
     stress.add_argument("--shield-kwarg", action="append", default=[], metavar="KEY=VALUE",
                         help="shield constructor argument, a Python literal or a plain string (repeatable), e.g. "
                              "--shield-kwarg keep=barriers")
@@ -187,8 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "feasible and which it keeps, or a counterexample state. Exit 0 when certified and every "
                     "drawn reset lies in the certified set, 1 otherwise.")
     _add_env_options(certify)
-    certify.add_argument("--shield", default="cbf", choices=tuple(n for n in SHIELDS if n != "none"),
-                         help="(default: %(default)s)")
+    certify.add_argument("--shield", default=None, choices=tuple(n for n in SHIELDS if n != "none"),
+                         help="(default: the first filter that applies to the env: cbf, lzcbf on the highway)")
     certify.add_argument("--keep", default=None, choices=("auto", "barriers", "subset"),
                          help="what CBFShield keeps (default: its own default, auto); the same as "
                               "--shield-kwarg keep=...")
@@ -326,12 +327,35 @@ def _plot(args) -> int:
     return 0
 
 
+def _shield_or_default(command: str, args, env_kwargs: dict) -> str:
+    """``--shield``, or when it was not given the first filter that applies to the env (:func:`default_shield`)."""
+    if args.shield is not None:
+        return args.shield
+    import gymnasium as gym
+
+    import safe_envs  # noqa: F401 - registers the ids
+    from shields.registry import ShieldNotApplicableError, default_shield
+
+    try:
+        env = gym.make(args.env, **env_kwargs)
+    except (gym.error.Error, TypeError, ValueError) as error:
+        raise UsageError(f"safeshield {command}: error: cannot make {args.env!r}: {error}") from None
+    try:
+        return default_shield(env)
+    except ShieldNotApplicableError as error:
+        raise UsageError(f"safeshield {command}: error: {error}") from None
+    finally:
+        env.close()
+
+
 def _stress(args) -> int:
     from safeshield.stress import StressConfig, StressError, agent_names, stress
 
     try:
-        config = StressConfig(args.env, shield=args.shield, budget=args.budget, seed=args.seed,
-                              env_kwargs=parse_assignments(args.env_kwarg, "--env-kwarg"), max_steps=args.max_steps,
+        env_kwargs = parse_assignments(args.env_kwarg, "--env-kwarg")
+        config = StressConfig(args.env, shield=_shield_or_default("stress", args, env_kwargs), budget=args.budget,
+                              seed=args.seed,
+                              env_kwargs=env_kwargs, max_steps=args.max_steps,
                               agents=agent_names(args.agents), out=args.out,
                               shield_kwargs=parse_assignments(args.shield_kwarg, "--shield-kwarg"))
         report = stress(config)
@@ -349,14 +373,15 @@ def _stress(args) -> int:
 def _certify(args) -> int:
     from safeshield.certify import CertifyError, certify_env
 
-    if args.keep is not None and args.shield != "cbf":
-        raise UsageError("safeshield certify: error: --keep applies to --shield cbf only")
     try:
+        env_kwargs = parse_assignments(args.env_kwarg, "--env-kwarg")
+        shield = _shield_or_default("certify", args, env_kwargs)
+        if args.keep is not None and shield != "cbf":
+            raise UsageError("safeshield certify: error: --keep applies to --shield cbf only")
         shield_kwargs = parse_assignments(args.shield_kwarg, "--shield-kwarg")
         if args.keep is not None:
             shield_kwargs["keep"] = args.keep
-        result = certify_env(args.env, args.shield, parse_assignments(args.env_kwarg, "--env-kwarg"),
-                             shield_kwargs, resets=args.resets, out=args.out)
+        result = certify_env(args.env, shield, env_kwargs, shield_kwargs, resets=args.resets, out=args.out)
     except (CertifyError, HyperparameterError) as error:
         raise UsageError(f"safeshield certify: error: {error}") from None
     print(result.summary())

@@ -2,7 +2,8 @@
 
 ``make_shield("cbf", env)`` wraps ``env`` in :class:`~shields.CBFShield`; ``"barrier-cost"`` in
 :class:`~shields.BarrierCost` (reward shaping of chapter 2, (2.10), not a filter); ``"none"`` returns the env
-unchanged. :func:`check_applicable` tells, without building anything, why a shield cannot protect an env.
+unchanged. :func:`check_applicable` tells, without building anything, why a shield cannot protect an env, and
+:func:`default_shield` names the first filter that can.
 ``"arcbf"`` is :class:`~shields.ARCBFShield`, which learns the plant from the env's ``model_prior`` on;
 ``"infogap"`` is :class:`~shields.InfoGapCBFShield` (multi-agent envs with distance barriers and measurements).
 ``"lzcbf"`` is :class:`~shields.LZCBFShield` (envs that sense external agents, ``.safety.agents``).
@@ -28,7 +29,8 @@ from shields.cbf import CBFShield
 from shields.infogap import InfoGapCBFShield
 from shields.lzcbf import LZCBFShield
 
-__all__ = ["SHIELDS", "SHIELD_MODES", "ShieldNotApplicableError", "ShieldEntry", "check_applicable", "make_shield"]
+__all__ = ["SHIELDS", "SHIELD_MODES", "ShieldNotApplicableError", "ShieldEntry", "check_applicable", "default_shield",
+           "make_shield"]
 
 SHIELD_MODES = ("proposed", "executed", "penalty")
 """What a learner trains on under a shield (:mod:`shields.training_modes`, ``safeshield compare --shield-mode``)."""
@@ -113,6 +115,29 @@ def check_applicable(name: str, env: gym.Env) -> None:
     if reason is not None:
         env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
         raise ShieldNotApplicableError(f"shield {name!r} does not apply to {env_id}: {reason}")
+
+
+def default_shield(env: gym.Env) -> str:
+    """The first shield of :data:`SHIELDS` that filters actions and applies to ``env`` (``"cbf"`` where the env has a
+    known model with forecast barriers; ``"lzcbf"`` on ``HighwayIntersection-v0``, whose barriers move unforecast);
+    :class:`ShieldNotApplicableError` with every filter's reason when none does.
+
+    Example:
+        >>> import gymnasium as gym, safe_envs
+        >>> default_shield(gym.make("LaneKeeping-v0")), default_shield(gym.make("MultiRobotSwap-v0"))
+        ('cbf', 'cbf')
+    """
+    reasons = {}
+    for name, entry in SHIELDS.items():
+        if not entry.filters_actions:
+            continue
+        reason = entry.requirement(env)
+        if reason is None:
+            return name
+        reasons[name] = reason
+    env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+    raise ShieldNotApplicableError(f"no shield applies to {env_id}: " +
+                                   "; ".join(f"{name}: {reason}" for name, reason in reasons.items()))
 
 
 def make_shield(name: str, env: gym.Env, **kwargs) -> gym.Env:

@@ -153,6 +153,23 @@ def test_certify_exits_0_certified_1_not_and_2_on_bad_arguments(tmp_path, capsys
     assert "unexpected keyword argument 'bogus'" in capsys.readouterr().err
 
 
+def test_certify_and_stress_default_to_the_first_shield_that_applies(capsys):
+    pytest.importorskip("highway_env")
+    # the highway's barriers move unforecast, so cbf does not apply there; without --shield both commands take lzcbf
+    assert main(["certify", "--env", "HighwayIntersection-v0", "--resets", "3"]) == 0
+    assert "HighwayIntersection-v0 under lzcbf" in capsys.readouterr().out
+    assert main(["certify", "--env", "HighwayIntersection-v0", "--shield", "cbf"]) == 2
+    assert "barriers move without a forecast" in capsys.readouterr().err
+    assert main(["stress", "--env", "HighwayIntersection-v0", "--budget", "1", "--max-steps", "3",
+                 "--agents", "uniform"]) == 0
+    assert "HighwayIntersection-v0 under lzcbf" in capsys.readouterr().out
+    assert main(["stress", "--env", "CartPole-v1", "--budget", "1"]) == 2  # no barriers: nothing applies
+    error = capsys.readouterr().err
+    assert "no shield applies to CartPole-v1" in error and "exposes no .safety" in error
+    assert main(["certify", "--env", "NoSuchEnv-v0"]) == 2
+    assert "cannot make 'NoSuchEnv-v0'" in capsys.readouterr().err
+
+
 def test_certify_proves_the_pendulum_and_draws_its_kept_set(tmp_path, capsys):
     assert main(["certify", "--env", "SafePendulum-v0", "--resets", "20", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
