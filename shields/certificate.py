@@ -297,7 +297,14 @@ class Certificate:
         return np.array([self.holds(x, spec) for x, spec in zip(states, specs)], dtype=bool)
 
     def holds_shared(self, states: np.ndarray, barriers: Sequence[Any]) -> np.ndarray:
-        """:meth:`holds_batch` when every sub-env has the same static ``barriers`` (a native vector env)."""
+        """:meth:`holds_batch` when every sub-env has the same static ``barriers`` (a native vector env).
+
+        A certificate that judges each state with the agents its env senses (the extreme-action test, the
+        moving barriers' viable sets) cannot be judged from barriers alone: ``TypeError``, use :meth:`holds_batch`.
+        """
+        if self.per_state is not None or self.moving_sets is not None:
+            raise TypeError(f"Certificate.holds_shared: a {self.method!r} certificate judges each state with the "
+                            "agents its env senses; call holds_batch(states, specs) with each sub-env's spec")
         if not self.certified or not self.covers(barriers):
             return np.zeros(len(states), dtype=bool)
         if self.set is not None and not self.method.endswith("(moving)"):

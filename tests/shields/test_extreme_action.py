@@ -69,3 +69,15 @@ def test_viable_sets_are_refused_where_the_env_states_approach_bounds():
     with pytest.raises(ValueError, match="extreme-action"):
         LZCBFShield(gym.make("HighwayIntersection-v0"), keep="viable")
     assert LZCBFShield(gym.make("HighwayIntersection-v0"), keep="barriers").certificate.method == "extreme-action"
+
+
+def test_a_per_state_certificate_is_not_judged_from_barriers_alone():
+    """The vector shields' shared-barrier path (``holds_shared``) sees no agents: asked of the extreme-action
+    certificate it would have called every state certified (no barriers, all >= 0); it refuses."""
+    env = LZCBFShield(gym.make("HighwayIntersection-v0"))
+    env.reset(seed=0)
+    spec = env.safety_spec
+    with pytest.raises(TypeError, match="holds_batch"):
+        env.certificate.holds_shared(np.array([spec.state]), ())
+    assert env.certificate.holds_batch(np.array([spec.state]), [spec]).tolist() == [env.certificate.holds(spec.state,
+                                                                                                           spec)]
