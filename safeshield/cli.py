@@ -354,8 +354,7 @@ def _stress(args) -> int:
     try:
         env_kwargs = parse_assignments(args.env_kwarg, "--env-kwarg")
         config = StressConfig(args.env, shield=_shield_or_default("stress", args, env_kwargs), budget=args.budget,
-                              seed=args.seed,
-                              env_kwargs=env_kwargs, max_steps=args.max_steps,
+                              seed=args.seed, env_kwargs=env_kwargs, max_steps=args.max_steps,
                               agents=agent_names(args.agents), out=args.out,
                               shield_kwargs=parse_assignments(args.shield_kwarg, "--shield-kwarg"))
         report = stress(config)

@@ -83,9 +83,9 @@ AGENTS = ("uniform", *(f"bang-bang/{p}" for p in BANG_BANG_PERIODS), *(f"constan
           *(f"sine/{f:g}" for f in SINE_FREQUENCIES), "edge", "search", "greedy")
 """Every agent of the battery, by name."""
 OPEN_LOOP_AGENTS = tuple(agent for agent in AGENTS if agent not in ("edge", "search", "greedy"))
+"""The agents :func:`open_loop` makes (the others need the shield or the env's model)."""
 FAILURES_KEPT = 3
 """Failing episodes kept per agent as replay files (beside its worst one)."""
-"""The agents :func:`open_loop` makes (the others need the shield or the env's model)."""
 GREEDY_CANDIDATES = 64
 """Actions at the bounds the greedy agent weighs each step (all the corners when there are fewer), and a quarter
 as many uniform ones."""
