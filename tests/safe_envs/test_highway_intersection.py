@@ -430,3 +430,33 @@ def test_a_vehicle_sensed_after_a_go_first_commitment_that_blocks_it_is_listed()
     assert len(infos) == 26 and not any(info["violation"] for info in infos)
     assert (explained, own) == (3, 0)
     assert any("vehicle 10 was first sensed after the ego committed" in sentence for sentence in sentences)
+
+
+def test_the_60_episode_batterys_unexplained_steps_were_late_vehicles(monkeypatch):
+    """The battery at 60 episodes per agent had 11 infeasible steps the breach test did not explain before the
+    late-vehicle rule; 5 of them are in this episode (``sine/2``, seed 1400029), counted by the battery's own
+    episode loop. With the rule they are explained (10 at the others' breaches, none the shield's); with it
+    switched off (no commitment knows which vehicles came after it) the 5 are the shield's own again."""
+    from safe_envs.highway_intersection import HighwayIntersectionEnv
+    from safeshield.stress import StressConfig, _episode, _make_env, open_loop
+
+    def run():
+        env = _make_env(StressConfig("HighwayIntersection-v0", shield="lzcbf", budget=1))
+        policy = open_loop(env, "sine/2", np.random.default_rng(1400029))
+        return _episode(env, policy, 1400029, None, None)
+
+    with_rule = run()
+    assert (with_rule.infeasible, with_rule.breach_infeasible, with_rule.violations) == (0, 10, 0)
+    find = HighwayIntersectionEnv._find_breaches
+
+    def without_the_rule(self, candidates, zones):
+        kept, self._committed_before = self._committed_before, {}
+        try:
+            return find(self, candidates, zones)
+        finally:
+            self._committed_before = kept
+
+    monkeypatch.setattr(HighwayIntersectionEnv, "_find_breaches", without_the_rule)
+    before = run()
+    assert (before.infeasible, before.breach_infeasible, before.violations) == (5, 5, 0)
+    assert before.min_h == with_rule.min_h  # the rule reclassifies: the same episode, the same smallest barrier
