@@ -322,9 +322,13 @@ def bench_infogap_scaling(rows, repeats, inner, sizes):
 
 
 STRESS_CASES = (("LaneKeeping-v0", {}, "cbf"), ("LinearExploration-v0", {}, "cbf"),
-                ("LinearExploration-v0", {}, "arcbf"), ("UrbanCrossing-v0", {"scenario": 3}, "cbf"),
+                ("LinearExploration-v0", {}, "arcbf"), ("UrbanCrossing-v0", {}, "cbf"),
+                ("UrbanCrossing-v0", {}, "lzcbf"), ("UrbanCrossing-v0", {"scenario": 3}, "cbf"),
                 ("UrbanCrossing-v0", {"scenario": 3}, "lzcbf"), ("MultiRobotSwap-v0", {}, "cbf"),
-                ("MultiRobotSwap-v0", {}, "infogap"), ("HighwayIntersection-v0", {}, "lzcbf"))
+                ("MultiRobotSwap-v0", {}, "infogap"), ("HighwayIntersection-v0", {}, "lzcbf"),
+                ("SafePendulum-v0", {}, "cbf"), ("UnicycleObstacles-v0", {}, "cbf"))
+"""Every registered env x applicable shield at its defaults, and scenario 3 of the urban crossing (the L-ZCBF
+hole of #15)."""
 
 
 def bench_stress_counts(rows, budget):
