@@ -106,6 +106,11 @@ SHIELDS: dict[str, ShieldEntry] = {
 }
 
 
+def _env_name(env: gym.Env) -> str:
+    """The env's registered id, else its class name (for error messages)."""
+    return env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+
+
 def check_applicable(name: str, env: gym.Env) -> None:
     """Raise :class:`ShieldNotApplicableError` when shield ``name`` is unknown or cannot protect ``env``."""
     entry = SHIELDS.get(name)
@@ -113,8 +118,7 @@ def check_applicable(name: str, env: gym.Env) -> None:
         raise ShieldNotApplicableError(f"unknown shield {name!r}; choose one of {', '.join(SHIELDS)}")
     reason = entry.requirement(env)
     if reason is not None:
-        env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
-        raise ShieldNotApplicableError(f"shield {name!r} does not apply to {env_id}: {reason}")
+        raise ShieldNotApplicableError(f"shield {name!r} does not apply to {_env_name(env)}: {reason}")
 
 
 def default_shield(env: gym.Env) -> str:
@@ -135,8 +139,7 @@ def default_shield(env: gym.Env) -> str:
         if reason is None:
             return name
         reasons[name] = reason
-    env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
-    raise ShieldNotApplicableError(f"no shield applies to {env_id}: " +
+    raise ShieldNotApplicableError(f"no shield applies to {_env_name(env)}: " +
                                    "; ".join(f"{name}: {reason}" for name, reason in reasons.items()))
 
 
