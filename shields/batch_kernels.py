@@ -62,12 +62,16 @@ class KernelResult:
         executed: ``(E,)`` the executed actions, float64 (values of the action dtype).
         code: ``(E,)`` int8, :data:`PASSED`, :data:`CLIPPED` or :data:`PENDING`.
         min_residual: ``(E,)`` ``min_j a_j u - B_j`` at the executed action.
+        rounded, correction, clipped, pending: the executed actions in the action dtype, ``|executed - u|``, and
+            the indices of the sub-envs with code :data:`CLIPPED` and :data:`PENDING`, where the kernel gives them
+            (the compiled one, :mod:`shields.compiled`); ``None`` where the caller derives them.
     """
 
-    __slots__ = ("code", "executed", "min_residual")
+    __slots__ = ("clipped", "code", "correction", "executed", "min_residual", "pending", "rounded")
 
     def __init__(self, executed, code, min_residual):
         self.executed, self.code, self.min_residual = executed, code, min_residual
+        self.rounded = self.correction = self.clipped = self.pending = None
 
 
 class IntervalKernel:

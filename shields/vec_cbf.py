@@ -45,8 +45,9 @@ from gymnasium.vector import AutoresetMode
 
 from safe_envs.spec import DistanceBarrier, LinearModel, SafetySpec
 from safe_envs.validation import ActionCheck
+from shields import compiled
 from shields.base import BatchShieldReport, float_margin, warn_uncertified
-from shields.batch_kernels import PENDING, IntervalKernel
+from shields.batch_kernels import CLIPPED, PENDING, IntervalKernel
 from shields.cbf import CBFFilter
 from shields.certificate import Certificate, batch_plan, no_certificate
 from shields.projection import project_two_inputs
@@ -68,6 +69,10 @@ products, far less than any tolerance a QP works to."""
 
 SMALL_BATCH = 2
 """Up to this many sub-envs, the per-env filter is called in a loop (numpy's per-call cost dominates)."""
+
+KERNELS = ("auto", "numba", "numpy")
+"""``BatchCBFFilter(kernel=)``: ``"numba"`` the compiled kernels (:mod:`shields.compiled`), ``"numpy"`` the numpy
+ones, ``"auto"`` the compiled ones when numba is installed. Both make the same decisions (tested)."""
 
 
 class SubsetView(Sequence):
@@ -119,8 +124,13 @@ class BatchCBFFilter:
         filter: the per-env filter whose rules (model, bounds, gains, solver, fallbacks) are applied.
     """
 
-    def __init__(self, filter: CBFFilter):
+    def __init__(self, filter: CBFFilter, kernel: str = "auto"):
+        if kernel not in KERNELS:
+            raise ValueError(f"BatchCBFFilter: kernel={kernel!r}; choose one of {KERNELS}")
+        if kernel == "numba" and not compiled.AVAILABLE:
+            raise ImportError('BatchCBFFilter(kernel="numba") needs numba: pip install "safe-cbf-shields[fast]"')
         self.filter = filter
+        self.kernel_choice = kernel
         self._filters: dict = {}  # sub-env index -> its own per-env filter (own warm starts), made on first use
         self._none = np.zeros(0, dtype=object)  # the cached solver names of an all-passing step
         self._kernels: dict = {}  # id(stack) -> (stack, its IntervalKernel)
@@ -133,8 +143,11 @@ class BatchCBFFilter:
         """The one-input kernel of ``stack`` (made once per stack)."""
         kernel = self._kernels.get(id(stack))
         if kernel is None or kernel[0] is not stack:
-            kernel = self._kernels[id(stack)] = (stack, IntervalKernel(stack, self.low[0], self.high[0],
-                                                                       self.filter._ulp, self.filter.action_dtype))
+            arguments = (stack, self.low[0], self.high[0], self.filter._ulp, self.filter.action_dtype)
+            compiles = self.kernel_choice != "numpy" and compiled.AVAILABLE and \
+                np.dtype(self.filter.action_dtype) in compiled.ROUNDED_DTYPES
+            made = compiled.CompiledIntervalKernel(*arguments) if compiles else IntervalKernel(*arguments)
+            kernel = self._kernels[id(stack)] = (stack, made)
         return kernel[1]
 
     def reset(self) -> None:
@@ -329,17 +342,23 @@ class BatchCBFFilter:
                                             np.asarray(d, dtype=np.float64), np.asarray(d_next, dtype=np.float64))
         count = len(u_nom)
         u_safe = result.executed[:, None]
-        u_exec = u_safe.astype(dtype)
+        u_exec = u_safe.astype(dtype) if result.rounded is None else result.rounded[:, None]
         feasible = np.ones(count, dtype=bool)
         min_residual = result.min_residual
-        solver = SOLVER_CODES[result.code] if result.code.any() else self._all_passed(count)
-        pending = np.flatnonzero(result.code == PENDING)
+        clipped = np.flatnonzero(result.code == CLIPPED) if result.clipped is None else result.clipped
+        pending = np.flatnonzero(result.code == PENDING) if result.pending is None else result.pending
+        solver = self._all_passed(count)
+        solver[clipped] = "closed-form"
         if len(pending):
             if barrier_sets is None:
                 raise ValueError("certify_affine: some sub-envs need the per-env filter; pass barrier_sets")
             self._answer_pending(states, u_nom, barrier_sets, pending, u_exec, feasible, solver, min_residual)
             u_safe[pending] = u_exec[pending].astype(np.float64)
-        correction = np.abs(u_safe[:, 0] - u_nom[:, 0])
+        if result.correction is None:
+            correction = np.abs(u_safe[:, 0] - u_nom[:, 0])
+        else:
+            correction = result.correction
+            correction[pending] = np.abs(u_safe[pending, 0] - u_nom[pending, 0])
         batch: BatchShieldReport = {
             "u_nominal": u_nom, "u_safe": u_safe, "intervened": correction > 0.0, "correction": correction,
             "feasible": feasible, "solver": solver,

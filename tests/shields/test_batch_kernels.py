@@ -1,5 +1,6 @@
-"""The one-input batched kernel: the per-env filter's answers, its edge cases, the torch path equal to numpy, and the
-native vector env read as arrays."""
+"""The one-input batched kernel: the per-env filter's answers, its edge cases, the compiled and the torch paths equal
+to numpy, and the native vector env read as arrays. The tests of the kernel's answers run on both the numpy and the
+compiled (numba) kernel."""
 
 import dataclasses
 
@@ -9,18 +10,21 @@ import pytest
 
 import safe_envs  # noqa: F401
 from safe_envs.spec import AffineBarrier, SafetySpec
-from shields import BatchCBFFilter, VectorCBFShield
-from shields.batch_kernels import CLIPPED, PASSED, PENDING
+from shields import BatchCBFFilter, VectorCBFShield, compiled
+from shields.batch_kernels import CLIPPED, PASSED, PENDING, IntervalKernel
 from shields.cbf import CBFFilter
 
+KERNELS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(not compiled.AVAILABLE,
+                                                                     reason="numba is not installed"))]
 
-def filters(env_id, **kwargs):
+
+def filters(env_id, kernel="numpy", **kwargs):
     env = gym.make(env_id, **kwargs)
     env.reset(seed=0)
     space = env.action_space
     low, high = space.low.astype(float), space.high.astype(float)
     model = env.unwrapped.model
-    return env, CBFFilter(model, low, high), BatchCBFFilter(CBFFilter(model, low, high))
+    return env, CBFFilter(model, low, high), BatchCBFFilter(CBFFilter(model, low, high), kernel=kernel)
 
 
 def states_in_box(env, count, rng, spread=1.05):
@@ -29,9 +33,10 @@ def states_in_box(env, count, rng, spread=1.05):
     return rng.uniform(-spread * half, spread * half, size=(count, len(half)))
 
 
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("env_id", ["LinearExploration-v0", "LaneKeeping-v0"])
-def test_the_kernel_gives_the_per_env_filters_actions_and_solvers(env_id):
-    env, per_env, batch = filters(env_id)
+def test_the_kernel_gives_the_per_env_filters_actions_and_solvers(env_id, kernel):
+    env, per_env, batch = filters(env_id, kernel)
     rng = np.random.default_rng(3)
     count = 512
     if env_id == "LaneKeeping-v0":
@@ -52,7 +57,8 @@ def test_the_kernel_gives_the_per_env_filters_actions_and_solvers(env_id):
     assert {"none", "closed-form"} <= solvers  # both vectorized outcomes were compared
 
 
-def test_an_edge_seeker_gets_the_per_env_answer_and_never_a_violated_row():
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_an_edge_seeker_gets_the_per_env_answer_and_never_a_violated_row(kernel):
     """Float64 actions at the per-env filter's own pass threshold (found by bisection) and a few ulps either side:
     there the kernel's conservative test and the per-env test disagree, the near band is checked row by row, and
     what passes unchanged is exactly what the per-env filter passes."""
@@ -62,7 +68,7 @@ def test_an_edge_seeker_gets_the_per_env_answer_and_never_a_violated_row():
     low, high = space.low.astype(float), space.high.astype(float)
     model = env.unwrapped.model
     per_env = CBFFilter(model, low, high, action_dtype=np.float64)
-    batch = BatchCBFFilter(CBFFilter(model, low, high, action_dtype=np.float64))
+    batch = BatchCBFFilter(CBFFilter(model, low, high, action_dtype=np.float64), kernel=kernel)
     barriers = env.unwrapped.safety.barriers
     states = states_in_box(env, 30, np.random.default_rng(5), spread=0.98)
 
@@ -95,8 +101,9 @@ def test_an_edge_seeker_gets_the_per_env_answer_and_never_a_violated_row():
     assert outcomes == {"none", "closed-form"}  # both sides of the threshold were compared
 
 
-def test_a_zero_row_that_cannot_hold_is_left_to_the_per_env_filter():
-    env, per_env, batch = filters("LinearExploration-v0")
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_a_zero_row_that_cannot_hold_is_left_to_the_per_env_filter(kernel):
+    env, per_env, batch = filters("LinearExploration-v0", kernel)
     impossible = (AffineBarrier("far", c=np.array([0.0, 1.0]), d=-1e3),)  # h < 0, no input reaches it in a step
     count = 8
     states = np.zeros((count, 2))
@@ -107,15 +114,81 @@ def test_a_zero_row_that_cannot_hold_is_left_to_the_per_env_filter():
     np.testing.assert_array_equal(u, np.tile(expected, (count, 1)))
 
 
-def test_the_kernel_codes_cover_pass_clip_and_pending():
-    env, _, batch = filters("LinearExploration-v0")
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_the_kernel_codes_cover_pass_clip_and_pending(kernel):
+    env, _, batch = filters("LinearExploration-v0", kernel)
     barriers = env.unwrapped.safety.barriers
     stack = batch.filter.stacked(barriers)
     kernel = batch.kernel(stack)
     d = np.array([[b.d for b in barriers]] * 3)
     states = np.array([[0.0, 0.0], [0.99, 0.0], [50.0, 50.0]])  # inside, at the edge, far outside
-    result = kernel.certify(states, np.array([0.0, 5.0, 0.0]), d, d)
+    result = batch.kernel(stack).certify(states, np.array([0.0, 5.0, 0.0]), d, d)
     assert result.code.tolist() == [PASSED, CLIPPED, PENDING]
+
+
+def random_batch(stack, barriers, count, rng, dtype=np.float32, low=-5.0, high=5.0):
+    """States across and beyond the box, actions in the bounds (values of ``dtype``), offsets per sub-env."""
+    states = rng.uniform(-1.3, 1.3, size=(count, stack.K.shape[1]))
+    u = rng.uniform(low, high, size=count).astype(dtype).astype(np.float64)
+    d = np.array([[b.d for b in barriers]] * count) + rng.normal(0.0, 0.05, size=(count, len(barriers)))
+    d_next = d + rng.normal(0.0, 0.01, size=d.shape)
+    return states, u, d, d_next
+
+
+@pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not installed")
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("env_id", ["LinearExploration-v0", "LaneKeeping-v0"])
+def test_the_compiled_kernel_makes_the_numpy_kernels_decisions(env_id, dtype):
+    """Same codes, the executed actions to 1e-9 (the numpy kernel's rows are a matrix product, a last bit off),
+    on offsets per sub-env, on the native envs' stride-0 offsets, and on NaN states (left pending by both)."""
+    env, per_env, _ = filters(env_id)
+    barriers = env.unwrapped.safety.barriers
+    stack = per_env.stacked(barriers)
+    space = env.action_space
+    arguments = (stack, float(space.low[0]), float(space.high[0]), per_env._ulp, dtype)
+    numpy_kernel, compiled_kernel = IntervalKernel(*arguments), compiled.CompiledIntervalKernel(*arguments)
+    rng = np.random.default_rng(21)
+    states, u, d, d_next = random_batch(stack, barriers, 4096, rng, dtype, space.low[0], space.high[0])
+    states[::97] = np.nan
+    static = np.broadcast_to(d[0], d.shape)
+    for offsets in ((d, d_next), (static, static)):
+        expected = numpy_kernel.certify(states, u, *offsets)
+        got = compiled_kernel.certify(states, u, *offsets)
+        np.testing.assert_array_equal(got.code, expected.code)
+        settled = got.code != PENDING
+        np.testing.assert_allclose(got.executed[settled], expected.executed[settled], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got.min_residual[settled], expected.min_residual[settled], rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(got.rounded, got.executed.astype(dtype))
+        np.testing.assert_array_equal(got.correction[settled], np.abs(got.executed - u)[settled])
+        np.testing.assert_array_equal(np.sort(got.clipped), np.flatnonzero(got.code == CLIPPED))
+        np.testing.assert_array_equal(np.sort(got.pending), np.flatnonzero(got.code == PENDING))
+        assert set(got.code[np.isnan(states[:, 0])].tolist()) == {PENDING}  # a NaN row never passes
+        assert {PASSED, CLIPPED} <= set(got.code.tolist())
+
+
+@pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not installed")
+def test_the_compiled_kernels_rows_are_the_per_env_filters_bit_for_bit():
+    """Its ``B`` is accumulated as :meth:`shields.rows.CBFRows.offsets` does, so each executed action's smallest
+    residual is the per-env rows' exactly."""
+    from shields.rows import CBFRows
+
+    env, per_env, _ = filters("LaneKeeping-v0")
+    barriers = env.unwrapped.safety.barriers
+    stack = per_env.stacked(barriers)
+    kernel = compiled.CompiledIntervalKernel(stack, -5.0, 5.0, per_env._ulp, np.float32)
+    states, u, d, d_next = random_batch(stack, barriers, 1000, np.random.default_rng(4))
+    result = kernel.certify(states, u, d, d_next)
+    rows = CBFRows.offsets(stack, states, d, d_next)
+    np.testing.assert_array_equal(result.min_residual, np.min(result.executed[:, None] * stack.a[:, 0] - rows, axis=1))
+
+
+def test_a_kernel_choice_that_is_not_offered_is_refused():
+    env, per_env, _ = filters("LinearExploration-v0")
+    with pytest.raises(ValueError, match="kernel='fortran'"):
+        BatchCBFFilter(per_env, kernel="fortran")
+    if not compiled.AVAILABLE:
+        with pytest.raises(ImportError, match="fast"):
+            BatchCBFFilter(per_env, kernel="numba")
 
 
 def test_the_torch_kernel_equals_the_numpy_kernel():
@@ -123,7 +196,7 @@ def test_the_torch_kernel_equals_the_numpy_kernel():
     from shields.batch_kernels import TorchIntervalKernel
 
     for env_id in ("LinearExploration-v0", "LaneKeeping-v0"):
-        env, _, batch = filters(env_id)
+        env, _, batch = filters(env_id, "numpy")
         barriers = env.unwrapped.safety.barriers
         stack = batch.filter.stacked(barriers)
         numpy_kernel = batch.kernel(stack)
