@@ -134,20 +134,33 @@ class BatchCBFFilter:
         self._filters: dict = {}  # sub-env index -> its own per-env filter (own warm starts), made on first use
         self._none = np.zeros(0, dtype=object)  # the cached solver names of an all-passing step
         self._kernels: dict = {}  # id(stack) -> (stack, its IntervalKernel)
+        self._two_input_kernels: dict = {}  # id(stack) -> (stack, its CompiledTwoInputKernel)
         self._index_map: np.ndarray | None = None  # batch row -> sub-env index, while certifying a subset
         self.low = filter.qp.low
         self.high = filter.qp.high
         self.action_check: ActionCheck | None = None  # set by the vector wrappers
+
+    def _compiles(self) -> bool:
+        """Whether the compiled kernels run: chosen (or ``"auto"``), installed, and an action dtype they round to."""
+        return self.kernel_choice != "numpy" and compiled.AVAILABLE and \
+            np.dtype(self.filter.action_dtype) in compiled.ROUNDED_DTYPES
 
     def kernel(self, stack) -> IntervalKernel:
         """The one-input kernel of ``stack`` (made once per stack)."""
         kernel = self._kernels.get(id(stack))
         if kernel is None or kernel[0] is not stack:
             arguments = (stack, self.low[0], self.high[0], self.filter._ulp, self.filter.action_dtype)
-            compiles = self.kernel_choice != "numpy" and compiled.AVAILABLE and \
-                np.dtype(self.filter.action_dtype) in compiled.ROUNDED_DTYPES
-            made = compiled.CompiledIntervalKernel(*arguments) if compiles else IntervalKernel(*arguments)
+            made = compiled.CompiledIntervalKernel(*arguments) if self._compiles() else IntervalKernel(*arguments)
             kernel = self._kernels[id(stack)] = (stack, made)
+        return kernel[1]
+
+    def two_input_kernel(self, stack) -> compiled.CompiledTwoInputKernel:
+        """The compiled two-input kernel of ``stack`` (made once per stack)."""
+        kernel = self._two_input_kernels.get(id(stack))
+        if kernel is None or kernel[0] is not stack:
+            made = compiled.CompiledTwoInputKernel(stack, self.low, self.high, self.filter._ulp,
+                                                   self.filter.action_dtype)
+            kernel = self._two_input_kernels[id(stack)] = (stack, made)
         return kernel[1]
 
     def reset(self) -> None:
@@ -298,6 +311,9 @@ class BatchCBFFilter:
         u_nom = np.asarray(actions, dtype=dtype).astype(np.float64)
         if stack.a.shape[1] == 1 and filter.qp.solver in ("auto", "closed-form"):
             return self._certify_interval(states, u_nom, stack, d, d_next, barrier_sets, start)
+        if stack.a.shape[1] == 2 and filter.qp.solver == "auto" and self._compiles():
+            return self._certify_compiled(self.two_input_kernel(stack), states, u_nom, d, d_next, barrier_sets,
+                                          start, "active-set")
         u_exec = u_nom.astype(dtype)
         inside = np.all((u_nom >= self.low) & (u_nom <= self.high), axis=1)
         b = rows.offsets(stack, states, d, d_next)
@@ -335,20 +351,31 @@ class BatchCBFFilter:
         return pending[~verified]
 
     def _certify_interval(self, states, u_nom, stack, d, d_next, barrier_sets, start):
-        """One input: :class:`~shields.batch_kernels.IntervalKernel`, the report built from its arrays, the
-        sub-envs it leaves pending through the per-env filter."""
+        """One input: :class:`~shields.batch_kernels.IntervalKernel` (or its compiled twin), the report built from
+        its arrays, the sub-envs it leaves pending through the per-env filter."""
+        return self._certify_compiled(self.kernel(stack), states, u_nom, d, d_next, barrier_sets, start,
+                                      "closed-form")
+
+    def _certify_compiled(self, kernel, states, u_nom, d, d_next, barrier_sets, start, solved_by: str):
+        """A kernel's answer as the batch's actions and report: ``solved_by`` names the corrected sub-envs'
+        solver, the per-env filter answers the pending ones."""
         dtype = self.filter.action_dtype
-        result = self.kernel(stack).certify(np.asarray(states, dtype=np.float64), u_nom[:, 0],
-                                            np.asarray(d, dtype=np.float64), np.asarray(d_next, dtype=np.float64))
+        one_input = u_nom.shape[1] == 1
+        result = kernel.certify(np.asarray(states, dtype=np.float64), u_nom[:, 0] if one_input else u_nom,
+                                np.asarray(d, dtype=np.float64), np.asarray(d_next, dtype=np.float64))
         count = len(u_nom)
-        u_safe = result.executed[:, None]
-        u_exec = u_safe.astype(dtype) if result.rounded is None else result.rounded[:, None]
+        u_safe = result.executed[:, None] if one_input else result.executed
+        rounded = None if result.rounded is None else result.rounded[:, None] if one_input else result.rounded
+        u_exec = u_safe.astype(dtype) if rounded is None else rounded
         feasible = np.ones(count, dtype=bool)
         min_residual = result.min_residual
         clipped = np.flatnonzero(result.code == CLIPPED) if result.clipped is None else result.clipped
         pending = np.flatnonzero(result.code == PENDING) if result.pending is None else result.pending
-        solver = self._all_passed(count)
-        solver[clipped] = "closed-form"
+        if 4 * len(clipped) > count:  # many corrected: one gather of the names is cheaper than assigning them
+            solver = np.array(["none", solved_by, "pending"], dtype=object).take(result.code)
+        else:
+            solver = self._all_passed(count)
+            solver[clipped] = solved_by
         if len(pending):
             if barrier_sets is None:
                 raise ValueError("certify_affine: some sub-envs need the per-env filter; pass barrier_sets")
@@ -358,7 +385,7 @@ class BatchCBFFilter:
             correction = np.abs(u_safe[:, 0] - u_nom[:, 0])
         else:
             correction = result.correction
-            correction[pending] = np.abs(u_safe[pending, 0] - u_nom[pending, 0])
+            correction[pending] = np.linalg.norm(u_safe[pending] - u_nom[pending], axis=1)
         batch: BatchShieldReport = {
             "u_nominal": u_nom, "u_safe": u_safe, "intervened": correction > 0.0, "correction": correction,
             "feasible": feasible, "solver": solver,

@@ -300,13 +300,16 @@ def test_two_input_projection_equals_daqp_and_the_per_env_filter():
             np.testing.assert_allclose(u[q], expected, rtol=0, atol=1e-7)
     assert 0 < solved.sum() < count  # both outcomes compared
 
-    kwargs = dict(A=((0.0, 1.0), (1.0, 2.0)), B=((1.0, 0.3), (1.5, -1.0)))
-    env = gym.make("LinearExploration-v0", **kwargs)
-    env.reset(seed=0)
+
+TWO_INPUTS = dict(A=((0.0, 1.0), (1.0, 2.0)), B=((1.0, 0.3), (1.5, -1.0)))
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_two_inputs_through_the_batch_give_the_per_env_filters_actions(kernel):
+    """Through BatchCBFFilter, the per-env filter's actions on a 2-input plant from states across the box."""
+    rng = np.random.default_rng(0)
+    env, per_env, batch = filters("LinearExploration-v0", kernel, **TWO_INPUTS)
     space = env.action_space
-    model = env.unwrapped.model
-    bounds = space.low.astype(float), space.high.astype(float)
-    per_env, batch = CBFFilter(model, *bounds), BatchCBFFilter(CBFFilter(model, *bounds))
     barriers = env.unwrapped.safety.barriers
     states = states_in_box(env, 300, rng)
     actions = rng.uniform(space.low, space.high, size=(300, 2)).astype(np.float32)
@@ -316,6 +319,44 @@ def test_two_input_projection_equals_daqp_and_the_per_env_filter():
         np.testing.assert_allclose(got[e], expected, rtol=0, atol=1e-6)
         assert report["feasible"][e] == expected_report["feasible"]
     assert "active-set" in set(report["solver"]) and "none" in set(report["solver"])
+
+
+@pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not installed")
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_compiled_two_input_path_makes_the_numpy_paths_decisions(dtype):
+    """The same solver names and, to 1e-9, the same actions and residuals as the numpy path, on offsets per sub-env
+    that make some rows conflict (left to the per-env filter's slack QP by both), with NaN states among them."""
+    env = gym.make("LinearExploration-v0", **TWO_INPUTS)
+    env.reset(seed=0)
+    space = env.action_space
+    low, high = space.low.astype(float), space.high.astype(float)
+    model = env.unwrapped.model
+    barriers = env.unwrapped.safety.barriers
+    rng = np.random.default_rng(8)
+    count = 3000
+    states = states_in_box(env, count, rng, spread=1.2)
+    states[::101] = np.nan
+    actions = rng.uniform(low, high, size=(count, 2)).astype(dtype)
+    d = np.array([[b.d for b in barriers]] * count) + rng.normal(0.0, 0.3, size=(count, len(barriers)))
+    sets = [tuple(dataclasses.replace(b, d=float(offset)) for b, offset in zip(barriers, row)) for row in d]
+    reports = {}
+    for kernel in ("numpy", "numba"):
+        batch = BatchCBFFilter(CBFFilter(model, low, high, action_dtype=dtype), kernel=kernel)
+        stack = batch.filter.stacked(barriers)
+        with np.errstate(invalid="ignore"):
+            reports[kernel] = batch.certify_affine(states, actions, stack, d, d, barrier_sets=sets)
+    (u_numpy, numpy_report), (u_numba, numba_report) = reports["numpy"], reports["numba"]
+    assert u_numba.dtype == u_numpy.dtype == dtype
+    np.testing.assert_array_equal(numba_report["solver"], numpy_report["solver"])
+    np.testing.assert_allclose(u_numba, u_numpy, rtol=0, atol=1e-9)
+    for key in ("feasible", "intervened"):
+        np.testing.assert_array_equal(numba_report[key], numpy_report[key])
+    np.testing.assert_allclose(numba_report["correction"], numpy_report["correction"], rtol=0, atol=1e-9)
+    settled = np.isfinite(states[:, 0])
+    np.testing.assert_allclose(numba_report["min_residual"][settled], numpy_report["min_residual"][settled],
+                               rtol=1e-9, atol=1e-9)
+    assert {"none", "active-set"} <= set(numba_report["solver"])
+    assert "slack" in set(numba_report["solver"])  # conflicting rows went to the per-env filter's slack QP
 
 
 @pytest.mark.parametrize("env_id", ["LinearExploration-v0", "LaneKeeping-v0"])

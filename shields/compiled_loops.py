@@ -1,0 +1,218 @@
+"""The numba loops behind :mod:`shields.compiled` (imported only when numba is installed).
+
+Each is the numpy kernel's arithmetic, operation for operation, in one loop over the sub-envs; the docstrings of
+:mod:`shields.compiled` and of each function say where they differ. ``error_model="numpy"``: a division by zero
+gives inf or NaN, as in numpy, with no check per division; ``cache=True``: compiled once per machine.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from shields.batch_kernels import NEAR_BAND, THRESHOLD_MARGIN
+from shields.projection import CANDIDATE_TOL
+from shields.qp import ROUNDING_MARGIN
+
+__all__ = ["interval_loop", "two_input_loop"]
+
+compile = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@compile
+def interval_loop(table, owner, counts, states, u, d, d_next, scalars, executed, min_residual, correction, rounded,
+                  code, clipped_at, pending_at):
+    """The loop of :meth:`CompiledIntervalKernel.certify`.
+
+    ``table`` ``(M, n + 6)``: per row (the kernel's order: ``a > 0``, ``a < 0``, ``a == 0``) the columns of ``K``,
+    then ``f_d``, ``f_next``, ``robust``, ``a``, the thresholds' constant and divisor. ``counts``: the positive
+    and the nonzero rows, and whether the offsets are static (row 0 of ``d`` for every sub-env). ``scalars``:
+    ``low``, ``high``, ``ulp``, and 1.0 to round to float32. Writes ``executed`` (float64, and in the action
+    dtype ``rounded``), ``min_residual``, ``correction`` (``|executed - u|``), ``code``, and the indices of the
+    clipped and the pending sub-envs at the front of ``clipped_at`` and ``pending_at``. Returns ``(clipped,
+    pending)``, their numbers.
+
+    A row that is not a number (a NaN state or offset) leaves its sub-env pending, as the numpy kernel does, where
+    its NaN spreads through ``max`` and fails every comparison: ``max`` here would skip it.
+    """
+    rows = table.shape[0]
+    n = table.shape[1] - 6
+    positive, nonzero, static = counts[0], counts[1], counts[2] != 0
+    low, high, ulp, to_float32 = scalars[0], scalars[1], scalars[2], scalars[3] != 0.0
+    B = np.empty(rows)
+    clipped, pending = 0, 0
+    for e in range(u.shape[0]):
+        o = 0 if static else e
+        lo, hi, zero_ok, number = -np.inf, np.inf, True, True
+        for j in range(rows):
+            value = states[e, 0] * table[j, 0]
+            for k in range(1, n):
+                value = value + states[e, k] * table[j, k]
+            value = value + table[j, n] * d[o, owner[j]]
+            value = value + table[j, n + 1] * d_next[o, owner[j]]
+            value = value + table[j, n + 2]
+            B[j] = value
+            threshold = abs(value) * THRESHOLD_MARGIN
+            threshold = threshold + value
+            threshold = threshold + table[j, n + 4]
+            threshold = threshold / table[j, n + 5]
+            number = number and threshold == threshold
+            if j < positive:
+                lo = max(lo, threshold)
+            elif j < nonzero:
+                hi = min(hi, threshold)
+            elif not threshold <= 0.0:
+                zero_ok = False
+        lo_checked = max(lo, low)
+        hi_checked = min(hi, high)
+        x = u[e]
+        passing = (lo_checked <= x) & (x <= hi_checked) & zero_ok & number
+        if not passing and number and lo_checked - NEAR_BAND * (1.0 + abs(lo_checked)) <= x <= \
+                hi_checked + NEAR_BAND * (1.0 + abs(hi_checked)) and low <= x <= high:
+            passing = True  # shields.qp.holds on the per-env filter's rows, which B is bit for bit
+            for j in range(rows):
+                au = x * table[j, n + 3]
+                if not au - B[j] >= ROUNDING_MARGIN * (1.0 + abs(au) + abs(B[j])):
+                    passing = False
+        if passing:
+            value = x
+            code[e] = 0
+        else:
+            value = min(max(x, max(lo + ulp, low)), min(hi - ulp, high))
+            if to_float32:
+                value = float(np.float32(value))
+            if (lo_checked <= value) & (value <= hi_checked) & zero_ok & number:
+                code[e] = 1
+                clipped_at[clipped] = e
+                clipped += 1
+            else:
+                code[e] = 2
+                pending_at[pending] = e
+                pending += 1
+        smallest = np.inf
+        for j in range(rows):
+            smallest = min(smallest, value * table[j, n + 3] - B[j])
+        executed[e] = value
+        min_residual[e] = smallest if number else np.nan
+        correction[e] = abs(value - x)
+        rounded[e] = value
+    return clipped, pending
+
+
+@compile
+def two_input_loop(a, table, owner, static, states, u, d, d_next, scalars, executed, rounded, min_residual,
+                    correction, code, projected_at, pending_at):
+    """The loop of :meth:`CompiledTwoInputKernel.certify`.
+
+    ``a`` ``(M, 2)`` the rows' normals; ``table`` ``(M, n + 3)`` the columns of ``K``, then ``f_d``, ``f_next``,
+    ``robust``. ``scalars``: ``low`` (2), ``high`` (2), ``ulp``, and 1.0 to round to float32. Writes
+    ``executed`` ``(E, 2)`` (float64, and in the action dtype ``rounded``), ``min_residual``, ``correction``
+    (``||executed - u||``), ``code``, ``projected_at`` and ``pending_at`` as :func:`interval_loop` does, the
+    projected sub-envs in place of the clipped ones. Returns ``(projected, pending)``, their numbers.
+    """
+    rows = a.shape[0]
+    n = table.shape[1] - 3
+    count = u.shape[0]
+    low0, low1, high0, high1, ulp, to_float32 = (scalars[0], scalars[1], scalars[2], scalars[3], scalars[4],
+                                                 scalars[5] != 0.0)
+    reach = max(max(abs(low0), abs(high0)), max(abs(low1), abs(high1)))
+    total = rows + 4  # the rows, then the bounds as rows: u0 >= low0, -u0 >= -high0, u1 >= low1, -u1 >= -high1
+    G = np.zeros((total, 2))
+    for j in range(rows):
+        G[j, 0], G[j, 1] = a[j, 0], a[j, 1]
+    G[rows, 0], G[rows + 1, 0], G[rows + 2, 1], G[rows + 3, 1] = 1.0, -1.0, 1.0, -1.0
+    norm2 = np.empty(total)
+    for r in range(total):
+        norm2[r] = G[r, 0] * G[r, 0] + G[r, 1] * G[r, 1]
+    B = np.empty(rows)
+    offsets = np.empty(total)
+    tolerance = np.empty(total)
+    projected, pending = 0, 0
+    for e in range(count):
+        o = 0 if static else e
+        for j in range(rows):
+            value = states[e, 0] * table[j, 0]
+            for k in range(1, n):
+                value = value + states[e, k] * table[j, k]
+            value = value + table[j, n] * d[o, owner[j]]
+            value = value + table[j, n + 1] * d_next[o, owner[j]]
+            B[j] = value + table[j, n + 2]
+        u0, u1 = u[e, 0], u[e, 1]
+        passing = holds2(u0, u1, a, B, low0, low1, high0, high1)
+        if passing:
+            x0, x1 = u0, u1
+            code[e] = 0
+        else:
+            for j in range(rows):  # tightened by the float margin, as the per-env filter solves it
+                offsets[j] = B[j] + ulp * (abs(a[j, 0]) + abs(a[j, 1]))
+            offsets[rows], offsets[rows + 1], offsets[rows + 2], offsets[rows + 3] = low0, -high0, low1, -high1
+            for r in range(total):
+                tolerance[r] = CANDIDATE_TOL * (1.0 + abs(offsets[r]) + (abs(G[r, 0]) + abs(G[r, 1])) * reach)
+            solved, p0, p1 = nearest_candidate(u0, u1, G, offsets, norm2, tolerance)
+            x0, x1 = p0, p1
+            if to_float32:
+                x0, x1 = float(np.float32(x0)), float(np.float32(x1))
+            x0, x1 = min(max(x0, low0), high0), min(max(x1, low1), high1)
+            if solved and holds2(x0, x1, a, B, low0, low1, high0, high1):
+                code[e] = 1
+                projected_at[projected] = e
+                projected += 1
+            else:
+                code[e] = 2
+                pending_at[pending] = e
+                pending += 1
+        smallest = np.inf
+        for j in range(rows):
+            smallest = min(smallest, x0 * a[j, 0] + x1 * a[j, 1] - B[j])
+        executed[e, 0], executed[e, 1] = x0, x1
+        rounded[e, 0], rounded[e, 1] = x0, x1
+        min_residual[e] = smallest
+        correction[e] = np.sqrt((x0 - u0) ** 2 + (x1 - u1) ** 2)
+    return projected, pending
+
+
+@compile
+def holds2(u0, u1, a, B, low0, low1, high0, high1):
+    """:func:`shields.qp.holds` for two inputs (the bounds, every row with the rounding margin); ``False`` on NaN."""
+    if not (low0 <= u0 <= high0 and low1 <= u1 <= high1):
+        return False
+    for j in range(a.shape[0]):
+        size = 1.0 + (abs(a[j, 0]) * abs(u0) + abs(a[j, 1]) * abs(u1)) + abs(B[j])
+        if not (u0 * a[j, 0] + u1 * a[j, 1]) - B[j] >= ROUNDING_MARGIN * size:
+            return False
+    return True
+
+
+@compile
+def nearest_candidate(u0, u1, G, offsets, norm2, tolerance):
+    """:func:`shields.projection.project_two_inputs` for one problem: ``(solved, u0, u1)``."""
+    total = G.shape[0]
+    if candidate_feasible(u0, u1, G, offsets, tolerance):
+        return True, u0, u1
+    best, b0, b1 = np.inf, u0, u1
+    for r in range(total):  # one active row: the projection onto its line
+        if norm2[r] > 0.0:
+            step = (offsets[r] - (G[r, 0] * u0 + G[r, 1] * u1)) / norm2[r]
+            c0, c1 = u0 + step * G[r, 0], u1 + step * G[r, 1]
+            distance = (c0 - u0) ** 2 + (c1 - u1) ** 2
+            if distance < best and candidate_feasible(c0, c1, G, offsets, tolerance):
+                best, b0, b1 = distance, c0, c1
+    for r in range(total):  # two active rows with independent normals: their lines' intersection
+        for s in range(r + 1, total):
+            det = G[r, 0] * G[s, 1] - G[r, 1] * G[s, 0]
+            if not abs(det) > 1e-12 * np.sqrt(norm2[r] * norm2[s]):
+                continue
+            c0 = (offsets[r] * G[s, 1] - offsets[s] * G[r, 1]) / det
+            c1 = (G[r, 0] * offsets[s] - G[s, 0] * offsets[r]) / det
+            distance = (c0 - u0) ** 2 + (c1 - u1) ** 2
+            if distance < best and candidate_feasible(c0, c1, G, offsets, tolerance):
+                best, b0, b1 = distance, c0, c1
+    return best < np.inf, b0, b1
+
+
+@compile
+def candidate_feasible(c0, c1, G, offsets, tolerance):
+    for r in range(G.shape[0]):
+        if not c0 * G[r, 0] + c1 * G[r, 1] - offsets[r] >= -tolerance[r]:
+            return False
+    return True
