@@ -453,7 +453,8 @@ def _shared_model(models) -> LinearModel:
 
 
 def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, backup_action, get_attr=None,
-                 keep="auto", name: str = "VectorCBFShield") -> tuple[BatchCBFFilter, Certificate]:
+                 keep="auto", name: str = "VectorCBFShield",
+                 kernel: str = "auto") -> tuple[BatchCBFFilter, Certificate]:
     """The batched filter of the vector shields and its certificate (:func:`shields.certificate.batch_plan` on the
     sub-envs' static barriers, read through ``get_attr``)."""
     low = space.low.reshape(-1).astype(np.float64)
@@ -471,7 +472,7 @@ def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, bac
     if isinstance(filter.rows, SetRows):
         filter.rows.certified = certificate
     warn_uncertified(name, certificate)
-    return BatchCBFFilter(filter), certificate
+    return BatchCBFFilter(filter, kernel), certificate
 
 
 class NativeBarriers:
@@ -526,17 +527,19 @@ class VectorCBFShield(gym.vector.VectorWrapper):
     Args:
         env: the vector env (every sub-env exposing ``safety`` and a shared linear ``model``).
         alpha, solver, slack_weight, backup_action, keep: as for :class:`~shields.CBFShield`.
+        kernel: the batched kernels, ``"auto"`` (compiled when numba is installed), ``"numba"`` or ``"numpy"``
+            (:data:`KERNELS`).
     """
 
     def __init__(self, env, alpha=None, solver: str = "auto", slack_weight: float = 1e6, backup_action=None,
-                 keep="auto"):
+                 keep="auto", kernel: str = "auto"):
         super().__init__(env)
         space = env.single_action_space
         if not isinstance(space, gym.spaces.Box):
             raise TypeError(f"VectorCBFShield needs a Box action space, got {space}")
         require_unwrapped_actions(space, [base.action_space for base in env.get_attr("unwrapped")], "VectorCBFShield")
         self.batch, self.certificate = batch_filter(list(env.get_attr("model")), space, alpha, solver, slack_weight,
-                                                    backup_action, env.get_attr, keep, "VectorCBFShield")
+                                                    backup_action, env.get_attr, keep, "VectorCBFShield", kernel)
         self.action_check = ActionCheck("VectorCBFShield", space)
         self.interventions = np.zeros(env.num_envs, dtype=np.int64)
         self.infeasible_steps = np.zeros(env.num_envs, dtype=np.int64)

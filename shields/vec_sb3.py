@@ -44,17 +44,19 @@ class VecCBFShield(VecEnvWrapper):
     Args:
         venv: the vector env (every sub-env exposing ``safety`` and a shared linear ``model``).
         alpha, solver, slack_weight, backup_action, keep: as for :class:`~shields.CBFShield`.
+        kernel: as for :class:`~shields.VectorCBFShield`.
     """
 
     def __init__(self, venv, alpha=None, solver: str = "auto", slack_weight: float = 1e6, backup_action=None,
-                 keep="auto"):
+                 keep="auto", kernel: str = "auto"):
         super().__init__(venv)
         if not isinstance(venv.action_space, gym.spaces.Box):
             raise TypeError(f"VecCBFShield needs a Box action space, got {venv.action_space}")
         require_unwrapped_actions(venv.action_space, [base.action_space for base in venv.get_attr("unwrapped")],
                                   "VecCBFShield")
         self.batch, self.certificate = batch_filter(venv.get_attr("model"), venv.action_space, alpha, solver,
-                                                    slack_weight, backup_action, venv.get_attr, keep, "VecCBFShield")
+                                                    slack_weight, backup_action, venv.get_attr, keep, "VecCBFShield",
+                                                    kernel)
         self.action_check = ActionCheck("VecCBFShield", venv.action_space)
         self.interventions = np.zeros(venv.num_envs, dtype=np.int64)
         self.infeasible_steps = np.zeros(venv.num_envs, dtype=np.int64)

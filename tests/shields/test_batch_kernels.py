@@ -359,21 +359,26 @@ def test_the_compiled_two_input_path_makes_the_numpy_paths_decisions(dtype):
     assert "slack" in set(numba_report["solver"])  # conflicting rows went to the per-env filter's slack QP
 
 
-@pytest.mark.parametrize("env_id", ["LinearExploration-v0", "LaneKeeping-v0"])
-def test_the_battery_across_a_native_batch_from_the_whole_certified_set(env_id):
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("env_id, inputs", [("LinearExploration-v0", 1), ("LaneKeeping-v0", 1),
+                                            ("LinearExploration-v0", 2)])
+def test_the_battery_across_a_native_batch_from_the_whole_certified_set(env_id, inputs, kernel):
     """The stress battery's open-loop agents, one per sub-env, and a batched edge seeker (bisection on what the
     batch passes unchanged), from starts drawn across the whole certified set, 120 steps: 0 violations and 0
-    infeasible steps under VectorCBFShield on the native env; the same open-loop agents bare violate."""
+    infeasible steps under VectorCBFShield on the native env; the same open-loop agents bare violate. Two inputs:
+    the box plant with ``B = ((1, 0.3), (0.2, 1))``, its corrections by the batched active-set QP."""
     from safeshield.stress import OPEN_LOOP_AGENTS, open_loop
 
-    kwargs = {"terminate_on_violation": False} if env_id == "LaneKeeping-v0" else {}
+    kwargs: dict = {"terminate_on_violation": False} if env_id == "LaneKeeping-v0" else {}
+    if inputs == 2:
+        kwargs["B"] = ((1.0, 0.3), (0.2, 1.0))
     single = gym.make(env_id, **kwargs)
     single.reset(seed=0)
     open_agents = list(OPEN_LOOP_AGENTS)
     per_agent = 6
     count = per_agent * (len(open_agents) + 1)  # the last block: edge seekers
     shielded = VectorCBFShield(gym.make_vec(env_id, num_envs=count, vectorization_mode="vector_entry_point",
-                                            **kwargs))
+                                            **kwargs), kernel=kernel)
     bare = gym.make_vec(env_id, num_envs=count, vectorization_mode="vector_entry_point", **kwargs)
     certificate = shielded.certificate
     assert certificate.certified
@@ -390,14 +395,14 @@ def test_the_battery_across_a_native_batch_from_the_whole_certified_set(env_id):
                 for k in range(per_agent)]
     space = single.action_space
     low, high = space.low.astype(float), space.high.astype(float)
-    counts = {}
+    counts, solvers = {}, set()
     for name, env in (("shielded", shielded), ("bare", bare)):
         env.reset(seed=0)
         env.unwrapped.states[:] = starts
         violations = infeasible = 0
         direction = np.sign(np.random.default_rng(3).uniform(-1, 1, size=(per_agent, 1)))
         for step in range(120):
-            actions = np.array([policy(step, single) for policy in policies] + [np.zeros(1)] * per_agent)
+            actions = np.array([policy(step, single) for policy in policies] + [np.zeros(inputs)] * per_agent)
             if name == "shielded":  # the edge seekers: the furthest action along their direction still passed
                 core, stack = shielded._native.core, shielded._native.stack
                 states, offsets = core.states.copy(), core.barrier_offsets
@@ -416,9 +421,11 @@ def test_the_battery_across_a_native_batch_from_the_whole_certified_set(env_id):
             violations += int(np.sum(info["violation"]))
             if name == "shielded":
                 infeasible += int(np.sum(~info["shield"]["feasible"]))
+                solvers.update(info["shield"]["solver"])
         counts[name] = (violations, infeasible)
     # count sub-envs x 120 steps each way
     assert counts["shielded"] == (0, 0) and counts["bare"][0] > 0, counts
+    assert ("active-set" if inputs == 2 else "closed-form") in solvers  # the batched correction was exercised
 
 
 @pytest.mark.parametrize("scenario", [1, 3])
@@ -500,3 +507,27 @@ def test_the_battery_and_edge_seekers_across_a_native_swap_batch():
         counts[name] = (violations, infeasible)
     # 32 sub-envs x 60 steps each way
     assert counts["shielded"] == (0, 0) and counts["bare"][0] > 0, counts
+
+
+@pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not installed")
+@pytest.mark.parametrize("env_id, kwargs", [("LaneKeeping-v0", {}), ("LinearExploration-v0", {"B": ((1.0, 0.3),
+                                                                                                   (0.2, 1.0))})])
+def test_the_vector_shield_steps_the_same_on_either_kernel(env_id, kwargs):
+    """64 native sub-envs, 60 steps of random actions through ``VectorCBFShield(kernel=...)``: the same solver
+    names at every step and the same trajectories (to 1e-9), with corrections along the way."""
+    runs = {}
+    for kernel in ("numpy", "numba"):
+        env = VectorCBFShield(gym.make_vec(env_id, num_envs=64, vectorization_mode="vector_entry_point", **kwargs),
+                              kernel=kernel)
+        obs, _ = env.reset(seed=5)
+        rng = np.random.default_rng(5)
+        trajectory, names = [obs], []
+        for _ in range(60):
+            obs, _, _, _, info = env.step(rng.uniform(env.single_action_space.low, env.single_action_space.high,
+                                                      size=(64,) + env.single_action_space.shape).astype(np.float32))
+            trajectory.append(obs)
+            names.append(info["shield"]["solver"])
+        runs[kernel] = np.array(trajectory), np.array(names)
+    np.testing.assert_array_equal(runs["numba"][1], runs["numpy"][1])
+    np.testing.assert_allclose(runs["numba"][0], runs["numpy"][0], rtol=0, atol=1e-9)
+    assert set(runs["numba"][1].ravel()) - {"none", "reset"}  # some steps were corrected
