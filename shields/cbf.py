@@ -31,6 +31,7 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import ControlAffineModel, LinearModel, SafetySpec, read_contract
+from shields import compiled
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
 from shields.certificate import MovingSubset, Polytope, barriers_key, shield_plan
 from shields.gains import validate_alpha
@@ -60,6 +61,9 @@ class CBFFilter:
             instead of the barriers' chains: the rows say "the next state is in it" (:class:`shields.rows.SetRows`);
             or a :class:`~shields.certificate.MovingSubset`, each moving barrier's viable set, kept by "the next
             state and offset are in it" (:class:`shields.rows.MovingSetRows`).
+        kernel: the one-input closed form's implementation (:data:`shields.compiled.KERNELS`): ``"auto"``
+            compiled when numba is installed, ``"numba"``, or ``"numpy"`` (plain Python floats). Both give the
+            same actions bit for bit (:func:`shields.compiled_loops.scalar_certify`; tested).
     """
 
     learns = False
@@ -77,6 +81,7 @@ class CBFFilter:
         backup_action=None,
         action_dtype=np.float32,
         invariant_set: Polytope | MovingSubset | None = None,
+        kernel: str = "auto",
     ):
         if not isinstance(model, LinearModel):
             raise TypeError(
@@ -108,6 +113,14 @@ class CBFFilter:
         self._high_scalar = float(self.qp.high[0])
         self._low_exec = float(self.qp.low.astype(self.action_dtype)[0])
         self._high_exec = float(self.qp.high.astype(self.action_dtype)[0])
+        self.kernel = kernel
+        self._compiled = compiled.compiles(kernel, self.action_dtype, "CBFFilter") and self._scalar_path
+        if self._compiled:
+            from shields.compiled_loops import scalar_certify
+
+            self._scalar_certify = scalar_certify
+            self._scalar_bounds = (self._low_scalar, self._high_scalar, self._low_exec, self._high_exec, self._ulp,
+                                   self.action_dtype == np.float32)
 
     def gain(self, index: int, barrier) -> float:
         """Class-K gain ``alpha`` (1/s) for the ``index``-th barrier of the spec."""
@@ -157,6 +170,8 @@ class CBFFilter:
         stack = self.rows.stacked(barriers)
         if stack is None:
             return None
+        if self._compiled:
+            return self._certify_scalar_compiled(stack, state, action, barriers, start)
         x = (state if isinstance(state, np.ndarray) and state.dtype == np.float64
              else np.asarray(state, dtype=np.float64)).tolist()
         d, d_next = self.rows.scalar_offsets(barriers)
@@ -198,6 +213,30 @@ class CBFFilter:
         }
         return np.array([u_exec], dtype=self.action_dtype), report
 
+    def _certify_scalar_compiled(self, stack, state, action, barriers, start):
+        """:meth:`_certify_scalar` through its compiled twin (:func:`shields.compiled_loops.scalar_certify`)."""
+        x = state if isinstance(state, np.ndarray) and state.dtype == np.float64 and state.flags.c_contiguous \
+            else np.ascontiguousarray(state, dtype=np.float64)
+        d, d_next = self.rows.array_offsets(barriers)
+        u0 = float(self.action_dtype.type(action[0]) if isinstance(action, np.ndarray) and action.ndim == 1
+                   else np.asarray(action, dtype=self.action_dtype).reshape(-1)[0])
+        status, u_exec, min_residual = self._scalar_certify(stack.table_scalar, stack.owner_scalar, x.reshape(-1), d,
+                                                            d_next, u0, *self._scalar_bounds)
+        if status < 0:
+            return None
+        correction = abs(u_exec - u0)
+        report: ShieldReport = {
+            "u_nominal": np.array([u0]),
+            "u_safe": np.array([u_exec]),
+            "intervened": correction > 0.0,
+            "correction": correction,
+            "feasible": True,
+            "solve_time_s": time.perf_counter() - start,
+            "solver": "none" if status == 0 else "closed-form",
+            "min_residual": min_residual,
+        }
+        return np.array([u_exec], dtype=self.action_dtype), report
+
 
 class CBFShield(ShieldWrapper, RecordConstructorArgs):
     """Wrap any env with ``.safety`` and a known model in a CBF safety filter.
@@ -232,6 +271,8 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
             barriers' rows; ``"subset"``: always the subset; or a :class:`~shields.certificate.Polytope`.
             :attr:`certificate` says what was proven and ``info["shield"]["certified"]`` whether it holds at
             the step's state.
+        kernel: the closed form's implementation, as for :class:`CBFFilter` (a linear model's one input; the same
+            actions either way).
 
     Raises:
         ValueError: on a NaN, inf or wrong-shaped action (naming the shield and showing the action).
@@ -254,10 +295,12 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
         slack_weight: float = 1e6,
         backup_action=None,
         keep="auto",
+        kernel: str = "auto",
     ):
         RecordConstructorArgs.__init__(
             self,
             keep=keep,
+            kernel=kernel,
             alpha=alpha,
             solver=solver,
             intervention_penalty=intervention_penalty,
@@ -305,6 +348,7 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
             backup_action=None if backup_action is None else np.asarray(backup_action).reshape(-1),
             action_dtype=space.dtype,
             invariant_set=invariant_set,
+            kernel=kernel,
         )
         if isinstance(filter.rows, SetRows):
             filter.rows.certified = certificate

@@ -48,6 +48,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -106,11 +107,17 @@ class Polytope:
         return self.A.shape[1]
 
     def contains(self, x: Any, tol: float = TOLERANCE) -> bool:
-        """Whether ``x`` satisfies every halfspace (to ``tol * (1 + |b|)``)."""
+        """Whether ``x`` satisfies every halfspace (to ``tol * (1 + |b|)``: ``A x <= b + tol (1 + |b|)``, the right
+        side computed once per polytope for the default ``tol``; a shield asks this at every step)."""
         x = np.asarray(x, dtype=np.float64).reshape(-1)
         if x.shape != (self.dim,):
             raise ValueError(f"Polytope.contains: expected a state of shape ({self.dim},), got {x.shape}")
-        return bool(np.all(self.A @ x - self.b <= tol * (1.0 + np.abs(self.b))))
+        bound = self._default_bound if tol == TOLERANCE else self.b + tol * (1.0 + np.abs(self.b))
+        return bool((self.A @ x <= bound).all())
+
+    @functools.cached_property
+    def _default_bound(self) -> np.ndarray:
+        return self.b + TOLERANCE * (1.0 + np.abs(self.b))
 
     def bounds(self, fast: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """The smallest box around the set, ``(low, high)`` (``-inf``/``inf`` where it is unbounded). ``fast``: by

@@ -30,13 +30,32 @@ import numpy as np
 from shields.batch_kernels import IntervalKernel, KernelResult
 from shields.rows import StackedRows
 
-__all__ = ["AVAILABLE", "CompiledIntervalKernel", "CompiledTwoInputKernel"]
+__all__ = ["AVAILABLE", "KERNELS", "CompiledIntervalKernel", "CompiledTwoInputKernel", "compiles"]
 
 AVAILABLE = importlib.util.find_spec("numba") is not None
 """Whether numba is installed (``pip install "safe-cbf-shields[fast]"``)."""
 
 ROUNDED_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 """The action dtypes the compiled kernels round to; any other runs the numpy kernels."""
+
+KERNELS = ("auto", "numba", "numpy")
+"""The ``kernel=`` choices of the CBF filters: ``"numba"`` the compiled kernels, ``"numpy"`` the uncompiled ones
+(numpy, or plain Python floats for the single filter's closed form), ``"auto"`` the compiled ones when numba is
+installed. Both make the same decisions (tested)."""
+
+
+def compiles(kernel: str, dtype: Any, name: str) -> bool:
+    """Whether ``kernel`` runs the compiled kernels for actions of ``dtype``.
+
+    Raises:
+        ValueError: ``kernel`` is not one of :data:`KERNELS`.
+        ImportError: ``kernel="numba"`` without numba installed.
+    """
+    if kernel not in KERNELS:
+        raise ValueError(f"{name}: kernel={kernel!r}; choose one of {KERNELS}")
+    if kernel == "numba" and not AVAILABLE:
+        raise ImportError(f'{name}(kernel="numba") needs numba: pip install "safe-cbf-shields[fast]"')
+    return kernel != "numpy" and AVAILABLE and np.dtype(dtype) in ROUNDED_DTYPES
 
 
 def _arrays(*arrays) -> list:

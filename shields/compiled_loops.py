@@ -12,9 +12,9 @@ import numpy as np
 
 from shields.batch_kernels import NEAR_BAND, THRESHOLD_MARGIN
 from shields.projection import CANDIDATE_TOL
-from shields.qp import ROUNDING_MARGIN
+from shields.qp import FEASIBILITY_TOL, ROUNDING_MARGIN
 
-__all__ = ["interval_loop", "two_input_loop"]
+__all__ = ["interval_loop", "scalar_certify", "two_input_loop"]
 
 compile = numba.njit(cache=True, nogil=True, error_model="numpy")
 
@@ -214,5 +214,67 @@ def nearest_candidate(u0, u1, G, offsets, norm2, tolerance):
 def candidate_feasible(c0, c1, G, offsets, tolerance):
     for r in range(G.shape[0]):
         if not c0 * G[r, 0] + c1 * G[r, 1] - offsets[r] >= -tolerance[r]:
+            return False
+    return True
+
+
+@compile
+def scalar_certify(table, owner, x, d, d_next, u0, low, high, low_exec, high_exec, ulp, to_float32):
+    """:meth:`shields.cbf.CBFFilter._certify_scalar` compiled, operation for operation (so bit for bit): one
+    state's rows, the nominal's check, :func:`shields.qp.clip_to_interval` on the rows tightened by ``ulp``, the
+    rounding, the clip to the executed bounds and the check of the executed action.
+
+    ``table`` ``(M, n + 4)``: ``K``, ``f_d``, ``f_next``, ``robust``, ``a`` (the stack's order). Python's
+    ``max(a, b)`` is ``b if b > a else a`` and ``min(a, b)`` is ``b if b < a else a``; they are written out, so
+    NaN goes where it goes in the Python path. Returns ``(status, u_exec, min_residual)``: status 0 passed
+    unchanged, 1 clipped, -1 for the general path (an empty interval, a zero row that cannot hold, an executed
+    action that fails the check).
+    """
+    rows = table.shape[0]
+    n = table.shape[1] - 4
+    B = np.empty(rows)
+    for j in range(rows):
+        value = x[0] * table[j, 0]
+        for k in range(1, n):
+            value = value + x[k] * table[j, k]
+        B[j] = value + table[j, n] * d[owner[j]] + table[j, n + 1] * d_next[owner[j]] + table[j, n + 2]
+    status = 0
+    u_exec = u0
+    if not (low <= u0 <= high) or not scalar_holds(table, B, u0, n):
+        lo, hi = low, high
+        for j in range(rows):
+            a_j = table[j, n + 3]
+            b_j = B[j] + ulp * abs(a_j)
+            if a_j > 0.0:
+                ratio = b_j / a_j
+                lo = ratio if ratio > lo else lo
+            elif a_j < 0.0:
+                ratio = b_j / a_j
+                hi = ratio if ratio < hi else hi
+            elif b_j > FEASIBILITY_TOL * (1.0 + abs(b_j)):
+                return -1, u0, np.inf
+        if lo > hi:
+            return -1, u0, np.inf
+        clipped = lo if lo > u0 else u0
+        clipped = hi if hi < clipped else clipped
+        executed = float(np.float32(clipped)) if to_float32 else clipped
+        executed = low_exec if low_exec > executed else executed
+        executed = high_exec if high_exec < executed else executed
+        if not scalar_holds(table, B, executed, n):
+            return -1, u0, np.inf
+        status, u_exec = 1, executed
+    smallest = np.inf
+    for j in range(rows):
+        residual = table[j, n + 3] * u_exec - B[j]
+        smallest = residual if residual < smallest else smallest
+    return status, u_exec, smallest
+
+
+@compile
+def scalar_holds(table, B, u, n):
+    """Every row ``a u - b >= ROUNDING_MARGIN (1 + |a u| + |b|)`` (``False`` on NaN)."""
+    for j in range(B.shape[0]):
+        au = table[j, n + 3] * u
+        if not au - B[j] >= ROUNDING_MARGIN * (1.0 + abs(au) + abs(B[j])):
             return False
     return True

@@ -93,6 +93,8 @@ class StackedRows:
     owner: np.ndarray  # (M,) index of the barrier of each row
     a_scalar: list = field(default_factory=list)  # a[:, 0] as floats when m == 1 (the closed-form fast path)
     rows_scalar: list = field(default_factory=list)  # per row (K row, f_d, f_next, robust, owner) as floats
+    table_scalar: np.ndarray | None = None  # (M, n + 4): K, f_d, f_next, robust, a (the compiled fast path)
+    owner_scalar: np.ndarray | None = None  # owner as int64 (the compiled fast path)
 
 
 def _stack(model: LinearModel, blocks: list) -> StackedRows:
@@ -119,6 +121,9 @@ def _fill_scalar(stack: StackedRows) -> None:
             for K_row, f_d, f_next, robust, owner in zip(stack.K.tolist(), stack.f_d.tolist(),
                                                          stack.f_next.tolist(), stack.robust.tolist(), stack.owner)
         ]
+        stack.table_scalar = np.ascontiguousarray(np.column_stack([stack.K, stack.f_d, stack.f_next, stack.robust,
+                                                                   stack.a[:, 0]]), dtype=np.float64)
+        stack.owner_scalar = np.ascontiguousarray(stack.owner, dtype=np.int64)
 
 
 @dataclass
@@ -163,7 +168,8 @@ class CBFRows:
         self.action_bound = None if action_bound is None else np.asarray(action_bound, dtype=np.float64).reshape(-1)
         self._chains: dict = {}
         self._stacks: dict = {}
-        self._last: tuple = (None, None, None)  # (barriers tuple, its stack, its offsets (d, d_next) as floats)
+        self._last: tuple = (None, None, None, None)  # (barriers tuple, its stack, its offsets (d, d_next) as
+        # floats, and as arrays)
         self._distance_set: tuple = (None, None)  # (a tuple of distance barriers, its layout)
         self.distance_kept = np.zeros(0, dtype=int)  # the barriers of the last distance rows, by index
 
@@ -236,13 +242,22 @@ class CBFRows:
     def _remember(self, barriers: Sequence[Any], stack: StackedRows | None) -> None:
         if isinstance(barriers, tuple):  # a list could change under the cache
             offsets = None if stack is None else ([b.d for b in barriers], [b.offset_next for b in barriers])
-            self._last = (barriers, stack, offsets)
+            arrays = None if offsets is None else (np.array(offsets[0], dtype=np.float64),
+                                                   np.array(offsets[1], dtype=np.float64))
+            self._last = (barriers, stack, offsets, arrays)
 
     def scalar_offsets(self, barriers: Sequence[Any]) -> tuple:
         """``([d], [d_next])`` of affine barriers as floats (cached with the last stack)."""
         if barriers is self._last[0] and self._last[2] is not None:
             return self._last[2]
         return [b.d for b in barriers], [b.offset_next for b in barriers]
+
+    def array_offsets(self, barriers: Sequence[Any]) -> tuple:
+        """``(d, d_next)`` of affine barriers as float64 arrays (cached with the last stack)."""
+        if barriers is self._last[0] and self._last[3] is not None:
+            return self._last[3]
+        return (np.array([b.d for b in barriers], dtype=np.float64),
+                np.array([b.offset_next for b in barriers], dtype=np.float64))
 
     @staticmethod
     def offsets(stack: StackedRows, states: np.ndarray, d: np.ndarray, d_next: np.ndarray) -> np.ndarray:

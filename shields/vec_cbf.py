@@ -70,11 +70,6 @@ products, far less than any tolerance a QP works to."""
 SMALL_BATCH = 2
 """Up to this many sub-envs, the per-env filter is called in a loop (numpy's per-call cost dominates)."""
 
-KERNELS = ("auto", "numba", "numpy")
-"""``BatchCBFFilter(kernel=)``: ``"numba"`` the compiled kernels (:mod:`shields.compiled`), ``"numpy"`` the numpy
-ones, ``"auto"`` the compiled ones when numba is installed. Both make the same decisions (tested)."""
-
-
 class SubsetView(Sequence):
     """``items[indices[j]]`` for ``j < len(indices)``, read on demand (a subset of barrier sets, not copied)."""
 
@@ -125,10 +120,7 @@ class BatchCBFFilter:
     """
 
     def __init__(self, filter: CBFFilter, kernel: str = "auto"):
-        if kernel not in KERNELS:
-            raise ValueError(f"BatchCBFFilter: kernel={kernel!r}; choose one of {KERNELS}")
-        if kernel == "numba" and not compiled.AVAILABLE:
-            raise ImportError('BatchCBFFilter(kernel="numba") needs numba: pip install "safe-cbf-shields[fast]"')
+        self._compiled = compiled.compiles(kernel, filter.action_dtype, "BatchCBFFilter")
         self.filter = filter
         self.kernel_choice = kernel
         self._filters: dict = {}  # sub-env index -> its own per-env filter (own warm starts), made on first use
@@ -140,17 +132,12 @@ class BatchCBFFilter:
         self.high = filter.qp.high
         self.action_check: ActionCheck | None = None  # set by the vector wrappers
 
-    def _compiles(self) -> bool:
-        """Whether the compiled kernels run: chosen (or ``"auto"``), installed, and an action dtype they round to."""
-        return self.kernel_choice != "numpy" and compiled.AVAILABLE and \
-            np.dtype(self.filter.action_dtype) in compiled.ROUNDED_DTYPES
-
     def kernel(self, stack) -> IntervalKernel:
         """The one-input kernel of ``stack`` (made once per stack)."""
         kernel = self._kernels.get(id(stack))
         if kernel is None or kernel[0] is not stack:
             arguments = (stack, self.low[0], self.high[0], self.filter._ulp, self.filter.action_dtype)
-            made = compiled.CompiledIntervalKernel(*arguments) if self._compiles() else IntervalKernel(*arguments)
+            made = compiled.CompiledIntervalKernel(*arguments) if self._compiled else IntervalKernel(*arguments)
             kernel = self._kernels[id(stack)] = (stack, made)
         return kernel[1]
 
@@ -311,7 +298,7 @@ class BatchCBFFilter:
         u_nom = np.asarray(actions, dtype=dtype).astype(np.float64)
         if stack.a.shape[1] == 1 and filter.qp.solver in ("auto", "closed-form"):
             return self._certify_interval(states, u_nom, stack, d, d_next, barrier_sets, start)
-        if stack.a.shape[1] == 2 and filter.qp.solver == "auto" and self._compiles():
+        if stack.a.shape[1] == 2 and filter.qp.solver == "auto" and self._compiled:
             return self._certify_compiled(self.two_input_kernel(stack), states, u_nom, d, d_next, barrier_sets,
                                           start, "active-set")
         u_exec = u_nom.astype(dtype)
@@ -468,7 +455,7 @@ def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, bac
                                                     map_margin([space.dtype], low, high)), keep, name)
     backup = None if backup_action is None else np.asarray(backup_action).reshape(-1)
     filter = CBFFilter(model, low, high, alpha=alpha, solver=solver, slack_weight=slack_weight,
-                       backup_action=backup, action_dtype=space.dtype, invariant_set=invariant_set)
+                       backup_action=backup, action_dtype=space.dtype, invariant_set=invariant_set, kernel=kernel)
     if isinstance(filter.rows, SetRows):
         filter.rows.certified = certificate
     warn_uncertified(name, certificate)
@@ -528,7 +515,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         env: the vector env (every sub-env exposing ``safety`` and a shared linear ``model``).
         alpha, solver, slack_weight, backup_action, keep: as for :class:`~shields.CBFShield`.
         kernel: the batched kernels, ``"auto"`` (compiled when numba is installed), ``"numba"`` or ``"numpy"``
-            (:data:`KERNELS`).
+            (:data:`shields.compiled.KERNELS`).
     """
 
     def __init__(self, env, alpha=None, solver: str = "auto", slack_weight: float = 1e6, backup_action=None,
