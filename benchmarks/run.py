@@ -180,6 +180,8 @@ def bench_step_overhead(rows, repeats, inner):
             "cbf (osqp)": CBFShield(gym.make(env_id, **kwargs), solver="osqp"),
             "barrier-cost": BarrierCost(gym.make(env_id, **kwargs)),
         }
+        if space.shape == (1,):  # the closed form, uncompiled (plain floats) beside the default compiled one
+            subjects["cbf (auto, kernel=numpy)"] = CBFShield(gym.make(env_id, **kwargs), kernel="numpy")
         if getattr(gym.make(env_id, **kwargs).unwrapped, "model_prior", None) is not None:
             subjects["arcbf (learning)"] = ARCBFShield(gym.make(env_id, **kwargs))
         for name, env in subjects.items():
@@ -447,6 +449,7 @@ def bench_batched(rows, repeats, inner, counts):
     model, space = env.unwrapped.model, env.action_space
     per_env = CBFFilter(model, space.low.astype(float), space.high.astype(float))
     batch = BatchCBFFilter(CBFFilter(model, space.low.astype(float), space.high.astype(float)))
+    numpy_batch = BatchCBFFilter(CBFFilter(model, space.low.astype(float), space.high.astype(float)), kernel="numpy")
     barriers = env.unwrapped.safety.barriers
     K = batch.filter.stacked(barriers).K
     for count in counts:
@@ -462,9 +465,23 @@ def bench_batched(rows, repeats, inner, counts):
                                      repeats, repeat_inner)
             _, report = batch.certify_affine(states, actions, *gathered, barrier_sets=sets)
             corrected = int(report["intervened"].sum())
+            kernel_name = "compiled" if batch._compiled else "numpy"
             rows.append(Row("6 batched shield", f"{count} envs ({corrected} corrected), us/env-step "
-                            f"{arrays[0] / count:.3f}", "certify_affine (arrays in)", "numpy states @ K.T", *arrays,
-                            repeats))
+                            f"{arrays[0] / count:.3f}", f"certify_affine (arrays in, {kernel_name} kernel)",
+                            "numpy states @ K.T", *arrays, repeats))
+            if batch._compiled:  # the same call on the numpy kernel, and the compiled kernel alone
+                stack, d, d_next = gathered
+                kernel, u = batch.kernel(stack), actions[:, 0].astype(np.float32).astype(np.float64)
+                alone = compare_timings(lambda: kernel.certify(states, u, d, d_next), floor, repeats, repeat_inner)
+                rows.append(Row("6 batched shield", f"{count} envs, us/env-step {alone[0] / count:.3f}",
+                                "the compiled kernel alone (rows to verified executed action, no report)",
+                                "numpy states @ K.T", *alone, repeats))
+                versus = compare_timings(lambda: batch.certify_affine(states, actions, *gathered, barrier_sets=sets),
+                                         lambda: numpy_batch.certify_affine(states, actions, *gathered,
+                                                                            barrier_sets=sets),
+                                         repeats, repeat_inner)
+                rows.append(Row("6 batched shield", f"{count} envs", "certify_affine, compiled kernel",
+                                "certify_affine, numpy kernel", *versus, repeats))
         whole = compare_timings(lambda: batch.certify_batch(states, actions, sets), floor, repeats, repeat_inner)
         rows.append(Row("6 batched shield", f"{count} envs, us/env-step {whole[0] / count:.3f}",
                         "certify_batch (barrier objects in)", "numpy states @ K.T", *whole, repeats))
@@ -653,19 +670,24 @@ def bench_two_input_floor(rows, repeats, inner, count):
     native = shielded._native
     core, stack, batch = native.core, native.stack, shielded.batch
     states, offsets, sets = core.states.copy(), core.barrier_offsets, [core.barriers] * count
+    numpy_batch = BatchCBFFilter(batch.filter, kernel="numpy")
     for label, bound in (("uniform in the bounds", 5.0), ("full actions", None)):
         rng = np.random.default_rng(0)
         actions = (rng.uniform(-bound, bound, size=(count, 2)) if bound else
                    np.where(rng.random((count, 2)) < 0.5, -5.0, 5.0)).astype(np.float32)
+        for kernel_name, chosen in (("compiled", batch), ("numpy", numpy_batch)):
+            if kernel_name == "compiled" and not batch._compiled:
+                continue
 
-        def certify(actions=actions):
-            return batch.certify_batch(states, actions, sets, arrays=(stack, offsets, offsets))
+            def certify(actions=actions, chosen=chosen):
+                return chosen.certify_batch(states, actions, sets, arrays=(stack, offsets, offsets))
 
-        corrected = int(certify()[1]["intervened"].sum())
-        result = compare_timings(certify, lambda: stack.K @ states.T, repeats, inner)
-        rows.append(Row("13 vector", f"LinearExploration-v0, 2 inputs, {count} envs, {label} ({corrected} corrected), "
-                        f"certify us/env-step {result[0] / count:.3f} (target <= 0.2)",
-                        "VectorCBFShield certification (arrays in)", "numpy K @ X.T", *result, repeats))
+            corrected = int(certify()[1]["intervened"].sum())
+            result = compare_timings(certify, lambda: stack.K @ states.T, repeats, inner)
+            rows.append(Row("13 vector", f"LinearExploration-v0, 2 inputs, {count} envs, {label} ({corrected} "
+                            f"corrected), certify us/env-step {result[0] / count:.3f} (target <= 0.2)",
+                            f"VectorCBFShield certification (arrays in, {kernel_name} kernel)", "numpy K @ X.T",
+                            *result, repeats))
 
 
 def render(rows) -> str:

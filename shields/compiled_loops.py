@@ -14,7 +14,7 @@ from shields.batch_kernels import NEAR_BAND, THRESHOLD_MARGIN
 from shields.projection import CANDIDATE_TOL
 from shields.qp import FEASIBILITY_TOL, ROUNDING_MARGIN
 
-__all__ = ["interval_loop", "scalar_certify", "two_input_loop"]
+__all__ = ["interval_loop", "projection_loop", "scalar_certify", "two_input_loop"]
 
 compile = numba.njit(cache=True, nogil=True, error_model="numpy")
 
@@ -278,3 +278,30 @@ def scalar_holds(table, B, u, n):
         if not au - B[j] >= ROUNDING_MARGIN * (1.0 + abs(au) + abs(B[j])):
             return False
     return True
+
+
+@compile
+def projection_loop(u_nom, G, b, low, high, u, solved):
+    """:func:`shields.projection.project_two_inputs` as a loop over the ``Q`` problems: ``G`` ``(Q, R, 2)``, ``b``
+    ``(Q, R)``, ``low``/``high`` ``(Q, 2)``; writes ``u`` ``(Q, 2)`` and ``solved`` ``(Q,)``. The same candidates,
+    tolerances and order of comparison (the first nearest feasible candidate)."""
+    count, rows = b.shape
+    total = rows + 4
+    normals = np.empty((total, 2))
+    offsets = np.empty(total)
+    norm2 = np.empty(total)
+    tolerance = np.empty(total)
+    for q in range(count):
+        low0, low1, high0, high1 = low[q, 0], low[q, 1], high[q, 0], high[q, 1]
+        reach = max(max(abs(low0), abs(high0)), max(abs(low1), abs(high1)))
+        for r in range(rows):
+            normals[r, 0], normals[r, 1], offsets[r] = G[q, r, 0], G[q, r, 1], b[q, r]
+        normals[rows, 0], normals[rows, 1], offsets[rows] = 1.0, 0.0, low0
+        normals[rows + 1, 0], normals[rows + 1, 1], offsets[rows + 1] = -1.0, 0.0, -high0
+        normals[rows + 2, 0], normals[rows + 2, 1], offsets[rows + 2] = 0.0, 1.0, low1
+        normals[rows + 3, 0], normals[rows + 3, 1], offsets[rows + 3] = 0.0, -1.0, -high1
+        for r in range(total):
+            norm2[r] = normals[r, 0] * normals[r, 0] + normals[r, 1] * normals[r, 1]
+            tolerance[r] = CANDIDATE_TOL * (1.0 + abs(offsets[r]) + (abs(normals[r, 0]) + abs(normals[r, 1])) * reach)
+        found, u[q, 0], u[q, 1] = nearest_candidate(u_nom[q, 0], u_nom[q, 1], normals, offsets, norm2, tolerance)
+        solved[q] = found

@@ -33,7 +33,7 @@ caller tightens the rows before and verifies the executed action after."""
 
 
 def project_two_inputs(u_nom: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.ndarray,
-                       high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                       high: np.ndarray, kernel: str = "auto") -> tuple[np.ndarray, np.ndarray]:
     """``(u, solved)``: ``(Q, 2)`` solutions and a ``(Q,)`` mask (module docstring).
 
     Args:
@@ -41,7 +41,11 @@ def project_two_inputs(u_nom: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.
         G: ``(Q, R, 2)`` constraint normals (rows of zeros for padding).
         b: ``(Q, R)`` offsets of ``G u >= b`` (``b <= 0`` where ``G`` is a padding row).
         low, high: ``(2,)`` action bounds, or ``(Q, 2)``: each problem's own.
+        kernel: ``"auto"`` (compiled when numba is installed: :func:`shields.compiled_loops.projection_loop`, the
+            same candidates in the same order), ``"numba"`` or ``"numpy"`` (:data:`shields.compiled.KERNELS`).
     """
+    from shields import compiled
+
     u_nom = np.asarray(u_nom, dtype=np.float64)
     count = len(u_nom)
     if G.shape[1:] != (G.shape[1], 2) or u_nom.shape != (count, 2) or b.shape != G.shape[:2] or len(G) != count:
@@ -49,6 +53,13 @@ def project_two_inputs(u_nom: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.
                          f"{G.shape}, {b.shape}")
     low = np.broadcast_to(np.asarray(low, dtype=np.float64), (count, 2))
     high = np.broadcast_to(np.asarray(high, dtype=np.float64), (count, 2))
+    if compiled.compiles(kernel, np.float64, "project_two_inputs"):
+        from shields.compiled_loops import projection_loop
+
+        u, solved = np.empty((count, 2)), np.empty(count, dtype=bool)
+        projection_loop(u_nom, np.ascontiguousarray(G, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),
+                        np.ascontiguousarray(low), np.ascontiguousarray(high), u, solved)
+        return u, solved
     box_normals = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
     box_offsets = np.stack([low[:, 0], -high[:, 0], low[:, 1], -high[:, 1]], axis=1)
     normals = np.concatenate([G, np.broadcast_to(box_normals, (count, 4, 2))], axis=1)  # (Q, R, 2)

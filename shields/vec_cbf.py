@@ -327,7 +327,7 @@ class BatchCBFFilter:
         rows_b = b[pending]
         tightened = rows_b + self.filter._ulp * np.abs(a).sum(axis=1)
         u, solved = project_two_inputs(u_nom[pending], np.broadcast_to(a, (len(pending),) + a.shape), tightened,
-                                       self.low, self.high)
+                                       self.low, self.high, kernel="numpy")  # the numpy path, uncompiled throughout
         executed = np.clip(u.astype(dtype), self.low.astype(dtype), self.high.astype(dtype)).astype(np.float64)
         size = 1.0 + np.abs(executed) @ np.abs(a).T + np.abs(rows_b)
         verified = solved & np.all(executed @ a.T - rows_b >= ROUNDING_MARGIN * size, axis=1)

@@ -301,6 +301,29 @@ def test_two_input_projection_equals_daqp_and_the_per_env_filter():
     assert 0 < solved.sum() < count  # both outcomes compared
 
 
+@pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not installed")
+def test_the_compiled_projection_is_the_numpy_one():
+    """:func:`shields.projection.project_two_inputs` on either kernel: the same ``solved`` and the same solutions,
+    on random problems with padding rows, per-problem bounds, parallel rows and nominals already feasible."""
+    from shields.projection import project_two_inputs
+
+    rng = np.random.default_rng(12)
+    count, rows = 3000, 6
+    G = rng.normal(size=(count, rows, 2))
+    G[:, -1] = 0.0  # a padding row
+    G[::7, 1] = 2.0 * G[::7, 0]  # parallel rows
+    b = rng.normal(size=(count, rows)) * 0.5 - 0.3
+    b[:, -1] = -1.0
+    u_nom = rng.uniform(-1.5, 1.5, size=(count, 2))
+    low = -rng.uniform(0.5, 1.5, size=(count, 2))
+    high = rng.uniform(0.5, 1.5, size=(count, 2))
+    expected, expected_solved = project_two_inputs(u_nom, G, b, low, high, kernel="numpy")
+    got, solved = project_two_inputs(u_nom, G, b, low, high, kernel="numba")
+    np.testing.assert_array_equal(solved, expected_solved)
+    np.testing.assert_allclose(got[solved], expected[solved], rtol=0, atol=1e-12)
+    assert 0 < solved.sum() < count and np.any(np.all(got == u_nom, axis=1))  # every outcome compared
+
+
 TWO_INPUTS = dict(A=((0.0, 1.0), (1.0, 2.0)), B=((1.0, 0.3), (1.5, -1.0)))
 
 
