@@ -210,6 +210,18 @@ class MovingSubset:
                 return False
         return True
 
+    def contains_batch(self, states: np.ndarray, barriers: Sequence[Any], d: np.ndarray) -> np.ndarray:
+        """:meth:`contains` for ``(E, n)`` states sharing the layout ``barriers``, their offsets ``d`` ``(E, nb)``
+        given as an array (a native vector env's ``barrier_groups()``): no barrier objects per state."""
+        inside = np.ones(len(states), dtype=bool)
+        for k, barrier in enumerate(barriers):
+            polytope = self.polytope_for(barrier)
+            if polytope is None:
+                return np.zeros(len(states), dtype=bool)
+            points = np.column_stack([states, d[:, k]])
+            inside &= (points @ polytope.A.T <= polytope._default_bound).all(axis=1)
+        return inside
+
 
 @dataclass(frozen=True, eq=False)
 class Certificate:
@@ -302,6 +314,20 @@ class Certificate:
         if self.set is not None and not self.method.endswith("(moving)"):
             return self._inside(states) & np.array([self.covers(spec.barriers) for spec in specs], dtype=bool)
         return np.array([self.holds(x, spec) for x, spec in zip(states, specs)], dtype=bool)
+
+    def holds_groups(self, states: np.ndarray, groups: Sequence[Any]) -> np.ndarray | None:
+        """:meth:`holds_batch` from a native vector env's ``barrier_groups()`` (``[(barriers, indices, d,
+        d_next)]``) for the moving barriers' viable sets, read as arrays; ``None`` for any other certificate
+        (the caller then builds the specs for :meth:`holds_batch`)."""
+        if self.certified and self.moving_sets is None:
+            return None
+        certified = np.zeros(len(states), dtype=bool)
+        if not self.certified:
+            return certified
+        for barriers, indices, d, _ in groups:
+            if self.covers(barriers):  # names and normals: a layout's placeholder offsets are not compared
+                certified[indices] = self.moving_sets.contains_batch(states[indices], barriers, d)
+        return certified
 
     def holds_shared(self, states: np.ndarray, barriers: Sequence[Any]) -> np.ndarray:
         """:meth:`holds_batch` when every sub-env has the same static ``barriers`` (a native vector env).

@@ -502,9 +502,11 @@ class NativeBarriers:
             u_safe, report = batch.certify_batch(states, actions, self._static_sets, skip=skip,
                                                  arrays=(self.stack, offsets, offsets))
             return u_safe, report, certificate.holds_shared(states, core.barriers)
-        u_safe, report = batch.certify_groups(states, actions, core.barrier_groups(), BuiltOnDemand(core), skip)
-        certified = (certificate.holds_batch(states, core.get_attr("safety")) if certificate.certified else
-                     np.zeros(len(states), dtype=bool))
+        groups = core.barrier_groups()
+        u_safe, report = batch.certify_groups(states, actions, groups, BuiltOnDemand(core), skip)
+        certified = certificate.holds_groups(states, groups)
+        if certified is None:  # a certificate judged on each sub-env's spec
+            certified = certificate.holds_batch(states, core.get_attr("safety"))
         return u_safe, report, certified
 
 

@@ -554,3 +554,29 @@ def test_the_vector_shield_steps_the_same_on_either_kernel(env_id, kwargs):
     np.testing.assert_array_equal(runs["numba"][1], runs["numpy"][1])
     np.testing.assert_allclose(runs["numba"][0], runs["numpy"][0], rtol=0, atol=1e-9)
     assert set(runs["numba"][1].ravel()) - {"none", "reset"}  # some steps were corrected
+
+
+@pytest.mark.parametrize("scenario", [1, 3])
+def test_the_urban_certified_flag_is_read_from_the_layouts_as_each_sub_envs_spec_gives_it(scenario):
+    """The viable sets' certified flag from ``barrier_groups()`` arrays equals :meth:`Certificate.holds_batch` on
+    the sub-envs' own specs, step by step, with states both in and out of the sets (drives into the traffic)."""
+    count = 48
+    env = VectorCBFShield(gym.make_vec("UrbanCrossing-v0", num_envs=count, vectorization_mode="vector_entry_point",
+                                       scenario=scenario))
+    bare = gym.make_vec("UrbanCrossing-v0", num_envs=count, vectorization_mode="vector_entry_point",
+                        scenario=scenario)
+    certificate = env.certificate
+    assert certificate.moving_sets is not None and certificate.certified
+    seen = set()
+    for source in (env, bare):  # the shield's states stay in the sets; the bare ones leave them
+        source.reset(seed=1)
+        core = source.unwrapped
+        rng = np.random.default_rng(1)
+        space = source.single_action_space
+        for _ in range(80):
+            source.step(rng.uniform(0.0, space.high, size=(count,) + space.shape).astype(np.float32))
+            expected = certificate.holds_batch(core.states, core.get_attr("safety"))
+            got = certificate.holds_groups(core.states, core.barrier_groups())
+            np.testing.assert_array_equal(got, expected)
+            seen.update(expected.tolist())
+    assert seen == {True, False}  # both answers were compared
