@@ -319,14 +319,15 @@ class Certificate:
         """:meth:`holds_batch` from a native vector env's ``barrier_groups()`` (``[(barriers, indices, d,
         d_next)]``) for the moving barriers' viable sets, read as arrays; ``None`` for any other certificate
         (the caller then builds the specs for :meth:`holds_batch`)."""
-        if self.certified and self.moving_sets is None:
-            return None
+        sets = self.moving_sets
         certified = np.zeros(len(states), dtype=bool)
         if not self.certified:
             return certified
+        if sets is None:
+            return None
         for barriers, indices, d, _ in groups:
             if self.covers(barriers):  # names and normals: a layout's placeholder offsets are not compared
-                certified[indices] = self.moving_sets.contains_batch(states[indices], barriers, d)
+                certified[indices] = sets.contains_batch(states[indices], barriers, d)
         return certified
 
     def holds_shared(self, states: np.ndarray, barriers: Sequence[Any]) -> np.ndarray:
