@@ -278,6 +278,7 @@ class ShieldWrapper(gym.Wrapper):
             composable._ulp = max(float(composable._ulp), self.transform.margin)
         self.intervention_penalty = penalty
         self.action_check = ActionCheck(name, env.action_space)  # type: ignore[arg-type]
+        self._action_shape = env.action_space.shape  # as the action check, fixed at construction
         self.interventions = 0
         self.infeasible_steps = 0
         self.certificate = certificate or no_certificate(f"{type(filter).__name__} has no feasibility certificate")
@@ -327,12 +328,12 @@ class ShieldWrapper(gym.Wrapper):
         report["infeasible_steps"] = self.infeasible_steps
         if "certified" not in report:  # a filter that tracks its own certificate's conditions reports them itself
             report["certified"] = self.certificate.holds(state, spec)
-        sent = u_safe if self.transform.identity else self.transform.outer(u_safe)
-        obs, reward, terminated, truncated, info = self.env.step(sent.reshape(self.action_space.shape))
+        sent = (u_safe if self.transform.identity else self.transform.outer(u_safe)).reshape(self._action_shape)
+        obs, reward, terminated, truncated, info = self.env.step(sent)
         if self.filter.learns:
             self.filter.observe(state, u_safe, self._safety_source.safety)
         info.setdefault("env_reward", float(reward))
-        info["executed_action"] = sent.reshape(self.action_space.shape)
+        info["executed_action"] = sent
         if self.intervention_penalty:
             reward = float(reward) - self.intervention_penalty * report["correction"] ** 2
         info["shield"] = report
