@@ -16,7 +16,14 @@ from shields.qp import FEASIBILITY_TOL, ROUNDING_MARGIN
 
 __all__ = ["interval_loop", "projection_loop", "scalar_certify", "two_input_loop"]
 
-compile = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+def compile(function):
+    """``numba.njit`` with the on-disk cache, or without it where there is no writable place for one (numba
+    then compiles in each process)."""
+    try:
+        return numba.njit(cache=True, nogil=True, error_model="numpy")(function)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return numba.njit(nogil=True, error_model="numpy")(function)
 
 
 @compile

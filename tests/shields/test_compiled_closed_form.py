@@ -115,3 +115,25 @@ def test_a_shielded_episode_is_the_same_on_either_kernel():
 def test_a_kernel_choice_that_is_not_offered_is_refused_by_the_single_shield():
     with pytest.raises(ValueError, match="kernel='cuda'"):
         CBFShield(gym.make("LaneKeeping-v0"), kernel="cuda")
+
+
+def test_without_a_writable_cache_the_loops_compile_in_memory(monkeypatch):
+    """numba refuses ``cache=True`` where it finds no writable place (a read-only install, no user cache): the
+    loops are then compiled without the cache instead of failing the shield."""
+    import numba
+
+    from shields import compiled_loops
+
+    real = numba.njit
+
+    def refusing(*args, **kwargs):
+        if kwargs.get("cache"):
+            raise RuntimeError("cannot cache function 'f': no locator available for file 'f.py'")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(numba, "njit", refusing)
+
+    def twice(x):
+        return 2.0 * x
+
+    assert compiled_loops.compile(twice)(1.5) == 3.0
