@@ -182,8 +182,7 @@ class CBFFilter:
             for x_k, K_k in zip(x[1:], K_row[1:]):
                 Kx = Kx + x_k * K_k
             b.append(Kx + f_d * d[owner] + f_next * d_next[owner] + robust)
-        u0 = float(self.action_dtype.type(action[0]) if isinstance(action, np.ndarray) and action.ndim == 1
-                   else np.asarray(action, dtype=self.action_dtype).reshape(-1)[0])
+        u0 = self._scalar_nominal(action)
         rows = list(zip(stack.a_scalar, b))
         tol = ROUNDING_MARGIN  # rows must hold by the rounding margin (qp.holds), never within a tolerance below 0
         if self._low_scalar <= u0 <= self._high_scalar and all(
@@ -200,6 +199,11 @@ class CBFFilter:
             if not all(a * u_exec - bi >= tol * (1.0 + abs(a * u_exec) + abs(bi)) for a, bi in rows):
                 return None
             solver = "closed-form"
+        return self._scalar_answer(u0, u_exec, solver, min((a * u_exec - bi for a, bi in rows), default=math.inf),
+                                   start)
+
+    def _scalar_answer(self, u0: float, u_exec: float, solver: str, min_residual: float, start: float):
+        """The closed form's executed action and report (a feasible step)."""
         correction = abs(u_exec - u0)
         report: ShieldReport = {
             "u_nominal": np.array([u0]),
@@ -209,33 +213,26 @@ class CBFFilter:
             "feasible": True,
             "solve_time_s": time.perf_counter() - start,
             "solver": solver,
-            "min_residual": min((a * u_exec - bi for a, bi in rows), default=math.inf),
+            "min_residual": min_residual,
         }
         return np.array([u_exec], dtype=self.action_dtype), report
+
+    def _scalar_nominal(self, action) -> float:
+        """The nominal action of one input as a float of the action dtype."""
+        return float(self.action_dtype.type(action[0]) if isinstance(action, np.ndarray) and action.ndim == 1
+                     else np.asarray(action, dtype=self.action_dtype).reshape(-1)[0])
 
     def _certify_scalar_compiled(self, stack, state, action, barriers, start):
         """:meth:`_certify_scalar` through its compiled twin (:func:`shields.compiled_loops.scalar_certify`)."""
         x = state if isinstance(state, np.ndarray) and state.dtype == np.float64 and state.flags.c_contiguous \
             else np.ascontiguousarray(state, dtype=np.float64)
         d, d_next = self.rows.array_offsets(barriers)
-        u0 = float(self.action_dtype.type(action[0]) if isinstance(action, np.ndarray) and action.ndim == 1
-                   else np.asarray(action, dtype=self.action_dtype).reshape(-1)[0])
+        u0 = self._scalar_nominal(action)
         status, u_exec, min_residual = self._scalar_certify(stack.table_scalar, stack.owner_scalar, x.reshape(-1), d,
                                                             d_next, u0, *self._scalar_bounds)
         if status < 0:
             return None
-        correction = abs(u_exec - u0)
-        report: ShieldReport = {
-            "u_nominal": np.array([u0]),
-            "u_safe": np.array([u_exec]),
-            "intervened": correction > 0.0,
-            "correction": correction,
-            "feasible": True,
-            "solve_time_s": time.perf_counter() - start,
-            "solver": "none" if status == 0 else "closed-form",
-            "min_residual": min_residual,
-        }
-        return np.array([u_exec], dtype=self.action_dtype), report
+        return self._scalar_answer(u0, u_exec, "none" if status == 0 else "closed-form", min_residual, start)
 
 
 class CBFShield(ShieldWrapper, RecordConstructorArgs):

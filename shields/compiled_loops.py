@@ -52,12 +52,7 @@ def interval_loop(table, owner, counts, states, u, d, d_next, scalars, executed,
         o = 0 if static else e
         lo, hi, zero_ok, number = -np.inf, np.inf, True, True
         for j in range(rows):
-            value = states[e, 0] * table[j, 0]
-            for k in range(1, n):
-                value = value + states[e, k] * table[j, k]
-            value = value + table[j, n] * d[o, owner[j]]
-            value = value + table[j, n + 1] * d_next[o, owner[j]]
-            value = value + table[j, n + 2]
+            value = row_offset(table, j, n, states[e], d[o], d_next[o], owner)
             B[j] = value
             threshold = abs(value) * THRESHOLD_MARGIN
             threshold = threshold + value
@@ -88,14 +83,8 @@ def interval_loop(table, owner, counts, states, u, d, d_next, scalars, executed,
             value = min(max(x, max(lo + ulp, low)), min(hi - ulp, high))
             if to_float32:
                 value = float(np.float32(value))
-            if (lo_checked <= value) & (value <= hi_checked) & zero_ok & number:
-                code[e] = 1
-                clipped_at[clipped] = e
-                clipped += 1
-            else:
-                code[e] = 2
-                pending_at[pending] = e
-                pending += 1
+            verified = (lo_checked <= value) & (value <= hi_checked) & zero_ok & number
+            clipped, pending = settle(verified, e, code, clipped_at, clipped, pending_at, pending)
         smallest = np.inf
         for j in range(rows):
             smallest = min(smallest, value * table[j, n + 3] - B[j])
@@ -138,12 +127,7 @@ def two_input_loop(a, table, owner, static, states, u, d, d_next, scalars, execu
     for e in range(count):
         o = 0 if static else e
         for j in range(rows):
-            value = states[e, 0] * table[j, 0]
-            for k in range(1, n):
-                value = value + states[e, k] * table[j, k]
-            value = value + table[j, n] * d[o, owner[j]]
-            value = value + table[j, n + 1] * d_next[o, owner[j]]
-            B[j] = value + table[j, n + 2]
+            B[j] = row_offset(table, j, n, states[e], d[o], d_next[o], owner)
         u0, u1 = u[e, 0], u[e, 1]
         passing = holds2(u0, u1, a, B, low0, low1, high0, high1)
         if passing:
@@ -160,14 +144,8 @@ def two_input_loop(a, table, owner, static, states, u, d, d_next, scalars, execu
             if to_float32:
                 x0, x1 = float(np.float32(x0)), float(np.float32(x1))
             x0, x1 = min(max(x0, low0), high0), min(max(x1, low1), high1)
-            if solved and holds2(x0, x1, a, B, low0, low1, high0, high1):
-                code[e] = 1
-                projected_at[projected] = e
-                projected += 1
-            else:
-                code[e] = 2
-                pending_at[pending] = e
-                pending += 1
+            verified = solved and holds2(x0, x1, a, B, low0, low1, high0, high1)
+            projected, pending = settle(verified, e, code, projected_at, projected, pending_at, pending)
         smallest = np.inf
         for j in range(rows):
             smallest = min(smallest, x0 * a[j, 0] + x1 * a[j, 1] - B[j])
@@ -176,6 +154,32 @@ def two_input_loop(a, table, owner, static, states, u, d, d_next, scalars, execu
         min_residual[e] = smallest
         correction[e] = np.sqrt((x0 - u0) ** 2 + (x1 - u1) ** 2)
     return projected, pending
+
+
+@compile
+def row_offset(table, j, n, x, d, d_next, owner):
+    """Row ``j``'s ``b`` as :meth:`shields.rows.CBFRows.offsets` computes it, bit for bit: ``K x`` column by column
+    (``table[j, :n]``), then ``+ f_d d + f_next d_next + robust`` left to right (``table[j, n:n + 3]``) with the
+    offsets of the row's barrier ``owner[j]``."""
+    value = x[0] * table[j, 0]
+    for k in range(1, n):
+        value = value + x[k] * table[j, k]
+    value = value + table[j, n] * d[owner[j]]
+    value = value + table[j, n + 1] * d_next[owner[j]]
+    return value + table[j, n + 2]
+
+
+@compile
+def settle(verified, e, code, corrected_at, corrected, pending_at, pending):
+    """A corrected sub-env ``e``'s code (1 when its executed action verified, else 2: left pending) and its place
+    in the list of either; returns the two lists' new lengths."""
+    if verified:
+        code[e] = 1
+        corrected_at[corrected] = e
+        return corrected + 1, pending
+    code[e] = 2
+    pending_at[pending] = e
+    return corrected, pending + 1
 
 
 @compile
@@ -241,10 +245,7 @@ def scalar_certify(table, owner, x, d, d_next, u0, low, high, low_exec, high_exe
     n = table.shape[1] - 4
     B = np.empty(rows)
     for j in range(rows):
-        value = x[0] * table[j, 0]
-        for k in range(1, n):
-            value = value + x[k] * table[j, k]
-        B[j] = value + table[j, n] * d[owner[j]] + table[j, n + 1] * d_next[owner[j]] + table[j, n + 2]
+        B[j] = row_offset(table, j, n, x, d, d_next, owner)
     status = 0
     u_exec = u0
     if not (low <= u0 <= high) or not scalar_holds(table, B, u0, n):
