@@ -653,7 +653,7 @@ def bench_vector_shield_floor(rows, repeats, inner, count=1024):
         states_t, actions_t = torch.as_tensor(states), torch.as_tensor(actions)
         result = compare_timings(lambda: torch_filter.certify(states_t, actions_t), certify, repeats, inner)
         rows.append(Row("13 vector", f"{env_id}, {count} envs, CPU torch", "TorchCBFFilter.certify",
-                        "numpy certification (arrays in)", *result, repeats))
+                        "VectorCBFShield certification (arrays in)", *result, repeats))
     bench_two_input_floor(rows, repeats, inner, count)
 
 
