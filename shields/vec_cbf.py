@@ -70,6 +70,7 @@ products, far less than any tolerance a QP works to."""
 SMALL_BATCH = 2
 """Up to this many sub-envs, the per-env filter is called in a loop (numpy's per-call cost dominates)."""
 
+
 class SubsetView(Sequence):
     """``items[indices[j]]`` for ``j < len(indices)``, read on demand (a subset of barrier sets, not copied)."""
 
@@ -299,7 +300,7 @@ class BatchCBFFilter:
         if stack.a.shape[1] == 1 and filter.qp.solver in ("auto", "closed-form"):
             return self._certify_interval(states, u_nom, stack, d, d_next, barrier_sets, start)
         if stack.a.shape[1] == 2 and filter.qp.solver == "auto" and self._compiled:
-            return self._certify_compiled(self.two_input_kernel(stack), states, u_nom, d, d_next, barrier_sets,
+            return self._certify_with_kernel(self.two_input_kernel(stack), states, u_nom, d, d_next, barrier_sets,
                                           start, "active-set")
         u_exec = u_nom.astype(dtype)
         inside = np.all((u_nom >= self.low) & (u_nom <= self.high), axis=1)
@@ -340,12 +341,12 @@ class BatchCBFFilter:
     def _certify_interval(self, states, u_nom, stack, d, d_next, barrier_sets, start):
         """One input: :class:`~shields.batch_kernels.IntervalKernel` (or its compiled twin), the report built from
         its arrays, the sub-envs it leaves pending through the per-env filter."""
-        return self._certify_compiled(self.kernel(stack), states, u_nom, d, d_next, barrier_sets, start,
+        return self._certify_with_kernel(self.kernel(stack), states, u_nom, d, d_next, barrier_sets, start,
                                       "closed-form")
 
-    def _certify_compiled(self, kernel, states, u_nom, d, d_next, barrier_sets, start, solved_by: str):
-        """A kernel's answer as the batch's actions and report: ``solved_by`` names the corrected sub-envs'
-        solver, the per-env filter answers the pending ones."""
+    def _certify_with_kernel(self, kernel, states, u_nom, d, d_next, barrier_sets, start, solved_by: str):
+        """A kernel's answer (numpy or compiled) as the batch's actions and report: ``solved_by`` names the
+        corrected sub-envs' solver, the per-env filter answers the pending ones."""
         dtype = self.filter.action_dtype
         one_input = u_nom.shape[1] == 1
         result = kernel.certify(np.asarray(states, dtype=np.float64), u_nom[:, 0] if one_input else u_nom,
