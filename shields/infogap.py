@@ -218,15 +218,17 @@ class InfoGapFilter:
         if self.declared_bounds is not None:  # the env's declared error bounds, each agent's at its worst
             needed = _needed_horizon(np.broadcast_to(self.declared_bounds[:, None], (self.n, self.n)), confidence,
                                      self.subtracted)
-            report["bounds_covered"] = not any(_beyond(needed, horizons, i, j) for i, j in pairs)
+            first, second = np.array(pairs, dtype=int).reshape(-1, 2).T
+            report["bounds_covered"] = not bool(np.any(_beyond(needed, horizons, first, second)))
         return flat_safe.astype(self.action_dtype), report
 
     def _solve_each(self, u_nom, measurements, pairs, agents, rows=None) -> tuple:
         """Agent by agent: each one's rows (:meth:`rows`) and QP (DAQP or closed form, the slack QP when they
-        conflict), the executed action verified. Returns ``(u_safe, feasible, worst residual, slacks)``."""
+        conflict), the executed action verified. Returns ``(u_safe, feasible, worst residual, slacks)``, the
+        slacks an ``(n, n)`` array (NaN where an agent has no row for the other: :meth:`pair_horizons`)."""
         owners, neighbours, normals, offsets = self.rows(measurements, pairs) if rows is None else rows
         u_safe = np.clip(u_nom, self.low, self.high)
-        feasible, worst, slacks = True, math.inf, {}
+        feasible, worst, slacks = True, math.inf, np.full((self.n, self.n), np.nan)
         for agent in agents:
             qp = self.qps[agent]
             mine = owners == agent
@@ -241,8 +243,7 @@ class InfoGapFilter:
             feasible &= ok
             if len(b):
                 worst = min(worst, float(residual.min()))
-            for other, slack in zip(others, residual):
-                slacks[(agent, other)] = float(slack) * self.dt  # in units of h: n'u dt + gamma_i h
+            slacks[agent, others] = residual * self.dt  # in units of h: n'u dt + gamma_i h
             u_safe[agent] = executed
         return u_safe, feasible, worst, slacks
 
@@ -269,14 +270,16 @@ class InfoGapFilter:
         size = 1.0 + (np.abs(G) * np.abs(applied)).sum(axis=1) + np.abs(b)
         failing = np.bincount(agents[residual < ROUNDING_MARGIN * size], minlength=self.n) > 0
         retry = np.flatnonzero(failing | ~solved)
-        slacks = {(int(i), int(j)): float(r) * self.dt for i, j, r in zip(agents, others, residual)}
+        slacks = np.full((self.n, self.n), np.nan)
+        slacks[agents, others] = residual * self.dt
         worst = float(residual.min()) if len(residual) else math.inf
         feasible = True
         if len(retry):  # conflicting rows: the agent's own DAQP and slack QP
             redo, feasible, redo_worst, redo_slacks = self._solve_each(u_nom, measurements, pairs, retry.tolist(),
                                                                        rows)
             u_safe[retry] = redo[retry]
-            slacks.update(redo_slacks)
+            redone = ~np.isnan(redo_slacks)
+            slacks[redone] = redo_slacks[redone]
             kept = ~np.isin(agents, retry)
             worst = min(float(residual[kept].min()) if kept.any() else math.inf, redo_worst)
         return u_safe, feasible, worst, slacks
@@ -309,19 +312,22 @@ class InfoGapFilter:
         """The error bounds the rows already take off the measured distances (``"worst-case"``), else ``None``."""
         return self.error_bounds if self.allocation == "worst-case" else None
 
-    def pair_horizons(self, pairs, slacks: dict, confidence: np.ndarray) -> np.ndarray:
+    def pair_horizons(self, pairs, slacks: np.ndarray, confidence: np.ndarray) -> np.ndarray:
         """``(n, n)`` info-gap horizons ``s*`` (5.24)-(5.25) of the step (module docstring): entry ``[i, j]`` is
-        pair ``(i, j)``'s, symmetric; ``inf`` on the diagonal and for pairs with no rows (not neighbours)."""
+        pair ``(i, j)``'s, symmetric; ``inf`` on the diagonal and for pairs with no rows (not neighbours).
+        ``slacks[i, j]``: agent ``i``'s row slack on ``j`` in units of ``h``, NaN where it has no row."""
         horizons = np.full((self.n, self.n), math.inf)
-        for i, j in pairs:
-            if (i, j) not in slacks or (j, i) not in slacks:
-                continue
-            _, _, a_i, a_j = self.shares[(i, j)]
-            phi_i = 1.0 / confidence[i] if confidence[i] > 0 else math.inf
-            phi_j = 1.0 / confidence[j] if confidence[j] > 0 else math.inf
-            weight = self._gamma / self.alpha * (a_i * phi_i + a_j * phi_j)
-            v = slacks[(i, j)] + slacks[(j, i)]
-            horizons[i, j] = horizons[j, i] = v / weight if weight > 0 else math.inf
+        if not pairs:
+            return horizons
+        i, j = np.array(pairs).T
+        v = slacks[i, j] + slacks[j, i]
+        a_i, a_j = np.array([self.shares[pair][2:] for pair in pairs]).T
+        with np.errstate(divide="ignore", invalid="ignore"):  # a confidence of 0 (phi = inf), a share of 0
+            phi = np.where(confidence > 0, 1.0 / confidence, math.inf)
+            weight = self._gamma / self.alpha * (a_i * phi[i] + a_j * phi[j])
+            horizon = np.where(weight > 0, v / weight, math.inf)
+        both = ~np.isnan(v)  # each agent has its row on the other
+        horizons[i[both], j[both]] = horizons[j[both], i[both]] = horizon[both]
         return horizons
 
 
@@ -338,9 +344,10 @@ def _needed_horizon(errors: np.ndarray, confidence: np.ndarray, subtracted: np.n
     return np.where(errors > 0, errors * confidence[:, None], 0.0)
 
 
-def _beyond(needed: np.ndarray, pair_horizons: np.ndarray, i: int, j: int) -> bool:
-    """Whether pair ``(i, j)``'s errors need more than its horizon (a negative horizon covers no error)."""
-    return bool(max(needed[i, j], needed[j, i]) > max(float(pair_horizons[i, j]), 0.0) * (1 + _TIE) + _TIE * 1e-3)
+def _beyond(needed: np.ndarray, pair_horizons: np.ndarray, i, j):
+    """Whether pair ``(i, j)``'s errors need more than its horizon (a negative horizon covers no error); ``i``,
+    ``j`` indices or arrays of them (then an array of answers)."""
+    return np.maximum(needed[i, j], needed[j, i]) > np.maximum(pair_horizons[i, j], 0.0) * (1 + _TIE) + _TIE * 1e-3
 
 
 def errors_beyond_horizon(spec: SafetySpec, pair_horizons: np.ndarray,

@@ -268,8 +268,9 @@ def test_all_agents_at_once_equal_the_agent_by_agent_qps(allocation):
         each = shield._solve_each(u_nom, measurements, pairs, range(shield.n))
         np.testing.assert_allclose(batched[0], each[0], rtol=0, atol=1e-6)
         assert batched[1] == each[1]
-        assert batched[3].keys() == each[3].keys()
-        np.testing.assert_allclose([batched[3][k] for k in each[3]], list(each[3].values()), rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(np.isnan(batched[3]), np.isnan(each[3]))  # the same rows have slacks
+        assert (~np.isnan(each[3])).any()
+        np.testing.assert_allclose(batched[3], each[3], rtol=0, atol=1e-6)  # NaN (no row) equal to NaN
         compared += 1
         conflicts += not each[1]
         obs, *_ = env.step(nominal.astype(np.float32))
