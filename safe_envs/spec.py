@@ -408,7 +408,7 @@ class RelativeMeasurements:
     confidence: np.ndarray
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, init=False)
 class SafetySpec:
     """The barriers of the current step and the true state they take.
 
@@ -430,10 +430,17 @@ class SafetySpec:
     measurements: RelativeMeasurements | None = None
     time: float | None = None
 
-    def __post_init__(self):
-        object.__setattr__(self, "barriers", tuple(self.barriers))
-        object.__setattr__(self, "state", np.array(self.state, dtype=np.float64))
-        object.__setattr__(self, "agents", tuple(self.agents))
+    def __init__(self, barriers: Any, state: Any = None, agents: Any = (),
+                 measurements: RelativeMeasurements | None = None, time: float | None = None):
+        # written out (not the dataclass' __init__ with a __post_init__): a shield builds one at every step, and
+        # this costs a third of that; the same fields: tuples, and a float64 copy of the state
+        fields = self.__dict__
+        fields["barriers"] = barriers if type(barriers) is tuple else tuple(barriers)
+        fields["state"] = (state.copy(order="K") if type(state) is np.ndarray and state.dtype == np.float64
+                           else np.zeros(0) if state is None else np.array(state, dtype=np.float64))
+        fields["agents"] = agents if type(agents) is tuple else tuple(agents)
+        fields["measurements"] = measurements
+        fields["time"] = time
 
     def values(self, x: np.ndarray | None = None) -> np.ndarray:
         """Barrier values ``h_i(x)`` at ``x`` (default: the spec's own state); two or more distance barriers all at

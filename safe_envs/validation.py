@@ -66,7 +66,7 @@ class ActionCheck:
 
     def __call__(self, action: Any) -> np.ndarray:
         if self._scalar and isinstance(action, np.ndarray) and action.size == 1:  # the fast path of one input
-            value = float(action.reshape(-1)[0])
+            value = float(action.item())
             if not math.isfinite(value):
                 raise ValueError(f"{self.owner}: action must be finite, got {action!r}")
             return np.array([min(max(value, self._low_scalar), self._high_scalar)])

@@ -31,6 +31,7 @@ Example:
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 import warnings
@@ -49,6 +50,7 @@ __all__ = [
     "ActionFilter",
     "BatchShieldReport",
     "REPORT_KEYS",
+    "InfoReport",
     "ShieldReport",
     "ShieldWrapper",
     "checked_penalty",
@@ -117,6 +119,43 @@ class BatchShieldReport(TypedDict):
     solve_time_s: np.ndarray
     solver: np.ndarray
     min_residual: np.ndarray
+
+
+_IMMUTABLE = frozenset((bool, int, float, complex, str, type(None), np.bool_, np.float64, np.float32, np.int64))
+"""The exact types whose values a report's deep copy shares (``copy.deepcopy`` shares them too)."""
+
+
+class InfoReport(dict):
+    """A :class:`ShieldReport` as the shields put it in ``info["shield"]``: a ``dict`` whose deep copy costs about a
+    fifth of a plain dict's (SB3's ``DummyVecEnv`` deep-copies every step's infos: about 8 µs a step for a
+    report, under 2 µs for this one).
+
+    The copy is what ``copy.deepcopy`` makes of a plain dict: immutable values shared, numeric arrays copied
+    (one copy of an array that appears twice), anything else deep-copied. It pickles as a plain ``dict``.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict) -> InfoReport:
+        copied = InfoReport()
+        memo[id(self)] = copied
+        for key, value in self.items():
+            if type(value) in _IMMUTABLE:
+                copied[key] = value
+            elif type(value) is np.ndarray and not value.dtype.hasobject:
+                twin = memo.get(id(value))
+                if twin is None:
+                    twin = memo[id(value)] = value.copy(order="K")
+                copied[key] = twin
+            else:
+                copied[key] = copy.deepcopy(value, memo)
+        return copied
+
+    def __copy__(self) -> InfoReport:
+        return InfoReport(self)
+
+    def __reduce__(self):
+        return dict, (dict(self),)
 
 
 def checked_penalty(owner: str, value: Any) -> float:
@@ -328,7 +367,9 @@ class ShieldWrapper(gym.Wrapper):
         report["infeasible_steps"] = self.infeasible_steps
         if "certified" not in report:  # a filter that tracks its own certificate's conditions reports them itself
             report["certified"] = self.certificate.holds(state, spec)
-        sent = (u_safe if self.transform.identity else self.transform.outer(u_safe)).reshape(self._action_shape)
+        sent = u_safe if self.transform.identity else self.transform.outer(u_safe)
+        if sent.shape != self._action_shape:
+            sent = sent.reshape(self._action_shape)
         obs, reward, terminated, truncated, info = self.env.step(sent)
         if self.filter.learns:
             self.filter.observe(state, u_safe, self._safety_source.safety)
@@ -336,5 +377,5 @@ class ShieldWrapper(gym.Wrapper):
         info["executed_action"] = sent
         if self.intervention_penalty:
             reward = float(reward) - self.intervention_penalty * report["correction"] ** 2
-        info["shield"] = report
+        info["shield"] = InfoReport(report)
         return obs, reward, terminated, truncated, info

@@ -107,6 +107,7 @@ class CBFFilter:
         else:
             self.rows = SetRows(model, invariant_set.A, invariant_set.b)
         self.action_dtype = np.dtype(action_dtype)
+        self._round_scalar = self.action_dtype.type  # a float to the action dtype (the closed form's nominal)
         self._ulp = float_margin(self.action_dtype, self.qp.low, self.qp.high)
         self._scalar_path = self.qp.action_dim == 1 and self.qp.solver in ("auto", "closed-form")
         self._low_scalar = float(self.qp.low[0])
@@ -219,7 +220,7 @@ class CBFFilter:
 
     def _scalar_nominal(self, action) -> float:
         """The nominal action of one input as a float of the action dtype."""
-        return float(self.action_dtype.type(action[0]) if isinstance(action, np.ndarray) and action.ndim == 1
+        return float(self._round_scalar(action.item(0)) if isinstance(action, np.ndarray) and action.ndim == 1
                      else np.asarray(action, dtype=self.action_dtype).reshape(-1)[0])
 
     def _certify_scalar_compiled(self, stack, state, action, barriers, start):

@@ -61,7 +61,9 @@ import scipy.linalg
 from scipy.optimize import linprog
 from scipy.spatial import HalfspaceIntersection, QhullError
 
+from safe_envs.base import row_dots
 from safe_envs.spec import AffineBarrier, DistanceBarrier, LinearModel, SafetySpec, has_contract, read_contract
+from shields import compiled
 from shields.gains import barrier_gain, validate_alpha
 from shields.rows import CBFRows, robust_zoh, set_rows
 
@@ -80,6 +82,7 @@ __all__ = [
     "certify_moving",
     "certify_set",
     "distance_certificate",
+    "halfspaces_hold",
     "invariant_subset",
     "no_certificate",
     "shield_certificate",
@@ -88,6 +91,31 @@ __all__ = [
 
 TOLERANCE = 1e-9
 """Relative slack (``TOLERANCE * (1 + |q|)``) below which an LP's value counts as a violation."""
+
+
+def halfspaces_hold(A: np.ndarray, bound: np.ndarray, x: np.ndarray) -> bool:
+    """Whether ``A x <= bound`` on every row, for one float64 state ``x`` ``(n,)``; ``False`` where a row is NaN.
+
+    ``A x`` is :func:`safe_envs.base.row_dots` (each row's products summed in order for ``n < 8``), not a BLAS
+    product, so that its compiled twin (:func:`shields.compiled_loops.halfspaces_hold`, used for ``n < 8``
+    whenever numba is installed: about 0.6 µs against 5 µs for the 36 halfspaces of the lane's certified subset)
+    rounds alike, and the ``certified`` flag does not depend on whether numba is installed (tested).
+    """
+    return int(np.count_nonzero(row_dots(A, x) <= bound)) == len(bound)
+
+
+def _halfspaces_test(dim: int):
+    """:func:`halfspaces_hold`, compiled when numba is installed and ``dim < 8`` (where numpy sums in order)."""
+    if dim >= 8 or not _COMPILED_TEST:
+        return halfspaces_hold
+    if _COMPILED_TEST[0] is None:
+        from shields.compiled_loops import halfspaces_hold as compiled_test
+
+        _COMPILED_TEST[0] = compiled_test
+    return _COMPILED_TEST[0]
+
+
+_COMPILED_TEST: list = [None] if compiled.AVAILABLE else []
 
 
 class UncertifiedShieldWarning(UserWarning):
@@ -108,12 +136,19 @@ class Polytope:
 
     def contains(self, x: Any, tol: float = TOLERANCE) -> bool:
         """Whether ``x`` satisfies every halfspace (to ``tol * (1 + |b|)``: ``A x <= b + tol (1 + |b|)``, the right
-        side computed once per polytope for the default ``tol``; a shield asks this at every step)."""
-        x = np.asarray(x, dtype=np.float64).reshape(-1)
-        if x.shape != (self.dim,):
-            raise ValueError(f"Polytope.contains: expected a state of shape ({self.dim},), got {x.shape}")
+        side computed once per polytope for the default ``tol``; a shield asks this at every step, through
+        :func:`halfspaces_hold`)."""
+        if not (type(x) is np.ndarray and x.dtype == np.float64 and x.ndim == 1):
+            x = np.asarray(x, dtype=np.float64).reshape(-1)
+        shape = self._shape
+        if x.shape != shape:
+            raise ValueError(f"Polytope.contains: expected a state of shape {shape}, got {x.shape}")
         bound = self._default_bound if tol == TOLERANCE else self.b + tol * (1.0 + np.abs(self.b))
-        return bool((self.A @ x <= bound).all())
+        return _halfspaces_test(shape[0])(self.A, bound, x)
+
+    @functools.cached_property
+    def _shape(self) -> tuple[int]:
+        return (self.dim,)
 
     @functools.cached_property
     def _default_bound(self) -> np.ndarray:

@@ -14,7 +14,7 @@ from shields.batch_kernels import NEAR_BAND, THRESHOLD_MARGIN
 from shields.projection import CANDIDATE_TOL
 from shields.qp import FEASIBILITY_TOL, ROUNDING_MARGIN
 
-__all__ = ["interval_loop", "projection_loop", "scalar_certify", "two_input_loop"]
+__all__ = ["halfspaces_hold", "interval_loop", "projection_loop", "scalar_certify", "two_input_loop"]
 
 
 def compile(function):
@@ -313,3 +313,17 @@ def projection_loop(u_nom, G, b, low, high, u, solved):
             tolerance[r] = CANDIDATE_TOL * (1.0 + abs(offsets[r]) + (abs(normals[r, 0]) + abs(normals[r, 1])) * reach)
         found, u[q, 0], u[q, 1] = nearest_candidate(u_nom[q, 0], u_nom[q, 1], normals, offsets, norm2, tolerance)
         solved[q] = found
+
+
+@compile
+def halfspaces_hold(A, bound, x):
+    """:func:`shields.certificate.halfspaces_hold` compiled: ``A x <= bound`` row by row, each row's products
+    summed in order, as numpy sums fewer than 8 (so bit for bit for ``n < 8``); ``False`` on NaN."""
+    n = x.shape[0]
+    for i in range(A.shape[0]):
+        value = A[i, 0] * x[0] if n else 0.0
+        for k in range(1, n):
+            value = value + A[i, k] * x[k]
+        if not value <= bound[i]:
+            return False
+    return True

@@ -32,6 +32,36 @@ def test_report_keys_and_executed_action_dtype():
     assert np.float32(report["u_safe"][0]) == report["u_safe"][0]  # exactly representable: executed as float32
 
 
+def test_the_info_report_deep_copies_as_a_plain_dict_does():
+    """``info["shield"]`` copies fast (SB3's DummyVecEnv deep-copies every info) and the same as a plain dict: equal
+    values, arrays copied (one copy of an array given twice), nested values deep-copied; it pickles as a dict."""
+    import copy
+
+    from shields.base import InfoReport
+
+    env = CBFShield(gym.make("LinearExploration-v0"))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([5.0], dtype=np.float32))
+    report = info["shield"]
+    assert type(report) is InfoReport
+    shared = np.arange(3.0)
+    report = InfoReport(report, extra=shared, again=shared, nested={"agents": [np.ones(2)]}, name=np.float64(1.5))
+    copied, expected = copy.deepcopy(report), copy.deepcopy(dict(report))
+    assert type(copied) is InfoReport and sorted(copied) == sorted(expected)
+    for key, value in expected.items():
+        if isinstance(value, np.ndarray):
+            np.testing.assert_array_equal(copied[key], value)
+            assert copied[key] is not report[key] and copied[key].dtype == value.dtype
+        elif key != "nested":
+            assert copied[key] == value and type(copied[key]) is type(value)
+    assert copied["extra"] is copied["again"]  # aliasing kept, as copy.deepcopy keeps it
+    copied["extra"][0] = 7.0
+    copied["nested"]["agents"][0][0] = 7.0
+    assert shared[0] == 0.0 and report["nested"]["agents"][0][0] == 1.0
+    assert type(pickle.loads(pickle.dumps(report))) is dict
+    assert type(copy.copy(report)) is InfoReport
+
+
 def test_lane_keeping_barrier_has_relative_degree_two_found_from_the_model():
     model = gym.make("LaneKeeping-v0").unwrapped.model
     assert relative_degree(np.array([-1.0, 0, 0, 0]), model.A, model.B) == 2

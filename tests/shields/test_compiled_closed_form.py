@@ -137,3 +137,32 @@ def test_without_a_writable_cache_the_loops_compile_in_memory(monkeypatch):
         return 2.0 * x
 
     assert compiled_loops.compile(twice)(1.5) == 3.0
+
+
+def test_the_compiled_halfspace_test_is_the_numpy_one_bit_for_bit():
+    """The certified flag's containment test (:func:`shields.certificate.halfspaces_hold`) and its compiled twin
+    agree on states placed on a halfspace's boundary to the last bit (one ulp inside, on it, one ulp outside), in
+    every dimension where the twin is used, with NaN outside. Summed in the reverse order, some of these decisions
+    change: the boundaries tested are ones where the order of the sum matters."""
+    from shields.certificate import _halfspaces_test, halfspaces_hold
+    from shields.compiled_loops import halfspaces_hold as compiled_test
+
+    rng = np.random.default_rng(7)
+    order_matters = 0
+    for dim in range(1, 8):
+        assert _halfspaces_test(dim) is compiled_test
+        for _ in range(300):
+            A = rng.normal(size=(5, dim)) * 10.0 ** rng.uniform(-3, 3, size=(5, dim))
+            x = rng.normal(size=dim) * 10.0 ** rng.uniform(-3, 3)
+            exact = (A * x).sum(axis=1)
+            for shift in (-np.inf, 0.0, np.inf):
+                bound = np.nextafter(exact, shift) if shift else exact.copy()
+                bound[1:] += 1.0  # only the first row is on its boundary
+                expected = halfspaces_hold(A, bound, x)
+                assert compiled_test(A, bound, x) == expected
+                reverse = (A * x)[:, ::-1].cumsum(axis=1)[:, -1]
+                order_matters += bool(np.all(reverse <= bound)) != expected
+        x_nan = np.full(dim, np.nan)
+        assert not halfspaces_hold(A, bound, x_nan) and not compiled_test(A, bound, x_nan)
+    assert _halfspaces_test(8) is halfspaces_hold  # numpy sums 8 or more pairwise: the twin would round otherwise
+    assert order_matters > 0
