@@ -39,42 +39,35 @@ def interval_loop(table, owner, counts, states, u, d, d_next, scalars, executed,
     clipped and the pending sub-envs at the front of ``clipped_at`` and ``pending_at``. Returns ``(clipped,
     pending)``, their numbers.
 
+    In three passes, each sub-env's arithmetic unchanged: every row's ``B_j`` and threshold for all sub-envs
+    (:func:`interval_rows`), the interval of each sub-env (:func:`interval_bounds`), then the decisions per
+    sub-env and the residuals. The first two are loops over the sub-envs without branches, which the compiler
+    turns into vector instructions: about half the time of one loop doing it all per sub-env.
+
     A row that is not a number (a NaN state or offset) leaves its sub-env pending, as the numpy kernel does, where
     its NaN spreads through ``max`` and fails every comparison: ``max`` here would skip it.
     """
     rows = table.shape[0]
     n = table.shape[1] - 6
-    positive, nonzero, static = counts[0], counts[1], counts[2] != 0
+    count = u.shape[0]
     low, high, ulp, to_float32 = scalars[0], scalars[1], scalars[2], scalars[3] != 0.0
-    B = np.empty(rows)
+    B = np.empty((rows, count))
+    thresholds = np.empty((rows, count))
+    interval_rows(table, owner, states, d, d_next, counts[2] != 0, B, thresholds)
+    lower, upper, zero_ok, number = interval_bounds(thresholds, counts[0], counts[1])
     clipped, pending = 0, 0
-    for e in range(u.shape[0]):
-        o = 0 if static else e
-        lo, hi, zero_ok, number = -np.inf, np.inf, True, True
-        for j in range(rows):
-            value = row_offset(table, j, n, states[e], d[o], d_next[o], owner)
-            B[j] = value
-            threshold = abs(value) * THRESHOLD_MARGIN
-            threshold = threshold + value
-            threshold = threshold + table[j, n + 4]
-            threshold = threshold / table[j, n + 5]
-            number = number and threshold == threshold
-            if j < positive:
-                lo = max(lo, threshold)
-            elif j < nonzero:
-                hi = min(hi, threshold)
-            elif not threshold <= 0.0:
-                zero_ok = False
+    for e in range(count):
+        lo, hi = lower[e], upper[e]
         lo_checked = max(lo, low)
         hi_checked = min(hi, high)
         x = u[e]
-        passing = (lo_checked <= x) & (x <= hi_checked) & zero_ok & number
-        if not passing and number and lo_checked - NEAR_BAND * (1.0 + abs(lo_checked)) <= x <= \
+        passing = (lo_checked <= x) & (x <= hi_checked) & zero_ok[e] & number[e]
+        if not passing and number[e] and lo_checked - NEAR_BAND * (1.0 + abs(lo_checked)) <= x <= \
                 hi_checked + NEAR_BAND * (1.0 + abs(hi_checked)) and low <= x <= high:
             passing = True  # shields.qp.holds on the per-env filter's rows, which B is bit for bit
             for j in range(rows):
                 au = x * table[j, n + 3]
-                if not au - B[j] >= ROUNDING_MARGIN * (1.0 + abs(au) + abs(B[j])):
+                if not au - B[j, e] >= ROUNDING_MARGIN * (1.0 + abs(au) + abs(B[j, e])):
                     passing = False
         if passing:
             value = x
@@ -83,16 +76,91 @@ def interval_loop(table, owner, counts, states, u, d, d_next, scalars, executed,
             value = min(max(x, max(lo + ulp, low)), min(hi - ulp, high))
             if to_float32:
                 value = float(np.float32(value))
-            verified = (lo_checked <= value) & (value <= hi_checked) & zero_ok & number
+            verified = (lo_checked <= value) & (value <= hi_checked) & zero_ok[e] & number[e]
             clipped, pending = settle(verified, e, code, clipped_at, clipped, pending_at, pending)
-        smallest = np.inf
-        for j in range(rows):
-            smallest = min(smallest, value * table[j, n + 3] - B[j])
         executed[e] = value
-        min_residual[e] = smallest if number else np.nan
         correction[e] = abs(value - x)
         rounded[e] = value
+        min_residual[e] = np.inf
+    for j in range(rows):  # the smallest residual, the rows in order, as the per-sub-env loop took them
+        a_j = table[j, n + 3]
+        B_j = B[j]
+        for e in range(count):
+            min_residual[e] = min(min_residual[e], executed[e] * a_j - B_j[e])
+    for e in range(count):
+        if not number[e]:
+            min_residual[e] = np.nan
     return clipped, pending
+
+
+@compile
+def interval_rows(table, owner, states, d, d_next, static, B, thresholds):
+    """Every row's ``B_j`` (:func:`row_offset`'s operations, in its order) and verification threshold ``(|B_j|
+    THRESHOLD_MARGIN + B_j + constant_j) / divisor_j`` for all sub-envs: ``B`` and ``thresholds`` ``(M, E)``. The
+    states and offsets are laid out by column first, so each operation is one loop over the sub-envs."""
+    rows = table.shape[0]
+    n = table.shape[1] - 6
+    count = states.shape[0]
+    columns = np.empty((n, count))
+    for e in range(count):
+        for k in range(n):
+            columns[k, e] = states[e, k]
+    barriers = d.shape[1]
+    offsets = np.empty((barriers, count))
+    offsets_next = np.empty((barriers, count))
+    for e in range(count):
+        o = 0 if static else e
+        for w in range(barriers):
+            offsets[w, e] = d[o, w]
+            offsets_next[w, e] = d_next[o, w]
+    for j in range(rows):
+        B_j = B[j]
+        x_0, K_0 = columns[0], table[j, 0]
+        for e in range(count):
+            B_j[e] = x_0[e] * K_0
+        for k in range(1, n):
+            x_k, K_k = columns[k], table[j, k]
+            for e in range(count):
+                B_j[e] = B_j[e] + x_k[e] * K_k
+        d_j, d_next_j = offsets[owner[j]], offsets_next[owner[j]]
+        f_d, f_next, robust = table[j, n], table[j, n + 1], table[j, n + 2]
+        constant, divisor = table[j, n + 4], table[j, n + 5]
+        threshold_j = thresholds[j]
+        for e in range(count):
+            value = B_j[e] + f_d * d_j[e]
+            value = value + f_next * d_next_j[e]
+            value = value + robust
+            B_j[e] = value
+            threshold = abs(value) * THRESHOLD_MARGIN
+            threshold = threshold + value
+            threshold = threshold + constant
+            threshold_j[e] = threshold / divisor
+
+
+@compile
+def interval_bounds(thresholds, positive, nonzero):
+    """Each sub-env's interval from its thresholds ``(M, E)``: ``lo`` the max over the positive rows, ``hi`` the
+    min over the negative ones (the rows in order, Python's ``max``/``min``), whether every zero row's threshold is
+    ``<= 0``, and whether every threshold is a number."""
+    count = thresholds.shape[1]
+    lower = np.full(count, -np.inf)
+    upper = np.full(count, np.inf)
+    zero_ok = np.ones(count, dtype=np.bool_)
+    number = np.ones(count, dtype=np.bool_)
+    for j in range(thresholds.shape[0]):
+        threshold_j = thresholds[j]
+        for e in range(count):
+            number[e] = number[e] & (threshold_j[e] == threshold_j[e])
+        if j < positive:
+            for e in range(count):
+                lower[e] = max(lower[e], threshold_j[e])
+        elif j < nonzero:
+            for e in range(count):
+                upper[e] = min(upper[e], threshold_j[e])
+        else:
+            for e in range(count):
+                zero_ok[e] = zero_ok[e] & (threshold_j[e] <= 0.0)
+    return lower, upper, zero_ok, number
 
 
 @compile

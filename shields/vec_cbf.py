@@ -373,7 +373,8 @@ class BatchCBFFilter:
             correction = np.abs(u_safe[:, 0] - u_nom[:, 0])
         else:
             correction = result.correction
-            correction[pending] = np.linalg.norm(u_safe[pending] - u_nom[pending], axis=1)
+            if len(pending):
+                correction[pending] = np.linalg.norm(u_safe[pending] - u_nom[pending], axis=1)
         batch: BatchShieldReport = {
             "u_nominal": u_nom, "u_safe": u_safe, "intervened": correction > 0.0, "correction": correction,
             "feasible": feasible, "solver": solver,
