@@ -102,8 +102,7 @@ class CompiledIntervalKernel(IntervalKernel):
         rounded, code = np.empty(count, dtype=self.dtype), np.empty(count, dtype=np.int8)
         indices = np.empty((2, count), dtype=np.int64)
         clipped, pending = self._loop(self.table, self.owner64, self.counts[static], *_arrays(states, u, d, d_next),
-                                      self.scalars, outputs[0], outputs[1], outputs[2], rounded, code, indices[0],
-                                      indices[1])
+                                      self.scalars, outputs, rounded, code, indices)
         result = KernelResult(outputs[0], code, outputs[1])
         result.rounded, result.correction = rounded, outputs[2]
         result.clipped, result.pending = indices[0, :clipped], indices[1, :pending]

@@ -27,16 +27,15 @@ def compile(function):
 
 
 @compile
-def interval_loop(table, owner, counts, states, u, d, d_next, scalars, executed, min_residual, correction, rounded,
-                  code, clipped_at, pending_at):
+def interval_loop(table, owner, counts, states, u, d, d_next, scalars, outputs, rounded, code, indices):
     """The loop of :meth:`CompiledIntervalKernel.certify`.
 
     ``table`` ``(M, n + 6)``: per row (the kernel's order: ``a > 0``, ``a < 0``, ``a == 0``) the columns of ``K``,
     then ``f_d``, ``f_next``, ``robust``, ``a``, the thresholds' constant and divisor. ``counts``: the positive
     and the nonzero rows, and whether the offsets are static (row 0 of ``d`` for every sub-env). ``scalars``:
-    ``low``, ``high``, ``ulp``, and 1.0 to round to float32. Writes ``executed`` (float64, and in the action
-    dtype ``rounded``), ``min_residual``, ``correction`` (``|executed - u|``), ``code``, and the indices of the
-    clipped and the pending sub-envs at the front of ``clipped_at`` and ``pending_at``. Returns ``(clipped,
+    ``low``, ``high``, ``ulp``, and 1.0 to round to float32. Writes ``outputs`` ``(3, E)``: ``executed``
+    (float64; in the action dtype ``rounded``), ``min_residual`` and ``correction`` (``|executed - u|``); ``code``;
+    and ``indices`` ``(2, E)``: the clipped and the pending sub-envs at the front of each row. Returns ``(clipped,
     pending)``, their numbers.
 
     In three passes, each sub-env's arithmetic unchanged: every row's ``B_j`` and threshold for all sub-envs
@@ -51,6 +50,8 @@ def interval_loop(table, owner, counts, states, u, d, d_next, scalars, executed,
     n = table.shape[1] - 6
     count = u.shape[0]
     low, high, ulp, to_float32 = scalars[0], scalars[1], scalars[2], scalars[3] != 0.0
+    executed, min_residual, correction = outputs[0], outputs[1], outputs[2]
+    clipped_at, pending_at = indices[0], indices[1]
     B = np.empty((rows, count))
     thresholds = np.empty((rows, count))
     interval_rows(table, owner, states, d, d_next, counts[2] != 0, B, thresholds)

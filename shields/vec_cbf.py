@@ -35,6 +35,7 @@ Example:
 from __future__ import annotations
 
 import copy
+import functools
 import time
 from collections.abc import Sequence
 from typing import cast
@@ -69,6 +70,19 @@ products, far less than any tolerance a QP works to."""
 
 SMALL_BATCH = 2
 """Up to this many sub-envs, the per-env filter is called in a loop (numpy's per-call cost dominates)."""
+
+
+def _filled(count: int, value: bool | float) -> np.ndarray:
+    """``np.full(count, value)`` (bool or float64) at half its cost: ``np.full`` is written in Python."""
+    array = np.empty(count, dtype=bool if isinstance(value, bool) else np.float64)
+    array.fill(value)
+    return array
+
+
+@functools.cache
+def _solver_names(solved_by: str) -> np.ndarray:
+    """The solver of each kernel code (``PASSED``, ``CLIPPED``, ``PENDING``) as an object array, for ``take``."""
+    return np.array(["none", solved_by, "pending"], dtype=object)
 
 
 class SubsetView(Sequence):
@@ -355,12 +369,12 @@ class BatchCBFFilter:
         u_safe = result.executed[:, None] if one_input else result.executed
         rounded = None if result.rounded is None else result.rounded[:, None] if one_input else result.rounded
         u_exec = u_safe.astype(dtype) if rounded is None else rounded
-        feasible = np.ones(count, dtype=bool)
+        feasible = _filled(count, True)
         min_residual = result.min_residual
         clipped = np.flatnonzero(result.code == CLIPPED) if result.clipped is None else result.clipped
         pending = np.flatnonzero(result.code == PENDING) if result.pending is None else result.pending
         if 4 * len(clipped) > count:  # many corrected: one gather of the names is cheaper than assigning them
-            solver = np.array(["none", solved_by, "pending"], dtype=object).take(result.code)
+            solver = _solver_names(solved_by).take(result.code)
         else:
             solver = self._all_passed(count)
             solver[clipped] = solved_by
@@ -378,7 +392,7 @@ class BatchCBFFilter:
         batch: BatchShieldReport = {
             "u_nominal": u_nom, "u_safe": u_safe, "intervened": correction > 0.0, "correction": correction,
             "feasible": feasible, "solver": solver,
-            "solve_time_s": np.full(count, (time.perf_counter() - start) / max(count, 1)),
+            "solve_time_s": _filled(count, (time.perf_counter() - start) / max(count, 1)),
             "min_residual": min_residual,
         }
         return u_exec, batch
