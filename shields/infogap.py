@@ -152,6 +152,7 @@ class InfoGapFilter:
         self.action_dtype = np.dtype(action_dtype)
         self._ulp = float_margin(self.action_dtype, self.low, self.high)
         self._gamma = -math.expm1(-self.alpha * self.dt)  # 1 - exp(-alpha_ij dt)
+        self._upper = np.triu(np.ones((self.n, self.n), dtype=bool), 1)  # the pairs (i, j), i < j
         self.reset()
 
     def reset(self) -> None:
@@ -163,25 +164,35 @@ class InfoGapFilter:
 
     def neighbours(self, measurements: np.ndarray) -> list:
         """Pairs ``(i, j)``, ``i < j``, that sense each other (either one's measurement within the radius)."""
-        distance = np.linalg.norm(measurements, axis=2)
-        close = np.ones_like(distance, dtype=bool) if self.sensing_radius is None else distance <= self.sensing_radius
-        close = close | close.T
-        np.fill_diagonal(close, False)
-        i, j = np.nonzero(np.triu(close, 1))
+        if self.sensing_radius is None:
+            i, j = np.nonzero(self._upper)
+        else:
+            close = _norms(measurements) <= self.sensing_radius
+            i, j = np.nonzero((close | close.T) & self._upper)
         return list(zip(i.tolist(), j.tolist()))
 
     def _negotiate(self, pairs, confidence: np.ndarray) -> None:
         """Recompute the shares of pairs whose confidences changed or that just met (§5.3.3)."""
         current = {}
+        values = confidence.tolist()
         for i, j in pairs:
             known = self.shares.get((i, j))
-            c_i, c_j = float(confidence[i]), float(confidence[j])
+            c_i, c_j = values[i], values[j]
             if known is None or known[0] != c_i or known[1] != c_j:
                 a_i, a_j = share(self.alpha, c_i, c_j, self.allocation)
                 known = (c_i, c_j, a_i, a_j)
                 self.renegotiations += 1
             current[(i, j)] = known
         self.shares = current  # pairs that left the graph drop their shares
+        self._pair_shares = (pairs, np.array([known[2:] for known in current.values()]).reshape(-1, 2))
+
+    def _shares_of(self, pairs) -> np.ndarray:
+        """``(len(pairs), 2)``: each pair's negotiated ``(alpha_i, alpha_j)`` (the last negotiation's array when
+        ``pairs`` is the list it negotiated)."""
+        negotiated = self.__dict__.get("_pair_shares")
+        if negotiated is not None and negotiated[0] is pairs:
+            return negotiated[1]
+        return np.array([self.shares[pair][2:] for pair in pairs]).reshape(-1, 2)
 
     def observe(self, state, action: np.ndarray, next_spec: SafetySpec) -> None:
         """Nothing to learn: the shares follow the confidences of each step's measurements."""
@@ -199,7 +210,7 @@ class InfoGapFilter:
         if measurements.shape != (self.n, self.n, self.dim) or confidence.shape != (self.n,):
             raise ValueError(f"InfoGapCBFShield: need measurements ({self.n}, {self.n}, {self.dim}) and "
                              f"confidences ({self.n},), got {measurements.shape} and {confidence.shape}")
-        if np.any(confidence < 0) or np.any(np.isnan(confidence)) or not np.all(np.isfinite(measurements)):
+        if not ((confidence >= 0).all() and np.isfinite(measurements).all()):  # a NaN confidence fails >= 0
             raise ValueError("InfoGapCBFShield: measurements must be finite and confidences >= 0")
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(self.n, self.dim)
         pairs = self.neighbours(measurements)
@@ -216,8 +227,8 @@ class InfoGapFilter:
         report["pair_horizons"] = horizons
         report["horizon"] = float(horizons.min()) if horizons.size else math.inf
         if self.declared_bounds is not None:  # the env's declared error bounds, each agent's at its worst
-            needed = _needed_horizon(np.broadcast_to(self.declared_bounds[:, None], (self.n, self.n)), confidence,
-                                     self.subtracted)
+            needed = np.broadcast_to(_needed_horizon(self.declared_bounds[:, None], confidence, self.subtracted),
+                                     (self.n, self.n))  # each agent's bound needs the same on every measurement
             first, second = np.array(pairs, dtype=int).reshape(-1, 2).T
             report["bounds_covered"] = not bool(np.any(_beyond(needed, horizons, first, second)))
         return flat_safe.astype(self.action_dtype), report
@@ -292,12 +303,12 @@ class InfoGapFilter:
             return np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros((0, self.dim)), np.zeros(0)
         first, second = np.array(pairs).T
         agents, others = np.concatenate([first, second]), np.concatenate([second, first])
-        shares = np.array([self.shares[pair][2:] for pair in pairs])
+        shares = self._shares_of(pairs)
         own_share = np.concatenate([shares[:, 0], shares[:, 1]])
         order = np.lexsort((others, agents))
         agents, others, own_share = agents[order], others[order], own_share[order]
         measured = measurements[agents, others]
-        distance = np.sqrt((measured * measured).sum(axis=1))
+        distance = _norms(measured)
         seen = distance > 0.0
         agents, others, own_share, measured, distance = (agents[seen], others[seen], own_share[seen],
                                                          measured[seen], distance[seen])
@@ -321,7 +332,7 @@ class InfoGapFilter:
             return horizons
         i, j = np.array(pairs).T
         v = slacks[i, j] + slacks[j, i]
-        a_i, a_j = np.array([self.shares[pair][2:] for pair in pairs]).T
+        a_i, a_j = self._shares_of(pairs).T
         with np.errstate(divide="ignore", invalid="ignore"):  # a confidence of 0 (phi = inf), a share of 0
             phi = np.where(confidence > 0, 1.0 / confidence, math.inf)
             weight = self._gamma / self.alpha * (a_i * phi[i] + a_j * phi[j])
@@ -329,6 +340,19 @@ class InfoGapFilter:
         both = ~np.isnan(v)  # each agent has its row on the other
         horizons[i[both], j[both]] = horizons[j[both], i[both]] = horizon[both]
         return horizons
+
+
+def _norms(vectors: np.ndarray) -> np.ndarray:
+    """The Euclidean norms over the last axis, its squares added in order: bit for bit ``np.linalg.norm(vectors,
+    axis=-1)`` for fewer than 8 components (numpy sums those in order; tested), without the cost of a reduction
+    over a short axis (48 against 3 µs for 50 robots' ``(50, 50, 2)`` measurements)."""
+    if not 0 < vectors.shape[-1] < 8:
+        return np.linalg.norm(vectors, axis=-1)
+    squares = vectors * vectors
+    total = squares[..., 0]
+    for k in range(1, vectors.shape[-1]):
+        total = total + squares[..., k]
+    return np.sqrt(total)
 
 
 _TIE = 1e-9

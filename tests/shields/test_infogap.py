@@ -325,3 +325,16 @@ def test_robots_all_pushed_to_the_centre_dip_only_where_the_horizon_misses_the_d
     assert violations == 0 and outcome.violations == 0 and all(flags)
     outcome, flags, violations = run("info-gap", measurement_errors=(0.0,) * 5)
     assert violations == 0 and outcome.violations == 0 and all(flags)
+
+
+def test_the_measurement_norms_are_numpys_bit_for_bit():
+    """The filter's norms (its squares added in order, for speed) equal ``np.linalg.norm`` bit for bit, in every
+    dimension they are used for, on vectors of wildly different magnitudes, zeros and NaN included."""
+    from shields.infogap import _norms
+
+    rng = np.random.default_rng(5)
+    for dim in range(1, 10):
+        vectors = rng.normal(size=(40, 30, dim)) * 10.0 ** rng.uniform(-8, 8, size=(40, 30, dim))
+        vectors[0, 0] = 0.0
+        vectors[1, 1, 0] = np.nan
+        np.testing.assert_array_equal(_norms(vectors), np.linalg.norm(vectors, axis=-1))
