@@ -169,7 +169,18 @@ class InfoGapFilter:
         else:
             close = _norms(measurements) <= self.sensing_radius
             i, j = np.nonzero((close | close.T) & self._upper)
-        return list(zip(i.tolist(), j.tolist()))
+        pairs = list(zip(i.tolist(), j.tolist()))
+        self._pair_indices = (pairs, i, j)
+        return pairs
+
+    def _indices_of(self, pairs) -> tuple:
+        """``(first, second)``: the pairs' agents as index arrays (the last :meth:`neighbours`' when ``pairs`` is
+        the list it returned)."""
+        found = self.__dict__.get("_pair_indices")
+        if found is not None and found[0] is pairs:
+            return found[1], found[2]
+        first, second = np.array(pairs, dtype=np.intp).reshape(-1, 2).T
+        return first, second
 
     def _negotiate(self, pairs, confidence: np.ndarray) -> None:
         """Recompute the shares of pairs whose confidences changed or that just met (§5.3.3)."""
@@ -229,7 +240,7 @@ class InfoGapFilter:
         if self.declared_bounds is not None:  # the env's declared error bounds, each agent's at its worst
             needed = np.broadcast_to(_needed_horizon(self.declared_bounds[:, None], confidence, self.subtracted),
                                      (self.n, self.n))  # each agent's bound needs the same on every measurement
-            first, second = np.array(pairs, dtype=int).reshape(-1, 2).T
+            first, second = self._indices_of(pairs)
             report["bounds_covered"] = not bool(np.any(_beyond(needed, horizons, first, second)))
         return flat_safe.astype(self.action_dtype), report
 
@@ -301,7 +312,7 @@ class InfoGapFilter:
         distance 0 has no direction and no row (the other agent's row handles it)."""
         if not pairs:
             return np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros((0, self.dim)), np.zeros(0)
-        first, second = np.array(pairs).T
+        first, second = self._indices_of(pairs)
         agents, others = np.concatenate([first, second]), np.concatenate([second, first])
         shares = self._shares_of(pairs)
         own_share = np.concatenate([shares[:, 0], shares[:, 1]])
@@ -330,7 +341,7 @@ class InfoGapFilter:
         horizons = np.full((self.n, self.n), math.inf)
         if not pairs:
             return horizons
-        i, j = np.array(pairs).T
+        i, j = self._indices_of(pairs)
         v = slacks[i, j] + slacks[j, i]
         a_i, a_j = self._shares_of(pairs).T
         with np.errstate(divide="ignore", invalid="ignore"):  # a confidence of 0 (phi = inf), a share of 0
