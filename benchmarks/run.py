@@ -32,6 +32,7 @@ import safe_envs  # noqa: E402,F401
 from safe_envs.spec import SafetySpec  # noqa: E402
 from safeshield.storage import atomic_write_bytes  # noqa: E402
 from shields import ARCBFShield, BarrierCost, BatchCBFFilter, CBFShield, InfoGapCBFShield  # noqa: E402
+from shields.base import InfoReport  # noqa: E402
 from shields.cbf import CBFFilter  # noqa: E402
 from shields.qp import ProjectionQP  # noqa: E402
 
@@ -287,6 +288,45 @@ def bench_sb3(rows, repeats, quick, runs=None):
             rows.append(Row("3 SB3 throughput", f"{env_id} {algo} {steps} steps (ratio: steps/s with / without)",
                             "train with CBF shield", "train without", shielded_us / steps, bare_us / steps, ratio,
                             spread, runs))
+
+
+class InfoContractOnly(gym.Wrapper):
+    """A wrapper that adds what a shield adds to a step's info (``env_reward``, ``executed_action``, an
+    ``InfoReport`` with the report's keys) and certifies nothing: what the info contract alone costs under SB3,
+    whose ``DummyVecEnv`` deep-copies every step's infos."""
+
+    def step(self, action):
+        sent = np.asarray(action, dtype=np.float32).reshape(self.action_space.shape)
+        obs, reward, terminated, truncated, info = self.env.step(sent)
+        info["env_reward"] = float(reward)
+        info["executed_action"] = sent
+        info["shield"] = InfoReport(u_nominal=sent.astype(np.float64), u_safe=sent.astype(np.float64),
+                                    intervened=False, correction=0.0, feasible=True, solve_time_s=0.0, solver="none",
+                                    min_residual=math.inf, interventions=0, infeasible_steps=0, certified=True)
+        return obs, reward, terminated, truncated, info
+
+
+def bench_sb3_parts(rows, quick, runs=None):
+    """Where the shield's cost under PPO goes, on the box (``LinearExploration-v0``): an empty wrapper layer, the
+    info contract alone (:class:`InfoContractOnly`), the CBF shield; each against the bare env in the same run."""
+    import torch
+    from stable_baselines3 import PPO
+
+    torch.set_num_threads(1)
+    steps = 2048 if quick else 4096
+    runs = runs or (2 if quick else 3)
+    subjects = (("an empty gym.Wrapper", gym.Wrapper), ("the info contract alone, no certification", InfoContractOnly),
+                ("the CBF shield", CBFShield))
+    for name, wrap in subjects:
+        def train(wrapped, wrap=wrap):
+            env = gym.make("LinearExploration-v0")
+            PPO("MlpPolicy", wrap(env) if wrapped else env, seed=0, device="cpu", verbose=0).learn(steps)
+
+        bare_us, wrapped_us, ratio, spread = compare_timings(lambda: train(False), lambda: train(True), runs, 1)
+        added = (wrapped_us - bare_us) / steps
+        rows.append(Row("3 SB3 throughput", f"LinearExploration-v0 PPO {steps} steps, +{added:.1f} us/step",
+                        f"train under {name}", "train without", wrapped_us / steps, bare_us / steps, ratio, spread,
+                        runs))
 
 
 def bench_robot_scaling(rows, repeats, inner, sizes):
@@ -722,6 +762,7 @@ def main(argv=None) -> list:
         bench_qp(rows, repeats, inner)
     if "sb3" in only:
         bench_sb3(rows, repeats, args.quick, args.sb3_runs)
+        bench_sb3_parts(rows, args.quick, args.sb3_runs)
     if "robots" in only:
         bench_robot_scaling(rows, repeats, inner // 5, (5, 10, 20, 50) if args.quick else (5, 10, 20, 50, 200))
     if "learner" in only:

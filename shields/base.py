@@ -126,9 +126,9 @@ _IMMUTABLE = frozenset((bool, int, float, complex, str, type(None), np.bool_, np
 
 
 class InfoReport(dict):
-    """A :class:`ShieldReport` as the shields put it in ``info["shield"]``: a ``dict`` whose deep copy costs about a
-    fifth of a plain dict's (SB3's ``DummyVecEnv`` deep-copies every step's infos: about 8 µs a step for a
-    report, under 2 µs for this one).
+    """A :class:`ShieldReport` as the shields put it in ``info["shield"]``: a ``dict`` whose deep copy costs about
+    half a plain dict's (SB3's ``DummyVecEnv`` deep-copies every step's infos: 4.9 against 10.6 µs for the
+    one-input report, measured).
 
     The copy is what ``copy.deepcopy`` makes of a plain dict: immutable values shared, numeric arrays copied
     (one copy of an array that appears twice), anything else deep-copied. It pickles as a plain ``dict``.

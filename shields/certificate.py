@@ -98,24 +98,20 @@ def halfspaces_hold(A: np.ndarray, bound: np.ndarray, x: np.ndarray) -> bool:
 
     ``A x`` is :func:`safe_envs.base.row_dots` (each row's products summed in order for ``n < 8``), not a BLAS
     product, so that its compiled twin (:func:`shields.compiled_loops.halfspaces_hold`, used for ``n < 8``
-    whenever numba is installed: about 0.6 µs against 5 µs for the 36 halfspaces of the lane's certified subset)
+    whenever numba is installed: about 0.6 against 5–7 µs for the 36 halfspaces of the lane's certified subset)
     rounds alike, and the ``certified`` flag does not depend on whether numba is installed (tested).
     """
     return int(np.count_nonzero(row_dots(A, x) <= bound)) == len(bound)
 
 
+@functools.cache
 def _halfspaces_test(dim: int):
     """:func:`halfspaces_hold`, compiled when numba is installed and ``dim < 8`` (where numpy sums in order)."""
-    if dim >= 8 or not _COMPILED_TEST:
+    if dim >= 8 or not compiled.AVAILABLE:
         return halfspaces_hold
-    if _COMPILED_TEST[0] is None:
-        from shields.compiled_loops import halfspaces_hold as compiled_test
+    from shields.compiled_loops import halfspaces_hold as compiled_test
 
-        _COMPILED_TEST[0] = compiled_test
-    return _COMPILED_TEST[0]
-
-
-_COMPILED_TEST: list = [None] if compiled.AVAILABLE else []
+    return compiled_test
 
 
 class UncertifiedShieldWarning(UserWarning):

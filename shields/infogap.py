@@ -158,6 +158,8 @@ class InfoGapFilter:
     def reset(self) -> None:
         """Forget the negotiated shares (a new episode: the agents communicate again)."""
         self.shares: dict = {}  # (i, j) -> (confidence_i, confidence_j, alpha_i, alpha_j)
+        self._pair_shares: tuple | None = None  # (the pairs last negotiated, their (alpha_i, alpha_j) array)
+        self._pair_indices: tuple | None = None  # (the pairs neighbours() last returned, their index arrays)
         self.renegotiations = 0
         for qp in self.qps:
             qp.reset()
@@ -176,7 +178,7 @@ class InfoGapFilter:
     def _indices_of(self, pairs) -> tuple:
         """``(first, second)``: the pairs' agents as index arrays (the last :meth:`neighbours`' when ``pairs`` is
         the list it returned)."""
-        found = self.__dict__.get("_pair_indices")
+        found = self._pair_indices
         if found is not None and found[0] is pairs:
             return found[1], found[2]
         first, second = np.array(pairs, dtype=np.intp).reshape(-1, 2).T
@@ -200,7 +202,7 @@ class InfoGapFilter:
     def _shares_of(self, pairs) -> np.ndarray:
         """``(len(pairs), 2)``: each pair's negotiated ``(alpha_i, alpha_j)`` (the last negotiation's array when
         ``pairs`` is the list it negotiated)."""
-        negotiated = self.__dict__.get("_pair_shares")
+        negotiated = self._pair_shares
         if negotiated is not None and negotiated[0] is pairs:
             return negotiated[1]
         return np.array([self.shares[pair][2:] for pair in pairs]).reshape(-1, 2)
