@@ -19,7 +19,7 @@ Every shield is :class:`ShieldWrapper` around an :class:`ActionFilter` (:mod:`sh
 
 from shields.arcbf import ARCBFFilter, ARCBFShield
 from shields.barrier_cost import BarrierCost, barrier_cost
-from shields.base import REPORT_KEYS, ActionFilter, ShieldReport, ShieldWrapper
+from shields.base import REPORT_KEYS, ActionFilter, InfoReport, ShieldReport, ShieldWrapper
 from shields.cbf import CBFFilter, CBFShield
 from shields.identifier import ExperienceReplayIdentifier
 from shields.infogap import InfoGapCBFShield, InfoGapFilter
@@ -41,6 +41,7 @@ __all__ = [
     "ExperienceReplayIdentifier",
     "InfoGapCBFShield",
     "InfoGapFilter",
+    "InfoReport",
     "LZCBFFilter",
     "LZCBFShield",
     "ProjectionQP",
