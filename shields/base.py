@@ -183,8 +183,9 @@ def make_report(u_nominal: np.ndarray, u_safe: np.ndarray, feasible: bool, start
 
 def report_row(batch: BatchShieldReport, e: int, interventions: int, infeasible_steps: int,
                certified: bool) -> ShieldReport:
-    """Sub-env ``e``'s :class:`ShieldReport` from a batched one, with its running counts."""
-    return {
+    """Sub-env ``e``'s :class:`ShieldReport` from a batched one, with its running counts (an :class:`InfoReport`,
+    as the single shields give it)."""
+    return cast(ShieldReport, InfoReport({
         "u_nominal": batch["u_nominal"][e],
         "u_safe": batch["u_safe"][e],
         "intervened": bool(batch["intervened"][e]),
@@ -196,7 +197,7 @@ def report_row(batch: BatchShieldReport, e: int, interventions: int, infeasible_
         "interventions": int(interventions),
         "infeasible_steps": int(infeasible_steps),
         "certified": bool(certified),
-    }
+    }))
 
 
 class ActionFilter(Protocol):

@@ -81,8 +81,10 @@ def _filled(count: int, value: bool | float) -> np.ndarray:
 
 @functools.cache
 def _solver_names(solved_by: str) -> np.ndarray:
-    """The solver of each kernel code (``PASSED``, ``CLIPPED``, ``PENDING``) as an object array, for ``take``."""
-    return np.array(["none", solved_by, "pending"], dtype=object)
+    """:data:`SOLVER_CODES` with ``solved_by`` as the name of the code ``CLIPPED``, for ``take``."""
+    names = SOLVER_CODES.copy()
+    names[CLIPPED] = solved_by
+    return names
 
 
 class SubsetView(Sequence):
