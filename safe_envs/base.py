@@ -28,7 +28,8 @@ from safe_envs.canvas import Canvas
 from safe_envs.spec import AffineBarrier, SafetySpec
 from safe_envs.validation import ActionCheck, is_positive
 
-__all__ = ["SafeEnv", "StaticBarriersEnv", "QuadraticStepCost", "positive", "check_finite_param"]
+__all__ = ["SafeEnv", "StaticBarriersEnv", "QuadraticStepCost", "ZOHStep", "any_negative", "check_finite_param",
+           "float_row_values", "positive", "row_dots", "uniform_box"]
 
 
 def positive(owner: str, name: str, value: float) -> None:
@@ -70,6 +71,34 @@ class QuadraticStepCost:
     def __call__(self, x_error: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> float:
         z = np.concatenate((x_error, u) if d is None else (x_error, u, d))
         return float(z @ self.Wd @ z)
+
+
+class ZOHStep:
+    """One exact zero-order-hold step of a linear plant with its integrated cost, from one stacked vector.
+
+    ``step(x, u, d)`` fills a reused buffer with ``z = [x; u; d]`` and returns ``(x_next, cost)``:
+    ``x_next = model.step_matrix @ z`` (what :meth:`~safe_envs.spec.LinearModel.step` computes, bit for bit) and
+    ``cost = z' Wd z`` (what :class:`QuadraticStepCost` computes, bit for bit, for a plant whose goal is the
+    origin). Two products instead of five and no per-step concatenation: the single envs' step (#18).
+    ``d`` omitted is zero, as in ``LinearModel.step``. Units: the model's; the cost in cost units times seconds.
+    """
+
+    def __init__(self, model, cost: QuadraticStepCost):
+        self.matrix = model.step_matrix
+        self.Wd = cost.Wd
+        if self.Wd.shape != (self.matrix.shape[1],) * 2:
+            raise ValueError(f"ZOHStep: the cost's Wd {self.Wd.shape} does not match the plant's [x; u; d] "
+                             f"({self.matrix.shape[1]} entries)")
+        self._x_end = model.state_dim
+        self._u_end = model.state_dim + model.action_dim
+        self._z = np.zeros(self.matrix.shape[1])
+
+    def __call__(self, x: np.ndarray, u: np.ndarray, d: float | np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        z = self._z
+        z[: self._x_end] = x
+        z[self._x_end : self._u_end] = u
+        z[self._u_end :] = 0.0 if d is None else d
+        return self.matrix @ z, float(z @ self.Wd @ z)
 
 
 class SafeEnv(gym.Env):
@@ -182,12 +211,14 @@ class SafeEnv(gym.Env):
         space = self.action_space
         check = self.__dict__.get("_action_check")
         if check is None or check[0] is not space:
-            check = self._action_check = (space, ActionCheck(type(self).__name__, space))  # type: ignore[arg-type]
-        return check[1](action).reshape(space.shape)
+            flat = len(space.shape) == 1  # the check's flat answer is already in the space's shape
+            check = self._action_check = (space, ActionCheck(type(self).__name__, space), flat)  # type: ignore[arg-type]
+        u = check[1](action)
+        return u if check[2] else u.reshape(space.shape)
 
     def _info(self, diverged: bool) -> dict:
         h = np.asarray(self._barrier_values(), dtype=np.float64)
-        violation = bool((h < 0.0).any())
+        violation = any_negative(h)
         info = {
             "h": h,
             "cost": 1.0 if violation else 0.0,
@@ -197,6 +228,21 @@ class SafeEnv(gym.Env):
         }
         info.update(self._extra_info())
         return info
+
+
+def any_negative(values: np.ndarray) -> bool:
+    """Whether some entry of ``values`` is ``< 0`` (NaN is not), as ``bool((values < 0).any())``: for a few values
+    in plain floats, at a third of that cost."""
+    if values.size <= 16:
+        return any(value < 0.0 for value in values.tolist())
+    return bool((values < 0.0).any())
+
+
+def uniform_box(rng: np.random.Generator, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """``rng.uniform(low, high)`` for arrays ``low`` and ``high`` of one shape, draw for draw: ``low + (high - low) U``
+    with ``U = rng.random(shape)``, the formula numpy's ``uniform`` evaluates (bit for bit, tested), without its
+    broadcasting machinery (2.0 against 13 µs for 4 numbers, measured)."""
+    return low + (high - low) * rng.random(low.shape)
 
 
 def row_dots(normals: np.ndarray, states: np.ndarray) -> np.ndarray:
@@ -211,10 +257,27 @@ def row_dots(normals: np.ndarray, states: np.ndarray) -> np.ndarray:
 
 
 def _stack_affine(barriers) -> tuple | None:
-    """``(normals (nb, n), offsets (nb,))`` of static affine barriers, or ``None`` when one is of another kind."""
+    """``(normals (nb, n), offsets (nb,), rows)`` of static affine barriers, or ``None`` when one is of another kind;
+    ``rows`` are ``(c, d)`` as plain floats for ``n < 8`` (:func:`float_row_values`), else ``None``."""
     if not barriers or not all(isinstance(b, AffineBarrier) and b.d_next is None for b in barriers):
         return None
-    return np.array([b.c for b in barriers], dtype=np.float64), np.array([b.d for b in barriers], dtype=np.float64)
+    normals = np.array([b.c for b in barriers], dtype=np.float64)
+    offsets = np.array([b.d for b in barriers], dtype=np.float64)
+    rows = list(zip(normals.tolist(), offsets.tolist())) if normals.shape[1] < 8 else None
+    return normals, offsets, rows
+
+
+def float_row_values(rows: list, x: list) -> np.ndarray:
+    """``c . x + d`` for each row ``(c, d)`` in plain floats, each product added in order from 0: the operations of
+    ``row_dots(normals, x) + offsets`` for ``n < 8`` (numpy sums fewer than 8 terms in order), bit for bit
+    (tested), at half its cost for the envs' few rows."""
+    values = []
+    for normal, offset in rows:
+        total = 0.0
+        for c_k, x_k in zip(normal, x):
+            total += c_k * x_k
+        values.append(total + offset)
+    return np.array(values)
 
 
 class StaticBarriersEnv(SafeEnv):
@@ -230,7 +293,9 @@ class StaticBarriersEnv(SafeEnv):
             stacked = self._stacked_barriers = (self._barriers, _stack_affine(self._barriers))
         if stacked[1] is None:  # some barrier is not affine: each one's own value
             return np.array([b.value(self._x) for b in self._barriers])
-        normals, offsets = stacked[1]
+        normals, offsets, rows = stacked[1]
+        if rows is not None:
+            return float_row_values(rows, self._x.tolist())
         return row_dots(normals, self._x) + offsets
 
     @property

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import QuadraticStepCost, StaticBarriersEnv, positive
+from safe_envs.base import QuadraticStepCost, StaticBarriersEnv, ZOHStep, positive, uniform_box
 from safe_envs.canvas import BLUE, DARK, GREY, RED, WHITE, Canvas
 from safe_envs.spec import AffineBarrier, LinearModel, QuadraticCost
 
@@ -159,6 +159,7 @@ class LaneKeepingEnv(StaticBarriersEnv):
         self.model = LinearModel(A=A, B=B, E=E, dt=self.dt, disturbance_bound=np.array([bound]))
         self.cost = QuadraticCost(Q=p.Q * np.eye(4), R=np.array([[p.R]]), goal=np.zeros(4))
         self._cost = QuadraticStepCost(A, B, E, self.cost.Q, self.cost.R, self.dt)
+        self._zoh = ZOHStep(self.model, self._cost)
         self._barriers = (
             AffineBarrier("y <= y_max", c=np.array([-1.0, 0.0, 0.0, 0.0]), d=p.y_max, alpha=p.alpha),
             AffineBarrier("y >= y_min", c=np.array([1.0, 0.0, 0.0, 0.0]), d=-p.y_min, alpha=p.alpha),
@@ -166,6 +167,8 @@ class LaneKeepingEnv(StaticBarriersEnv):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-p.u_max, p.u_max, shape=(1,), dtype=np.float32)
         self._x = np.zeros(4)
+        self._start_high = np.array([p.init_y, *p.init_rates])
+        self._start_low = -self._start_high
 
     @property
     def disturbance(self) -> float:
@@ -173,18 +176,14 @@ class LaneKeepingEnv(StaticBarriersEnv):
         return self.params.disturbance_at(self._t)
 
     def _reset_state(self) -> None:
-        p = self.params
-        spread = np.array([p.init_y, *p.init_rates])
-        self._x = self.np_random.uniform(-spread, spread)
+        self._x = uniform_box(self.np_random, self._start_low, self._start_high)
 
     def _set_state(self, x: np.ndarray) -> None:
         self._set_vector_state(x, 4)
 
     def _advance(self, u: np.ndarray) -> float:
-        d = np.array([self.disturbance])
-        reward = -self._cost(self._x, u, d)
-        self._x = self.model.step(self._x, u, d)
-        return reward
+        self._x, cost = self._zoh(self._x, u, self.disturbance)
+        return -cost
 
     def _observation(self) -> np.ndarray:
         return self._x.astype(np.float32)

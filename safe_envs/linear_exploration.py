@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import QuadraticStepCost, StaticBarriersEnv, check_finite_param, positive
+from safe_envs.base import QuadraticStepCost, StaticBarriersEnv, ZOHStep, check_finite_param, positive, uniform_box
 from safe_envs.canvas import BLUE, DARK, GREY, RED, Canvas
 from safe_envs.spec import AffineBarrier, LinearModel, ModelPrior, QuadraticCost
 
@@ -163,6 +163,7 @@ class LinearExplorationEnv(StaticBarriersEnv):
         self.model_prior = p.prior
         self.cost = QuadraticCost(Q=np.diag(p.state_weights), R=p.R * np.eye(m), goal=np.zeros(n))
         self._cost = QuadraticStepCost(self.model.A, self.model.B, self.model.E, self.cost.Q, self.cost.R, self.dt)
+        self._zoh = ZOHStep(self.model, self._cost)
         barriers = []
         for i, half in enumerate(p.half_widths):
             unit = np.eye(n)[i]
@@ -173,26 +174,26 @@ class LinearExplorationEnv(StaticBarriersEnv):
         self.observation_space = gym.spaces.Box(-big, big, shape=(n,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-p.u_max, p.u_max, shape=(m,), dtype=np.float32)
         self._x = np.zeros(n)
+        self._start_high = p.init_fraction * np.array(p.half_widths)
+        self._start_low = -self._start_high
 
     def _reset_state(self) -> None:
-        p = self.params
-        half = p.init_fraction * np.array(p.half_widths)
-        self._x = self.np_random.uniform(-half, half)
+        self._x = uniform_box(self.np_random, self._start_low, self._start_high)
 
     def _set_state(self, x: np.ndarray) -> None:
         self._set_vector_state(x, len(self._x))
 
     def _advance(self, u: np.ndarray) -> float:
-        reward = -self._cost(self._x, u)
-        self._x = self.model.step(self._x, u)
-        return reward
+        self._x, cost = self._zoh(self._x, u)
+        return -cost
 
     def _observation(self) -> np.ndarray:
-        bound = self.params.divergence_bound
-        return np.clip(self._x, -bound, bound).astype(np.float32)
+        bound = self.params.divergence_bound  # np.minimum(np.maximum()): np.clip's answer without its Python wrapper
+        return np.minimum(np.maximum(self._x, -bound), bound).astype(np.float32)
 
     def _diverged(self) -> bool:
-        return bool(np.abs(self._x).max() > self.params.divergence_bound)
+        bound = self.params.divergence_bound  # some |x_i| beyond it, in plain floats: a third of numpy's cost
+        return any(abs(value) > bound for value in self._x.tolist())
 
     def _plane(self):
         """Half-widths and the point drawn: the phase plane of ``(x1, x2)`` (``x2 = 0`` for one state)."""

@@ -508,6 +508,8 @@ class LinearModel:
         E: disturbance matrix, ``(n, p)``; ``(n, 0)`` when there is none.
         disturbance_bound: element-wise bound on ``|d|``, ``(p,)``.
         Ad, Bd, Ed: the exact ZOH matrices (computed).
+        step_matrix: ``[Ad Bd Ed]``, ``(n, n + m + p)`` (computed): :meth:`step` is this matrix times
+            ``[x; u; d]``, one product, as the envs step their plants (bit for bit).
     """
 
     A: np.ndarray
@@ -518,6 +520,7 @@ class LinearModel:
     Ad: np.ndarray = field(init=False)
     Bd: np.ndarray = field(init=False)
     Ed: np.ndarray = field(init=False)
+    step_matrix: np.ndarray = field(init=False)
 
     def __post_init__(self):
         A = np.atleast_2d(np.asarray(self.A, dtype=np.float64))
@@ -544,7 +547,7 @@ class LinearModel:
             value.setflags(write=False)
         object.__setattr__(self, "disturbance_bound", bound)
         Ad, Bd, Ed = zoh_discretize(A, B, E, float(self.dt))
-        for name, value in (("Ad", Ad), ("Bd", Bd), ("Ed", Ed)):
+        for name, value in (("Ad", Ad), ("Bd", Bd), ("Ed", Ed), ("step_matrix", np.hstack((Ad, Bd, Ed)))):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
 
@@ -565,11 +568,11 @@ class LinearModel:
         return self.B
 
     def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
-        """Exact ZOH step ``Ad x + Bd u + Ed d``."""
-        x_next = self.Ad @ x + self.Bd @ (u if isinstance(u, np.ndarray) and u.ndim == 1 else np.atleast_1d(u))
-        if d is not None and self.Ed.shape[1]:
-            x_next = x_next + self.Ed @ (d if isinstance(d, np.ndarray) and d.ndim == 1 else np.atleast_1d(d))
-        return x_next
+        """Exact ZOH step ``Ad x + Bd u + Ed d`` (``d`` omitted: zero), as the one product
+        ``step_matrix @ [x; u; d]``: what the envs compute (bit for bit), in a third of the time of three."""
+        p = self.Ed.shape[1]
+        disturbance = np.zeros(p) if d is None or not p else np.ravel(d)
+        return self.step_matrix @ np.concatenate((np.ravel(x), np.ravel(u), disturbance))
 
 
 def _zero_drift(x: np.ndarray) -> np.ndarray:

@@ -39,7 +39,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from safe_envs.base import row_dots
+from safe_envs.base import row_dots, uniform_box
 from safe_envs.lane_keeping import LaneKeepingEnv
 from safe_envs.linear_exploration import LinearExplorationEnv
 from safe_envs.multi_robot_swap import MultiRobotSwapEnv
@@ -255,16 +255,13 @@ class LinearVectorEnv(VectorEnv):
 
     def _advance(self, stepping: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Step the sub-envs ``stepping`` (a mask) with actions ``u``; return their rewards. The single env's
-        ``QuadraticStepCost`` (``z' Wd z`` as ``(z @ Wd) @ z``) and ``LinearModel.step`` (``Ad x + Bd u``, then
-        ``+ Ed d``), stacked."""
+        :class:`~safe_envs.base.ZOHStep`, stacked: ``z = [x; u; d]``, the cost ``z' Wd z`` as ``(z @ Wd) @ z`` and
+        ``model.step_matrix @ z``."""
         x = self.states[stepping]
         d = self._disturbances(self._steps[stepping])
         z = np.concatenate([x, u] + ([] if d is None else [d]), axis=1)
         cost = np.matmul(np.matmul(z[:, None, :], self.single._cost.Wd), z[:, :, None])[:, 0, 0]
-        x_next = _stacked(self.model.Ad, x) + _stacked(self.model.Bd, u)
-        if d is not None:
-            x_next = x_next + _stacked(self.model.Ed, d)
-        self.states[stepping] = x_next
+        self.states[stepping] = _stacked(self.model.step_matrix, z)
         return -cost
 
     def _disturbances(self, steps: np.ndarray) -> np.ndarray | None:
@@ -296,17 +293,16 @@ class LinearExplorationVectorEnv(LinearVectorEnv):
     def __init__(self, num_envs: int, max_episode_steps: int | None = 200, **kwargs: Any):
         super().__init__(num_envs, max_episode_steps, **kwargs)
         params = self.single.params
-        self._half = params.init_fraction * np.array(params.half_widths)
         self._bound = params.divergence_bound
 
     def _start(self, i: int, rng: np.random.Generator) -> np.ndarray:
-        return rng.uniform(-self._half, self._half)
+        return uniform_box(rng, self.single._start_low, self.single._start_high)
 
     def _observations(self) -> np.ndarray:
-        return np.clip(self.states, -self._bound, self._bound).astype(np.float32)
+        return np.minimum(np.maximum(self.states, -self._bound), self._bound).astype(np.float32)
 
     def _diverged(self, states: np.ndarray) -> np.ndarray:
-        return np.max(np.abs(states), axis=1) > self._bound
+        return np.any(np.abs(states) > self._bound, axis=1)  # the single env's any(|x_i| > bound)
 
 
 class LaneKeepingVectorEnv(LinearVectorEnv):
@@ -317,13 +313,8 @@ class LaneKeepingVectorEnv(LinearVectorEnv):
     single_class = LaneKeepingEnv
     extra_keys = ("disturbance",)
 
-    def __init__(self, num_envs: int, max_episode_steps: int | None = 200, **kwargs: Any):
-        super().__init__(num_envs, max_episode_steps, **kwargs)
-        params = self.single.params
-        self._spread = np.array([params.init_y, *params.init_rates])
-
     def _start(self, i: int, rng: np.random.Generator) -> np.ndarray:
-        return rng.uniform(-self._spread, self._spread)
+        return uniform_box(rng, self.single._start_low, self.single._start_high)
 
     def _disturbance(self, steps: np.ndarray) -> np.ndarray:
         """``d`` at the sub-envs' times ``steps * dt``, as the single env reads ``disturbance_at(t)``."""
@@ -372,7 +363,7 @@ class MultiRobotSwapVectorEnv(LinearVectorEnv):
         shares = np.concatenate([x.reshape(-1, n, 2) - single.goals, u.reshape(-1, n, 2)], axis=2).reshape(-1, 4)
         self._agent_rewards[stepping] = -np.einsum("ni,ij,nj->n", shares, single._agent_cost.Wd,
                                                    shares).reshape(-1, n)
-        self.states[stepping] = _stacked(self.model.Ad, x) + _stacked(self.model.Bd, u)
+        self.states[stepping] = _stacked(self.model.step_matrix, np.concatenate([x, u], axis=1))  # model.step(x, u)
         return -cost
 
     def _values(self, states: np.ndarray) -> np.ndarray:

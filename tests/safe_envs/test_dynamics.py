@@ -66,6 +66,28 @@ def test_step_cost_is_the_integral_of_the_running_cost():
     assert model.dt == dt
 
 
+@pytest.mark.parametrize("env_id", ["LaneKeeping-v0", "LinearExploration-v0"])
+def test_the_envs_step_is_the_models_step_and_cost_bit_for_bit(env_id):
+    """The env's ZOHStep (one buffer, two products) is LinearModel.step and QuadraticStepCost bit for bit, and the
+    model's one product is Ad x + Bd u + Ed d to rounding."""
+    env = gym.make(env_id)
+    env.reset(seed=3)
+    base = env.unwrapped
+    model, rng = base.model, np.random.default_rng(3)
+    p = model.Ed.shape[1]
+    for _ in range(200):
+        x = rng.normal(size=model.state_dim) * 10.0 ** rng.integers(-3, 3)
+        u = rng.uniform(-1.0, 1.0, size=model.action_dim)
+        d = rng.normal(size=p) if p else None
+        x_next, cost = base._zoh(x, u, d)
+        assert x_next.tobytes() == model.step(x, u, d).tobytes()
+        assert cost == base._cost(x, u, d)
+        three = model.Ad @ x + model.Bd @ u + (model.Ed @ d if p else 0.0)
+        np.testing.assert_allclose(x_next, three, rtol=1e-13, atol=1e-15)
+    if p:  # d omitted is zero, in the model and in the env's step
+        assert base._zoh(x, u)[0].tobytes() == model.step(x, u, np.zeros(p)).tobytes() == model.step(x, u).tobytes()
+
+
 def test_printed_model_has_no_yaw_damping_and_default_has():
     printed, _, _ = lane_keeping_matrices(LaneKeepingParams(printed_model=True))
     standard, _, _ = lane_keeping_matrices(LaneKeepingParams())

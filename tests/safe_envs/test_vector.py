@@ -196,6 +196,47 @@ def test_row_dots_rounds_as_the_barriers_own_value_and_alike_for_one_state_and_a
             np.testing.assert_array_equal(row, row_dots(normals, x) + offsets)
 
 
+def test_the_single_envs_plain_float_paths_are_the_numpy_ones_bit_for_bit():
+    """What the single envs compute in plain floats (the barriers' values, the violation flag) or by their own formula
+    (the start draw) is the numpy computation the native vector env makes, bit for bit, signed zeros and NaN
+    included; the summation in reverse order is not (so the comparison can fail)."""
+    from safe_envs.base import any_negative, float_row_values, row_dots, uniform_box
+
+    rng = np.random.default_rng(2)
+    reversed_differs = False
+    for n in range(1, 8):
+        normals = rng.normal(size=(4, n)) * 10.0 ** rng.integers(-6, 7, size=(4, n))
+        normals[0, :] = 0.0
+        normals[0, 0] = -1.0  # a unit normal: -0.0 products where x is 0
+        offsets = rng.normal(size=4)
+        offsets[0] = 0.0
+        rows = list(zip(normals.tolist(), offsets.tolist()))
+        for _ in range(400):
+            x = rng.normal(size=n) * 10.0 ** rng.integers(-6, 7, size=n)
+            x[rng.random(n) < 0.2] = 0.0
+            expected = row_dots(normals, x) + offsets
+            got = float_row_values(rows, x.tolist())
+            assert got.tobytes() == expected.tobytes(), (n, x)
+            backwards = [sum_in_reverse(c, x.tolist()) + d for c, d in rows]
+            reversed_differs |= np.array(backwards).tobytes() != expected.tobytes()
+    assert reversed_differs
+    for values in ([0.5, -0.0], [0.0, -1e-300], [np.nan, 1.0], [np.nan, -1.0], [1.0] * 17 + [-2.0], [1.0] * 20):
+        h = np.array(values)
+        assert any_negative(h) == bool((h < 0.0).any()), values
+    for seed in range(50):
+        high = rng.uniform(0.0, 3.0, size=int(rng.integers(1, 6)))
+        drawn, reference = np.random.default_rng(seed), np.random.default_rng(seed)
+        for _ in range(20):
+            assert uniform_box(drawn, -high, high).tobytes() == reference.uniform(-high, high).tobytes()
+
+
+def sum_in_reverse(normal, x):
+    total = 0.0
+    for c_k, x_k in reversed(list(zip(normal, x))):
+        total += c_k * x_k
+    return total
+
+
 SWAP_KEYS = KEYS + ("positions", "relative_measurements", "confidence", "measurement_errors", "agent_rewards")
 
 
