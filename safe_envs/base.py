@@ -211,7 +211,7 @@ class SafeEnv(gym.Env):
         space = self.action_space
         check = self.__dict__.get("_action_check")
         if check is None or check[0] is not space:
-            flat = len(space.shape) == 1  # the check's flat answer is already in the space's shape
+            flat = len(space.shape or ()) == 1  # the check's flat answer is already in the space's shape
             check = self._action_check = (space, ActionCheck(type(self).__name__, space), flat)  # type: ignore[arg-type]
         u = check[1](action)
         return u if check[2] else u.reshape(space.shape)

@@ -50,6 +50,7 @@ Example:
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -146,7 +147,7 @@ class UnicycleObstaclesEnv(StaticBarriersEnv):
 
     def _observation(self) -> np.ndarray:
         x = self._x
-        parts = [x[:2], [math.cos(x[2]), math.sin(x[2])], self.goal - x[:2]]
+        parts: list[Any] = [x[:2], [math.cos(x[2]), math.sin(x[2])], self.goal - x[:2]]
         for (ox, oy, _), h in zip(self.obstacles, self._barrier_values()):
             parts.append([ox - x[0], oy - x[1], h])
         big = 4.0 * self.arena  # the observation space's bound

@@ -110,7 +110,7 @@ class LinearVectorEnv(VectorEnv):
         self.single_action_space = self.single.action_space
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self.action_check = ActionCheck(owner, self.single_action_space)  # type: ignore[arg-type]
+        self.action_check = ActionCheck(owner, cast(Any, self.single_action_space))  # a Box (the single env's)
         model = self.single.model
         self.model, self.dt = model, self.single.dt
         self._barriers: tuple | None = getattr(self.single, "barriers", None)  # None: they move (no static set)
