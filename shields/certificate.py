@@ -142,6 +142,20 @@ class Polytope:
         bound = self._default_bound if tol == TOLERANCE else self.b + tol * (1.0 + np.abs(self.b))
         return _halfspaces_test(shape[0])(self.A, bound, x)
 
+    def contains_batch(self, states: Any, chunk: int = 4096) -> np.ndarray:
+        """:meth:`contains` (at the default tolerance) for every row of ``states`` ``(E, n)``, bit for bit: the same
+        :func:`~safe_envs.base.row_dots` against the same right side, ``chunk`` states at a time (each chunk's
+        products take ``chunk * k * n`` floats). A BLAS product would round otherwise in the last bit, so a
+        vector shield's ``certified`` flag could differ from the single shield's at a set's boundary."""
+        states = np.asarray(states, dtype=np.float64)
+        if states.ndim != 2 or states.shape[1] != self.dim:
+            raise ValueError(f"Polytope.contains_batch: expected states of shape (E, {self.dim}), got {states.shape}")
+        inside = np.empty(len(states), dtype=bool)
+        for start in range(0, len(states), chunk):
+            part = states[start : start + chunk]
+            np.all(row_dots(self.A, part) <= self._default_bound, axis=1, out=inside[start : start + chunk])
+        return inside
+
     @functools.cached_property
     def _shape(self) -> tuple[int]:
         return (self.dim,)
@@ -383,9 +397,7 @@ class Certificate:
         return np.array([bool(np.all(spec.values(x) >= 0)) for x in states])
 
     def _inside(self, states: np.ndarray) -> np.ndarray:
-        polytope = cast(Polytope, self.set)
-        slack = polytope.A @ np.asarray(states, dtype=np.float64).T - polytope.b[:, None]
-        return np.all(slack <= TOLERANCE * (1.0 + np.abs(polytope.b))[:, None], axis=0)
+        return cast(Polytope, self.set).contains_batch(states)
 
     def summary(self) -> str:
         """A few lines for a terminal."""

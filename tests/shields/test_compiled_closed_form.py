@@ -166,3 +166,33 @@ def test_the_compiled_halfspace_test_is_the_numpy_one_bit_for_bit():
         assert not halfspaces_hold(A, bound, x_nan) and not compiled_test(A, bound, x_nan)
     assert _halfspaces_test(8) is halfspaces_hold  # numpy sums 8 or more pairwise: the twin would round otherwise
     assert order_matters > 0
+
+
+def test_the_vector_shields_containment_is_the_single_shields_bit_for_bit():
+    """``Polytope.contains_batch`` (the vector shields' certified flag on a static set) answers as ``contains``
+    does for each state (the single shield's), on states one ulp either side of a halfspace's boundary at the
+    default tolerance, in dimensions 1-9, NaN states and several chunks included. The BLAS product it replaced
+    answers otherwise on some of them (so the comparison can fail)."""
+    from shields.certificate import TOLERANCE, Polytope
+
+    rng = np.random.default_rng(8)
+    blas_differs = 0
+    for dim in range(1, 10):
+        A = rng.normal(size=(6, dim)) * 10.0 ** rng.uniform(-3, 3, size=(6, dim))
+        b = rng.normal(size=6)
+        polytope = Polytope(A, b, tuple(f"row {k}" for k in range(6)))
+        bound = b + TOLERANCE * (1.0 + np.abs(b))
+        states = rng.normal(size=(400, dim)) * 10.0 ** rng.uniform(-3, 3, size=(400, 1))
+        exact = (A[0] * states).sum(axis=1)  # scale each state so that row 0 lands on its bound, then nudge it
+        states *= (bound[0] / np.where(exact == 0.0, 1.0, exact))[:, None]
+        states[rng.random(400) < 0.5] *= 1.0 + 4e-16 * rng.choice([-1.0, 1.0], size=(1, 1))
+        states[7] = np.nan
+        batch = polytope.contains_batch(states, chunk=64)
+        expected = [polytope.contains(x) for x in states]
+        assert batch.tolist() == expected
+        slack = A @ states.T - b[:, None]  # the old batched test
+        blas = np.all(slack <= TOLERANCE * (1.0 + np.abs(b))[:, None], axis=0)
+        blas_differs += int(np.count_nonzero(blas != np.array(expected)))
+    assert blas_differs > 0
+    with pytest.raises(ValueError, match="shape"):
+        polytope.contains_batch(np.zeros((3, dim + 1)))
