@@ -31,7 +31,6 @@ Example:
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 import warnings
@@ -40,6 +39,7 @@ from typing import Any, NotRequired, Protocol, TypedDict, cast
 import gymnasium as gym
 import numpy as np
 
+from safe_envs.base import InfoDict
 from safe_envs.spec import SafetySpec, contract_provider
 from safe_envs.validation import ActionCheck
 from shields.certificate import Certificate, UncertifiedShieldWarning, no_certificate
@@ -121,41 +121,15 @@ class BatchShieldReport(TypedDict):
     min_residual: np.ndarray
 
 
-_IMMUTABLE = frozenset((bool, int, float, complex, str, type(None), np.bool_, np.float64, np.float32, np.int64))
-"""The exact types whose values a report's deep copy shares (``copy.deepcopy`` shares them too)."""
-
-
-class InfoReport(dict):
+class InfoReport(InfoDict):
     """A :class:`ShieldReport` as the shields put it in ``info["shield"]``: a ``dict`` whose deep copy costs about
     half a plain dict's (SB3's ``DummyVecEnv`` deep-copies every step's infos: 4.9 against 10.6 µs for the
-    one-input report, measured).
-
-    The copy is what ``copy.deepcopy`` makes of a plain dict: immutable values shared, numeric arrays copied
-    (one copy of an array that appears twice), anything else deep-copied. It pickles as a plain ``dict``.
+    one-input report, measured). It is a :class:`safe_envs.base.InfoDict`, as the envs' own ``info`` is, and
+    copies as one: immutable values shared, numeric arrays copied (one copy of an array that appears twice),
+    anything else deep-copied; it pickles as a plain ``dict``.
     """
 
     __slots__ = ()
-
-    def __deepcopy__(self, memo: dict) -> InfoReport:
-        copied = InfoReport()
-        memo[id(self)] = copied
-        for key, value in self.items():
-            if type(value) in _IMMUTABLE:
-                copied[key] = value
-            elif type(value) is np.ndarray and not value.dtype.hasobject:
-                twin = memo.get(id(value))
-                if twin is None:
-                    twin = memo[id(value)] = value.copy(order="K")
-                copied[key] = twin
-            else:
-                copied[key] = copy.deepcopy(value, memo)
-        return copied
-
-    def __copy__(self) -> InfoReport:
-        return InfoReport(self)
-
-    def __reduce__(self):
-        return dict, (dict(self),)
 
 
 def checked_penalty(owner: str, value: Any) -> float:

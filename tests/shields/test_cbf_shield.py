@@ -60,6 +60,17 @@ def test_the_info_report_deep_copies_as_a_plain_dict_does():
     assert shared[0] == 0.0 and report["nested"]["agents"][0][0] == 1.0
     assert type(pickle.loads(pickle.dumps(report))) is dict
     assert type(copy.copy(report)) is InfoReport
+    from safe_envs.base import InfoDict  # the env's own info copies the same way, the report inside it too
+
+    assert type(info) is InfoDict
+    whole = copy.deepcopy([info])[0]
+    assert type(whole) is InfoDict and type(whole["shield"]) is InfoReport and sorted(whole) == sorted(info)
+    for key in ("h", "executed_action"):
+        assert whole[key] is not info[key] and whole[key].dtype == info[key].dtype
+        np.testing.assert_array_equal(whole[key], info[key])
+    whole["shield"]["u_safe"][0] = 9.0
+    assert info["shield"]["u_safe"][0] != 9.0
+    assert type(pickle.loads(pickle.dumps(info))) is dict
 
 
 def test_lane_keeping_barrier_has_relative_degree_two_found_from_the_model():
