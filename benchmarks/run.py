@@ -290,6 +290,39 @@ def bench_sb3(rows, repeats, quick, runs=None):
                             spread, runs))
 
 
+SB3_OTHER_ENVS = ("UrbanCrossing-v0", "MultiRobotSwap-v0", "SafePendulum-v0", "UnicycleObstacles-v0",
+                  "HighwayIntersection-v0")
+"""The envs section 3b trains on: every registered env but the two of section 3, each under its default shield."""
+
+
+def bench_sb3_envs(rows, quick, runs=None):
+    """SB3 throughput with the env's default shield (``shields.registry.default_shield``) over without it, PPO and
+    SAC, on every env section 3 does not train on, as registered (their defaults, resets and all)."""
+    import torch
+    from stable_baselines3 import PPO, SAC
+
+    from shields.registry import default_shield, make_shield
+
+    torch.set_num_threads(1)
+    budgets = {"PPO": 1024 if quick else 2048, "SAC": 200 if quick else 400}
+    runs = runs or (2 if quick else 5)
+    for env_id in SB3_OTHER_ENVS:
+        shield = default_shield(gym.make(env_id))
+        for algo, cls in (("PPO", PPO), ("SAC", SAC)):
+            steps = budgets[algo]
+            extra = {"learning_starts": 100} if algo == "SAC" else {}
+
+            def train(shielded, cls=cls, steps=steps, extra=extra, env_id=env_id, shield=shield):
+                env = gym.make(env_id)
+                env = make_shield(shield, env) if shielded else env
+                cls("MlpPolicy", env, seed=0, device="cpu", verbose=0, **extra).learn(steps)
+
+            bare_us, shielded_us, ratio, spread = compare_timings(lambda: train(False), lambda: train(True), runs, 1)
+            rows.append(Row("3b SB3 throughput, every env", f"{env_id} {algo} {steps} steps, shield {shield!r}, "
+                            f"+{(shielded_us - bare_us) / steps:.1f} us/step", "train with the default shield",
+                            "train without", shielded_us / steps, bare_us / steps, ratio, spread, runs))
+
+
 class InfoContractOnly(gym.Wrapper):
     """A wrapper that adds what a shield adds to a step's info (``env_reward``, ``executed_action``, an
     ``InfoReport`` with the report's keys) and certifies nothing: what the info contract alone costs under SB3,
@@ -746,8 +779,8 @@ def main(argv=None) -> list:
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results.csv")
     parser.add_argument("--only", default="",
                         help="comma-separated sections to run: step,qp,sb3,robots,learner,batched,infogap,highway,"
-                             "certify,ecosystem,nonlinear,vector (the default), and stress (the battery at 60 episodes "
-                             "per agent, about 30 minutes)")
+                             "certify,ecosystem,nonlinear,vector (the default); stress (the battery at 60 episodes "
+                             "per agent, about 30 minutes) and sb3-envs (SB3 on every other env, about 15 minutes)")
     parser.add_argument("--sb3-runs", type=int, default=None,
                         help="training runs per SB3 row (default 3, 2 with --quick): more narrow the IQR")
     args = parser.parse_args(argv)
@@ -763,6 +796,8 @@ def main(argv=None) -> list:
     if "sb3" in only:
         bench_sb3(rows, repeats, args.quick, args.sb3_runs)
         bench_sb3_parts(rows, args.quick, args.sb3_runs)
+    if "sb3-envs" in only:
+        bench_sb3_envs(rows, args.quick, args.sb3_runs)
     if "robots" in only:
         bench_robot_scaling(rows, repeats, inner // 5, (5, 10, 20, 50) if args.quick else (5, 10, 20, 50, 200))
     if "learner" in only:
