@@ -116,7 +116,7 @@ class QuadraticStepCost:
 class ZOHStep:
     """One exact zero-order-hold step of a linear plant with its integrated cost, from one stacked vector.
 
-    ``step(x, u, d)`` fills a reused buffer with ``z = [x; u; d]`` and returns ``(x_next, cost)``:
+    ``zoh(x, u, d)`` fills a reused buffer with ``z = [x; u; d]`` and returns ``(x_next, cost)``:
     ``x_next = model.step_matrix @ z`` (what :meth:`~safe_envs.spec.LinearModel.step` computes, bit for bit) and
     ``cost = z' Wd z`` (what :class:`QuadraticStepCost` computes, bit for bit, for a plant whose goal is the
     origin). Two products instead of five and no per-step concatenation: the single envs' step (#18).
@@ -268,7 +268,7 @@ def any_negative(values: np.ndarray) -> bool:
     """Whether some entry of ``values`` is ``< 0`` (NaN is not), as ``bool((values < 0).any())``: for a few values
     in plain floats, at a third of that cost."""
     if values.size <= 16:
-        return any(value < 0.0 for value in values.tolist())
+        return any(value < 0.0 for value in values.ravel().tolist())
     return bool((values < 0.0).any())
 
 

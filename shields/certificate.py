@@ -144,12 +144,25 @@ class Polytope:
 
     def contains_batch(self, states: Any, chunk: int = 4096) -> np.ndarray:
         """:meth:`contains` (at the default tolerance) for every row of ``states`` ``(E, n)``, bit for bit: the same
-        :func:`~safe_envs.base.row_dots` against the same right side, ``chunk`` states at a time (each chunk's
-        products take ``chunk * k * n`` floats). A BLAS product would round otherwise in the last bit, so a
-        vector shield's ``certified`` flag could differ from the single shield's at a set's boundary."""
+        :func:`~safe_envs.base.row_dots` sums against the same right side: for ``n < 8`` in order, as numpy sums
+        them, compiled where numba is installed (:func:`shields.compiled_loops.halfspaces_hold_batch`), else a
+        column at a time; for ``n >= 8`` ``chunk`` states at a time. A BLAS product would round otherwise in the
+        last bit, so a vector shield's ``certified`` flag could differ from the single shield's at a set's
+        boundary."""
         states = np.asarray(states, dtype=np.float64)
         if states.ndim != 2 or states.shape[1] != self.dim:
             raise ValueError(f"Polytope.contains_batch: expected states of shape (E, {self.dim}), got {states.shape}")
+        if self.dim < 8 and compiled.AVAILABLE:
+            from shields.compiled_loops import halfspaces_hold_batch
+
+            inside = np.empty(len(states), dtype=bool)
+            halfspaces_hold_batch(self.A, self._default_bound, np.ascontiguousarray(states), inside)
+            return inside
+        if self.dim < 8:  # numpy sums fewer than 8 terms in order: the same sums, a column at a time
+            dots = states[:, :1] * self.A[:, 0]
+            for k in range(1, self.dim):
+                dots += states[:, k : k + 1] * self.A[:, k]
+            return np.all(dots <= self._default_bound, axis=1)
         inside = np.empty(len(states), dtype=bool)
         for start in range(0, len(states), chunk):
             part = states[start : start + chunk]

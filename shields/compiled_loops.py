@@ -14,7 +14,8 @@ from shields.batch_kernels import NEAR_BAND, THRESHOLD_MARGIN
 from shields.projection import CANDIDATE_TOL
 from shields.qp import FEASIBILITY_TOL, ROUNDING_MARGIN
 
-__all__ = ["halfspaces_hold", "interval_loop", "projection_loop", "scalar_certify", "two_input_loop"]
+__all__ = ["halfspaces_hold", "halfspaces_hold_batch", "interval_loop", "projection_loop", "scalar_certify",
+           "two_input_loop"]
 
 
 def compile(function):
@@ -396,3 +397,11 @@ def halfspaces_hold(A, bound, x):
         if not value <= bound[i]:
             return False
     return True
+
+
+@compile
+def halfspaces_hold_batch(A, bound, states, inside):
+    """:func:`halfspaces_hold` for every row of ``states`` ``(E, n)``, into ``inside`` ``(E,)``: the same sums in
+    the same order (the vector shields' certified flag, bit for bit the single shield's)."""
+    for e in range(states.shape[0]):
+        inside[e] = halfspaces_hold(A, bound, states[e])

@@ -220,7 +220,8 @@ def test_the_single_envs_plain_float_paths_are_the_numpy_ones_bit_for_bit():
             backwards = [sum_in_reverse(c, x.tolist()) + d for c, d in rows]
             reversed_differs |= np.array(backwards).tobytes() != expected.tobytes()
     assert reversed_differs
-    for values in ([0.5, -0.0], [0.0, -1e-300], [np.nan, 1.0], [np.nan, -1.0], [1.0] * 17 + [-2.0], [1.0] * 20):
+    for values in ([0.5, -0.0], [0.0, -1e-300], [np.nan, 1.0], [np.nan, -1.0], [1.0] * 17 + [-2.0], [1.0] * 20,
+                   [[1.0, 2.0], [3.0, -4.0]]):
         h = np.array(values)
         assert any_negative(h) == bool((h < 0.0).any()), values
     for seed in range(50):

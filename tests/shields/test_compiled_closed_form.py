@@ -168,12 +168,16 @@ def test_the_compiled_halfspace_test_is_the_numpy_one_bit_for_bit():
     assert order_matters > 0
 
 
-def test_the_vector_shields_containment_is_the_single_shields_bit_for_bit():
+@pytest.mark.parametrize("compiled_batch", [True, False])
+def test_the_vector_shields_containment_is_the_single_shields_bit_for_bit(compiled_batch, monkeypatch):
     """``Polytope.contains_batch`` (the vector shields' certified flag on a static set) answers as ``contains``
     does for each state (the single shield's), on states one ulp either side of a halfspace's boundary at the
-    default tolerance, in dimensions 1-9, NaN states and several chunks included. The BLAS product it replaced
-    answers otherwise on some of them (so the comparison can fail)."""
+    default tolerance, in dimensions 1-9, NaN states and several chunks included, compiled and on numpy's column
+    sums. The BLAS product it replaced answers otherwise on some of them (so the comparison can fail)."""
     from shields.certificate import TOLERANCE, Polytope
+
+    if not compiled_batch:
+        monkeypatch.setattr(compiled, "AVAILABLE", False)
 
     rng = np.random.default_rng(8)
     blas_differs = 0
