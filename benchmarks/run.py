@@ -297,7 +297,11 @@ SB3_OTHER_ENVS = ("UrbanCrossing-v0", "MultiRobotSwap-v0", "SafePendulum-v0", "U
 
 def bench_sb3_envs(rows, quick, runs=None):
     """SB3 throughput with the env's default shield (``shields.registry.default_shield``) over without it, PPO and
-    SAC, on every env section 3 does not train on, as registered (their defaults, resets and all)."""
+    SAC, on every env section 3 does not train on, as registered (their defaults, resets and all).
+
+    Only ``learn`` is timed: the shield's construction (its certificate: the pendulum's cell proof takes about a
+    second, and is not cached across envs as the linear certificates are) would otherwise weigh on a short budget
+    as it would not on a real one. The case names the slowest construction."""
     import torch
     from stable_baselines3 import PPO, SAC
 
@@ -311,16 +315,24 @@ def bench_sb3_envs(rows, quick, runs=None):
         for algo, cls in (("PPO", PPO), ("SAC", SAC)):
             steps = budgets[algo]
             extra = {"learning_starts": 100} if algo == "SAC" else {}
-
-            def train(shielded, cls=cls, steps=steps, extra=extra, env_id=env_id, shield=shield):
-                env = gym.make(env_id)
-                env = make_shield(shield, env) if shielded else env
-                cls("MlpPolicy", env, seed=0, device="cpu", verbose=0, **extra).learn(steps)
-
-            bare_us, shielded_us, ratio, spread = compare_timings(lambda: train(False), lambda: train(True), runs, 1)
+            built, times = [], {False: [], True: []}
+            for _ in range(runs):
+                for shielded in (False, True):
+                    start = time.perf_counter()
+                    env = make_shield(shield, gym.make(env_id)) if shielded else gym.make(env_id)
+                    model = cls("MlpPolicy", env, seed=0, device="cpu", verbose=0, **extra)
+                    learning = time.perf_counter()
+                    model.learn(steps)
+                    times[shielded].append(time.perf_counter() - learning)
+                    if shielded:
+                        built.append(learning - start)
+            ratios = np.array(times[False]) / np.array(times[True])
+            q1, median, q3 = np.percentile(ratios, [25, 50, 75])
+            bare_us, shielded_us = (float(np.median(times[k])) / steps * 1e6 for k in (False, True))
             rows.append(Row("3b SB3 throughput, every env", f"{env_id} {algo} {steps} steps, shield {shield!r}, "
-                            f"+{(shielded_us - bare_us) / steps:.1f} us/step", "train with the default shield",
-                            "train without", shielded_us / steps, bare_us / steps, ratio, spread, runs))
+                            f"+{shielded_us - bare_us:.1f} us/step (built in up to {max(built):.2f} s, untimed)",
+                            "learn with the default shield", "learn without", shielded_us, bare_us, float(median),
+                            float(q3 - q1), runs))
 
 
 class InfoContractOnly(gym.Wrapper):

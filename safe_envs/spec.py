@@ -569,7 +569,7 @@ class LinearModel:
 
     def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """Exact ZOH step ``Ad x + Bd u + Ed d`` (``d`` omitted: zero), as the one product
-        ``step_matrix @ [x; u; d]``: what the envs compute (bit for bit), in a third of the time of three."""
+        ``step_matrix @ [x; u; d]``: what the envs compute (bit for bit)."""
         p = self.Ed.shape[1]
         disturbance = np.zeros(p) if d is None or not p else np.ravel(d)
         return self.step_matrix @ np.concatenate((np.ravel(x), np.ravel(u), disturbance))
