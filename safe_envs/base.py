@@ -110,7 +110,7 @@ class QuadraticStepCost:
 
     def __call__(self, x_error: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> float:
         z = np.concatenate((x_error, u) if d is None else (x_error, u, d))
-        return float(z @ self.Wd @ z)
+        return float(z.dot(self.Wd).dot(z))
 
 
 class ZOHStep:
@@ -119,7 +119,9 @@ class ZOHStep:
     ``zoh(x, u, d)`` fills a reused buffer with ``z = [x; u; d]`` and returns ``(x_next, cost)``:
     ``x_next = model.step_matrix @ z`` (what :meth:`~safe_envs.spec.LinearModel.step` computes, bit for bit) and
     ``cost = z' Wd z`` (what :class:`QuadraticStepCost` computes, bit for bit, for a plant whose goal is the
-    origin). Two products instead of five and no per-step concatenation: the single envs' step (#18).
+    origin). Two products instead of five and no per-step concatenation: the single envs' step (#18). The products
+    are ``ndarray.dot`` (BLAS, as ``@`` is, and bit-equal to it; tested): for these few entries half the cost of
+    ``@``, whose ufunc dispatch dominates (0.55 against 1.2 µs for the lane's 4x6, measured).
     ``d`` omitted is zero, as in ``LinearModel.step``. Units: the model's; the cost in cost units times seconds.
     """
 
@@ -138,7 +140,7 @@ class ZOHStep:
         z[: self._x_end] = x
         z[self._x_end : self._u_end] = u
         z[self._u_end :] = 0.0 if d is None else d
-        return self.matrix @ z, float(z @ self.Wd @ z)
+        return self.matrix.dot(z), float(z.dot(self.Wd).dot(z))
 
 
 class SafeEnv(gym.Env):

@@ -572,7 +572,7 @@ class LinearModel:
         ``step_matrix @ [x; u; d]``: what the envs compute (bit for bit)."""
         p = self.Ed.shape[1]
         disturbance = np.zeros(p) if d is None or not p else np.ravel(d)
-        return self.step_matrix @ np.concatenate((np.ravel(x), np.ravel(u), disturbance))
+        return self.step_matrix.dot(np.concatenate((np.ravel(x), np.ravel(u), disturbance)))
 
 
 def _zero_drift(x: np.ndarray) -> np.ndarray:
