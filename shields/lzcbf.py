@@ -156,7 +156,7 @@ class SafetyAwareIdentifier:
         self._h: np.ndarray | None = None
         self.stack: list = []  # (h_k, offset_k = a d_k + e^{-a t_k} z0, z_k)
         self._gram = np.zeros((self.o, self.o))
-        self._stack_sums: tuple | None = None  # (projection key, sum of H_k, sum of f_k) over the stack
+        self._stack_sums: tuple | None = None  # the stack's moments (_stack_moments), None when it changed
         self.set_error = 0.0
         self.steps = 0
 
@@ -214,12 +214,12 @@ class SafetyAwareIdentifier:
         self._remember(sample)
         projection = np.outer(K, K) if self.safety_aware else np.eye(self.j)
         H, f = self._normal_equations(sample, projection)
-        if self.replay:
-            key = projection.tobytes()
-            if self._stack_sums is None or self._stack_sums[0] != key:
-                sums = [self._normal_equations(s, projection) for s in self.stack]
-                self._stack_sums = (key, sum(h for h, _ in sums), sum(g for _, g in sums))
-            H, f = H + self._stack_sums[1], f + self._stack_sums[2]
+        if self.replay and self.stack:
+            if self._stack_sums is None:
+                self._stack_sums = self._stack_moments()
+            hh, rh = self._stack_sums
+            H = H + np.kron(hh, projection)
+            f = f + (projection @ rh).reshape(-1, order="F")
         w = exact_step(self.W.reshape(-1, order="F"), self.rate * H, -self.rate * f, self.dt)
         self.W = w.reshape(self.j, self.o, order="F")
         self.set_error = float(K @ (self.z_hat - z_next))
@@ -227,9 +227,23 @@ class SafetyAwareIdentifier:
 
     @staticmethod
     def _normal_equations(sample, projection):
-        """One sample's ``(H_k, f_k)`` of ``W' = -Gamma (H w + f)`` in ``w = vec(W)``."""
+        """One sample's ``(H_k, f_k)`` of ``W' = -Gamma (H w + f)`` in ``w = vec(W)`` (column-major):
+        ``H_k = (h_k h_k') kron P`` and ``f_k = h_k kron P r_k`` with ``r_k = offset_k - z_k`` and ``P`` the
+        projection ``K K'`` of (4.25)."""
         h, offset, z = sample
         return np.kron(np.outer(h, h), projection), np.kron(h, projection @ (offset - z))
+
+    def _stack_moments(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(sum_k h_k h_k', sum_k r_k h_k')`` over the stack, ``(o, o)`` and ``(j, o)``.
+
+        The stack's terms of (4.29) for any projection ``P`` follow from these two sums alone:
+        ``sum_k H_k = (sum_k h_k h_k') kron P`` and ``sum_k f_k = vec(P sum_k r_k h_k')``, since
+        ``h kron P r = vec(P r h')``. ``K`` and so ``P`` change at every step, the stack only when a sample is
+        swapped in: two products per step in place of two Kronecker products per stored sample (the highway
+        shield's learning step was about 80% of its own cost, #18)."""
+        h = np.array([sample[0] for sample in self.stack])
+        r = np.array([sample[1] - sample[2] for sample in self.stack])
+        return h.T @ h, r.T @ h
 
     def _remember(self, sample) -> None:
         h = sample[0]
