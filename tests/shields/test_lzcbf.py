@@ -99,6 +99,26 @@ def test_identifier_recovers_the_model_and_reports_rank():
         SafetyAwareIdentifier(0.0, dt=0.1, a=0.0)
 
 
+
+def test_the_stacks_moments_give_the_sum_of_each_samples_normal_equations():
+    """(4.29)'s replayed terms from the stack's two moments equal the per-sample Kronecker sums they replace, for
+    a two-dimensional agent with a three-term basis and a projection K K' of a random K."""
+    rng = np.random.default_rng(5)
+    ident = SafetyAwareIdentifier(rng.normal(size=(2, 3)), dt=0.1, stack_size=6,
+                                  basis=lambda z: np.array([z[0], z[1], z[0] * z[1]]))
+    z = rng.normal(size=2)
+    for _ in range(30):
+        z = z + 0.1 * np.sin(z) + 0.05 * rng.normal(size=2)
+        ident.update(z, K=rng.normal(size=2))
+    assert len(ident.stack) == 6
+    K = rng.normal(size=2)
+    projection = np.outer(K, K)
+    parts = [SafetyAwareIdentifier._normal_equations(sample, projection) for sample in ident.stack]
+    hh, rh = ident._stack_moments()
+    np.testing.assert_allclose(np.kron(hh, projection), sum(H for H, _ in parts), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose((projection @ rh).reshape(-1, order="F"), sum(f for _, f in parts), rtol=1e-12,
+                               atol=1e-14)
+
 def test_infeasible_headway_gives_the_least_violating_action():
     env = LZCBFShield(gym.make("UrbanCrossing-v0", scenario=2))
     env.reset(seed=0)
