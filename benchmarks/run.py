@@ -295,13 +295,35 @@ SB3_OTHER_ENVS = ("UrbanCrossing-v0", "MultiRobotSwap-v0", "SafePendulum-v0", "U
 """The envs section 3b trains on: every registered env but the two of section 3, each under its default shield."""
 
 
+class StepClock:
+    """The seconds an env instance spends in ``step``, summed: ``StepClock(env)`` times that instance's calls (its
+    ``step`` attribute is replaced by a timed one), whoever calls it: SB3's ``Monitor`` on top, or a shield below."""
+
+    def __init__(self, env: gym.Env):
+        self.seconds, self.calls = 0.0, 0
+        untimed = env.step
+
+        def step(action):
+            start = time.perf_counter()
+            result = untimed(action)
+            self.seconds += time.perf_counter() - start
+            self.calls += 1
+            return result
+
+        env.step = step  # type: ignore[method-assign]
+
+
 def bench_sb3_envs(rows, quick, runs=None):
     """SB3 throughput with the env's default shield (``shields.registry.default_shield``) over without it, PPO and
     SAC, on every env section 3 does not train on, as registered (their defaults, resets and all).
 
     Only ``learn`` is timed: the shield's construction (its certificate: the pendulum's cell proof takes about a
     second, and is not cached across envs as the linear certificates are) would otherwise weigh on a short budget
-    as it would not on a real one. The case names the slowest construction."""
+    as it would not on a real one. The case names the slowest construction.
+
+    Where the added time goes, from :class:`StepClock` s on the env and the shield (their cost is in both arms):
+    the shield's own time (its step less the env's step beneath it) and the env's step on either arm's
+    trajectories, which differ (a shielded episode runs longer: the highway's traffic grows with it)."""
     import torch
     from stable_baselines3 import PPO, SAC
 
@@ -316,21 +338,29 @@ def bench_sb3_envs(rows, quick, runs=None):
             steps = budgets[algo]
             extra = {"learning_starts": 100} if algo == "SAC" else {}
             built, times = [], {False: [], True: []}
+            env_us, own_us = {False: [], True: []}, []
             for _ in range(runs):
                 for shielded in (False, True):
                     start = time.perf_counter()
-                    env = make_shield(shield, gym.make(env_id)) if shielded else gym.make(env_id)
+                    inner = gym.make(env_id)
+                    env_clock = StepClock(inner)
+                    env = make_shield(shield, inner) if shielded else inner
+                    shield_clock = StepClock(env) if shielded else None
                     model = cls("MlpPolicy", env, seed=0, device="cpu", verbose=0, **extra)
                     learning = time.perf_counter()
                     model.learn(steps)
                     times[shielded].append(time.perf_counter() - learning)
-                    if shielded:
+                    env_us[shielded].append(env_clock.seconds / env_clock.calls * 1e6)
+                    if shield_clock is not None:
                         built.append(learning - start)
+                        own_us.append((shield_clock.seconds - env_clock.seconds) / shield_clock.calls * 1e6)
             ratios = np.array(times[False]) / np.array(times[True])
             q1, median, q3 = np.percentile(ratios, [25, 50, 75])
             bare_us, shielded_us = (float(np.median(times[k])) / steps * 1e6 for k in (False, True))
             rows.append(Row("3b SB3 throughput, every env", f"{env_id} {algo} {steps} steps, shield {shield!r}, "
-                            f"+{shielded_us - bare_us:.1f} us/step (built in up to {max(built):.2f} s, untimed)",
+                            f"+{shielded_us - bare_us:.1f} us/step: the shield's own {np.median(own_us):.1f}, the "
+                            f"env's step {np.median(env_us[True]):.1f} shielded vs {np.median(env_us[False]):.1f} "
+                            f"bare (built in up to {max(built):.2f} s, untimed)",
                             "learn with the default shield", "learn without", shielded_us, bare_us, float(median),
                             float(q3 - q1), runs))
 

@@ -64,6 +64,7 @@ Example:
 from __future__ import annotations
 
 import inspect
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, cast
@@ -106,13 +107,21 @@ __all__ = [
 ]
 
 
+def all_finite(array: np.ndarray) -> bool:
+    """``bool(np.all(np.isfinite(array)))``; for a few entries in plain floats (0.3 against 3 µs: the envs build
+    barriers and agents at every step, and validate each)."""
+    if array.size <= 32:
+        return all(map(math.isfinite, array.ravel().tolist()))
+    return bool(np.isfinite(array).all())
+
+
 def _as_vector(name: str, value, length: int | None = None) -> np.ndarray:
     """A read-only float64 copy of ``value`` (the spec's records are immutable, so shields may cache by them)."""
     array = np.array(value, dtype=np.float64)
     if array.ndim != 1 or (length is not None and array.shape[0] != length):
         want = f"shape ({length},)" if length is not None else "a 1-D array"
         raise ValueError(f"{name} must be {want}, got shape {array.shape}")
-    if not np.all(np.isfinite(array)):
+    if not all_finite(array):
         raise ValueError(f"{name} must be finite, got {array}")
     array.setflags(write=False)
     return array
@@ -142,9 +151,9 @@ class AffineBarrier:
 
     def __post_init__(self):
         object.__setattr__(self, "c", _as_vector(f"AffineBarrier {self.name!r} c", self.c))
-        if not np.isfinite(self.d):
+        if not math.isfinite(self.d):
             raise ValueError(f"AffineBarrier {self.name!r}: d must be finite, got {self.d}")
-        if not np.any(self.c):
+        if not any(self.c.tolist()):
             raise ValueError(f"AffineBarrier {self.name!r}: c must not be all zeros")
 
     @property
@@ -288,7 +297,7 @@ class Barrier:
         """``h(x)`` (``h(x, t)`` for a time-varying barrier)."""
         x = np.asarray(x, dtype=np.float64)
         value = float(np.real(self.h(x, self._time(t)) if self.time_varying else self.h(x)))
-        if not np.isfinite(value):
+        if not math.isfinite(value):
             raise ValueError(f"Barrier {self.name!r}: h is not finite at {np.asarray(x).tolist()}")
         return value
 
@@ -298,7 +307,7 @@ class Barrier:
         args = (self._time(t),) if self.time_varying else ()
         source = self.grad if self.grad is not None else self.__dict__["_derivative"]
         grad = np.asarray(source(x, *args), dtype=np.float64).reshape(-1)
-        if grad.shape != x.shape or not np.all(np.isfinite(grad)):
+        if grad.shape != x.shape or not all_finite(grad):
             raise ValueError(f"Barrier {self.name!r}: the gradient must be {x.size} finite numbers at "
                              f"{x.tolist()}, got {grad.tolist()}")
         return grad
@@ -378,14 +387,14 @@ class ExternalAgent:
 
     def __post_init__(self):
         object.__setattr__(self, "c", _as_vector(f"ExternalAgent {self.agent_id!r} c", self.c))
-        if self.approach_bound is not None and not (np.isfinite(self.approach_bound) and self.approach_bound >= 0):
+        if self.approach_bound is not None and not (math.isfinite(self.approach_bound) and self.approach_bound >= 0):
             raise ValueError(f"ExternalAgent {self.agent_id!r}: approach_bound must be a finite number >= 0 (m/s) "
                              f"or None, got {self.approach_bound!r}")
         if self.row_margin_slope is not None:
             object.__setattr__(self, "row_margin_slope",
                                _as_vector(f"ExternalAgent {self.agent_id!r} row_margin_slope", self.row_margin_slope))
         for name in ("z", "lateral", "b", "d", "row_margin"):
-            if not np.isfinite(getattr(self, name)):
+            if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"ExternalAgent {self.agent_id!r}: {name} must be finite, got {getattr(self, name)}")
         if self.row_margin < 0:
             raise ValueError(f"ExternalAgent {self.agent_id!r}: row_margin must be >= 0, got {self.row_margin}")

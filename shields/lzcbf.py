@@ -97,6 +97,12 @@ MISS_WINDOW = 20
 """Steps over which the largest one-step over-prediction of an agent is kept as the row's margin."""
 
 
+def _kron(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.kron(a, b)`` of two matrices by one broadcast product (numpy's ``kron`` is general and costs some
+    10 µs of Python for these few entries)."""
+    return (a[:, None, :, None] * b[None, :, None, :]).reshape(a.shape[0] * b.shape[0], a.shape[1] * b.shape[1])
+
+
 def miss_margin(misses) -> float:
     """The guard row's margin from the last one-step over-predictions ``misses``: their largest value plus the
     largest rise from one step to the next among them.
@@ -157,6 +163,7 @@ class SafetyAwareIdentifier:
         self.stack: list = []  # (h_k, offset_k = a d_k + e^{-a t_k} z0, z_k)
         self._gram = np.zeros((self.o, self.o))
         self._stack_sums: tuple | None = None  # the stack's moments (_stack_moments), None when it changed
+        self._rank_ok: bool | None = None  # rank_ok, None when the stack changed
         self.set_error = 0.0
         self.steps = 0
 
@@ -213,13 +220,12 @@ class SafetyAwareIdentifier:
         sample = (self._h.copy(), self.a * self._d + self._weight * self._z0, z_next.copy())
         self._remember(sample)
         projection = np.outer(K, K) if self.safety_aware else np.eye(self.j)
-        H, f = self._normal_equations(sample, projection)
+        hh, rh = np.outer(sample[0], sample[0]), np.outer(sample[1] - sample[2], sample[0])
         if self.replay and self.stack:
             if self._stack_sums is None:
                 self._stack_sums = self._stack_moments()
-            hh, rh = self._stack_sums
-            H = H + np.kron(hh, projection)
-            f = f + (projection @ rh).reshape(-1, order="F")
+            hh, rh = hh + self._stack_sums[0], rh + self._stack_sums[1]
+        H, f = _kron(hh, projection), (projection @ rh).reshape(-1, order="F")  # the sums of _normal_equations
         w = exact_step(self.W.reshape(-1, order="F"), self.rate * H, -self.rate * f, self.dt)
         self.W = w.reshape(self.j, self.o, order="F")
         self.set_error = float(K @ (self.z_hat - z_next))
@@ -245,6 +251,10 @@ class SafetyAwareIdentifier:
         r = np.array([sample[1] - sample[2] for sample in self.stack])
         return h.T @ h, r.T @ h
 
+    def _stack_changed(self) -> None:
+        self._stack_sums = None
+        self._rank_ok = None
+
     def _remember(self, sample) -> None:
         h = sample[0]
         if not np.any(h):
@@ -252,22 +262,23 @@ class SafetyAwareIdentifier:
         if len(self.stack) < self.stack_size:
             self.stack.append(sample)
             self._gram = self._gram + np.outer(h, h)
-            self._stack_sums = None
+            self._stack_changed()
             return
-        stored = np.stack([np.outer(s[0], s[0]) for s in self.stack])
+        hs = np.array([s[0] for s in self.stack])
+        stored = hs[:, :, None] * hs[:, None, :]  # each stored sample's h h'
         best = best_swap(self._gram, stored, np.outer(h, h), float(np.linalg.eigvalsh(self._gram)[0]))
         if best is not None:
             self._gram = self._gram - stored[best] + np.outer(h, h)
             self.stack[best] = sample
-            self._stack_sums = None
+            self._stack_changed()
 
     @property
     def rank_ok(self) -> bool:
-        """(4.31): the stored ``h`` span ``R^o``."""
-        if not self.stack:
-            return False
-        Z = np.array([s[0] for s in self.stack])
-        return int(np.linalg.matrix_rank(Z)) == self.o
+        """(4.31): the stored ``h`` span ``R^o`` (computed once per change of the stack)."""
+        if self._rank_ok is None:
+            self._rank_ok = bool(self.stack) and int(np.linalg.matrix_rank(np.array([s[0] for s in self.stack]))) \
+                == self.o
+        return self._rank_ok
 
 
 class AgentRows(NamedTuple):
