@@ -61,7 +61,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
 
-from safe_envs.base import positive
+from safe_envs.base import any_negative, positive
 from safe_envs.canvas import BLUE, DARK, GREY, RED, Canvas
 from safe_envs.spec import Barrier, ControlAffineModel, SafetySpec
 
@@ -184,7 +184,7 @@ class PendulumSafety(gym.Wrapper):
     def _info(self, info: dict) -> dict:
         x = self._state()
         h = np.array([b.value(x) for b in self.barriers])
-        violation = bool(np.any(h < 0))
+        violation = any_negative(h)
         return {**info, "h": h, "cost": 1.0 if violation else 0.0, "violation": violation,
                 "t": self._steps * self.dt, "diverged": False}
 

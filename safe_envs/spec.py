@@ -73,6 +73,7 @@ import numpy as np
 import scipy.linalg
 
 from safe_envs.autodiff import Derivative
+from safe_envs.validation import all_finite
 
 __all__ = [
     "AffineBarrier",
@@ -105,14 +106,6 @@ __all__ = [
     "read_contract",
     "zoh_discretize",
 ]
-
-
-def all_finite(array: np.ndarray) -> bool:
-    """``bool(np.all(np.isfinite(array)))``; for a few entries in plain floats (0.3 against 3 µs: the envs build
-    barriers and agents at every step, and validate each)."""
-    if array.size <= 32:
-        return all(map(math.isfinite, array.ravel().tolist()))
-    return bool(np.isfinite(array).all())
 
 
 def _as_vector(name: str, value, length: int | None = None) -> np.ndarray:

@@ -22,7 +22,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["ActionCheck", "is_positive", "require_finite", "require_positive"]
+__all__ = ["ActionCheck", "all_finite", "is_positive", "require_finite", "require_positive"]
+
+
+def all_finite(array: np.ndarray) -> bool:
+    """``bool(np.all(np.isfinite(array)))`` for a float array; for a few entries in plain floats (0.3 against 3 µs:
+    the envs build barriers and agents at every step, and validate each, as the shields validate each action)."""
+    if array.size <= 32:
+        return all(map(math.isfinite, array.ravel().tolist()))
+    return bool(np.isfinite(array).all())
 
 
 def is_positive(value: Any) -> bool:
@@ -73,7 +81,7 @@ class ActionCheck:
         u = np.asarray(action, dtype=np.float64)
         if u.size != self.size:
             raise ValueError(f"{self.owner}: action must have shape {self.shape}, got shape {u.shape}: {action!r}")
-        if not np.all(np.isfinite(u)):
+        if not all_finite(u):
             raise ValueError(f"{self.owner}: action must be finite, got {action!r}")
         return np.clip(u.reshape(-1), self.low, self.high)
 
@@ -84,6 +92,6 @@ class ActionCheck:
         if u.size != count * self.size:
             raise ValueError(f"{self.owner}: actions must have shape (n_envs, {self.size}), got {np.shape(actions)}")
         u = u.reshape(count, self.size)
-        if not np.all(np.isfinite(u)):
+        if not all_finite(u):
             raise ValueError(f"{self.owner}: actions must be finite, got {actions!r}")
         return np.clip(u, self.low, self.high)

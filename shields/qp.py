@@ -35,6 +35,8 @@ import numpy as np
 import osqp
 import scipy.sparse
 
+from safe_envs.validation import all_finite
+
 __all__ = ["ProjectionQP", "QPStatus", "ROUNDING_MARGIN", "SOLVERS", "clip_to_interval", "holds", "satisfies"]
 
 SOLVERS = ("auto", "closed-form", "daqp", "osqp")
@@ -71,8 +73,8 @@ def holds(u: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.ndarray, high: np
         return False
     if not len(b):
         return True
-    Gu = G @ u
-    return bool((Gu - b >= ROUNDING_MARGIN * (1.0 + np.abs(G) @ np.abs(u) + np.abs(b))).all())
+    Gu = G.dot(u)  # ndarray.dot: the BLAS product of @ without its ufunc dispatch
+    return bool((Gu - b >= ROUNDING_MARGIN * (1.0 + np.abs(G).dot(np.abs(u)) + np.abs(b))).all())
 
 
 def satisfies(u: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:
@@ -205,7 +207,7 @@ class ProjectionQP:
         lower[m:] = b
         sense[:] = 0  # daqp marks active constraints in sense; start every solve cold (no history)
         x, _, exitflag, _ = daqp.solve(self._identity, -u_nom, A, upper, lower, sense, primal_tol=DAQP_PRIMAL_TOL)
-        if exitflag != 1 or not np.all(np.isfinite(x)):
+        if exitflag != 1 or not all_finite(x):
             return None
         return np.asarray(x, dtype=np.float64)
 
@@ -253,7 +255,7 @@ class ProjectionQP:
         lower = np.concatenate([self.low, [0.0], b])
         sense = np.zeros(m + 1 + rows, dtype=np.int32)
         x, _, exitflag, _ = daqp.solve(H, f, A, upper, lower, sense, primal_tol=DAQP_PRIMAL_TOL)
-        if exitflag == 1 and np.all(np.isfinite(x)):
+        if exitflag == 1 and all_finite(x):
             u = np.clip(np.asarray(x[:m], dtype=np.float64), self.low, self.high)
             solver = "slack"
         else:

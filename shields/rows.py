@@ -347,7 +347,7 @@ class CBFRows:
         # Coincident positions have no direction: their row is 0 u >= b with b > 0 (h = -D < 0), which the QP
         # cannot meet, so it goes to the least-violating action and reports the step infeasible.
         blind = _blind(unit, np.einsum("pk,pkm->pm", unit, model.B[i] - model.B[j]))
-        if np.any(blind):
+        if blind.any():
             bad = barriers[int(np.flatnonzero(blind)[0])]
             raise ValueError(
                 f"CBFShield: convex barrier {bad.name!r} has relative degree > 1 at this state; "
@@ -438,7 +438,7 @@ def _may_bind(keep, h, moved, reach, margin: float) -> np.ndarray:
 
 def _blind(unit, unit_B) -> np.ndarray:
     """Pairs with a direction but no input along it (relative degree > 1): ``unit`` and ``unit (B_i - B_j)``."""
-    return np.any(unit != 0.0, axis=-1) & ~np.any(unit_B != 0.0, axis=-1)
+    return (unit != 0.0).any(axis=-1) & ~(unit_B != 0.0).any(axis=-1)
 
 
 def _distance_offsets(keep, h, unit, moved, robust) -> np.ndarray:
