@@ -151,7 +151,7 @@ class UnicycleObstaclesEnv(StaticBarriersEnv):
         for (ox, oy, _), h in zip(self.obstacles, self._barrier_values()):
             parts.append([ox - x[0], oy - x[1], h])
         big = 4.0 * self.arena  # the observation space's bound
-        return np.clip(np.concatenate(parts), -big, big).astype(np.float32)
+        return np.minimum(np.maximum(np.concatenate(parts), -big), big).astype(np.float32)  # np.clip, unwrapped
 
     def _diverged(self) -> bool:
         return bool(np.max(np.abs(self._x[:2])) > self.arena)

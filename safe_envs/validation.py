@@ -83,7 +83,7 @@ class ActionCheck:
             raise ValueError(f"{self.owner}: action must have shape {self.shape}, got shape {u.shape}: {action!r}")
         if not all_finite(u):
             raise ValueError(f"{self.owner}: action must be finite, got {action!r}")
-        return np.clip(u.reshape(-1), self.low, self.high)
+        return np.minimum(np.maximum(u.reshape(-1), self.low), self.high)  # np.clip's answer, without its wrapper
 
     def batch(self, actions: Any) -> np.ndarray:
         """``(n_envs, size)`` float64 actions, each checked and clipped as by ``check(action)``."""

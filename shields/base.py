@@ -142,7 +142,8 @@ def checked_penalty(owner: str, value: Any) -> float:
 def make_report(u_nominal: np.ndarray, u_safe: np.ndarray, feasible: bool, start: float, solver: str,
                 min_residual: float) -> ShieldReport:
     """The report of one certification (``start`` is the ``perf_counter`` at the call)."""
-    correction = float(np.linalg.norm(u_safe - u_nominal))
+    difference = np.ravel(u_safe - u_nominal)
+    correction = math.sqrt(float(difference.dot(difference)))  # np.linalg.norm's own sum, without its wrapper
     return {
         "u_nominal": u_nominal,
         "u_safe": u_safe,
@@ -202,8 +203,13 @@ def float_margin(dtype: Any, low: np.ndarray, high: np.ndarray) -> float:
 
 
 def execute(u: np.ndarray, low: np.ndarray, high: np.ndarray, dtype: Any) -> np.ndarray:
-    """``u`` as executed: rounded to ``dtype`` and clipped into the bounds in that dtype."""
-    return np.clip(u.astype(dtype), low.astype(dtype), high.astype(dtype))
+    """``u`` as executed: rounded to ``dtype`` and clipped into the bounds in that dtype (``low``, ``high`` already
+    in ``dtype`` skip their rounding). ``np.minimum(np.maximum(.))`` is how numpy defines ``clip``, without its
+    Python wrapper (about 2 µs a call)."""
+    typed = u.astype(dtype)
+    if low.dtype != typed.dtype:
+        low, high = low.astype(typed.dtype), high.astype(typed.dtype)
+    return np.minimum(np.maximum(typed, low), high)
 
 
 def verified_action(qp: ProjectionQP, u_nominal: np.ndarray, G: np.ndarray, b: np.ndarray, margin: float,
@@ -217,8 +223,10 @@ def verified_action(qp: ProjectionQP, u_nominal: np.ndarray, G: np.ndarray, b: n
     With an ``executor`` (action wrappers below the shield, :mod:`shields.transforms`), "executed" is what
     the wrappers make of the action: that is what is checked, and returned (float64, model units).
     """
+    low, high = qp.bounds_in(dtype)
+
     def executed(u: np.ndarray) -> np.ndarray:
-        return execute(u, qp.low, qp.high, dtype) if executor is None else executor.execute(u)
+        return execute(u, low, high, dtype) if executor is None else executor.execute(u)
 
     passed = executed(u_nominal)  # the nominal is already in the dtype: without wrappers this is a no-op
     if holds(passed.astype(np.float64), G, b, qp.low, qp.high):

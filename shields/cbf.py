@@ -159,7 +159,7 @@ class CBFFilter:
         G, b = self.rows.rows(state, barriers)
         u_exec, feasible, solver = verified_action(self.qp, u_nom, G, b, self._ulp, self.action_dtype, self.executor)
         u_safe = u_exec.astype(np.float64)
-        residual = float(np.min(G @ u_safe - b)) if len(b) else math.inf
+        residual = float((G.dot(u_safe) - b).min()) if len(b) else math.inf
         return u_exec, make_report(u_nom, u_safe, feasible, start, solver, residual)
 
     def _certify_scalar(self, state, action, barriers, start):

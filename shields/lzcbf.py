@@ -485,7 +485,7 @@ class LZCBFFilter:
                 relaxed = sorted({ids[i] for i in np.flatnonzero(decay)}, key=str)
                 G, b = G[guards], b[guards]
         u_safe = u_exec.astype(np.float64)
-        residual = float(np.min(G @ u_safe - b)) if len(b) else math.inf
+        residual = float((G.dot(u_safe) - b).min()) if len(b) else math.inf
         report = make_report(u_nom, u_safe, feasible, start, solver, residual)
         if self.viable_sets is not None:  # every constrained agent in its viable set, its forecast within min_rate
             report["certified"] = inside

@@ -134,6 +134,16 @@ class ProjectionQP:
         self._osqp_rows = -1
         self._identity = np.eye(self.low.shape[0])
         self._daqp_buffers: dict = {}  # rows -> (upper, lower, sense), reused every step
+        self._typed_bounds: dict = {}  # dtype -> (low, high) in that dtype
+
+    def bounds_in(self, dtype: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` rounded to ``dtype`` (computed once per dtype: the executed action is clipped into them
+        at every step)."""
+        key = np.dtype(dtype)
+        bounds = self._typed_bounds.get(key)
+        if bounds is None:
+            bounds = self._typed_bounds[key] = (self.low.astype(key), self.high.astype(key))
+        return bounds
 
     @property
     def action_dim(self) -> int:

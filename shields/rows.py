@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -330,34 +330,35 @@ class CBFRows:
         rows returned.
         """
         model = self.model
-        i, j, keep, distance, reach = self._layout_of(barriers)
+        layout = self._layout_of(barriers)
+        i, j, keep, distance, reach = layout.i, layout.j, layout.keep, layout.distance, layout.reach
+        B_pairs, Bd_pairs, Ed_pairs = layout.B_pairs, layout.Bd_pairs, layout.Ed_pairs
         self.distance_kept = np.arange(len(i))
         delta = x[i] - x[j]  # (P, dim)
         norm = np.sqrt((delta * delta).sum(axis=1))
         h = norm - distance
-        drift = model.Ad @ x - x
+        drift = model.Ad.dot(x) - x  # ndarray.dot: @'s BLAS product without its dispatch
+        moved = drift[i] - drift[j]
         if reach is not None:
-            near = np.flatnonzero(_may_bind(keep, h, drift[i] - drift[j], reach, PRUNE_MARGIN))
+            near = np.flatnonzero(_may_bind(keep, h, moved, reach, PRUNE_MARGIN))
             self.distance_kept = near
             if len(near) < len(h):
-                i, j, keep, h, delta, norm = i[near], j[near], keep[near], h[near], delta[near], norm[near]
-                barriers = [barriers[int(k)] for k in near]
+                keep, h, delta, norm, moved = keep[near], h[near], delta[near], norm[near], moved[near]
+                B_pairs, Bd_pairs, Ed_pairs = B_pairs[near], Bd_pairs[near], Ed_pairs[near]
         unit = np.divide(delta, norm[:, None], out=np.zeros_like(delta), where=norm[:, None] > 0)
         # grad_k M for a matrix M is unit_k (M[i_k] - M[j_k]): the pair's two position blocks, never all n states
         # Coincident positions have no direction: their row is 0 u >= b with b > 0 (h = -D < 0), which the QP
         # cannot meet, so it goes to the least-violating action and reports the step infeasible.
-        blind = _blind(unit, np.einsum("pk,pkm->pm", unit, model.B[i] - model.B[j]))
+        blind = _blind(unit, np.einsum("pk,pkm->pm", unit, B_pairs))
         if blind.any():
-            bad = barriers[int(np.flatnonzero(blind)[0])]
+            bad = barriers[int(self.distance_kept[np.flatnonzero(blind)[0]])]
             raise ValueError(
                 f"CBFShield: convex barrier {bad.name!r} has relative degree > 1 at this state; "
                 "only affine barriers support higher relative degree"
             )
-        G = np.einsum("pk,pkm->pm", unit, model.Bd[i] - model.Bd[j])
-        moved = drift[i] - drift[j]
+        G = np.einsum("pk,pkm->pm", unit, Bd_pairs)
         bound = np.asarray(model.disturbance_bound)
-        robust = (np.abs(np.einsum("pk,pkm->pm", unit, model.Ed[i] - model.Ed[j])) @ bound if bound.size
-                  else np.zeros(len(h)))
+        robust = (np.abs(np.einsum("pk,pkm->pm", unit, Ed_pairs)) @ bound if bound.size else np.zeros(len(h)))
         return G, _distance_offsets(keep, h, unit, moved, robust)
 
     def _layout_of(self, barriers: Sequence[Any]) -> tuple:
@@ -382,7 +383,8 @@ class CBFRows:
         test with a margin 1000 times wider, a superset of them whatever the rounding. A NaN keeps its row in both.
         ``blind``: a pair with a direction but no input along it (:meth:`distance_rows` raises there).
         """
-        i, j, keep, distance, reach = self._layout_of(barriers)
+        layout = self._layout_of(barriers)
+        i, j, keep, distance, reach = layout.i, layout.j, layout.keep, layout.distance, layout.reach
         model = self.model
         states = np.asarray(states, dtype=np.float64)
         delta = states[:, i] - states[:, j]  # (E, P, dim)
@@ -391,14 +393,14 @@ class CBFRows:
         drift = states @ model.Ad.T - states
         moved = drift[:, i] - drift[:, j]
         unit = np.divide(delta, norm[..., None], out=np.zeros_like(delta), where=norm[..., None] > 0)
-        G = np.einsum("epk,pkm->epm", unit, model.Bd[i] - model.Bd[j])
+        G = np.einsum("epk,pkm->epm", unit, layout.Bd_pairs)
         bound = np.asarray(model.disturbance_bound, dtype=np.float64).reshape(-1)
-        robust = (np.abs(np.einsum("epk,pkm->epm", unit, model.Ed[i] - model.Ed[j])) @ bound if bound.size
+        robust = (np.abs(np.einsum("epk,pkm->epm", unit, layout.Ed_pairs)) @ bound if bound.size
                   else 0.0)
         b = _distance_offsets(keep, h, unit, moved, robust)
         slack = np.einsum("epm,em->ep", G, actions) - b
         size = 1.0 + np.einsum("epm,em->ep", np.abs(G), np.abs(actions)) + np.abs(b)
-        blind = _blind(unit, np.einsum("epk,pkm->epm", unit, model.B[i] - model.B[j]))
+        blind = _blind(unit, np.einsum("epk,pkm->epm", unit, layout.B_pairs))
         if reach is None:
             everything = np.ones_like(h, dtype=bool)
             return slack, size, everything, everything, blind
@@ -406,8 +408,9 @@ class CBFRows:
         checked = _may_bind(keep, h, moved, reach, 1e3 * PRUNE_MARGIN)
         return slack, size, kept, checked, blind
 
-    def _distance_layout(self, barriers: Sequence[Any]) -> tuple:
-        """Index arrays, ``keep``, distances and (with :attr:`action_bound`) each pair's reach bound."""
+    def _distance_layout(self, barriers: Sequence[Any]) -> DistanceLayout:
+        """Index arrays, ``keep``, distances, (with :attr:`action_bound`) each pair's reach bound, and each pair's
+        ``M_i - M_j`` of ``B``, ``Bd`` and ``Ed``."""
         model = self.model
         i = np.array([b.i for b in barriers])
         j = np.array([b.j for b in barriers])
@@ -422,7 +425,23 @@ class CBFRows:
                 relative = model.Ed[i] - model.Ed[j]
                 reach = reach + np.sqrt((relative * relative).sum(axis=1)) @ bound
             reach = reach * (1.0 + 1e-12)  # the norms' own rounding, on the safe side
-        return i, j, keep, distance, reach
+        return DistanceLayout(i, j, keep, distance, reach, model.B[i] - model.B[j], model.Bd[i] - model.Bd[j],
+                              model.Ed[i] - model.Ed[j])
+
+
+class DistanceLayout(NamedTuple):
+    """What a set of distance barriers fixes (:meth:`CBFRows._distance_layout`): pair ``k`` joins position blocks
+    ``i[k]`` and ``j[k]``; ``B_pairs[k]`` is ``B[i_k] - B[j_k]`` ``(dim, m)``, and so for ``Bd`` and ``Ed``
+    (computed once: every step's rows read them)."""
+
+    i: np.ndarray
+    j: np.ndarray
+    keep: np.ndarray
+    distance: np.ndarray
+    reach: np.ndarray | None
+    B_pairs: np.ndarray
+    Bd_pairs: np.ndarray
+    Ed_pairs: np.ndarray
 
 
 PRUNE_MARGIN = 1e-9
