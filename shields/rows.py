@@ -361,7 +361,7 @@ class CBFRows:
         robust = (np.abs(np.einsum("pk,pkm->pm", unit, Ed_pairs)) @ bound if bound.size else np.zeros(len(h)))
         return G, _distance_offsets(keep, h, unit, moved, robust)
 
-    def _layout_of(self, barriers: Sequence[Any]) -> tuple:
+    def _layout_of(self, barriers: Sequence[Any]) -> DistanceLayout:
         """:meth:`_distance_layout`, cached by the barriers' names and position blocks."""
         if barriers is self._distance_set[0]:
             return self._distance_set[1]
