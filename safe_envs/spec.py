@@ -697,18 +697,22 @@ class ControlAffineModel:
 
     def _input_matrix(self, x: np.ndarray) -> np.ndarray:
         G = self.g(x)
-        return G.reshape(-1, 1) if np.ndim(G) == 1 else G
+        return G.reshape(-1, 1) if (G.ndim if type(G) is np.ndarray else np.ndim(G)) == 1 else G
 
     def vector_field(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """The vector field ``f(x) + g(x) u + E d``."""
-        value = self._input_matrix(x) @ u
+        G = self._input_matrix(x)
+        # ndarray.dot: @'s BLAS product (bit for bit, real and complex) without its dispatch; RK4 calls this 4
+        # times a sub-step
+        value = G.dot(u) if type(G) is np.ndarray else np.asarray(G) @ u
         if not self.driftless:
             value = self._drift(x) + value
         return value if d is None or not self.E.shape[1] else value + self.E @ d
 
     def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """The state after ``dt`` under ``u`` (and ``d``) held: the env's ``integrator``, or RK4."""
-        u = np.atleast_1d(u)
+        if type(u) is not np.ndarray or u.ndim == 0:
+            u = np.atleast_1d(u)
         if self.integrator is not None:
             return self.integrator(x, u, d)
         return _rk4(self.vector_field, x, u, d, float(self.dt), self.substeps)
