@@ -696,15 +696,14 @@ class ControlAffineModel:
         return cast(Callable, self.f)(x)  # None was replaced by the zero function at construction
 
     def _input_matrix(self, x: np.ndarray) -> np.ndarray:
-        G = self.g(x)
-        return G.reshape(-1, 1) if (G.ndim if type(G) is np.ndarray else np.ndim(G)) == 1 else G
+        G = np.asarray(self.g(x))
+        return G.reshape(-1, 1) if G.ndim == 1 else G
 
     def vector_field(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """The vector field ``f(x) + g(x) u + E d``."""
-        G = self._input_matrix(x)
         # ndarray.dot: @'s BLAS product (bit for bit, real and complex) without its dispatch; RK4 calls this 4
         # times a sub-step
-        value = G.dot(u) if type(G) is np.ndarray else np.asarray(G) @ u
+        value = self._input_matrix(x).dot(u)
         if not self.driftless:
             value = self._drift(x) + value
         return value if d is None or not self.E.shape[1] else value + self.E @ d
