@@ -112,14 +112,14 @@ class PendulumSafety(gym.Wrapper):
         limit = self.theta_max
         self.barriers = (
             Barrier(f"theta <= {limit:g}", h=lambda x: limit - x[0], grad=lambda x: np.array([-1.0, 0.0]),
-                    alpha=self.alpha, gradient_bounds=((-1.0, 0.0), (-1.0, 0.0))),
+                    alpha=self.alpha, gradient_bounds=((-1.0, 0.0), (-1.0, 0.0)), key=(owner, "upper", limit)),
             Barrier(f"theta >= {-limit:g}", h=lambda x: x[0] + limit, grad=lambda x: np.array([1.0, 0.0]),
-                    alpha=self.alpha, gradient_bounds=((1.0, 0.0), (1.0, 0.0))),
+                    alpha=self.alpha, gradient_bounds=((1.0, 0.0), (1.0, 0.0)), key=(owner, "lower", limit)),
         )
         self.model = ControlAffineModel(
             f=self._drift, g=self._input_matrix, dt=self.dt, integrator=self._integrate,
             state_bounds=((-limit, -float(base.max_speed)), (limit, float(base.max_speed))),
-            step_jacobian_bounds=self._step_jacobian_bounds())
+            step_jacobian_bounds=self._step_jacobian_bounds(), key=self._plant_key)
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / self.dt))}
 
     @property
@@ -147,6 +147,13 @@ class PendulumSafety(gym.Wrapper):
         low = np.array([[1.0 - a * dt * dt, 0.0], [-a * dt, 0.0]])
         high = np.array([[1.0 + a * dt * dt, dt], [a * dt, 1.0]])
         return low, high
+
+    def _plant_key(self) -> tuple:
+        """Every number the plant's functions read, as they are now (the model's ``key``: a shield's proof of its
+        feasibility is then made once for every pendulum built alike)."""
+        base: Any = self._pendulum
+        return (type(self).__name__, float(base.g), float(base.m), float(base.l), float(base.dt),
+                float(base.max_torque), float(base.max_speed), np.dtype(self._action_dtype).str)
 
     def _integrate(self, x: np.ndarray, u: np.ndarray, d: Any = None) -> np.ndarray:
         """Pendulum-v1's ``step``, on the state ``(theta, theta_dot)``: the same operations in the same order, the

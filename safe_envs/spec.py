@@ -233,6 +233,15 @@ def _takes_time(fn: Callable) -> bool:
     return len(required) >= 2 or any(p.kind == p.VAR_POSITIONAL for p in parameters)
 
 
+def _hashable_key(owner: str, key: Any) -> None:
+    """Raise ``TypeError`` unless ``key`` is hashable (``None`` is)."""
+    try:
+        hash(key)
+    except TypeError:
+        raise TypeError(f"{owner}: key must be hashable (a tuple of numbers and strings, say), got "
+                        f"{type(key).__name__}") from None
+
+
 @dataclass(frozen=True, eq=False)
 class Barrier:
     """Any smooth barrier ``h(x) >= 0`` (or time-varying ``h(x, t) >= 0``, ``t`` in s), the safe set.
@@ -253,6 +262,10 @@ class Barrier:
         gradient_bounds: ``(low, high)``, each ``(n,)``: ``low <= dh/dx (x) <= high`` element-wise at every state
             (``(c, c)`` for ``h = c.x + d``). With the model's ``step_jacobian_bounds`` it lets
             :func:`shields.nonlinear.certify_nonlinear` prove the shield's feasibility (:mod:`shields.cell_proof`).
+        key: a hashable value naming ``h`` and ``grad`` (e.g. the parameters they close over): two barriers with
+            equal keys promise the same functions. With a :attr:`ControlAffineModel.key` as well, the proof of
+            the shield's feasibility is cached by them (one proof for every env built alike); ``None`` (the
+            default) caches nothing.
     """
 
     name: str
@@ -261,6 +274,7 @@ class Barrier:
     alpha: float | None = None
     relative_degree: int | None = None
     gradient_bounds: Any = None
+    key: Any = None
     time_varying: bool = field(init=False, default=False)  # whether h takes (x, t), found from its signature
     affine = False
     convex = False
@@ -277,6 +291,7 @@ class Barrier:
         if self.gradient_bounds is not None:
             object.__setattr__(self, "gradient_bounds",
                                _derivative_bounds(f"Barrier {self.name!r}: gradient_bounds", self.gradient_bounds, 1))
+        _hashable_key(f"Barrier {self.name!r}", self.key)
         object.__setattr__(self, "time_varying", _takes_time(self.h))
         object.__setattr__(self, "_derivative", Derivative(self.h, f"Barrier {self.name!r}'s h"))
 
@@ -623,6 +638,11 @@ class ControlAffineModel:
             element-wise at every state, every admissible ``u`` and every ``d`` within its bound (for a step with
             clips or other kinks, Lipschitz, its generalized Jacobian). With it, and ``gradient_bounds`` on every
             barrier, the feasibility check is a proof (:mod:`shields.cell_proof`) instead of a sample.
+        key: a hashable value naming ``f``, ``g`` and ``integrator`` (e.g. the physical parameters they read), or a
+            zero-argument callable returning one, for a plant whose parameters can change (it is read at each
+            certification). Two models with equal keys (and equal ``dt``, ``E``, bounds and ``substeps``)
+            promise the same step; the nonlinear shield's proof on cells is then cached by it
+            (:func:`shields.nonlinear.certify_nonlinear`). ``None`` (the default) caches nothing.
     """
 
     f: Callable | None
@@ -636,6 +656,7 @@ class ControlAffineModel:
     jacobian_f: Callable | None = None
     state_bounds: tuple | None = None
     step_jacobian_bounds: Any = None
+    key: Any = None
     driftless: bool = field(init=False, default=False)
     action_dim: int = field(init=False, default=0)
 
@@ -649,6 +670,8 @@ class ControlAffineModel:
             raise ValueError(f"{owner}: substeps must be an int >= 1, got {self.substeps!r}")
         if self.integrator is not None and not callable(self.integrator):
             raise TypeError(f"{owner}: integrator must be a callable integrator(x, u, d) -> x_next")
+        if not callable(self.key):
+            _hashable_key(owner, self.key)
         bounds = None
         if self.state_bounds is not None:
             low, high = (np.asarray(b, dtype=np.float64).reshape(-1) for b in self.state_bounds)

@@ -541,6 +541,8 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
       the proof on cells of :mod:`shields.cell_proof` (``"lipschitz-cells"``): certified when it closes (the set
       kept, ``K``, is the certificate's ``region``), refuted with a counterexample where no action was found at a
       state of ``K``; when it cannot close within ``max_cells`` cells, the sampled check below, which says so.
+      When the model and every barrier have a ``key``, the proof is made once per key and the filter's settings
+      (about 0.65 s for ``SafePendulum-v0``; every later pendulum built alike takes it from the cache).
     * Otherwise, with ``model.state_bounds``: states drawn uniformly in them until ``samples`` lie where every chain
       stage ``psi_i >= 0`` (or ``SAMPLE_DRAWS * samples`` were drawn), and the shield's solver run at each from the
       action bounds' corners and centre; the
@@ -569,7 +571,7 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
     unclosed = ""
     if (getattr(model, "step_jacobian_bounds", None) is not None
             and all(getattr(b, "gradient_bounds", None) is not None for b in barriers)):
-        proof = prove_on_cells(filter, barriers, bounds[0], bounds[1], max_cells=max_cells)
+        proof = _cached_proof(filter, barriers, bounds, max_cells)
         if proof.proven or proof.counterexample is not None:
             return _cell_certificate(proof, filter, barriers, bounds, dt)
         unclosed = (f"the proof on cells did not close ({proof.cells} cells; unsettled near "
@@ -604,6 +606,57 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
     return Certificate(False, "sampled", f"{unclosed}the shield found a safe action at every one of {inside} "
                        f"states drawn in the kept set ({drawn} drawn in state_bounds); a sample, not a proof",
                        assumptions=assumptions, dt=dt)
+
+
+_PROOFS: dict = {}
+"""Proofs on cells by :func:`_proof_key`, with the relative degrees they found."""
+
+
+def _bytes(value: Any) -> bytes:
+    return np.asarray(value, dtype=np.float64).tobytes()
+
+
+def _proof_key(filter: NonlinearCBFFilter, barriers: tuple, bounds: tuple, max_cells: int) -> tuple | None:
+    """What a proof on cells depends on, by value: the model's and every barrier's ``key``, and every number the
+    filter's rows and solver read. ``None`` (not cached) when the model or a barrier has no key, or when action
+    wrappers lie below the shield (their arithmetic is not named by a key)."""
+    model = filter.model
+    model_key = getattr(model, "key", None)
+    if callable(model_key):
+        model_key = model_key()
+        try:
+            hash(model_key)
+        except TypeError:
+            raise TypeError(f"certify: the model's key() must return a hashable value, got "
+                            f"{type(model_key).__name__}") from None
+    barrier_keys = [getattr(b, "key", None) for b in barriers]
+    if model_key is None or any(key is None for key in barrier_keys) or filter.executor is not None:
+        return None
+    jacobian_bounds = model.step_jacobian_bounds
+    plant = (type(model).__name__, model_key, float(model.dt), getattr(model, "substeps", None),
+             getattr(model, "integrator", None) is None, _bytes(model.E), _bytes(model.disturbance_bound),
+             _bytes(bounds[0]), _bytes(bounds[1]), _bytes(jacobian_bounds[0]), _bytes(jacobian_bounds[1]))
+    rows = tuple((type(b).__name__, key, b.name, b.alpha, b.relative_degree, _bytes(b.gradient_bounds[0]),
+                  _bytes(b.gradient_bounds[1])) for b, key in zip(barriers, barrier_keys))
+    qp = filter.qp
+    backup = None if qp.backup_action is None else _bytes(qp.backup_action)
+    solver = (_bytes(qp.low), _bytes(qp.high), qp.solver, float(qp.slack_weight), backup, filter.action_dtype.str,
+              filter._ulp, repr(filter.alpha), filter.max_iterations, filter._derivative.relative_step)
+    return plant, rows, solver, max_cells
+
+
+def _cached_proof(filter: NonlinearCBFFilter, barriers: tuple, bounds: tuple, max_cells: int) -> CellProof:
+    """:func:`~shields.cell_proof.prove_on_cells` on the model's ``state_bounds``, once per :func:`_proof_key`."""
+    key = _proof_key(filter, barriers, bounds, max_cells)
+    cached = None if key is None else _PROOFS.get(key)
+    if cached is not None:
+        proof, degrees = cached
+        filter._degrees.update(degrees)
+        return proof
+    proof = prove_on_cells(filter, barriers, bounds[0], bounds[1], max_cells=max_cells)
+    if key is not None:
+        _PROOFS[key] = (proof, dict(filter._degrees))
+    return proof
 
 
 CELL_ASSUMPTIONS = NONLINEAR_ASSUMPTIONS[:2] + (

@@ -165,3 +165,68 @@ def test_each_step_reports_whether_its_state_is_in_the_proven_set():
             assert info["shield"]["certified"] == certificate.holds(state)
             seen[info["shield"]["certified"]] += 1
     assert seen[True] > 20 and seen[False] > 3
+
+
+def counting_proofs(monkeypatch):
+    """An empty proof cache and a count of the proofs made (``shields.nonlinear.prove_on_cells`` calls)."""
+    import shields.nonlinear as nonlinear
+
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(args)
+        return prove_on_cells(*args, **kwargs)
+
+    monkeypatch.setattr(nonlinear, "_PROOFS", {})
+    monkeypatch.setattr(nonlinear, "prove_on_cells", counted)
+    return calls
+
+
+def test_pendulums_built_alike_share_one_proof_and_each_shield_reads_its_own_region(monkeypatch):
+    calls = counting_proofs(monkeypatch)
+    shields = [CBFShield(gym.make("SafePendulum-v0")) for _ in range(3)]
+    assert len(calls) == 1
+    first = shields[0].certificate
+    for shield in shields[1:]:
+        certificate = shield.certificate
+        assert certificate.certified and certificate.reason == first.reason
+        assert certificate.region is not first.region  # the region evaluates this shield's own model
+        assert certificate.region.filter.model is shield.get_wrapper_attr("model")
+        shield.reset(seed=0)
+        for step in range(30):
+            state = shield.get_wrapper_attr("safety").state
+            _, _, _, _, info = shield.step(np.array([2.0 if step % 7 < 3 else -2.0], dtype=np.float32))
+            assert info["shield"]["certified"] == certificate.holds(state)
+            assert not info["violation"]
+    CBFShield(gym.make("SafePendulum-v0", theta_max=0.25))  # another limit: another proof
+    CBFShield(gym.make("SafePendulum-v0", g=9.0))  # another plant: another proof
+    assert len(calls) == 3
+
+
+def test_a_changed_plant_is_proved_again_and_a_model_without_a_key_every_time(monkeypatch):
+    calls = counting_proofs(monkeypatch)
+    CBFShield(gym.make("SafePendulum-v0"))
+    env = gym.make("SafePendulum-v0")
+    env.unwrapped.m = 1.2  # the model's key reads the plant as it is when the shield is built
+    CBFShield(env)
+    assert len(calls) == 2
+    model, barriers, _ = pendulum()
+    unnamed = ControlAffineModel(f=model.f, g=model.g, dt=model.dt, integrator=model.integrator,
+                                 state_bounds=model.state_bounds, step_jacobian_bounds=model.step_jacobian_bounds)
+    for _ in range(2):
+        certificate = certify_nonlinear(unnamed, barriers, [-2.0], [2.0])
+        assert certificate.certified
+    assert len(calls) == 4
+
+
+def test_keys_must_be_hashable():
+    with pytest.raises(TypeError, match="key must be hashable"):
+        Barrier("x <= 1", h=lambda x: 1 - x[0], key=[1.0])
+    with pytest.raises(TypeError, match="key must be hashable"):
+        ControlAffineModel(f=lambda x: x, g=lambda x: np.eye(2)[:, :1], dt=0.1, state_dim=2, key={"g": 9.8})
+    model, barriers, _ = pendulum()
+    listed = ControlAffineModel(f=model.f, g=model.g, dt=model.dt, integrator=model.integrator,
+                                state_bounds=model.state_bounds, step_jacobian_bounds=model.step_jacobian_bounds,
+                                key=lambda: [9.8])
+    with pytest.raises(TypeError, match="key\\(\\) must return a hashable"):
+        certify_nonlinear(listed, barriers, [-2.0], [2.0])
