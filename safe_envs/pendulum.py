@@ -108,6 +108,7 @@ class PendulumSafety(gym.Wrapper):
         self._render_mode = render_mode
         self.dt = float(base.dt)
         self._action_dtype = base.action_space.dtype
+        self._torque_type = np.dtype(self._action_dtype).type  # the scalar cast, as astype rounds (to nearest)
         self._pendulum = base
         limit = self.theta_max
         self.barriers = (
@@ -166,8 +167,7 @@ class PendulumSafety(gym.Wrapper):
         th, thdot = x[0], x[1]
         differentiating = u.dtype.kind == "c" or x.dtype.kind == "c"
         # (min/max clip exactly as np.clip does, and faster on scalars)
-        torque = u[0] if differentiating else min(max(u.astype(self._action_dtype)[0], -base.max_torque),
-                                                  base.max_torque)
+        torque = u[0] if differentiating else min(max(self._torque_type(u[0]), -base.max_torque), base.max_torque)
         newthdot = thdot + (3 * base.g / (2 * base.l) * np.sin(th) + 3.0 / (base.m * base.l**2) * torque) * base.dt
         if not differentiating:
             newthdot = min(max(newthdot, -base.max_speed), base.max_speed)
@@ -176,7 +176,8 @@ class PendulumSafety(gym.Wrapper):
 
     # ------------------------------------------------------------------ the contract
     def _state(self) -> np.ndarray:
-        th, thdot = (float(v) for v in self.env.unwrapped.state)  # type: ignore[attr-defined]
+        state = self._pendulum.state
+        th, thdot = state.tolist() if type(state) is np.ndarray else (float(v) for v in state)
         if not -math.pi <= th < math.pi:  # a pendulum that has swung over: the angle in [-pi, pi)
             th = (th + math.pi) % (2 * math.pi) - math.pi
         return np.array([th, thdot])
@@ -184,7 +185,7 @@ class PendulumSafety(gym.Wrapper):
     @property
     def safety(self) -> SafetySpec:
         """The barriers and the true state ``(theta, theta_dot)`` (theta in ``[-pi, pi)``)."""
-        if getattr(self.env.unwrapped, "state", None) is None:
+        if getattr(self._pendulum, "state", None) is None:
             raise RuntimeError("PendulumSafety.safety is defined after reset()")
         return SafetySpec(self.barriers, state=self._state())
 

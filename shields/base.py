@@ -142,7 +142,7 @@ def checked_penalty(owner: str, value: Any) -> float:
 def make_report(u_nominal: np.ndarray, u_safe: np.ndarray, feasible: bool, start: float, solver: str,
                 min_residual: float) -> ShieldReport:
     """The report of one certification (``start`` is the ``perf_counter`` at the call)."""
-    difference = np.ravel(u_safe - u_nominal)
+    difference = (u_safe - u_nominal).ravel()
     correction = math.sqrt(float(difference.dot(difference)))  # np.linalg.norm's own sum, without its wrapper
     return {
         "u_nominal": u_nominal,

@@ -182,14 +182,17 @@ def _chain(degree: int, keep: float) -> _Chain:
     return _Chain(degree, keep, coef, tuple(tuple(coef[i, : i + 1].tolist()) for i in range(degree)))
 
 
-@dataclass(frozen=True)
 class StepRows:
     """The rows at one state: ``rows(u)`` is every row's value at ``u`` (plain numbers; complex under the complex
-    step), ``targets`` the rows' right-hand sides ``(1 - gamma) psi_i(x)``, ``stages`` the ``psi_i(x)``."""
+    step), ``targets`` the rows' right-hand sides ``(1 - gamma) psi_i(x)``, ``stages`` the ``psi_i(x)``.
+    (A plain class with slots: one is made every step, and a frozen dataclass's ``__init__`` costs 2 µs.)"""
 
-    owner: Any  # the NonlinearCBFFilter
-    arguments: tuple  # (state, t, barriers, chains, targets, length)
-    stages: np.ndarray
+    __slots__ = ("owner", "arguments", "stages")
+
+    def __init__(self, owner: Any, arguments: tuple, stages: np.ndarray):
+        self.owner = owner  # the NonlinearCBFFilter
+        self.arguments = arguments  # (state, t, barriers, chains, targets, length)
+        self.stages = stages
 
     @property
     def targets(self) -> list:
@@ -371,9 +374,9 @@ class NonlinearCBFFilter:
             if isinstance(spec.barriers, tuple):
                 self._layout = (barriers, chains, keep, length)
         cached = self._predicted
-        if (cached is not None and cached[0] == t and len(cached[1]) == len(barriers)
-                and all(a is b for a, b in zip(cached[1], barriers)) and cached[2].shape == state.shape
-                and bool((cached[2] == state).all())):
+        if (cached is not None and cached[0] == t and cached[2] == state.tolist()
+                and (cached[1] is barriers or (len(cached[1]) == len(barriers)
+                                               and all(a is b for a, b in zip(cached[1], barriers))))):
             stages = cached[3]  # the last step predicted this state exactly: its chain values are known
         else:
             stages = (np.real(np.array(self._stage_values(barriers, chains, state, length, t, False))) if barriers
@@ -388,14 +391,13 @@ class NonlinearCBFFilter:
         (no disturbance), and its chain values are then ``rows + targets``."""
         if self._vertices != [None]:
             return
-        u = u_exec.astype(np.float64)
         last = self._last_step
-        if last is not None and last[0].shape == u.shape and bool((last[0] == u).all()):
+        if last is not None and last[0].tolist() == u_exec.tolist():  # (exact: the float32 values as floats)
             next_state = last[1]
         else:
-            next_state = self.model.step(state, u)
+            next_state = self.model.step(state, u_exec.astype(np.float64))
         stages = np.array([r + target for r, target in zip(rows, targets)])  # psi_i(x+)
-        self._predicted = (None if t is None else t + float(self.model.dt), barriers, next_state, stages)
+        self._predicted = (None if t is None else t + float(self.model.dt), barriers, next_state.tolist(), stages)
 
     # ------------------------------------------------------------------ the filter
     def _executed(self, u: np.ndarray) -> np.ndarray:
@@ -441,10 +443,11 @@ class NonlinearCBFFilter:
         probe[0] += 1j * COMPLEX_STEP
         values = residuals(probe)
         approx = [float(v.real) for v in values]
-        if all(r >= -CLEAR_VIOLATION * (1.0 + abs(target)) for r, target in zip(approx, residuals.targets)):
-            return None, None
-        J = np.array([[float(v.imag) / COMPLEX_STEP] for v in values])
-        return J, approx
+        for r, target in zip(approx, residuals.targets):
+            if r < -CLEAR_VIOLATION * (1.0 + abs(target)):  # a row clearly violated
+                J = np.array([float(v.imag) / COMPLEX_STEP for v in values]).reshape(-1, 1)
+                return J, approx
+        return None, None
 
     def _next_jacobian(self, J: np.ndarray, candidate: np.ndarray, rows: list, u: np.ndarray, new_rows: list,
                        arguments: tuple) -> np.ndarray:
@@ -471,7 +474,10 @@ class NonlinearCBFFilter:
         start = time.perf_counter()
         residuals, barriers, chains = self.rows_at(x, spec)
         self._stages = residuals.stages
-        u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
+        if type(action) is np.ndarray and action.dtype == self.action_dtype and action.ndim == 1:
+            u_nom = action.astype(np.float64)  # (the shield's checked action: already in the action dtype, flat)
+        else:
+            u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
         passed = self._executed(u_nom)
         if not barriers:
             return passed, self._report(u_nom, passed, True, start, "none", math.inf, 0)
