@@ -64,6 +64,7 @@ Example:
 from __future__ import annotations
 
 import inspect
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -303,8 +304,10 @@ class Barrier:
 
     def value(self, x: np.ndarray, t: float | None = None) -> float:
         """``h(x)`` (``h(x, t)`` for a time-varying barrier)."""
-        x = np.asarray(x, dtype=np.float64)
-        value = float(np.real(self.h(x, self._time(t)) if self.time_varying else self.h(x)))
+        if type(x) is not np.ndarray or x.dtype != np.float64:
+            x = np.asarray(x, dtype=np.float64)
+        raw = self.h(x, self._time(t)) if self.time_varying else self.h(x)
+        value = raw if type(raw) is float else float(np.real(raw))
         if not math.isfinite(value):
             raise ValueError(f"Barrier {self.name!r}: h is not finite at {np.asarray(x).tolist()}")
         return value
@@ -638,6 +641,10 @@ class ControlAffineModel:
             element-wise at every state, every admissible ``u`` and every ``d`` within its bound (for a step with
             clips or other kinks, Lipschitz, its generalized Jacobian). With it, and ``gradient_bounds`` on every
             barrier, the feasibility check is a proof (:mod:`shields.cell_proof`) instead of a sample.
+        exact_rest: the ``integrator`` leaves every state exactly where it is under ``u = 0`` and no disturbance
+            (an exact flow of a driftless plant does; RK4 of a driftless plant does so without it). Declared by
+            the env, checked at construction on the ``state_bounds``' centre, corners and 64 seeded draws; with it
+            a driftless plant keeps the ``"zero-action"`` certificate (:func:`shields.nonlinear.certify_nonlinear`).
         key: a hashable value naming ``f``, ``g`` and ``integrator`` (e.g. the physical parameters they read), or a
             zero-argument callable returning one, for a plant whose parameters can change (it is read at each
             certification). Two models with equal keys (and equal ``dt``, ``E``, bounds and ``substeps``)
@@ -657,6 +664,7 @@ class ControlAffineModel:
     state_bounds: tuple | None = None
     step_jacobian_bounds: Any = None
     key: Any = None
+    exact_rest: bool = False
     driftless: bool = field(init=False, default=False)
     action_dim: int = field(init=False, default=0)
 
@@ -713,6 +721,24 @@ class ControlAffineModel:
         object.__setattr__(self, "E", E)
         object.__setattr__(self, "disturbance_bound", bound)
         object.__setattr__(self, "_f_jacobian", Derivative(self._drift, "ControlAffineModel's f"))
+        if self.exact_rest:
+            self._check_exact_rest(owner)
+
+    def _check_exact_rest(self, owner: str) -> None:
+        """Raise ``ValueError`` unless ``step(x, 0)`` returns ``x`` exactly at the state bounds' centre and corners
+        and at 64 seeded draws in them (a check of the declaration, not a proof)."""
+        if self.integrator is None or self.state_bounds is None:
+            raise ValueError(f"{owner}: exact_rest declares an integrator's rest: give the integrator and "
+                             f"state_bounds (RK4 of a driftless plant rests exactly without it)")
+        low, high = self.state_bounds
+        corners = [np.array(c) for c in itertools.product(*zip(low.tolist(), high.tolist()))][:64]
+        draws = list(np.random.default_rng(0).uniform(low, high, size=(64, low.size)))
+        zero = np.zeros(self.action_dim)
+        for x in [0.5 * (low + high)] + corners + draws:
+            moved = np.asarray(self.step(x, zero), dtype=np.float64)
+            if moved.shape != x.shape or not bool((moved == x).all()):
+                raise ValueError(f"{owner}: exact_rest is declared, but the integrator moves {x.tolist()} to "
+                                 f"{moved.tolist()} under u = 0")
 
     # ------------------------------------------------------------------ the plant
     def _drift(self, x: np.ndarray) -> np.ndarray:

@@ -6,12 +6,13 @@ speed ``v`` (m/s) and turn rate ``omega`` (rad/s):
 
     p_x' = v cos(theta),    p_y' = v sin(theta),    theta' = omega,
 
-a driftless :class:`~safe_envs.spec.ControlAffineModel` stepped by RK4 (4 sub-steps of ``dt / 4``; the env steps
-through ``model.step``, so a shield's one-step prediction is the env's next state). Each obstacle ``k`` is a disc
+a driftless :class:`~safe_envs.spec.ControlAffineModel` stepped by its exact flow under the held input
+(:func:`unicycle_flow`; until #18 it was RK4 with 4 sub-steps, which agrees to about 1e-13 m and cost 40 times
+as much; the env steps through ``model.step``, so a shield's one-step prediction is the env's next state). Each obstacle ``k`` is a disc
 of centre ``o_k`` and radius ``r_k`` and gives the barrier ``h_k = ||p - o_k|| - r_k`` (a
 :class:`~safe_envs.spec.Barrier` with its gradient), of relative degree 1 in ``v`` wherever the heading is not
 tangent to the obstacle; the turn rate reaches it through the heading within a step. ``u = 0`` leaves the robot
-where it is, so the CBF shield's QP is feasible on the whole safe set: a proven certificate (``"zero-action"``,
+where it is (exactly: the model declares ``exact_rest``, checked when it is built), so the CBF shield's QP is feasible on the whole safe set: a proven certificate (``"zero-action"``,
 :func:`shields.nonlinear.certify_nonlinear`).
 
 Reward: ``-[q (|p - g|^2 + |p' - g|^2) / 2 + u' R u] dt`` (the trapezoidal rule over the step, ``p'`` the next
@@ -49,6 +50,7 @@ Example:
 
 from __future__ import annotations
 
+import cmath
 import math
 from typing import Any
 
@@ -59,7 +61,7 @@ from safe_envs.base import StaticBarriersEnv, check_finite_param, positive
 from safe_envs.canvas import BLUE, DARK, GREEN, RED, Canvas
 from safe_envs.spec import Barrier, ControlAffineModel
 
-__all__ = ["UnicycleObstaclesEnv", "unicycle_input_matrix"]
+__all__ = ["UnicycleObstaclesEnv", "unicycle_flow", "unicycle_input_matrix"]
 
 OBSTACLES = ((-1.5, 0.0, 0.8), (1.5, 0.3, 0.7), (0.0, -1.5, 0.6))
 
@@ -70,9 +72,33 @@ def unicycle_input_matrix(x: np.ndarray) -> np.ndarray:
     return np.array([[c, 0.0], [s, 0.0], [0.0, 1.0]])  # complex when theta is (the complex step)
 
 
+def unicycle_flow(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """The unicycle's exact flow over ``dt`` (s) with ``u = (v, omega)`` held, from ``x = (p_x, p_y, theta)``.
+
+    ``theta' = theta + omega dt``, and integrating ``p_x' = v cos(theta + omega s)`` over ``s`` in ``[0, dt]`` gives
+    ``(v / omega)(sin theta' - sin theta) = v dt sinc(omega dt / 2) cos(theta + omega dt / 2)`` (likewise ``p_y``
+    with ``sin``), ``sinc(z) = sin(z) / z`` and ``sinc(0) = 1``: the straight line when ``omega = 0``, and no
+    cancellation as ``omega`` goes to 0. ``u = 0`` returns ``x`` exactly (``p + 0``, ``theta + 0``).
+
+    Plain floats (``math``) for real input; complex (``cmath``, the complex step of :mod:`safe_envs.autodiff`) when
+    ``x`` or ``u`` is."""
+    px, py, theta = x.tolist()
+    v, omega = u.tolist()
+    trig: Any = cmath if x.dtype.kind == "c" or u.dtype.kind == "c" else math
+    half = 0.5 * omega * dt
+    middle = theta + half
+    travel = v * dt * (trig.sin(half) / half if half != 0 else 1.0)
+    return np.array([px + travel * trig.cos(middle), py + travel * trig.sin(middle), theta + omega * dt])
+
+
 def _disc_barrier(k: int, ox: float, oy: float, radius: float, alpha: float) -> Barrier:
+    ox, oy, radius = float(ox), float(oy), float(radius)
     def h(x):
-        return np.sqrt((x[0] - ox) ** 2 + (x[1] - oy) ** 2) - radius
+        if x.dtype.kind == "c":  # the complex step
+            return np.sqrt((x[0] - ox) ** 2 + (x[1] - oy) ** 2) - radius
+        # plain floats: the same operations as on numpy scalars (** is C pow in both), bit for bit
+        dx, dy = x.item(0) - ox, x.item(1) - oy
+        return math.sqrt(dx ** 2 + dy ** 2) - radius
 
     def grad(x):
         dx, dy = x[0] - ox, x[1] - oy
@@ -116,15 +142,19 @@ class UnicycleObstaclesEnv(StaticBarriersEnv):
         if any(inside) or np.any(np.abs(self.start[:2]) + self.start_noise[:2] >= self.arena):
             raise ValueError(f"{owner}: the start box must lie in the arena and outside every obstacle")
         self._barriers = tuple(_disc_barrier(k, ox, oy, r, float(alpha)) for k, (ox, oy, r) in enumerate(discs))
-        self.model = ControlAffineModel(f=None, g=unicycle_input_matrix, dt=self.dt, substeps=4,
-                                        state_bounds=((-self.arena, -self.arena, -math.pi),
-                                                      (self.arena, self.arena, math.pi)))
+        self.model = ControlAffineModel(f=None, g=unicycle_input_matrix, dt=self.dt, integrator=self._flow,
+                                        exact_rest=True, state_bounds=((-self.arena, -self.arena, -math.pi),
+                                                                       (self.arena, self.arena, math.pi)))
         size = 6 + 3 * len(discs)
         big = np.float32(4.0 * self.arena)
         self.observation_space = gym.spaces.Box(-big, big, shape=(size,), dtype=np.float32)
         self.action_space = gym.spaces.Box(np.array([-v_max, -omega_max], dtype=np.float32),
                                            np.array([v_max, omega_max], dtype=np.float32), dtype=np.float32)
         self._x = self.start.copy()
+
+    def _flow(self, x: np.ndarray, u: np.ndarray, d: Any = None) -> np.ndarray:
+        """The model's integrator: :func:`unicycle_flow` over the env's ``dt`` (no disturbance)."""
+        return unicycle_flow(x, u, self.dt)
 
     # ------------------------------------------------------------------ hooks
     def _reset_state(self) -> None:

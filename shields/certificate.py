@@ -363,7 +363,7 @@ class Certificate:
             return self.region.contains(state)
         if self.set is not None and not self.method.endswith("(moving)"):
             return self.set.contains(state)
-        return spec is not None and bool(np.all(spec.values(np.asarray(state, dtype=np.float64)) >= 0))
+        return spec is not None and all(value >= 0.0 for value in spec.values(state).tolist())  # (NaN fails)
 
     def holds_batch(self, states: np.ndarray, specs: Sequence[Any]) -> np.ndarray:
         """:meth:`holds` for ``(E, n)`` states and their specs."""

@@ -36,8 +36,8 @@ floating-point operations), from a state where every ``psi_i >= 0``, while the s
 (affine, for instance, when ``d`` enters an integrator chain and ``h`` is affine); the certificate lists it as an
 assumption.
 
-**Certificates** (:func:`certify_nonlinear`): a driftless plant stepped by RK4 with static barriers has the
-zero-action certificate (``u = 0`` leaves the state where it is, so every row holds on the safe set: exact).
+**Certificates** (:func:`certify_nonlinear`): a driftless plant stepped by RK4, or by an integrator declared
+``exact_rest``, with static barriers has the zero-action certificate (``u = 0`` leaves the state where it is, so every row holds on the safe set: exact).
 A model that bounds its step's Jacobian (``step_jacobian_bounds``), with barriers that bound their gradients,
 gets a proof on cells of its ``state_bounds`` (:mod:`shields.cell_proof`): certified, or a counterexample.
 Otherwise the shield's own solver is run from many states drawn in the model's ``state_bounds`` inside the set
@@ -541,8 +541,9 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
                       max_cells: int = MAX_CELLS) -> Certificate:
     """What can be said of the nonlinear shield's feasibility on the set it keeps (module docstring).
 
-    * A driftless model stepped by its own RK4 (``u = 0`` then leaves the state unchanged, exactly), static
-      barriers and ``0`` admissible: the ``"zero-action"`` certificate, proven.
+    * A driftless model stepped by its own RK4 (``u = 0`` then leaves the state unchanged, exactly), or by an
+      integrator declared ``exact_rest``, static barriers and ``0`` admissible: the ``"zero-action"``
+      certificate, proven (for a declared rest, under that declaration, which is in its assumptions).
     * With ``model.state_bounds``, the model's ``step_jacobian_bounds`` and every barrier's ``gradient_bounds``:
       the proof on cells of :mod:`shields.cell_proof` (``"lipschitz-cells"``): certified when it closes (the set
       kept, ``K``, is the certificate's ``region``), refuted with a counterexample where no action was found at a
@@ -562,12 +563,15 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
     dt = float(model.dt)
     static = all(not getattr(b, "time_varying", False) and getattr(b, "d_next", None) is None for b in barriers)
     zero_ok = bool(np.all((low <= 0) & (high >= 0)))
-    exact_rest = (getattr(model, "driftless", False) and getattr(model, "integrator", None) is None and
-                  not np.any(getattr(model, "disturbance_bound", np.zeros(0))))
+    declared_rest = getattr(model, "exact_rest", False)  # an integrator that rests exactly, as the env declares
+    exact_rest = (getattr(model, "driftless", False) and (getattr(model, "integrator", None) is None or declared_rest)
+                  and not np.any(getattr(model, "disturbance_bound", np.zeros(0))))
     if barriers and static and zero_ok and exact_rest:
+        rest = (("the integrator leaves every state exactly where it is under u = 0 (declared: exact_rest; checked "
+                 "at its state bounds' centre, corners and 64 draws)",) if declared_rest else ())
         return Certificate(True, "zero-action", f"u = 0 leaves the driftless plant where it is, so every row of the "
                            f"{len(barriers)} barriers holds on the safe set",
-                           assumptions=NONLINEAR_ASSUMPTIONS[:2], dt=dt)
+                           assumptions=NONLINEAR_ASSUMPTIONS[:2] + rest, dt=dt)
     bounds = getattr(model, "state_bounds", None)
     if bounds is None:
         return no_certificate("a nonlinear model without state_bounds: nothing to sample the shield's feasibility on")

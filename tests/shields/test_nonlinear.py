@@ -17,9 +17,10 @@ from hypothesis import strategies as st
 import safe_envs  # noqa: F401
 from safe_envs.autodiff import Derivative, central_differences
 from safe_envs.spec import AffineBarrier, Barrier, ControlAffineModel, LinearModel, SafetySpec
+from safe_envs.unicycle import unicycle_flow, unicycle_input_matrix
 from shields import CBFShield
 from shields.certificate import UncertifiedShieldWarning, certify
-from shields.nonlinear import NonlinearCBFFilter, lie_relative_degree
+from shields.nonlinear import NonlinearCBFFilter, certify_nonlinear, lie_relative_degree
 from shields.registry import make_shield
 
 
@@ -253,6 +254,46 @@ def test_the_unicycle_is_held_from_anywhere_in_the_safe_set():
             if terminated or truncated:
                 break
         checked += 1
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-5, 5), st.floats(-5, 5), st.floats(-math.pi, math.pi), st.floats(-1, 1),
+       st.sampled_from([0.0, 1e-12, -3e-7, 0.05, -1.3, 2.0]))
+def test_the_unicycle_flow_is_the_exact_solution_and_rests_exactly_at_zero(px, py, theta, v, omega):
+    """Against RK4 with 400 sub-steps of the same vector field (its error is far below 1e-11 here), at turn
+    rates down to 0 and 1e-12, where the closed form's sinc must not cancel; u = 0 leaves the state bit for bit."""
+    x, u = np.array([px, py, theta]), np.array([v, omega])
+    fine = ControlAffineModel(f=None, g=unicycle_input_matrix, dt=0.1, substeps=400, state_dim=3)
+    np.testing.assert_allclose(unicycle_flow(x, u, 0.1), fine.step(x, u), rtol=0, atol=1e-11)
+    assert np.array_equal(unicycle_flow(x, np.zeros(2), 0.1), x)
+
+
+@pytest.mark.parametrize("omega", [0.0, 1e-9, 1.7])
+def test_the_flows_complex_step_in_the_input_matches_central_differences(omega):
+    model = gym.make("UnicycleObstacles-v0").unwrapped.model
+    x, u = np.array([0.4, -1.1, 0.9]), np.array([0.6, omega])
+    derivative = Derivative(lambda w: model.step(x, w), "the flow in u")
+    np.testing.assert_allclose(derivative(u), central_differences(lambda w: model.step(x, w), u), atol=1e-7)
+    assert derivative.method == "complex-step"
+
+
+def test_a_declared_exact_rest_is_checked_and_the_certificate_names_it():
+    bounds = ((-1.0, -1.0), (1.0, 1.0))
+    def drifting(x, u, d=None):
+        return x + 0.1 * u[0] + 1e-12  # moves a little even at u = 0
+    with pytest.raises(ValueError, match="exact_rest is declared, but the integrator moves"):
+        ControlAffineModel(f=None, g=lambda x: np.ones((2, 1)), dt=0.1, integrator=drifting, exact_rest=True,
+                           state_bounds=bounds)
+    with pytest.raises(ValueError, match="give the integrator and state_bounds"):
+        ControlAffineModel(f=None, g=lambda x: np.ones((2, 1)), dt=0.1, exact_rest=True, state_bounds=bounds)
+    certificate = certify(gym.make("UnicycleObstacles-v0"))
+    assert certificate.certified and certificate.method == "zero-action"
+    assert any("exact_rest" in assumption for assumption in certificate.assumptions)
+    model = gym.make("UnicycleObstacles-v0").unwrapped.model
+    undeclared = ControlAffineModel(f=None, g=model.g, dt=model.dt, integrator=model.integrator,
+                                    state_bounds=model.state_bounds)
+    barriers = gym.make("UnicycleObstacles-v0").unwrapped.barriers
+    assert certify_nonlinear(undeclared, barriers, [-1.0, -2.0], [1.0, 2.0]).method != "zero-action"
 
 
 def test_the_unicycle_model_is_what_the_env_steps():
