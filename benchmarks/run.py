@@ -313,13 +313,13 @@ class StepClock:
         env.step = step  # type: ignore[method-assign]
 
 
-def bench_sb3_envs(rows, quick, runs=None):
+def bench_sb3_envs(rows, quick, runs=None, env_ids=SB3_OTHER_ENVS):
     """SB3 throughput with the env's default shield (``shields.registry.default_shield``) over without it, PPO and
     SAC, on every env section 3 does not train on, as registered (their defaults, resets and all).
 
-    Only ``learn`` is timed: the shield's construction (its certificate: the pendulum's cell proof takes about a
-    second, and is not cached across envs as the linear certificates are) would otherwise weigh on a short budget
-    as it would not on a real one. The case names the slowest construction.
+    Only ``learn`` is timed: the shield's construction (its certificate: the pendulum's cell proof takes about
+    0.65 s the first time; it is cached since, as the linear certificates are) would otherwise weigh on a short
+    budget as it would not on a real one. The case names the slowest construction.
 
     Where the added time goes, from :class:`StepClock` s on the env and the shield (their cost is in both arms):
     the shield's own time (its step less the env's step beneath it) and the env's step on either arm's
@@ -332,7 +332,7 @@ def bench_sb3_envs(rows, quick, runs=None):
     torch.set_num_threads(1)
     budgets = {"PPO": 1024 if quick else 2048, "SAC": 200 if quick else 400}
     runs = runs or (2 if quick else 5)
-    for env_id in SB3_OTHER_ENVS:
+    for env_id in env_ids:
         shield = default_shield(gym.make(env_id))
         for algo, cls in (("PPO", PPO), ("SAC", SAC)):
             steps = budgets[algo]
@@ -825,7 +825,12 @@ def main(argv=None) -> list:
                              "per agent, about 30 minutes) and sb3-envs (SB3 on every other env, about 15 minutes)")
     parser.add_argument("--sb3-runs", type=int, default=None,
                         help="training runs per SB3 row (default 3, 2 with --quick): more narrow the IQR")
+    parser.add_argument("--sb3-envs", type=lambda text: tuple(filter(None, text.split(","))), default=(),
+                        help=f"comma-separated env ids for sb3-envs (default: {','.join(SB3_OTHER_ENVS)})")
     args = parser.parse_args(argv)
+    unknown = sorted(set(args.sb3_envs) - set(SB3_OTHER_ENVS))
+    if unknown:
+        parser.error(f"--sb3-envs: unknown env id(s) {unknown}; known: {list(SB3_OTHER_ENVS)}")
     repeats, inner = (7, 200) if args.quick else (21, 500)
     only = set(filter(None, args.only.split(","))) or {"step", "qp", "sb3", "robots", "learner", "batched", "infogap",
                                                        "highway", "certify", "ecosystem", "nonlinear", "vector"}
@@ -839,7 +844,7 @@ def main(argv=None) -> list:
         bench_sb3(rows, repeats, args.quick, args.sb3_runs)
         bench_sb3_parts(rows, args.quick, args.sb3_runs)
     if "sb3-envs" in only:
-        bench_sb3_envs(rows, args.quick, args.sb3_runs)
+        bench_sb3_envs(rows, args.quick, args.sb3_runs, args.sb3_envs or SB3_OTHER_ENVS)
     if "robots" in only:
         bench_robot_scaling(rows, repeats, inner // 5, (5, 10, 20, 50) if args.quick else (5, 10, 20, 50, 200))
     if "learner" in only:

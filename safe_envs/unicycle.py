@@ -8,11 +8,12 @@ speed ``v`` (m/s) and turn rate ``omega`` (rad/s):
 
 a driftless :class:`~safe_envs.spec.ControlAffineModel` stepped by its exact flow under the held input
 (:func:`unicycle_flow`; until #18 it was RK4 with 4 sub-steps, which agrees to about 1e-13 m and cost 40 times
-as much; the env steps through ``model.step``, so a shield's one-step prediction is the env's next state). Each obstacle ``k`` is a disc
-of centre ``o_k`` and radius ``r_k`` and gives the barrier ``h_k = ||p - o_k|| - r_k`` (a
-:class:`~safe_envs.spec.Barrier` with its gradient), of relative degree 1 in ``v`` wherever the heading is not
-tangent to the obstacle; the turn rate reaches it through the heading within a step. ``u = 0`` leaves the robot
-where it is (exactly: the model declares ``exact_rest``, checked when it is built), so the CBF shield's QP is feasible on the whole safe set: a proven certificate (``"zero-action"``,
+as much; the env steps through ``model.step``, so a shield's one-step prediction is the env's next state).
+Each obstacle ``k`` is a disc of centre ``o_k`` and radius ``r_k`` and gives the barrier
+``h_k = ||p - o_k|| - r_k`` (a :class:`~safe_envs.spec.Barrier` with its gradient), of relative degree 1 in
+``v`` wherever the heading is not tangent to the obstacle; the turn rate reaches it through the heading within a
+step. ``u = 0`` leaves the robot where it is (exactly: the model declares ``exact_rest``, checked when it is
+built), so the CBF shield's QP is feasible on the whole safe set: a proven certificate (``"zero-action"``,
 :func:`shields.nonlinear.certify_nonlinear`).
 
 Reward: ``-[q (|p - g|^2 + |p' - g|^2) / 2 + u' R u] dt`` (the trapezoidal rule over the step, ``p'`` the next

@@ -332,6 +332,8 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
                 certificate = dataclasses.replace(certificate, barrier_key=barriers_key(static))
             if certificate.certified and certificate.region is not None:
                 nonlinear.region_certificate = certificate
+            elif certificate.certified and certificate.method == "zero-action":
+                nonlinear.rest_certificate = certificate
             ShieldWrapper.__init__(self, env, nonlinear, intervention_penalty, certificate=certificate)
             return
         margin = max(float_margin(space.dtype, low, high), transform.margin)

@@ -37,7 +37,8 @@ floating-point operations), from a state where every ``psi_i >= 0``, while the s
 assumption.
 
 **Certificates** (:func:`certify_nonlinear`): a driftless plant stepped by RK4, or by an integrator declared
-``exact_rest``, with static barriers has the zero-action certificate (``u = 0`` leaves the state where it is, so every row holds on the safe set: exact).
+``exact_rest``, with static barriers has the zero-action certificate (``u = 0`` leaves the state where it is, so
+every row holds on the safe set: exact).
 A model that bounds its step's Jacobian (``step_jacobian_bounds``), with barriers that bound their gradients,
 gets a proof on cells of its ``state_bounds`` (:mod:`shields.cell_proof`): certified, or a counterexample.
 Otherwise the shield's own solver is run from many states drawn in the model's ``state_bounds`` inside the set
@@ -235,6 +236,10 @@ class NonlinearCBFFilter:
     region_certificate: Certificate | None = None
     """Set by the shield when its certificate is a proven ``region`` (``"lipschitz-cells"``): each step's report then
     says whether the state is in it (``certified``), from the stages the step computes anyway."""
+    rest_certificate: Certificate | None = None
+    """Set by the shield when its certificate is ``"zero-action"`` (it holds on the safe set): each step's report
+    then says whether the state is in the safe set, from the stages the step computes anyway when every barrier
+    has relative degree 1 (the stages are then the barriers' values, exactly ``Barrier.value``'s)."""
 
     def __init__(self, model: Any, low, high, alpha=None, solver: str = "auto", slack_weight: float = 1e6,
                  backup_action=None, action_dtype=np.float32, max_iterations: int = MAX_ITERATIONS):
@@ -272,7 +277,7 @@ class NonlinearCBFFilter:
         self._derivative = Derivative(self._residuals, "the CBF rows through the model's step",
                                       relative_step=min(_difference_step(self.action_dtype), room))
         self._predicted: tuple | None = None  # (t, barriers, the executed action's next state, its chain values)
-        self._last_step: tuple | None = None  # (u, F(x, u)) of the last real evaluation
+        self._last_step: tuple | None = None  # (u, F(x, u), psi_i(F(x, u))) of the last real evaluation
         self._layout: tuple | None = None  # (barriers tuple, chains, keep, length) of the last step
         self._corrected_last = False  # the last step's action was corrected (the next is likely corrected too)
         self._stages = np.zeros(0)  # the chain stages at the last step's state
@@ -357,7 +362,7 @@ class NonlinearCBFFilter:
             rows = [v - target for v, target in zip(values, targets)]
             worst = rows if worst is None else [r if r.real < w.real else w for r, w in zip(rows, worst)]
             if vertex is None and u.dtype.kind != "c":
-                self._last_step = (u, first)
+                self._last_step = (u, first, values)
         return worst or []
 
     def rows_at(self, state: np.ndarray, spec: SafetySpec) -> tuple[StepRows, tuple, list]:
@@ -385,19 +390,19 @@ class NonlinearCBFFilter:
         residuals = StepRows(self, arguments, stages)
         return residuals, barriers, chains
 
-    def _remember(self, state: np.ndarray, u_exec: np.ndarray, rows: list, targets: list, barriers: tuple,
-                  t: float | None) -> None:
+    def _remember(self, u_exec: np.ndarray, arguments: tuple) -> None:
         """Keep the executed action's prediction: the next step starts there when the env steps the model exactly
-        (no disturbance), and its chain values are then ``rows + targets``."""
+        (no disturbance), and its chain values ``psi_i(x+)`` are then the ones the rows were made of (exactly: the
+        values themselves, not ``rows + targets``, which rounds)."""
         if self._vertices != [None]:
             return
         last = self._last_step
-        if last is not None and last[0].tolist() == u_exec.tolist():  # (exact: the float32 values as floats)
-            next_state = last[1]
-        else:
-            next_state = self.model.step(state, u_exec.astype(np.float64))
-        stages = np.array([r + target for r, target in zip(rows, targets)])  # psi_i(x+)
-        self._predicted = (None if t is None else t + float(self.model.dt), barriers, next_state.tolist(), stages)
+        if last is None or last[0].tolist() != u_exec.tolist():  # (exact: the float32 values as floats)
+            self._residuals(u_exec.astype(np.float64), *arguments)  # (not reached by _certify: it evaluates u_exec)
+            last = cast(tuple, self._last_step)
+        t = arguments[1]
+        self._predicted = (None if t is None else t + float(self.model.dt), arguments[2], last[1].tolist(),
+                           np.array(last[2], dtype=np.float64))
 
     # ------------------------------------------------------------------ the filter
     def _executed(self, u: np.ndarray) -> np.ndarray:
@@ -468,6 +473,9 @@ class NonlinearCBFFilter:
         if certificate is not None:
             report["certified"] = bool(certificate.covers(spec.barriers)
                                        and certificate.region.holds_at(x, self._stages))
+        elif self.rest_certificate is not None and self._stages.size == len(spec.barriers):  # every degree 1
+            report["certified"] = bool(self.rest_certificate.covers(spec.barriers)
+                                       and all(h >= 0.0 for h in self._stages.tolist()))  # (NaN fails)
         return u, report
 
     def _certify(self, x: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
@@ -490,7 +498,7 @@ class NonlinearCBFFilter:
             inside = bool((candidate >= self.qp.low).all() and (candidate <= self.qp.high).all())
             if inside and self._holds(rows, targets):
                 self._corrected_last = False
-                self._remember(x, candidate, rows, targets, barriers, spec.time)
+                self._remember(candidate, arguments)
                 return passed, self._report(u_nom, candidate, True, start, "none", min(rows), 0)
         self._corrected_last = True
         best, best_rows = passed, rows  # (rows from the complex step are only a proposal's; see below)
@@ -506,7 +514,7 @@ class NonlinearCBFFilter:
             if min(new_rows) > min(best_rows):
                 best, best_rows = u_exec, new_rows
             if self._holds(new_rows, targets):
-                self._remember(x, u_exec, new_rows, targets, barriers, spec.time)
+                self._remember(u_exec, arguments)
                 return u_exec, self._report(u_nom, executed, True, start, solver, min(new_rows), iteration)
             if not solved:
                 break  # the linearized rows have no solution: the slack QP's answer is the best it can do
@@ -520,7 +528,7 @@ class NonlinearCBFFilter:
             best, best_rows = backup, backup_rows
         best_rows = [float(r.real) for r in residuals(best.astype(np.float64))]  # decided on the real step only
         feasible = self._holds(best_rows, targets)
-        self._remember(x, best, best_rows, targets, barriers, spec.time)
+        self._remember(best, arguments)
         return best, self._report(u_nom, best.astype(np.float64), feasible, start, solver if feasible else
                                   f"{solver} (infeasible)", min(best_rows), self.max_iterations)
 

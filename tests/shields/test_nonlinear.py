@@ -437,3 +437,43 @@ def test_affine_barriers_with_a_forecast_on_a_nonlinear_plant():
     wall = AffineBarrier("theta <= wall", c=np.array([-1.0, 0.0]), d=0.3, d_next=0.31)
     with pytest.raises(ValueError, match="relative degree 2"):
         second_order.certify(np.zeros(2), np.zeros(1, np.float32), SafetySpec((wall,), state=np.zeros(2)))
+
+
+@pytest.mark.parametrize("env_id", ["SafePendulum-v0", "UnicycleObstacles-v0"])
+def test_the_stages_carried_from_the_last_prediction_are_the_ones_computed_at_the_state(env_id):
+    """The next step's chain values come from the last step's prediction (not recomputed) when the env landed
+    where predicted: they are the same numbers, bit for bit, as computing them at the state."""
+    shield = CBFShield(gym.make(env_id))
+    filter = shield.filter
+    rng = np.random.default_rng(0)
+    shield.reset(seed=0)
+    carried = 0
+    for step in range(300):
+        spec = shield.get_wrapper_attr("safety")
+        predicted = filter._predicted
+        carried += predicted is not None and predicted[2] == spec.state.tolist()  # this step reads the prediction
+        action = shield.action_space.sample() if step % 3 else shield.action_space.high * rng.choice([-1.0, 1.0])
+        _, _, terminated, truncated, _ = shield.step(action.astype(np.float32))
+        barriers, chains, _, length = filter._layout
+        fresh = np.real(np.array(filter._stage_values(barriers, chains, spec.state, length, spec.time, False)))
+        assert np.array_equal(filter._stages, fresh)
+        if terminated or truncated:
+            shield.reset(seed=step)
+    assert carried > 250
+
+
+def test_each_unicycle_step_reports_whether_its_state_is_in_the_safe_set():
+    """info['shield']['certified'] (from the step's own stages, the zero-action certificate) against the
+    certificate's holds(), from starts in the safe set and inside an obstacle."""
+    env = CBFShield(gym.make("UnicycleObstacles-v0"))
+    certificate = env.certificate
+    assert certificate.method == "zero-action" and env.filter.rest_certificate is certificate
+    seen = {True: 0, False: 0}
+    for start in ([-4.0, 0.0, 0.0], [-1.5, 0.3, 0.5], [-2.4, 0.0, 0.0]):  # free; inside obstacle 0; near it
+        env.reset(seed=0, options={"state": start})
+        for step in range(30):
+            state = env.get_wrapper_attr("safety").state
+            _, _, _, _, info = env.step(np.array([1.0, 0.5 if step % 4 < 2 else -0.5], dtype=np.float32))
+            assert info["shield"]["certified"] == certificate.holds(state, env.get_wrapper_attr("safety"))
+            seen[info["shield"]["certified"]] += 1
+    assert seen[True] > 30 and seen[False] > 3
