@@ -66,8 +66,12 @@ class NativeVecEnv(VecEnv):
         return observations, np.asarray(rewards, dtype=np.float32), dones, info_list
 
     def _per_env(self, infos: dict) -> list[dict]:
+        """Sub-env ``i``'s ``{key: infos[key][i]}``, each key's array iterated once (the same values and types as
+        indexing it per sub-env)."""
         keys = [key for key in infos if not key.startswith("_") and key not in ("final_obs", "final_info")]
-        return [{key: infos[key][i] for key in keys} for i in range(self.num_envs)]
+        if not keys:
+            return [{} for _ in range(self.num_envs)]
+        return [dict(zip(keys, values)) for values in zip(*(infos[key] for key in keys))]
 
     def close(self) -> None:
         self.vector_env.close()

@@ -21,7 +21,7 @@ except ImportError as error:  # pragma: no cover - exercised only without the sb
     raise ImportError("VecCBFShield needs stable-baselines3: pip install 'safe-cbf-shields[sb3]'") from error
 
 from safe_envs.validation import ActionCheck
-from shields.base import BatchShieldReport, report_row
+from shields.base import BatchShieldReport, report_rows
 from shields.transforms import require_unwrapped_actions
 from shields.vec_cbf import NativeBarriers, batch_filter
 
@@ -88,7 +88,9 @@ class VecCBFShield(VecEnvWrapper):
         report = self._reports
         if report is None:
             raise RuntimeError("VecCBFShield: step_wait() before step_async()")
-        for e, info in enumerate(infos):
-            info["shield"] = report_row(report, e, self.interventions[e], self.infeasible_steps[e], self._certified[e])
-            info["executed_action"] = report["u_safe"][e].reshape(self.action_space.shape)
+        executed = report["u_safe"].reshape((len(infos),) + self.action_space.shape)
+        rows = report_rows(report, self.interventions, self.infeasible_steps, self._certified)
+        for info, row, action in zip(infos, rows, executed):
+            info["shield"] = row
+            info["executed_action"] = action
         return obs, rewards, dones, infos

@@ -266,3 +266,26 @@ def test_each_sub_env_keeps_its_own_solver_state():
         return np.array(taken)
 
     np.testing.assert_array_equal(run(5.0), run(-5.0))
+
+
+def test_report_rows_are_report_row_for_every_sub_env():
+    """The SB3 vector shield's per-sub-env reports, read column by column, against indexing each sub-env."""
+    from safe_envs.native_sb3 import make_native_vec_env
+    from shields.base import report_row, report_rows
+    from shields.vec_sb3 import VecCBFShield
+
+    venv = VecCBFShield(make_native_vec_env("LaneKeeping-v0", 6, seed=0))
+    venv.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        _, _, _, infos = venv.step(rng.uniform(-0.3, 0.3, size=(6, 1)).astype(np.float32))
+        report = venv._reports
+        expected = [report_row(report, e, venv.interventions[e], venv.infeasible_steps[e], venv._certified[e])
+                    for e in range(6)]
+        got = report_rows(report, venv.interventions, venv.infeasible_steps, venv._certified)
+        for want, row, info in zip(expected, got, infos):
+            assert list(row) == list(want) == list(info["shield"])
+            for key in want:
+                for value in (row[key], info["shield"][key]):  # the rows built now, and the step's own
+                    assert type(value) is type(want[key]) and np.array_equal(value, want[key])
+    assert venv.interventions.sum() > 0  # some steps were corrected: the rows differ across sub-envs
