@@ -727,6 +727,40 @@ def bench_vector(rows, repeats, inner, counts):
                              lambda: train(make_vec_env("LinearExploration-v0", n_envs=16, seed=0)), runs, 1)
     rows.append(Row("13 vector", "LinearExploration-v0, PPO 4096 steps, 16 envs", "train on NativeVecEnv",
                     "train on make_vec_env (DummyVecEnv)", *result, runs))
+    bench_vector_sb3_shield(rows, runs)
+
+
+def bench_vector_sb3_shield(rows, runs, steps=32768, count=16):
+    """SB3 throughput with the batched shield on the native vector env (``VecCBFShield`` over ``NativeVecEnv``,
+    ``safeshield compare --n-envs``) over the same env bare, PPO, one warm-up run of each first (the compiled
+    kernel's first call compiles it). The ratio is bare time / shielded time, per run, as section 3's."""
+    import torch
+    from stable_baselines3 import PPO
+
+    from safe_envs.native_sb3 import make_native_vec_env
+    from shields.vec_sb3 import VecCBFShield
+
+    torch.set_num_threads(1)
+    for env_id in ("LinearExploration-v0", "LaneKeeping-v0"):
+        def train(shielded, budget=steps, env_id=env_id):
+            venv = make_native_vec_env(env_id, count, seed=0)
+            model = PPO("MlpPolicy", VecCBFShield(venv) if shielded else venv, n_steps=256, batch_size=256,
+                        n_epochs=1, seed=0, device="cpu")
+            start = time.perf_counter()
+            model.learn(budget)
+            return time.perf_counter() - start
+
+        train(False, 2048), train(True, 2048)
+        times = {False: [], True: []}
+        for _ in range(runs):
+            for shielded in (False, True):
+                times[shielded].append(train(shielded))
+        ratios = np.array(times[False]) / np.array(times[True])
+        q1, median, q3 = np.percentile(ratios, [25, 50, 75])
+        bare_us, shielded_us = (float(np.median(times[k])) / steps * 1e6 for k in (False, True))
+        rows.append(Row("13 vector", f"{env_id}, PPO {steps} steps, {count} envs (ratio: steps/s with / without)",
+                        "train under VecCBFShield on NativeVecEnv", "train on NativeVecEnv", shielded_us, bare_us,
+                        float(median), float(q3 - q1), runs))
 
 
 def bench_vector_shield_floor(rows, repeats, inner, count=1024):
