@@ -687,7 +687,7 @@ def bench_nonlinear(rows, repeats, inner):
                         "one evaluation of the rows", *result, repeats))
 
 
-def bench_vector(rows, repeats, inner, counts):
+def bench_vector(rows, repeats, inner, counts, quick=False):
     """Section 13: the native vector envs (safe_envs.vector, one numpy pass) against gymnasium's SyncVectorEnv over
     the single env, bare and under VectorCBFShield, per env-step."""
     from shields import VectorCBFShield
@@ -727,10 +727,10 @@ def bench_vector(rows, repeats, inner, counts):
                              lambda: train(make_vec_env("LinearExploration-v0", n_envs=16, seed=0)), runs, 1)
     rows.append(Row("13 vector", "LinearExploration-v0, PPO 4096 steps, 16 envs", "train on NativeVecEnv",
                     "train on make_vec_env (DummyVecEnv)", *result, runs))
-    bench_vector_sb3_shield(rows, runs)
+    bench_vector_sb3_shield(rows, 3 if quick else 11, 16384 if quick else 65536)
 
 
-def bench_vector_sb3_shield(rows, runs, steps=32768, count=16):
+def bench_vector_sb3_shield(rows, runs, steps, count=16):
     """SB3 throughput with the batched shield on the native vector env (``VecCBFShield`` over ``NativeVecEnv``,
     ``safeshield compare --n-envs``) over the same env bare, PPO, one warm-up run of each first (the compiled
     kernel's first call compiles it). The ratio is bare time / shielded time, per run, as section 3's."""
@@ -898,7 +898,7 @@ def main(argv=None) -> list:
     if "nonlinear" in only:
         bench_nonlinear(rows, repeats, inner // 5)
     if "vector" in only:
-        bench_vector(rows, repeats, inner // 20, (8, 256) if args.quick else (8, 64, 256))
+        bench_vector(rows, repeats, inner // 20, (8, 256) if args.quick else (8, 64, 256), args.quick)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"numpy {np.__version__}")
     print(render(rows))
