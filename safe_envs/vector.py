@@ -317,8 +317,15 @@ class LaneKeepingVectorEnv(LinearVectorEnv):
         return uniform_box(rng, self.single._start_low, self.single._start_high)
 
     def _disturbance(self, steps: np.ndarray) -> np.ndarray:
-        """``d`` at the sub-envs' times ``steps * dt``, as the single env reads ``disturbance_at(t)``."""
-        return np.array([self.single.params.disturbance_at(float(k) * self.dt) for k in steps])
+        """``d`` at the sub-envs' times ``steps * dt``, as the single env reads ``disturbance_at(t)``: the level of
+        the last start ``<= t + 1e-12`` (the starts increase), 0 before the first; by ``searchsorted``, the same
+        floats as the single env's loop without a Python call per sub-env."""
+        schedule = self.__dict__.get("_schedule")
+        if schedule is None:
+            table = np.asarray(self.single.params.disturbance_schedule, dtype=np.float64).reshape(-1, 2)
+            schedule = self._schedule = (table[:, 0].copy(), np.concatenate([[0.0], table[:, 1]]))
+        starts, levels = schedule
+        return levels[np.searchsorted(starts, steps * self.dt + 1e-12, side="right")]
 
     def _disturbances(self, steps: np.ndarray) -> np.ndarray:
         return self._disturbance(steps)[:, None]

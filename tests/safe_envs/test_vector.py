@@ -357,3 +357,16 @@ def test_vector_shield_on_the_native_urban_crossing_is_the_sync_one_and_the_bare
     np.testing.assert_array_equal(results["native"][2], results["sync"][2])
     assert results["native"][:2] == (0, 0) and results["sync"][:2] == (0, 0)
     assert results["bare"][0] >= count  # 6 sub-envs x 250 steps: every bare sub-env crashed at least once
+
+
+@pytest.mark.parametrize("schedule", [((0.0, 0.0), (3.0, 0.1)), ((0.5, 0.2), (1.0, -0.3), (1.05, 0.05)),
+                                      ((-1.0, 0.4),), ((2.0, -0.1), (2.000000000001, 0.3))])
+def test_the_lane_vector_envs_curvature_is_the_single_envs_schedule(schedule):
+    """Every step's d(t), start times on the step grid, before 0 and 1e-12 apart included."""
+    venv = gym.make_vec("LaneKeeping-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                        disturbance_schedule=schedule).unwrapped
+    params = venv.single.params
+    steps = np.arange(0, 200)
+    expected = np.array([params.disturbance_at(float(k) * venv.dt) for k in steps])
+    assert np.array_equal(venv._disturbance(steps), expected)
+    assert len(np.unique(expected)) >= (2 if len(schedule) > 1 or schedule[0][0] > 0 else 1)  # the schedule moves
