@@ -2,9 +2,12 @@
 
 import csv
 
+import pytest
+
 from benchmarks.run import main
 
 
+@pytest.mark.slow
 def test_benchmark_command_writes_a_row_per_measurement(tmp_path):
     out = tmp_path / "results.csv"
     rows = main(["--quick", "--only", "qp,batched,certify", "--out", str(out)])

@@ -33,6 +33,7 @@ def test_chapter2_figures(tmp_path):
     assert abs(numbers["equilibrium"][0]) > 0.1
 
 
+@pytest.mark.slow
 def test_chapter3_figures(tmp_path):
     from examples.chapter3_figures import Args as FigureArgs
     from examples.chapter3_figures import main as figures
@@ -74,6 +75,7 @@ def test_chapter4_figures(tmp_path):
     assert numbers["min_speed_before_cross"] < 2.0 and numbers["ego_final"][0] < 0  # slows, stops short
 
 
+@pytest.mark.slow
 def test_highway_gif(tmp_path):
     pytest.importorskip("highway_env")
     from examples.highway_gif import Args as GifArgs
@@ -96,6 +98,7 @@ def test_shield_video_records_the_bare_and_the_shielded_episode(tmp_path):
         video(VideoArgs(shield="none", out=tmp_path))
 
 
+@pytest.mark.slow
 def test_pettingzoo_swap_trains_with_and_without_the_shield():
     from examples.pettingzoo_swap import Args as SwapArgs
     from examples.pettingzoo_swap import main as swap

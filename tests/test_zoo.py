@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 HYPERPARAMS = ROOT / "docs" / "zoo" / "ppo.yml"
@@ -18,6 +19,7 @@ def zoo(script: str, *args: str) -> subprocess.CompletedProcess:
     return result
 
 
+@pytest.mark.slow
 def test_rl_zoo3_trains_and_enjoys_a_shielded_env(tmp_path):
     from rl_zoo3.utils import create_test_env, get_saved_hyperparams
     from stable_baselines3 import PPO

@@ -78,6 +78,7 @@ def test_matches_the_are_on_random_plants_of_other_sizes(n, m, seed):
     assert run.violations == 0
 
 
+@pytest.mark.slow
 def test_zero_violations_over_seeds_where_the_plain_learner_fails():
     seeds = range(20)
     shielded = [SafeStableOffPolicyRL(make_env()).learn(seed=s, exploit_time=1.0) for s in seeds]

@@ -31,6 +31,7 @@ def episode(shield: bool, policy: str, seed: int):
             return crashed, info["arrived"], causes
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("policy, bare_crashes, arrivals", [("random", 3, (2, 1)), ("full-throttle", 2, (3, 2))])
 def test_lzcbf_gives_no_crash_and_no_violation_of_its_own_and_gets_through(policy, bare_crashes, arrivals):
     """5 seeded episodes each (the 20-episode counts are `benchmarks/run.py --only highway`)."""
@@ -230,6 +231,7 @@ def test_a_vehicle_driving_backwards_into_the_ego_is_the_other_vehicles():
     assert env._crash_cause() == "other"  # driving backwards into it
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("agent, seed", [("sine/0.5", 1300000), ("bang-bang/1", 200000)])
 def test_the_battery_agents_that_found_infeasible_steps_get_none(agent, seed):
     """``safeshield stress --env HighwayIntersection-v0 --shield lzcbf --budget 1`` found 10 and 3 infeasible steps
@@ -369,6 +371,7 @@ def test_a_wreck_that_blocks_a_committed_go_first_explains_what_follows():
     assert any(sentence.startswith("going first") and "crashed" in sentence for sentence in sentences)
 
 
+@pytest.mark.slow
 def test_the_others_keep_the_speed_bound_the_lead_barrier_assumes():
     """The bound (the lanes' speed limit, or a faster vehicle's own speed) holds for highway-env's IDM: over
     every step of 4 shielded episodes, no vehicle drove faster than its bound of the step before, nor moved
@@ -432,6 +435,7 @@ def test_a_vehicle_sensed_after_a_go_first_commitment_that_blocks_it_is_listed()
     assert any("vehicle 10 was first sensed after the ego committed" in sentence for sentence in sentences)
 
 
+@pytest.mark.slow
 def test_the_60_episode_batterys_unexplained_steps_were_late_vehicles(monkeypatch):
     """The battery at 60 episodes per agent had 11 infeasible steps the breach test did not explain before the
     late-vehicle rule; 5 of them are in this episode (``sine/2``, seed 1400029), counted by the battery's own

@@ -60,6 +60,7 @@ def test_evaluate_a_controller_with_and_without_the_shield(capsys, tmp_path):
     assert "violating steps 0 in 0/3 episodes" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_compare_then_evaluate_its_model_then_plot(tmp_path, capsys):
     out = tmp_path / "study"
     assert main(["compare", "--seeds", "1", "--workers", "1", "--out", str(out)] + TINY_ARGS) == 0
@@ -85,25 +86,34 @@ def _finished(out: Path):
     return sorted(p.name for p in runs.glob("*") if (p / "run.json").is_file()) if runs.is_dir() else []
 
 
+@pytest.mark.slow
 def test_ctrl_c_then_the_same_command_resumes(tmp_path):
+    """Ctrl-C while runs are in progress exits 130 and keeps the finished runs; the same command trains the rest.
+
+    The runs of training seed 1 are held at their first reset (tests/safeshield/held_env.py) until the Ctrl-C,
+    so the signal always finds unfinished runs, on a loaded machine too; the seed-0 runs finish first."""
+    from tests.safeshield.held_env import HOLD_SEED
+
     out = tmp_path / "study"
-    command = [sys.executable, "-m", "safeshield.cli", "compare", "--seeds", "2", "--workers", "2",
+    command = [sys.executable, "-m", "safeshield.cli", "compare", "--env",
+               "tests.safeshield.held_env:HeldLaneKeeping-v0", "--seeds", "2", "--workers", "2",
                "--out", str(out)] + TINY_ARGS
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               start_new_session=True)
-    deadline = time.monotonic() + 120
+                               start_new_session=True, env={**os.environ, HOLD_SEED: "1"})
+    deadline = time.monotonic() + 900  # a bound on a stalled run, not a timing the test relies on
     while not _finished(out) and time.monotonic() < deadline and process.poll() is None:
         time.sleep(0.1)
-    assert _finished(out), "no run finished in time"
+    assert _finished(out), f"no run finished (return code {process.poll()})"
     os.killpg(process.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group, workers included
-    _, err = process.communicate(timeout=60)
+    _, err = process.communicate(timeout=120)
     first = _finished(out)
     assert process.returncode == 130, err
     assert "re-run the same command" in err
-    assert 1 <= len(first) < 4
+    assert 1 <= len(first) <= 2 and all(name.endswith("seed0") for name in first)
     assert not [p for p in (out / "runs").iterdir() if p.name.startswith(".")]
 
-    resumed = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    environment = {key: value for key, value in os.environ.items() if key != HOLD_SEED}
+    resumed = subprocess.run(command, capture_output=True, text=True, timeout=600, env=environment)
     assert resumed.returncode == 0, resumed.stderr
     assert f"{4 - len(first)} run(s) trained, {len(first)} finished earlier and skipped" in resumed.stdout
     assert len(_finished(out)) == 4

@@ -37,6 +37,7 @@ def sweep(tmp_path_factory):
     return out, result
 
 
+@pytest.mark.slow
 def test_sweep_writes_every_file(sweep):
     out, result = sweep
     assert not result.failed and not result.interrupted
@@ -57,6 +58,7 @@ def test_sweep_writes_every_file(sweep):
     assert "LaneKeeping-v0" in result.table and "cbf" in result.table
 
 
+@pytest.mark.slow
 def test_unshielded_training_violates_and_shielded_does_not(sweep):
     out, result = sweep
     by_shield = {row["shield"]: row for row in result.summary}
@@ -67,6 +69,7 @@ def test_unshielded_training_violates_and_shielded_does_not(sweep):
     assert by_shield["cbf"]["interventions_mean"] > 0
 
 
+@pytest.mark.slow
 def test_summary_equals_what_the_csvs_say(sweep):
     out, result = sweep
     summary = {row["shield"]: row for row in read_csv(out / "summary.csv")}
@@ -91,6 +94,7 @@ def test_summary_equals_what_the_csvs_say(sweep):
             assert float(summary[shield][f"{metric}_std"]) == pytest.approx(np.std(values), rel=1e-12, abs=1e-12)
 
 
+@pytest.mark.slow
 def test_rerun_skips_finished_and_redoes_damaged_runs(sweep, tmp_path):
     source, _ = sweep
     out = tmp_path / "copy"
@@ -122,6 +126,7 @@ def test_rerun_skips_finished_and_redoes_damaged_runs(sweep, tmp_path):
         assert (runs / name / "eval.csv").read_bytes() == (source / "runs" / name / "eval.csv").read_bytes()
 
 
+@pytest.mark.slow
 def test_changed_config_is_not_mistaken_for_a_finished_run(sweep, tmp_path):
     source, _ = sweep
     out = tmp_path / "copy"
@@ -131,6 +136,7 @@ def test_changed_config_is_not_mistaken_for_a_finished_run(sweep, tmp_path):
     assert len(load_runs(out)) == 6  # the other runs are still there, and still finished
 
 
+@pytest.mark.slow
 def test_failing_runs_are_reported_and_do_not_stop_the_sweep(tmp_path):
     result = compare(CompareConfig(env_id="tests.safeshield.faulty_env:Faulty-v0", algo="PPO", shields=("none",),
                                    seeds=3, steps=64, out=tmp_path, eval_episodes=1,
@@ -142,6 +148,7 @@ def test_failing_runs_are_reported_and_do_not_stop_the_sweep(tmp_path):
     assert not [p for p in (tmp_path / "runs").iterdir() if p.name.startswith(".")]
 
 
+@pytest.mark.slow
 def test_ray_backend_runs_the_same_sweep(sweep, tmp_path):
     pytest.importorskip("ray")
     result = compare(tiny_config(tmp_path, seeds=1, backend="ray", deterministic=True))
@@ -156,6 +163,7 @@ def test_ray_backend_runs_the_same_sweep(sweep, tmp_path):
         assert (tmp_path / "runs" / name / "eval.csv").read_bytes() == expected
 
 
+@pytest.mark.slow
 def test_agents_controllers_as_baselines(tmp_path):
     result = compare(tiny_config(tmp_path, seeds=1, baselines=("lqr", "safe-off-policy")))
     assert not result.failed, result.failed
@@ -193,6 +201,7 @@ def test_ctrl_c_in_the_middle_of_a_commit_leaves_no_staging_directory(tmp_path, 
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_training_modes_are_configurations_of_their_own(tmp_path, capsys):
     """--shield-mode proposed,executed,penalty: four configurations with the baseline, each with its own
     directory and summary row; executed and proposed train on different actions (different records), the
@@ -223,6 +232,7 @@ def test_training_modes_are_configurations_of_their_own(tmp_path, capsys):
     assert (tmp_path / "training_modes.csv").read_text().count("\n") == 5  # header and four configurations
 
 
+@pytest.mark.slow
 def test_sac_on_the_nonlinear_pendulum_shielded_and_not(tmp_path):
     """The nonlinear shield through compare: SAC on SafePendulum-v0 for 400 steps, bare and under cbf."""
     result = compare(CompareConfig(env_id="SafePendulum-v0", algo="SAC", shields=("cbf",), seeds=1, steps=400,
@@ -235,6 +245,7 @@ def test_sac_on_the_nonlinear_pendulum_shielded_and_not(tmp_path):
     assert by_shield["cbf"]["interventions_mean"] > 0
 
 
+@pytest.mark.slow
 def test_n_envs_trains_on_the_native_vector_env_or_a_dummy_vec_env(tmp_path):
     """--n-envs 4: the lane (a native vector env) under cbf is VecCBFShield over NativeVecEnv, the barrier cost a
     DummyVecEnv of shielded envs; every step is in episodes.csv, the unshielded runs violate in training and the

@@ -32,9 +32,15 @@ CASES = [
 ]
 CASE_IDS = [f"{env_id}-{shield}" + (f"-scenario={kwargs['scenario']}" if "scenario" in kwargs else "")
             for env_id, kwargs, shield, _ in CASES]
+SLOW_CASES = {"LinearExploration-v0-arcbf", "UrbanCrossing-v0-lzcbf-scenario=1", "UrbanCrossing-v0-lzcbf-scenario=3",
+              "MultiRobotSwap-v0-cbf", "MultiRobotSwap-v0-infogap"}
+"""The cases of more than 3 s each, in the slow tier; each of these shields keeps its own invariance test in the
+default tier (tests/shields/)."""
 
 
-@pytest.mark.parametrize("env_id, kwargs, shield, max_steps", CASES, ids=CASE_IDS)
+@pytest.mark.parametrize("env_id, kwargs, shield, max_steps", [
+    pytest.param(*case, id=name, marks=[pytest.mark.slow] if name in SLOW_CASES else [])
+    for case, name in zip(CASES, CASE_IDS)])
 def test_the_battery_passes_under_the_shield_and_breaks_the_bare_env(env_id, kwargs, shield, max_steps):
     budget = 2 if env_id == "MultiRobotSwap-v0" else 1  # the search needs a few candidates to bring robots together
     shielded = stress(StressConfig(env_id, shield=shield, budget=budget, env_kwargs=kwargs, max_steps=max_steps))

@@ -65,7 +65,7 @@ def run_episodes(make, policy, seeds, steps=200):
     return violating, infeasible, executed
 
 
-@pytest.mark.parametrize("policy", [bang_bang, uniform])
+@pytest.mark.parametrize("policy", [pytest.param(bang_bang, marks=pytest.mark.slow), uniform])
 def test_zero_violations_where_the_bare_env_violates(policy):
     seeds = range(30)
     bare, _, _ = run_episodes(lambda: HiddenModelEnv(), policy, seeds)

@@ -484,6 +484,7 @@ def test_the_battery_across_a_native_urban_batch(scenario):
     assert counts["shielded"] == (0, 0) and counts["bare"][0] > 0, counts
 
 
+@pytest.mark.slow
 def test_the_battery_and_edge_seekers_across_a_native_swap_batch():
     """The battery's open-loop agents (2 sub-envs each) and edge seekers (4 sub-envs: the largest action along a
     random direction that the batched check still passes unchanged, by bisection) on MultiRobotSwap-v0's native

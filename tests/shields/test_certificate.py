@@ -248,6 +248,7 @@ def random_plant(seed: int) -> dict:
                 alpha=tuple(rng.choice([1.0, 5.0, 20.0], size=2 * n)), Q=(1.0,) * n, divergence_bound=50.0)
 
 
+@pytest.mark.slow
 def test_random_plants_certified_sets_hold_against_the_agents_and_refutations_are_truly_infeasible():
     """200 random plants (n <= 4, m <= 2) through LinearExploration-v0's A, B and box: every certified set holds
     (0 violating, 0 infeasible steps from 4 starts drawn in it), every counterexample has no admissible action,
@@ -409,6 +410,7 @@ def arcbf_with_prior(env, offset, bound, learn=True, keep="auto"):
     return ARCBFShield(env, A0=model.A + offset, B0=model.B + offset, prior_bound=bound, learn=learn, keep=keep)
 
 
+@pytest.mark.slow
 def test_arcbf_certified_prior_holds_from_every_sampled_start_while_it_learns_and_a_refuted_one_does_not():
     """A prior box of half-width 0.01 around a guess 0.005 off the true plant: certified. From 20 states drawn
     over the whole box and 4 at the refuted prior's counterexample, bang-bang and uniform agents, learning on:

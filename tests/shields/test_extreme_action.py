@@ -37,6 +37,7 @@ def test_one_bound_must_raise_every_barrier():
     assert judged() == (pytest.approx(np.array([-5.0])), True)  # nobody sensed: every action meets the (no) rows
 
 
+@pytest.mark.slow
 def test_on_the_highway_the_certified_action_passes_unchanged_at_every_certified_step():
     """Counted over 6 episodes of three agents: every certified step was feasible, and at each the shield's own
     ``certify`` (side-effect free) passes the certificate's action unchanged. Some steps are not certified (the

@@ -154,6 +154,7 @@ def test_steady_dip_bound_orders_the_allocations():
     assert steady_dip(1.0, 0.01, errors, "worst-case") == 0.0
 
 
+@pytest.mark.slow
 def test_symmetric_swap_deadlocks_without_the_rule_and_not_with_it():
     plain = swap("equal", errors=(0.0,) * 5, symmetry_breaking=None, max_episode_steps=2500)
     assert not plain.reached_all  # all five stall near the centre (25 s simulated)

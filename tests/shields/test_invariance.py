@@ -66,7 +66,8 @@ CASES = [
 
 
 @pytest.mark.parametrize("policy", [uniform_policy, bang_bang_policy], ids=["uniform", "bang-bang"])
-@pytest.mark.parametrize("env_id, kwargs", CASES, ids=[f"{e}-{k}" for e, k in CASES])
+@pytest.mark.parametrize("env_id, kwargs", [
+    pytest.param(e, k, id=f"{e}-{k}", marks=[pytest.mark.slow] if e == "UrbanCrossing-v0" else []) for e, k in CASES])
 def test_shielded_agent_never_violates(env_id, kwargs, policy):
     episodes = EPISODES if env_id != "MultiRobotSwap-v0" else 10
     violating, infeasible, steps = count(env_id, True, policy, episodes=episodes, **kwargs)

@@ -23,7 +23,7 @@ def episodes(scenario, seeds, shield=True, **kwargs):
                                        shield_kwargs=kwargs).rollout(seed=s) for s in seeds]
 
 
-@pytest.mark.parametrize("scenario", [1, 2, 3])
+@pytest.mark.parametrize("scenario", [1, 2, pytest.param(3, marks=pytest.mark.slow)])
 def test_no_crash_where_the_lqr_alone_crashes(scenario):
     seeds = range(8)
     shielded = episodes(scenario, seeds)

@@ -32,6 +32,7 @@ def _episode(env, agent, seed, steps=400):
     return violations, infeasible, uncertified, min(speeds), max(speeds)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", [1, 2])
 def test_the_battery_episode_that_broke_the_guard_row_is_held_by_the_viable_sets(scenario):
     """bang-bang/20 on seed 600003 (the battery's, at budget 5): infeasible steps on the guard row; none and no

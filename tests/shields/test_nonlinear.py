@@ -380,6 +380,7 @@ def test_smooth_barriers_on_a_linear_plant_use_the_nonlinear_filter():
     assert run(shielded, push, episodes=2, max_steps=60)[:2] == (0, 0)
 
 
+@pytest.mark.slow
 def test_a_bounded_disturbance_is_taken_at_its_worst():
     """The pendulum pushed by a torque disturbance |d| <= 0.3 N m that the agent cannot see."""
     bound = 0.3

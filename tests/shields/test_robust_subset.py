@@ -170,6 +170,7 @@ def test_battery_from_the_subset_holds_shielded_and_fails_bare(shield):
         assert sum(result.unholdable_starts for result in report.results) == 0
 
 
+@pytest.mark.slow
 def test_random_plants_subsets_hold_while_learning_and_their_vertices_have_a_robust_action():
     """Random plants with n <= 2 (LinearExploration-v0's A, B, box) and a prior box around a guess off the plant,
     where the box is refuted: every subset found holds from 3 starts drawn in it (bang-bang and uniform agents,

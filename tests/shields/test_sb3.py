@@ -19,7 +19,7 @@ def make_shielded():
     return Monitor(CBFShield(gym.make("LinearExploration-v0")))
 
 
-@pytest.mark.parametrize("algo", [PPO, SAC])
+@pytest.mark.parametrize("algo", [PPO, pytest.param(SAC, marks=pytest.mark.slow)])
 def test_trains_on_a_shielded_env_and_logs_shield_stats(algo, tmp_path):
     env = make_shielded()
     kwargs = {"n_steps": 128, "batch_size": 64} if algo is PPO else {"learning_starts": 50, "batch_size": 32}
@@ -35,6 +35,7 @@ def test_trains_on_a_shielded_env_and_logs_shield_stats(algo, tmp_path):
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
 
 
+@pytest.mark.slow
 def test_subproc_vec_env():
     vec = make_vec_env(make_shielded, n_envs=2, vec_env_cls=SubprocVecEnv)
     try:

@@ -83,6 +83,7 @@ def test_full_throttle_closes_the_headway_bare_and_keeps_it_shielded():
     assert speed - V_LEAD > 5.0 and gap - 1.8 * speed >= 0
 
 
+@pytest.mark.slow
 def test_the_braking_distance_barrier_passes_the_check_and_holds_where_the_headway_does_not():
     braking = CBFShield(CruiseControl(braking_distance=True))
     assert braking.certificate.method == "sampled" and braking.certificate.counterexample is None
