@@ -22,7 +22,7 @@ import numpy as np
 
 from agents.lqr import LQR
 from safe_envs.spec import contract_provider
-from shields.lzcbf import LZCBFShield
+from shields.filters.lzcbf import LZCBFShield
 
 __all__ = ["BarrierCertifiedController", "CrossingRun", "TABLE_4_1_WEIGHTS"]
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from safe_envs.spec import read_contract
-from shields.infogap import InfoGapCBFShield
+from shields.filters.infogap import InfoGapCBFShield
 
 __all__ = ["InfoGapSwarmController", "SwarmRollout"]
 

@@ -51,7 +51,7 @@ import numpy as np
 from agents.lqr import LQR
 from safe_envs.spec import AffineBarrier, read_contract
 from safe_envs.validation import require_positive
-from shields.cbf import CBFShield
+from shields.filters.cbf import CBFShield
 
 __all__ = [
     "FitResult",

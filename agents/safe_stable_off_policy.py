@@ -47,7 +47,7 @@ import scipy.linalg
 
 from agents.safe_off_policy import InsufficientDataError, NotConvergedError
 from safe_envs.spec import read_contract
-from shields.arcbf import ARCBFShield
+from shields.filters.arcbf import ARCBFShield
 
 __all__ = [
     "OffPolicyIntervals",
@@ -310,7 +310,7 @@ class SafeStableOffPolicyRL:
         self._learned_K: np.ndarray | None = None
         if shield:
             # Algorithm 2 explores with the AR-CBF's own rows (3.32)/(3.34), as in the thesis, not with a certified
-            # subset of the box (shields.robust_subset): its data should reach the box's edges
+            # subset of the box (shields.certificate.robust_subset): its data should reach the box's edges
             kwargs = dict(A0=self.A0, B0=self.B0, prior_bound=prior_bound, clf=clf, Q=self.Q, R=self.R,
                           keep="barriers")
             kwargs.update(shield_kwargs or {})

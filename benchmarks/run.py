@@ -33,8 +33,8 @@ from safe_envs.spec import SafetySpec  # noqa: E402
 from safeshield.storage import atomic_write_bytes  # noqa: E402
 from shields import ARCBFShield, BarrierCost, BatchCBFFilter, CBFShield, InfoGapCBFShield  # noqa: E402
 from shields.base import InfoReport  # noqa: E402
-from shields.cbf import CBFFilter  # noqa: E402
-from shields.qp import ProjectionQP  # noqa: E402
+from shields.core.qp import ProjectionQP  # noqa: E402
+from shields.filters.cbf import CBFFilter  # noqa: E402
 
 ENVS = (("LaneKeeping-v0", {"terminate_on_violation": False}), ("LinearExploration-v0", {}),
         ("UrbanCrossing-v0", {"scenario": 3, "terminate_on_violation": False}), ("MultiRobotSwap-v0", {}))
@@ -107,6 +107,7 @@ def bench_certify(rows, repeats):
     from scipy.optimize import linprog
 
     import shields.certificate as certificate
+    from shields import certify as certify_env
 
     rng = np.random.default_rng(0)
     A, b, c = rng.normal(size=(8, 4)), np.ones(8), rng.normal(size=4)
@@ -119,19 +120,19 @@ def bench_certify(rows, repeats):
         env = gym.make(env_id, **kwargs)
 
         def certify(env=env):
-            certificate._CACHE.clear()
-            certificate.certify(env)
+            certificate.clear_cache()
+            certify_env(env)
 
         result = compare_timings(certify, one_lp, repeats, 1)
         label = env_id + "".join(f" {k}={v}" for k, v in kwargs.items())
-        rows.append(Row("10 certificate", label, f"certify ({certificate.certify(env).method})", "one HiGHS LP",
+        rows.append(Row("10 certificate", label, f"certify ({certify_env(env).method})", "one HiGHS LP",
                         *result, repeats))
 
     env = gym.make("LinearExploration-v0")
     base, prior = env.unwrapped, env.unwrapped.model_prior
 
     def robust():
-        certificate._CACHE.clear()
+        certificate.clear_cache()
         certificate.certify_robust(prior.A, prior.B, prior.bound, base.dt, base.barriers, env.action_space.low,
                                    env.action_space.high)
 
@@ -139,13 +140,13 @@ def bench_certify(rows, repeats):
                     "certify_robust (vertices+lp)", "one HiGHS LP", *compare_timings(robust, one_lp, repeats, 1),
                     repeats))
 
-    from shields.robust_subset import robust_invariant_subset
+    from shields.certificate.robust_subset import robust_invariant_subset
 
     narrow = (base.model.A + 0.005, base.model.B + 0.005, 0.1)
     for label, (A0, B0, bound) in (("Table 3.1's prior: no subset exists", (prior.A, prior.B, prior.bound)),
                                    ("a guess 0.005 off, prior_bound 0.1: a subset", narrow)):
         def subset(A0=A0, B0=B0, bound=bound):
-            certificate._CACHE.clear()
+            certificate.clear_cache()
             return robust_invariant_subset(A0, B0, bound, base.dt, base.barriers, env.action_space.low,
                                            env.action_space.high)
 
@@ -485,12 +486,12 @@ def bench_highway_counts(rows, episodes):
     violation of the ego's own making (``info["violation_cause"] == "ego"``), episodes with one attributed to
     another vehicle, arrivals at the exit, steps, and steps at which the env listed another vehicle outside what
     the barriers assume of it (``info["assumption_breaches"]``: how often the assumptions hold), and steps at which
-    the extreme-action certificate holds (:mod:`shields.extreme_action`; bare: the same test of the bare env's
-    states). The case text holds the shielded infeasible steps, of them those at certified states, and the wall
+    the extreme-action certificate holds (:mod:`shields.certificate.extreme_action`; bare: the same test of the bare
+    env's states). The case text holds the shielded infeasible steps, of them those at certified states, and the wall
     time of the shielded episodes per bare one.
     """
     from shields import LZCBFShield
-    from shields.extreme_action import ExtremeActionTest
+    from shields.certificate.extreme_action import ExtremeActionTest
 
     for policy in ("random", "full throttle"):
         counts, times = {}, {}
@@ -615,8 +616,8 @@ def bench_ecosystem(rows, repeats, inner, quick):
     from stable_baselines3 import PPO, SAC
 
     from safe_envs.pettingzoo import multi_robot_swap_v0
-    from shields.pettingzoo import InfoGapParallelShield
-    from shields.training_modes import ExecutedActionCallback
+    from shields.integrations.pettingzoo import InfoGapParallelShield
+    from shields.integrations.training_modes import ExecutedActionCallback
 
     rng = np.random.default_rng(0)
     joint_actions = rng.uniform(-1, 1, size=(997, 10)).astype(np.float32)
@@ -660,7 +661,7 @@ def _pd_stepper(env):
 
 
 def bench_nonlinear(rows, repeats, inner):
-    """Section 12: the CBF shield on the nonlinear envs (shields.nonlinear) against their bare steps, for agents
+    """Section 12: the CBF shield on the nonlinear envs (shields.filters.nonlinear) against their bare steps, for agents
     whose actions the shield mostly passes and mostly corrects, and the complex-step Jacobian of the rows against
     one evaluation of them (the autodiff's cost)."""
     cases = (("SafePendulum-v0", "PD agent", None),
@@ -738,7 +739,7 @@ def bench_vector_sb3_shield(rows, runs, steps, count=16):
     from stable_baselines3 import PPO
 
     from safe_envs.native_sb3 import make_native_vec_env
-    from shields.vec_sb3 import VecCBFShield
+    from shields.integrations.sb3_vec_env import VecCBFShield
 
     torch.set_num_threads(1)
     for env_id in ("LinearExploration-v0", "LaneKeeping-v0"):
@@ -809,7 +810,7 @@ def bench_vector_shield_floor(rows, repeats, inner, count=1024):
 def bench_two_input_floor(rows, repeats, inner, count):
     """#18's multi-input target (<= 0.2 us per env-step at 1024 envs): a 2-input LinearExploration-v0 (B with
     cross terms), its box's 4 rows, certified from the native env's arrays, the corrected sub-envs by the batched
-    active-set projection (shields.projection); against the numpy product ``K @ X.T``."""
+    active-set projection (shields.core.projection); against the numpy product ``K @ X.T``."""
     from shields import VectorCBFShield
 
     kwargs = {"B": ((1.0, 0.3), (0.2, 1.0))}

@@ -9,7 +9,7 @@ noise and with the noise cut by hand, and writes:
 * ``fig3_3_plain.png``: the plain learner: with the same noise it diverges (the env truncates at
   ``|x| > 20``); with the noise divided by ``noise_cut`` it stays bounded but leaves the box.
 * ``fig3_4_weights.png``: the identifier's weight errors ``|w_i - w_hat_i|`` and their bound (the data bound of
-  :mod:`shields.identifier`), log scale. The truth is read here, by the script, for the plot only.
+  :mod:`shields.filters.identifier`), log scale. The truth is read here, by the script, for the plot only.
 * ``fig3_5_iterations.png``: ``||P_k - P*||`` and ``||K_k - K*||`` over the iterations, ``P*`` from
   ``scipy.linalg.solve_continuous_are``.
 

@@ -12,7 +12,7 @@ Run ``python examples/chapter5_figures.py`` (``--help`` for options). On ``Multi
 * ``fig5_6_time_lapse.png``: snapshots of the info-gap run.
 * ``ds_sweep.csv``: the sweep's table -- minimum true pairwise distance and time to reach the goals for each
   ``D_s``, allocation and error direction (harmful and random), with the steady-dip bound of
-  :func:`shields.infogap.steady_dip`.
+  :func:`shields.filters.infogap.steady_dip`.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 import safe_envs  # noqa: E402, F401
 from agents.info_gap_swarm import InfoGapSwarmController  # noqa: E402
 from examples.figure_files import headless_pyplot, save  # noqa: E402
-from shields.infogap import ALLOCATIONS, steady_dip  # noqa: E402
+from shields.filters.infogap import ALLOCATIONS, steady_dip  # noqa: E402
 
 SWEEP = (0.1, 0.3, 0.6, 1.0)
 COLOURS = ("#2471a3", "#c0392b", "#27ae60", "#8e44ad", "#d35400", "#16a085", "#7f8c8d")

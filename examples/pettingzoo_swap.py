@@ -4,7 +4,7 @@ Run ``python examples/pettingzoo_swap.py --steps 200000 --shield info-gap`` (abo
 Every robot is one agent of ``multi_robot_swap_v0.parallel_env()`` (PettingZoo); one PPO policy acts for all
 of them (:class:`~safe_envs.pettingzoo.shared_policy.SharedPolicyVecEnv`), its observations normalized by
 SB3's ``VecNormalize``. The same training runs on the bare swap and under the shield (a PettingZoo
-wrapper of :mod:`shields.pettingzoo`). It prints, per configuration:
+wrapper of :mod:`shields.integrations.pettingzoo`). It prints, per configuration:
 
 * training: steps with a violated pair (``||p_i - p_j|| < D_s``), out of the training steps;
 * evaluation (deterministic policy, ``--episodes`` seeded episodes): violating steps, the smallest pair
@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from safe_envs.pettingzoo import multi_robot_swap_v0  # noqa: E402
 from safe_envs.pettingzoo.shared_policy import SharedPolicyVecEnv  # noqa: E402
-from shields.pettingzoo import CBFParallelShield, InfoGapParallelShield  # noqa: E402
+from shields.integrations.pettingzoo import CBFParallelShield, InfoGapParallelShield  # noqa: E402
 
 SHIELDS = {
     "info-gap": InfoGapParallelShield,

@@ -2,7 +2,7 @@
 
 Run ``python examples/viable_set_figure.py [--out DIR]`` (about 10 s). It writes ``viable_set_urban.png``: in the
 plane of the gap to vehicle 3 (m) and the ego's speed (m/s), the set ``h = gap - v/2 >= 0`` of (4.39), the
-viable set ``CBFShield`` certifies and keeps by default (:mod:`shields.viable`, scenario 1), the continuous
+viable set ``CBFShield`` certifies and keeps by default (:mod:`shields.certificate.viable`, scenario 1), the continuous
 braking bound ``gap >= v/2 + max(0, v - 2)^2 / 8`` of a still point, and the trajectory of the stress battery's
 bang-bang/20 agent (seed 100002) under each: on the (4.39) rows (``keep="barriers"``) it crosses the viable
 set's edge, its steps go infeasible (crosses) and the headway ends below 0; keeping the viable set it stays in.

@@ -75,7 +75,7 @@ class Derivative:
 
     ``relative_step`` is the central differences' (``1e-6``): a function that rounds its input, as an integrator
     that casts the action to float32 does, needs a step far above that rounding (see
-    :class:`shields.nonlinear.NonlinearCBFFilter`), or its differences measure the rounding.
+    :class:`shields.filters.nonlinear.NonlinearCBFFilter`), or its differences measure the rounding.
 
     Attributes:
         method: ``"unchecked"`` before the first call, then ``"complex-step"`` or ``"central-differences"``.

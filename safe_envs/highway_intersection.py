@@ -288,9 +288,9 @@ class HighwayIntersectionEnv(SafeEnv):
         self.params = p
         self.x_min = 4.0  # highway-env's lane width: a vehicle closer to the route than this is on it
         self.forecasts_barriers = False  # the headways move, and nothing here knows where the vehicles go next
-        # the promise of shields.extreme_action: full braking keeps the stop and follow barriers, full throttle the
-        # lead barriers against the vehicle at its speed bound, as highway-env steps the ego (both tested), and
-        # the row margin lines are exact there (:meth:`_row_margin`)
+        # the promise of shields.certificate.extreme_action: full braking keeps the stop and follow barriers, full
+        # throttle the lead barriers against the vehicle at its speed bound, as highway-env steps the ego (both
+        # tested), and the row margin lines are exact there (:meth:`_row_margin`)
         self.extreme_action_keeps_barriers = True
         config = IntersectionEnv.default_config()
         config.update({

@@ -21,8 +21,8 @@ torque can hold the pole only where ``3 |u_max| / (m l^2) >= 3 g / (2 l) |sin th
 rad; at the limit itself the pole would need all the torque just to stay. At 0.3 rad the torque keeps 1.6 rad/s^2
 of braking in hand. The chain's set at gain 3 is then proven viable: the model declares bounds on its step's
 Jacobian (:meth:`PendulumSafety._step_jacobian_bounds`) and the barriers their gradients, and
-:mod:`shields.cell_proof` shows, on 2,035 cells of the state box, that a safe torque exists at every state of it
-(the ``"lipschitz-cells"`` certificate; the reset box lies inside). Gains of 1 and 8 are refuted with a
+:mod:`shields.certificate.cell_proof` shows, on 2,035 cells of the state box, that a safe torque exists at every state
+of it (the ``"lipschitz-cells"`` certificate; the reset box lies inside). Gains of 1 and 8 are refuted with a
 counterexample (the shield warns), and so are limits of 0.5 and 0.6 rad: at 0.5 rad a pole swinging back from
 beyond 0.41 rad (``theta_dot = -0.35`` rad/s at 0.49 rad) is inside the chain's set, and gravity slows it faster
 than the rows allow; from there an agent pushing toward the limit topples it under the shield.

@@ -43,9 +43,9 @@ Barriers are of two kinds:
   vehicle) carries ``d_next``, its offset at the next sample, when the env knows it.
 * :class:`DistanceBarrier` ``h(x) = ||P_i x - P_j x|| - D``: the pairwise distance of chapter 5 (5.7).
   It is convex in ``x``, so its linearization is a global lower bound -- which is what makes a
-  discrete-time CBF condition built on it exact (see ``shields.cbf``).
+  discrete-time CBF condition built on it exact (see ``shields.filters.cbf``).
 * :class:`Barrier` ``h(x)`` or ``h(x, t)``: any smooth function, its gradient given or differentiated
-  (:mod:`safe_envs.autodiff`); shielded by evaluating it on the model's own step (:mod:`shields.nonlinear`).
+  (:mod:`safe_envs.autodiff`); shielded by evaluating it on the model's own step (:mod:`shields.filters.nonlinear`).
 
 Models are of two kinds: :class:`LinearModel` (exact zero-order hold) and :class:`ControlAffineModel`
 ``x' = f(x) + g(x) u (+ E d)``, stepped by its own integrator (RK4 sub-steps by default, or the env's).
@@ -247,7 +247,7 @@ def _hashable_key(owner: str, key: Any) -> None:
 class Barrier:
     """Any smooth barrier ``h(x) >= 0`` (or time-varying ``h(x, t) >= 0``, ``t`` in s), the safe set.
 
-    The shield evaluates ``h`` on the model's own one-step prediction (:mod:`shields.nonlinear`), so ``h`` needs
+    The shield evaluates ``h`` on the model's own one-step prediction (:mod:`shields.filters.nonlinear`), so ``h`` needs
     no particular form; its gradient serves the linearization that proposes an action (every proposed action is
     then checked on ``h`` itself) and the relative-degree test.
 
@@ -262,7 +262,8 @@ class Barrier:
             derivatives at the first state the shield sees.
         gradient_bounds: ``(low, high)``, each ``(n,)``: ``low <= dh/dx (x) <= high`` element-wise at every state
             (``(c, c)`` for ``h = c.x + d``). With the model's ``step_jacobian_bounds`` it lets
-            :func:`shields.nonlinear.certify_nonlinear` prove the shield's feasibility (:mod:`shields.cell_proof`).
+            :func:`shields.filters.nonlinear.certify_nonlinear` prove the shield's feasibility
+            (:mod:`shields.certificate.cell_proof`).
         key: a hashable value naming ``h`` and ``grad`` (e.g. the parameters they close over): two barriers with
             equal keys promise the same functions. With a :attr:`ControlAffineModel.key` as well, the proof of
             the shield's feasibility is cached by them (one proof for every env built alike); ``None`` (the
@@ -619,7 +620,7 @@ class ControlAffineModel:
     ``step`` is the plant as the env steps it: classical RK4 with ``substeps`` sub-steps by default, or the env's
     own ``integrator(x, u, d) -> x_next`` (Gymnasium's Pendulum integrates by semi-implicit Euler; its safety
     wrapper passes that). The CBF shield's guarantee is about this ``step``: it holds for an env that steps
-    through the same function (:mod:`shields.nonlinear`).
+    through the same function (:mod:`shields.filters.nonlinear`).
 
     ``f`` and ``g`` are callables on numpy arrays. Written with analytic numpy operations they are differentiated
     exactly by the complex step (:mod:`safe_envs.autodiff`), else by central differences; a given
@@ -636,20 +637,21 @@ class ControlAffineModel:
         substeps: RK4 sub-steps per ``dt`` (default 4).
         jacobian_f: ``df/dx (x) -> (n, n)``, when known.
         state_bounds: ``(low, high)``, the box (in state units) where the model is meant to hold: the
-            feasibility check of :func:`shields.nonlinear.certify_nonlinear` covers it.
+            feasibility check of :func:`shields.filters.nonlinear.certify_nonlinear` covers it.
         step_jacobian_bounds: ``(low, high)``, each ``(n, n)``: ``low <= d step(x, u, d) / dx <= high``
             element-wise at every state, every admissible ``u`` and every ``d`` within its bound (for a step with
             clips or other kinks, Lipschitz, its generalized Jacobian). With it, and ``gradient_bounds`` on every
-            barrier, the feasibility check is a proof (:mod:`shields.cell_proof`) instead of a sample.
+            barrier, the feasibility check is a proof (:mod:`shields.certificate.cell_proof`) instead of a sample.
         exact_rest: the ``integrator`` leaves every state exactly where it is under ``u = 0`` and no disturbance
             (an exact flow of a driftless plant does; RK4 of a driftless plant does so without it). Declared by
             the env, checked at construction on the ``state_bounds``' centre, corners and 64 seeded draws; with it
-            a driftless plant keeps the ``"zero-action"`` certificate (:func:`shields.nonlinear.certify_nonlinear`).
+            a driftless plant keeps the ``"zero-action"`` certificate
+            (:func:`shields.filters.nonlinear.certify_nonlinear`).
         key: a hashable value naming ``f``, ``g`` and ``integrator`` (e.g. the physical parameters they read), or a
             zero-argument callable returning one, for a plant whose parameters can change (it is read at each
             certification). Two models with equal keys (and equal ``dt``, ``E``, bounds and ``substeps``)
             promise the same step; the nonlinear shield's proof on cells is then cached by it
-            (:func:`shields.nonlinear.certify_nonlinear`). ``None`` (the default) caches nothing.
+            (:func:`shields.filters.nonlinear.certify_nonlinear`). ``None`` (the default) caches nothing.
     """
 
     f: Callable | None
@@ -926,7 +928,8 @@ class HasBarrierMotion(Protocol):
 class HasOperatingBox(Protocol):
     """``operating_box``: ``(low, high)``, arrays of the state's size (``-inf``/``inf`` where unbounded): the states
     the env is meant to be driven in (a speed range, say). A certificate for moving barriers bounds its viable
-    sets by it (:mod:`shields.viable`), and a shield that keeps such a set keeps the state in the box too."""
+    sets by it (:mod:`shields.certificate.viable`), and a shield that keeps such a set keeps the state in the box
+    too."""
 
     @property
     def operating_box(self) -> tuple: ...
@@ -937,8 +940,8 @@ class KeepsBarriersAtBounds(Protocol):
     (:class:`ExternalAgent`) that carries an ``approach_bound``: at the bound of the action that raises its barrier
     in the model (``u_i = high_i`` where ``(c B_d)_i > 0``, ``low_i`` where it is ``< 0``), its barrier does not
     fall over the step as the env steps, ``l(x^+, z^+) >= l(x, z)``, for every motion of the agent within the bound;
-    and its ``row_margin`` line is exact at that action. :mod:`shields.extreme_action` certifies the L-ZCBF's QP
-    on it (``HighwayIntersection-v0``)."""
+    and its ``row_margin`` line is exact at that action. :mod:`shields.certificate.extreme_action` certifies the
+    L-ZCBF's QP on it (``HighwayIntersection-v0``)."""
 
     @property
     def extreme_action_keeps_barriers(self) -> bool: ...

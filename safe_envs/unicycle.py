@@ -14,7 +14,7 @@ Each obstacle ``k`` is a disc of centre ``o_k`` and radius ``r_k`` and gives the
 ``v`` wherever the heading is not tangent to the obstacle; the turn rate reaches it through the heading within a
 step. ``u = 0`` leaves the robot where it is (exactly: the model declares ``exact_rest``, checked when it is
 built), so the CBF shield's QP is feasible on the whole safe set: a proven certificate (``"zero-action"``,
-:func:`shields.nonlinear.certify_nonlinear`).
+:func:`shields.filters.nonlinear.certify_nonlinear`).
 
 Reward: ``-[q (|p - g|^2 + |p' - g|^2) / 2 + u' R u] dt`` (the trapezoidal rule over the step, ``p'`` the next
 position), and the episode ends (``terminated``) once ``|p - g| <= goal_radius``. It is truncated

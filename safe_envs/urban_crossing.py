@@ -129,7 +129,7 @@ class UrbanCrossingParams:
             the registered time limit of 400 steps).
         v_min, v_max: the ego's operating speed range (m/s), the env's ``operating_box``. The env does not
             enforce it (the thesis puts no bound on the speed); ``CBFShield`` keeps the ego in it, because the
-            headways' viable sets it certifies are bounded by it (:mod:`shields.viable`). 20 m/s is 72 km/h;
+            headways' viable sets it certifies are bounded by it (:mod:`shields.certificate.viable`). 20 m/s is 72 km/h;
             the unshielded LQR ego peaks at about 16 m/s.
     """
 

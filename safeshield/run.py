@@ -271,7 +271,7 @@ def execute_run(spec: RunSpec, report: Callable[[int], None] = lambda steps: Non
 
     from stable_baselines3.common.callbacks import CallbackList
 
-    from shields.callbacks import ShieldLoggerCallback
+    from shields.integrations.callbacks import ShieldLoggerCallback
 
     _configure_torch(spec)
     with tempfile.TemporaryDirectory(prefix="safeshield-run-") as scratch:
@@ -279,7 +279,7 @@ def execute_run(spec: RunSpec, report: Callable[[int], None] = lambda steps: Non
         model = _build_model(spec, env, os.path.join(scratch, "tensorboard"))
         callbacks = [ShieldLoggerCallback(), _progress_callback(report, spec.steps)]
         if spec.shield_mode == "executed":
-            from shields.training_modes import ExecutedActionCallback
+            from shields.integrations.training_modes import ExecutedActionCallback
 
             callbacks.insert(0, ExecutedActionCallback())
         callback = CallbackList(callbacks)

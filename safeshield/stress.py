@@ -69,8 +69,9 @@ import numpy as np
 import safe_envs  # noqa: F401 - registers the ids
 from safe_envs.spec import AffineBarrier, SafetySpec, read_contract
 from safeshield.storage import atomic_write_bytes
+from shields import certify
 from shields.base import ShieldWrapper
-from shields.certificate import Polytope, certify
+from shields.certificate import Polytope
 from shields.registry import SHIELDS, check_applicable, make_shield
 
 __all__ = ["AGENTS", "FAILURES_KEPT", "OPEN_LOOP_AGENTS", "AgentResult", "StressConfig", "StressReport", "open_loop",

@@ -60,7 +60,7 @@ class CompareConfig:
         quiet: no progress bars.
         baselines: ``agents`` controllers (e.g. ``"lqr"``, ``"safe-off-policy"``) evaluated beside the trained
             policies, under every shield of the sweep and for every seed (no SB3 training).
-        shield_modes: what the learner trains on under each shield (:mod:`shields.training_modes`): any of
+        shield_modes: what the learner trains on under each shield (:mod:`shields.integrations.training_modes`): any of
             ``"proposed"`` (default), ``"executed"``, ``"penalty"``; each mode is its own configuration.
         penalties: the intervention penalties ``k`` that ``"penalty"`` sweeps, one configuration each.
         n_envs: sub-envs each run trains on at once (:func:`safeshield.run.make_train_env`).

@@ -12,63 +12,116 @@
   loops on a GPU.
 * :class:`BarrierCost` -- the barrier-augmented reward of chapter 2, (2.10).
 * :class:`ShieldLoggerCallback` -- logs interventions, infeasibility and violations to SB3's logger.
+* :func:`certify`, :func:`certified_gains` -- where a CBF shield's guarantee holds (:class:`Certificate`).
 
 Every shield is :class:`ShieldWrapper` around an :class:`ActionFilter` (:mod:`shields.base`) and reports a
 :class:`ShieldReport` in ``info["shield"]``; what each reads of an env is declared in :mod:`safe_envs.spec`.
+
+The package is in layers, each importing only those before it: :mod:`shields.core` (gains, rows, QP, kernels,
+tolerances), :mod:`shields.certificate` (the proofs and the sets they keep), :mod:`shields.base` and
+:mod:`shields.transforms` (the wrapper), :mod:`shields.filters` (one module per shield), :mod:`shields.registry`
+(the shields by name), :mod:`shields.vector` (batched shields, torch) and :mod:`shields.integrations` (SB3,
+PettingZoo). Every name below is imported on first use, so ``import shields`` loads neither SB3 nor torch.
 """
 
-from shields.arcbf import ARCBFFilter, ARCBFShield
-from shields.barrier_cost import BarrierCost, barrier_cost
-from shields.base import REPORT_KEYS, ActionFilter, InfoReport, ShieldReport, ShieldWrapper
-from shields.cbf import CBFFilter, CBFShield
-from shields.identifier import ExperienceReplayIdentifier
-from shields.infogap import InfoGapCBFShield, InfoGapFilter
-from shields.lzcbf import LZCBFFilter, LZCBFShield, SafetyAwareIdentifier
-from shields.qp import ProjectionQP
-from shields.rows import CBFRows, relative_degree
-from shields.vec_cbf import BatchCBFFilter, VectorCBFShield
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+_MODULES = {
+    "REPORT_KEYS": "shields.base",
+    "ActionFilter": "shields.base",
+    "InfoReport": "shields.base",
+    "ShieldReport": "shields.base",
+    "ShieldWrapper": "shields.base",
+    "Certificate": "shields.certificate",
+    "Polytope": "shields.certificate",
+    "UncertifiedShieldWarning": "shields.certificate",
+    "ProjectionQP": "shields.core.qp",
+    "CBFRows": "shields.core.rows",
+    "relative_degree": "shields.core.rows",
+    "ARCBFFilter": "shields.filters.arcbf",
+    "ARCBFShield": "shields.filters.arcbf",
+    "BarrierCost": "shields.filters.barrier_cost",
+    "barrier_cost": "shields.filters.barrier_cost",
+    "CBFFilter": "shields.filters.cbf",
+    "CBFShield": "shields.filters.cbf",
+    "certified_gains": "shields.filters.cbf",
+    "certify": "shields.filters.cbf",
+    "ExperienceReplayIdentifier": "shields.filters.identifier",
+    "InfoGapCBFShield": "shields.filters.infogap",
+    "InfoGapFilter": "shields.filters.infogap",
+    "LZCBFFilter": "shields.filters.lzcbf",
+    "LZCBFShield": "shields.filters.lzcbf",
+    "SafetyAwareIdentifier": "shields.filters.lzcbf",
+    "BatchCBFFilter": "shields.vector.batch_cbf",
+    "VectorCBFShield": "shields.vector.batch_cbf",
+    "TorchCBFFilter": "shields.vector.torch_filter",
+    "ShieldLoggerCallback": "shields.integrations.callbacks",
+    "VecCBFShield": "shields.integrations.sb3_vec_env",
+}
+"""Each public name -> the module that defines it (torch and SB3 load only with the names that need them)."""
 
 __all__ = [
-    "REPORT_KEYS",
     "ARCBFFilter",
-    "ActionFilter",
     "ARCBFShield",
+    "ActionFilter",
     "BarrierCost",
     "BatchCBFFilter",
     "CBFFilter",
     "CBFRows",
     "CBFShield",
+    "Certificate",
     "ExperienceReplayIdentifier",
     "InfoGapCBFShield",
     "InfoGapFilter",
     "InfoReport",
     "LZCBFFilter",
     "LZCBFShield",
+    "Polytope",
     "ProjectionQP",
+    "REPORT_KEYS",
     "SafetyAwareIdentifier",
     "ShieldLoggerCallback",
     "ShieldReport",
     "ShieldWrapper",
     "TorchCBFFilter",
+    "UncertifiedShieldWarning",
     "VecCBFShield",
     "VectorCBFShield",
     "barrier_cost",
+    "certified_gains",
+    "certify",
     "relative_degree",
 ]
 
+if TYPE_CHECKING:  # the real classes, for type checkers and IDEs
+    from shields.base import REPORT_KEYS, ActionFilter, InfoReport, ShieldReport, ShieldWrapper
+    from shields.certificate import Certificate, Polytope, UncertifiedShieldWarning
+    from shields.core.qp import ProjectionQP
+    from shields.core.rows import CBFRows, relative_degree
+    from shields.filters.arcbf import ARCBFFilter, ARCBFShield
+    from shields.filters.barrier_cost import BarrierCost, barrier_cost
+    from shields.filters.cbf import CBFFilter, CBFShield, certified_gains, certify
+    from shields.filters.identifier import ExperienceReplayIdentifier
+    from shields.filters.infogap import InfoGapCBFShield, InfoGapFilter
+    from shields.filters.lzcbf import LZCBFFilter, LZCBFShield, SafetyAwareIdentifier
+    from shields.integrations.callbacks import ShieldLoggerCallback
+    from shields.integrations.sb3_vec_env import VecCBFShield
+    from shields.vector.batch_cbf import BatchCBFFilter, VectorCBFShield
+    from shields.vector.torch_filter import TorchCBFFilter
 
-def __getattr__(name):
-    """Import the SB3 and torch parts lazily: they need stable-baselines3 or torch, the shields do not."""
-    if name == "ShieldLoggerCallback":
-        from shields.callbacks import ShieldLoggerCallback
 
-        return ShieldLoggerCallback
-    if name == "VecCBFShield":
-        from shields.vec_sb3 import VecCBFShield
+def __getattr__(name: str) -> Any:
+    """Import a public name's module on first use, and keep the name (later lookups skip this function)."""
+    module = _MODULES.get(name)
+    if module is None:
+        raise AttributeError(f"module 'shields' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
 
-        return VecCBFShield
-    if name == "TorchCBFFilter":
-        from shields.torch_filter import TorchCBFFilter
 
-        return TorchCBFFilter
-    raise AttributeError(f"module 'shields' has no attribute {name!r}")
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_MODULES))

@@ -9,7 +9,7 @@ A shield is :class:`ShieldWrapper` around an :class:`ActionFilter`. The wrapper 
 * puts the filter's :class:`ShieldReport` in ``info["shield"]`` (with the running counts, and ``certified``:
   whether the shield's :class:`~shields.certificate.Certificate` holds from the step's state on), the env's
   own reward in ``info["env_reward"]`` and the action it sent below it, in its own action space (the agent's
-  units), in ``info["executed_action"]`` (what :mod:`shields.training_modes` trains on).
+  units), in ``info["executed_action"]`` (what :mod:`shields.integrations.training_modes` trains on).
 
 A filter does the maths and works without an env: ``certify(state, action, spec) -> (u_safe, report)`` with a
 :class:`~safe_envs.spec.SafetySpec`, ``reset()`` at every episode, ``observe(state, action, next_spec)`` after
@@ -43,7 +43,8 @@ from safe_envs.base import InfoDict
 from safe_envs.spec import SafetySpec, contract_provider
 from safe_envs.validation import ActionCheck
 from shields.certificate import Certificate, UncertifiedShieldWarning, no_certificate
-from shields.qp import SOLUTION_MARGIN, ProjectionQP, holds
+from shields.core.qp import ProjectionQP, holds
+from shields.core.tolerances import SOLUTION_MARGIN
 from shields.transforms import ActionTransform, find_action_transform
 
 __all__ = [
@@ -81,7 +82,7 @@ class ShieldReport(TypedDict):
     interventions: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
     infeasible_steps: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
     certified: NotRequired[bool]  # the shield's certificate holds from this step's state on (set by ShieldWrapper)
-    # CBFShield on a nonlinear model (shields.nonlinear)
+    # CBFShield on a nonlinear model (shields.filters.nonlinear)
     iterations: NotRequired[int]
     # ARCBFShield
     clf_relaxation: NotRequired[float]
@@ -236,7 +237,7 @@ def verified_action(qp: ProjectionQP, u_nominal: np.ndarray, G: np.ndarray, b: n
     """Check, solve, tighten, re-verify: ``(u_exec, feasible, solver)`` for the rows ``G u >= b``.
 
     The nominal action passes unchanged when its rows hold with the rounding margin
-    (:func:`shields.qp.holds`: no tolerance on the unsafe side); otherwise the QP is solved on rows
+    (:func:`shields.core.qp.holds`: no tolerance on the unsafe side); otherwise the QP is solved on rows
     tightened by ``margin |G|`` (see :func:`float_margin`), its answer executed in ``dtype`` and checked
     again against the untightened rows. The QP itself falls back to the slack QP and the backup action.
     With an ``executor`` (action wrappers below the shield, :mod:`shields.transforms`), "executed" is what

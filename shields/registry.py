@@ -23,17 +23,18 @@ from dataclasses import dataclass
 import gymnasium as gym
 
 from safe_envs.spec import ControlAffineModel, LinearModel, has_contract, read_contract
-from shields.arcbf import ARCBFShield
-from shields.barrier_cost import BarrierCost
-from shields.cbf import CBFShield
-from shields.infogap import InfoGapCBFShield
-from shields.lzcbf import LZCBFShield
+from shields.filters.arcbf import ARCBFShield
+from shields.filters.barrier_cost import BarrierCost
+from shields.filters.cbf import CBFShield
+from shields.filters.infogap import InfoGapCBFShield
+from shields.filters.lzcbf import LZCBFShield
 
 __all__ = ["SHIELDS", "SHIELD_MODES", "ShieldNotApplicableError", "ShieldEntry", "check_applicable", "default_shield",
            "make_shield"]
 
 SHIELD_MODES = ("proposed", "executed", "penalty")
-"""What a learner trains on under a shield (:mod:`shields.training_modes`, ``safeshield compare --shield-mode``)."""
+"""What a learner trains on under a shield (:mod:`shields.integrations.training_modes`, ``safeshield compare
+--shield-mode``)."""
 
 
 class ShieldNotApplicableError(ValueError):

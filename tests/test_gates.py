@@ -50,3 +50,97 @@ def test_no_package_imports_a_layer_above_it(package):
                 [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
             for name in names:
                 assert name.split(".")[0] not in upward, f"{path.relative_to(ROOT)} imports {name}"
+
+
+SHIELDS_LAYERS = {"shields.core": 0, "shields.certificate": 1, "shields.base": 2, "shields.transforms": 2,
+                  "shields.filters": 3, "shields.registry": 4, "shields.vector": 5, "shields.integrations": 6}
+"""The layers inside ``shields`` (DESIGN.md, "The shape of the code"): a module imports only modules of its own
+layer or of the layers before it; what is not listed (the package's public face and its former paths) is last."""
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _runtime_imports(tree: ast.AST):
+    """Every import statement that can run, function-level ones included; not those under ``if TYPE_CHECKING:``."""
+    skipped = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            skipped.update(id(inner) for statement in node.body for inner in ast.walk(statement))
+    return [node for node in ast.walk(tree)
+            if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in skipped]
+
+
+def import_graph() -> dict[str, set[str]]:
+    """The four packages' modules and, for each, the modules of the four packages it imports."""
+    paths = {_module_name(path): path for package in PACKAGES for path in (ROOT / package).rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for module, path in paths.items():
+        targets = set()
+        for node in _runtime_imports(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif node.module and not node.level:
+                names = [f"{node.module}.{alias.name}" if f"{node.module}.{alias.name}" in paths else node.module
+                         for alias in node.names]
+            else:
+                names = []
+            targets.update(name for name in names if name in paths and name != module)
+        graph[module] = targets
+    return graph
+
+
+def _rank(module: str) -> int:
+    for prefix, rank in SHIELDS_LAYERS.items():
+        if module == prefix or module.startswith(prefix + "."):
+            return rank
+    return len(SHIELDS_LAYERS)
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
+    """The imports inside ``shields`` of a module of a later layer than the importer's."""
+    return [(module, target) for module, targets in sorted(graph.items()) if module.startswith("shields")
+            for target in sorted(targets) if target.startswith("shields") and _rank(target) > _rank(module)]
+
+
+def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import cycles a depth-first search meets (each as the modules on it, the first repeated at the end)."""
+    state: dict[str, int] = {}  # 1 on the current path, 2 done
+    cycles: list[list[str]] = []
+
+    def visit(module: str, path: list[str]) -> None:
+        state[module] = 1
+        for target in sorted(graph.get(module, ())):
+            if state.get(target) == 1:
+                cycles.append(path[path.index(target):] + [target])
+            elif target not in state:
+                visit(target, path + [target])
+        state[module] = 2
+
+    for module in sorted(graph):
+        if module not in state:
+            visit(module, [module])
+    return cycles
+
+
+def test_the_layers_inside_shields_import_only_downwards():
+    graph = import_graph()
+    assert not upward_imports(graph), f"imports above their layer: {upward_imports(graph)}"
+    assert graph["shields.filters.arcbf"], "the graph sees the filters' imports"
+
+
+def test_no_import_cycle_anywhere():
+    cycles = find_cycles(import_graph())
+    assert not cycles, "import cycles: " + "; ".join(" -> ".join(cycle) for cycle in cycles)
+
+
+def test_the_gates_see_a_cycle_an_upward_import_and_skip_type_checking_imports():
+    """The two gates above can fail: a planted cycle, a core module importing a filter."""
+    planted = {"shields.core.qp": {"shields.filters.cbf"}, "shields.filters.cbf": {"shields.core.qp"}}
+    assert upward_imports(planted) == [("shields.core.qp", "shields.filters.cbf")]
+    assert find_cycles(planted) == [["shields.core.qp", "shields.filters.cbf", "shields.core.qp"]]
+    assert find_cycles({"a": {"b"}, "b": {"c"}, "c": set()}) == []
+    tree = ast.parse("from shields.filters.cbf import CBFShield\nif TYPE_CHECKING:\n    import shields.vector\n")
+    assert [ast.unparse(node) for node in _runtime_imports(tree)] == ["from shields.filters.cbf import CBFShield"]

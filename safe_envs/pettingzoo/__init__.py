@@ -2,8 +2,8 @@
 
 ``multi_robot_swap_v0`` serves ``MultiRobotSwap-v0`` (§5.4) as a PettingZoo ``ParallelEnv`` with one agent
 per robot; :class:`MultiRobotSwapParallelEnv` is the class behind it. The shields for it are in
-:mod:`shields.pettingzoo`, and :class:`~safe_envs.pettingzoo.shared_policy.SharedPolicyVecEnv` (needs the ``sb3``
-extra) trains one parameter-shared SB3 policy on it.
+:mod:`shields.integrations.pettingzoo`, and :class:`~safe_envs.pettingzoo.shared_policy.SharedPolicyVecEnv` (needs the
+``sb3`` extra) trains one parameter-shared SB3 policy on it.
 
 Example:
     >>> from safe_envs.pettingzoo import multi_robot_swap_v0

@@ -21,7 +21,7 @@ time limit (400 steps) truncates every agent. ``state()`` is the true joint posi
 centralized critics.
 
 Shields go on :attr:`joint` through :meth:`wrap_joint`, so the action they certify is the joint action
-the physics executes, whatever PettingZoo wrappers sit above (:mod:`shields.pettingzoo`).
+the physics executes, whatever PettingZoo wrappers sit above (:mod:`shields.integrations.pettingzoo`).
 """
 
 from __future__ import annotations
@@ -139,7 +139,7 @@ class MultiRobotSwapParallelEnv(ParallelEnv):
     def wrap_joint(self, wrapper: Callable[[gym.Env], gym.Env]) -> gym.Env:
         """Put a Gymnasium wrapper on the joint env the robots step through, and return it.
 
-        Call it before ``reset``; the shields of :mod:`shields.pettingzoo` use it.
+        Call it before ``reset``; the shields of :mod:`shields.integrations.pettingzoo` use it.
         """
         self.joint = wrapper(self.joint)
         return self.joint

@@ -8,7 +8,7 @@ import pytest
 import safe_envs  # noqa: F401
 from safe_envs.spec import ExternalAgent
 from shields import LZCBFShield
-from shields.lzcbf import LZCBFFilter
+from shields.filters.lzcbf import LZCBFFilter
 
 pytest.importorskip("highway_env")
 

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 import safe_envs  # noqa: F401
 from safe_envs.linear_exploration import LinearExplorationEnv
 from shields import ARCBFShield, CBFShield
-from shields.arcbf import robust_interval
+from shields.filters.arcbf import robust_interval
 
 
 class HiddenModelEnv(LinearExplorationEnv):

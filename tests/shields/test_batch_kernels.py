@@ -10,9 +10,10 @@ import pytest
 
 import safe_envs  # noqa: F401
 from safe_envs.spec import AffineBarrier, SafetySpec
-from shields import BatchCBFFilter, VectorCBFShield, compiled
-from shields.batch_kernels import CLIPPED, PASSED, PENDING, IntervalKernel
-from shields.cbf import CBFFilter
+from shields import BatchCBFFilter, VectorCBFShield
+from shields.core import compiled
+from shields.core.batch_kernels import CLIPPED, PASSED, PENDING, IntervalKernel
+from shields.filters.cbf import CBFFilter
 
 KERNELS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(not compiled.AVAILABLE,
                                                                      reason="numba is not installed"))]
@@ -168,9 +169,9 @@ def test_the_compiled_kernel_makes_the_numpy_kernels_decisions(env_id, dtype):
 
 @pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not installed")
 def test_the_compiled_kernels_rows_are_the_per_env_filters_bit_for_bit():
-    """Its ``B`` is accumulated as :meth:`shields.rows.CBFRows.offsets` does, so each executed action's smallest
+    """Its ``B`` is accumulated as :meth:`shields.core.rows.CBFRows.offsets` does, so each executed action's smallest
     residual is the per-env rows' exactly."""
-    from shields.rows import CBFRows
+    from shields.core.rows import CBFRows
 
     env, per_env, _ = filters("LaneKeeping-v0")
     barriers = env.unwrapped.safety.barriers
@@ -193,7 +194,7 @@ def test_a_kernel_choice_that_is_not_offered_is_refused():
 
 def test_the_torch_kernel_equals_the_numpy_kernel():
     torch = pytest.importorskip("torch")
-    from shields.batch_kernels import TorchIntervalKernel
+    from shields.core.batch_kernels import TorchIntervalKernel
 
     for env_id in ("LinearExploration-v0", "LaneKeeping-v0"):
         env, _, batch = filters(env_id, "numpy")
@@ -281,8 +282,8 @@ def test_two_input_projection_equals_daqp_and_the_per_env_filter():
     """The batched active-set projection: exactly DAQP's solution on random solvable 2-input QPs (none missed, none
     claimed where DAQP finds no solution), and through BatchCBFFilter the per-env filter's actions on a 2-input
     plant from states across the box."""
-    from shields.projection import project_two_inputs
-    from shields.qp import ProjectionQP
+    from shields.core.projection import project_two_inputs
+    from shields.core.qp import ProjectionQP
 
     rng = np.random.default_rng(0)
     count, rows = 400, 5
@@ -303,9 +304,9 @@ def test_two_input_projection_equals_daqp_and_the_per_env_filter():
 
 @pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not installed")
 def test_the_compiled_projection_is_the_numpy_one():
-    """:func:`shields.projection.project_two_inputs` on either kernel: the same ``solved`` and the same solutions,
+    """:func:`shields.core.projection.project_two_inputs` on either kernel: the same ``solved`` and the same solutions,
     on random problems with padding rows, per-problem bounds, parallel rows and nominals already feasible."""
-    from shields.projection import project_two_inputs
+    from shields.core.projection import project_two_inputs
 
     rng = np.random.default_rng(12)
     count, rows = 3000, 6

@@ -166,7 +166,7 @@ def test_vectorized_distance_rows_equal_the_per_barrier_linearization():
     import math
 
     from agents import LQR
-    from shields.rows import CBFRows
+    from shields.core.rows import CBFRows
 
     env = CBFShield(gym.make("MultiRobotSwap-v0", n_agents=8, radius=3.0))
     obs, _ = env.reset(seed=0)
@@ -202,7 +202,7 @@ def test_leaving_out_far_pairs_does_not_change_the_shields_actions():
     """20 robots heading for their goals with noise, 60 steps: the shield with the far pairs' rows left out and
     the shield with every pair's row execute the same actions (the rows left out are never active)."""
     from agents import LQR
-    from shields.rows import CBFRows
+    from shields.core.rows import CBFRows
 
     make = lambda: CBFShield(gym.make("MultiRobotSwap-v0", n_agents=20, radius=4.0))  # noqa: E731
     pruned, full = make(), make()

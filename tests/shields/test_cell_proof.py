@@ -1,4 +1,4 @@
-"""The nonlinear shield's feasibility proven on cells (shields.cell_proof), on SafePendulum-v0."""
+"""The nonlinear shield's feasibility proven on cells (shields.certificate.cell_proof), on SafePendulum-v0."""
 
 import warnings
 
@@ -11,10 +11,10 @@ from hypothesis import strategies as st
 import safe_envs  # noqa: F401 - registers the ids
 from safe_envs.spec import Barrier, ControlAffineModel, SafetySpec
 from shields import CBFShield
-from shields.cell_proof import derivative_bounds, prove_on_cells
 from shields.certificate import UncertifiedShieldWarning
-from shields.nonlinear import NonlinearCBFFilter, certify_nonlinear
-from shields.qp import ROUNDING_MARGIN
+from shields.certificate.cell_proof import derivative_bounds, prove_on_cells
+from shields.core.tolerances import ROUNDING_MARGIN
+from shields.filters.nonlinear import NonlinearCBFFilter, certify_nonlinear
 
 ACTIONS = np.linspace(-2.0, 2.0, 2001).astype(np.float32).astype(np.float64)  # every 2 mN m
 
@@ -168,8 +168,8 @@ def test_each_step_reports_whether_its_state_is_in_the_proven_set():
 
 
 def counting_proofs(monkeypatch):
-    """An empty proof cache and a count of the proofs made (``shields.nonlinear.prove_on_cells`` calls)."""
-    import shields.nonlinear as nonlinear
+    """An empty proof cache and a count of the proofs made (``shields.filters.nonlinear.prove_on_cells`` calls)."""
+    import shields.filters.nonlinear as nonlinear
 
     calls = []
 
@@ -177,7 +177,7 @@ def counting_proofs(monkeypatch):
         calls.append(args)
         return prove_on_cells(*args, **kwargs)
 
-    monkeypatch.setattr(nonlinear, "_PROOFS", {})
+    monkeypatch.setattr(nonlinear, "CELL_PROOFS", {})
     monkeypatch.setattr(nonlinear, "prove_on_cells", counted)
     return calls
 

@@ -8,13 +8,12 @@ import pytest
 from scipy.optimize import linprog
 
 import safe_envs  # noqa: F401
-from shields import CBFShield, VectorCBFShield
+from shields import CBFShield, VectorCBFShield, certify
 from shields.base import float_margin
 from shields.certificate import (
     Polytope,
     UncertifiedShieldWarning,
     box_barriers,
-    certify,
     certify_linear,
     certify_set,
     invariant_subset,
@@ -345,7 +344,7 @@ def test_every_shield_without_a_certificate_says_why():
 def test_certified_gains_reports_the_gains_that_certify_the_whole_box():
     """LinearExploration's box at a tenth of Table 3.1's gains is still certified; lane keeping's barrier rows
     are refuted at every scale (unbounded states), which is why its shield keeps the subset."""
-    from shields.certificate import certified_gains
+    from shields import certified_gains
 
     box = certified_gains(gym.make("LinearExploration-v0"), scales=(0.1, 1.0))
     assert [(scale, c.certified) for scale, c in box] == [(0.1, True), (1.0, True)]
@@ -521,16 +520,16 @@ def test_arcbf_certificate_does_not_cover_barriers_other_than_the_certified_ones
 
 
 def test_the_dual_certificate_proves_only_true_implications():
-    """``_dual_certificate`` (the subset proof's implication test before HiGHS): on random polytopes it never
+    """``dual_certificate`` (the subset proof's implication test before HiGHS): on random polytopes it never
     proves a bound that the LP's maximum exceeds, and it proves the true ones the multipliers can show: the
     tight ones on the unit box, and most random rows with some slack."""
-    from shields.certificate import _dual_certificate
+    from shields.certificate._lp import dual_certificate
 
     unit = (np.vstack([np.eye(2), -np.eye(2)]), np.ones(4))
     box = (-np.ones(2), np.ones(2))
-    assert _dual_certificate(np.array([1.0, 1.0]), 2.0, *unit, box)  # tight: x1 + x2 <= 2 on the unit box
-    assert not _dual_certificate(np.array([1.0, 1.0]), 1.99, *unit, box)
-    assert not _dual_certificate(np.array([1.0, 0.0]), 1.0, *unit, (-np.ones(2), np.array([1.0, np.inf])))
+    assert dual_certificate(np.array([1.0, 1.0]), 2.0, *unit, box)  # tight: x1 + x2 <= 2 on the unit box
+    assert not dual_certificate(np.array([1.0, 1.0]), 1.99, *unit, box)
+    assert not dual_certificate(np.array([1.0, 0.0]), 1.0, *unit, (-np.ones(2), np.array([1.0, np.inf])))
     rng = np.random.default_rng(7)
     proven = with_slack = 0
     for _ in range(300):
@@ -542,7 +541,7 @@ def test_the_dual_certificate_proves_only_true_implications():
         maximum = -linprog(-row, A_ub=A, b_ub=b, bounds=[(None, None)] * n, method="highs").fun
         bound = maximum + rng.choice([-0.1, -1e-6, 0.0, 1e-6, 0.1])
         low, high = -np.full(n, 3.0), np.full(n, 3.0)
-        if _dual_certificate(row, bound, A, b, (low, high)):
+        if dual_certificate(row, bound, A, b, (low, high)):
             assert maximum <= bound + 1e-9
             proven += 1
         with_slack += bound >= maximum + 0.1

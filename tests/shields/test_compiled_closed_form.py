@@ -1,5 +1,6 @@
-"""The single filter's compiled closed form (:func:`shields.compiled_loops.scalar_certify`) against its plain-float
-twin (``CBFFilter(kernel="numpy")``): the same executed actions, solvers and residuals bit for bit, on every kind of
+"""The single filter's compiled closed form (:func:`shields.core._compiled_loops.scalar_certify`) against its
+plain-float twin (``CBFFilter(kernel="numpy")``): the same executed actions, solvers and residuals bit for bit, on every
+kind of
 one-input row the shields build, from states across and beyond the safe set, with actions at the pass threshold."""
 
 import gymnasium as gym
@@ -7,8 +8,9 @@ import numpy as np
 import pytest
 
 import safe_envs  # noqa: F401
-from shields import CBFShield, compiled
-from shields.cbf import CBFFilter
+from shields import CBFShield
+from shields.core import compiled
+from shields.filters.cbf import CBFFilter
 
 pytestmark = pytest.mark.skipif(not compiled.AVAILABLE, reason="numba is not installed")
 
@@ -122,7 +124,7 @@ def test_without_a_writable_cache_the_loops_compile_in_memory(monkeypatch):
     loops are then compiled without the cache instead of failing the shield."""
     import numba
 
-    from shields import compiled_loops
+    from shields.core import _compiled_loops as compiled_loops
 
     real = numba.njit
 
@@ -144,13 +146,14 @@ def test_the_compiled_halfspace_test_is_the_numpy_one_bit_for_bit():
     agree on states placed on a halfspace's boundary to the last bit (one ulp inside, on it, one ulp outside), in
     every dimension where the twin is used, with NaN outside. Summed in the reverse order, some of these decisions
     change: the boundaries tested are ones where the order of the sum matters."""
-    from shields.certificate import _halfspaces_test, halfspaces_hold
-    from shields.compiled_loops import halfspaces_hold as compiled_test
+    from shields.certificate import halfspaces_hold
+    from shields.certificate.types import halfspaces_test
+    from shields.core._compiled_loops import halfspaces_hold as compiled_test
 
     rng = np.random.default_rng(7)
     order_matters = 0
     for dim in range(1, 8):
-        assert _halfspaces_test(dim) is compiled_test
+        assert halfspaces_test(dim) is compiled_test
         for _ in range(300):
             A = rng.normal(size=(5, dim)) * 10.0 ** rng.uniform(-3, 3, size=(5, dim))
             x = rng.normal(size=dim) * 10.0 ** rng.uniform(-3, 3)
@@ -164,7 +167,7 @@ def test_the_compiled_halfspace_test_is_the_numpy_one_bit_for_bit():
                 order_matters += bool(np.all(reverse <= bound)) != expected
         x_nan = np.full(dim, np.nan)
         assert not halfspaces_hold(A, bound, x_nan) and not compiled_test(A, bound, x_nan)
-    assert _halfspaces_test(8) is halfspaces_hold  # numpy sums 8 or more pairwise: the twin would round otherwise
+    assert halfspaces_test(8) is halfspaces_hold  # numpy sums 8 or more pairwise: the twin would round otherwise
     assert order_matters > 0
 
 
@@ -174,7 +177,8 @@ def test_the_vector_shields_containment_is_the_single_shields_bit_for_bit(compil
     does for each state (the single shield's), on states one ulp either side of a halfspace's boundary at the
     default tolerance, in dimensions 1-9, NaN states and several chunks included, compiled and on numpy's column
     sums. The BLAS product it replaced answers otherwise on some of them (so the comparison can fail)."""
-    from shields.certificate import TOLERANCE, Polytope
+    from shields.certificate import Polytope
+    from shields.core.tolerances import LP_TOLERANCE
 
     if not compiled_batch:
         monkeypatch.setattr(compiled, "AVAILABLE", False)
@@ -185,7 +189,7 @@ def test_the_vector_shields_containment_is_the_single_shields_bit_for_bit(compil
         A = rng.normal(size=(6, dim)) * 10.0 ** rng.uniform(-3, 3, size=(6, dim))
         b = rng.normal(size=6)
         polytope = Polytope(A, b, tuple(f"row {k}" for k in range(6)))
-        bound = b + TOLERANCE * (1.0 + np.abs(b))
+        bound = b + LP_TOLERANCE * (1.0 + np.abs(b))
         states = rng.normal(size=(400, dim)) * 10.0 ** rng.uniform(-3, 3, size=(400, 1))
         exact = (A[0] * states).sum(axis=1)  # scale each state so that row 0 lands on its bound, then nudge it
         states *= (bound[0] / np.where(exact == 0.0, 1.0, exact))[:, None]
@@ -195,7 +199,7 @@ def test_the_vector_shields_containment_is_the_single_shields_bit_for_bit(compil
         expected = [polytope.contains(x) for x in states]
         assert batch.tolist() == expected
         slack = A @ states.T - b[:, None]  # the old batched test
-        blas = np.all(slack <= TOLERANCE * (1.0 + np.abs(b))[:, None], axis=0)
+        blas = np.all(slack <= LP_TOLERANCE * (1.0 + np.abs(b))[:, None], axis=0)
         blas_differs += int(np.count_nonzero(blas != np.array(expected)))
     assert blas_differs > 0
     with pytest.raises(ValueError, match="shape"):

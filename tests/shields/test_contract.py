@@ -18,7 +18,7 @@ from shields import (
     VecCBFShield,
     VectorCBFShield,
 )
-from shields.cbf import CBFFilter
+from shields.filters.cbf import CBFFilter
 
 
 class BareCart(gym.Env):

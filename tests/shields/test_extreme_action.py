@@ -1,5 +1,5 @@
-"""The extreme-action certificate (:mod:`shields.extreme_action`): its per-state test on synthetic agents, and on
-``HighwayIntersection-v0``, where at every certified step the action it names passes the shield unchanged."""
+"""The extreme-action certificate (:mod:`shields.certificate.extreme_action`): its per-state test on synthetic agents,
+and on ``HighwayIntersection-v0``, where at every certified step the action it names passes the shield unchanged."""
 
 import gymnasium as gym
 import numpy as np
@@ -8,7 +8,8 @@ import pytest
 import safe_envs  # noqa: F401
 from safe_envs.spec import ExternalAgent, LinearModel, SafetySpec
 from shields import LZCBFShield
-from shields.extreme_action import TOLERANCE, ExtremeActionTest
+from shields.certificate.extreme_action import ExtremeActionTest
+from shields.core.tolerances import EXTREME_ACTION_MARGIN
 
 MODEL = LinearModel(A=np.array([[0.0, 1.0], [0.0, 0.0]]), B=np.array([[0.0], [1.0]]), dt=0.2)
 
@@ -32,7 +33,7 @@ def test_one_bound_must_raise_every_barrier():
     assert leads[0].tolist() == [5.0] and leads[1]
     assert judged(agent("a", 1.0, 1), agent("b", 1.0, -1)) == (None, False)  # pulled both ways
     assert judged(agent("a", 1.0, 1, approach_bound=None))[1] is False  # nothing bounds the agent
-    assert judged(agent("a", TOLERANCE / 2, 1))[1] is False
+    assert judged(agent("a", EXTREME_ACTION_MARGIN / 2, 1))[1] is False
     assert judged(agent("a", -0.1, 1))[1] is False
     assert judged() == (pytest.approx(np.array([-5.0])), True)  # nobody sensed: every action meets the (no) rows
 

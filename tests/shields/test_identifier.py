@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from safe_envs.spec import zoh_discretize
-from shields.identifier import ExperienceReplayIdentifier
+from shields.filters.identifier import ExperienceReplayIdentifier
 
 
 def random_plant(rng, n, m):

@@ -12,7 +12,7 @@ import safe_envs  # noqa: F401
 from agents.info_gap_swarm import InfoGapSwarmController
 from safe_envs.spec import RelativeMeasurements, SafetySpec
 from shields import InfoGapCBFShield
-from shields.infogap import InfoGapFilter, errors_beyond_horizon, share, steady_dip
+from shields.filters.infogap import InfoGapFilter, errors_beyond_horizon, share, steady_dip
 
 
 def measured(relative, confidence) -> SafetySpec:
@@ -331,7 +331,7 @@ def test_robots_all_pushed_to_the_centre_dip_only_where_the_horizon_misses_the_d
 def test_the_measurement_norms_are_numpys_bit_for_bit():
     """The filter's norms (its squares added in order, for speed) equal ``np.linalg.norm`` bit for bit, in every
     dimension they are used for, on vectors of wildly different magnitudes, zeros and NaN included."""
-    from shields.infogap import _norms
+    from shields.filters.infogap import _norms
 
     rng = np.random.default_rng(5)
     for dim in range(1, 10):

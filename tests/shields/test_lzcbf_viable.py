@@ -13,7 +13,7 @@ from agents.barrier_certified import BarrierCertifiedController
 from safe_envs.spec import ExternalAgent, SafetySpec
 from safeshield.stress import open_loop
 from shields import LZCBFShield
-from shields.viable import agent_set_name
+from shields.certificate.viable import agent_set_name
 
 
 def _episode(env, agent, seed, steps=400):

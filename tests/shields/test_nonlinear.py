@@ -1,4 +1,4 @@
-"""The CBF shield on nonlinear plants and smooth barriers (shields.nonlinear), on SafePendulum-v0 and
+"""The CBF shield on nonlinear plants and smooth barriers (shields.filters.nonlinear), on SafePendulum-v0 and
 UnicycleObstacles-v0 and on small systems built here.
 
 Every safety claim is counted over seeded episodes and shown beside the unshielded env failing the same test.
@@ -18,9 +18,9 @@ import safe_envs  # noqa: F401
 from safe_envs.autodiff import Derivative, central_differences
 from safe_envs.spec import AffineBarrier, Barrier, ControlAffineModel, LinearModel, SafetySpec
 from safe_envs.unicycle import unicycle_flow, unicycle_input_matrix
-from shields import CBFShield
-from shields.certificate import UncertifiedShieldWarning, certify
-from shields.nonlinear import NonlinearCBFFilter, certify_nonlinear, lie_relative_degree
+from shields import CBFShield, certify
+from shields.certificate import UncertifiedShieldWarning
+from shields.filters.nonlinear import NonlinearCBFFilter, certify_nonlinear, lie_relative_degree
 from shields.registry import make_shield
 
 

@@ -10,7 +10,7 @@ import safe_envs  # noqa: F401
 from safe_envs.pettingzoo import multi_robot_swap_v0
 from safe_envs.pettingzoo.shared_policy import SharedPolicyVecEnv
 from shields import CBFShield, InfoGapCBFShield
-from shields.pettingzoo import CBFParallelShield, InfoGapParallelShield, ParallelShield
+from shields.integrations.pettingzoo import CBFParallelShield, InfoGapParallelShield, ParallelShield
 
 SHIELDS = {
     "info-gap (worst-case)": lambda env: InfoGapParallelShield(env, allocation="worst-case"),
@@ -67,8 +67,8 @@ def test_shields_keep_every_pair_apart_where_the_bare_robots_collide(name):
 
 def test_info_gap_split_dips_at_most_its_steady_bound_under_harmful_errors():
     """The thesis' info-gap allocation certifies nothing at active rows: under §5.4's harmful errors the robots
-    settle just inside D_s (shields.infogap.steady_dip), as the Gymnasium shield does. Measured, not hidden."""
-    from shields.infogap import steady_dip
+    settle just inside D_s (shields.filters.infogap.steady_dip), as the Gymnasium shield does. Measured, not hidden."""
+    from shields.filters.infogap import steady_dip
 
     env = InfoGapParallelShield(multi_robot_swap_v0.parallel_env())
     violations, worst, _ = run(env, straight_to_goal, seed=0)

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shields.qp import ProjectionQP, satisfies
+from shields.core.qp import ProjectionQP, satisfies
 
 
 def random_problem(seed, m, rows):

@@ -1,5 +1,5 @@
-"""The AR-CBF's certified subset (shields.robust_subset): found where the prior's box is refuted, held under the
-stress battery from every state of it, and, at Table 3.1's prior, proven not to exist."""
+"""The AR-CBF's certified subset (shields.certificate.robust_subset): found where the prior's box is refuted, held under
+the stress battery from every state of it, and, at Table 3.1's prior, proven not to exist."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ import safe_envs  # noqa: F401
 from safeshield.stress import StressConfig, stress
 from shields import ARCBFShield
 from shields.certificate import Polytope, UncertifiedShieldWarning, certify_robust
-from shields.robust_subset import METHOD, _RobustStep, robust_invariant_subset, subset_barriers
-from shields.rows import robust_zoh
+from shields.certificate.robust_subset import METHOD, _RobustStep, robust_invariant_subset, subset_barriers
+from shields.core.rows import robust_zoh
 
 NARROW = 0.1
 """A prior box of this half-width around a guess 0.005 off the plant: refuted on the box, a subset certified."""

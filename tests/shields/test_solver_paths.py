@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from shields.qp import ProjectionQP, satisfies
+from shields.core.qp import ProjectionQP, satisfies
 
 
 def reference(u_nom, G, b, low, high):

@@ -1,4 +1,5 @@
-"""shields.training_modes: the executed action lands in SB3's buffers where the shield intervened, and only there."""
+"""shields.integrations.training_modes: the executed action lands in SB3's buffers where the shield intervened, and only
+there."""
 
 import gymnasium as gym
 import numpy as np
@@ -8,7 +9,7 @@ from stable_baselines3 import A2C, DDPG, PPO, SAC, TD3
 
 import safe_envs  # noqa: F401
 from shields import CBFShield
-from shields.training_modes import ExecutedActionCallback
+from shields.integrations.training_modes import ExecutedActionCallback
 
 
 class StepLog(gym.Wrapper):

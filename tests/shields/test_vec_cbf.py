@@ -8,7 +8,7 @@ import safe_envs  # noqa: F401
 from agents import LQR
 from safe_envs.spec import AffineBarrier, SafetySpec
 from shields import BatchCBFFilter, CBFShield, VectorCBFShield
-from shields.cbf import CBFFilter
+from shields.filters.cbf import CBFFilter
 
 CASES = [("LaneKeeping-v0", {}, 60), ("LinearExploration-v0", {}, 60), ("UrbanCrossing-v0", {"scenario": 3}, 300),
          ("MultiRobotSwap-v0", {}, 60)]
@@ -272,7 +272,7 @@ def test_report_rows_are_report_row_for_every_sub_env():
     """The SB3 vector shield's per-sub-env reports, read column by column, against indexing each sub-env."""
     from safe_envs.native_sb3 import make_native_vec_env
     from shields.base import report_row, report_rows
-    from shields.vec_sb3 import VecCBFShield
+    from shields.integrations.sb3_vec_env import VecCBFShield
 
     venv = VecCBFShield(make_native_vec_env("LaneKeeping-v0", 6, seed=0))
     venv.reset()

@@ -1,5 +1,5 @@
-"""The headways' viable sets (shields.viable): certified where the CBF rows are refuted, equal to the braking
-analysis, sound under an independent LP, and what keeps the urban crossing's adversaries safe."""
+"""The headways' viable sets (shields.certificate.viable): certified where the CBF rows are refuted, equal to the
+braking analysis, sound under an independent LP, and what keeps the urban crossing's adversaries safe."""
 
 import gymnasium as gym
 import numpy as np
@@ -10,8 +10,9 @@ import safe_envs  # noqa: F401
 from safe_envs.spec import AffineBarrier
 from safeshield.stress import open_loop
 from shields import CBFShield
-from shields.certificate import UncertifiedShieldWarning, _lp
-from shields.rows import MovingSetRows
+from shields.certificate import UncertifiedShieldWarning
+from shields.certificate._lp import solve_lp
+from shields.core.rows import MovingSetRows
 
 
 def _shield(scenario, keep="auto", **kwargs):
@@ -41,7 +42,7 @@ def _min_gap(polytope, speed):
     """The smallest gap ``d - y`` of the set at ``v = speed`` (``y = 0``), by an LP."""
     A = np.vstack([polytope.A, [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]]])
     b = np.concatenate([polytope.b, [0, 0, speed, -speed]])
-    return float(_lp(np.array([0.0, 0.0, 1.0]), A, b).x[2])
+    return float(solve_lp(np.array([0.0, 0.0, 1.0]), A, b).x[2])
 
 
 def test_the_crossing_points_viable_set_is_the_braking_analysis():

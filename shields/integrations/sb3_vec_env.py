@@ -1,4 +1,5 @@
-"""``VecCBFShield``: the batched CBF shield (:mod:`shields.vec_cbf`) for SB3 vector envs. Needs stable-baselines3.
+"""``VecCBFShield``: the batched CBF shield (:mod:`shields.vector.batch_cbf`) for SB3 vector envs. Needs
+stable-baselines3.
 
 Example:
     >>> from stable_baselines3.common.env_util import make_vec_env
@@ -23,7 +24,7 @@ except ImportError as error:  # pragma: no cover - exercised only without the sb
 from safe_envs.validation import ActionCheck
 from shields.base import BatchShieldReport, report_rows
 from shields.transforms import require_unwrapped_actions
-from shields.vec_cbf import NativeBarriers, batch_filter
+from shields.vector.batch_cbf import NativeBarriers, batch_filter
 
 __all__ = ["VecCBFShield"]
 

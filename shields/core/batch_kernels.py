@@ -1,8 +1,8 @@
 """The one-input batched CBF kernel: every sub-env's interval clip in a few whole-batch passes, numpy or torch.
 
-With one input the rows ``a_j u >= b_j`` of affine barriers (:class:`~shields.rows.StackedRows`) are an interval
+With one input the rows ``a_j u >= b_j`` of affine barriers (:class:`~shields.core.rows.StackedRows`) are an interval
 per sub-env, and the projection QP's solution is the nominal action clipped into it
-(:func:`shields.qp.clip_to_interval`).
+(:func:`shields.core.qp.clip_to_interval`).
 :class:`IntervalKernel` does that for ``E`` sub-envs at once, in the ``(M, E)`` layout (rows by sub-env, sub-envs
 along the fast axis, so every reduction over rows is elementwise):
 
@@ -10,12 +10,12 @@ along the fast axis, so every reduction over rows is elementwise):
    from the native vector envs, are folded into a constant column).
 2. **Verification thresholds** ``q_j = (B_j + m |B_j| + m (1 + |a_j| U)) / a_j`` with ``U = max(|low|, |high|)``
    and ``m = ROUNDING_MARGIN + 8 eps``: ``u >= max_{a_j>0} q_j`` and ``u <= min_{a_j<0} q_j`` imply every row
-   ``a_j u - B_j >= ROUNDING_MARGIN (1 + |a_j u| + |B_j|)`` (:func:`shields.qp.holds`' test) in exact
+   ``a_j u - B_j >= ROUNDING_MARGIN (1 + |a_j u| + |B_j|)`` (:func:`shields.core.qp.holds`' test) in exact
    arithmetic: ``|a_j u| <= |a_j| U`` inside the bounds, and the 8 extra ulps cover the four roundings of
    ``q_j`` itself (each at most ``eps |q_j a_j|``). After this pass every check is a comparison of two
    ``E``-vectors.
 3. A nominal action inside ``[lo, hi]`` passes unchanged (``solver == "none"``). One within ``1e-12`` of it,
-   in the band where the conservative test and :func:`~shields.qp.holds` can disagree, is checked on its rows
+   in the band where the conservative test and :func:`~shields.core.qp.holds` can disagree, is checked on its rows
    as the per-env filter checks it, the rows recomputed bit for bit as the per-env filter's. The others are
    clipped into the interval tightened by the float margin ``ulp`` (:func:`shields.base.float_margin`),
    rounded to the action dtype and checked again: the *executed* action is what is verified.
@@ -40,16 +40,12 @@ from typing import Any
 
 import numpy as np
 
-from shields.qp import ROUNDING_MARGIN
-from shields.rows import CBFRows, StackedRows
+from shields.core.rows import CBFRows, StackedRows
+from shields.core.tolerances import NEAR_BAND, ROUNDING_MARGIN, THRESHOLD_MARGIN
 
 __all__ = ["IntervalKernel", "KernelResult", "TorchIntervalKernel"]
 
-THRESHOLD_MARGIN = ROUNDING_MARGIN + 8.0 * float(np.finfo(np.float64).eps)
-"""``m`` of the verification thresholds (module docstring, step 2)."""
 
-NEAR_BAND = 1e-12
-"""Nominal actions this close (relative) to the interval are checked row by row (module docstring, step 3)."""
 
 PASSED, CLIPPED, PENDING = 0, 1, 2
 """Codes of :attr:`KernelResult.code`: passed unchanged, clipped in closed form, left for the per-env filter."""
@@ -64,7 +60,7 @@ class KernelResult:
         min_residual: ``(E,)`` ``min_j a_j u - B_j`` at the executed action.
         rounded, correction, clipped, pending: the executed actions in the action dtype, ``|executed - u|``, and
             the indices of the sub-envs with code :data:`CLIPPED` and :data:`PENDING`, where the kernel gives them
-            (the compiled one, :mod:`shields.compiled`); ``None`` where the caller derives them.
+            (the compiled one, :mod:`shields.core.compiled`); ``None`` where the caller derives them.
     """
 
     __slots__ = ("clipped", "code", "correction", "executed", "min_residual", "pending", "rounded")
@@ -75,7 +71,7 @@ class KernelResult:
 
 
 class IntervalKernel:
-    """The module's kernel in numpy for one :class:`~shields.rows.StackedRows` of one input.
+    """The module's kernel in numpy for one :class:`~shields.core.rows.StackedRows` of one input.
 
     Args:
         stack: the stacked rows (``stack.a`` of shape ``(M, 1)``).
@@ -163,8 +159,8 @@ class IntervalKernel:
         return KernelResult(executed, code, min_residual)
 
     def _holds_rowwise(self, u, states, d, d_next, near: np.ndarray) -> np.ndarray:
-        """:func:`shields.qp.holds` for the sub-envs ``near`` (a mask), on rows computed as the per-env filter
-        computes them (:meth:`shields.rows.CBFRows.offsets`, bit for bit); ``False`` elsewhere."""
+        """:func:`shields.core.qp.holds` for the sub-envs ``near`` (a mask), on rows computed as the per-env filter
+        computes them (:meth:`shields.core.rows.CBFRows.offsets`, bit for bit); ``False`` elsewhere."""
         index = np.flatnonzero(near)
         rows = CBFRows.offsets(self.stack, states[index], d[index], d_next[index])  # (k, M), the stack's order
         au = u[index, None] * self.stack.a[:, 0]

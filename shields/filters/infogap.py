@@ -56,8 +56,9 @@ from safe_envs.spec import SafetySpec, read_contract
 from safe_envs.validation import is_positive, require_positive
 from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
 from shields.certificate import no_certificate
-from shields.projection import project_two_inputs
-from shields.qp import ROUNDING_MARGIN, ProjectionQP
+from shields.core.projection import project_two_inputs
+from shields.core.qp import ProjectionQP
+from shields.core.tolerances import ROUNDING_MARGIN
 
 __all__ = ["ALLOCATIONS", "InfoGapCBFShield", "InfoGapFilter", "errors_beyond_horizon", "share", "steady_dip"]
 
@@ -273,7 +274,7 @@ class InfoGapFilter:
 
     def _solve_batched(self, u_nom, measurements, pairs) -> tuple:
         """Two-dimensional agents: every agent's QP (5.28) at once, exactly
-        (:func:`shields.projection.project_two_inputs`, on the rows tightened by the float margin), each executed
+        (:func:`shields.core.projection.project_two_inputs`, on the rows tightened by the float margin), each executed
         action verified on its rows with the rounding margin; the agents that fail (conflicting rows) go through
         :meth:`_solve_each`. The same rows as :meth:`rows`, for all agents in one pass."""
         rows = self.rows(measurements, pairs)

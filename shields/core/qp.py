@@ -36,15 +36,11 @@ import osqp
 import scipy.sparse
 
 from safe_envs.validation import all_finite
+from shields.core.tolerances import DAQP_PRIMAL_TOL, FEASIBILITY_TOL, ROUNDING_MARGIN
 
-__all__ = ["ProjectionQP", "QPStatus", "ROUNDING_MARGIN", "SOLVERS", "clip_to_interval", "holds", "satisfies"]
+__all__ = ["ProjectionQP", "QPStatus", "SOLVERS", "clip_to_interval", "holds", "satisfies"]
 
 SOLVERS = ("auto", "closed-form", "daqp", "osqp")
-FEASIBILITY_TOL = 1e-9
-"""Rows may be violated by at most this (plus 1e-9 relative) for a solution to count as verified."""
-DAQP_PRIMAL_TOL = 1e-11
-"""DAQP's primal feasibility tolerance; its default (1e-6) returns "solved" answers that fail the 1e-9 check
-(seen on the five-robot swap: a 6e-7 violation, then the slack QP and a 2e-5 m breach of ``D_s``)."""
 
 
 @dataclass
@@ -56,15 +52,6 @@ class QPStatus:
     min_residual: float
 
 
-ROUNDING_MARGIN = 8.0 * float(np.finfo(np.float64).eps)
-"""What the shields ask of the action they execute: every row holds by this much relative to the size of its
-terms, ``G u - b >= ROUNDING_MARGIN (1 + |G| |u| + |b|)`` (:func:`holds`) -- no tolerance on the unsafe side.
-A row held with only a solver's tolerance (``-1e-9``) let an agent aiming at the edge of what passes unchanged
-reach ``h = -7.7e-10`` (a counted violation); the margin also covers the rounding of the env's own float64
-step and ``h``. The solvers' answers are on rows tightened by :func:`shields.base.float_margin`, far above it."""
-SOLUTION_MARGIN = 1e-8
-"""The least tightening of the rows the QP is solved on (per unit of ``|G|``): above DAQP's and OSQP's primal
-tolerances, so that a solved action also :func:`holds` for float64 action spaces."""
 
 
 def holds(u: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:

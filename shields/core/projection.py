@@ -25,11 +25,10 @@ import functools
 
 import numpy as np
 
+from shields.core.tolerances import CANDIDATE_TOL
+
 __all__ = ["project_two_inputs"]
 
-CANDIDATE_TOL = 1e-12
-"""Relative slack below which a candidate still counts as feasible (the rounding of its own construction); the
-caller tightens the rows before and verifies the executed action after."""
 
 
 def project_two_inputs(u_nom: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.ndarray,
@@ -41,10 +40,10 @@ def project_two_inputs(u_nom: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.
         G: ``(Q, R, 2)`` constraint normals (rows of zeros for padding).
         b: ``(Q, R)`` offsets of ``G u >= b`` (``b <= 0`` where ``G`` is a padding row).
         low, high: ``(2,)`` action bounds, or ``(Q, 2)``: each problem's own.
-        kernel: ``"auto"`` (compiled when numba is installed: :func:`shields.compiled_loops.projection_loop`, the
-            same candidates in the same order), ``"numba"`` or ``"numpy"`` (:data:`shields.compiled.KERNELS`).
+        kernel: ``"auto"`` (compiled when numba is installed: :func:`shields.core._compiled_loops.projection_loop`, the
+            same candidates in the same order), ``"numba"`` or ``"numpy"`` (:data:`shields.core.compiled.KERNELS`).
     """
-    from shields import compiled
+    from shields.core import compiled
 
     u_nom = np.asarray(u_nom, dtype=np.float64)
     count = len(u_nom)
@@ -54,7 +53,7 @@ def project_two_inputs(u_nom: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.
     low = np.broadcast_to(np.asarray(low, dtype=np.float64), (count, 2))
     high = np.broadcast_to(np.asarray(high, dtype=np.float64), (count, 2))
     if compiled.compiles(kernel, np.float64, "project_two_inputs"):
-        from shields.compiled_loops import projection_loop
+        from shields.core._compiled_loops import projection_loop
 
         u, solved = np.empty((count, 2)), np.empty(count, dtype=bool)
         projection_loop(u_nom, np.ascontiguousarray(G, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),

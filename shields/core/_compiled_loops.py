@@ -1,7 +1,7 @@
-"""The numba loops behind :mod:`shields.compiled` (imported only when numba is installed).
+"""The numba loops behind :mod:`shields.core.compiled` (imported only when numba is installed).
 
 Each is the numpy kernel's arithmetic, operation for operation, in one loop over the sub-envs; the docstrings of
-:mod:`shields.compiled` and of each function say where they differ. ``error_model="numpy"``: a division by zero
+:mod:`shields.core.compiled` and of each function say where they differ. ``error_model="numpy"``: a division by zero
 gives inf or NaN, as in numpy, with no check per division; ``cache=True``: compiled once per machine.
 """
 
@@ -10,9 +10,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from shields.batch_kernels import NEAR_BAND, THRESHOLD_MARGIN
-from shields.projection import CANDIDATE_TOL
-from shields.qp import FEASIBILITY_TOL, ROUNDING_MARGIN
+from shields.core.tolerances import CANDIDATE_TOL, FEASIBILITY_TOL, NEAR_BAND, ROUNDING_MARGIN, THRESHOLD_MARGIN
 
 __all__ = ["halfspaces_hold", "halfspaces_hold_batch", "interval_loop", "projection_loop", "scalar_certify",
            "two_input_loop"]
@@ -66,7 +64,7 @@ def interval_loop(table, owner, counts, states, u, d, d_next, scalars, outputs, 
         passing = (lo_checked <= x) & (x <= hi_checked) & zero_ok[e] & number[e]
         if not passing and number[e] and lo_checked - NEAR_BAND * (1.0 + abs(lo_checked)) <= x <= \
                 hi_checked + NEAR_BAND * (1.0 + abs(hi_checked)) and low <= x <= high:
-            passing = True  # shields.qp.holds on the per-env filter's rows, which B is bit for bit
+            passing = True  # shields.core.qp.holds on the per-env filter's rows, which B is bit for bit
             for j in range(rows):
                 au = x * table[j, n + 3]
                 if not au - B[j, e] >= ROUNDING_MARGIN * (1.0 + abs(au) + abs(B[j, e])):
@@ -228,7 +226,7 @@ def two_input_loop(a, table, owner, static, states, u, d, d_next, scalars, execu
 
 @compile
 def row_offset(table, j, n, x, d, d_next, owner):
-    """Row ``j``'s ``b`` as :meth:`shields.rows.CBFRows.offsets` computes it, bit for bit: ``K x`` column by column
+    """Row ``j``'s ``b`` as :meth:`shields.core.rows.CBFRows.offsets` computes it, bit for bit: ``K x`` column by column
     (``table[j, :n]``), then ``+ f_d d + f_next d_next + robust`` left to right (``table[j, n:n + 3]``) with the
     offsets of the row's barrier ``owner[j]``."""
     value = x[0] * table[j, 0]
@@ -254,7 +252,8 @@ def settle(verified, e, code, corrected_at, corrected, pending_at, pending):
 
 @compile
 def holds2(u0, u1, a, B, low0, low1, high0, high1):
-    """:func:`shields.qp.holds` for two inputs (the bounds, every row with the rounding margin); ``False`` on NaN."""
+    """:func:`shields.core.qp.holds` for two inputs (the bounds, every row with the rounding margin); ``False`` on
+    NaN."""
     if not (low0 <= u0 <= high0 and low1 <= u1 <= high1):
         return False
     for j in range(a.shape[0]):
@@ -266,7 +265,7 @@ def holds2(u0, u1, a, B, low0, low1, high0, high1):
 
 @compile
 def nearest_candidate(u0, u1, G, offsets, norm2, tolerance):
-    """:func:`shields.projection.project_two_inputs` for one problem: ``(solved, u0, u1)``."""
+    """:func:`shields.core.projection.project_two_inputs` for one problem: ``(solved, u0, u1)``."""
     total = G.shape[0]
     if candidate_feasible(u0, u1, G, offsets, tolerance):
         return True, u0, u1
@@ -301,8 +300,8 @@ def candidate_feasible(c0, c1, G, offsets, tolerance):
 
 @compile
 def scalar_certify(table, owner, x, d, d_next, u0, low, high, low_exec, high_exec, ulp, to_float32):
-    """:meth:`shields.cbf.CBFFilter._certify_scalar` compiled, operation for operation (so bit for bit): one
-    state's rows, the nominal's check, :func:`shields.qp.clip_to_interval` on the rows tightened by ``ulp``, the
+    """:meth:`shields.filters.cbf.CBFFilter._certify_scalar` compiled, operation for operation (so bit for bit): one
+    state's rows, the nominal's check, :func:`shields.core.qp.clip_to_interval` on the rows tightened by ``ulp``, the
     rounding, the clip to the executed bounds and the check of the executed action.
 
     ``table`` ``(M, n + 4)``: ``K``, ``f_d``, ``f_next``, ``robust``, ``a`` (the stack's order). Python's
@@ -360,7 +359,7 @@ def scalar_holds(table, B, u, n):
 
 @compile
 def projection_loop(u_nom, G, b, low, high, u, solved):
-    """:func:`shields.projection.project_two_inputs` as a loop over the ``Q`` problems: ``G`` ``(Q, R, 2)``, ``b``
+    """:func:`shields.core.projection.project_two_inputs` as a loop over the ``Q`` problems: ``G`` ``(Q, R, 2)``, ``b``
     ``(Q, R)``, ``low``/``high`` ``(Q, 2)``; writes ``u`` ``(Q, 2)`` and ``solved`` ``(Q,)``. The same candidates,
     tolerances and order of comparison (the first nearest feasible candidate)."""
     count, rows = b.shape

@@ -1,7 +1,7 @@
 """``ARCBFShield``: the adaptive robustified CBF of §3.4.3-3.4.4, safe while it learns the plant.
 
 The shield knows the barriers, ``dt``, an initial guess ``(A0, B0)`` and a prior bound on its error, and learns
-``[A, B]`` with :class:`~shields.identifier.ExperienceReplayIdentifier` from the states it sees and the actions
+``[A, B]`` with :class:`~shields.filters.identifier.ExperienceReplayIdentifier` from the states it sees and the actions
 it applies. It never reads ``env.unwrapped.model``.
 
 The constraint. (3.32)/(3.34) is the continuous-time condition ``dh/dx (G psi_hat) - ||dh/dx G|| a + alpha h
@@ -24,7 +24,7 @@ non-positive, so ``t = |u|`` at the optimum) instead of Remark 3.8's ``sgn(u) u`
 an interval in ``u`` and the QP is a clip (closed form); otherwise DAQP solves the lifted QP in ``(u, t)``.
 
 The bound. By default (``bound="data"``) it is the identifier's data bound (see
-:mod:`shields.identifier`): valid whenever the prior bound is. ``bound="schedule"`` uses the thesis'
+:mod:`shields.filters.identifier`): valid whenever the prior bound is. ``bound="schedule"`` uses the thesis'
 ``w_bar(t) = w_bar(0) e^{-rate t}`` of Table 3.1 instead, ``t`` the time the shield has run: it is valid only if
 the identifier really converges at that rate, which nothing checks.
 
@@ -61,11 +61,11 @@ from safe_envs.spec import SafetySpec, read_contract
 from safe_envs.validation import require_positive
 from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
 from shields.certificate import KEEP_MODES, Certificate, certify_robust, no_certificate
-from shields.gains import barrier_gain, validate_alpha
-from shields.identifier import ExperienceReplayIdentifier
-from shields.qp import DAQP_PRIMAL_TOL, ROUNDING_MARGIN
-from shields.robust_subset import robust_invariant_subset, subset_barriers
-from shields.rows import relative_degree, robust_zoh
+from shields.certificate.robust_subset import robust_invariant_subset, subset_barriers
+from shields.core.gains import barrier_gain, validate_alpha
+from shields.core.rows import relative_degree, robust_zoh
+from shields.core.tolerances import DAQP_PRIMAL_TOL, ROUNDING_MARGIN
+from shields.filters.identifier import ExperienceReplayIdentifier
 from shields.transforms import ActionTransform
 
 __all__ = ["ARCBFFilter", "ARCBFShield", "BOUNDS"]
@@ -126,8 +126,9 @@ class ARCBFFilter:
     executor: ActionTransform | None = None
     """Set by the shield when action wrappers lie below it (:mod:`shields.transforms`)."""
     kept_barriers: tuple | None = None
-    """Set by the shield when it keeps a certified subset (:mod:`shields.robust_subset`): the subset's halfspaces,
-    imposed instead of the env's barriers as "the next state is in the subset" for every model of the box."""
+    """Set by the shield when it keeps a certified subset (:mod:`shields.certificate.robust_subset`): the subset's
+    halfspaces, imposed instead of the env's barriers as "the next state is in the subset" for every model of the
+    box."""
     kept_certificate: Certificate | None = None
     """The subset's certificate: the env's barriers must stay the ones it was built for."""
 
@@ -178,7 +179,7 @@ class ARCBFFilter:
     def model_set(self):
         """``(W_c, r)``: the estimate the rows use and the element-wise bound of its error.
 
-        ``"data"``: the identifier's :meth:`~shields.identifier.ExperienceReplayIdentifier.model_set` (prior box
+        ``"data"``: the identifier's :meth:`~shields.filters.identifier.ExperienceReplayIdentifier.model_set` (prior box
         intersected with the data box). ``"schedule"``: ``W_hat`` with ``w_bar(0) e^{-rate t}``.
         """
         ident = self.identifier
@@ -399,8 +400,8 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         learn: update the identifier from every step (default); ``False`` freezes the model.
         intervention_penalty, slack_weight, backup_action: as for :class:`~shields.CBFShield`.
         keep: ``"auto"`` (default) imposes the barriers' rows where their certificate over the prior's box holds,
-            else a certified robust control-invariant subset (:mod:`shields.robust_subset`) where one is found,
-            else the barriers' rows (the shield then warns); ``"barriers"`` always the barriers' rows;
+            else a certified robust control-invariant subset (:mod:`shields.certificate.robust_subset`) where one is
+            found, else the barriers' rows (the shield then warns); ``"barriers"`` always the barriers' rows;
             ``"subset"`` always the subset (``ValueError`` when none is found). The subset's rows are "the next
             state is in the subset" for every model of the box, in the same robust form (3.39).
 
@@ -466,8 +467,9 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
 
     def _certificate(self, static, space, alpha, bound: str, filter: ARCBFFilter, keep: str) -> Certificate:
         """The robust QP certified over the prior's box (:func:`~shields.certificate.certify_robust`); where that is
-        refuted (or ``keep="subset"``), a certified subset (:func:`~shields.robust_subset.robust_invariant_subset`),
-        which the filter then keeps instead of the barriers; or why there is none."""
+        refuted (or ``keep="subset"``), a certified subset
+        (:func:`~shields.certificate.robust_subset.robust_invariant_subset`), which the filter then keeps instead of the
+        barriers; or why there is none."""
         if bound == "schedule":
             reason = ("bound='schedule' uses an error bound nothing checks (Table 3.1's w_bar e^{-rate t} around the "
                       "estimate); only the data bound is certified")

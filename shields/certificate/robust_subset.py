@@ -46,19 +46,12 @@ from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, QhullError
 
 from safe_envs.spec import AffineBarrier
-from shields.certificate import (
-    _CACHE,
-    TOLERANCE,
-    Certificate,
-    Polytope,
-    _certify_robust,
-    _lp,
-    barriers_key,
-    daqp_argmax,
-    no_certificate,
-    prior_box,
-)
-from shields.rows import robust_zoh
+from shields.certificate._cache import CACHE
+from shields.certificate._lp import daqp_argmax, solve_lp
+from shields.certificate.robust import certify_robust_box, prior_box
+from shields.certificate.types import Certificate, Polytope, barriers_key, no_certificate
+from shields.core.rows import robust_zoh
+from shields.core.tolerances import LP_TOLERANCE
 
 __all__ = ["COLLAPSE_STEPS", "CONTRACTION_FACTOR", "MAX_DIMENSION", "METHOD", "robust_invariant_subset",
            "subset_barriers"]
@@ -115,10 +108,10 @@ def robust_invariant_subset(A0: Any, B0: Any, prior_bound: Any, dt: float, barri
     centre, radius, low, high = prior_box(A0, B0, prior_bound, low, high, "robust_invariant_subset")
     key = ("robust-subset", centre.tobytes(), radius.tobytes(), float(dt), low.tobytes(), high.tobytes(),
            tuple((b.name, np.asarray(b.c).tobytes(), b.d) for b in barriers), margin, contraction, max_steps)
-    if key not in _CACHE:
-        _CACHE[key] = _search(centre, radius, float(dt), tuple(barriers), low, high, margin, contraction, max_steps,
+    if key not in CACHE:
+        CACHE[key] = _search(centre, radius, float(dt), tuple(barriers), low, high, margin, contraction, max_steps,
                               lp_budget)
-    return _CACHE[key]
+    return CACHE[key]
 
 
 def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_steps, lp_budget) -> Certificate:
@@ -151,7 +144,7 @@ def _search(centre, radius, dt, barriers, low, high, margin, contraction, max_st
         subset = Polytope(*found, tuple(_halfspace(row, offset) for row, offset in zip(*found)))
         if not step.invariant_at_vertices(subset, low, high):  # a quick screen; the proof below decides
             continue
-        proof = _certify_robust(centre, radius, dt, subset_barriers(subset), low, high, (math.inf,) * len(subset.b),
+        proof = certify_robust_box(centre, radius, dt, subset_barriers(subset), low, high, (math.inf,) * len(subset.b),
                                 margin)
         if proof.certified:
             return dataclasses.replace(
@@ -221,7 +214,7 @@ class _UnboundedIteration:
 
 def _support_value(F: np.ndarray, g: np.ndarray, direction: np.ndarray) -> float:
     """``max direction.x`` over ``F x <= g`` (HiGHS: the proof that none exists rests on it)."""
-    result = _lp(-direction, F, g)
+    result = solve_lp(-direction, F, g)
     if result.status != 0:
         raise RuntimeError(f"robust_invariant_subset: the LP solver failed ({result.message})")
     return float(-result.fun)
@@ -286,8 +279,8 @@ def _project(A: np.ndarray, b: np.ndarray, n: int, bounds: list, lps: int | floa
 
     Each support LP goes to DAQP (an active-set method: its answer is a vertex, like the simplex's, and about 25
     times faster than HiGHS through scipy on these sizes). An answer that is not optimal (its exit flag) or that
-    leaves the polyhedron by more than :data:`~shields.certificate.TOLERANCE` is solved again by HiGHS, which also
-    decides emptiness."""
+    leaves the polyhedron by more than :data:`~shields.core.tolerances.LP_TOLERANCE` is solved again by HiGHS, which
+    also decides emptiness."""
     taken = [0]
     size = A.shape[1]
     low = np.array([-1e30 if lo is None else lo for lo, _ in bounds])
@@ -350,7 +343,7 @@ def _hull_method(support, n: int, lps: int | float, taken: list):
             point = support(equation[:n])
             if point is None:
                 return "became empty"
-            if equation[:n] @ point + equation[n] > TOLERANCE * (1.0 + abs(equation[n])):
+            if equation[:n] @ point + equation[n] > LP_TOLERANCE * (1.0 + abs(equation[n])):
                 points.append(point)
                 added = True
             else:

@@ -35,7 +35,8 @@ import numpy as np
 import scipy.linalg
 
 from safe_envs.spec import DistanceBarrier, LinearModel
-from shields.gains import barrier_gain
+from shields.core.gains import barrier_gain
+from shields.core.tolerances import PRUNE_MARGIN
 
 __all__ = ["AffineChain", "CBFRows", "MovingSetRows", "SetRows", "StackedRows", "relative_degree", "robust_zoh",
            "set_rows"]
@@ -43,7 +44,7 @@ __all__ = ["AffineChain", "CBFRows", "MovingSetRows", "SetRows", "StackedRows", 
 
 def robust_zoh(centre: np.ndarray, radius: np.ndarray, dt: float):
     """``(Ad, Bd, Dx, Du)``: the ZOH matrices of the model ``[A, B] = centre`` and element-wise bounds on their
-    error for every model of the box ``|[A, B] - centre| <= radius`` (the AR-CBF's rows, :mod:`shields.arcbf`).
+    error for every model of the box ``|[A, B] - centre| <= radius`` (the AR-CBF's rows, :mod:`shields.filters.arcbf`).
 
     With ``M = [[A, B], [0, 0]]`` and ``E`` its radius, ``|expm(M~ dt) - expm(M dt)| <= expm((|M| + E) dt) -
     expm(|M| dt) = [Dx, Du]`` for every ``M~`` of the box (each power ``(M + E~)^k - M^k`` is a sum of products
@@ -157,7 +158,7 @@ class CBFRows:
 
     Args:
         model: the known plant.
-        alpha: class-K gain(s), see :mod:`shields.gains`.
+        alpha: class-K gain(s), see :mod:`shields.core.gains`.
         action_bound: ``max(|low|, |high|)`` per input; with it, distance rows that every action in the bounds
             satisfies are left out (:meth:`distance_rows`).
     """
@@ -377,7 +378,7 @@ class CBFRows:
         """:meth:`distance_rows` for states ``(E, n)`` and actions ``(E, m)`` at once, as what the actions leave:
         ``(slack, size, kept, checked, blind)``, each ``(E, P)`` over all pairs.
 
-        ``slack = G u - b`` and ``size = 1 + |G| |u| + |b|`` are each pair's row as :func:`shields.qp.holds` reads
+        ``slack = G u - b`` and ``size = 1 + |G| |u| + |b|`` are each pair's row as :func:`shields.core.qp.holds` reads
         it (batched products: equal to the per-state rows up to rounding). ``kept`` is :meth:`distance_rows`' pair
         test (margin :data:`PRUNE_MARGIN`), the rows it builds up to rounding at that margin; ``checked`` the same
         test with a margin 1000 times wider, a superset of them whatever the rounding. A NaN keeps its row in both.
@@ -444,8 +445,6 @@ class DistanceLayout(NamedTuple):
     Ed_pairs: np.ndarray
 
 
-PRUNE_MARGIN = 1e-9
-"""A distance pair's row is left out when its bound on what the step can do is below ``-PRUNE_MARGIN (1 + |h|)``."""
 
 
 def _may_bind(keep, h, moved, reach, margin: float) -> np.ndarray:
@@ -505,7 +504,7 @@ class SetRows(CBFRows):
 
 class MovingSetRows(CBFRows):
     """The rows of "the next ``(x, d_next)`` lies in the barrier's set" for each moving barrier of a step: for a
-    shield that keeps each headway's certified viable set (:mod:`shields.viable`) instead of its CBF row.
+    shield that keeps each headway's certified viable set (:mod:`shields.certificate.viable`) instead of its CBF row.
 
     ``sets`` maps a barrier's name to its polyhedron ``{F_x x + f_d d <= g}`` over the state and the barrier's
     offset. With the forecast offset ``d_next`` the rows are exact: ``-F_x Bd u >= F_x Ad x + f_d d_next - g +

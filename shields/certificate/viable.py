@@ -11,7 +11,7 @@ It is computed in the coordinates ``z = (x, d)``, where the offset moves by ``d+
 speed range, say): the standard iteration ``S_0 = safe``, ``S_(k+1) = S_k ∩ Pre(S_k)`` (Bertsekas 1972;
 Blanchini & Miani 2015, §5.4), with ``Pre(S) = {z : some low <= u <= high puts z+ in S for every r}``. For one
 row of ``S`` the worst rate is an endpoint of its range, and the inputs are eliminated by Fourier-Motzkin
-(:func:`shields.certificate._eliminate`). The iteration stops at the first ``S_k`` that implies every row of
+(:func:`shields.certificate._lp.eliminate`). The iteration stops at the first ``S_k`` that implies every row of
 ``Pre(S_k)`` (each row tested by an LP): ``S_k`` is then control invariant. Only the rows built from a row
 added at the previous step are new (a row built from older rows was tested one step before), so each step
 tests a few rows, not all. Each row of ``Pre`` is tightened by the shield's float margin and a contraction of
@@ -21,7 +21,7 @@ For the urban crossing's headway the set is ``{v_min <= v <= v_max, v <= min_j (
 that falls with the gap to the other vehicle, one facet per step of braking at the bound.
 
 The shield keeps it with the one-step rows "the next ``(x, d_next)`` is in the set" on the forecast offset
-(:class:`shields.rows.MovingSetRows`). The set is proven again, independently of its construction, by the
+(:class:`shields.core.rows.MovingSetRows`). The set is proven again, independently of its construction, by the
 same Fourier-Motzkin + LP proof as the other certificates, over every barrier at once (the joint state
 ``(x, d_1, ..., d_k)``), with each offset's rate at its worst: :func:`moving_invariant_subset`.
 
@@ -39,22 +39,14 @@ from typing import Any
 import numpy as np
 
 from safe_envs.spec import BarrierMotion, LinearModel
-from shields.certificate import (
-    _CACHE,
-    CONTRACTION,
-    MOVING_ASSUMPTIONS,
-    TOLERANCE,
-    Certificate,
-    MovingSubset,
-    Polytope,
-    _eliminate,
-    _implied,
-    _irredundant,
-    _prove,
-    _Rows,
-    no_certificate,
-)
-from shields.rows import set_rows
+from shields.certificate._cache import CACHE
+from shields.certificate._lp import Rows, eliminate, implied
+from shields.certificate.invariant import CONTRACTION
+from shields.certificate.linear import prove_rows
+from shields.certificate.moving import MOVING_ASSUMPTIONS
+from shields.certificate.types import Certificate, MovingSubset, Polytope, irredundant, no_certificate
+from shields.core.rows import set_rows
+from shields.core.tolerances import LP_TOLERANCE
 
 __all__ = ["AGENT_ASSUMPTIONS", "MAX_VIABLE_FACETS", "MAX_VIABLE_STEPS", "agent_set_name", "agent_viable_sets",
            "moving_invariant_subset", "viable_set"]
@@ -79,7 +71,7 @@ def _normalized(F: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _step_rows(model: LinearModel, F: np.ndarray, g: np.ndarray, rates: np.ndarray, margin: float,
-               contract: bool = True) -> _Rows:
+               contract: bool = True) -> Rows:
     """``Pu u + Pz z >= q`` of "``z+`` is in ``{F z <= g}``" for every rate (each row at its worst rate), with
     ``z = (x, d)``, tightened by the float ``margin`` (``margin |Pu|``) and, with ``contract``, by the
     construction's slack (twice the proof's tolerance and the contraction); the action bounds are added later."""
@@ -89,8 +81,8 @@ def _step_rows(model: LinearModel, F: np.ndarray, g: np.ndarray, rates: np.ndarr
     worst_move = np.max(np.outer(fd, rates * model.dt), axis=1)
     slack = margin * np.abs(Pu).sum(axis=1)
     if contract:
-        slack = 2.0 * slack + (2.0 * TOLERANCE + CONTRACTION) * (1.0 + np.abs(g))
-    return _Rows(-np.hstack([K, fd[:, None]]), Pu, worst_move + q + slack, [frozenset([i]) for i in range(len(g))])
+        slack = 2.0 * slack + (2.0 * LP_TOLERANCE + CONTRACTION) * (1.0 + np.abs(g))
+    return Rows(-np.hstack([K, fd[:, None]]), Pu, worst_move + q + slack, [frozenset([i]) for i in range(len(g))])
 
 
 def _pre(model: LinearModel, F: np.ndarray, g: np.ndarray, rates: np.ndarray, low: np.ndarray, high: np.ndarray,
@@ -101,13 +93,13 @@ def _pre(model: LinearModel, F: np.ndarray, g: np.ndarray, rates: np.ndarray, lo
     rows = _step_rows(model, F, g, rates, margin)
     units = np.eye(m)
     count = len(g)
-    rows = _Rows(np.vstack([rows.Px, np.zeros((2 * m, F.shape[1]))]), np.vstack([rows.Pu, units, -units]),
+    rows = Rows(np.vstack([rows.Px, np.zeros((2 * m, F.shape[1]))]), np.vstack([rows.Pu, units, -units]),
                  np.concatenate([rows.q, low, -high]), rows.origin + [frozenset()] * (2 * m))
     for j in range(m):
-        rows = _eliminate(rows, j)
+        rows = eliminate(rows, j)
     F_new, g_new = -rows.Px, -rows.q
     nonzero = np.abs(F_new).max(axis=1) > 1e-12
-    if np.any(~nonzero & (g_new < -TOLERANCE * (1.0 + np.abs(g_new)))):
+    if np.any(~nonzero & (g_new < -LP_TOLERANCE * (1.0 + np.abs(g_new)))):
         return None
     F_new, g_new = _normalized(F_new[nonzero], g_new[nonzero])
     parents = [frozenset(i for i in origin if i < count) for origin, keep in zip(rows.origin, nonzero) if keep]
@@ -151,11 +143,11 @@ def viable_set(model: LinearModel, motion: Any, low: Any, high: Any, box_low: An
         for j in range(len(g_new)):
             if parents[j] and not parents[j] & added:
                 continue  # built from rows tested at an earlier step: implied by the set, or in it
-            same = np.all(np.abs(F - F_new[j]) <= 1e-12, axis=1) & (g <= g_new[j] + TOLERANCE * (1 + abs(g_new[j])))
-            if not np.any(same) and not _implied(F_new[j], g_new[j], F, g, fast=True):
+            same = np.all(np.abs(F - F_new[j]) <= 1e-12, axis=1) & (g <= g_new[j] + LP_TOLERANCE * (1 + abs(g_new[j])))
+            if not np.any(same) and not implied(F_new[j], g_new[j], F, g, fast=True):
                 fresh.append(j)
         if not fresh:
-            return _irredundant(Polytope(F, g, tuple(names)))
+            return irredundant(Polytope(F, g, tuple(names)))
         if len(g) + len(fresh) > MAX_VIABLE_FACETS:
             return None
         added = set(range(len(g), len(g) + len(fresh)))
@@ -169,8 +161,8 @@ def moving_invariant_subset(model: LinearModel, motions: Sequence[Any], low: Any
     """A certified subset for moving barriers: each barrier's :func:`viable_set`, proven jointly.
 
     The proof adds every offset to the state, ``z = (x, d_1, ..., d_k)``, keeps the intersection of the viable
-    sets, and checks with :func:`shields.certificate._prove` that the shield's rows ("``(x+, d_b + r_b dt)`` is in
-    the viable set of ``b``", each row at its worst rate) and the action bounds have a solution at every state
+    sets, and checks with :func:`shields.certificate.linear.prove_rows` that the shield's rows ("``(x+, d_b + r_b dt)``
+    is in the viable set of ``b``", each row at its worst rate) and the action bounds have a solution at every state
     of it. So from any state where every listed barrier's ``(x, d_b)`` lies in its viable set, some admissible
     action keeps them all there, for every motion of the offsets within their bounds.
 
@@ -192,15 +184,15 @@ def moving_invariant_subset(model: LinearModel, motions: Sequence[Any], low: Any
            np.asarray(model.disturbance_bound).tobytes(), model.dt, low.tobytes(), high.tobytes(),
            box_low.tobytes(), box_high.tobytes(), margin, max_steps,
            tuple((m.name, m.c.tobytes(), m.rate_low, m.rate_high) for m in motions))
-    if key in _CACHE:
-        return _CACHE[key]
+    if key in CACHE:
+        return CACHE[key]
     sets = {}
     for motion in motions:
         polytope = viable_set(model, motion, low, high, box_low, box_high, margin, max_steps)
         if polytope is None:
             certificate = no_certificate(f"the viable set of {motion.name!r} is empty or was not reached within "
                                          f"{max_steps} steps and {MAX_VIABLE_FACETS} halfspaces")
-            _CACHE[key] = certificate
+            CACHE[key] = certificate
             return certificate
         sets[motion.name] = polytope
     Pz: list[np.ndarray] = []
@@ -225,7 +217,7 @@ def moving_invariant_subset(model: LinearModel, motions: Sequence[Any], low: Any
         set_b.append(polytope.b)
         set_names.extend(polytope.names)
     kept = Polytope(np.vstack(set_A), np.concatenate(set_b), tuple(set_names))
-    proof = _prove(model.dt, np.vstack(Pz), np.vstack(Pu), np.concatenate(q), names, kept, low, high,
+    proof = prove_rows(model.dt, np.vstack(Pz), np.vstack(Pu), np.concatenate(q), names, kept, low, high,
                    "invariant-subset (moving)", {}, SUBSET_ASSUMPTIONS)
     subset = MovingSubset(tuple(sets.items()))
     reason = (f"each moving barrier's viable set ({', '.join(f'{len(p.b)} halfspaces' for p in sets.values())}, "
@@ -233,7 +225,7 @@ def moving_invariant_subset(model: LinearModel, motions: Sequence[Any], low: Any
     certificate = Certificate(proof.certified, proof.method, reason, set=kept, assumptions=SUBSET_ASSUMPTIONS,
                               counterexample=proof.counterexample, conflicting_rows=proof.conflicting_rows,
                               dt=model.dt, halfspaces_checked=proof.halfspaces_checked, moving_sets=subset)
-    _CACHE[key] = certificate
+    CACHE[key] = certificate
     return certificate
 
 

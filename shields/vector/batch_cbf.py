@@ -1,22 +1,22 @@
 """Batched CBF shields for vector envs: one vectorized certification for all sub-envs per step.
 
 :class:`BatchCBFFilter` certifies ``E`` actions at once and returns exactly what ``E`` calls of
-:meth:`CBFFilter.certify <shields.cbf.CBFFilter.certify>` would (tested to 1e-9 on every env; the rows come from
+:meth:`CBFFilter.certify <shields.filters.cbf.CBFFilter.certify>` would (tested to 1e-9 on every env; the rows come from
 the same stacked chains, so the actions differ at most by the rounding of a batched matrix product):
 
 * the constraint rows of affine barriers are built for all sub-envs in one pass (the chains of
-  :class:`~shields.rows.CBFRows` are shared); convex barriers (robot distances) are built per sub-env;
+  :class:`~shields.core.rows.CBFRows` are shared); convex barriers (robot distances) are built per sub-env;
 * sub-envs whose nominal action already satisfies every row pass through unchanged (one vectorized check);
 * one input: the rows reduce to an interval per sub-env and the QP's solution is a clip -- vectorized over
-  all sub-envs (:mod:`shields.batch_kernels`), with the same tightening and a check of the executed (rounded)
+  all sub-envs (:mod:`shields.core.batch_kernels`), with the same tightening and a check of the executed (rounded)
   action;
 * two inputs: the sub-envs whose action needs a correction solve their QPs at once by active-set enumeration
-  (:mod:`shields.projection`, exact), each executed action verified;
+  (:mod:`shields.core.projection`, exact), each executed action verified;
 * more inputs, or a sub-env the vectorized paths cannot certify (conflicting rows): that sub-env goes through
   the per-env filter (DAQP, then the slack QP, then the backup action), so nothing is ever passed
   unverified. Only the sub-envs that need a correction pay for a QP.
 
-:class:`~shields.vec_sb3.VecCBFShield` wraps an SB3 ``VecEnv`` (``DummyVecEnv`` or ``SubprocVecEnv``),
+:class:`~shields.integrations.sb3_vec_env.VecCBFShield` wraps an SB3 ``VecEnv`` (``DummyVecEnv`` or ``SubprocVecEnv``),
 :class:`VectorCBFShield` a ``gymnasium.vector`` env. Both read each sub-env's ``model`` (at construction) and
 ``safety`` (barriers
 and true state, one ``get_attr`` call per step), and put the report (:class:`~shields.base.ShieldReport`'s
@@ -46,21 +46,21 @@ from gymnasium.vector import AutoresetMode
 
 from safe_envs.spec import DistanceBarrier, LinearModel, SafetySpec
 from safe_envs.validation import ActionCheck
-from shields import compiled
 from shields.base import BatchShieldReport, float_margin, warn_uncertified
-from shields.batch_kernels import CLIPPED, PENDING, IntervalKernel
-from shields.cbf import CBFFilter
 from shields.certificate import Certificate, batch_plan, no_certificate
-from shields.projection import project_two_inputs
-from shields.qp import ROUNDING_MARGIN
-from shields.rows import SetRows
+from shields.core import compiled
+from shields.core.batch_kernels import CLIPPED, PENDING, IntervalKernel
+from shields.core.projection import project_two_inputs
+from shields.core.rows import SetRows
+from shields.core.tolerances import ROUNDING_MARGIN
+from shields.filters.cbf import CBFFilter
 from shields.transforms import map_margin, require_unwrapped_actions
 
 __all__ = ["BatchCBFFilter", "NativeBarriers", "VectorCBFShield", "batch_filter"]
 
 
 SOLVER_CODES = np.array(["none", "closed-form", "pending"], dtype=object)
-"""``report["solver"]`` of the vectorized paths by :mod:`shields.batch_kernels` code; sub-envs left pending are
+"""``report["solver"]`` of the vectorized paths by :mod:`shields.core.batch_kernels` code; sub-envs left pending are
 answered by the per-env filter and get its solver's name."""
 
 PASS_MARGIN = 1e-9
@@ -127,7 +127,8 @@ def _layouts(barrier_sets) -> list | None:
 
 
 class BatchCBFFilter:
-    """``certify_batch(states, actions, barrier_sets)``: :class:`~shields.cbf.CBFFilter` for ``E`` sub-envs at once.
+    """``certify_batch(states, actions, barrier_sets)``: :class:`~shields.filters.cbf.CBFFilter` for ``E`` sub-envs at
+    once.
 
     The work splits in two: :meth:`gather` reads the sub-envs' barrier objects into arrays (Python, linear in
     ``E``), and :meth:`certify_affine` certifies from arrays alone (numpy over the batch). Benchmarks time both.
@@ -251,7 +252,7 @@ class BatchCBFFilter:
         """:meth:`certify_batch` for sub-envs that share static distance barriers (the robots).
 
         Every sub-env's distance rows are built at once (:meth:`CBFRows.distance_slacks
-        <shields.rows.CBFRows.distance_slacks>`). A sub-env whose nominal action, in the bounds, satisfies each
+        <shields.core.rows.CBFRows.distance_slacks>`). A sub-env whose nominal action, in the bounds, satisfies each
         row that the per-env filter could build with :data:`PASS_MARGIN` more than the rounding margin passes it
         unchanged: the per-env filter would pass it too, whatever the batched products' rounding. Its
         ``min_residual`` is over the rows the per-env filter builds, up to rounding. The others go to the per-env
@@ -336,8 +337,8 @@ class BatchCBFFilter:
                              residuals if len(stack.owner) else None)
 
     def _project_pending(self, u_nom, a, b, pending, u_exec, solver) -> np.ndarray:
-        """Two inputs: the pending sub-envs' QPs at once (:func:`shields.projection.project_two_inputs`) on the rows
-        tightened by the float margin, as the per-env filter solves them; each executed action verified on the
+        """Two inputs: the pending sub-envs' QPs at once (:func:`shields.core.projection.project_two_inputs`) on the
+        rows tightened by the float margin, as the per-env filter solves them; each executed action verified on the
         untightened rows with the rounding margin. Returns the sub-envs still pending (conflicting rows, or an
         executed action that fails the check): the per-env filter's slack QP answers those."""
         dtype = self.filter.action_dtype
@@ -355,7 +356,7 @@ class BatchCBFFilter:
         return pending[~verified]
 
     def _certify_interval(self, states, u_nom, stack, d, d_next, barrier_sets, start):
-        """One input: :class:`~shields.batch_kernels.IntervalKernel` (or its compiled twin), the report built from
+        """One input: :class:`~shields.core.batch_kernels.IntervalKernel` (or its compiled twin), the report built from
         its arrays, the sub-envs it leaves pending through the per-env filter."""
         return self._certify_with_kernel(self.kernel(stack), states, u_nom, d, d_next, barrier_sets, start,
                                       "closed-form")
@@ -535,7 +536,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         env: the vector env (every sub-env exposing ``safety`` and a shared linear ``model``).
         alpha, solver, slack_weight, backup_action, keep: as for :class:`~shields.CBFShield`.
         kernel: the batched kernels, ``"auto"`` (compiled when numba is installed), ``"numba"`` or ``"numpy"``
-            (:data:`shields.compiled.KERNELS`).
+            (:data:`shields.core.compiled.KERNELS`).
     """
 
     def __init__(self, env, alpha=None, solver: str = "auto", slack_weight: float = 1e6, backup_action=None,

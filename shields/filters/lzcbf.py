@@ -41,8 +41,8 @@ standing (``HighwayIntersection-v0``'s go-first barriers: a vehicle behind the e
 
 Where the env bounds how fast the others move (``barrier_motion``) and gives an ``operating_box`` of ego states,
 the guard is instead "the next ``(x, w)`` is in the agent's viable set" at the same forecast ``w = b (z_pred - miss)
-+ d`` (:func:`shields.viable.agent_viable_sets`; a departure from the thesis, whose (4.39) rows let the ego reach
-speeds it cannot brake from under ``|u| <= u_max``). Where (4.14) then conflicts with the set's rows, (4.14) is
++ d`` (:func:`shields.certificate.viable.agent_viable_sets`; a departure from the thesis, whose (4.39) rows let the ego
+reach speeds it cannot brake from under ``|u| <= u_max``). Where (4.14) then conflicts with the set's rows, (4.14) is
 dropped for that step and reported (``info["shield"]["relaxed"]``). On an infeasible step the report names the
 agents whose rows the executed (least-violating) action does not meet (``info["shield"]["unmet"]``).
 
@@ -58,7 +58,7 @@ Algorithm 3's bookkeeping, per step:
 * agents that vanish, fall behind or move away drop their identifier and constraint.
 
 The QP is Remark 4.11's form of (4.38): the nominal (e.g. LQR) plus the least correction, by
-:class:`~shields.qp.ProjectionQP`.
+:class:`~shields.core.qp.ProjectionQP`.
 
 Example:
     >>> import gymnasium as gym, safe_envs
@@ -84,12 +84,12 @@ from safe_envs.spec import LinearModel, SafetySpec, read_contract
 from safe_envs.validation import is_positive, require_positive
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
 from shields.certificate import MovingSubset, no_certificate
-from shields.extreme_action import extreme_action_certificate
-from shields.qp import ProjectionQP
-from shields.replay import best_swap, exact_step, filter_weights
-from shields.rows import set_rows
+from shields.certificate.extreme_action import extreme_action_certificate
+from shields.certificate.viable import agent_set_name, agent_viable_sets
+from shields.core.qp import ProjectionQP
+from shields.core.replay import best_swap, exact_step, filter_weights
+from shields.core.rows import set_rows
 from shields.transforms import ActionTransform
-from shields.viable import agent_set_name, agent_viable_sets
 
 __all__ = ["LZCBFFilter", "LZCBFShield", "MISS_WINDOW", "SafetyAwareIdentifier", "miss_margin", "polynomial_basis"]
 
@@ -447,7 +447,7 @@ class LZCBFFilter:
         return AgentRows(np.array(G).reshape(len(G), -1), np.array(b), ids, predictions, np.array(decay), inside)
 
     def _agent_set(self, agent) -> tuple:
-        """The rows of the viable set that keeps ``agent`` (:func:`shields.viable.agent_viable_sets`); a
+        """The rows of the viable set that keeps ``agent`` (:func:`shields.certificate.viable.agent_viable_sets`); a
         ``ValueError`` for an agent the sets were not built for, or whose barrier the model does not give exactly."""
         name = agent_set_name(agent.c)
         if name not in self._set_rows:
@@ -540,8 +540,8 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
             second; a headway's: the other vehicle's speed, m/s); default the least ``rate_low`` of the env's
             ``barrier_motion``.
 
-    With viable sets (:func:`shields.viable.agent_viable_sets`) the guard row becomes "the next ``(x, w)`` is in
-    the agent's viable set" at the same learned forecast ``w = b (z_pred - miss) + d``. The (4.39) headway alone,
+    With viable sets (:func:`shields.certificate.viable.agent_viable_sets`) the guard row becomes "the next ``(x, w)``
+    is in the agent's viable set" at the same learned forecast ``w = b (z_pred - miss) + d``. The (4.39) headway alone,
     at ``|u| <= u_max``, lets the ego reach speeds it cannot brake from in time (``safeshield stress`` found 42
     infeasible steps in one bang-bang/20 episode on ``UrbanCrossing-v0`` scenario 1); the set's other facets
     bound the speed by the gap. Safety still rests on the forecast only; the set makes every step feasible while
@@ -550,8 +550,8 @@ class LZCBFShield(ShieldWrapper, RecordConstructorArgs):
 
     On an env that states bounds on the others instead (each agent's ``approach_bound``) and promises that the action
     bound raising a barrier keeps it from falling (``extreme_action_keeps_barriers``: ``HighwayIntersection-v0``),
-    the certificate is the extreme-action one (:mod:`shields.extreme_action`): ``certified`` at each state where
-    every sensed barrier is ``>= 0`` and one bound of the action raises them all, which then meets every row.
+    the certificate is the extreme-action one (:mod:`shields.certificate.extreme_action`): ``certified`` at each state
+    where every sensed barrier is ``>= 0`` and one bound of the action raises them all, which then meets every row.
 
     Reads of the env: ``model`` and ``x_min`` (at construction; ``x_min`` unless given), ``barrier_motion`` and
     ``operating_box`` (at construction, for the viable sets), ``extreme_action_keeps_barriers`` (at construction,
@@ -606,8 +606,8 @@ NO_BOUND = ("the other agents' motion is learned online and no bound on it is as
 
 def _viable_plan(env: gym.Env, model, space, margin: float, keep, min_rate) -> tuple:
     """``(certificate, min_rate)``: the extreme-action certificate where the env promises it (the guard row, whatever
-    ``keep`` but ``"viable"``); else the agents' viable sets (:func:`shields.viable.agent_viable_sets`) for ``keep``
-    in ``"auto"``/``"viable"``, or a certificate of none (the guard row); and the rate used."""
+    ``keep`` but ``"viable"``); else the agents' viable sets (:func:`shields.certificate.viable.agent_viable_sets`) for
+    ``keep`` in ``"auto"``/``"viable"``, or a certificate of none (the guard row); and the rate used."""
     if keep not in ("auto", "viable", "barriers"):
         raise ValueError(f"LZCBFShield: keep must be 'auto', 'viable' or 'barriers', got {keep!r}")
     if min_rate is not None and not (isinstance(min_rate, (int, float)) and math.isfinite(min_rate)):

@@ -1,7 +1,7 @@
 """The CBF shield on a nonlinear plant: barriers of any smooth form, checked on the model's own step.
 
 For a :class:`~safe_envs.spec.ControlAffineModel` (``x' = f(x) + g(x) u``, stepped by ``F(x, u)``: RK4 sub-steps
-or the env's own integrator) the discrete-time CBF condition of :mod:`shields.rows`,
+or the env's own integrator) the discrete-time CBF condition of :mod:`shields.core.rows`,
 
     psi_i(F(x, u), t + dt) >= (1 - gamma) psi_i(x, t),      gamma = 1 - exp(-alpha dt),   i = 0 .. r-1,
 
@@ -20,7 +20,7 @@ chain, which is exact between samples where the continuous-time condition is not
    comes first: when its real part shows a row violated by more than 1e-9, the action cannot pass and that
    evaluation's derivative starts step 2);
 2. otherwise the rows are linearized in ``u`` at the agent's action (their Jacobian by the complex step,
-   :mod:`safe_envs.autodiff`), tightened by :data:`CURVATURE_MARGIN`, the projection QP of :mod:`shields.qp` is
+   :mod:`safe_envs.autodiff`), tightened by :data:`CURVATURE_MARGIN`, the projection QP of :mod:`shields.core.qp` is
    solved on them, and its answer, as executed, is checked on ``F``;
 3. where a row still fails, it is tightened by its shortfall and linearized again at the new candidate (for one
    input by the secant through the two evaluations already made, else by the complex step again), up to
@@ -40,7 +40,7 @@ assumption.
 ``exact_rest``, with static barriers has the zero-action certificate (``u = 0`` leaves the state where it is, so
 every row holds on the safe set: exact).
 A model that bounds its step's Jacobian (``step_jacobian_bounds``), with barriers that bound their gradients,
-gets a proof on cells of its ``state_bounds`` (:mod:`shields.cell_proof`): certified, or a counterexample.
+gets a proof on cells of its ``state_bounds`` (:mod:`shields.certificate.cell_proof`): certified, or a counterexample.
 Otherwise the shield's own solver is run from many states drawn in the model's ``state_bounds`` inside the set
 the chains keep; the certificate reports what it found (a counterexample state, with a warning, or none), and
 is *not* ``certified``: a sample is not a proof.
@@ -77,10 +77,12 @@ import numpy as np
 from safe_envs.autodiff import COMPLEX_STEP, Derivative, central_differences
 from safe_envs.spec import AffineBarrier, Barrier, ControlAffineModel, DistanceBarrier, SafetySpec
 from shields.base import ShieldReport, float_margin, make_report
-from shields.cell_proof import MAX_CELLS, CellProof, ChainSet, prove_on_cells
-from shields.certificate import Certificate, no_certificate
-from shields.gains import barrier_gain, validate_alpha
-from shields.qp import ROUNDING_MARGIN, ProjectionQP, clip_to_interval
+from shields.certificate._cache import CELL_PROOFS
+from shields.certificate.cell_proof import MAX_CELLS, CellProof, ChainSet, prove_on_cells
+from shields.certificate.types import Certificate, no_certificate
+from shields.core.gains import barrier_gain, validate_alpha
+from shields.core.qp import ProjectionQP, clip_to_interval
+from shields.core.tolerances import ROUNDING_MARGIN
 from shields.transforms import ActionTransform
 
 __all__ = ["NONLINEAR_ASSUMPTIONS", "NonlinearCBFFilter", "certify_nonlinear", "lie_relative_degree",
@@ -223,7 +225,7 @@ class NonlinearCBFFilter:
             :class:`~safe_envs.spec.Barrier` s of any form on a linear plant).
         low, high: action bounds (model units).
         alpha: class-K gain(s) (1/s), as :class:`shields.CBFFilter`'s.
-        solver, slack_weight, backup_action: the projection QP's (:mod:`shields.qp`).
+        solver, slack_weight, backup_action: the projection QP's (:mod:`shields.core.qp`).
         action_dtype: dtype the action is executed in (rows are checked on the rounded action).
         max_iterations: linearize-solve-check rounds before a step is flagged infeasible.
 
@@ -414,7 +416,7 @@ class NonlinearCBFFilter:
 
     @staticmethod
     def _holds(rows: list, targets: list) -> bool:
-        """Every row holds by the rounding margin (:data:`shields.qp.ROUNDING_MARGIN`), no tolerance below 0."""
+        """Every row holds by the rounding margin (:data:`shields.core.qp.ROUNDING_MARGIN`), no tolerance below 0."""
         return all(r >= ROUNDING_MARGIN * (1.0 + abs(r) + abs(target)) for r, target in zip(rows, targets))
 
     def _jacobian(self, u: np.ndarray, arguments: tuple) -> np.ndarray:
@@ -553,8 +555,8 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
       integrator declared ``exact_rest``, static barriers and ``0`` admissible: the ``"zero-action"``
       certificate, proven (for a declared rest, under that declaration, which is in its assumptions).
     * With ``model.state_bounds``, the model's ``step_jacobian_bounds`` and every barrier's ``gradient_bounds``:
-      the proof on cells of :mod:`shields.cell_proof` (``"lipschitz-cells"``): certified when it closes (the set
-      kept, ``K``, is the certificate's ``region``), refuted with a counterexample where no action was found at a
+      the proof on cells of :mod:`shields.certificate.cell_proof` (``"lipschitz-cells"``): certified when it closes (the
+      set kept, ``K``, is the certificate's ``region``), refuted with a counterexample where no action was found at a
       state of ``K``; when it cannot close within ``max_cells`` cells, the sampled check below, which says so.
       When the model and every barrier have a ``key``, the proof is made once per key and the filter's settings
       (about 0.65 s for ``SafePendulum-v0``; every later pendulum built alike takes it from the cache).
@@ -626,8 +628,6 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
                        assumptions=assumptions, dt=dt)
 
 
-_PROOFS: dict = {}
-"""Proofs on cells by :func:`_proof_key`, with the relative degrees they found."""
 
 
 def _bytes(value: Any) -> bytes:
@@ -664,16 +664,17 @@ def _proof_key(filter: NonlinearCBFFilter, barriers: tuple, bounds: tuple, max_c
 
 
 def _cached_proof(filter: NonlinearCBFFilter, barriers: tuple, bounds: tuple, max_cells: int) -> CellProof:
-    """:func:`~shields.cell_proof.prove_on_cells` on the model's ``state_bounds``, once per :func:`_proof_key`."""
+    """:func:`~shields.certificate.cell_proof.prove_on_cells` on the model's ``state_bounds``, once per
+    :func:`_proof_key`."""
     key = _proof_key(filter, barriers, bounds, max_cells)
-    cached = None if key is None else _PROOFS.get(key)
+    cached = None if key is None else CELL_PROOFS.get(key)
     if cached is not None:
         proof, degrees = cached
         filter._degrees.update(degrees)
         return proof
     proof = prove_on_cells(filter, barriers, bounds[0], bounds[1], max_cells=max_cells)
     if key is not None:
-        _PROOFS[key] = (proof, dict(filter._degrees))
+        CELL_PROOFS[key] = (proof, dict(filter._degrees))
     return proof
 
 

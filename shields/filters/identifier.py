@@ -60,7 +60,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from safe_envs.validation import require_positive
-from shields.replay import best_swap, exact_step, filter_weights
+from shields.core.replay import best_swap, exact_step, filter_weights
 
 __all__ = ["ExperienceReplayIdentifier", "IdentifierSample"]
 

@@ -1,6 +1,6 @@
 """A proof that the nonlinear shield always has a safe action: Lipschitz bounds on cells of the state box.
 
-The nonlinear shield (:mod:`shields.nonlinear`) keeps the set ``K`` of states in the model's ``state_bounds``
+The nonlinear shield (:mod:`shields.filters.nonlinear`) keeps the set ``K`` of states in the model's ``state_bounds``
 where every chain stage ``psi_i >= 0``. Its guarantee needs, at every state of ``K``, an admissible action whose
 rows
 
@@ -24,7 +24,7 @@ by at most ``S_i . r`` and the next state's coordinate ``k`` by at most ``M_k . 
 
 * **the cell misses ``K``** when some stage has ``psi_i(c) + S_i . r < 0``;
 * **the cell is proven** when one action ``u``, as executed, has at the centre every row
-  ``row_i(c, u) >= R_i . r`` plus the filter's rounding margin (:data:`shields.qp.ROUNDING_MARGIN`, taken at the
+  ``row_i(c, u) >= R_i . r`` plus the filter's rounding margin (:data:`shields.core.qp.ROUNDING_MARGIN`, taken at the
   largest ``|row_i|`` and ``|target_i|`` the cell allows), and the next state ``F(c, u) +- M . r`` inside
   ``state_bounds``: the same ``u`` then passes the filter's own check at every state of the cell;
 * otherwise the cell is halved along the coordinate that contributes most to its bounds, down to
@@ -57,7 +57,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from safe_envs.spec import SafetySpec
-from shields.qp import ROUNDING_MARGIN
+from shields.core.tolerances import ROUNDING_MARGIN
 
 __all__ = ["CellProof", "ChainSet", "MAX_CELLS", "MIN_WIDTH", "derivative_bounds", "prove_on_cells"]
 
@@ -75,10 +75,10 @@ class ChainSet:
     """The set the nonlinear shield keeps: states in ``low <= x <= high`` where every chain stage ``psi_i >= 0``.
 
     ``contains(x)`` evaluates the stages with a filter of the shield's model, the same arithmetic as the shield's
-    rows. Give it a filter of its own, as :func:`shields.nonlinear.certify_nonlinear` does: the first call finds
+    rows. Give it a filter of its own, as :func:`shields.filters.nonlinear.certify_nonlinear` does: the first call finds
     the chains through ``rows_at``, which resets the filter."""
 
-    filter: Any  # a shields.nonlinear.NonlinearCBFFilter, not the shield's
+    filter: Any  # a shields.filters.nonlinear.NonlinearCBFFilter, not the shield's
     barriers: tuple
     low: np.ndarray
     high: np.ndarray
@@ -257,7 +257,7 @@ class _Cells:
         return on_cell, at_centre
 
     def rows(self, x: np.ndarray) -> tuple[Any, np.ndarray]:
-        """``(residuals, stages)`` at ``x``: the filter's rows (:class:`shields.nonlinear.StepRows`) and every
+        """``(residuals, stages)`` at ``x``: the filter's rows (:class:`shields.filters.nonlinear.StepRows`) and every
         ``psi_i(x)``."""
         residuals, _, _ = self._rows(x)
         return residuals, np.asarray(residuals.stages, dtype=np.float64)

@@ -2,10 +2,10 @@
 
 :class:`TorchCBFFilter` certifies a batch of actions for a batch of states of one known linear model with one
 input and static (or per-sub-env) affine barriers, without leaving the device:
-:class:`~shields.batch_kernels.TorchIntervalKernel` computes every sub-env's interval, clips, rounds to the
+:class:`~shields.core.batch_kernels.TorchIntervalKernel` computes every sub-env's interval, clips, rounds to the
 action dtype and verifies the executed action, all in float64 on ``device``. The sub-envs it cannot certify
 in closed form (an empty interval: the rows conflict) are copied to the CPU and go through the per-env
-:class:`~shields.cbf.CBFFilter` (DAQP, the slack QP, the backup action), as in :class:`~shields.BatchCBFFilter`;
+:class:`~shields.filters.cbf.CBFFilter` (DAQP, the slack QP, the backup action), as in :class:`~shields.BatchCBFFilter`;
 nothing passes unverified and ``report["feasible"]`` says where the slack QP answered.
 
 Example (CPU torch; pass ``device="cuda"`` on a GPU):
@@ -27,8 +27,8 @@ import gymnasium as gym
 import numpy as np
 
 from safe_envs.spec import LinearModel, SafetySpec, read_contract
-from shields.batch_kernels import PENDING, TorchIntervalKernel
-from shields.cbf import CBFFilter
+from shields.core.batch_kernels import PENDING, TorchIntervalKernel
+from shields.filters.cbf import CBFFilter
 
 __all__ = ["TorchCBFFilter"]
 

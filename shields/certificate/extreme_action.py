@@ -13,8 +13,8 @@ line is exact at ``u*``. ``HighwayIntersection-v0`` makes it: full braking for t
 lead barriers against the vehicle at its speed bound (the catching-up term counts the frames too); both are
 tested on grids of speeds.
 
-**The argument.** With an approach bound, :meth:`~shields.lzcbf.LZCBFFilter.rows` gives agent ``k`` two rows: its
-(4.14) row at ``z_next`` and its guard at ``z_worst = z - sign(b) bound dt``, the agent moved as far towards the
+**The argument.** With an approach bound, :meth:`~shields.filters.lzcbf.LZCBFFilter.rows` gives agent ``k`` two rows:
+its (4.14) row at ``z_next`` and its guard at ``z_worst = z - sign(b) bound dt``, the agent moved as far towards the
 unsafe side as the bound allows (``z_next`` is never further that way). Each row's left side is the model's
 ``l(x^+)`` less the row margin line, which at ``u*`` is the barrier as the env steps. So at ``u*`` the (4.14)
 row reads ``l(x^+, z_next) >= (1 - gamma) l(x, z)``, and the guard ``l(x^+, z_worst) >= 0``, and both hold with
@@ -24,8 +24,8 @@ the QP is feasible. States where the agents pull different ways (the ego yields 
 another) are not certified: no single action is known to meet both.
 
 The certificate holds at a state (``info["shield"]["certified"]``) when every sensed agent carries an approach
-bound, every barrier is at least :data:`TOLERANCE` and their raising bounds agree. From such a state the shield
-keeps every ``l >= 0`` at the next step while the others move within their bounds (``info
+bound, every barrier is at least :data:`~shields.core.tolerances.EXTREME_ACTION_MARGIN` and their raising bounds agree.
+From such a state the shield keeps every ``l >= 0`` at the next step while the others move within their bounds (``info
 ["assumption_breaches"]`` lists those that did not); the next state is certified again unless an agent appears,
 changes sides or breaks its bound.
 """
@@ -38,12 +38,10 @@ import numpy as np
 
 from safe_envs.spec import LinearModel, SafetySpec
 from shields.certificate import Certificate
+from shields.core.tolerances import EXTREME_ACTION_MARGIN
 
-__all__ = ["TOLERANCE", "ExtremeActionTest", "extreme_action_certificate"]
+__all__ = ["ExtremeActionTest", "extreme_action_certificate"]
 
-TOLERANCE = 1e-9
-"""The least barrier value (m) the certificate holds at: the rows' slack ``gamma l`` must exceed the rounding margin
-the executed action is checked with."""
 
 
 class ExtremeActionTest:
@@ -76,7 +74,7 @@ class ExtremeActionTest:
         x = np.asarray(state, dtype=np.float64)
         if self.action(spec) is None:
             return False
-        return all(agent.barrier(x) >= TOLERANCE for agent in spec.agents)
+        return all(agent.barrier(x) >= EXTREME_ACTION_MARGIN for agent in spec.agents)
 
 
 def extreme_action_certificate(model: LinearModel, low, high) -> Certificate:

@@ -4,7 +4,7 @@ The continuous-time ZCBF condition (3.5)/(4.7)/(5.3), ``dh/dt + alpha h >= 0``, 
 continuous time; an environment that holds ``u`` over a step of ``dt`` seconds can still cross the
 boundary between two checks. This shield therefore imposes the *discrete-time* condition
 ``h(x+) >= (1 - gamma) h(x)``, ``gamma = 1 - exp(-alpha dt)``, on the exact zero-order-hold model, with the
-discrete-time high-order chain where the relative degree exceeds 1 (the rows: :mod:`shields.rows`).
+discrete-time high-order chain where the relative degree exceeds 1 (the rows: :mod:`shields.core.rows`).
 
 What it reads of the env (:mod:`safe_envs.spec`): ``model`` (a :class:`~safe_envs.spec.LinearModel`, at
 construction), ``safety`` (barriers and true state, every step) and the action space's bounds.
@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Sequence
 from typing import Any, cast
 
 import gymnasium as gym
@@ -31,16 +32,17 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import ControlAffineModel, LinearModel, SafetySpec, read_contract
-from shields import compiled
 from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
-from shields.certificate import MovingSubset, Polytope, barriers_key, shield_plan
-from shields.gains import validate_alpha
-from shields.nonlinear import NonlinearCBFFilter, certify_nonlinear, needs_nonlinear_filter
-from shields.qp import ROUNDING_MARGIN, ProjectionQP, clip_to_interval
-from shields.rows import CBFRows, MovingSetRows, SetRows, StackedRows
+from shields.certificate import Certificate, MovingSubset, Polytope, barriers_key, shield_plan
+from shields.core import compiled
+from shields.core.gains import barrier_gain, validate_alpha
+from shields.core.qp import ProjectionQP, clip_to_interval
+from shields.core.rows import CBFRows, MovingSetRows, SetRows, StackedRows
+from shields.core.tolerances import ROUNDING_MARGIN
+from shields.filters.nonlinear import NonlinearCBFFilter, certify_nonlinear, needs_nonlinear_filter
 from shields.transforms import ActionTransform
 
-__all__ = ["CBFFilter", "CBFShield"]
+__all__ = ["CBFFilter", "CBFShield", "certified_gains", "certify"]
 
 
 class CBFFilter:
@@ -52,18 +54,19 @@ class CBFFilter:
         alpha: class-K gain(s) ``alpha`` (1/s): a number for every barrier, a sequence (one per barrier,
             in the spec's order) or a dict by barrier name; ``None`` uses each barrier's own ``alpha``
             when it has one (the thesis' tables, set by the env), else ``DEFAULT_ALPHA``.
-        solver: ``"auto"``, ``"closed-form"``, ``"daqp"`` or ``"osqp"`` (see :mod:`shields.qp`).
+        solver: ``"auto"``, ``"closed-form"``, ``"daqp"`` or ``"osqp"`` (see :mod:`shields.core.qp`).
         slack_weight: weight of the slack in the least-violating QP when the CBF-QP is infeasible.
         backup_action: applied when even the slack QP fails.
         action_dtype: dtype the action is executed in; the QP's rows are tightened by two ulps of it so
             that the rounded action still satisfies them.
         invariant_set: a control-invariant :class:`~shields.certificate.Polytope` inside the safe set to keep
-            instead of the barriers' chains: the rows say "the next state is in it" (:class:`shields.rows.SetRows`);
-            or a :class:`~shields.certificate.MovingSubset`, each moving barrier's viable set, kept by "the next
-            state and offset are in it" (:class:`shields.rows.MovingSetRows`).
-        kernel: the one-input closed form's implementation (:data:`shields.compiled.KERNELS`): ``"auto"``
+            instead of the barriers' chains: the rows say "the next state is in it"
+            (:class:`shields.core.rows.SetRows`); or a :class:`~shields.certificate.MovingSubset`, each moving barrier's
+            viable set, kept by "the next
+            state and offset are in it" (:class:`shields.core.rows.MovingSetRows`).
+        kernel: the one-input closed form's implementation (:data:`shields.core.compiled.KERNELS`): ``"auto"``
             compiled when numba is installed, ``"numba"``, or ``"numpy"`` (plain Python floats). Both give the
-            same actions bit for bit (:func:`shields.compiled_loops.scalar_certify`; tested).
+            same actions bit for bit (:func:`shields.core._compiled_loops.scalar_certify`; tested).
     """
 
     learns = False
@@ -117,7 +120,7 @@ class CBFFilter:
         self.kernel = kernel
         self._compiled = compiled.compiles(kernel, self.action_dtype, "CBFFilter") and self._scalar_path
         if self._compiled:
-            from shields.compiled_loops import scalar_certify
+            from shields.core._compiled_loops import scalar_certify
 
             self._scalar_certify = scalar_certify
             self._scalar_bounds = (self._low_scalar, self._high_scalar, self._low_exec, self._high_exec, self._ulp,
@@ -135,7 +138,7 @@ class CBFFilter:
         """Nothing to learn: the model is known."""
 
     def stacked(self, barriers) -> StackedRows | None:
-        """The stacked rows of a set of affine barriers (see :meth:`shields.rows.CBFRows.stacked`)."""
+        """The stacked rows of a set of affine barriers (see :meth:`shields.core.rows.CBFRows.stacked`)."""
         return self.rows.stacked(barriers)
 
     def constraints(self, state: np.ndarray, barriers):
@@ -224,7 +227,7 @@ class CBFFilter:
                      else np.asarray(action, dtype=self.action_dtype).reshape(-1)[0])
 
     def _certify_scalar_compiled(self, stack, state, action, barriers, start):
-        """:meth:`_certify_scalar` through its compiled twin (:func:`shields.compiled_loops.scalar_certify`)."""
+        """:meth:`_certify_scalar` through its compiled twin (:func:`shields.core._compiled_loops.scalar_certify`)."""
         x = state if isinstance(state, np.ndarray) and state.dtype == np.float64 and state.flags.c_contiguous \
             else np.ascontiguousarray(state, dtype=np.float64)
         d, d_next = self.rows.array_offsets(barriers)
@@ -242,8 +245,8 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
     With a :class:`~safe_envs.spec.LinearModel` and affine or distance barriers, the filter is
     :class:`CBFFilter` (exact rows, certificates of :mod:`shields.certificate`). With a
     :class:`~safe_envs.spec.ControlAffineModel`, or any :class:`~safe_envs.spec.Barrier` among the env's static
-    barriers, it is :class:`shields.nonlinear.NonlinearCBFFilter` (every action checked on the model's own step;
-    its certificate is :func:`shields.nonlinear.certify_nonlinear`'s).
+    barriers, it is :class:`shields.filters.nonlinear.NonlinearCBFFilter` (every action checked on the model's own step;
+    its certificate is :func:`shields.filters.nonlinear.certify_nonlinear`'s).
 
     At each step the agent's action ``u_nom`` is clipped into the action space (documented behaviour:
     SB3 policies can propose out-of-bounds actions), replaced by the solution of the CBF-QP
@@ -257,7 +260,7 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
     Args:
         env: the env to protect.
         alpha: class-K gain(s), see :class:`CBFFilter`.
-        solver: QP path, see :mod:`shields.qp`.
+        solver: QP path, see :mod:`shields.core.qp`.
         intervention_penalty: ``k`` in ``reward - k ||u_safe - u_nom||^2``, default 0 (reward unchanged).
         slack_weight: weight of the slack when the CBF-QP is infeasible.
         backup_action: the action applied when even the slack QP fails (default zeros).
@@ -353,3 +356,31 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
         if isinstance(filter.rows, SetRows):
             filter.rows.certified = certificate
         ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=certificate)
+
+
+def certify(env: gym.Env, alpha: Any = None, keep: Any = "auto", margin: float | None = None) -> Certificate:
+    """The certificate :class:`~shields.CBFShield` computes on ``env`` (``model``, static ``barriers``, bounds).
+
+    Args:
+        env: an env with the contract's ``model`` and ``barriers`` (static: readable before reset).
+        alpha: the shield's gains (default: each barrier's own).
+        keep: what the shield keeps (:func:`shield_plan`): ``"auto"``, ``"barriers"``, ``"subset"`` or a set.
+        margin: the float margin certified (default: the shield's, two ulps of the action dtype).
+    """
+    space = ShieldWrapper.check_env(env, "certify").model_space
+    low, high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+    model = read_contract(env, "model", "certify")
+    static = tuple(read_contract(env, "barriers", "certify", required=False) or ())
+    if needs_nonlinear_filter(model, static):
+        return certify_nonlinear(model, static, low, high, alpha=alpha)
+    if margin is None:
+        margin = float_margin(space.dtype, low, high)
+    return shield_plan(env, model, low, high, alpha, margin, keep, reader="certify")[0]
+
+
+def certified_gains(env: gym.Env, scales: Sequence[float] = tuple(np.geomspace(0.125, 8.0, 13)),
+                    alpha: Any = None) -> list[tuple[float, Certificate]]:
+    """:func:`certify` with every barrier's gain multiplied by each of ``scales``: ``[(scale, certificate)]``."""
+    barriers = tuple(read_contract(env, "barriers", "certified_gains"))
+    base = [barrier_gain(alpha, i, b) for i, b in enumerate(barriers)]
+    return [(float(scale), certify(env, alpha=[g * scale for g in base], keep="barriers")) for scale in scales]

@@ -1,18 +1,18 @@
 """The batched kernels compiled with numba (the ``fast`` extra): one pass over the sub-envs, no temporaries.
 
-:class:`CompiledIntervalKernel` is :class:`~shields.batch_kernels.IntervalKernel` (one input) as a single loop
+:class:`CompiledIntervalKernel` is :class:`~shields.core.batch_kernels.IntervalKernel` (one input) as a single loop
 over the sub-envs: for each, its rows ``B_j``, the verification thresholds, the interval, the clip, the rounding
 to the action dtype and the check of the executed action, all in registers. It makes the same decisions with the
-same arithmetic (the thresholds of :mod:`shields.batch_kernels`' step 2, the near band of its step 3, the codes
+same arithmetic (the thresholds of :mod:`shields.core.batch_kernels`' step 2, the near band of its step 3, the codes
 ``PASSED``, ``CLIPPED``, ``PENDING``), with one difference that makes it closer to the per-env filter: ``B_j``
-is accumulated as :meth:`shields.rows.CBFRows.offsets` accumulates it (``K x`` column by column, then the
+is accumulated as :meth:`shields.core.rows.CBFRows.offsets` accumulates it (``K x`` column by column, then the
 offsets left to right), so its rows are the per-env filter's bit for bit, where the numpy kernel's matrix
 product can differ in the last bit.
 
 :class:`CompiledTwoInputKernel` certifies two inputs the way ``BatchCBFFilter.certify_affine`` does in numpy:
-the rows, the check of the nominal action (:func:`shields.qp.holds`), for the others the exact active-set QP of
-:func:`shields.projection.project_two_inputs` on the rows tightened by the float margin, the rounding, and the
-check of the executed action, per sub-env in one loop (:mod:`shields.compiled_loops`).
+the rows, the check of the nominal action (:func:`shields.core.qp.holds`), for the others the exact active-set QP of
+:func:`shields.core.projection.project_two_inputs` on the rows tightened by the float margin, the rounding, and the
+check of the executed action, per sub-env in one loop (:mod:`shields.core._compiled_loops`).
 
 numba is optional. :data:`AVAILABLE` says whether it is importable; without it the numpy kernels run, which make
 the same decisions (tested against each other). The first call in a process compiles each kernel (about a second)
@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from shields.batch_kernels import IntervalKernel, KernelResult
-from shields.rows import StackedRows
+from shields.core.batch_kernels import IntervalKernel, KernelResult
+from shields.core.rows import StackedRows
 
 __all__ = ["AVAILABLE", "KERNELS", "CompiledIntervalKernel", "CompiledTwoInputKernel", "compiles"]
 
@@ -70,7 +70,7 @@ def _static_offsets(d: np.ndarray, d_next: np.ndarray, count: int) -> tuple:
 
 
 class CompiledIntervalKernel(IntervalKernel):
-    """:class:`~shields.batch_kernels.IntervalKernel` with :meth:`certify` compiled (module docstring).
+    """:class:`~shields.core.batch_kernels.IntervalKernel` with :meth:`certify` compiled (module docstring).
 
     Raises:
         ImportError: numba is not installed.
@@ -89,12 +89,12 @@ class CompiledIntervalKernel(IntervalKernel):
         self.scalars = np.array([self.low, self.high, self.ulp, float(self.dtype == np.float32)])
         self.counts = [np.array([self.positive, self.positive + self.negative, static], dtype=np.int64)
                        for static in (0, 1)]
-        from shields.compiled_loops import interval_loop
+        from shields.core._compiled_loops import interval_loop
 
         self._loop = interval_loop
 
     def certify(self, states: np.ndarray, u: np.ndarray, d: np.ndarray, d_next: np.ndarray) -> KernelResult:
-        """As :meth:`IntervalKernel.certify <shields.batch_kernels.IntervalKernel.certify>`; the result also holds
+        """As :meth:`IntervalKernel.certify <shields.core.batch_kernels.IntervalKernel.certify>`; the result also holds
         the executed actions in the action dtype (``rounded``) and the clipped and pending sub-envs' indices."""
         count = len(u)
         static, d, d_next = _static_offsets(d, d_next, count)
@@ -139,13 +139,13 @@ class CompiledTwoInputKernel:
         self.owner = np.ascontiguousarray(stack.owner, dtype=np.int64)
         low, high = np.asarray(low, dtype=np.float64).reshape(2), np.asarray(high, dtype=np.float64).reshape(2)
         self.scalars = np.array([low[0], low[1], high[0], high[1], float(ulp), float(self.dtype == np.float32)])
-        from shields.compiled_loops import two_input_loop
+        from shields.core._compiled_loops import two_input_loop
 
         self._loop = two_input_loop
 
     def certify(self, states: np.ndarray, u: np.ndarray, d: np.ndarray, d_next: np.ndarray) -> KernelResult:
         """``u`` ``(E, 2)`` float64 values of the action dtype. The result's ``executed`` and ``rounded`` are
-        ``(E, 2)``; its code :data:`~shields.batch_kernels.CLIPPED` marks the projected sub-envs, listed in
+        ``(E, 2)``; its code :data:`~shields.core.batch_kernels.CLIPPED` marks the projected sub-envs, listed in
         ``clipped``."""
         count = len(u)
         static, d, d_next = _static_offsets(d, d_next, count)
