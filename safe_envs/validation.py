@@ -22,7 +22,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["ActionCheck", "all_finite", "is_positive", "require_finite", "require_positive"]
+__all__ = ["ActionCheck", "all_finite", "as_vector", "derivative_bounds", "is_positive", "require_finite",
+           "require_hashable_key", "require_positive"]
 
 
 def all_finite(array: np.ndarray) -> bool:
@@ -95,3 +96,41 @@ class ActionCheck:
         if not all_finite(u):
             raise ValueError(f"{self.owner}: actions must be finite, got {actions!r}")
         return np.clip(u, self.low, self.high)
+
+
+def as_vector(name: str, value, length: int | None = None) -> np.ndarray:
+    """A read-only float64 copy of ``value`` (the spec's records are immutable, so shields may cache by them)."""
+    array = np.array(value, dtype=np.float64)
+    if array.ndim != 1 or (length is not None and array.shape[0] != length):
+        want = f"shape ({length},)" if length is not None else "a 1-D array"
+        raise ValueError(f"{name} must be {want}, got shape {array.shape}")
+    if not all_finite(array):
+        raise ValueError(f"{name} must be finite, got {array}")
+    array.setflags(write=False)
+    return array
+
+
+def derivative_bounds(name: str, value: Any, ndim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Element-wise bounds ``(low, high)`` on a derivative: two finite arrays of ``ndim`` dimensions and one shape,
+    ``low <= high`` (read-only)."""
+    try:
+        low, high = (np.array(v, dtype=np.float64) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair (low, high) of arrays of numbers, got {value!r}") from None
+    if (low.shape != high.shape or low.ndim != ndim or not low.size or not np.all(np.isfinite(low))
+            or not np.all(np.isfinite(high)) or np.any(low > high)):
+        shape = "(n,)" if ndim == 1 else "(n, n)"
+        raise ValueError(f"{name} must be (low, high), two finite {shape} arrays with low <= high, got {value!r}")
+    for bound in (low, high):
+        bound.setflags(write=False)
+    return low, high
+
+
+
+def require_hashable_key(owner: str, key: Any) -> None:
+    """Raise ``TypeError`` unless ``key`` is hashable (``None`` is)."""
+    try:
+        hash(key)
+    except TypeError:
+        raise TypeError(f"{owner}: key must be hashable (a tuple of numbers and strings, say), got "
+                        f"{type(key).__name__}") from None
