@@ -80,63 +80,17 @@ import gymnasium as gym
 import numpy as np
 
 from safe_envs.base import SafeEnv, positive
-from safe_envs.conflict_zones import ConflictZone, conflict_zones, path_lanes, stop_lines
+from safe_envs.conflict_zones import conflict_zones, path_lanes, stop_lines
+from safe_envs.highway_kinematics import (
+    Candidate,
+    Constraint,
+    frame_stopping_distance,
+    speed_bound,
+    stopping_distance,
+)
 from safe_envs.spec import AffineBarrier, ExternalAgent, LinearModel, SafetySpec
 
 __all__ = ["HighwayIntersectionEnv", "HighwayIntersectionParams"]
-
-
-@dataclass(frozen=True)
-class _Candidate:
-    """A conflict zone the ego has not cleared with one vehicle, before the order is decided."""
-
-    serial: int
-    zone_index: int
-    zone: ConflictZone
-    r: float  # the vehicle's arc length along its own path (m)
-    speed: float  # its speed (m/s)
-    speed_bound: float  # the fastest it can drive from now on (m/s): :func:`_speed_bound`
-    on_route: bool  # it is on a lane of the ego's route
-    vehicle: object
-
-
-def _stopping_distance(speed: float, braking: float) -> float:
-    """Where a vehicle at ``speed`` (m/s) stops braking at ``braking`` (m/s^2), from where it is (m): ahead when it
-    drives forward, behind when it drives backwards (highway-env lets an IDM vehicle reverse, down to -40 m/s, after
-    an impact nearby)."""
-    return speed * abs(speed) / (2 * braking)
-
-
-def _frame_stopping_distance(speed: float, braking: float, frame: float) -> tuple[float, float]:
-    """``(D, dD/dv)``: how far (m) the ego at ``speed`` (m/s) travels until it stands, braking at ``braking`` (m/s^2)
-    in highway-env's frames of ``frame`` s (position first, then speed; the last frame's braking held to
-    ``speed / frame``, so it stops at 0), and the slope of ``D`` in ``speed`` (s).
-
-    With ``K = floor(v / (a f)) + 1`` frames, ``D = f (K v - a f K (K - 1) / 2)``: piecewise linear in ``v``,
-    through the continuous ``v^2 / (2 a) + v f / 2`` at ``v = k a f``, above it in between (by at most
-    ``a f^2 / 8``). It obeys ``D(v) = v f + D(v - a f)``, so from any speed a frame of braking at ``a`` or harder
-    moves the ego no closer to where it would stop than ``D`` said. The continuous ``v^2 / (2 a)`` (used before)
-    does not, because a frame moves the ego ``v f`` before it slows: at the defaults, a step of full braking from
-    below 1.17 m/s lost up to 1.3 cm (from 0.8 m/s) of a stop or follow barrier, whatever the ego did (an
-    infeasible step of the shield's own in the SAC evaluation of #19).
-    """
-    v = max(float(speed), 0.0)
-    frames = math.floor(v / (braking * frame)) + 1
-    return frame * (frames * v - braking * frame * frames * (frames - 1) / 2), frame * frames
-
-
-_KINEMATIC_SPEED_MAX = 40.0
-"""highway-env's ``Vehicle.MAX_SPEED`` (m/s)."""
-
-
-def _speed_bound(speed: float, lanes) -> float:
-    """The fastest (m/s) a vehicle at ``speed`` can drive from now on along ``lanes``: its speed or the lanes'
-    highest speed limit, whichever is higher. highway-env's IDM holds that: its target speed is clipped to the
-    lane's limit and its free-road acceleration ``3 (1 - (v / v_target)^delta)`` is ``<= 0`` above the target
-    (a vehicle ahead only lowers it); a lane without a limit bounds nothing but the kinematics' 40 m/s."""
-    limits = [lane.speed_limit for lane in lanes]
-    limit = _KINEMATIC_SPEED_MAX if any(value is None for value in limits) else max(limits, default=0.0)
-    return max(speed, float(limit))
 
 
 def _reversing(vehicle: Any) -> bool:
@@ -152,25 +106,6 @@ def _carried(reason: str) -> str:
     """A breach listed again because its constraint's barrier is still negative, though the vehicle may now keep to
     the assumptions."""
     return reason if reason.endswith(_CARRIED) else reason + _CARRIED
-
-
-@dataclass(frozen=True)
-class _Constraint:
-    """One zone's barrier ``l = c.x + b mapped + d`` this step, and the value ``info["h"]`` measures."""
-
-    key: tuple  # (vehicle serial, zone index, mode): the L-ZCBF agent id
-    vehicle: object
-    mapped: float  # the vehicle's position mapped onto the ego's route (m)
-    c: np.ndarray
-    b: float
-    d: float
-    row_margin: float
-    row_margin_slope: np.ndarray | None
-    barrier: float  # l at the sensed state (m)
-    measured: float
-    mode: str  # "follow", "lead" or "stop"
-    speed: float
-    speed_bound: float
 
 
 @dataclass(frozen=True)
@@ -389,11 +324,11 @@ class HighwayIntersectionEnv(SafeEnv):
             serial, path, r = tracked
             seen.add(id(vehicle))
             speed = float(vehicle.speed)
-            bound = _speed_bound(speed, path_lanes(network, path))
+            bound = speed_bound(speed, path_lanes(network, path))
             for k, zone in enumerate(conflict_zones(network, self._route_indices, path)):
                 if s > zone.ego_out or r > zone.other_out:
                     continue
-                candidate = _Candidate(serial, k, zone, r, speed, bound, vehicle.lane_index[:2] in on_route, vehicle)
+                candidate = Candidate(serial, k, zone, r, speed, bound, vehicle.lane_index[:2] in on_route, vehicle)
                 constraints.append(candidate)
         self._vehicles = {key: entry for key, entry in self._vehicles.items() if key in seen}
         # the order: the ego goes first through a zone only if nothing it yields to stands before the zone's
@@ -431,7 +366,7 @@ class HighwayIntersectionEnv(SafeEnv):
         """Which constraints' vehicles are outside what the barriers assume of them (``info["assumption_breaches"]``).
 
         The barriers assume that every other vehicle drives forward, brakes at most ``other_braking`` and keeps
-        within its speed bound (:func:`_speed_bound`), and that each barrier is non-negative when its vehicle is
+        within its speed bound (:func:`speed_bound`), and that each barrier is non-negative when its vehicle is
         first sensed. A vehicle that broke one of them (:meth:`_breaking_vehicles`; a cut-in) taints its
         constraints, and a tainted constraint stays so while its barrier is negative: the shield's guarantee does
         not cover it then, and a violation of it is the other's. A committed "go first" whose way out a tainted
@@ -521,7 +456,7 @@ class HighwayIntersectionEnv(SafeEnv):
         waiting for one vehicle, it should not stand inside the zone of a vehicle not yet in sight.
         """
         zone = candidate.zone
-        stops_at = self._mapped(candidate, "follow") + _stopping_distance(candidate.speed, self.params.other_braking)
+        stops_at = self._mapped(candidate, "follow") + stopping_distance(candidate.speed, self.params.other_braking)
         if stops_at >= zone.ego_in:
             return "follow", stops_at
         for line in self._stop_lines:
@@ -553,13 +488,13 @@ class HighwayIntersectionEnv(SafeEnv):
         ``lead``: the ego stays ahead of the vehicle mapped onto its route by the vehicle's own time headway, less
         what it loses catching up to the vehicle's speed at ``a_go = commit_acceleration * a_max``:
         ``s - z - lead_headway v_other - gap - C(v_other - v) >= 0``. ``C`` counts highway-env's frames, as ``D``
-        below does (:func:`_frame_stopping_distance` of the lag at ``a_go``; 0 for a lag <= 0; about
+        below does (:func:`frame_stopping_distance` of the lag at ``a_go``; 0 for a lag <= 0; about
         ``lag^2 / (2 a_go) + lag f / 2``). With the continuous ``lag^2 / (2 a_go)`` (used before) a step of full
         throttle against the vehicle at its bound lost up to 1.3 cm (at a lag of 0.8 m/s).
 
         ``stop`` / ``follow``: the ego can stop before ``z``, the zone's entry or the point where the mapped
         vehicle would stop at ``other_braking``: ``z - s - D(v) - gap >= 0`` with ``D`` the distance the ego
-        travels braking at ``a_b = stop_braking * a_max`` in highway-env's frames (:func:`_frame_stopping_distance`,
+        travels braking at ``a_b = stop_braking * a_max`` in highway-env's frames (:func:`frame_stopping_distance`,
         about ``v^2 / (2 a_b) + v f / 2``).
 
         Both are convex in ``v`` (piecewise linear): ``c, d`` are the tangent at the current speed (exact at the
@@ -575,22 +510,22 @@ class HighwayIntersectionEnv(SafeEnv):
             going, other = p.commit_acceleration * p.a_max, candidate.speed_bound
 
             def catch_up(speed):  # (loss, its slope in the ego's speed): C(v_other - v) of the docstring
-                return _frame_stopping_distance(other - speed, going, frame) if other > speed else (0.0, 0.0)
+                return frame_stopping_distance(other - speed, going, frame) if other > speed else (0.0, 0.0)
 
             lost, slope = catch_up(v)
             return (np.array([1.0, slope]), -1.0, -p.lead_headway * other - gap - lost - slope * v,
                     lambda travel, speed: travel - (catch_up(speed)[0] - lost))
         braking = p.stop_braking * p.a_max
-        stopping, slope = _frame_stopping_distance(v, braking, frame)
+        stopping, slope = frame_stopping_distance(v, braking, frame)
         return (np.array([-1.0, -slope]), 1.0, slope * v - stopping - gap,
-                lambda travel, speed: -travel - _frame_stopping_distance(speed, braking, frame)[0] + stopping)
+                lambda travel, speed: -travel - frame_stopping_distance(speed, braking, frame)[0] + stopping)
 
     def _barrier(self, candidate, piece: str, obstacle: float) -> float:
         """``l`` (m) of one zone's barrier with ``z = obstacle`` at the sensed state (:meth:`_tangent`)."""
         c, b, d, _ = self._tangent(candidate, piece)
         return float(c @ self._x + b * obstacle + d)
 
-    def _constraint(self, candidate, piece: str, obstacle: float) -> _Constraint:
+    def _constraint(self, candidate, piece: str, obstacle: float) -> Constraint:
         """One zone's barrier with ``z = obstacle`` (m) (:meth:`_tangent`), its row margin and its measured value."""
         zone, r = candidate.zone, candidate.r
         s, v = self._x
@@ -602,7 +537,7 @@ class HighwayIntersectionEnv(SafeEnv):
                 else math.inf
         else:  # both in the zone at once
             measured = max(zone.ego_in - s, s - zone.ego_out, zone.other_in - r, r - zone.other_out)
-        return _Constraint((candidate.serial, candidate.zone_index, piece), candidate.vehicle, obstacle, c, b, d,
+        return Constraint((candidate.serial, candidate.zone_index, piece), candidate.vehicle, obstacle, c, b, d,
                            margin, slope, barrier, measured, piece, candidate.speed, candidate.speed_bound)
 
     def _ego_travel(self, v: float, u: float) -> tuple[float, float]:
@@ -665,7 +600,7 @@ class HighwayIntersectionEnv(SafeEnv):
         s, v = self._x
         mapped = r + zone.offset
         if mapped > s:
-            return mapped + _stopping_distance(speed, p.other_braking) - s - v * v / (2 * p.a_max) - p.gap
+            return mapped + stopping_distance(speed, p.other_braking) - s - v * v / (2 * p.a_max) - p.gap
         return s - mapped - p.gap
 
     def _attribute(self) -> None:

@@ -222,7 +222,7 @@ def test_a_vehicle_driving_backwards_into_the_ego_is_the_other_vehicles():
     highway-env's IDM sent the car ahead of the stopped ego backwards (its speed floor is -40 m/s), into it. The
     ego, standing at full braking, had no action that kept the headway; before, the braking-safe headway even
     placed the reversing car's stop ahead of it (speed squared)."""
-    from safe_envs.highway_intersection import _stopping_distance
+    from safe_envs.highway_kinematics import stopping_distance as _stopping_distance
 
     assert _stopping_distance(-2.0, 6.0) == -_stopping_distance(2.0, 6.0) < 0  # a reversing car stops behind
     env, _, _, other = crashed_just_ahead()
@@ -301,7 +301,7 @@ def test_each_vehicle_breach_is_named_at_its_threshold():
     it) and keeping the bound are within the assumptions."""
     from types import SimpleNamespace
 
-    from safe_envs.highway_intersection import _Candidate
+    from safe_envs.highway_kinematics import Candidate as _Candidate
 
     env = gym.make("HighwayIntersection-v0").unwrapped
     env.reset(seed=0)
