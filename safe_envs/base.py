@@ -52,8 +52,8 @@ _IMMUTABLE = frozenset((bool, int, float, complex, str, type(None), np.bool_, np
 
 class InfoDict(dict):
     """The ``info`` dict of every env of the package (and, as :class:`shields.InfoReport`, of every shield's report):
-    a ``dict`` whose deep copy costs about half a plain dict's. SB3's ``DummyVecEnv`` deep-copies every step's
-    infos: 3.7 against 9.4 µs for the lane's ``info`` (measured).
+    a ``dict`` with a cheaper deep copy, because SB3's ``DummyVecEnv`` deep-copies every step's infos (the cost:
+    docs/performance.md).
 
     The copy is what ``copy.deepcopy`` makes of a plain dict: immutable values shared, numeric arrays copied
     (one copy of an array that appears twice), anything else deep-copied (tested against ``copy.deepcopy``).
@@ -119,9 +119,8 @@ class ZOHStep:
     ``zoh(x, u, d)`` fills a reused buffer with ``z = [x; u; d]`` and returns ``(x_next, cost)``:
     ``x_next = model.step_matrix @ z`` (what :meth:`~safe_envs.spec.LinearModel.step` computes, bit for bit) and
     ``cost = z' Wd z`` (what :class:`QuadraticStepCost` computes, bit for bit, for a plant whose goal is the
-    origin). Two products instead of five and no per-step concatenation: the single envs' step (#18). The products
-    are ``ndarray.dot`` (BLAS, as ``@`` is, and bit-equal to it; tested): for these few entries half the cost of
-    ``@``, whose ufunc dispatch dominates (0.55 against 1.2 µs for the lane's 4x6, measured).
+    origin). Two products instead of five and no per-step concatenation: the single envs' step. The products
+    are ``ndarray.dot`` (BLAS, as ``@`` is, and bit-equal to it; tested), which skips ``@``'s ufunc dispatch.
     ``d`` omitted is zero, as in ``LinearModel.step``. Units: the model's; the cost in cost units times seconds.
     """
 
@@ -277,7 +276,7 @@ def any_negative(values: np.ndarray) -> bool:
 def uniform_box(rng: np.random.Generator, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """``rng.uniform(low, high)`` for arrays ``low`` and ``high`` of one shape, draw for draw: ``low + (high - low) U``
     with ``U = rng.random(shape)``, the formula numpy's ``uniform`` evaluates (bit for bit, tested), without its
-    broadcasting machinery (2.0 against 13 µs for 4 numbers, measured)."""
+    broadcasting machinery."""
     return low + (high - low) * rng.random(low.shape)
 
 

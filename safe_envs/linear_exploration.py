@@ -27,6 +27,7 @@ import numpy as np
 from safe_envs.base import QuadraticStepCost, StaticBarriersEnv, ZOHStep, check_finite_param, positive, uniform_box
 from safe_envs.canvas import BLUE, DARK, GREY, RED, Canvas
 from safe_envs.spec import AffineBarrier, LinearModel, ModelPrior, QuadraticCost
+from safe_envs.validation import clip_into
 
 __all__ = ["LinearExplorationParams", "LinearExplorationEnv"]
 
@@ -188,8 +189,8 @@ class LinearExplorationEnv(StaticBarriersEnv):
         return -cost
 
     def _observation(self) -> np.ndarray:
-        bound = self.params.divergence_bound  # np.minimum(np.maximum()): np.clip's answer without its Python wrapper
-        return np.minimum(np.maximum(self._x, -bound), bound).astype(np.float32)
+        bound = self.params.divergence_bound
+        return clip_into(self._x, -bound, bound).astype(np.float32)
 
     def _diverged(self) -> bool:
         bound = self.params.divergence_bound  # some |x_i| beyond it, in plain floats: a third of numpy's cost

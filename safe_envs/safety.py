@@ -36,9 +36,8 @@ class SafetySpec:
 
     def __init__(self, barriers: Any, state: Any = None, agents: Any = (),
                  measurements: RelativeMeasurements | None = None, time: float | None = None):
-        # written out (not the dataclass' __init__ with a __post_init__): a shield builds one at every step, and
-        # this costs about half (1.9 against 3.5 µs for the lane's); the same fields: tuples, a float64 copy of
-        # the state
+        # written out (not the dataclass' __init__ with a __post_init__), since a shield builds one at every step;
+        # the same fields: tuples, a float64 copy of the state
         fields = self.__dict__
         fields["barriers"] = barriers if type(barriers) is tuple else tuple(barriers)
         fields["state"] = (state.copy(order="K") if type(state) is np.ndarray and state.dtype == np.float64

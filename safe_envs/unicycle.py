@@ -7,9 +7,9 @@ speed ``v`` (m/s) and turn rate ``omega`` (rad/s):
     p_x' = v cos(theta),    p_y' = v sin(theta),    theta' = omega,
 
 a driftless :class:`~safe_envs.spec.ControlAffineModel` stepped by its exact flow under the held input
-(:func:`unicycle_flow`; until #18 it was RK4 with 4 sub-steps, which agrees to about 1e-13 m and cost 40 times
-as much; the env steps through ``model.step``, so a shield's one-step prediction is the env's next state).
-Each obstacle ``k`` is a disc of centre ``o_k`` and radius ``r_k`` and gives the barrier
+(:func:`unicycle_flow`; it agrees with RK4 at 400 sub-steps to about 1e-13 m, tested; the env steps through
+``model.step``, so a shield's one-step prediction is the env's next state). Each obstacle ``k`` is a disc of centre
+``o_k`` and radius ``r_k`` and gives the barrier
 ``h_k = ||p - o_k|| - r_k`` (a :class:`~safe_envs.spec.Barrier` with its gradient), of relative degree 1 in
 ``v`` wherever the heading is not tangent to the obstacle; the turn rate reaches it through the heading within a
 step. ``u = 0`` leaves the robot where it is (exactly: the model declares ``exact_rest``, checked when it is
@@ -61,6 +61,7 @@ import numpy as np
 from safe_envs.base import StaticBarriersEnv, check_finite_param, positive
 from safe_envs.canvas import BLUE, DARK, GREEN, RED, Canvas
 from safe_envs.spec import Barrier, ControlAffineModel
+from safe_envs.validation import clip_into
 
 __all__ = ["UnicycleObstaclesEnv", "unicycle_flow", "unicycle_input_matrix"]
 
@@ -182,7 +183,7 @@ class UnicycleObstaclesEnv(StaticBarriersEnv):
         for (ox, oy, _), h in zip(self.obstacles, self._barrier_values()):
             parts.append([ox - x[0], oy - x[1], h])
         big = 4.0 * self.arena  # the observation space's bound
-        return np.minimum(np.maximum(np.concatenate(parts), -big), big).astype(np.float32)  # np.clip, unwrapped
+        return clip_into(np.concatenate(parts), -big, big).astype(np.float32)
 
     def _diverged(self) -> bool:
         return bool(np.max(np.abs(self._x[:2])) > self.arena)

@@ -22,13 +22,21 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["ActionCheck", "all_finite", "as_vector", "derivative_bounds", "is_positive", "require_finite",
+__all__ = ["ActionCheck", "all_finite", "as_vector", "clip_into", "derivative_bounds", "is_positive", "require_finite",
            "require_hashable_key", "require_positive"]
 
 
+def clip_into(values: np.ndarray, low: Any, high: Any) -> np.ndarray:
+    """``np.clip(values, low, high)``, element for element (the maximum with ``low``, then the minimum with ``high``,
+    as numpy's ``clip`` computes it; NaN stays NaN), without ``clip``'s argument handling: the envs and shields
+    clip at every step."""
+    return np.minimum(np.maximum(values, low), high)
+
+
 def all_finite(array: np.ndarray) -> bool:
-    """``bool(np.all(np.isfinite(array)))`` for a float array; for a few entries in plain floats (0.3 against 3 µs:
-    the envs build barriers and agents at every step, and validate each, as the shields validate each action)."""
+    """``bool(np.all(np.isfinite(array)))`` for a float array; for a few entries in plain floats, which skips numpy's
+    reduction machinery (the envs build and validate barriers and agents at every step, and the shields every
+    action)."""
     if array.size <= 32:
         return all(map(math.isfinite, array.ravel().tolist()))
     return bool(np.isfinite(array).all())
@@ -84,7 +92,7 @@ class ActionCheck:
             raise ValueError(f"{self.owner}: action must have shape {self.shape}, got shape {u.shape}: {action!r}")
         if not all_finite(u):
             raise ValueError(f"{self.owner}: action must be finite, got {action!r}")
-        return np.minimum(np.maximum(u.reshape(-1), self.low), self.high)  # np.clip's answer, without its wrapper
+        return clip_into(u.reshape(-1), self.low, self.high)
 
     def batch(self, actions: Any) -> np.ndarray:
         """``(n_envs, size)`` float64 actions, each checked and clipped as by ``check(action)``."""

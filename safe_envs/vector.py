@@ -56,7 +56,7 @@ from safe_envs.urban_crossing import (
     vehicle_2_in_lane,
     vehicle_2_visible,
 )
-from safe_envs.validation import ActionCheck
+from safe_envs.validation import ActionCheck, clip_into
 
 __all__ = ["LaneKeepingVectorEnv", "LinearExplorationVectorEnv", "LinearVectorEnv", "MultiRobotSwapVectorEnv",
            "UrbanCrossingVectorEnv"]
@@ -299,7 +299,7 @@ class LinearExplorationVectorEnv(LinearVectorEnv):
         return uniform_box(rng, self.single._start_low, self.single._start_high)
 
     def _observations(self) -> np.ndarray:
-        return np.minimum(np.maximum(self.states, -self._bound), self._bound).astype(np.float32)
+        return clip_into(self.states, -self._bound, self._bound).astype(np.float32)
 
     def _diverged(self, states: np.ndarray) -> np.ndarray:
         return np.any(np.abs(states) > self._bound, axis=1)  # the single env's any(|x_i| > bound)

@@ -41,7 +41,7 @@ import numpy as np
 
 from safe_envs.base import InfoDict
 from safe_envs.spec import SafetySpec, contract_provider
-from safe_envs.validation import ActionCheck
+from safe_envs.validation import ActionCheck, clip_into
 from shields.certificate import Certificate, UncertifiedShieldWarning, no_certificate
 from shields.core.qp import ProjectionQP, holds
 from shields.core.tolerances import SOLUTION_MARGIN
@@ -124,11 +124,10 @@ class BatchShieldReport(TypedDict):
 
 
 class InfoReport(InfoDict):
-    """A :class:`ShieldReport` as the shields put it in ``info["shield"]``: a ``dict`` whose deep copy costs about
-    half a plain dict's (SB3's ``DummyVecEnv`` deep-copies every step's infos: 4.9 against 10.6 µs for the
-    one-input report, measured). It is a :class:`safe_envs.base.InfoDict`, as the envs' own ``info`` is, and
-    copies as one: immutable values shared, numeric arrays copied (one copy of an array that appears twice),
-    anything else deep-copied; it pickles as a plain ``dict``.
+    """A :class:`ShieldReport` as the shields put it in ``info["shield"]``: a ``dict`` with a cheaper deep copy
+    (SB3's ``DummyVecEnv`` deep-copies every step's infos). It is a :class:`safe_envs.base.InfoDict`, as the envs' own
+    ``info`` is, and copies as one: immutable values shared, numeric arrays copied (one copy of an array that appears
+    twice), anything else deep-copied; it pickles as a plain ``dict``.
     """
 
     __slots__ = ()
@@ -224,12 +223,11 @@ def float_margin(dtype: Any, low: np.ndarray, high: np.ndarray) -> float:
 
 def execute(u: np.ndarray, low: np.ndarray, high: np.ndarray, dtype: Any) -> np.ndarray:
     """``u`` as executed: rounded to ``dtype`` and clipped into the bounds in that dtype (``low``, ``high`` already
-    in ``dtype`` skip their rounding). ``np.minimum(np.maximum(.))`` is how numpy defines ``clip``, without its
-    Python wrapper (about 2 µs a call)."""
+    in ``dtype`` skip their rounding)."""
     typed = u.astype(dtype)
     if low.dtype != typed.dtype:
         low, high = low.astype(typed.dtype), high.astype(typed.dtype)
-    return np.minimum(np.maximum(typed, low), high)
+    return clip_into(typed, low, high)
 
 
 def verified_action(qp: ProjectionQP, u_nominal: np.ndarray, G: np.ndarray, b: np.ndarray, margin: float,

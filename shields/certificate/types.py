@@ -22,8 +22,8 @@ def halfspaces_hold(A: np.ndarray, bound: np.ndarray, x: np.ndarray) -> bool:
 
     ``A x`` is :func:`safe_envs.base.row_dots` (each row's products summed in order for ``n < 8``), not a BLAS
     product, so that its compiled twin (:func:`shields.core._compiled_loops.halfspaces_hold`, used for ``n < 8``
-    whenever numba is installed: about 0.6 against 5–7 µs for the 36 halfspaces of the lane's certified subset)
-    rounds alike, and the ``certified`` flag does not depend on whether numba is installed (tested).
+    whenever numba is installed) rounds alike, and the ``certified`` flag does not depend on whether numba is installed
+    (tested).
     """
     return int(np.count_nonzero(row_dots(A, x) <= bound)) == len(bound)
 

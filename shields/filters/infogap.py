@@ -358,8 +358,8 @@ class InfoGapFilter:
 
 def _norms(vectors: np.ndarray) -> np.ndarray:
     """The Euclidean norms over the last axis, its squares added in order: bit for bit ``np.linalg.norm(vectors,
-    axis=-1)`` for fewer than 8 components (numpy sums those in order; tested), without the cost of a reduction
-    over a short axis (48 against 3 µs for 50 robots' ``(50, 50, 2)`` measurements)."""
+    axis=-1)`` for fewer than 8 components (numpy sums those in order; tested), without a reduction over a short
+    axis."""
     if not 0 < vectors.shape[-1] < 8:
         return np.linalg.norm(vectors, axis=-1)
     squares = vectors * vectors

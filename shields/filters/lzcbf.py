@@ -98,8 +98,8 @@ MISS_WINDOW = 20
 
 
 def _kron(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``np.kron(a, b)`` of two matrices by one broadcast product (numpy's ``kron`` is general and costs some
-    10 µs of Python for these few entries)."""
+    """``np.kron(a, b)`` of two matrices by one broadcast product (numpy's ``kron`` is general: its Python
+    dominates for these few entries)."""
     return (a[:, None, :, None] * b[None, :, None, :]).reshape(a.shape[0] * b.shape[0], a.shape[1] * b.shape[1])
 
 

@@ -76,6 +76,7 @@ import numpy as np
 
 from safe_envs.autodiff import COMPLEX_STEP, Derivative, central_differences
 from safe_envs.spec import AffineBarrier, Barrier, ControlAffineModel, DistanceBarrier, SafetySpec
+from safe_envs.validation import clip_into
 from shields.base import ShieldReport, float_margin, make_report
 from shields.certificate._cache import CELL_PROOFS
 from shields.certificate.cell_proof import MAX_CELLS, CellProof, ChainSet, prove_on_cells
@@ -188,7 +189,7 @@ def _chain(degree: int, keep: float) -> _Chain:
 class StepRows:
     """The rows at one state: ``rows(u)`` is every row's value at ``u`` (plain numbers; complex under the complex
     step), ``targets`` the rows' right-hand sides ``(1 - gamma) psi_i(x)``, ``stages`` the ``psi_i(x)``.
-    (A plain class with slots: one is made every step, and a frozen dataclass's ``__init__`` costs 2 µs.)"""
+    (A plain class with slots, since one is made every step.)"""
 
     __slots__ = ("owner", "arguments", "stages")
 
@@ -412,7 +413,7 @@ class NonlinearCBFFilter:
         through the action wrappers below the shield."""
         if self.executor is not None:
             return self.executor.execute(u)
-        return np.minimum(np.maximum(u.astype(self.action_dtype), self._low_exec), self._high_exec)
+        return clip_into(u.astype(self.action_dtype), self._low_exec, self._high_exec)
 
     @staticmethod
     def _holds(rows: list, targets: list) -> bool:
