@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from safe_envs.spec import read_contract
+from shields.core.types import Allocation
 from shields.filters.infogap import InfoGapCBFShield
 
 __all__ = ["InfoGapSwarmController", "SwarmRollout"]
@@ -75,7 +76,7 @@ class InfoGapSwarmController:
         goal_tolerance: an agent has reached its goal within this distance (m).
     """
 
-    def __init__(self, env, allocation: str = "info-gap", alpha: float | None = None,
+    def __init__(self, env, allocation: Allocation = "info-gap", alpha: float | None = None,
                  sensing_radius: float | None = None, symmetry_breaking: str | None = "right-hand",
                  turn: float = 0.5, yield_distance: float | None = None, goal_tolerance: float = 0.05,
                  shield_kwargs: dict | None = None):

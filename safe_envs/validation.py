@@ -69,10 +69,11 @@ class ActionCheck:
     showing the action. Clipping is the documented behaviour: SB3 policies propose out-of-bounds actions.
     """
 
-    def __init__(self, owner: str, space: gym.spaces.Box):
+    def __init__(self, owner: str, space: gym.spaces.Box, error: type[ValueError] = ValueError):
         if not isinstance(space, gym.spaces.Box):
             raise TypeError(f"{owner} needs a Box action space, got {space}")
         self.owner = owner
+        self.error = error  # what a bad action raises: a ValueError, or a subclass the caller names
         self.shape = space.shape
         self.size = int(np.prod(space.shape))
         self.low = space.low.reshape(-1).astype(np.float64)
@@ -85,13 +86,13 @@ class ActionCheck:
         if self._scalar and isinstance(action, np.ndarray) and action.size == 1:  # the fast path of one input
             value = float(action.item())
             if not math.isfinite(value):
-                raise ValueError(f"{self.owner}: action must be finite, got {action!r}")
+                raise self.error(f"{self.owner}: action must be finite, got {action!r}")
             return np.array([min(max(value, self._low_scalar), self._high_scalar)])
         u = np.asarray(action, dtype=np.float64)
         if u.size != self.size:
-            raise ValueError(f"{self.owner}: action must have shape {self.shape}, got shape {u.shape}: {action!r}")
+            raise self.error(f"{self.owner}: action must have shape {self.shape}, got shape {u.shape}: {action!r}")
         if not all_finite(u):
-            raise ValueError(f"{self.owner}: action must be finite, got {action!r}")
+            raise self.error(f"{self.owner}: action must be finite, got {action!r}")
         return clip_into(u.reshape(-1), self.low, self.high)
 
     def batch(self, actions: Any) -> np.ndarray:
@@ -99,10 +100,10 @@ class ActionCheck:
         u = np.asarray(actions, dtype=np.float64)
         count = u.shape[0] if u.ndim else 0
         if u.size != count * self.size:
-            raise ValueError(f"{self.owner}: actions must have shape (n_envs, {self.size}), got {np.shape(actions)}")
+            raise self.error(f"{self.owner}: actions must have shape (n_envs, {self.size}), got {np.shape(actions)}")
         u = u.reshape(count, self.size)
         if not all_finite(u):
-            raise ValueError(f"{self.owner}: actions must be finite, got {actions!r}")
+            raise self.error(f"{self.owner}: actions must be finite, got {actions!r}")
         return np.clip(u, self.low, self.high)
 
 

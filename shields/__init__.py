@@ -38,6 +38,8 @@ _MODULES = {
     "Certificate": "shields.certificate",
     "Polytope": "shields.certificate",
     "UncertifiedShieldWarning": "shields.certificate",
+    "InvalidActionError": "shields.core.errors",
+    "ShieldError": "shields.core.errors",
     "ProjectionQP": "shields.core.qp",
     "CBFRows": "shields.core.rows",
     "relative_degree": "shields.core.rows",
@@ -77,12 +79,14 @@ __all__ = [
     "InfoGapCBFShield",
     "InfoGapFilter",
     "InfoReport",
+    "InvalidActionError",
     "LZCBFFilter",
     "LZCBFShield",
     "Polytope",
     "ProjectionQP",
     "REPORT_KEYS",
     "SafetyAwareIdentifier",
+    "ShieldError",
     "ShieldLoggerCallback",
     "ShieldReport",
     "ShieldWrapper",
@@ -99,6 +103,7 @@ __all__ = [
 if TYPE_CHECKING:  # the real classes, for type checkers and IDEs
     from shields.base import REPORT_KEYS, ActionFilter, InfoReport, ShieldReport, ShieldWrapper
     from shields.certificate import Certificate, Polytope, UncertifiedShieldWarning
+    from shields.core.errors import InvalidActionError, ShieldError
     from shields.core.qp import ProjectionQP
     from shields.core.rows import CBFRows, relative_degree
     from shields.filters.arcbf import ARCBFFilter, ARCBFShield

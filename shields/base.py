@@ -43,6 +43,7 @@ from safe_envs.base import InfoDict
 from safe_envs.spec import SafetySpec, contract_provider
 from safe_envs.validation import ActionCheck, clip_into
 from shields.certificate import Certificate, UncertifiedShieldWarning, no_certificate
+from shields.core.errors import InvalidActionError
 from shields.core.qp import ProjectionQP, holds
 from shields.core.tolerances import SOLUTION_MARGIN
 from shields.transforms import ActionTransform, find_action_transform
@@ -317,7 +318,7 @@ class ShieldWrapper(gym.Wrapper):
             composable.executor = self.transform
             composable._ulp = max(float(composable._ulp), self.transform.margin)
         self.intervention_penalty = penalty
-        self.action_check = ActionCheck(name, env.action_space)  # type: ignore[arg-type]
+        self.action_check = ActionCheck(name, env.action_space, InvalidActionError)  # type: ignore[arg-type]
         self._action_shape = env.action_space.shape  # as the action check, fixed at construction
         self.interventions = 0
         self.infeasible_steps = 0

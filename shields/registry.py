@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import gymnasium as gym
 
 from safe_envs.spec import ControlAffineModel, LinearModel, has_contract, read_contract
+from shields.core.errors import ShieldError
+from shields.core.types import SHIELD_MODES
 from shields.filters.arcbf import ARCBFShield
 from shields.filters.barrier_cost import BarrierCost
 from shields.filters.cbf import CBFShield
@@ -32,12 +34,11 @@ from shields.filters.lzcbf import LZCBFShield
 __all__ = ["SHIELDS", "SHIELD_MODES", "ShieldNotApplicableError", "ShieldEntry", "check_applicable", "default_shield",
            "make_shield"]
 
-SHIELD_MODES = ("proposed", "executed", "penalty")
 """What a learner trains on under a shield (:mod:`shields.integrations.training_modes`, ``safeshield compare
 --shield-mode``)."""
 
 
-class ShieldNotApplicableError(ValueError):
+class ShieldNotApplicableError(ShieldError, ValueError):
     """The named shield cannot protect this env (it lacks what the shield reads), or the name is unknown."""
 
 

@@ -26,6 +26,7 @@ from shields.certificate.types import (
 from shields.core.gains import barrier_gain, validate_alpha
 from shields.core.rows import CBFRows
 from shields.core.tolerances import LP_TOLERANCE
+from shields.core.types import Gains
 
 
 # ---------------------------------------------------------------------------------------------- certify
@@ -55,7 +56,7 @@ def certificate_key(model: LinearModel, barriers: Sequence[Any], low, high, gain
             tuple(gains), margin)
 
 
-def certify_linear(model: LinearModel, barriers: Sequence[Any], low: Any, high: Any, alpha: Any = None,
+def certify_linear(model: LinearModel, barriers: Sequence[Any], low: Any, high: Any, alpha: Gains = None,
                    margin: float = 0.0) -> Certificate:
     """Certify the CBF-QP of ``model`` with static affine ``barriers`` and the action box ``[low, high]``.
 

@@ -17,6 +17,7 @@ from shields.certificate.types import (
 )
 from shields.core.gains import barrier_gain, validate_alpha
 from shields.core.rows import CBFRows
+from shields.core.types import Gains
 
 MOVING_ASSUMPTIONS = (
     "the env steps exactly this LinearModel by zero-order hold",
@@ -26,7 +27,7 @@ MOVING_ASSUMPTIONS = (
 )
 
 
-def certify_moving(model: LinearModel, motions: Sequence[Any], low: Any, high: Any, alpha: Any = None,
+def certify_moving(model: LinearModel, motions: Sequence[Any], low: Any, high: Any, alpha: Gains = None,
                    margin: float = 0.0) -> Certificate:
     """Certify the CBF-QP of moving affine barriers ``h_b = c_b.x + d_b`` under their :class:`BarrierMotion`.
 

@@ -22,11 +22,10 @@ from shields.certificate.types import (
     barriers_key,
     no_certificate,
 )
+from shields.core.types import KEEP_MODES, Gains, Keep
 
-KEEP_MODES = ("auto", "barriers", "subset")
 
-
-def shield_plan(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float, keep: Any = "auto",
+def shield_plan(env: Any, model: Any, low: Any, high: Any, alpha: Gains, margin: float, keep: Keep = "auto",
                 reader: str = "CBFShield") -> tuple[Certificate, Polytope | MovingSubset | None]:
     """:func:`_plan`, with the certified barriers recorded in the certificate (``barrier_key``), so that a step
     whose barriers differ from them is not reported certified (:meth:`Certificate.covers`)."""
@@ -43,7 +42,7 @@ def shield_plan(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: f
     return dataclasses.replace(certificate, barrier_key=key), invariant_set
 
 
-def _plan(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float, keep: Any = "auto",
+def _plan(env: Any, model: Any, low: Any, high: Any, alpha: Gains, margin: float, keep: Keep = "auto",
           reader: str = "CBFShield") -> tuple[Certificate, Polytope | MovingSubset | None]:
     """What a CBF shield keeps, and its certificate: ``(certificate, invariant_set)``.
 
@@ -111,7 +110,7 @@ def distance_certificate(model: LinearModel, barriers: Sequence[DistanceBarrier]
                        assumptions=assumptions, dt=model.dt)
 
 
-def shield_certificate(env: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float,
+def shield_certificate(env: Any, model: Any, low: Any, high: Any, alpha: Gains, margin: float,
                        reader: str = "CBFShield") -> Certificate:
     """The certificate of a CBF shield with this ``model``, bounds, gains and float margin on ``env``'s static
     ``barriers`` (a gymnasium env, or a list of sub-envs' barriers for the vector shields)."""
@@ -162,7 +161,7 @@ def _shared_moving_contract(get_attr: Any) -> _MovingContract | None:
     return _MovingContract(motions[0], boxes[0])
 
 
-def batch_plan(get_attr: Any, model: Any, low: Any, high: Any, alpha: Any, margin: float, keep: Any = "auto",
+def batch_plan(get_attr: Any, model: Any, low: Any, high: Any, alpha: Gains, margin: float, keep: Keep = "auto",
                reader: str = "VectorCBFShield") -> tuple[Certificate, Polytope | MovingSubset | None]:
     """:func:`shield_plan` for a batched shield (``get_attr`` is the vector env's): on the sub-envs' static
     barriers, when they share them; on their moving barriers' ``barrier_motion`` and ``operating_box``, when

@@ -19,6 +19,7 @@ from shields.certificate.types import (
 from shields.core.gains import barrier_gain, validate_alpha
 from shields.core.rows import robust_zoh
 from shields.core.tolerances import LP_TOLERANCE
+from shields.core.types import Gains
 
 ROBUST_ASSUMPTIONS = (
     "the plant's [A, B] lies in the prior's box |[A, B] - [A0, B0]| <= prior_bound (the prior is true)",
@@ -31,7 +32,7 @@ ROBUST_ASSUMPTIONS = (
 
 
 def certify_robust(A0: Any, B0: Any, prior_bound: Any, dt: float, barriers: Sequence[Any], low: Any, high: Any,
-                   alpha: Any = None, margin: float = 0.0) -> Certificate:
+                   alpha: Gains = None, margin: float = 0.0) -> Certificate:
     """Certify the AR-CBF QP (:mod:`shields.filters.arcbf`) over every model of the prior's box, exactly.
 
     The rows ``a u - b |u| >= r(x)`` have ``b >= 0`` and ``r`` convex in ``x`` (``r`` holds ``|c| Dx |x|``), so

@@ -29,6 +29,7 @@ import numpy as np
 
 from shields.core.batch_kernels import IntervalKernel, KernelResult
 from shields.core.rows import StackedRows
+from shields.core.types import KERNELS, Kernel
 
 __all__ = ["AVAILABLE", "KERNELS", "CompiledIntervalKernel", "CompiledTwoInputKernel", "compiles"]
 
@@ -38,13 +39,12 @@ AVAILABLE = importlib.util.find_spec("numba") is not None
 ROUNDED_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 """The action dtypes the compiled kernels round to; any other runs the numpy kernels."""
 
-KERNELS = ("auto", "numba", "numpy")
 """The ``kernel=`` choices of the CBF filters: ``"numba"`` the compiled kernels, ``"numpy"`` the uncompiled ones
 (numpy, or plain Python floats for the single filter's closed form), ``"auto"`` the compiled ones when numba is
 installed. Both make the same decisions (tested)."""
 
 
-def compiles(kernel: str, dtype: Any, name: str) -> bool:
+def compiles(kernel: Kernel, dtype: Any, name: str) -> bool:
     """Whether ``kernel`` runs the compiled kernels for actions of ``dtype``.
 
     Raises:

@@ -14,11 +14,12 @@ Example:
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from safe_envs.validation import is_positive
+from shields.core.types import Gains
 
 __all__ = ["DEFAULT_ALPHA", "barrier_gain", "validate_alpha"]
 
@@ -26,7 +27,7 @@ DEFAULT_ALPHA = 1.0
 """Class-K gain (1/s) used when neither the shield's ``alpha`` nor the barrier suggests one."""
 
 
-def validate_alpha(alpha: Any, owner: str = "CBFShield") -> None:
+def validate_alpha(alpha: Gains, owner: str = "CBFShield") -> None:
     """Raise ``ValueError`` unless ``alpha`` is ``None``, a gain, a sequence or a dict of gains, all finite ``> 0``."""
     values: list = []
     if isinstance(alpha, dict):
@@ -40,7 +41,7 @@ def validate_alpha(alpha: Any, owner: str = "CBFShield") -> None:
             raise ValueError(f"{owner}: alpha must be finite numbers > 0 (1/s), got {alpha!r}")
 
 
-def barrier_gain(alpha: Any, index: int, barrier: Any) -> float:
+def barrier_gain(alpha: Gains, index: int, barrier: Any) -> float:
     """Class-K gain (1/s) of the ``index``-th barrier: from ``alpha`` (number, sequence or dict by name), else
     the barrier's own ``alpha``, else :data:`DEFAULT_ALPHA`."""
     if isinstance(alpha, dict):
@@ -51,6 +52,6 @@ def barrier_gain(alpha: Any, index: int, barrier: Any) -> float:
             raise ValueError(f"CBFShield: {len(alpha)} gains given for at least {index + 1} barriers")
         return float(alpha[index])
     elif alpha is not None:
-        return float(alpha)
+        return float(cast(float, alpha))
     own = getattr(barrier, "alpha", None)
     return float(own) if own is not None else DEFAULT_ALPHA

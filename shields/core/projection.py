@@ -26,13 +26,14 @@ import functools
 import numpy as np
 
 from shields.core.tolerances import CANDIDATE_TOL
+from shields.core.types import Kernel
 
 __all__ = ["project_two_inputs"]
 
 
 
 def project_two_inputs(u_nom: np.ndarray, G: np.ndarray, b: np.ndarray, low: np.ndarray,
-                       high: np.ndarray, kernel: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+                       high: np.ndarray, kernel: Kernel = "auto") -> tuple[np.ndarray, np.ndarray]:
     """``(u, solved)``: ``(Q, 2)`` solutions and a ``(Q,)`` mask (module docstring).
 
     Args:

@@ -37,10 +37,10 @@ import scipy.sparse
 
 from safe_envs.validation import all_finite
 from shields.core.tolerances import DAQP_PRIMAL_TOL, FEASIBILITY_TOL, ROUNDING_MARGIN
+from shields.core.types import SOLVERS, Solver
 
 __all__ = ["ProjectionQP", "QPStatus", "SOLVERS", "clip_to_interval", "holds", "satisfies"]
 
-SOLVERS = ("auto", "closed-form", "daqp", "osqp")
 
 
 @dataclass
@@ -101,7 +101,7 @@ class ProjectionQP:
         backup_action: applied when even the slack QP fails; default zeros clipped to the bounds.
     """
 
-    def __init__(self, low, high, solver: str = "auto", slack_weight: float = 1e6, backup_action=None):
+    def __init__(self, low, high, solver: Solver = "auto", slack_weight: float = 1e6, backup_action=None):
         if solver not in SOLVERS:
             raise ValueError(f"ProjectionQP: solver must be one of {SOLVERS}, got {solver!r}")
         if not slack_weight > 0:

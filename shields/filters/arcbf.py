@@ -65,6 +65,7 @@ from shields.certificate.robust_subset import robust_invariant_subset, subset_ba
 from shields.core.gains import barrier_gain, validate_alpha
 from shields.core.rows import relative_degree, robust_zoh
 from shields.core.tolerances import DAQP_PRIMAL_TOL, ROUNDING_MARGIN
+from shields.core.types import KeepMode
 from shields.filters.identifier import ExperienceReplayIdentifier
 from shields.transforms import ActionTransform
 
@@ -422,7 +423,7 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
                  schedule_rate: float = 0.5, clf: bool = False, clf_weight: float = 10.0, Q=None, R=None,
                  beta: float = 1.0, beta_psi1: float = 10.0, beta_psi2: float = 10.0,
                  stack_size: int | None = None, learn: bool = True, intervention_penalty: float = 0.0,
-                 slack_weight: float = 1e6, backup_action=None, keep: str = "auto"):
+                 slack_weight: float = 1e6, backup_action=None, keep: KeepMode = "auto"):
         RecordConstructorArgs.__init__(
             self, A0=A0, B0=B0, prior_bound=prior_bound, alpha=alpha, bound=bound, schedule_rate=schedule_rate,
             clf=clf, clf_weight=clf_weight, Q=Q, R=R, beta=beta, beta_psi1=beta_psi1, beta_psi2=beta_psi2,
@@ -465,7 +466,7 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         ShieldWrapper.__init__(self, env, filter, intervention_penalty,
                                certificate=self._certificate(static, space, alpha, bound, filter, keep))
 
-    def _certificate(self, static, space, alpha, bound: str, filter: ARCBFFilter, keep: str) -> Certificate:
+    def _certificate(self, static, space, alpha, bound: str, filter: ARCBFFilter, keep: KeepMode) -> Certificate:
         """The robust QP certified over the prior's box (:func:`~shields.certificate.certify_robust`); where that is
         refuted (or ``keep="subset"``), a certified subset
         (:func:`~shields.certificate.robust_subset.robust_invariant_subset`), which the filter then keeps instead of the

@@ -39,6 +39,7 @@ from shields.core.gains import barrier_gain, validate_alpha
 from shields.core.qp import ProjectionQP, clip_to_interval
 from shields.core.rows import CBFRows, MovingSetRows, SetRows, StackedRows
 from shields.core.tolerances import ROUNDING_MARGIN
+from shields.core.types import Gains, Keep, Kernel, Solver
 from shields.filters.nonlinear import NonlinearCBFFilter, certify_nonlinear, needs_nonlinear_filter
 from shields.transforms import ActionTransform
 
@@ -79,12 +80,12 @@ class CBFFilter:
         low,
         high,
         alpha=None,
-        solver: str = "auto",
+        solver: Solver = "auto",
         slack_weight: float = 1e6,
         backup_action=None,
         action_dtype=np.float32,
         invariant_set: Polytope | MovingSubset | None = None,
-        kernel: str = "auto",
+        kernel: Kernel = "auto",
     ):
         if not isinstance(model, LinearModel):
             raise TypeError(
@@ -291,12 +292,12 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
         self,
         env: gym.Env,
         alpha=None,
-        solver: str = "auto",
+        solver: Solver = "auto",
         intervention_penalty: float = 0.0,
         slack_weight: float = 1e6,
         backup_action=None,
         keep="auto",
-        kernel: str = "auto",
+        kernel: Kernel = "auto",
     ):
         RecordConstructorArgs.__init__(
             self,
@@ -358,7 +359,7 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
         ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=certificate)
 
 
-def certify(env: gym.Env, alpha: Any = None, keep: Any = "auto", margin: float | None = None) -> Certificate:
+def certify(env: gym.Env, alpha: Gains = None, keep: Keep = "auto", margin: float | None = None) -> Certificate:
     """The certificate :class:`~shields.CBFShield` computes on ``env`` (``model``, static ``barriers``, bounds).
 
     Args:
@@ -379,7 +380,7 @@ def certify(env: gym.Env, alpha: Any = None, keep: Any = "auto", margin: float |
 
 
 def certified_gains(env: gym.Env, scales: Sequence[float] = tuple(np.geomspace(0.125, 8.0, 13)),
-                    alpha: Any = None) -> list[tuple[float, Certificate]]:
+                    alpha: Gains = None) -> list[tuple[float, Certificate]]:
     """:func:`certify` with every barrier's gain multiplied by each of ``scales``: ``[(scale, certificate)]``."""
     barriers = tuple(read_contract(env, "barriers", "certified_gains"))
     base = [barrier_gain(alpha, i, b) for i, b in enumerate(barriers)]

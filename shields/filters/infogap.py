@@ -59,13 +59,13 @@ from shields.certificate import no_certificate
 from shields.core.projection import project_two_inputs
 from shields.core.qp import ProjectionQP
 from shields.core.tolerances import ROUNDING_MARGIN
+from shields.core.types import ALLOCATIONS, Allocation
 
 __all__ = ["ALLOCATIONS", "InfoGapCBFShield", "InfoGapFilter", "errors_beyond_horizon", "share", "steady_dip"]
 
-ALLOCATIONS = ("info-gap", "equal", "worst-case")
 
 
-def share(alpha_ij: float, confidence_i: float, confidence_j: float, allocation: str = "info-gap"):
+def share(alpha_ij: float, confidence_i: float, confidence_j: float, allocation: Allocation = "info-gap"):
     """``(alpha_i, alpha_j)`` with ``alpha_i + alpha_j = alpha_ij`` (5.13) for the pair's confidences ``1/phi``.
 
     ``"info-gap"`` is (5.27): ``alpha_i = alpha_ij c_i / (c_i + c_j)`` (``c = 1/phi``), so ``alpha_i phi_i =
@@ -82,7 +82,7 @@ def share(alpha_ij: float, confidence_i: float, confidence_j: float, allocation:
     return alpha_ij * confidence_i / total, alpha_ij * confidence_j / total
 
 
-def steady_dip(alpha_ij: float, dt: float, errors, allocation: str = "info-gap") -> float:
+def steady_dip(alpha_ij: float, dt: float, errors, allocation: Allocation = "info-gap") -> float:
     """Largest settle-below-``D_s`` (m) of any pair under steady harmful errors ``errors`` (m) and active rows.
 
     From ``h_(k+1) = (1 - gamma) h_k - (gamma_i e_i + gamma_j e_j)``: the fixed point is
@@ -122,7 +122,7 @@ class InfoGapFilter:
     learns = False
 
     def __init__(self, n_agents: int, dim: int, safe_distance: float, dt: float, low, high, alpha: float = 1.0,
-                 allocation: str = "info-gap", sensing_radius: float | None = None, error_bounds=None,
+                 allocation: Allocation = "info-gap", sensing_radius: float | None = None, error_bounds=None,
                  slack_weight: float = 1e6, backup_action=None, action_dtype=np.float32):
         if allocation not in ALLOCATIONS:
             raise ValueError(f"InfoGapCBFShield: allocation must be one of {ALLOCATIONS}, got {allocation!r}")
@@ -448,7 +448,7 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
 
     filter: InfoGapFilter
 
-    def __init__(self, env: gym.Env, allocation: str = "info-gap", alpha: float | None = None,
+    def __init__(self, env: gym.Env, allocation: Allocation = "info-gap", alpha: float | None = None,
                  sensing_radius: float | None = None, error_bounds=None, intervention_penalty: float = 0.0,
                  slack_weight: float = 1e6, backup_action=None):
         RecordConstructorArgs.__init__(self, allocation=allocation, alpha=alpha, sensing_radius=sensing_radius,

@@ -84,6 +84,7 @@ from shields.certificate.types import Certificate, no_certificate
 from shields.core.gains import barrier_gain, validate_alpha
 from shields.core.qp import ProjectionQP, clip_to_interval
 from shields.core.tolerances import ROUNDING_MARGIN
+from shields.core.types import Gains, Solver
 from shields.transforms import ActionTransform
 
 __all__ = ["NONLINEAR_ASSUMPTIONS", "NonlinearCBFFilter", "certify_nonlinear", "lie_relative_degree",
@@ -244,7 +245,7 @@ class NonlinearCBFFilter:
     then says whether the state is in the safe set, from the stages the step computes anyway when every barrier
     has relative degree 1 (the stages are then the barriers' values, exactly ``Barrier.value``'s)."""
 
-    def __init__(self, model: Any, low, high, alpha=None, solver: str = "auto", slack_weight: float = 1e6,
+    def __init__(self, model: Any, low, high, alpha=None, solver: Solver = "auto", slack_weight: float = 1e6,
                  backup_action=None, action_dtype=np.float32, max_iterations: int = MAX_ITERATIONS):
         for name in ("step", "g", "dt", "state_dim", "action_dim"):
             if not hasattr(model, name):
@@ -547,7 +548,7 @@ SAMPLE_DRAWS = 100
 """The sampled check draws up to this many times ``samples`` states to find ``samples`` inside the kept set."""
 
 
-def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, alpha: Any = None,
+def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, alpha: Gains = None,
                       samples: int = 300, seed: int = 0, filter: NonlinearCBFFilter | None = None,
                       max_cells: int = MAX_CELLS) -> Certificate:
     """What can be said of the nonlinear shield's feasibility on the set it keeps (module docstring).

@@ -23,6 +23,8 @@ except ImportError as error:  # pragma: no cover - exercised only without the sb
 
 from safe_envs.validation import ActionCheck
 from shields.base import BatchShieldReport, report_rows
+from shields.core.errors import InvalidActionError
+from shields.core.types import Kernel, Solver
 from shields.transforms import require_unwrapped_actions
 from shields.vector.batch_cbf import NativeBarriers, batch_filter
 
@@ -48,8 +50,8 @@ class VecCBFShield(VecEnvWrapper):
         kernel: as for :class:`~shields.VectorCBFShield`.
     """
 
-    def __init__(self, venv, alpha=None, solver: str = "auto", slack_weight: float = 1e6, backup_action=None,
-                 keep="auto", kernel: str = "auto"):
+    def __init__(self, venv, alpha=None, solver: Solver = "auto", slack_weight: float = 1e6, backup_action=None,
+                 keep="auto", kernel: Kernel = "auto"):
         super().__init__(venv)
         if not isinstance(venv.action_space, gym.spaces.Box):
             raise TypeError(f"VecCBFShield needs a Box action space, got {venv.action_space}")
@@ -58,7 +60,7 @@ class VecCBFShield(VecEnvWrapper):
         self.batch, self.certificate = batch_filter(venv.get_attr("model"), venv.action_space, alpha, solver,
                                                     slack_weight, backup_action, venv.get_attr, keep, "VecCBFShield",
                                                     kernel)
-        self.action_check = ActionCheck("VecCBFShield", venv.action_space)
+        self.action_check = ActionCheck("VecCBFShield", venv.action_space, InvalidActionError)
         self.interventions = np.zeros(venv.num_envs, dtype=np.int64)
         self.infeasible_steps = np.zeros(venv.num_envs, dtype=np.int64)
         self._reports: BatchShieldReport | None = None

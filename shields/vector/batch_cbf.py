@@ -50,9 +50,11 @@ from shields.base import BatchShieldReport, float_margin, warn_uncertified
 from shields.certificate import Certificate, batch_plan, no_certificate
 from shields.core import compiled
 from shields.core.batch_kernels import CLIPPED, PENDING, IntervalKernel
+from shields.core.errors import InvalidActionError
 from shields.core.projection import project_two_inputs
 from shields.core.rows import SetRows
 from shields.core.tolerances import ROUNDING_MARGIN
+from shields.core.types import Kernel, Solver
 from shields.filters.cbf import CBFFilter
 from shields.transforms import map_margin, require_unwrapped_actions
 
@@ -137,7 +139,7 @@ class BatchCBFFilter:
         filter: the per-env filter whose rules (model, bounds, gains, solver, fallbacks) are applied.
     """
 
-    def __init__(self, filter: CBFFilter, kernel: str = "auto"):
+    def __init__(self, filter: CBFFilter, kernel: Kernel = "auto"):
         self._compiled = compiled.compiles(kernel, filter.action_dtype, "BatchCBFFilter")
         self.filter = filter
         self.kernel_choice = kernel
@@ -460,7 +462,7 @@ def _shared_model(models) -> LinearModel:
 
 def batch_filter(models, space: gym.spaces.Box, alpha, solver, slack_weight, backup_action, get_attr=None,
                  keep="auto", name: str = "VectorCBFShield",
-                 kernel: str = "auto") -> tuple[BatchCBFFilter, Certificate]:
+                 kernel: Kernel = "auto") -> tuple[BatchCBFFilter, Certificate]:
     """The batched filter of the vector shields and its certificate (:func:`shields.certificate.batch_plan` on the
     sub-envs' static barriers, read through ``get_attr``)."""
     low = space.low.reshape(-1).astype(np.float64)
@@ -539,8 +541,8 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             (:data:`shields.core.compiled.KERNELS`).
     """
 
-    def __init__(self, env, alpha=None, solver: str = "auto", slack_weight: float = 1e6, backup_action=None,
-                 keep="auto", kernel: str = "auto"):
+    def __init__(self, env, alpha=None, solver: Solver = "auto", slack_weight: float = 1e6, backup_action=None,
+                 keep="auto", kernel: Kernel = "auto"):
         super().__init__(env)
         space = env.single_action_space
         if not isinstance(space, gym.spaces.Box):
@@ -548,7 +550,7 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         require_unwrapped_actions(space, [base.action_space for base in env.get_attr("unwrapped")], "VectorCBFShield")
         self.batch, self.certificate = batch_filter(list(env.get_attr("model")), space, alpha, solver, slack_weight,
                                                     backup_action, env.get_attr, keep, "VectorCBFShield", kernel)
-        self.action_check = ActionCheck("VectorCBFShield", space)
+        self.action_check = ActionCheck("VectorCBFShield", space, InvalidActionError)
         self.interventions = np.zeros(env.num_envs, dtype=np.int64)
         self.infeasible_steps = np.zeros(env.num_envs, dtype=np.int64)
         self._next_step_autoreset = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) == \
