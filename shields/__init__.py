@@ -40,6 +40,7 @@ _MODULES = {
     "UncertifiedShieldWarning": "shields.certificate",
     "InvalidActionError": "shields.core.errors",
     "ShieldError": "shields.core.errors",
+    "ModelMismatchWarning": "shields.monitor",
     "ProjectionQP": "shields.core.qp",
     "CBFRows": "shields.core.rows",
     "relative_degree": "shields.core.rows",
@@ -82,6 +83,7 @@ __all__ = [
     "InvalidActionError",
     "LZCBFFilter",
     "LZCBFShield",
+    "ModelMismatchWarning",
     "Polytope",
     "ProjectionQP",
     "REPORT_KEYS",
@@ -114,6 +116,7 @@ if TYPE_CHECKING:  # the real classes, for type checkers and IDEs
     from shields.filters.lzcbf import LZCBFFilter, LZCBFShield, SafetyAwareIdentifier
     from shields.integrations.callbacks import ShieldLoggerCallback
     from shields.integrations.sb3_vec_env import VecCBFShield
+    from shields.monitor import ModelMismatchWarning
     from shields.vector.batch_cbf import BatchCBFFilter, VectorCBFShield
     from shields.vector.torch_filter import TorchCBFFilter
 

@@ -46,6 +46,7 @@ from shields.certificate import Certificate, UncertifiedShieldWarning, no_certif
 from shields.core.errors import InvalidActionError
 from shields.core.qp import ProjectionQP, holds
 from shields.core.tolerances import SOLUTION_MARGIN
+from shields.monitor import ModelMismatchWarning, ModelMonitor, model_monitor
 from shields.transforms import ActionTransform, find_action_transform
 
 __all__ = [
@@ -83,6 +84,9 @@ class ShieldReport(TypedDict):
     interventions: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
     infeasible_steps: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
     certified: NotRequired[bool]  # the shield's certificate holds from this step's state on (set by ShieldWrapper)
+    model_residual: NotRequired[float]  # the env's next state against the model's prediction (shields.monitor)
+    model_mismatch: NotRequired[bool]  # model_residual > 1: beyond the declared bound (or not finite)
+    model_mismatches: NotRequired[int]  # running count of the wrapper's mismatching steps
     # CBFShield on a nonlinear model (shields.filters.nonlinear)
     iterations: NotRequired[int]
     # ARCBFShield
@@ -107,7 +111,8 @@ class ShieldReport(TypedDict):
 
 
 REPORT_KEYS = ("u_nominal", "u_safe", "intervened", "correction", "feasible", "solve_time_s", "solver",
-               "min_residual", "interventions", "infeasible_steps", "certified")
+               "min_residual", "interventions", "infeasible_steps", "certified", "model_residual", "model_mismatch",
+               "model_mismatches")
 """The keys every shield's ``info["shield"]`` has, the vector shields' included."""
 
 
@@ -159,27 +164,35 @@ def make_report(u_nominal: np.ndarray, u_safe: np.ndarray, feasible: bool, start
 
 
 def report_rows(batch: BatchShieldReport, interventions: np.ndarray, infeasible_steps: np.ndarray,
-                certified: np.ndarray) -> list[ShieldReport]:
+                certified: np.ndarray, residuals: np.ndarray | None = None, mismatches: np.ndarray | None = None,
+                mismatch_counts: np.ndarray | None = None) -> list[ShieldReport]:
     """Every sub-env's :func:`report_row` at once: each field read out of its array in one call (``tolist``, or
-    iteration for the per-env action rows), the same values and types as indexing it per sub-env (5× cheaper
-    for 16 sub-envs)."""
+    iteration for the per-env action rows), the same values and types as indexing it per sub-env. The model
+    monitor's columns default to no monitor (NaN, ``False``, 0)."""
+    count = len(batch["feasible"])
+    residuals = np.full(count, np.nan) if residuals is None else residuals
+    mismatches = np.zeros(count, dtype=bool) if mismatches is None else mismatches
+    mismatch_counts = np.zeros(count, dtype=np.int64) if mismatch_counts is None else mismatch_counts
     columns = zip(batch["u_nominal"], batch["u_safe"], batch["intervened"].tolist(), batch["correction"].tolist(),
                   batch["feasible"].tolist(), batch["solve_time_s"].tolist(), batch["solver"].tolist(),
                   batch["min_residual"].tolist(), np.asarray(interventions).tolist(),
-                  np.asarray(infeasible_steps).tolist(), np.asarray(certified).tolist())
+                  np.asarray(infeasible_steps).tolist(), np.asarray(certified).tolist(),
+                  np.asarray(residuals).tolist(), np.asarray(mismatches).tolist(), np.asarray(mismatch_counts).tolist())
     return [cast(ShieldReport, InfoReport({
         "u_nominal": u_nominal, "u_safe": u_safe, "intervened": bool(intervened), "correction": float(correction),
         "feasible": bool(feasible), "solve_time_s": float(solve_time), "solver": str(solver),
         "min_residual": float(residual), "interventions": int(count), "infeasible_steps": int(infeasible),
-        "certified": bool(held)}))
+        "certified": bool(held), "model_residual": float(model_residual), "model_mismatch": bool(mismatch),
+        "model_mismatches": int(mismatch_count)}))
         for (u_nominal, u_safe, intervened, correction, feasible, solve_time, solver, residual, count, infeasible,
-             held) in columns]
+             held, model_residual, mismatch, mismatch_count) in columns]
 
 
 def report_row(batch: BatchShieldReport, e: int, interventions: int, infeasible_steps: int,
-               certified: bool) -> ShieldReport:
-    """Sub-env ``e``'s :class:`ShieldReport` from a batched one, with its running counts (an :class:`InfoReport`,
-    as the single shields give it)."""
+               certified: bool, residual: float = math.nan, mismatch: bool = False,
+               mismatch_count: int = 0) -> ShieldReport:
+    """Sub-env ``e``'s :class:`ShieldReport` from a batched one, with its running counts and the model monitor's
+    keys (an :class:`InfoReport`, as the single shields give it)."""
     return cast(ShieldReport, InfoReport({
         "u_nominal": batch["u_nominal"][e],
         "u_safe": batch["u_safe"][e],
@@ -192,6 +205,9 @@ def report_row(batch: BatchShieldReport, e: int, interventions: int, infeasible_
         "interventions": int(interventions),
         "infeasible_steps": int(infeasible_steps),
         "certified": bool(certified),
+        "model_residual": float(residual),
+        "model_mismatch": bool(mismatch),
+        "model_mismatches": int(mismatch_count),
     }))
 
 
@@ -288,6 +304,9 @@ class ShieldWrapper(gym.Wrapper):
         intervention_penalty: ``k`` in ``reward - k ||u_safe - u_nom||^2``, default 0 (reward unchanged).
         certificate: where the filter's QP is proven feasible (:mod:`shields.certificate`); default: none.
             A refuted one (a counterexample found) raises :class:`~shields.certificate.UncertifiedShieldWarning`.
+        monitor: what checks each next state the env reports against the model (:mod:`shields.monitor`);
+            default: the monitor of the filter's ``model`` when it has one, else none (``model_residual`` is
+            then NaN and ``model_mismatch`` ``False``).
 
     Action wrappers below the shield (``RescaleAction``, ``ClipAction``, :mod:`shields.transforms`) are
     composed: build the filter on :meth:`check_env`'s ``model_space`` (the model's units), and the wrapper maps
@@ -304,7 +323,7 @@ class ShieldWrapper(gym.Wrapper):
     (:func:`shields.transforms.find_action_transform`)."""
 
     def __init__(self, env: gym.Env, filter: ActionFilter, intervention_penalty: float = 0.0,
-                 certificate: Certificate | None = None):
+                 certificate: Certificate | None = None, monitor: ModelMonitor | None = None):
         name = type(self).__name__
         self._safety_source, self.transform = _check_shieldable(env, name)
         gym.Wrapper.__init__(self, env)
@@ -322,6 +341,10 @@ class ShieldWrapper(gym.Wrapper):
         self._action_shape = env.action_space.shape  # as the action check, fixed at construction
         self.interventions = 0
         self.infeasible_steps = 0
+        self.model_mismatches = 0
+        self.monitor = monitor if monitor is not None else model_monitor(getattr(filter, "model", None))
+        self._mismatch = False  # the last step's next state left the model's bound: certified=False until back
+        self._warned_mismatch = False  # one ModelMismatchWarning per episode
         self.certificate = certificate or no_certificate(f"{type(filter).__name__} has no feasibility certificate")
         warn_uncertified(name, self.certificate)
 
@@ -357,6 +380,7 @@ class ShieldWrapper(gym.Wrapper):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self.filter.reset()
+        self._mismatch = self._warned_mismatch = False
         return self.env.reset(seed=seed, options=options)
 
     def step(self, action):
@@ -369,15 +393,46 @@ class ShieldWrapper(gym.Wrapper):
         report["infeasible_steps"] = self.infeasible_steps
         if "certified" not in report:  # a filter that tracks its own certificate's conditions reports them itself
             report["certified"] = self.certificate.holds(state, spec)
+        if self._mismatch:  # the model was contradicted and has not been confirmed since
+            report["certified"] = False
         sent = u_safe if self.transform.identity else self.transform.outer(u_safe)
         if sent.shape != self._action_shape:
             sent = sent.reshape(self._action_shape)
         obs, reward, terminated, truncated, info = self.env.step(sent)
+        next_spec = self._safety_source.safety if self.filter.learns or self.monitor is not None else None
         if self.filter.learns:
-            self.filter.observe(state, u_safe, self._safety_source.safety)
+            self.filter.observe(state, u_safe, cast(SafetySpec, next_spec))
+        self._monitor(report, state, u_safe, next_spec)
         info.setdefault("env_reward", float(reward))
         info["executed_action"] = sent
         if self.intervention_penalty:
             reward = float(reward) - self.intervention_penalty * report["correction"] ** 2
         info["shield"] = InfoReport(report)
         return obs, reward, terminated, truncated, info
+
+    def _monitor(self, report: ShieldReport, state: np.ndarray, u_safe: np.ndarray,
+                 next_spec: SafetySpec | None) -> None:
+        """The model monitor's keys of ``report`` for the step just taken (:mod:`shields.monitor`)."""
+        if self.monitor is None or next_spec is None:
+            report["model_residual"], report["model_mismatch"] = math.nan, False
+            report["model_mismatches"] = self.model_mismatches
+            return
+        residual = self.monitor.residual(state, u_safe, next_spec.state)
+        mismatch = not residual <= 1.0
+        if mismatch:
+            self.model_mismatches += 1
+            report["certified"] = False
+            if not self._warned_mismatch:
+                self._warned_mismatch = True
+                predicted = self.monitor.predict(np.asarray(state, dtype=np.float64),
+                                                 np.asarray(u_safe, dtype=np.float64))[0]
+                warnings.warn(f"{type(self).__name__}: the env's next state {np.asarray(next_spec.state).tolist()} "
+                              f"left what its model allows ({self.monitor.description}) from the state "
+                              f"{np.asarray(state).tolist()} under {np.asarray(u_safe).tolist()}: predicted "
+                              f"{predicted.tolist()}, residual {residual:.3g} times the bound. A wrong model, "
+                              f"unmodelled dynamics or a stale state: info['shield']['certified'] is False until "
+                              f"the states agree with the model again (warned once per episode)",
+                              ModelMismatchWarning, stacklevel=2)
+        self._mismatch = mismatch
+        report["model_residual"], report["model_mismatch"] = residual, mismatch
+        report["model_mismatches"] = self.model_mismatches

@@ -53,6 +53,7 @@ def test_no_package_imports_a_layer_above_it(package):
 
 
 SHIELDS_LAYERS = {"shields.core": 0, "shields.certificate": 1, "shields.base": 2, "shields.transforms": 2,
+                  "shields.monitor": 2,
                   "shields.filters": 3, "shields.registry": 4, "shields.vector": 5, "shields.integrations": 6}
 """The layers inside ``shields`` (DESIGN.md, "The shape of the code"): a module imports only modules of its own
 layer or of the layers before it; what is not listed (the package's public face and its former paths) is last."""

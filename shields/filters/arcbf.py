@@ -67,6 +67,7 @@ from shields.core.rows import relative_degree, robust_zoh
 from shields.core.tolerances import DAQP_PRIMAL_TOL, ROUNDING_MARGIN
 from shields.core.types import KeepMode
 from shields.filters.identifier import ExperienceReplayIdentifier
+from shields.monitor import robust_monitor
 from shields.transforms import ActionTransform
 
 __all__ = ["ARCBFFilter", "ARCBFShield", "BOUNDS"]
@@ -463,8 +464,11 @@ class ARCBFShield(ShieldWrapper, RecordConstructorArgs):
         static = read_contract(env, "barriers", name, required=False)
         if static is not None:  # else the first step checks them
             filter.check_barriers(static)
+        ident = self.identifier
+        monitor = robust_monitor(ident.W0[:, :ident.n], ident.W0[:, ident.n:], ident.prior_bound, ident.dt)
         ShieldWrapper.__init__(self, env, filter, intervention_penalty,
-                               certificate=self._certificate(static, space, alpha, bound, filter, keep))
+                               certificate=self._certificate(static, space, alpha, bound, filter, keep),
+                               monitor=monitor)
 
     def _certificate(self, static, space, alpha, bound: str, filter: ARCBFFilter, keep: KeepMode) -> Certificate:
         """The robust QP certified over the prior's box (:func:`~shields.certificate.certify_robust`); where that is

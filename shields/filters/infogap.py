@@ -52,7 +52,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
-from safe_envs.spec import SafetySpec, read_contract
+from safe_envs.spec import LinearModel, SafetySpec, read_contract
 from safe_envs.validation import is_positive, require_positive
 from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
 from shields.certificate import no_certificate
@@ -60,6 +60,7 @@ from shields.core.projection import project_two_inputs
 from shields.core.qp import ProjectionQP
 from shields.core.tolerances import ROUNDING_MARGIN
 from shields.core.types import ALLOCATIONS, Allocation
+from shields.monitor import linear_monitor
 
 __all__ = ["ALLOCATIONS", "InfoGapCBFShield", "InfoGapFilter", "errors_beyond_horizon", "share", "steady_dip"]
 
@@ -482,9 +483,14 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
         declared = read_contract(env, "measurement_error_bounds", name, required=False)
         if declared is not None:
             filter.declared_bounds = np.asarray(declared, dtype=np.float64).reshape(-1)
+        # each robot a single integrator, as the filter's rows assume, unless the env declares its model
+        model = read_contract(env, "model", name, required=False)
+        if not isinstance(model, LinearModel):
+            model = LinearModel(A=np.zeros((size, size)), B=np.eye(size), dt=float(read_contract(env, "dt", name)))
         ShieldWrapper.__init__(self, env, filter, intervention_penalty, certificate=no_certificate(
             "each robot's rows are built on its measured distances; the zero action satisfies them only where "
-            "every measured distance is safe, which measurement errors make less than the whole safe set"))
+            "every measured distance is safe, which measurement errors make less than the whole safe set"),
+            monitor=linear_monitor(model))
 
     def uncovered(self, spec: SafetySpec, report: ShieldReport) -> np.ndarray:
         """The barriers whose agents' true errors at ``spec`` lay beyond the step's horizons

@@ -13,6 +13,8 @@ Example:
 
 from __future__ import annotations
 
+from typing import cast
+
 import gymnasium as gym
 import numpy as np
 
@@ -25,6 +27,7 @@ from safe_envs.validation import ActionCheck
 from shields.base import BatchShieldReport, report_rows
 from shields.core.errors import InvalidActionError
 from shields.core.types import Kernel, Solver
+from shields.monitor import BatchMonitor
 from shields.transforms import require_unwrapped_actions
 from shields.vector.batch_cbf import NativeBarriers, batch_filter
 
@@ -66,14 +69,18 @@ class VecCBFShield(VecEnvWrapper):
         self._reports: BatchShieldReport | None = None
         self._certified = np.zeros(venv.num_envs, dtype=bool)
         self._native = NativeBarriers.of(_vector_env_below(venv), self.batch)
+        self.monitor = BatchMonitor(venv.get_attr("model")[0], venv.num_envs)
+        self._states: np.ndarray | None = None
 
     def reset(self):
         self.batch.reset()
+        self.monitor.reset()
         return self.venv.reset()
 
     def step_async(self, actions) -> None:
         u = self.action_check.batch(actions)
         if self._native is not None:  # a native vector env (NativeVecEnv): states and barriers as arrays
+            states = self._native.core.states.copy()
             u_safe, report, self._certified = self._native.certify(u, None, self.certificate)
         else:
             specs = self.venv.get_attr("safety")
@@ -83,6 +90,7 @@ class VecCBFShield(VecEnvWrapper):
         self.interventions += report["intervened"]
         self.infeasible_steps += ~report["feasible"]
         self._reports = report
+        self._states = states
         self.venv.step_async(u_safe.reshape((len(u_safe),) + self.action_space.shape))
 
     def step_wait(self):
@@ -92,7 +100,16 @@ class VecCBFShield(VecEnvWrapper):
         if report is None:
             raise RuntimeError("VecCBFShield: step_wait() before step_async()")
         executed = report["u_safe"].reshape((len(infos),) + self.action_space.shape)
-        rows = report_rows(report, self.interventions, self.infeasible_steps, self._certified)
+        # SB3 resets a done sub-env within the step: its state now is the reset's, not the transition's
+        moved = ~np.asarray(dones, dtype=bool)
+        after = (self._native.core.states if self._native is not None
+                 else np.stack([spec.state for spec in self.venv.get_attr("safety")]))
+        residuals, mismatches, certified = self.monitor.update(cast(np.ndarray, self._states), report["u_safe"],
+                                                               after, moved, self._certified)
+        self.monitor.reset(np.flatnonzero(dones))
+        self.last_monitor = (residuals, mismatches, certified)  # this step's monitor columns
+        rows = report_rows(report, self.interventions, self.infeasible_steps, certified, residuals, mismatches,
+                           self.monitor.counts)
         for info, row, action in zip(infos, rows, executed):
             info["shield"] = row
             info["executed_action"] = action

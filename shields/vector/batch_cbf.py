@@ -56,6 +56,7 @@ from shields.core.rows import SetRows
 from shields.core.tolerances import ROUNDING_MARGIN
 from shields.core.types import Kernel, Solver
 from shields.filters.cbf import CBFFilter
+from shields.monitor import BatchMonitor
 from shields.transforms import map_margin, require_unwrapped_actions
 
 __all__ = ["BatchCBFFilter", "NativeBarriers", "VectorCBFShield", "batch_filter"]
@@ -557,9 +558,11 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             AutoresetMode.NEXT_STEP
         self._resetting = np.zeros(env.num_envs, dtype=bool)  # sub-envs the vector env resets at this step
         self._native = NativeBarriers.of(env, self.batch)
+        self.monitor = BatchMonitor(env.get_attr("model")[0], env.num_envs)
 
     def reset(self, *, seed=None, options=None):
         self.batch.reset()
+        self.monitor.reset()
         self._resetting[:] = False
         return self.env.reset(seed=seed, options=options)
 
@@ -567,8 +570,10 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         skip = self._resetting.copy()
         if np.any(skip):  # next-step autoreset: these sub-envs ignore the action and start a new episode
             self.batch.reset_envs(np.flatnonzero(skip))
+            self.monitor.reset(np.flatnonzero(skip))
         u = self.action_check.batch(actions)
         if self._native is not None:  # a native vector env: states and barriers as arrays, no Python objects
+            states = self._native.core.states.copy()
             u_safe, report, certified = self._native.certify(u, skip, self.certificate)
         else:
             specs = self.env.get_attr("safety")  # type: ignore[attr-defined]
@@ -577,11 +582,20 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             certified = self.certificate.holds_batch(states, specs)
         space = cast(gym.spaces.Box, self.env.single_action_space)
         obs, rewards, terminations, truncations, info = self.env.step(u_safe.reshape((len(u_safe), *space.shape)))
+        ended = np.asarray(terminations, dtype=bool) | np.asarray(truncations, dtype=bool)
         if self._next_step_autoreset:
-            self._resetting = np.asarray(terminations, dtype=bool) | np.asarray(truncations, dtype=bool)
+            self._resetting = ended
+        # a transition of the model: not a reset step, and (same-step autoreset) not an ending one, whose next
+        # state is already the reset's
+        moved = ~skip if self._next_step_autoreset else ~ended
+        after = (self._native.core.states if self._native is not None
+                 else np.stack([spec.state for spec in self.env.get_attr("safety")]))  # type: ignore[attr-defined]
+        residuals, mismatches, certified = self.monitor.update(states, u_safe, after, moved, certified)
         self.interventions += report["intervened"]
         self.infeasible_steps += ~report["feasible"]
         info = dict(info)
         info["shield"] = {**report, "interventions": self.interventions.copy(),
-                          "infeasible_steps": self.infeasible_steps.copy(), "certified": certified}
+                          "infeasible_steps": self.infeasible_steps.copy(), "certified": certified,
+                          "model_residual": residuals, "model_mismatch": mismatches,
+                          "model_mismatches": self.monitor.counts.copy()}
         return obs, rewards, terminations, truncations, info

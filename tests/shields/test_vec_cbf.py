@@ -280,12 +280,16 @@ def test_report_rows_are_report_row_for_every_sub_env():
     for _ in range(20):
         _, _, _, infos = venv.step(rng.uniform(-0.3, 0.3, size=(6, 1)).astype(np.float32))
         report = venv._reports
-        expected = [report_row(report, e, venv.interventions[e], venv.infeasible_steps[e], venv._certified[e])
-                    for e in range(6)]
-        got = report_rows(report, venv.interventions, venv.infeasible_steps, venv._certified)
+        residuals, mismatches, certified = venv.last_monitor
+        counts = venv.monitor.counts
+        expected = [report_row(report, e, venv.interventions[e], venv.infeasible_steps[e], certified[e],
+                               residuals[e], mismatches[e], counts[e]) for e in range(6)]
+        got = report_rows(report, venv.interventions, venv.infeasible_steps, certified, residuals, mismatches, counts)
         for want, row, info in zip(expected, got, infos):
             assert list(row) == list(want) == list(info["shield"])
             for key in want:
                 for value in (row[key], info["shield"][key]):  # the rows built now, and the step's own
-                    assert type(value) is type(want[key]) and np.array_equal(value, want[key])
+                    assert type(value) is type(want[key])
+                    same_nan = key == "model_residual" and np.isnan(value) and np.isnan(want[key])
+                    assert same_nan or np.array_equal(value, want[key])
     assert venv.interventions.sum() > 0  # some steps were corrected: the rows differ across sub-envs
