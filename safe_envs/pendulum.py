@@ -160,6 +160,9 @@ class PendulumSafety(gym.Wrapper):
         """Pendulum-v1's ``step``, on the state ``(theta, theta_dot)``: the same operations in the same order, the
         torque rounded to the action dtype as the env receives it.
 
+        The angle comes back in ``[-pi, pi)``, wrapped as :attr:`safety` reports it (only where it has left that
+        interval, so that inside it the operations are Pendulum-v1's, bit for bit).
+
         Complex input (the complex step of :mod:`safe_envs.autodiff`) skips the rounding and the two clips: at a
         bound a clip's complex step is one-sided (0 at ``u = u_max``), and inside the bounds, where the shield keeps
         the torque and the chain keeps the speed, the clips do nothing, so the derivative is the unclipped one."""
@@ -172,6 +175,8 @@ class PendulumSafety(gym.Wrapper):
         if not differentiating:
             newthdot = min(max(newthdot, -base.max_speed), base.max_speed)
         newth = th + newthdot * base.dt
+        if not differentiating and not -math.pi <= newth < math.pi:  # swung over: in [-pi, pi), as `safety` reports
+            newth = (newth + math.pi) % (2 * math.pi) - math.pi
         return np.array([newth, newthdot])
 
     # ------------------------------------------------------------------ the contract

@@ -80,6 +80,7 @@ from safe_envs.validation import clip_into
 from shields.base import ShieldReport, float_margin, make_report
 from shields.certificate._cache import CELL_PROOFS
 from shields.certificate.cell_proof import MAX_CELLS, CellProof, ChainSet, prove_on_cells
+from shields.certificate.declarations import check_declared_derivatives
 from shields.certificate.types import Certificate, no_certificate
 from shields.core.gains import barrier_gain, validate_alpha
 from shields.core.qp import ProjectionQP, clip_to_interval
@@ -593,6 +594,7 @@ def certify_nonlinear(model: Any, barriers: Sequence[Any], low: Any, high: Any, 
     unclosed = ""
     if (getattr(model, "step_jacobian_bounds", None) is not None
             and all(getattr(b, "gradient_bounds", None) is not None for b in barriers)):
+        check_declared_derivatives(model, barriers, low, high)  # a false declaration would prove a false claim
         proof = _cached_proof(filter, barriers, bounds, max_cells)
         if proof.proven or proof.counterexample is not None:
             return _cell_certificate(proof, filter, barriers, bounds, dt)
@@ -683,7 +685,8 @@ def _cached_proof(filter: NonlinearCBFFilter, barriers: tuple, bounds: tuple, ma
 CELL_ASSUMPTIONS = NONLINEAR_ASSUMPTIONS[:2] + (
     "the episode starts in the kept set: in the model's state_bounds, every chain stage psi_i >= 0",
     "the step's Jacobian and the barriers' gradients lie within their declared bounds (step_jacobian_bounds, "
-    "gradient_bounds) at every state",
+    "gradient_bounds) at every state (checked at the state bounds' centre, corners and 64 draws, each at the action "
+    "bounds' centre and corners: shields.certificate.declarations)",
 )
 
 

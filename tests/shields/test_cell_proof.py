@@ -230,3 +230,37 @@ def test_keys_must_be_hashable():
                                 key=lambda: [9.8])
     with pytest.raises(TypeError, match="key\\(\\) must return a hashable"):
         certify_nonlinear(listed, barriers, [-2.0], [2.0])
+
+
+def test_a_false_jacobian_declaration_is_refused_and_the_honest_one_still_proves():
+    """The issue's case: the pendulum's step_jacobian_bounds collapsed to their midpoint made a refuted limit
+    (0.5 rad) come out CERTIFIED; the declaration is now checked against the step and refused, naming the entry."""
+    import dataclasses
+
+    from shields.filters.nonlinear import certify_nonlinear
+
+    env = gym.make("SafePendulum-v0", theta_max=0.5)
+    model, barriers = env.get_wrapper_attr("model"), env.get_wrapper_attr("barriers")
+    low, high = env.action_space.low, env.action_space.high
+    honest = certify_nonlinear(model, barriers, low, high)
+    assert not honest.certified and honest.counterexample is not None  # 0.5 rad is refuted, honestly
+    middle = (model.step_jacobian_bounds[0] + model.step_jacobian_bounds[1]) / 2
+    false = dataclasses.replace(model, step_jacobian_bounds=(middle, middle), key=None)
+    with pytest.raises(ValueError, match=r"step_jacobian_bounds is declared, but d step/dx\[\d, \d\]"):
+        certify_nonlinear(false, barriers, low, high)
+    proven = gym.make("SafePendulum-v0")
+    assert certify_nonlinear(proven.get_wrapper_attr("model"), proven.get_wrapper_attr("barriers"),
+                             proven.action_space.low, proven.action_space.high).certified
+
+
+def test_a_false_gradient_declaration_is_refused():
+    import dataclasses
+
+    from shields.certificate.declarations import check_declared_derivatives
+
+    env = gym.make("SafePendulum-v0")
+    model, (barrier, *others) = env.get_wrapper_attr("model"), env.get_wrapper_attr("barriers")
+    low, high = barrier.gradient_bounds
+    shrunk = dataclasses.replace(barrier, gradient_bounds=(low / 2, high / 2), key=None)
+    with pytest.raises(ValueError, match="gradient_bounds is declared, but dh/dx"):
+        check_declared_derivatives(model, [shrunk, *others], env.action_space.low, env.action_space.high)
