@@ -28,7 +28,7 @@ import scipy.linalg
 
 from safe_envs.canvas import Canvas
 from safe_envs.spec import AffineBarrier, SafetySpec
-from safe_envs.validation import ActionCheck, is_positive
+from safe_envs.validation import ActionCheck, all_finite, is_positive
 
 __all__ = ["InfoDict", "QuadraticStepCost", "SafeEnv", "StaticBarriersEnv", "ZOHStep", "any_negative",
            "check_finite_param", "float_row_values", "positive", "row_dots", "uniform_box"]
@@ -197,6 +197,18 @@ class SafeEnv(gym.Env):
     def _diverged(self) -> bool:
         return False
 
+    def _state_vector(self) -> np.ndarray | None:
+        """The plant's state, checked to be finite after every step (``_x`` by default; ``None``: not checked)."""
+        return self.__dict__.get("_x")
+
+    def _non_finite_info(self) -> dict:
+        """The ``info`` of a step that left the state NaN or infinite: every barrier NaN, a violation, diverged."""
+        try:
+            count = len(self._safety_spec().barriers)
+        except (ValueError, TypeError, FloatingPointError):
+            count = 1
+        return InfoDict(h=np.full(count, np.nan), cost=1.0, violation=True, t=self._t, diverged=True)
+
     def _extra_info(self) -> dict:
         return {}
 
@@ -234,8 +246,16 @@ class SafeEnv(gym.Env):
         reward = self._advance(u)
         self._t = (self._steps + 1) * self.dt
         self._steps += 1
-        diverged = self._diverged()
-        info = self._info(diverged=diverged)
+        state = self._state_vector()
+        if state is not None and not all_finite(np.asarray(state, dtype=np.float64)):
+            # a NaN or inf state: no barrier can say it is safe, and the episode cannot go on
+            diverged, info = True, self._non_finite_info()
+        else:
+            diverged = self._diverged()
+            info = self._info(diverged=diverged)
+            if np.isnan(info["h"]).any():  # a barrier NaN at a finite state: unsafe too (+inf is an absent one)
+                diverged = True
+                info.update(violation=True, cost=1.0, diverged=True)
         terminated = bool(info["violation"] and self.terminate_on_violation)
         return self._observation(), float(reward), terminated, bool(diverged), info
 

@@ -153,6 +153,9 @@ class MultiRobotSwapEnv(SafeEnv):
         """``eps_i`` (m): each agent's measurement error bound, known to the ``"worst-case"`` allocation."""
         return self.params.errors.copy()
 
+    def _state_vector(self) -> np.ndarray:
+        return self._p
+
     def _reset_state(self) -> None:
         self._p = self.start.copy()
         self._agent_rewards = np.zeros(self.params.n_agents)

@@ -64,6 +64,7 @@ from gymnasium.envs.classic_control.pendulum import PendulumEnv
 from safe_envs.base import any_negative, positive
 from safe_envs.canvas import BLUE, DARK, GREY, RED, Canvas
 from safe_envs.spec import Barrier, ControlAffineModel, SafetySpec
+from safe_envs.validation import all_finite
 
 __all__ = ["PendulumSafety", "make_safe_pendulum"]
 
@@ -196,6 +197,9 @@ class PendulumSafety(gym.Wrapper):
 
     def _info(self, info: dict) -> dict:
         x = self._state()
+        if not all_finite(x):  # a NaN or inf state: a violation, and the episode ends (truncated by step)
+            return {**info, "h": np.full(len(self.barriers), np.nan), "cost": 1.0, "violation": True,
+                    "t": self._steps * self.dt, "diverged": True}
         h = np.array([b.value(x) for b in self.barriers])
         violation = any_negative(h)
         return {**info, "h": h, "cost": 1.0 if violation else 0.0, "violation": violation,
@@ -222,7 +226,7 @@ class PendulumSafety(gym.Wrapper):
         self._steps += 1
         info = self._info(info)
         terminated = bool(terminated or (info["violation"] and self.terminate_on_violation))
-        return obs, reward, terminated, truncated, info
+        return obs, reward, terminated, bool(truncated or info["diverged"]), info
 
     def render(self):
         if self._render_mode != "rgb_array":

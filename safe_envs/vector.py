@@ -206,8 +206,9 @@ class LinearVectorEnv(VectorEnv):
         rewards[stepping] = self._advance(stepping, u[stepping])
         self._steps[stepping] += 1
         h = self._values(self.states)
-        violation = np.any(h < 0.0, axis=1)
-        diverged = self._diverged(self.states)
+        not_finite = self._not_finite(h)  # a NaN or inf state: a violation, and the sub-env's episode ends
+        violation = np.any(h < 0.0, axis=1) | not_finite
+        diverged = self._diverged(self.states) | not_finite
         terminated = stepping & violation & self.single.terminate_on_violation
         truncated = stepping & (diverged | (self._steps >= self.max_episode_steps if self.max_episode_steps else
                                             np.zeros(self.num_envs, dtype=bool)))
@@ -240,12 +241,16 @@ class LinearVectorEnv(VectorEnv):
     # ------------------------------------------------------------------ observations and infos
     def _infos(self, mask: np.ndarray, diverged: np.ndarray) -> dict:
         h = self._values(self.states)
-        violation = np.any(h < 0.0, axis=1)
+        violation = np.any(h < 0.0, axis=1) | self._not_finite(h)
         infos = {"h": h, "cost": np.where(violation, 1.0, 0.0), "violation": violation,
                  "t": self._steps * self.dt, "diverged": diverged.copy(), **self._extra_infos(mask)}
         for key in INFO_KEYS + self.extra_keys:
             infos[f"_{key}"] = mask.copy()
         return infos
+
+    def _not_finite(self, h: np.ndarray) -> np.ndarray:
+        """The sub-envs whose state is not finite or whose barrier values are NaN (the single env's check)."""
+        return ~np.isfinite(self.states).all(axis=1) | np.isnan(h).any(axis=1)  # (+inf: an absent barrier)
 
     # ------------------------------------------------------------------ hooks
     def _start(self, i: int, rng: np.random.Generator) -> np.ndarray:

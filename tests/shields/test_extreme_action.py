@@ -50,6 +50,7 @@ def test_on_the_highway_the_certified_action_passes_unchanged_at_every_certified
     for seed, policy in [(0, "random"), (1, "random"), (2, "full"), (3, "full"), (4, "bang-bang"), (5, "bang-bang")]:
         env.reset(seed=seed)
         rng = np.random.default_rng(seed)
+        pending = False  # the model monitor's mismatch of the step before (docs/guarantees.md, the highway)
         for step in range(65):
             spec = env.safety_spec
             holds = env.certificate.holds(spec.state, spec)
@@ -59,7 +60,9 @@ def test_on_the_highway_the_certified_action_passes_unchanged_at_every_certified
             action = {"random": rng.uniform(-5, 5, 1), "full": np.array([5.0]),
                       "bang-bang": np.array([5.0 if step % 4 < 2 else -5.0])}[policy]
             _, _, terminated, truncated, info = env.step(action.astype(np.float32))
-            assert info["shield"]["certified"] == holds
+            mismatch = info["shield"]["model_mismatch"]
+            assert info["shield"]["certified"] == (holds and not pending and not mismatch)
+            pending = mismatch
             assert info["shield"]["feasible"] or not holds
             certified, uncertified = certified + holds, uncertified + (not holds)
             if terminated or truncated:
