@@ -162,7 +162,9 @@ class PendulumSafety(gym.Wrapper):
         torque rounded to the action dtype as the env receives it.
 
         The angle comes back in ``[-pi, pi)``, wrapped as :attr:`safety` reports it (only where it has left that
-        interval, so that inside it the operations are Pendulum-v1's, bit for bit).
+        interval, so that inside it the operations are Pendulum-v1's, bit for bit). The wrap is a jump where a swung
+        pole passes ``pi``, far outside the ``state_bounds`` the proof on cells covers; the declared Jacobian bounds
+        are the step's slopes everywhere else.
 
         Complex input (the complex step of :mod:`safe_envs.autodiff`) skips the rounding and the two clips: at a
         bound a clip's complex step is one-sided (0 at ``u = u_max``), and inside the bounds, where the shield keeps

@@ -51,6 +51,7 @@ from shields.transforms import ActionTransform, find_action_transform
 
 __all__ = [
     "ActionFilter",
+    "FilterInputCheck",
     "BatchShieldReport",
     "REPORT_KEYS",
     "InfoReport",
@@ -228,6 +229,21 @@ class ActionFilter(Protocol):
     def observe(self, state: Any, action: np.ndarray, next_spec: SafetySpec) -> None:
         """The transition from ``state`` under the executed ``action`` to ``next_spec`` (learning filters)."""
         ...
+
+
+class FilterInputCheck:
+    """What every public filter checks of the action it is given, as :class:`ShieldWrapper` checks the agent's:
+    finite and of the bounds' size (:class:`~shields.InvalidActionError` otherwise), then clipped into the bounds.
+    A filter called through its shield gets the wrapper's checked action, which this leaves bit for bit as it is.
+    (A NaN state is not refused here: the filters flag it infeasible and never pass its action, as tested.)"""
+
+    def __init__(self, owner: str, low: np.ndarray, high: np.ndarray):
+        low = np.asarray(low, dtype=np.float64).reshape(-1)
+        high = np.asarray(high, dtype=np.float64).reshape(-1)
+        self.action = ActionCheck(owner, gym.spaces.Box(low, high, dtype=np.float64), InvalidActionError)
+
+    def __call__(self, state: Any, action: Any) -> tuple[Any, np.ndarray]:
+        return state, self.action(action)
 
 
 def float_margin(dtype: Any, low: np.ndarray, high: np.ndarray) -> float:

@@ -59,7 +59,7 @@ from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import SafetySpec, read_contract
 from safe_envs.validation import require_positive
-from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
+from shields.base import FilterInputCheck, ShieldReport, ShieldWrapper, execute, float_margin, make_report
 from shields.certificate import KEEP_MODES, Certificate, certify_robust, no_certificate
 from shields.certificate.robust_subset import robust_invariant_subset, subset_barriers
 from shields.core.gains import barrier_gain, validate_alpha
@@ -148,6 +148,7 @@ class ARCBFFilter:
         n, m = identifier.n, identifier.m
         self.low = np.asarray(low, dtype=np.float64).reshape(-1)
         self.high = np.asarray(high, dtype=np.float64).reshape(-1)
+        self._inputs = FilterInputCheck("ARCBFFilter", self.low, self.high)
         if self.low.shape != (m,):
             raise ValueError(f"ARCBFShield: the action space has {self.low.size} inputs, the model guess {m}")
         backup = np.zeros(m) if backup_action is None else np.asarray(backup_action, dtype=np.float64).reshape(-1)
@@ -277,6 +278,7 @@ class ARCBFFilter:
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest to ``action`` under the AR-CBF rows (and the CLF row), and a report."""
         start = time.perf_counter()
+        state, action = self._inputs(state, action)
         barriers = spec.barriers if self.kept_barriers is None else self._kept(spec.barriers)
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
         a, b_t, r = self.rows(state, barriers)

@@ -32,7 +32,7 @@ import numpy as np
 from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import ControlAffineModel, LinearModel, SafetySpec, read_contract
-from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
+from shields.base import FilterInputCheck, ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
 from shields.certificate import Certificate, MovingSubset, Polytope, barriers_key, shield_plan
 from shields.core import compiled
 from shields.core.gains import barrier_gain, validate_alpha
@@ -92,6 +92,7 @@ class CBFFilter:
                 f"CBFShield needs a safe_envs.spec.LinearModel as the env's model, got {type(model).__name__}"
             )
         self.model = model
+        self._inputs = FilterInputCheck("CBFFilter", low, high)
         self.qp = ProjectionQP(np.asarray(low, dtype=np.float64).reshape(-1),
                               np.asarray(high, dtype=np.float64).reshape(-1), solver=solver,
                               slack_weight=slack_weight, backup_action=backup_action)
@@ -150,10 +151,12 @@ class CBFFilter:
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest to ``action`` under ``spec``'s barriers at ``state``, and its report.
 
-        ``action`` must already be finite and inside the bounds. The returned action is of
-        ``action_dtype`` and, when ``report["feasible"]``, satisfies every row as executed.
+        ``action`` is checked as :class:`~shields.ShieldWrapper` checks it (finite, of the bounds' size: else
+        :class:`~shields.InvalidActionError`; clipped into the bounds). The returned action is of ``action_dtype``
+        and, when ``report["feasible"]``, satisfies every row as executed.
         """
         start = time.perf_counter()
+        state, action = self._inputs(state, action)
         barriers = spec.barriers
         if self._scalar_path and self.executor is None:
             fast = self._certify_scalar(state, action, barriers, start)

@@ -54,7 +54,7 @@ from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import LinearModel, SafetySpec, read_contract
 from safe_envs.validation import is_positive, require_positive
-from shields.base import ShieldReport, ShieldWrapper, execute, float_margin, make_report
+from shields.base import FilterInputCheck, ShieldReport, ShieldWrapper, execute, float_margin, make_report
 from shields.certificate import no_certificate
 from shields.core.projection import project_two_inputs
 from shields.core.qp import ProjectionQP
@@ -132,6 +132,7 @@ class InfoGapFilter:
         self.n, self.dim = int(n_agents), int(dim)
         self.low = np.asarray(low, dtype=np.float64).reshape(self.n, self.dim)
         self.high = np.asarray(high, dtype=np.float64).reshape(self.n, self.dim)
+        self._inputs = FilterInputCheck("InfoGapFilter", self.low, self.high)
         self.safe_distance, self.dt, self.alpha = float(safe_distance), float(dt), float(alpha)
         self.allocation = allocation
         closing = 2.0 * float(np.max(np.linalg.norm(np.maximum(np.abs(self.low), np.abs(self.high)), axis=1))) * dt
@@ -218,6 +219,7 @@ class InfoGapFilter:
         ``spec.measurements`` holds the agents' measurements; ``state`` is not read.
         """
         start = time.perf_counter()
+        state, action = self._inputs(state, action)
         if spec.measurements is None:
             raise ValueError("InfoGapCBFShield: the safety spec carries no measurements (SafetySpec.measurements)")
         measurements = np.asarray(spec.measurements.relative, dtype=np.float64)

@@ -82,7 +82,7 @@ from gymnasium.utils import RecordConstructorArgs
 
 from safe_envs.spec import LinearModel, SafetySpec, read_contract
 from safe_envs.validation import is_positive, require_positive
-from shields.base import ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
+from shields.base import FilterInputCheck, ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
 from shields.certificate import MovingSubset, no_certificate
 from shields.certificate.extreme_action import extreme_action_certificate
 from shields.certificate.viable import agent_set_name, agent_viable_sets
@@ -331,6 +331,7 @@ class LZCBFFilter:
                                              safety_aware=safety_aware, replay=replay, stack_size=stack_size)
         low = np.asarray(low, dtype=np.float64).reshape(-1)
         high = np.asarray(high, dtype=np.float64).reshape(-1)
+        self._inputs = FilterInputCheck("LZCBFFilter", low, high)
         self.qp = ProjectionQP(low, high, slack_weight=slack_weight,
                                backup_action=None if backup_action is None else np.asarray(backup_action).reshape(-1))
         self.action_dtype = np.dtype(action_dtype)
@@ -466,6 +467,7 @@ class LZCBFFilter:
         it twice gives the same answer.
         """
         start = time.perf_counter()
+        state, action = self._inputs(state, action)
         agents = spec.agents
         x = np.asarray(state, dtype=np.float64)
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)

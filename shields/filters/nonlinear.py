@@ -77,7 +77,7 @@ import numpy as np
 from safe_envs.autodiff import COMPLEX_STEP, Derivative, central_differences
 from safe_envs.spec import AffineBarrier, Barrier, ControlAffineModel, DistanceBarrier, SafetySpec
 from safe_envs.validation import clip_into
-from shields.base import ShieldReport, float_margin, make_report
+from shields.base import FilterInputCheck, ShieldReport, float_margin, make_report
 from shields.certificate._cache import CELL_PROOFS
 from shields.certificate.cell_proof import MAX_CELLS, CellProof, ChainSet, prove_on_cells
 from shields.certificate.declarations import check_declared_derivatives
@@ -258,6 +258,7 @@ class NonlinearCBFFilter:
         self.model = model
         self.alpha = alpha
         self.max_iterations = max_iterations
+        self._inputs = FilterInputCheck("NonlinearCBFFilter", low, high)
         self.qp = ProjectionQP(np.asarray(low, dtype=np.float64).reshape(-1),
                                np.asarray(high, dtype=np.float64).reshape(-1), solver=solver,
                                slack_weight=slack_weight, backup_action=backup_action)
@@ -472,6 +473,7 @@ class NonlinearCBFFilter:
         """The safe action nearest ``action`` at ``state`` under ``spec``'s barriers, and the step's report (with
         ``certified`` when the shield's certificate has a region: the step's state in it, read from the stages
         the step computed)."""
+        state, action = self._inputs(state, action)
         x = state if isinstance(state, np.ndarray) and state.dtype == np.float64 else np.asarray(state, np.float64)
         u, report = self._certify(x, action, spec)
         certificate = self.region_certificate

@@ -5,7 +5,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import safe_envs  # noqa: F401 - registers the ids
@@ -101,6 +101,9 @@ def test_the_derivative_bounds_bound_the_rows_anywhere(theta, speed, d_theta, d_
     model, barriers, filter = pendulum()
     x = np.array([theta, speed])
     y = x + np.array([d_theta, d_speed])
+    # the step wraps the angle into [-pi, pi) as the env reports it: a jump, not a slope, and far outside the
+    # state bounds the proof covers; the bounds are claimed between states whose steps (and chains) do not wrap
+    assume(all(abs(state[0] + k * 0.05 * 8.5) < np.pi for state in (x, y) for k in range(-3, 4)))
     rx, chains = rows_at(filter, barriers, x)
     ry, _ = rows_at(filter, barriers, y)
     S, R = derivative_bounds(model, barriers, chains)
