@@ -21,6 +21,8 @@ state left the env's bounding region and the episode was truncated).
 from __future__ import annotations
 
 import copy
+import dataclasses
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -38,6 +40,27 @@ def positive(owner: str, name: str, value: float) -> None:
     """Raise ``ValueError`` naming the parameter ``owner.name`` unless ``value`` is a finite number ``> 0``."""
     if not is_positive(value):
         raise ValueError(f"{owner}.{name} must be a finite number > 0, got {value!r}")
+
+
+def plain_params(params: Any) -> None:
+    """Turn the numpy values of a frozen params dataclass into the plain Python its checks expect: a 0-d array or
+    numpy scalar into its number, an array into nested tuples (``A=np.array(...)`` as ``A=((...), (...))``).
+    Called first by every env's params ``__post_init__``, so every parameter that takes floats and tuples takes
+    numpy scalars and arrays too."""
+    for field in dataclasses.fields(params):
+        value = getattr(params, field.name)
+        if isinstance(value, (np.ndarray, np.generic)):
+            object.__setattr__(params, field.name, _plain(value))
+        elif isinstance(value, (tuple, list)) and any(isinstance(v, (np.ndarray, np.generic)) for v in value):
+            object.__setattr__(params, field.name, tuple(_plain(v) for v in value))
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, np.generic) or (isinstance(value, np.ndarray) and value.ndim == 0):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return tuple(_plain(v) for v in value)
+    return value
 
 
 def check_finite_param(owner: str, name: str, value) -> None:

@@ -79,7 +79,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import SafeEnv, positive
+from safe_envs.base import SafeEnv, plain_params, positive
 from safe_envs.conflict_zones import conflict_zones, path_lanes, stop_lines
 from safe_envs.highway_kinematics import (
     Candidate,
@@ -162,6 +162,7 @@ class HighwayIntersectionParams:
     alpha: float = 3.0
 
     def __post_init__(self):
+        plain_params(self)  # numpy scalars and arrays as the numbers and tuples checked below
         owner = type(self).__name__
         for name in ("a_max", "duration", "gap", "lead_headway", "commit_horizon", "other_braking", "v_ref", "alpha",
                      "policy_frequency", "simulation_frequency"):

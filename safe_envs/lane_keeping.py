@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import QuadraticStepCost, StaticBarriersEnv, ZOHStep, positive, uniform_box
+from safe_envs.base import QuadraticStepCost, StaticBarriersEnv, ZOHStep, plain_params, positive, uniform_box
 from safe_envs.canvas import BLUE, DARK, GREY, RED, WHITE, Canvas
 from safe_envs.spec import AffineBarrier, LinearModel, QuadraticCost
 
@@ -93,6 +93,7 @@ class LaneKeepingParams:
     alpha: float = 4.0
 
     def __post_init__(self):
+        plain_params(self)  # numpy scalars and arrays as the numbers and tuples checked below
         owner = type(self).__name__
         for name in ("M", "Iz", "v0", "Cf", "Cr", "a", "b", "Q", "R", "u_max", "alpha"):
             positive(owner, name, getattr(self, name))

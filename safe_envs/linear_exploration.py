@@ -24,7 +24,15 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import QuadraticStepCost, StaticBarriersEnv, ZOHStep, check_finite_param, positive, uniform_box
+from safe_envs.base import (
+    QuadraticStepCost,
+    StaticBarriersEnv,
+    ZOHStep,
+    check_finite_param,
+    plain_params,
+    positive,
+    uniform_box,
+)
 from safe_envs.canvas import BLUE, DARK, GREY, RED, Canvas
 from safe_envs.spec import AffineBarrier, LinearModel, ModelPrior, QuadraticCost
 from safe_envs.validation import clip_into
@@ -77,6 +85,7 @@ class LinearExplorationParams:
     prior_bound: tuple | None = None
 
     def __post_init__(self):
+        plain_params(self)  # numpy scalars and arrays as the numbers and tuples checked below
         owner = type(self).__name__
         for name in ("a1", "a2", "u_max", "R", "divergence_bound"):
             positive(owner, name, getattr(self, name))

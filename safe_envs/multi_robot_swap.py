@@ -34,7 +34,7 @@ from itertools import combinations
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import QuadraticStepCost, SafeEnv, positive
+from safe_envs.base import QuadraticStepCost, SafeEnv, plain_params, positive
 from safe_envs.canvas import BLUE, GREEN, GREY, ORANGE, RED, Canvas
 from safe_envs.spec import DistanceBarrier, LinearModel, QuadraticCost, RelativeMeasurements, SafetySpec
 
@@ -72,6 +72,7 @@ class MultiRobotSwapParams:
     alpha: float = 1.0
 
     def __post_init__(self):
+        plain_params(self)  # numpy scalars and arrays as the numbers and tuples checked below
         owner = type(self).__name__
         if not isinstance(self.n_agents, (int, np.integer)) or self.n_agents < 2:
             raise ValueError(f"{owner}.n_agents must be an integer >= 2, got {self.n_agents!r}")

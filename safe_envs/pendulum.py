@@ -64,7 +64,7 @@ from gymnasium.envs.classic_control.pendulum import PendulumEnv
 from safe_envs.base import any_negative, positive
 from safe_envs.canvas import BLUE, DARK, GREY, RED, Canvas
 from safe_envs.spec import Barrier, ControlAffineModel, SafetySpec
-from safe_envs.validation import all_finite
+from safe_envs.validation import all_finite, number
 
 __all__ = ["PendulumSafety", "make_safe_pendulum"]
 
@@ -88,6 +88,7 @@ class PendulumSafety(gym.Wrapper):
                  init_speed: float = 0.1, terminate_on_violation: bool = False, render_mode: str | None = None):
         super().__init__(env)
         owner = type(self).__name__
+        theta_max, alpha, init_theta, init_speed = (number(v) for v in (theta_max, alpha, init_theta, init_speed))
         base = env.unwrapped
         if not isinstance(base, PendulumEnv):
             raise TypeError(f"{owner} wraps gymnasium's PendulumEnv, got {type(base).__name__}")
@@ -249,7 +250,8 @@ def make_safe_pendulum(theta_max: float = 0.3, alpha: float = 3.0, init_theta: f
                        g: float = 10.0, terminate_on_violation: bool = False,
                        render_mode: str | None = None) -> PendulumSafety:
     """``SafePendulum-v0``'s entry point: Gymnasium's ``PendulumEnv(g=g)`` in a :class:`PendulumSafety`."""
+    g = number(g)
     positive("SafePendulum", "g", g)
-    return PendulumSafety(PendulumEnv(g=g), theta_max=theta_max, alpha=alpha, init_theta=init_theta,
+    return PendulumSafety(PendulumEnv(g=float(g)), theta_max=theta_max, alpha=alpha, init_theta=init_theta,
                           init_speed=init_speed, terminate_on_violation=terminate_on_violation,
                           render_mode=render_mode)

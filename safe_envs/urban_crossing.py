@@ -48,7 +48,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import QuadraticStepCost, SafeEnv, positive
+from safe_envs.base import QuadraticStepCost, SafeEnv, plain_params, positive
 from safe_envs.canvas import BLUE, DARK, GREY, ORANGE, RED, WHITE, Canvas
 from safe_envs.spec import AffineBarrier, BarrierMotion, ExternalAgent, LinearModel, QuadraticCost, SafetySpec
 
@@ -157,6 +157,7 @@ class UrbanCrossingParams:
     v_max: float = 20.0
 
     def __post_init__(self):
+        plain_params(self)  # numpy scalars and arrays as the numbers and tuples checked below
         owner = type(self).__name__
         if self.scenario not in (1, 2, 3):
             raise ValueError(f"{owner}.scenario must be 1, 2 or 3, got {self.scenario!r}")

@@ -22,8 +22,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["ActionCheck", "all_finite", "as_vector", "clip_into", "derivative_bounds", "is_positive", "require_finite",
-           "require_hashable_key", "require_positive"]
+__all__ = ["ActionCheck", "all_finite", "as_vector", "clip_into", "derivative_bounds", "is_positive", "number",
+           "require_finite", "require_hashable_key", "require_positive"]
 
 
 def clip_into(values: np.ndarray, low: Any, high: Any) -> np.ndarray:
@@ -42,8 +42,17 @@ def all_finite(array: np.ndarray) -> bool:
     return bool(np.isfinite(array).all())
 
 
+def number(value: Any) -> Any:
+    """A numpy scalar or 0-d array as its Python number; anything else unchanged (the envs' parameters take numpy
+    values wherever they take numbers)."""
+    if isinstance(value, np.generic) or (isinstance(value, np.ndarray) and value.ndim == 0):
+        return value.item()
+    return value
+
+
 def is_positive(value: Any) -> bool:
-    """Whether ``value`` is a real number (not a bool), finite and ``> 0``."""
+    """Whether ``value`` is a real number (not a bool; a numpy scalar or 0-d array counts), finite and ``> 0``."""
+    value = number(value)
     return bool(isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
                 and math.isfinite(value) and value > 0)
 
