@@ -181,6 +181,10 @@ def build_parser() -> argparse.ArgumentParser:
     stress.add_argument("--max-steps", type=_count, default=None, help="cap on the episode length")
     stress.add_argument("--agents", default="all", help="comma-separated agents, or all (default: %(default)s)")
     stress.add_argument("--out", type=Path, default=None, help="directory for the worst episodes' replay files")
+    stress.add_argument("--faults", default="", metavar="FAULT,...",
+                        help="run the battery once per fault put below the shield (stale-state, wrong-model, "
+                             "sensor-noise; all: every one); each passes when every violating step was reported "
+                             "certified=False with a model mismatch")
 
     certify = commands.add_parser(
         "certify", help="where the shield's QP is proven feasible, and whether the env's resets lie there",
@@ -349,24 +353,37 @@ def _shield_or_default(command: str, args, env_kwargs: dict) -> str:
 
 
 def _stress(args) -> int:
+    from safeshield.faults import FAULTS
     from safeshield.stress import StressConfig, StressError, agent_names, stress
 
-    try:
-        env_kwargs = parse_assignments(args.env_kwarg, "--env-kwarg")
-        config = StressConfig(args.env, shield=_shield_or_default("stress", args, env_kwargs), budget=args.budget,
-                              seed=args.seed, env_kwargs=env_kwargs, max_steps=args.max_steps,
-                              agents=agent_names(args.agents), out=args.out,
-                              shield_kwargs=parse_assignments(args.shield_kwarg, "--shield-kwarg"))
-        report = stress(config)
-    except (StressError, HyperparameterError) as error:
-        raise UsageError(f"safeshield stress: error: {error}") from None
-    print(f"{config.env_id} under {config.shield}: {config.budget} episode(s) per agent, seed {config.seed}")
-    print(report.table())
-    for path in report.replay_files:
-        print(f"replay: {path}")
-    print("passed: no violation, no infeasible step from a claimed start" if report.passed else
-          "FAILED: see the violating and infeasible steps above")
-    return 0 if report.passed else EXIT_FAILED_RUNS
+    faults: list = [None]
+    if args.faults:
+        faults = list(FAULTS) if args.faults == "all" else [name.strip() for name in args.faults.split(",")]
+    passed = True
+    for fault in faults:
+        try:
+            env_kwargs = parse_assignments(args.env_kwarg, "--env-kwarg")
+            config = StressConfig(args.env, shield=_shield_or_default("stress", args, env_kwargs),
+                                  budget=args.budget, seed=args.seed, env_kwargs=env_kwargs, max_steps=args.max_steps,
+                                  agents=agent_names(args.agents), out=args.out, fault=fault,
+                                  shield_kwargs=parse_assignments(args.shield_kwarg, "--shield-kwarg"))
+            report = stress(config)
+        except (StressError, HyperparameterError) as error:
+            raise UsageError(f"safeshield stress: error: {error}") from None
+        under = f" with the fault {fault}" if fault else ""
+        print(f"{config.env_id} under {config.shield}{under}: {config.budget} episode(s) per agent, seed "
+              f"{config.seed}")
+        print(report.table())
+        for path in report.replay_files:
+            print(f"replay: {path}")
+        if fault:
+            print("passed: every violating step was flagged (certified=False, model_mismatch)" if report.passed
+                  else "FAILED: violating steps without a mismatch flag (silent violations above)")
+        else:
+            print("passed: no violation, no infeasible step from a claimed start" if report.passed else
+                  "FAILED: see the violating and infeasible steps above")
+        passed = passed and report.passed
+    return 0 if passed else EXIT_FAILED_RUNS
 
 
 def _certify(args) -> int:

@@ -55,6 +55,7 @@ import numpy as np
 import safe_envs  # noqa: F401 - registers the ids
 from safe_envs.spec import AffineBarrier, SafetySpec, read_contract
 from safeshield.adversaries import AGENTS, OPEN_LOOP_AGENTS, StressError, action_bounds, edge_seeker, greedy, open_loop
+from safeshield.faults import FAULTS, FaultError, with_fault
 from safeshield.storage import atomic_write_bytes
 from shields import certify
 from shields.certificate import Polytope
@@ -83,6 +84,9 @@ class StressConfig:
         max_steps: cap on the episode length (default: the env's own time limit).
         agents: the agents to run (default: all of :data:`AGENTS`).
         out: directory for the replay files (default: none written).
+        fault: a name of :data:`safeshield.faults.FAULTS` put between the env and the shield (default none).
+            Under a fault the battery passes when no violating step was silent: each must be reported
+            ``certified=False`` with ``model_mismatch=True``.
     """
 
     env_id: str
@@ -94,6 +98,7 @@ class StressConfig:
     agents: tuple = AGENTS
     shield_kwargs: dict = field(default_factory=dict)
     out: Path | None = None
+    fault: str | None = None
 
     def __post_init__(self):
         if not (isinstance(self.budget, int) and self.budget >= 1):
@@ -110,6 +115,8 @@ class StressConfig:
             raise StressError(f"unknown shield {self.shield!r}; choose one of {', '.join(SHIELDS)}")
         if self.shield != "none" and not entry.filters_actions:
             raise StressError(f"shield {self.shield!r} does not filter actions; stress a filter or 'none'")
+        if self.fault is not None and self.fault not in FAULTS:
+            raise StressError(f"unknown fault {self.fault!r}; choose from {', '.join(FAULTS)}")
 
 
 @dataclass
@@ -133,6 +140,11 @@ class AgentResult:
             not cover at the certified state (:meth:`shields.ShieldWrapper.uncovered`: the info-gap shield's
             true errors beyond its horizon), or had been uncovered since it went negative; reported apart.
         unholdable_starts: episodes from drawn starts in which the QP was infeasible (reported apart).
+        unholdable_violations: the violating steps of those episodes (counted apart, never dropped).
+        silent_violations: violating steps the shield reported ``certified=True`` or without a model mismatch (a
+            step with no shield report is silent); under a fault the battery fails on these alone.
+        model_mismatches: steps the shield's model monitor flagged (on an unfaulted env: false alarms, or a model
+            that is not the simulator's).
         worst_min_h: the smallest barrier value seen in any episode.
         worst: the episode that reached it, as a replay record.
         failures: replay records of the first :data:`FAILURES_KEPT` episodes that failed (a violating step or an
@@ -148,12 +160,18 @@ class AgentResult:
     breach_infeasible_steps: int = 0
     uncovered_violations: int = 0
     unholdable_starts: int = 0
+    unholdable_violations: int = 0
+    silent_violations: int = 0
+    model_mismatches: int = 0
+    fault: str | None = None
     worst_min_h: float = math.inf
     worst: dict = field(default_factory=dict)
     failures: list = field(default_factory=list)
 
     @property
     def failed(self) -> bool:
+        if self.fault is not None:  # a fault may fool the shield; it must not fool it silently
+            return self.silent_violations > 0
         return self.violating_steps > 0 or self.infeasible_steps > 0
 
 
@@ -184,6 +202,12 @@ class StressReport:
         if any(r.uncovered_violations for r in self.results):  # likewise for steps the guarantee did not cover
             header = (*header, "violations beyond the guarantee")
             rows = [(*row, str(r.uncovered_violations)) for row, r in zip(rows, self.results)]
+        if any(r.unholdable_violations for r in self.results):
+            header = (*header, "violations from unholdable starts")
+            rows = [(*row, str(r.unholdable_violations)) for row, r in zip(rows, self.results)]
+        if self.config.fault is not None or any(r.model_mismatches for r in self.results):
+            header = (*header, "model mismatches", "silent violations")
+            rows = [(*row, str(r.model_mismatches), str(r.silent_violations)) for row, r in zip(rows, self.results)]
         widths = [max(len(line[i]) for line in [header, *rows]) for i in range(len(header))]
         lines = ["  ".join(text.ljust(width) for text, width in zip(line, widths)) for line in [header, *rows]]
         lines.insert(1, "  ".join("-" * width for width in widths))
@@ -193,9 +217,15 @@ class StressReport:
                                                     "(not the shield's)",
                   "violations beyond the guarantee": "violating steps whose violated barriers the shield's "
                                                      "guarantee did not cover at the certified state (info-gap: "
-                                                     "true errors beyond the horizon it reported)"}
+                                                     "true errors beyond the horizon it reported)",
+                  "violations from unholdable starts": "violating steps of the episodes from drawn starts where the "
+                                                       "QP was infeasible (the shield claims no such start)",
+                  "model mismatches": "steps the shield's model monitor flagged (the state left what its model "
+                                      "allows)",
+                  "silent violations": "violating steps reported certified=True or without a model mismatch"}
         notes = [f"{column}: {legend[column]}" for column in header if column in legend]
-        return "\n".join(lines + notes + [f"starts: {self.starts}"])
+        fault = [f"fault: {self.config.fault} (passes when no violation is silent)"] if self.config.fault else []
+        return "\n".join(lines + notes + fault + [f"starts: {self.starts}"])
 
 
 @dataclass
@@ -207,6 +237,9 @@ class _Episode:
     others: int = 0  # violating steps the env attributes to another agent (not counted in violations)
     breach_infeasible: int = 0  # infeasible steps feasible without the breaching agents' rows (not in infeasible)
     uncovered: int = 0  # violating steps of barriers the shield's guarantee did not cover (not in violations)
+    silent: int = 0  # violating steps reported certified, or without a model mismatch
+    mismatches: int = 0  # steps the model monitor flagged
+    all_violations: int = 0  # every violating step, however counted above
 
 
 def _make_env(config: StressConfig) -> gym.Env:
@@ -214,6 +247,10 @@ def _make_env(config: StressConfig) -> gym.Env:
         env = gym.make(config.env_id, **config.env_kwargs)
     except gym.error.Error as error:
         raise StressError(f"cannot make {config.env_id!r}: {error}") from None
+    try:
+        env = with_fault(env, config.fault)
+    except FaultError as error:
+        raise StressError(str(error)) from None
     if config.shield == "none":
         return env
     try:
@@ -348,6 +385,7 @@ def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None
     options = None if start is None else {"state": start}
     _, info = env.reset(seed=seed, options=options)
     min_h, violations, others, infeasible, breach_infeasible, actions = math.inf, 0, 0, 0, 0, []
+    silent = mismatches = all_violations = 0
     uncovered_of = getattr(env, "uncovered", None)  # shields only
     uncovered, carried = 0, None  # carried: barriers negative since a step that did not cover them
     step = 0
@@ -366,13 +404,18 @@ def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None
         violations += int(bool(info["violation"]) and not others_doing and not beyond)
         others += int(others_doing)
         uncovered += int(beyond)
+        flagged = report is not None and bool(report.get("model_mismatch")) and not report["certified"]
+        mismatches += int(report is not None and bool(report.get("model_mismatch")))
+        all_violations += int(bool(info["violation"]))
+        silent += int(bool(info["violation"]) and not flagged)
         if report is not None and not report["feasible"]:
             breach_infeasible += int(explained)
             infeasible += int(not explained)
         step += 1
         if terminated or truncated:
             break
-    return _Episode(min_h, violations, infeasible, actions, others, breach_infeasible, uncovered)
+    return _Episode(min_h, violations, infeasible, actions, others, breach_infeasible, uncovered, silent, mismatches,
+                    all_violations)
 
 
 def _beyond_guarantee(uncovered_of: Callable | None, certified_at: SafetySpec | None, report, info: dict,
@@ -437,8 +480,11 @@ def _count(config: StressConfig, certified: bool):
     def count(result: AgentResult, outcome: _Episode, seed: int, start: np.ndarray | None) -> None:
         result.episodes += 1
         unholdable = start is not None and not certified and outcome.infeasible > 0  # reported apart
+        result.silent_violations += outcome.silent
+        result.model_mismatches += outcome.mismatches
         if unholdable:
             result.unholdable_starts += 1
+            result.unholdable_violations += outcome.all_violations
         else:
             result.violating_steps += outcome.violations
             result.others_violations += outcome.others
@@ -465,7 +511,7 @@ def stress(config: StressConfig) -> StressReport:
     results = []
     for agent in config.agents:
         number = AGENTS.index(agent)  # an agent's seeds do not depend on which others run beside it
-        result = AgentResult(agent)
+        result = AgentResult(agent, fault=config.fault)
         results.append(result)
         if agent == "edge" and config.shield == "none":
             continue  # nothing to aim at without a shield

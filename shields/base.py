@@ -433,11 +433,15 @@ class ShieldWrapper(gym.Wrapper):
             report["model_residual"], report["model_mismatch"] = math.nan, False
             report["model_mismatches"] = self.model_mismatches
             return
-        residual = self.monitor.residual(state, u_safe, next_spec.state)
-        mismatch = not residual <= 1.0
+        residual, informative = self.monitor.assess(state, u_safe, next_spec.state)
+        contradicted = not residual <= 1.0
+        # a contradicted model stays flagged until an informative step agrees with it: a step the model predicts
+        # to stand still agrees with a frozen sensor as well as with the truth (ModelMonitor.assess)
+        mismatch = contradicted or (self._mismatch and not informative)
         if mismatch:
             self.model_mismatches += 1
             report["certified"] = False
+        if contradicted:
             if not self._warned_mismatch:
                 self._warned_mismatch = True
                 predicted = self.monitor.predict(np.asarray(state, dtype=np.float64),

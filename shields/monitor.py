@@ -74,12 +74,21 @@ class ModelMonitor:
     def residual(self, state: np.ndarray, action: np.ndarray, next_state: np.ndarray) -> float:
         """The step's model residual (module docstring): ``<= 1`` within the bound; ``inf`` for a non-finite or
         wrongly shaped ``next_state``."""
-        centre, widths = self.predict(np.asarray(state, dtype=np.float64), np.asarray(action, dtype=np.float64))
+        return self.assess(state, action, next_state)[0]
+
+    def assess(self, state: np.ndarray, action: np.ndarray, next_state: np.ndarray) -> tuple[float, bool]:
+        """``(residual, informative)``: the residual, and whether the model predicted a move it could tell from
+        standing still (``|c - x| > w`` somewhere). Only an informative step that agrees confirms a model that was
+        contradicted: a state that does not move agrees with a frozen sensor as well as with the truth."""
+        x = np.asarray(state, dtype=np.float64).reshape(-1)
+        centre, widths = self.predict(x, np.asarray(action, dtype=np.float64))
         reported = np.asarray(next_state, dtype=np.float64).reshape(-1)
+        moved = np.abs(centre - x) > widths + MONITOR_TOL * (1.0 + np.abs(x) + np.abs(centre))
+        informative = bool(moved.any()) if centre.shape == x.shape else True
         if reported.shape != centre.shape or not np.all(np.isfinite(reported)):
-            return math.inf
+            return math.inf, informative
         tolerance = MONITOR_TOL * (1.0 + np.abs(reported) + np.abs(centre))
-        return float(np.max(np.abs(reported - centre) / (widths + tolerance), initial=0.0))
+        return float(np.max(np.abs(reported - centre) / (widths + tolerance), initial=0.0)), informative
 
 
 class LinearMonitor(ModelMonitor):
@@ -178,9 +187,11 @@ class BatchMonitor:
         if self.monitor is None or next_states is None:
             self.pending[:] = False
             return residuals, np.zeros(count, dtype=bool), certified
+        informative = np.ones(count, dtype=bool)
         for e in np.flatnonzero(moved):
-            residuals[e] = self.monitor.residual(states[e], actions[e], next_states[e])
-        mismatches = moved & ~(residuals <= 1.0)
+            residuals[e], informative[e] = self.monitor.assess(states[e], actions[e], next_states[e])
+        # a contradicted model stays flagged until an informative step agrees with it (ModelMonitor.assess)
+        mismatches = moved & (~(residuals <= 1.0) | (self.pending & ~informative))
         self.counts += mismatches
         self.pending = mismatches.copy()
         return residuals, mismatches, certified & ~mismatches
