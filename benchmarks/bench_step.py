@@ -46,7 +46,23 @@ def bench_step_overhead(rows, repeats, inner):
             rows.append(Row("1 step overhead", env_id, f"shielded step, {name}", "bare env step", *result, repeats))
 
 
+def bench_monitor(rows, repeats, inner):
+    """The model monitor's check of one transition (``shields.monitor``): the linear monitor's plain-float path
+    against the general numpy one, on the lane's 4 states."""
+    from shields.monitor import LinearMonitor, ModelMonitor
+
+    model = gym.make("LaneKeeping-v0").unwrapped.model
+    monitor = LinearMonitor(model)
+    x, u = np.array([0.1, 0.0, 0.05, 0.0]), np.array([0.01])
+    following = model.step(x, u)
+    result = compare_timings(lambda: monitor.assess(x, u, following),
+                             lambda: ModelMonitor.assess(monitor, x, u, following), repeats, inner)
+    rows.append(Row("1 step overhead", "LaneKeeping-v0, the model monitor", "LinearMonitor.assess (plain floats)",
+                    "ModelMonitor.assess (numpy)", *result, repeats))
+
+
 @section("step", "per-step overhead of each shield against the bare env, and the A_d x + B_d u floor", number=1)
 def run(rows: list, settings: Settings) -> None:
     bench_physics_floor(rows, settings.repeats, settings.inner)
     bench_step_overhead(rows, settings.repeats, settings.inner)
+    bench_monitor(rows, settings.repeats, settings.inner)

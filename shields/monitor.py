@@ -104,6 +104,23 @@ class LinearMonitor(ModelMonitor):
     def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.model.Ad.dot(x.reshape(-1)) + self.model.Bd.dot(u.reshape(-1)), self.widths
 
+    def assess(self, state: np.ndarray, action: np.ndarray, next_state: np.ndarray) -> tuple[float, bool]:
+        """:meth:`ModelMonitor.assess`, the comparisons in plain floats: the same IEEE operations, one per
+        component, without a numpy call each (the shield runs this at every step)."""
+        x = state if type(state) is np.ndarray and state.dtype == np.float64 else np.asarray(state, np.float64)
+        u = action if type(action) is np.ndarray and action.dtype == np.float64 else np.asarray(action, np.float64)
+        centre = (self.model.Ad.dot(x.reshape(-1)) + self.model.Bd.dot(u.reshape(-1))).tolist()
+        start = x.reshape(-1).tolist()
+        reported = np.asarray(next_state, dtype=np.float64).reshape(-1).tolist()
+        widths = self.__dict__.get("_width_list") or self.__dict__.setdefault("_width_list", self.widths.tolist())
+        informative = any(abs(c - s) > w + MONITOR_TOL * (1.0 + abs(s) + abs(c))
+                          for c, s, w in zip(centre, start, widths))
+        if len(reported) != len(centre) or not all(map(math.isfinite, reported)):
+            return math.inf, informative
+        residual = max((abs(r - c) / (w + MONITOR_TOL * (1.0 + abs(r) + abs(c)))
+                        for r, c, w in zip(reported, centre, widths)), default=0.0)
+        return residual, informative
+
 
 class ControlAffineMonitor(ModelMonitor):
     """The monitor of a :class:`~safe_envs.spec.ControlAffineModel`: its own step, over the disturbance box."""

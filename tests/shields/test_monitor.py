@@ -167,3 +167,20 @@ def test_the_vector_shield_monitors_every_sub_env_and_flags_a_wrong_model():
     envs.monitor.monitor.model = WrongModel(gym.make("LinearExploration-v0")).model  # the shield told wrong
     info = envs.step(np.full((4, 1), 5.0, dtype=np.float32))[4]
     assert info["shield"]["model_mismatch"].all() and not info["shield"]["certified"].any()
+
+
+def test_the_linear_monitors_plain_float_path_is_the_general_one():
+    """LinearMonitor.assess in plain floats against ModelMonitor.assess in numpy: the same residuals, bit for bit."""
+    from shields.monitor import ModelMonitor
+
+    rng = np.random.default_rng(0)
+    model = LinearModel(A=[[0.0, 1.0], [-1.0, -0.5]], B=[[0.0], [1.0]], E=[[0.0], [1.0]], dt=0.1,
+                        disturbance_bound=[0.2])
+    monitor = LinearMonitor(model)
+    for _ in range(5000):
+        x, u = rng.normal(size=2) * rng.choice([1e-6, 1.0, 1e6]), rng.normal(size=1)
+        following = [model.step(x, u, rng.uniform(-0.5, 0.5, 1)), monitor.predict(x, u)[0], np.array([np.nan, 1.0])]
+        for next_state in following:
+            fast, general = monitor.assess(x, u, next_state), ModelMonitor.assess(monitor, x, u, next_state)
+            assert fast[1] == general[1]
+            assert fast[0] == general[0] or (np.isinf(fast[0]) and np.isinf(general[0]))
