@@ -64,14 +64,10 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _runtime_imports(tree: ast.AST):
-    """Every import statement that can run, function-level ones included; not those under ``if TYPE_CHECKING:``."""
-    skipped = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            skipped.update(id(inner) for statement in node.body for inner in ast.walk(statement))
-    return [node for node in ast.walk(tree)
-            if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in skipped]
+def _imports(tree: ast.AST):
+    """Every import statement, function-level ones and those under ``if TYPE_CHECKING:`` included: a cycle a
+    type checker follows is a cycle too."""
+    return [node for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))]
 
 
 def import_graph() -> dict[str, set[str]]:
@@ -80,7 +76,7 @@ def import_graph() -> dict[str, set[str]]:
     graph: dict[str, set[str]] = {}
     for module, path in paths.items():
         targets = set()
-        for node in _runtime_imports(ast.parse(path.read_text())):
+        for node in _imports(ast.parse(path.read_text())):
             if isinstance(node, ast.Import):
                 names = [alias.name for alias in node.names]
             elif node.module and not node.level:
@@ -137,11 +133,12 @@ def test_no_import_cycle_anywhere():
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(cycle) for cycle in cycles)
 
 
-def test_the_gates_see_a_cycle_an_upward_import_and_skip_type_checking_imports():
+def test_the_gates_see_a_cycle_an_upward_import_and_type_checking_imports():
     """The two gates above can fail: a planted cycle, a core module importing a filter."""
     planted = {"shields.core.qp": {"shields.filters.cbf"}, "shields.filters.cbf": {"shields.core.qp"}}
     assert upward_imports(planted) == [("shields.core.qp", "shields.filters.cbf")]
     assert find_cycles(planted) == [["shields.core.qp", "shields.filters.cbf", "shields.core.qp"]]
     assert find_cycles({"a": {"b"}, "b": {"c"}, "c": set()}) == []
     tree = ast.parse("from shields.filters.cbf import CBFShield\nif TYPE_CHECKING:\n    import shields.vector\n")
-    assert [ast.unparse(node) for node in _runtime_imports(tree)] == ["from shields.filters.cbf import CBFShield"]
+    assert [ast.unparse(node) for node in _imports(tree)] == ["from shields.filters.cbf import CBFShield",
+                                                           "import shields.vector"]

@@ -4,16 +4,13 @@ implication and redundancy tests."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, cast
+from typing import cast
 
 import daqp
 import numpy as np
 from scipy.optimize import linprog
 
 from shields.core.tolerances import LP_TOLERANCE
-
-if TYPE_CHECKING:  # the polytopes' own module uses these LPs
-    from shields.certificate.types import Polytope
 
 
 def solve_lp(cost: np.ndarray, A_ub: np.ndarray, b_ub: np.ndarray):
@@ -56,22 +53,6 @@ def eliminate(rows: Rows, j: int) -> Rows:
     return Rows(np.vstack(Px), np.vstack(Pu), np.concatenate(q), origin)
 
 
-def prune(rows: Rows, domain: Polytope, low: np.ndarray, high: np.ndarray) -> Rows:
-    """Drop duplicate rows and rows that hold on the whole domain for every input in the bounds."""
-    norm = np.maximum(np.abs(np.hstack([rows.Px, rows.Pu, rows.q[:, None]])).max(axis=1), 1e-300)
-    scaled = np.round(np.hstack([rows.Px, rows.Pu, rows.q[:, None]]) / norm[:, None], 12)
-    _, first = np.unique(scaled, axis=0, return_index=True)
-    unique = np.zeros(len(rows.q), bool)
-    unique[first] = True
-    rows = rows.take(unique)
-    keep = np.ones(len(rows.q), bool)
-    for r in range(len(rows.q)):
-        result = solve_lp(rows.Px[r], domain.A, domain.b)
-        if result.status != 0:
-            continue
-        worst_u = np.minimum(rows.Pu[r] * low, rows.Pu[r] * high).sum()
-        keep[r] = result.fun + worst_u < rows.q[r] + LP_TOLERANCE * (1.0 + abs(rows.q[r]))
-    return rows.take(keep)
 
 
 def nonempty(A: np.ndarray, b: np.ndarray) -> bool:

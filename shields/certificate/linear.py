@@ -15,7 +15,6 @@ from shields.certificate._lp import (
     Rows,
     eliminate,
     nonempty,
-    prune,
     solve_lp,
 )
 from shields.certificate.types import (
@@ -196,3 +195,21 @@ def _screen_pairs(rows: Rows, Pu: np.ndarray, Px: np.ndarray, q: np.ndarray, kep
         if np.isfinite(extreme[lower]) and np.isfinite(extreme[upper]) and extreme[lower] <= extreme[upper]:
             need[r] = False
     return need
+
+
+def prune(rows: Rows, domain: Polytope, low: np.ndarray, high: np.ndarray) -> Rows:
+    """Drop duplicate rows and rows that hold on the whole domain for every input in the bounds."""
+    norm = np.maximum(np.abs(np.hstack([rows.Px, rows.Pu, rows.q[:, None]])).max(axis=1), 1e-300)
+    scaled = np.round(np.hstack([rows.Px, rows.Pu, rows.q[:, None]]) / norm[:, None], 12)
+    _, first = np.unique(scaled, axis=0, return_index=True)
+    unique = np.zeros(len(rows.q), bool)
+    unique[first] = True
+    rows = rows.take(unique)
+    keep = np.ones(len(rows.q), bool)
+    for r in range(len(rows.q)):
+        result = solve_lp(rows.Px[r], domain.A, domain.b)
+        if result.status != 0:
+            continue
+        worst_u = np.minimum(rows.Pu[r] * low, rows.Pu[r] * high).sum()
+        keep[r] = result.fun + worst_u < rows.q[r] + LP_TOLERANCE * (1.0 + abs(rows.q[r]))
+    return rows.take(keep)

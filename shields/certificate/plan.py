@@ -16,13 +16,14 @@ from shields.certificate.linear import certify_linear
 from shields.certificate.moving import certify_moving
 from shields.certificate.types import (
     Certificate,
+    Keep,
     MovingSubset,
     Polytope,
     barrier_normal,
     barriers_key,
     no_certificate,
 )
-from shields.core.types import KEEP_MODES, Gains, Keep
+from shields.core.types import KEEP_MODES, Gains
 
 
 def shield_plan(env: Any, model: Any, low: Any, high: Any, alpha: Gains, margin: float, keep: Keep = "auto",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any, TypeAlias, cast
 
 import numpy as np
 from scipy.spatial import HalfspaceIntersection
@@ -15,6 +15,7 @@ from safe_envs.spec import DistanceBarrier, SafetySpec
 from shields.certificate._lp import box_max, daqp_max, implied, solve_lp
 from shields.core import compiled
 from shields.core.tolerances import LP_TOLERANCE
+from shields.core.types import KeepMode
 
 
 def halfspaces_hold(A: np.ndarray, bound: np.ndarray, x: np.ndarray) -> bool:
@@ -162,6 +163,10 @@ class Polytope:
         if result.status != 0 or result.x[-1] < 0:
             raise ValueError("Polytope.chebyshev_centre: the set is empty or unbounded")
         return np.asarray(result.x[:-1])
+
+
+Keep: TypeAlias = "KeepMode | Polytope"
+"""What a CBF shield keeps: a keep mode, or a polytope (one-step rows)."""
 
 
 @dataclass(frozen=True, eq=False)

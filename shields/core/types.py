@@ -8,14 +8,11 @@ Each ``Literal`` is the one source of its mode's names: the runtime tuple a shie
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Literal, TypeAlias, get_args
+from typing import Literal, TypeAlias, get_args
 
 import numpy as np
 
-if TYPE_CHECKING:  # a polytope to keep is the certificate's type; core imports nothing of shields at run time
-    from shields.certificate.types import Polytope
-
-__all__ = ["ALLOCATIONS", "KEEP_MODES", "KERNELS", "SHIELD_MODES", "SOLVERS", "Allocation", "Bounds", "Gains", "Keep",
+__all__ = ["ALLOCATIONS", "KEEP_MODES", "KERNELS", "SHIELD_MODES", "SOLVERS", "Allocation", "Bounds", "Gains",
            "KeepMode", "Kernel", "ShieldMode", "Solver"]
 
 Solver = Literal["auto", "closed-form", "daqp", "osqp"]
@@ -29,9 +26,6 @@ KERNELS: tuple[Kernel, ...] = get_args(Kernel)
 KeepMode = Literal["auto", "barriers", "subset"]
 """What a CBF or AR-CBF shield keeps: the barriers' rows, a certified subset, or the first that is certified."""
 KEEP_MODES: tuple[KeepMode, ...] = get_args(KeepMode)
-
-Keep: TypeAlias = "KeepMode | Polytope"
-"""A keep mode, or a polytope to keep (one-step rows)."""
 
 Allocation = Literal["info-gap", "equal", "worst-case"]
 """How the info-gap shield splits each pair's gain between the two robots (5.27)."""

@@ -34,12 +34,13 @@ from gymnasium.utils import RecordConstructorArgs
 from safe_envs.spec import ControlAffineModel, LinearModel, SafetySpec, read_contract
 from shields.base import FilterInputCheck, ShieldReport, ShieldWrapper, float_margin, make_report, verified_action
 from shields.certificate import Certificate, MovingSubset, Polytope, barriers_key, shield_plan
+from shields.certificate.types import Keep
 from shields.core import compiled
 from shields.core.gains import barrier_gain, validate_alpha
 from shields.core.qp import ProjectionQP, clip_to_interval
 from shields.core.rows import CBFRows, MovingSetRows, SetRows, StackedRows
 from shields.core.tolerances import ROUNDING_MARGIN
-from shields.core.types import Gains, Keep, Kernel, Solver
+from shields.core.types import Gains, Kernel, Solver
 from shields.filters.nonlinear import NonlinearCBFFilter, certify_nonlinear, needs_nonlinear_filter
 from shields.transforms import ActionTransform
 
