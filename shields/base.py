@@ -234,16 +234,17 @@ class ActionFilter(Protocol):
 class FilterInputCheck:
     """What every public filter checks of the action it is given, as :class:`ShieldWrapper` checks the agent's:
     finite and of the bounds' size (:class:`~shields.InvalidActionError` otherwise), then clipped into the bounds.
-    A filter called through its shield gets the wrapper's checked action, which this leaves bit for bit as it is.
-    (A NaN state is not refused here: the filters flag it infeasible and never pass its action, as tested.)"""
+    A filter's ``certify`` checks and calls its ``certify_checked``; the wrapper, which has checked the action
+    already, calls ``certify_checked`` itself. (A NaN state is not refused: the filters flag it infeasible and never
+    pass its action, as tested.)"""
 
     def __init__(self, owner: str, low: np.ndarray, high: np.ndarray):
         low = np.asarray(low, dtype=np.float64).reshape(-1)
         high = np.asarray(high, dtype=np.float64).reshape(-1)
         self.action = ActionCheck(owner, gym.spaces.Box(low, high, dtype=np.float64), InvalidActionError)
 
-    def __call__(self, state: Any, action: Any) -> tuple[Any, np.ndarray]:
-        return state, self.action(action)
+    def __call__(self, action: Any) -> np.ndarray:
+        return self.action(action)
 
 
 def float_margin(dtype: Any, low: np.ndarray, high: np.ndarray) -> float:
@@ -380,8 +381,8 @@ class ShieldWrapper(gym.Wrapper):
 
         The action is in the shield's units; the answer in the model's (see the class docstring).
         """
-        return self.filter.certify(state, self._to_model(self.action_check(action)),
-                                   self.safety_spec if spec is None else spec)
+        return self._filter_certify()(state, self._to_model(self.action_check(action)),
+                                      self.safety_spec if spec is None else spec)
 
     def uncovered(self, spec: SafetySpec, report: ShieldReport) -> np.ndarray | None:
         """Which of ``spec.barriers`` the step certified at ``spec`` (with ``report``) made no claim for, judged
@@ -390,6 +391,11 @@ class ShieldWrapper(gym.Wrapper):
         :class:`~shields.InfoGapCBFShield` overrides it: errors beyond its horizon. ``safeshield stress`` counts
         a violation of uncovered barriers apart."""
         return None
+
+    def _filter_certify(self):
+        """The filter's certification of an action this wrapper has checked already: its ``certify_checked`` where
+        it has one (its ``certify`` would check the action again), else its ``certify``."""
+        return getattr(self.filter, "certify_checked", self.filter.certify)
 
     def _to_model(self, action: np.ndarray) -> np.ndarray:
         return action if self.transform.identity else self.transform.to_model(action)
@@ -402,7 +408,7 @@ class ShieldWrapper(gym.Wrapper):
     def step(self, action):
         spec = self._safety_source.safety
         state = spec.state
-        u_safe, report = self.filter.certify(state, self._to_model(self.action_check(action)), spec)
+        u_safe, report = self._filter_certify()(state, self._to_model(self.action_check(action)), spec)
         self.interventions += int(report["intervened"])
         self.infeasible_steps += int(not report["feasible"])
         report["interventions"] = self.interventions

@@ -276,9 +276,14 @@ class ARCBFFilter:
 
     # ------------------------------------------------------------------ the filter
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
+        """:meth:`certify_checked` on ``action`` checked as its shield checks it: finite and of the bounds' size
+        (:class:`~shields.InvalidActionError` otherwise), clipped into the bounds."""
+        return self.certify_checked(state, self._inputs(action), spec)
+
+    def certify_checked(self, state: np.ndarray, action: np.ndarray,
+                        spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest to ``action`` under the AR-CBF rows (and the CLF row), and a report."""
         start = time.perf_counter()
-        state, action = self._inputs(state, action)
         barriers = spec.barriers if self.kept_barriers is None else self._kept(spec.barriers)
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)
         a, b_t, r = self.rows(state, barriers)

@@ -150,6 +150,12 @@ class CBFFilter:
 
     # ------------------------------------------------------------------ the filter
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
+        """:meth:`certify_checked` on ``action`` checked as its shield checks it: finite and of the bounds' size
+        (:class:`~shields.InvalidActionError` otherwise), clipped into the bounds."""
+        return self.certify_checked(state, self._inputs(action), spec)
+
+    def certify_checked(self, state: np.ndarray, action: np.ndarray,
+                        spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest to ``action`` under ``spec``'s barriers at ``state``, and its report.
 
         ``action`` is checked as :class:`~shields.ShieldWrapper` checks it (finite, of the bounds' size: else
@@ -157,7 +163,6 @@ class CBFFilter:
         and, when ``report["feasible"]``, satisfies every row as executed.
         """
         start = time.perf_counter()
-        state, action = self._inputs(state, action)
         barriers = spec.barriers
         if self._scalar_path and self.executor is None:
             fast = self._certify_scalar(state, action, barriers, start)

@@ -214,12 +214,16 @@ class InfoGapFilter:
         """Nothing to learn: the shares follow the confidences of each step's measurements."""
 
     def certify(self, state, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
+        """:meth:`certify_checked` on ``action`` checked as its shield checks it: finite and of the bounds' size
+        (:class:`~shields.InvalidActionError` otherwise), clipped into the bounds."""
+        return self.certify_checked(state, self._inputs(action), spec)
+
+    def certify_checked(self, state, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """Every agent's safe velocity from its own QP; ``action`` is the joint nominal ``(n * dim,)``.
 
         ``spec.measurements`` holds the agents' measurements; ``state`` is not read.
         """
         start = time.perf_counter()
-        state, action = self._inputs(state, action)
         if spec.measurements is None:
             raise ValueError("InfoGapCBFShield: the safety spec carries no measurements (SafetySpec.measurements)")
         measurements = np.asarray(spec.measurements.relative, dtype=np.float64)

@@ -460,6 +460,12 @@ class LZCBFFilter:
         return self._set_rows[name]
 
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
+        """:meth:`certify_checked` on ``action`` checked as its shield checks it: finite and of the bounds' size
+        (:class:`~shields.InvalidActionError` otherwise), clipped into the bounds."""
+        return self.certify_checked(state, self._inputs(action), spec)
+
+    def certify_checked(self, state: np.ndarray, action: np.ndarray,
+                        spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest to ``action`` at the ego ``state`` given the agents ``spec.agents`` senses.
 
         It changes nothing of the filter's state: Algorithm 3's bookkeeping of this step (identifiers started or
@@ -467,7 +473,6 @@ class LZCBFFilter:
         it twice gives the same answer.
         """
         start = time.perf_counter()
-        state, action = self._inputs(state, action)
         agents = spec.agents
         x = np.asarray(state, dtype=np.float64)
         u_nom = np.asarray(action, dtype=self.action_dtype).astype(np.float64).reshape(-1)

@@ -470,10 +470,15 @@ class NonlinearCBFFilter:
         return self._jacobian(u, arguments)
 
     def certify(self, state: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
+        """:meth:`certify_checked` on ``action`` checked as its shield checks it: finite and of the bounds' size
+        (:class:`~shields.InvalidActionError` otherwise), clipped into the bounds."""
+        return self.certify_checked(state, self._inputs(action), spec)
+
+    def certify_checked(self, state: np.ndarray, action: np.ndarray,
+                        spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         """The safe action nearest ``action`` at ``state`` under ``spec``'s barriers, and the step's report (with
         ``certified`` when the shield's certificate has a region: the step's state in it, read from the stages
         the step computed)."""
-        state, action = self._inputs(state, action)
         x = state if isinstance(state, np.ndarray) and state.dtype == np.float64 else np.asarray(state, np.float64)
         u, report = self._certify(x, action, spec)
         certificate = self.region_certificate

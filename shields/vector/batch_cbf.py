@@ -408,7 +408,8 @@ class BatchCBFFilter:
         written into the batch's arrays: nothing passes unverified."""
         for e in pending:
             sub_env = int(e) if self._index_map is None else int(self._index_map[e])
-            u, report = self.filter_for(sub_env).certify(states[e], u_nom[e], SafetySpec(barrier_sets[e], states[e]))
+            u, report = self.filter_for(sub_env).certify_checked(states[e], u_nom[e],
+                                                                 SafetySpec(barrier_sets[e], states[e]))
             u_exec[e] = u
             feasible[e] = report["feasible"]
             solver[e] = report["solver"]

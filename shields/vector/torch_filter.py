@@ -122,7 +122,7 @@ class TorchCBFFilter:
             for k, e in enumerate(pending):
                 barriers = self.barriers if offsets is None else tuple(
                     dataclasses.replace(b, d=float(cpu[2][k, j])) for j, b in enumerate(self.barriers))
-                safe, report = self.filter.certify(cpu[0][k], cpu[1][k:k + 1], SafetySpec(barriers, cpu[0][k]))
+                safe, report = self.filter.certify_checked(cpu[0][k], cpu[1][k:k + 1], SafetySpec(barriers, cpu[0][k]))
                 executed[e] = float(safe[0])
                 feasible[e] = bool(report["feasible"])
                 min_residual[e] = float(report["min_residual"])

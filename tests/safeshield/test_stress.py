@@ -227,8 +227,8 @@ def test_violations_beyond_the_info_gap_horizon_are_counted_apart_and_those_with
     assert "violations beyond the guarantee" in report.table()
 
     env = InfoGapCBFShield(gym.make("MultiRobotSwap-v0", measurement_errors=(0.0,) * 5))
-    certify = env.filter.certify
-    env.filter.certify = lambda state, action, spec: (action, certify(state, action, spec)[1])  # type: ignore
+    certify = env.filter.certify_checked  # what the wrapper calls with the action it has checked
+    env.filter.certify_checked = lambda state, action, spec: (action, certify(state, action, spec)[1])  # type: ignore
     actions = search.worst["actions"]
     replayed = battery._episode(env, lambda step, env: np.asarray(actions[min(step, len(actions) - 1)]),
                                 search.worst["seed"], None, len(actions))
