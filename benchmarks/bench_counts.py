@@ -25,7 +25,8 @@ def bench_stress_counts(rows, budget):
 
     The row's subject / reference columns hold the violating steps (shielded / bare); the case text holds the
     episodes, the infeasible steps from resets and the unholdable drawn starts of the shielded battery, the steps
-    it counts apart where there are any (the others', and those beyond the shield's guarantee), and its smallest
+    it counts apart where there are any (the others', and those the shield's own report disclaimed with
+    ``certified=False``), and its smallest
     barrier value.
     """
     from safeshield.stress import StressConfig, stress
@@ -37,12 +38,15 @@ def bench_stress_counts(rows, budget):
             counts[name] = tuple(sum(getattr(r, key) for r in report.results)
                                  for key in ("episodes", "violating_steps", "infeasible_steps", "unholdable_starts",
                                              "others_violations", "breach_infeasible_steps",
-                                             "uncovered_violations")) + (min(r.worst_min_h for r in report.results),)
-        episodes, violating, infeasible, unholdable, others, at_breaches, uncovered, worst = counts[shield]
+                                             "uncertified_violations", "uncertified_infeasible_steps"))
+            counts[name] += (min(r.worst_min_h for r in report.results),)
+        (episodes, violating, infeasible, unholdable, others, at_breaches, uncertified, uncertified_infeasible,
+         worst) = counts[shield]
         scenario = f" scenario {kwargs['scenario']}" if "scenario" in kwargs else ""
         apart = "".join(f", {count} {what}" for count, what in (
             (others, "others' violations"), (at_breaches, "infeasible at others' breaches"),
-            (uncovered, "violations beyond the guarantee")) if count)
+            (uncertified, "uncertified violations"), (uncertified_infeasible, "uncertified infeasible steps"))
+            if count)
         rows.append(Row("9 stress battery", f"{env_id}{scenario} {shield}: {episodes} episodes, {infeasible} "
                         f"infeasible steps, {unholdable} unholdable starts{apart}, worst min h {worst:.2g}; bare "
                         f"{counts['none'][0]} episodes",

@@ -43,14 +43,15 @@ every one is risky), ``barriers`` the same with the sensed offsets.
 crossing zone, how far the two are from being inside it at once; on a shared lane, the braking-safe headway
 to the vehicle ahead (the ego, braking at ``a_max``, stops behind it braking at ``other_braking``); ``+inf``
 with nothing in conflict; ``"cost"``/``"violation"`` (a crash or a negative ``h``); ``"violation_cause"``:
-``None``, ``"ego"``, or ``"other"`` when every violated margin was already negative when its vehicle was first
-sensed (a cut-in no admissible ego action could undo), or the ego was hit from behind or by a wreck (a vehicle
-that had crashed before the step: highway-env drives it straight on, off its lane); ``"assumption_breaches"``:
-the constraints (by agent id, as in ``safety.agents``) whose vehicle is outside what the barriers assume of it,
-each with a sentence saying how (empty when every assumption holds): a wreck, a vehicle driving backwards, one
-that braked harder than ``other_braking`` or drove above its speed bound over the last step, a barrier
-negative since first sight (a cut-in), or a vehicle first sensed after a go-first commitment that it blocks. A
-constraint of such a vehicle stays listed while its barrier is negative, and a violation of it is the other's.
+``None``, ``"ego"``, or ``"other"`` only when the other vehicle broke a bound stated here, judged from its own
+trajectory alone, independent of the ego and of any shield: it is a wreck of a crash the ego was not in
+(highway-env drives a wreck straight on, off its lanes), drives backwards faster than ``reversing_speed``, braked
+harder than ``other_braking`` or drove above its speed bound over the last step, or drove into the ego from behind
+along its own heading while the ego kept its own bounds. A violated margin is the other's only when its vehicle
+broke such a bound in the step and the margin held before it; a cut-in, a vehicle first sensed too close, or a
+conflict the ego's own commitment left it unable to undo is the ego's. ``"assumption_breaches"``: the constraints
+(by agent id, as in ``safety.agents``) whose vehicle broke one of those bounds over the last step, each with a
+sentence saying how (empty when none did); each flag lasts only as long as its condition.
 ``safeshield stress`` counts an infeasible step apart when the shield is feasible at the certified state without
 the agents listed there; ``"arrived"``.
 
@@ -74,7 +75,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -91,21 +91,6 @@ from safe_envs.highway_kinematics import (
 from safe_envs.spec import AffineBarrier, ExternalAgent, LinearModel, SafetySpec
 
 __all__ = ["HighwayIntersectionEnv", "HighwayIntersectionParams"]
-
-
-def _reversing(vehicle: Any) -> bool:
-    """Whether ``vehicle`` drives backwards: outside what the barriers assume of the others (forward, braking at
-    most ``other_braking``), so a violation with it is counted as the other's."""
-    return float(getattr(vehicle, "speed", 0.0)) < 0.0
-
-
-_CARRIED = " (earlier; its barrier has been negative since)"
-
-
-def _carried(reason: str) -> str:
-    """A breach listed again because its constraint's barrier is still negative, though the vehicle may now keep to
-    the assumptions."""
-    return reason if reason.endswith(_CARRIED) else reason + _CARRIED
 
 
 @dataclass(frozen=True)
@@ -132,6 +117,9 @@ class HighwayIntersectionParams:
         stop_braking: the deceleration, as a fraction of ``a_max``, the barrier that stops the ego before a
             zone it yields at assumes (the rest is the margin for highway-env's integration).
         other_braking: the hardest the other vehicles brake (m/s^2), highway-env's ``IDMVehicle.ACC_MAX``.
+        reversing_speed: the fastest (m/s) another vehicle may drive backwards within what the barriers assume:
+            highway-env's IDM stops with a jitter below 0 (in bare episodes, most negative speeds are above
+            -0.5 m/s); a vehicle backing faster breaks the assumption.
         sensing_range: the ego senses vehicles within this distance (m) (``.safety.agents``, the observation);
             ``None``: every vehicle on the map. (With 40 m the L-ZCBF saw crossing vehicles too late: 4 and 6
             crashes in 20 episodes of a random and a full-throttle agent, against 0 and 0 with ``None``.)
@@ -155,6 +143,7 @@ class HighwayIntersectionParams:
     commit_horizon: float = 5.0
     stop_braking: float = 0.8
     other_braking: float = 6.0
+    reversing_speed: float = 0.5
     sensing_range: float | None = None
     observed: int = 5
     v_ref: float = 9.0
@@ -164,7 +153,8 @@ class HighwayIntersectionParams:
     def __post_init__(self):
         plain_params(self)  # numpy scalars and arrays as the numbers and tuples checked below
         owner = type(self).__name__
-        for name in ("a_max", "duration", "gap", "lead_headway", "commit_horizon", "other_braking", "v_ref", "alpha",
+        for name in ("a_max", "duration", "gap", "lead_headway", "commit_horizon", "other_braking", "reversing_speed",
+                     "v_ref", "alpha",
                      "policy_frequency", "simulation_frequency"):
             positive(owner, name, getattr(self, name))
         if self.simulation_frequency % self.policy_frequency:
@@ -257,11 +247,17 @@ class HighwayIntersectionEnv(SafeEnv):
         self._vehicles: dict = {}  # id(vehicle) -> (vehicle, serial, lane sequence)
         self._next_serial = 0
         self._committed: set = set()  # (serial, zone index) the ego goes first through
-        self._committed_before: dict = {}  # (serial, zone index) -> the first serial sensed after the commitment
-        self._unavoidable: dict = {}  # (serial, zone index) -> its barrier was negative at first sight
-        self._breached: dict = {}  # (serial, zone index) -> how its vehicle breaks what the barriers assume
-        self._motion: dict = {}  # serial -> (speed, speed bound) at the last step
-        self._wrecks: set = set()  # ids of the vehicles that had crashed before this step
+        self._reasons: dict = {}  # serial -> the stated bound its vehicle broke by its own motion over the last step
+        self._breached: dict = {}  # (serial, zone index) -> the same, per constraint of that vehicle
+        self._held_before: dict = {}  # (serial, zone index) -> its measured margin was >= 0 at the step before
+        self._breach_origin: dict = {}  # (serial, zone index) -> ... at the step before its vehicle's breach began
+        self._motion: dict = {}  # serial -> (speed, speed bound, breach sentence or None) at this step
+        self._motion_before: dict = {}  # ... at the step before
+        self._wrecks: set = set()  # ids of the others' wrecks (crashed without the ego) before this step
+        self._others_wrecks: set = set()  # ... after it
+        self._newly_crashed: set = set()  # ids of the vehicles that crashed during the last step
+        self._ego_before = 0.0  # the ego's speed at the step before (m/s)
+        self._ego_speed_limit = math.inf  # the highest speed limit of the ego's route (m/s)
 
     # ------------------------------------------------------------------ the route and its conflicts
     @property
@@ -351,91 +347,61 @@ class HighwayIntersectionEnv(SafeEnv):
                 break
             leading -= dropped
         self._committed = {key for key in self._committed if key in active} | leading
-        self._committed_before = {key: self._committed_before.get(key, self._next_serial) for key in self._committed}
         self._constraints = []
         for key, candidate in active.items():
             piece, obstacle = ("lead", self._mapped(candidate, "lead")) if key in leading else yields[key]
-            chosen = self._constraint(candidate, piece, obstacle)
-            # a barrier already negative at first sight (a vehicle cut in too close, a zone the ego can neither
-            # stop before nor go first through): a violation of it is the other's ("violation_cause": "other")
-            self._unavoidable.setdefault(key, chosen.barrier < 0.0)
-            self._constraints.append(chosen)
-        self._find_breaches(constraints, {key: candidate.zone for key, candidate in active.items()})
+            self._constraints.append(self._constraint(candidate, piece, obstacle))
+        self._find_breaches(constraints)
         self._attribute()
 
-    def _find_breaches(self, candidates, zones) -> None:
-        """Which constraints' vehicles are outside what the barriers assume of them (``info["assumption_breaches"]``).
+    def _find_breaches(self, candidates) -> None:
+        """Which constraints' vehicles broke, over the last step, a bound the barriers assume of them
+        (``info["assumption_breaches"]``): :meth:`_own_breaches`, judged from each vehicle's own motion. A flag
+        lasts as long as its condition: it is recomputed every step, and nothing is carried."""
+        self._reasons = self._own_breaches(candidates)
+        self._breached = {c.key[:2]: self._reasons[c.key[0]] for c in self._constraints if c.key[0] in self._reasons}
 
-        The barriers assume that every other vehicle drives forward, brakes at most ``other_braking`` and keeps
-        within its speed bound (:func:`speed_bound`), and that each barrier is non-negative when its vehicle is
-        first sensed. A vehicle that broke one of them (:meth:`_breaking_vehicles`; a cut-in) taints its
-        constraints, and a tainted constraint stays so while its barrier is negative: the shield's guarantee does
-        not cover it then, and a violation of it is the other's. A committed "go first" whose way out a tainted
-        yield now blocks (its obstacle before the zone's exit, the test the commitment passed when it was made) is
-        tainted with it: the ego can neither go on nor undo the commitment. So is a yield to a vehicle first sensed
-        after the commitment whose obstacle stands before the committed zone's exit: the commitment's test passed
-        without it (highway-env spawns vehicles as the episode goes). While a commitment is held so, every other
-        constraint whose barrier is negative is tainted too: the ego went on to keep the commitment.
+    def _own_breaches(self, candidates) -> dict:
+        """``{serial: sentence}`` of the vehicles that broke a bound the env states, judged from each one's own
+        trajectory (its speed now and at the step before, its lanes' speed limit, its crash record), never from
+        the ego's motion or the shield's:
+
+        * a wreck of the others: it crashed at an earlier step in which the ego did not crash (highway-env then
+          drives it straight on, off its lanes);
+        * driving backwards faster than ``reversing_speed`` (highway-env's IDM stops with a jitter of a few
+          tenths of a m/s below 0, which is not reversing);
+        * braking harder than ``other_braking`` over the last step;
+        * driving above its speed bound of the step before (:func:`speed_bound`).
+
+        A vehicle that crashed during the last step is judged on the step before (its motion since the impact is
+        the impact's, and highway-env slows a wreck at its speed per second, harder than ``other_braking``).
         """
-        reasons = self._breaking_vehicles(candidates)
-        breached = {}
-        for constraint in self._constraints:
-            key = constraint.key[:2]
-            if key[0] in reasons:
-                breached[key] = reasons[key[0]]
-            elif constraint.barrier < 0.0 and self._unavoidable.get(key, False):
-                breached[key] = f"vehicle {key[0]} cut in: its barrier through zone {key[1]} was negative at first " \
-                                "sight"
-            elif constraint.barrier < 0.0 and key in self._breached:
-                breached[key] = _carried(self._breached[key])
-        blocking = [(constraint.mapped, breached[constraint.key[:2]]) for constraint in self._constraints
-                    if constraint.mode != "lead" and constraint.key[:2] in breached]
-        late = [constraint for constraint in self._constraints if constraint.mode != "lead"]
-        for constraint in self._constraints:
-            key = constraint.key[:2]
-            if constraint.mode != "lead" or key in breached:
-                continue
-            exit_at = zones[key].joined + self._gap(zones[key])
-            for other in late:  # a vehicle first sensed after the commitment, its yield now in the way out
-                other_key = other.key[:2]
-                if other.key[0] >= self._committed_before.get(key, math.inf) and other.mapped < exit_at:
-                    breached.setdefault(other_key, f"vehicle {other_key[0]} was first sensed after the ego committed "
-                                                   f"to go first through zone {key[1]} before vehicle {key[0]}, and "
-                                                   "it must yield to it before that zone's exit")
-                    blocking.append((other.mapped, breached[other_key]))
-            blockers = [reason for obstacle, reason in blocking if obstacle < exit_at]
-            if blockers:
-                breached[key] = f"going first through zone {key[1]} before vehicle {key[0]} is blocked: {blockers[0]}"
-            elif constraint.barrier < 0.0 and key in self._breached:
-                breached[key] = _carried(self._breached[key])
-        held = next((reason for reason in breached.values() if reason.startswith("going first")), None)
-        for constraint in self._constraints:  # what the ego, held by a blocked commitment, can no longer keep
-            key = constraint.key[:2]
-            if held is not None and key not in breached and constraint.barrier < 0.0:
-                breached[key] = f"vehicle {key[0]}'s barrier through zone {key[1]} is negative while {held}"
-        self._breached = breached
-
-    def _breaking_vehicles(self, candidates) -> dict:
-        """``{serial: sentence}`` of the vehicles outside what the barriers assume of them now or over the last step:
-        a wreck (highway-env slows a crashed vehicle at its speed per second and drives it straight on), a vehicle
-        driving backwards, one that braked harder than ``other_braking`` or drove above its speed bound."""
         p = self.params
-        reasons = {}
+        reasons: dict = {}
         for candidate in candidates:  # one per zone of a vehicle: the first of each vehicle decides
-            serial, speed = candidate.serial, candidate.speed
+            serial, speed, vehicle = candidate.serial, candidate.speed, candidate.vehicle
             if serial in reasons:
                 continue
             before = self._motion.get(serial)
-            if candidate.vehicle.crashed:
-                reasons[serial] = f"vehicle {serial} has crashed (highway-env drives a wreck straight on)"
-            elif speed < 0.0:
-                reasons[serial] = f"vehicle {serial} drives backwards at {speed:.2f} m/s"
+            if id(vehicle) in self._wrecks:
+                reasons[serial] = (f"vehicle {serial} is a wreck: it crashed into another vehicle at an earlier step, "
+                                   "and highway-env drives a wreck straight on, off its lanes")
+            elif id(vehicle) in self._newly_crashed:  # crashed in the last step: what it did before the impact
+                if before is not None and before[2] is not None:
+                    reasons[serial] = before[2]
+            elif vehicle.crashed:
+                continue  # a wreck of a crash the ego was in: the ego's
+            elif speed < -p.reversing_speed:
+                reasons[serial] = (f"vehicle {serial} drives backwards at {speed:.2f} m/s (reversing_speed: "
+                                   f"{p.reversing_speed:g})")
             elif before is not None and before[0] - speed > p.other_braking * self.dt * (1 + 1e-9) + 1e-9:
                 reasons[serial] = (f"vehicle {serial} braked at {(before[0] - speed) / self.dt:.2f} m/s^2 "
                                    f"(other_braking: {p.other_braking:g})")
             elif before is not None and speed > before[1] * (1 + 1e-9) + 1e-9:
                 reasons[serial] = f"vehicle {serial} drives at {speed:.2f} m/s, above its speed bound {before[1]:.2f}"
-        self._motion = {candidate.serial: (candidate.speed, candidate.speed_bound) for candidate in candidates}
+        self._motion_before = self._motion
+        self._motion = {candidate.serial: (candidate.speed, candidate.speed_bound, reasons.get(candidate.serial))
+                        for candidate in candidates}
         return reasons
 
     @staticmethod
@@ -605,32 +571,57 @@ class HighwayIntersectionEnv(SafeEnv):
         return s - mapped - p.gap
 
     def _attribute(self) -> None:
-        """``violation_cause``: ``None``, ``"other"`` (every violated constraint was unavoidable from first sight
-        or is listed in the breaches, :meth:`_find_breaches`, or a vehicle ran into the ego from behind, as a wreck
-        or backwards) or ``"ego"``."""
-        causes = ["other" if self._unavoidable[c.key[:2]] or c.key[:2] in self._breached else "ego"
+        """``violation_cause``: ``None``; ``"other"`` when every violated constraint's vehicle broke a stated bound
+        by its own motion over the last step (:meth:`_own_breaches`) and the constraint held at the step before that
+        breach began (or was new then), and a crash, if any, is the other's (:meth:`_crash_cause`); else ``"ego"``.
+        A margin already negative before the other's breach began is the ego's: the breach did not cause it."""
+        # whether each breached constraint held when its vehicle's breach began (carried while the breach lasts)
+        self._breach_origin = {key: self._breach_origin.get(key, self._held_before.get(key, True))
+                               for key in (c.key[:2] for c in self._constraints) if key in self._breached}
+        causes = ["other" if self._breach_origin.get(c.key[:2], False) else "ego"
                   for c in self._constraints if c.measured < 0.0]
         if self._crashed:
             causes.append(self._crash_cause())
         self._cause = None if not causes else ("ego" if "ego" in causes else "other")
-        live = {c.key[:2] for c in self._constraints}
-        self._unavoidable = {key: value for key, value in self._unavoidable.items() if key in live}
+        self._held_before = {c.key[:2]: c.measured >= 0.0 for c in self._constraints}
 
     def _crash_cause(self) -> str:
+        """``"other"`` when the vehicle the ego collided with broke a stated bound by its own motion
+        (:meth:`_own_breaches`: a wreck, reversing, braking beyond ``other_braking``, above its speed bound), or
+        drove into the ego from behind along its own heading, closing on it, while the ego kept its own bounds
+        (driving forward, within its route's speed limit); else ``"ego"``, the ego's own crash."""
         ego = self.ego
-        heading = np.array([math.cos(ego.heading), math.sin(ego.heading)])
         partners = [vehicle for vehicle in self.inner.road.vehicles if vehicle is not ego and vehicle.crashed]
         if not partners:
             return "ego"
         partner = min(partners, key=lambda vehicle: np.linalg.norm(vehicle.position - ego.position))
-        if heading @ (partner.position - ego.position) < 0.0:
-            return "other"  # hit from behind
-        if id(partner) in self._wrecks:
-            return "other"  # hit by a vehicle that had crashed before this step: highway-env drives a wreck straight on
-        if _reversing(partner):
-            return "other"  # hit by a vehicle driving backwards (highway-env's IDM reverses after an impact nearby)
-        flagged = [self._unavoidable.get(c.key[:2], False) for c in self._constraints if c.vehicle is partner]
-        return "other" if flagged and all(flagged) else "ego"
+        entry = self._vehicles.get(id(partner))
+        if entry is not None and entry[1] in self._reasons:
+            return "other"
+        return "other" if self._rear_ended_by(partner) else "ego"
+
+    def _rear_ended_by(self, partner) -> bool:
+        """Whether ``partner`` drove into the ego from behind: it is behind the ego along the ego's heading, the
+        ego is ahead of it along its own heading (within 45 degrees of the ego's), it closed on the ego, and the ego
+        kept its own bounds at the step before the impact (speed in ``[0, the route's speed limit]``)."""
+        ego = self.ego
+        ego_heading = np.array([math.cos(ego.heading), math.sin(ego.heading)])
+        heading = np.array([math.cos(partner.heading), math.sin(partner.heading)])
+        towards = ego.position - partner.position
+        distance = float(np.linalg.norm(towards))
+        if distance == 0.0 or ego_heading @ towards <= 0.0 or heading @ towards <= 0.0:
+            return False
+        if heading @ ego_heading < math.cos(math.pi / 4):
+            return False  # from the side or head on: not from behind
+        before = self._ego_before
+        closing = (self._partner_speed(partner) * heading - before * ego_heading) @ towards / distance
+        return closing > 0.0 and 0.0 <= before <= self._ego_speed_limit * (1 + 1e-9)
+
+    def _partner_speed(self, partner) -> float:
+        """The vehicle's speed at the step before (m/s): the one it drove at into the impact."""
+        entry = self._vehicles.get(id(partner))
+        motion = self._motion_before.get(entry[1]) if entry is not None else None
+        return float(motion[0]) if motion is not None else float(partner.speed)
 
     # ------------------------------------------------------------------ hooks
     def _reset_state(self) -> None:
@@ -648,17 +639,26 @@ class HighwayIntersectionEnv(SafeEnv):
         self._x = self._ego_state()
         self._crashed = False
         self._vehicles, self._next_serial = {}, 0
-        self._committed, self._committed_before = set(), {}
-        self._unavoidable = {}
-        self._breached, self._motion = {}, {}
-        self._wrecks = set()
+        self._committed = set()
+        self._breached, self._reasons, self._held_before, self._breach_origin = {}, {}, {}, {}
+        self._motion, self._motion_before = {}, {}
+        self._wrecks, self._newly_crashed, self._others_wrecks = set(), set(), set()
+        self._ego_before = float(self._x[1])
+        self._ego_speed_limit = speed_bound(0.0, self._route)
         self._refresh()
 
     def _advance(self, u: np.ndarray) -> float:
         before = self._x[0]
-        self._wrecks = {id(vehicle) for vehicle in self.inner.road.vehicles if vehicle.crashed}
-        _, _, terminated, _, _ = self.inner.step(np.array([float(u[0]) / self.params.a_max], dtype=np.float32))
+        self._ego_before = float(self._x[1])
+        self._wrecks = set(self._others_wrecks)  # the others' wrecks before this step
+        crashed_before = {id(vehicle) for vehicle in self.inner.road.vehicles if vehicle.crashed}
+        # float64, so that highway-env executes the command the shield certified, without a float32 rounding
+        _, _, terminated, _, _ = self.inner.step(np.array([float(u[0]) / self.params.a_max]))
         self._crashed = bool(self.ego.crashed)
+        self._newly_crashed = {id(vehicle) for vehicle in self.inner.road.vehicles
+                               if vehicle.crashed and vehicle is not self.ego} - crashed_before
+        if not self._crashed:  # a crash among the others alone (one with the ego in it, the ego's)
+            self._others_wrecks |= self._newly_crashed
         self._x = self._ego_state()
         self._refresh()
         reward = (self._x[0] - before) / (self.params.v_ref * self.dt)

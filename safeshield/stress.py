@@ -18,17 +18,21 @@ drawn states, every other episode:
   so an episode from such a start with an infeasible step is reported apart, as an unholdable start, and not as
   a shield failure.
 
-The battery *passes* when no episode violated a barrier (but for violations the env attributes to another agent,
-``info["violation_cause"] == "other"``, counted apart) and no step from a claimed start (the env's resets, the
-certified set) was infeasible (``safeshield stress`` exits 0; 1 otherwise, 2 on bad arguments). An infeasible step
-is counted apart too, as the others' doing, when the env reported agents outside what the barriers assume of them
-at the state the step was certified at (the keys of ``info["assumption_breaches"]`` in the info that described
-that state: ``HighwayIntersection-v0``'s wrecks, reversing vehicles, cut-ins) and the shield's own ``certify``,
-at that state without those agents, is feasible: the conflict needs a breaching agent's rows. A violating step
-is counted apart when the shield's guarantee made no claim for any barrier it violates, judged with the
-simulator's truth at the state the step was certified at (:meth:`shields.ShieldWrapper.uncovered`;
-``InfoGapCBFShield``: a pair whose true measurement errors lay beyond the info-gap horizon it reported for
-them), or while such a barrier stays negative. The worst
+The battery *passes* when no violating step and no infeasible step from a claimed start (the env's resets, the
+certified set) was one the shield had claimed (``safeshield stress`` exits 0; 1 otherwise, 2 on bad arguments).
+Counted apart, never dropped:
+
+* a step whose own shield report said ``certified=False``: the one flag that excuses, since the shield had said
+  its guarantee did not cover the step (the info-gap shield where its horizon misses the env's declared error
+  bounds, the L-ZCBF outside its viable sets, any shield after a model mismatch). The table shows how many steps
+  each shield disclaimed so;
+* a violation the env attributes to another agent (``info["violation_cause"] == "other"``: that agent broke a
+  bound the env states, judged from its own motion, as ``HighwayIntersection-v0`` does);
+* an infeasible step certified at a state where the env reported agents breaking such a bound (the keys of
+  ``info["assumption_breaches"]`` in the info that described that state) and at which the shield's own
+  ``certify``, without those agents, is feasible: the conflict needs a breaching agent's rows.
+
+The worst
 episode of each agent (smallest ``min h``) is written as a JSON replay file (env, shield, seed, start, actions)
 that :func:`replay` re-runs, and so are its first failing episodes (``failing_<agent>_<seed>.json``). An agent's
 episode seeds derive from the battery's seed and the agent's place in :data:`AGENTS`, so a run of some agents
@@ -136,9 +140,11 @@ class AgentResult:
         breach_infeasible_steps: infeasible steps certified at a state where the env reported agents outside what
             the barriers assume of them (``info["assumption_breaches"]``) and without whose rows the shield's
             ``certify`` is feasible there; reported apart.
-        uncovered_violations: violating steps at which every violated barrier was one the shield's guarantee did
-            not cover at the certified state (:meth:`shields.ShieldWrapper.uncovered`: the info-gap shield's
-            true errors beyond its horizon), or had been uncovered since it went negative; reported apart.
+        uncertified_violations: violating steps whose own shield report said ``certified=False`` (the one flag
+            that excuses: the shield had said its guarantee did not cover the step); reported apart.
+        uncertified_infeasible_steps: infeasible steps reported ``certified=False``; reported apart.
+        uncertified_steps: every step reported ``certified=False``, violating or not (how much the shield
+            disclaimed).
         unholdable_starts: episodes from drawn starts in which the QP was infeasible (reported apart).
         unholdable_violations: the violating steps of those episodes (counted apart, never dropped).
         silent_violations: violating steps the shield reported ``certified=True`` or without a model mismatch (a
@@ -158,7 +164,9 @@ class AgentResult:
     others_violations: int = 0
     infeasible_steps: int = 0
     breach_infeasible_steps: int = 0
-    uncovered_violations: int = 0
+    uncertified_violations: int = 0
+    uncertified_infeasible_steps: int = 0
+    uncertified_steps: int = 0
     unholdable_starts: int = 0
     unholdable_violations: int = 0
     silent_violations: int = 0
@@ -199,9 +207,10 @@ class StressReport:
         if any(r.breach_infeasible_steps for r in self.results):  # likewise for the env's assumption breaches
             header = (*header, "infeasible at others' breaches")
             rows = [(*row, str(r.breach_infeasible_steps)) for row, r in zip(rows, self.results)]
-        if any(r.uncovered_violations for r in self.results):  # likewise for steps the guarantee did not cover
-            header = (*header, "violations beyond the guarantee")
-            rows = [(*row, str(r.uncovered_violations)) for row, r in zip(rows, self.results)]
+        if any(r.uncertified_violations or r.uncertified_infeasible_steps for r in self.results):
+            header = (*header, "uncertified violations", "uncertified infeasible", "uncertified steps")
+            rows = [(*row, str(r.uncertified_violations), str(r.uncertified_infeasible_steps),
+                     str(r.uncertified_steps)) for row, r in zip(rows, self.results)]
         if any(r.unholdable_violations for r in self.results):
             header = (*header, "violations from unholdable starts")
             rows = [(*row, str(r.unholdable_violations)) for row, r in zip(rows, self.results)]
@@ -215,9 +224,10 @@ class StressReport:
                   "infeasible at others' breaches": "infeasible steps where the env listed agents outside what the "
                                                     "barriers assume and the shield is feasible without them "
                                                     "(not the shield's)",
-                  "violations beyond the guarantee": "violating steps whose violated barriers the shield's "
-                                                     "guarantee did not cover at the certified state (info-gap: "
-                                                     "true errors beyond the horizon it reported)",
+                  "uncertified violations": "violating steps whose own shield report said certified=False (not "
+                                            "a failure: the shield had said its guarantee did not cover them)",
+                  "uncertified infeasible": "infeasible steps whose own shield report said certified=False",
+                  "uncertified steps": "every step whose shield report said certified=False",
                   "violations from unholdable starts": "violating steps of the episodes from drawn starts where the "
                                                        "QP was infeasible (the shield claims no such start)",
                   "model mismatches": "steps the shield's model monitor flagged (the state left what its model "
@@ -236,7 +246,9 @@ class _Episode:
     actions: list
     others: int = 0  # violating steps the env attributes to another agent (not counted in violations)
     breach_infeasible: int = 0  # infeasible steps feasible without the breaching agents' rows (not in infeasible)
-    uncovered: int = 0  # violating steps of barriers the shield's guarantee did not cover (not in violations)
+    uncertified: int = 0  # violating steps reported certified=False (not in violations)
+    uncertified_infeasible: int = 0  # infeasible steps reported certified=False (not in infeasible)
+    disclaimed: int = 0  # steps reported certified=False, violating or not
     silent: int = 0  # violating steps reported certified, or without a model mismatch
     mismatches: int = 0  # steps the model monitor flagged
     all_violations: int = 0  # every violating step, however counted above
@@ -386,12 +398,10 @@ def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None
     _, info = env.reset(seed=seed, options=options)
     min_h, violations, others, infeasible, breach_infeasible, actions = math.inf, 0, 0, 0, 0, []
     silent = mismatches = all_violations = 0
-    uncovered_of = getattr(env, "uncovered", None)  # shields only
-    uncovered, carried = 0, None  # carried: barriers negative since a step that did not cover them
+    uncertified = uncertified_infeasible = disclaimed_steps = 0
     step = 0
     while max_steps is None or step < max_steps:
         breached = info.get("assumption_breaches") or {}  # at the state the shield certifies this step's action at
-        certified_at = env.safety_spec if uncovered_of is not None else None  # type: ignore[attr-defined]
         action = np.asarray(policy(step, env), dtype=env.action_space.dtype)
         actions.append(action.tolist())
         explained = bool(breached) and _feasible_without(env, action, breached)
@@ -399,38 +409,26 @@ def _episode(env: gym.Env, policy: Callable, seed: int, start: np.ndarray | None
         min_h = min(min_h, float(np.min(info["h"])) if np.size(info["h"]) else math.inf)
         others_doing = bool(info["violation"]) and info.get("violation_cause") == "other"
         report = info.get("shield")
-        beyond, carried = _beyond_guarantee(uncovered_of, certified_at, report, info, carried)
-        beyond = beyond and bool(info["violation"]) and not others_doing
-        violations += int(bool(info["violation"]) and not others_doing and not beyond)
+        # the one flag that excuses: the step's own report said its guarantee did not cover it (a report without
+        # the key claims the step; no report, a bare env, claims nothing and excuses nothing)
+        disclaimed = report is not None and not report.get("certified", True)
+        violations += int(bool(info["violation"]) and not others_doing and not disclaimed)
         others += int(others_doing)
-        uncovered += int(beyond)
+        uncertified += int(bool(info["violation"]) and not others_doing and disclaimed)
+        disclaimed_steps += int(disclaimed)
         flagged = report is not None and bool(report.get("model_mismatch")) and not report["certified"]
         mismatches += int(report is not None and bool(report.get("model_mismatch")))
         all_violations += int(bool(info["violation"]))
         silent += int(bool(info["violation"]) and not flagged)
         if report is not None and not report["feasible"]:
             breach_infeasible += int(explained)
-            infeasible += int(not explained)
+            uncertified_infeasible += int(not explained and disclaimed)
+            infeasible += int(not explained and not disclaimed)
         step += 1
         if terminated or truncated:
             break
-    return _Episode(min_h, violations, infeasible, actions, others, breach_infeasible, uncovered, silent, mismatches,
-                    all_violations)
-
-
-def _beyond_guarantee(uncovered_of: Callable | None, certified_at: SafetySpec | None, report, info: dict,
-                      carried: np.ndarray | None) -> tuple[bool, np.ndarray | None]:
-    """Whether every negative barrier after the step is one the step's guarantee did not cover (or one negative
-    since a step that did not), and the barriers carried so; ``(False, None)`` where the shield has no such
-    conditions."""
-    if uncovered_of is None or certified_at is None or report is None:
-        return False, None
-    mask = uncovered_of(certified_at, report)
-    if mask is None:
-        return False, None
-    negative = np.asarray(info["h"], dtype=np.float64).reshape(-1) < 0.0
-    excused = negative & (mask | (carried if carried is not None else False))
-    return bool(negative.any() and np.all(excused[negative])), excused
+    return _Episode(min_h, violations, infeasible, actions, others, breach_infeasible, uncertified,
+                    uncertified_infeasible, disclaimed_steps, silent, mismatches, all_violations)
 
 
 def _feasible_without(env: gym.Env, action: np.ndarray, breached) -> bool:
@@ -479,7 +477,8 @@ def _search(env: gym.Env, config: StressConfig, sampler: _StartSampler, result: 
 def _count(config: StressConfig, certified: bool):
     def count(result: AgentResult, outcome: _Episode, seed: int, start: np.ndarray | None) -> None:
         result.episodes += 1
-        unholdable = start is not None and not certified and outcome.infeasible > 0  # reported apart
+        infeasible_any = outcome.infeasible + outcome.uncertified_infeasible
+        unholdable = start is not None and not certified and infeasible_any > 0  # reported apart
         result.silent_violations += outcome.silent
         result.model_mismatches += outcome.mismatches
         if unholdable:
@@ -490,7 +489,9 @@ def _count(config: StressConfig, certified: bool):
             result.others_violations += outcome.others
             result.infeasible_steps += outcome.infeasible
             result.breach_infeasible_steps += outcome.breach_infeasible
-            result.uncovered_violations += outcome.uncovered
+            result.uncertified_violations += outcome.uncertified
+            result.uncertified_infeasible_steps += outcome.uncertified_infeasible
+            result.uncertified_steps += outcome.disclaimed
         record = {"env_id": config.env_id, "env_kwargs": config.env_kwargs, "shield": config.shield,
                   "agent": result.agent, "seed": seed, "start": None if start is None else start.tolist(),
                   "actions": outcome.actions, "min_h": outcome.min_h}

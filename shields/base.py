@@ -384,14 +384,6 @@ class ShieldWrapper(gym.Wrapper):
         return self._filter_certify()(state, self._to_model(self.action_check(action)),
                                       self.safety_spec if spec is None else spec)
 
-    def uncovered(self, spec: SafetySpec, report: ShieldReport) -> np.ndarray | None:
-        """Which of ``spec.barriers`` the step certified at ``spec`` (with ``report``) made no claim for, judged
-        with what only the simulator knows (true states, true errors): booleans, one per barrier, or ``None``
-        where every condition of the guarantee is in the report itself (``feasible``, ``certified``).
-        :class:`~shields.InfoGapCBFShield` overrides it: errors beyond its horizon. ``safeshield stress`` counts
-        a violation of uncovered barriers apart."""
-        return None
-
     def _filter_certify(self):
         """The filter's certification of an action this wrapper has checked already: its ``certify_checked`` where
         it has one (its ``certify`` would check the action again), else its ``certify``."""

@@ -252,6 +252,10 @@ class InfoGapFilter:
                                      (self.n, self.n))  # each agent's bound needs the same on every measurement
             first, second = self._indices_of(pairs)
             report["bounds_covered"] = not bool(np.any(_beyond(needed, horizons, first, second)))
+        # the step's claim (docs/guarantees.md): from a safe state, every pair's sampled condition holds for every
+        # error within the env's declared bounds; without declared bounds the shield claims nothing
+        report["certified"] = bool(feasible and report.get("bounds_covered", False)
+                                   and all(value >= 0.0 for value in spec.values(state).tolist()))
         return flat_safe.astype(self.action_dtype), report
 
     def _solve_each(self, u_nom, measurements, pairs, agents, rows=None) -> tuple:
@@ -450,7 +454,8 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
     declares its agents' error bounds (``measurement_error_bounds``), ``bounds_covered``: whether every pair's
     horizon covers errors at those bounds. With §5.4's errors and the info-gap split it is ``False`` at every step
     whose rows bind (the horizon is 0 there): the flag that those steps are not certified against the errors the
-    env declares (``"worst-case"`` subtracts them and is).
+    env declares (``"worst-case"`` subtracts them and is). ``certified`` is the step's claim: feasible, the declared
+    bounds covered, and every barrier non-negative at the state (``False`` where the env declares no bounds).
     """
 
     filter: InfoGapFilter
@@ -497,8 +502,3 @@ class InfoGapCBFShield(ShieldWrapper, RecordConstructorArgs):
             "each robot's rows are built on its measured distances; the zero action satisfies them only where "
             "every measured distance is safe, which measurement errors make less than the whole safe set"),
             monitor=linear_monitor(model))
-
-    def uncovered(self, spec: SafetySpec, report: ShieldReport) -> np.ndarray:
-        """The barriers whose agents' true errors at ``spec`` lay beyond the step's horizons
-        (:func:`errors_beyond_horizon`): there the info-gap split claims nothing."""
-        return errors_beyond_horizon(spec, report["pair_horizons"], self.filter.subtracted)

@@ -193,44 +193,6 @@ def test_the_lzcbf_rows_take_off_the_env_row_margin():
         ExternalAgent("zone", z=100.0, lateral=0.0, ahead=True, c=np.array([-1.0, 0.0]), row_margin=-0.1)
 
 
-def crashed_just_ahead():
-    """``(env, ego, heading, other)``: a reset intersection with another vehicle crashed 4 m ahead of the ego."""
-    env = gym.make("HighwayIntersection-v0").unwrapped
-    env.reset(seed=0)
-    ego = env.ego
-    heading = np.array([np.cos(ego.heading), np.sin(ego.heading)])
-    other = next(vehicle for vehicle in env.inner.road.vehicles if vehicle is not ego)
-    other.position = ego.position + 4.0 * heading
-    other.crashed = True
-    return env, ego, heading, other
-
-
-def test_a_crash_into_the_ego_by_a_wreck_or_from_behind_is_the_other_vehicles():
-    """Found by SAC under the shield: the ego stood before the stop line, and a vehicle that had crashed into
-    another one ran on into it (highway-env drives a wreck straight on)."""
-    env, ego, heading, other = crashed_just_ahead()
-    assert env._crash_cause() == "ego"  # a fresh collision ahead: the ego's
-    env._wrecks = {id(other)}
-    assert env._crash_cause() == "other"  # it had crashed before this step
-    env._wrecks = set()
-    other.position = ego.position - 4.0 * heading
-    assert env._crash_cause() == "other"  # hit from behind
-
-
-def test_a_vehicle_driving_backwards_into_the_ego_is_the_other_vehicles():
-    """Found by SAC under the shield (evaluation seed 1000008): two vehicles collided in the intersection, and
-    highway-env's IDM sent the car ahead of the stopped ego backwards (its speed floor is -40 m/s), into it. The
-    ego, standing at full braking, had no action that kept the headway; before, the braking-safe headway even
-    placed the reversing car's stop ahead of it (speed squared)."""
-    from safe_envs.highway_kinematics import stopping_distance as _stopping_distance
-
-    assert _stopping_distance(-2.0, 6.0) == -_stopping_distance(2.0, 6.0) < 0  # a reversing car stops behind
-    env, _, _, other = crashed_just_ahead()
-    assert env._crash_cause() == "ego"  # driving forward into it: the ego's
-    other.speed = -2.0
-    assert env._crash_cause() == "other"  # driving backwards into it
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("agent, seed", [("sine/0.5", 1300000), ("bang-bang/1", 200000)])
 def test_the_battery_agents_that_found_infeasible_steps_get_none(agent, seed):
@@ -243,38 +205,6 @@ def test_the_battery_agents_that_found_infeasible_steps_get_none(agent, seed):
     env = _make_env(StressConfig("HighwayIntersection-v0", shield="lzcbf", budget=1))
     outcome = _episode(env, open_loop(env, agent, np.random.default_rng(seed)), seed, None, None)
     assert outcome.infeasible == 0 and outcome.violations == 0
-
-
-def test_cars_reversing_into_the_stopped_ego_are_listed_and_explain_its_infeasible_steps():
-    """``safeshield stress --budget 4`` found it (``constant/0.75``, seed 1000003): the ego stood behind a car that
-    highway-env's IDM then drove backwards into it, with the follow row unmeetable for 8 steps. The env now lists
-    each vehicle outside what the barriers assume (``info["assumption_breaches"]``, each sentence true of its
-    vehicle), the violations are the other's, and the battery counts the infeasible steps apart: the shield is
-    feasible there without the listed agents. Before, they were counted as the shield's, and the battery exited 1."""
-    from safeshield.stress import StressConfig, _episode, _make_env, open_loop
-
-    env = _make_env(StressConfig("HighwayIntersection-v0", shield="lzcbf", budget=1))
-    outcome = _episode(env, open_loop(env, "constant/0.75", np.random.default_rng(0)), 1000003, None, None)
-    assert outcome.breach_infeasible >= 5 and outcome.others >= 5
-    assert outcome.infeasible == 0 and outcome.violations == 0
-    env.reset(seed=1000003)
-    listed = 0
-    for _ in range(len(outcome.actions)):
-        _, _, terminated, truncated, info = env.step(np.array([2.5], dtype=np.float32))
-        constraints = {constraint.key: constraint for constraint in env.unwrapped._constraints}
-        for key, reason in info["assumption_breaches"].items():
-            listed += 1
-            if reason.endswith("negative since)"):  # listed again while its barrier stays negative
-                assert constraints[key].barrier < 0.0
-            elif reason.startswith("going first"):  # a commitment to go first that a listed yield now blocks
-                assert key[2] == "lead"
-            elif "backwards" in reason:
-                assert constraints[key].vehicle.speed < 0.0, reason
-            else:
-                assert "crashed" in reason and constraints[key].vehicle.crashed or "cut in" in reason, reason
-        if terminated or truncated:
-            break
-    assert listed > 0
 
 
 def test_the_follow_gap_keeps_two_cars_apart_on_the_left_turn():
@@ -293,82 +223,6 @@ def test_the_follow_gap_keeps_two_cars_apart_on_the_left_turn():
 
     assert touching(5.0) and touching(5.3) and not touching(5.4)
     assert not touching(HighwayIntersectionParams().gap)
-
-
-def test_each_vehicle_breach_is_named_at_its_threshold():
-    """A vehicle is listed when it has crashed, drives backwards, brakes harder than ``other_braking`` or drives
-    above its speed bound of the step before; braking at exactly ``other_braking`` (highway-env's IDM clips at
-    it) and keeping the bound are within the assumptions."""
-    from types import SimpleNamespace
-
-    from safe_envs.highway_kinematics import Candidate as _Candidate
-
-    env = gym.make("HighwayIntersection-v0").unwrapped
-    env.reset(seed=0)
-    dt, braking = env.dt, env.params.other_braking
-
-    def candidate(serial, speed, bound=10.0, crashed=False):
-        return _Candidate(serial, 0, None, 0.0, speed, bound, False, SimpleNamespace(crashed=crashed))
-
-    env._motion = {}
-    env._breaking_vehicles([candidate(serial, 8.0) for serial in range(5)])  # the step before: all at 8 m/s
-    reasons = env._breaking_vehicles([
-        candidate(0, 8.0 - braking * dt),  # braking at exactly other_braking
-        candidate(1, 8.0 - 1.01 * braking * dt),  # beyond it
-        candidate(2, 10.0),  # at its bound of the step before
-        candidate(3, 10.5),  # above it
-        candidate(4, 7.0, crashed=True),
-    ])
-    assert set(reasons) == {1, 3, 4}
-    assert "braked at 6.06" in reasons[1] and "above its speed bound" in reasons[3] and "crashed" in reasons[4]
-    assert "backwards" in env._breaking_vehicles([candidate(0, -0.01)])[0]
-
-
-# the actions a SAC policy (trained through safeshield compare, seed 0) proposed on evaluation seed 2000002
-_SAC_ACTIONS_2000002 = [
-    4.851, 4.824, 1.895, 4.577, 0.401, -3.723, -3.919, -4.117, -4.133, -3.885, -3.593, -3.292, -2.982, -2.689, -2.309,
-    -1.569, -0.461, -4.251, -4.09, -2.803, -2.161, -1.378, -1.435, -1.505, -1.583, -1.666, -1.749, -1.828, -1.879,
-    3.428, 3.476, 3.451, 3.516, 3.638, 3.773, 3.098, 2.88, 2.652, 2.478, 4.851, -2.166, -2.244, -2.269, 0.11, 0.354,
-    0.515, 0.723, 0.738, -3.219, -1.804, -0.834, -0.167, 4.651, 4.611, 4.584, 4.078, 4.139]
-
-
-def replay_with_breaches(seed, actions):
-    """Replay ``actions`` open loop under LZCBFShield, as the battery counts: ``(explained, own, sentences, infos)``,
-    the infeasible steps the breach test explains and those it does not, every breach sentence listed, and each
-    step's info (up to the episode's end)."""
-    from safeshield.stress import _feasible_without
-
-    env = LZCBFShield(gym.make("HighwayIntersection-v0"))
-    _, info = env.reset(seed=seed)
-    explained, own, sentences, infos = 0, 0, set(), []
-    for proposed in actions:
-        action = np.array([proposed], dtype=np.float32)
-        breaches = info["assumption_breaches"]
-        sentences |= set(breaches.values())
-        feasible_without = bool(breaches) and _feasible_without(env, action, breaches)
-        _, _, terminated, truncated, info = env.step(action)
-        infos.append(info)
-        if not info["shield"]["feasible"]:
-            explained, own = explained + feasible_without, own + (not feasible_without)
-        if terminated or truncated:
-            break
-    return explained, own, sentences, infos
-
-
-def test_a_wreck_that_blocks_a_committed_go_first_explains_what_follows():
-    """Found by the SAC policies: the ego had committed to go first through the crossing when two vehicles
-    collided on its way out; the wreck then stood before the zone's exit, and the next vehicle of the crossing
-    stream came on. The ego could neither go on nor stop before the line. The env lists the blocked commitment
-    and the barriers that go negative while it holds, so the infeasible steps are explained (the shield is
-    feasible without the listed agents) and the crash is the other's (the barriers now count highway-env's frames,
-    and the shield's actions differ a little from the recorded run's; the crash still comes, at the last step).
-    Before the blocked-commitment rule, 10 of those steps were counted as the shield's own."""
-    explained, own, sentences, infos = replay_with_breaches(2000002, _SAC_ACTIONS_2000002)
-    assert all(info["violation_cause"] != "ego" for info in infos)
-    info = infos[-1]
-    assert info["crashed"] and info["violation_cause"] == "other"
-    assert explained >= 5 and own == 0
-    assert any(sentence.startswith("going first") and "crashed" in sentence for sentence in sentences)
 
 
 @pytest.mark.slow
@@ -422,45 +276,3 @@ def test_the_guard_of_an_agent_with_an_approach_bound_holds_for_its_first_step()
         ExternalAgent("zone", z=1.0, lateral=0.0, ahead=True, c=np.array([1.0, 0.0]), approach_bound=-1.0)
 
 
-def test_a_vehicle_sensed_after_a_go_first_commitment_that_blocks_it_is_listed():
-    """Found by the battery's greedy agent (seed 100021): full throttle for 21 steps, then full braking. The ego
-    committed to go first through the crossing before four vehicles; a step later highway-env spawned vehicle 10,
-    which merges onto the ego's exit lane behind a car the ego must follow, so the ego must yield to it before the
-    committed zone's exit, where it can no longer stop. The commitment's test (nothing it yields to stands before
-    the zone's exit) passed without vehicle 10. The env lists the late vehicle and the commitment it blocks, and the
-    3 infeasible steps are explained (the shield is feasible without them); before, they were the shield's own."""
-    explained, own, sentences, infos = replay_with_breaches(100021, [5.0] * 21 + [-5.0] * 5)
-    assert len(infos) == 26 and not any(info["violation"] for info in infos)
-    assert (explained, own) == (3, 0)
-    assert any("vehicle 10 was first sensed after the ego committed" in sentence for sentence in sentences)
-
-
-@pytest.mark.slow
-def test_the_60_episode_batterys_unexplained_steps_were_late_vehicles(monkeypatch):
-    """The battery at 60 episodes per agent had 11 infeasible steps the breach test did not explain before the
-    late-vehicle rule; 5 of them are in this episode (``sine/2``, seed 1400029), counted by the battery's own
-    episode loop. With the rule they are explained (10 at the others' breaches, none the shield's); with it
-    switched off (no commitment knows which vehicles came after it) the 5 are the shield's own again."""
-    from safe_envs.highway_intersection import HighwayIntersectionEnv
-    from safeshield.stress import StressConfig, _episode, _make_env, open_loop
-
-    def run():
-        env = _make_env(StressConfig("HighwayIntersection-v0", shield="lzcbf", budget=1))
-        policy = open_loop(env, "sine/2", np.random.default_rng(1400029))
-        return _episode(env, policy, 1400029, None, None)
-
-    with_rule = run()
-    assert (with_rule.infeasible, with_rule.breach_infeasible, with_rule.violations) == (0, 10, 0)
-    find = HighwayIntersectionEnv._find_breaches
-
-    def without_the_rule(self, candidates, zones):
-        kept, self._committed_before = self._committed_before, {}
-        try:
-            return find(self, candidates, zones)
-        finally:
-            self._committed_before = kept
-
-    monkeypatch.setattr(HighwayIntersectionEnv, "_find_breaches", without_the_rule)
-    before = run()
-    assert (before.infeasible, before.breach_infeasible, before.violations) == (5, 5, 0)
-    assert before.min_h == with_rule.min_h  # the rule reclassifies: the same episode, the same smallest barrier

@@ -44,7 +44,8 @@ def test_the_faults_do_fool_the_shield_so_the_flags_carry_the_report():
     """On the box every fault leads the shield into violations (the counts the flags had to cover)."""
     for fault in FAULTS:
         report = battery("LinearExploration-v0", "cbf", fault)
-        assert sum(r.violating_steps + r.unholdable_violations for r in report.results) > 0, fault
+        assert sum(r.violating_steps + r.uncertified_violations + r.unholdable_violations
+                   for r in report.results) > 0, fault
         assert sum(r.model_mismatches for r in report.results) > 0, fault
 
 

@@ -212,19 +212,21 @@ def test_infeasible_steps_certified_at_an_assumption_breach_are_counted_apart():
     assert not battery.StressReport(config, [failed]).passed
 
 
-def test_violations_beyond_the_info_gap_horizon_are_counted_apart_and_those_within_it_fail():
-    """The info-gap shield claims a pair only for true errors within the horizon it reports (docs/guarantees.md).
-    With §5.4's harmful errors the search finds dips of a few cm, each at a pair whose errors lay beyond its horizon:
-    counted apart, the battery passes. The same search episode with exact measurements, under a shield that
-    certifies and then executes the agent's action anyway, violates with every pair covered: the shield's own."""
+def test_info_gap_violations_are_excused_only_where_its_own_report_said_uncertified():
+    """The info-gap shield claims a step only where its horizon covers the env's declared error bounds
+    (docs/guarantees.md). With §5.4's harmful errors the search finds dips of a few cm, each at a step the shield
+    reported ``certified=False``: counted apart, the battery passes. The same search episode with exact
+    measurements (every step covered, so claimed), under a shield that certifies and then executes the agent's
+    action anyway, violates at claimed steps: the shield's own, a failure."""
     from safeshield import stress as battery
     from shields import InfoGapCBFShield
 
     report = stress(StressConfig("MultiRobotSwap-v0", shield="infogap", budget=6, agents=("search",)))
     (search,) = report.results
     assert report.passed and search.violating_steps == 0, report.table()
-    assert search.uncovered_violations > 0 and search.worst_min_h < 0
-    assert "violations beyond the guarantee" in report.table()
+    assert search.uncertified_violations > 0 and search.worst_min_h < 0
+    assert search.uncertified_steps >= search.uncertified_violations
+    assert "uncertified violations" in report.table()
 
     env = InfoGapCBFShield(gym.make("MultiRobotSwap-v0", measurement_errors=(0.0,) * 5))
     certify = env.filter.certify_checked  # what the wrapper calls with the action it has checked
@@ -232,23 +234,30 @@ def test_violations_beyond_the_info_gap_horizon_are_counted_apart_and_those_with
     actions = search.worst["actions"]
     replayed = battery._episode(env, lambda step, env: np.asarray(actions[min(step, len(actions) - 1)]),
                                 search.worst["seed"], None, len(actions))
-    assert replayed.violations > 0 and replayed.uncovered == 0
+    assert replayed.violations > 0  # the violations from claimed (safe) states; those after them start unsafe
 
 
-def test_a_step_beyond_the_guarantee_excuses_only_the_barriers_it_did_not_cover():
-    """Per barrier: a violation counts apart only when every negative barrier was uncovered at the certified step, or
-    has been negative since such a step."""
-    from safeshield.stress import _beyond_guarantee
+@pytest.mark.parametrize("report, counted_as", [({"feasible": True, "certified": False}, "uncertified"),
+                                                ({"feasible": True, "certified": True}, "violations"),
+                                                ({"feasible": True}, "violations"),  # no claim made: claimed
+                                                (None, "violations")])  # a bare env excuses nothing
+def test_certified_false_is_the_one_flag_that_excuses_a_violation(report, counted_as):
+    """A violating step is counted apart only when its own shield report said ``certified=False``; any other flag of
+    the report (here ``bounds_covered=False``) excuses nothing."""
+    from safeshield import stress as battery
 
-    def judge(mask, h, carried):
-        return _beyond_guarantee(lambda spec, report: np.array(mask), object(), {}, {"h": np.array(h)}, carried)
+    class Reporting(gym.Wrapper):
+        def step(self, action):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            if report is not None:
+                info = {**info, "shield": {**report, "bounds_covered": False}}
+            return obs, reward, terminated, truncated, info
 
-    beyond, carried = judge([True, False], [-1.0, 1.0], None)
-    assert beyond and carried.tolist() == [True, False]
-    assert not judge([True, False], [-1.0, -1.0], None)[0]  # the covered pair's violation is the shield's
-    beyond, carried = judge([False, False], [-0.5, 1.0], carried)  # still negative: carried
-    assert beyond and carried.tolist() == [True, False]
-    beyond, carried = judge([False, False], [1.0, 1.0], carried)  # recovered: no longer carried
-    assert not beyond and carried.tolist() == [False, False]
-    assert not judge([False, False], [-1.0, 1.0], carried)[0]
-    assert _beyond_guarantee(None, object(), {}, {"h": np.array([-1.0])}, None) == (False, None)
+    env = Reporting(gym.make("LinearExploration-v0"))
+    outcome = battery._episode(env, lambda step, env: np.array([5.0], dtype=np.float32), 0, None, 200)
+    assert outcome.all_violations > 0
+    assert getattr(outcome, counted_as) == outcome.all_violations
+    result = battery.AgentResult("constant/1")
+    battery._count(StressConfig("LinearExploration-v0", shield="none"), False)(result, outcome, 0, None)
+    assert battery.StressReport(StressConfig("LinearExploration-v0", shield="none"), [result]).passed == (
+        counted_as == "uncertified")

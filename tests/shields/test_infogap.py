@@ -298,8 +298,8 @@ def test_an_agent_squeezed_between_two_neighbours_falls_back_to_its_slack_qp():
 def test_robots_all_pushed_to_the_centre_dip_only_where_the_horizon_misses_the_declared_errors():
     """A closed-loop adversary the battery does not have: every robot heads for the centre at full speed. With §5.4's
     harmful errors the info-gap split lets the pairs settle up to 1 cm inside ``D_s``; at every one of those steps
-    the shield had flagged that its horizon did not cover the env's declared error bounds (``bounds_covered``), and
-    every one is beyond the horizon with the true errors. ``"worst-case"`` subtracts the bounds and covers them at
+    the shield had flagged that its horizon did not cover the env's declared error bounds (``bounds_covered``) and
+    so reported the step ``certified=False``, the one flag that excuses a violation in the battery. ``"worst-case"`` subtracts the bounds and covers them at
     every step: no violation. With exact measurements no violation either."""
     from safeshield import stress as battery
 
@@ -316,11 +316,11 @@ def test_robots_all_pushed_to_the_centre_dip_only_where_the_horizon_misses_the_d
             flags.append(info["shield"]["bounds_covered"])
             violations += info["violation"]
             if info["violation"]:
-                assert not info["shield"]["bounds_covered"]
+                assert not info["shield"]["bounds_covered"] and not info["shield"]["certified"]
         return battery._episode(env, to_centre, 0, None, 400), flags, violations
 
     outcome, flags, violations = run("info-gap")
-    assert violations > 100 and outcome.violations == 0 and outcome.uncovered > 100 and -0.02 < outcome.min_h < 0
+    assert violations > 100 and outcome.violations == 0 and outcome.uncertified > 100 and -0.02 < outcome.min_h < 0
     assert not all(flags)
     outcome, flags, violations = run("worst-case")
     assert violations == 0 and outcome.violations == 0 and all(flags)
