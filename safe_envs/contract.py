@@ -23,6 +23,8 @@ attribute                   protocol                   what it is
 ``barrier_motion``          :class:`HasBarrierMotion`  how fast each moving barrier's offset may change
 ``operating_box``           :class:`HasOperatingBox`   ``(low, high)``: the box of states (``inf`` where
                                                        unbounded) a certified subset may be bounded by
+``model_error``             :class:`HasModelError`     ``model_error(x, u)``: how far the env's step may
+                                                       depart from its ``model``'s, per state component
 ==========================  =========================  ========================================================
 
 and ``extreme_action_keeps_barriers`` (:class:`KeepsBarriersAtBounds`): ``True`` when the bound of the action that
@@ -136,6 +138,16 @@ class KeepsBarriersAtBounds(Protocol):
     def extreme_action_keeps_barriers(self) -> bool: ...
 
 
+class HasModelError(Protocol):
+    """``model_error(x, u)``: ``(n,)`` half-widths (>= 0, the state's units) by which the env's next state may depart
+    from its ``model``'s prediction from ``x`` under ``u``, beyond the model's disturbance bound: the modelling
+    error the env's own row margins carry (``HighwayIntersection-v0``: highway-env stops the ego at ``v = 0``
+    where the double integrator reverses, and its arc length along the route is a projection). The model monitor
+    (:mod:`shields.monitor`) allows it; an env without it states that its model is exact."""
+
+    def model_error(self, x: np.ndarray, u: np.ndarray) -> np.ndarray: ...
+
+
 class HasCost(Protocol):
     """``cost``: the :class:`QuadraticCost` the env's reward integrates."""
 
@@ -155,6 +167,7 @@ CONTRACT: dict = {
     "forecasts_barriers": (ForecastsBarriers, "whether moving barriers carry their next offset d_next"),
     "barrier_motion": (HasBarrierMotion, "how fast each moving barrier's offset may change, a BarrierMotion each"),
     "operating_box": (HasOperatingBox, "the box (low, high) of states a certified subset may be bounded by"),
+    "model_error": (HasModelError, "how far the env's step may depart from its model's, per state component"),
     "extreme_action_keeps_barriers": (KeepsBarriersAtBounds, "whether the action bound that raises a sensed "
                                                              "agent's barrier keeps it from falling"),
 }

@@ -120,6 +120,10 @@ class HighwayIntersectionParams:
         reversing_speed: the fastest (m/s) another vehicle may drive backwards within what the barriers assume:
             highway-env's IDM stops with a jitter below 0 (in bare episodes, most negative speeds are above
             -0.5 m/s); a vehicle backing faster breaks the assumption.
+        route_projection_error: how far (m) the ego's arc length along its route may move in a step beyond the
+            distance it travels: highway-env's lateral controller leaves the centre line, and the projection onto
+            the route's lanes jumps where they meet. At most 0.20 m over 1114 bare steps (45 episodes of random,
+            full-throttle and bang-bang agents); the model monitor allows this much (:meth:`model_error`).
         sensing_range: the ego senses vehicles within this distance (m) (``.safety.agents``, the observation);
             ``None``: every vehicle on the map. (With 40 m the L-ZCBF saw crossing vehicles too late: 4 and 6
             crashes in 20 episodes of a random and a full-throttle agent, against 0 and 0 with ``None``.)
@@ -144,6 +148,7 @@ class HighwayIntersectionParams:
     stop_braking: float = 0.8
     other_braking: float = 6.0
     reversing_speed: float = 0.5
+    route_projection_error: float = 0.5
     sensing_range: float | None = None
     observed: int = 5
     v_ref: float = 9.0
@@ -154,7 +159,7 @@ class HighwayIntersectionParams:
         plain_params(self)  # numpy scalars and arrays as the numbers and tuples checked below
         owner = type(self).__name__
         for name in ("a_max", "duration", "gap", "lead_headway", "commit_horizon", "other_braking", "reversing_speed",
-                     "v_ref", "alpha",
+                     "route_projection_error", "v_ref", "alpha",
                      "policy_frequency", "simulation_frequency"):
             positive(owner, name, getattr(self, name))
         if self.simulation_frequency % self.policy_frequency:
@@ -559,6 +564,17 @@ class HighwayIntersectionEnv(SafeEnv):
             margin = errors[0] - slope * points[0]
         margin = max(float(margin), 0.0)  # e(0) = 0, so the line is >= 0 there but for rounding
         return float(margin), np.array([slope])
+
+    def model_error(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """How far highway-env's step may depart from :attr:`model`'s from ``x`` under ``u`` (m, m/s): the
+        difference between the double integrator and highway-env's frames where braking stops the ego at ``v = 0``
+        (:meth:`_ego_travel`, exact; 0 while the ego keeps moving), plus ``route_projection_error`` on the arc
+        length. The model monitor allows it (:class:`safe_envs.contract.HasModelError`)."""
+        v, command = float(x[1]), float(u[0])
+        travel, speed = self._ego_travel(v, command)
+        linear_travel = v * self.dt + float(self.model.Bd[0, 0]) * command
+        return np.array([abs(travel - linear_travel) + self.params.route_projection_error,
+                         abs(speed - (v + float(self.model.Bd[1, 0]) * command))])
 
     def _shared_measure(self, zone, r, speed) -> float:
         """On a shared centre line: behind a vehicle, the braking-safe headway (the ego, braking at ``a_max``,

@@ -40,7 +40,7 @@ import gymnasium as gym
 import numpy as np
 
 from safe_envs.base import InfoDict
-from safe_envs.spec import SafetySpec, contract_provider
+from safe_envs.spec import SafetySpec, contract_provider, read_contract
 from safe_envs.validation import ActionCheck, clip_into
 from shields.certificate import Certificate, UncertifiedShieldWarning, no_certificate
 from shields.core.errors import InvalidActionError
@@ -359,7 +359,8 @@ class ShieldWrapper(gym.Wrapper):
         self.interventions = 0
         self.infeasible_steps = 0
         self.model_mismatches = 0
-        self.monitor = monitor if monitor is not None else model_monitor(getattr(filter, "model", None))
+        self.monitor = monitor if monitor is not None else model_monitor(
+            getattr(filter, "model", None), read_contract(env, "model_error", name, required=False))
         self._mismatch = False  # the last step's next state left the model's bound: certified=False until back
         self._warned_mismatch = False  # one ModelMismatchWarning per episode
         self.certificate = certificate or no_certificate(f"{type(filter).__name__} has no feasibility certificate")

@@ -94,15 +94,27 @@ class ModelMonitor:
 class LinearMonitor(ModelMonitor):
     """The monitor of a :class:`~safe_envs.spec.LinearModel`: ``Ad x + Bd u`` within ``|Ed| disturbance_bound``."""
 
-    def __init__(self, model: LinearModel):
+    def __init__(self, model: LinearModel, model_error=None):
+        """``model_error``: the env's declared ``model_error(x, u)`` (:class:`safe_envs.contract.HasModelError`),
+        added to the half-widths; ``None``: the model is exact but for its disturbance."""
         self.model = model
+        self.model_error = model_error
         self.widths = (np.abs(model.Ed) @ model.disturbance_bound if model.Ed.shape[1]
                        else np.zeros(model.state_dim))
         bound = "every disturbance within its bound" if np.any(self.widths) else "no disturbance"
-        self.description = f"the LinearModel's zero-order hold, {bound}"
+        declared = ", within the env's declared model_error" if model_error is not None else ""
+        self.description = f"the LinearModel's zero-order hold, {bound}{declared}"
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.model.Ad.dot(x.reshape(-1)) + self.model.Bd.dot(u.reshape(-1)), self.widths
+        return self.model.Ad.dot(x.reshape(-1)) + self.model.Bd.dot(u.reshape(-1)), self._widths(x, u)
+
+    def _widths(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        if self.model_error is None:
+            return self.widths
+        error = np.asarray(self.model_error(x.reshape(-1), u.reshape(-1)), dtype=np.float64).reshape(-1)
+        if error.shape != self.widths.shape or not np.all(error >= 0.0):  # NaN fails too
+            raise ValueError(f"model_error must give {self.widths.size} half-widths >= 0, got {error.tolist()}")
+        return self.widths + error
 
     def assess(self, state: np.ndarray, action: np.ndarray, next_state: np.ndarray) -> tuple[float, bool]:
         """:meth:`ModelMonitor.assess`, the comparisons in plain floats: the same IEEE operations, one per
@@ -112,7 +124,10 @@ class LinearMonitor(ModelMonitor):
         centre = (self.model.Ad.dot(x.reshape(-1)) + self.model.Bd.dot(u.reshape(-1))).tolist()
         start = x.reshape(-1).tolist()
         reported = np.asarray(next_state, dtype=np.float64).reshape(-1).tolist()
-        widths = self.__dict__.get("_width_list") or self.__dict__.setdefault("_width_list", self.widths.tolist())
+        if self.model_error is None:
+            widths = self.__dict__.get("_width_list") or self.__dict__.setdefault("_width_list", self.widths.tolist())
+        else:
+            widths = self._widths(x, u).tolist()
         informative = any(abs(c - s) > w + MONITOR_TOL * (1.0 + abs(s) + abs(c))
                           for c, s, w in zip(centre, start, widths))
         if len(reported) != len(centre) or not all(map(math.isfinite, reported)):
@@ -165,10 +180,11 @@ control_affine_monitor = ControlAffineMonitor
 robust_monitor = RobustMonitor
 
 
-def model_monitor(model: object) -> ModelMonitor | None:
-    """The monitor of ``model`` (linear or control-affine), or ``None`` for anything else."""
+def model_monitor(model: object, model_error=None) -> ModelMonitor | None:
+    """The monitor of ``model`` (linear or control-affine), or ``None`` for anything else; ``model_error`` the env's
+    declared one (:class:`safe_envs.contract.HasModelError`, linear models)."""
     if isinstance(model, LinearModel):
-        return LinearMonitor(model)
+        return LinearMonitor(model, model_error)
     if isinstance(model, ControlAffineModel):
         return ControlAffineMonitor(model)
     return None

@@ -15,7 +15,8 @@ from safeshield.stress import StressConfig, stress
 
 ENVS = [("LinearExploration-v0", "cbf"), ("LaneKeeping-v0", "cbf"), ("UrbanCrossing-v0", "cbf"),
         ("MultiRobotSwap-v0", "cbf"), ("SafePendulum-v0", "cbf"), ("UnicycleObstacles-v0", "cbf"),
-        ("LinearExploration-v0", "arcbf"), ("UrbanCrossing-v0", "lzcbf")]
+        ("LinearExploration-v0", "arcbf"), ("UrbanCrossing-v0", "lzcbf"),
+        pytest.param("HighwayIntersection-v0", "lzcbf", marks=pytest.mark.slow)]
 QUICK_AGENTS = ("uniform", "bang-bang/5", "constant/1", "greedy")
 
 
@@ -25,7 +26,7 @@ def battery(env_id, shield, fault, budget=1, agents=QUICK_AGENTS):
         return stress(StressConfig(env_id, shield=shield, budget=budget, fault=fault, agents=agents, max_steps=150))
 
 
-@pytest.mark.parametrize("env_id, shield", ENVS, ids=[f"{e}-{s}" for e, s in ENVS])
+@pytest.mark.parametrize("env_id, shield", ENVS)
 def test_every_fault_ends_in_flags_and_the_unfaulted_battery_in_none(env_id, shield):
     clean = battery(env_id, shield, None)
     assert clean.passed and sum(r.model_mismatches for r in clean.results) == 0  # no false alarm

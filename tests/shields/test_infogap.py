@@ -299,8 +299,9 @@ def test_robots_all_pushed_to_the_centre_dip_only_where_the_horizon_misses_the_d
     """A closed-loop adversary the battery does not have: every robot heads for the centre at full speed. With §5.4's
     harmful errors the info-gap split lets the pairs settle up to 1 cm inside ``D_s``; at every one of those steps
     the shield had flagged that its horizon did not cover the env's declared error bounds (``bounds_covered``) and
-    so reported the step ``certified=False``, the one flag that excuses a violation in the battery. ``"worst-case"`` subtracts the bounds and covers them at
-    every step: no violation. With exact measurements no violation either."""
+    so reported the step ``certified=False``, the one flag that excuses a violation in the battery. ``"worst-case"``
+    subtracts the bounds and covers them at every step: no violation. With exact measurements no violation
+    either."""
     from safeshield import stress as battery
 
     def to_centre(step, env):

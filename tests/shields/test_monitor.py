@@ -15,7 +15,7 @@ import pytest
 import safe_envs  # noqa: F401
 from safe_envs.spec import LinearModel, SafetySpec
 from shields import ARCBFShield, CBFShield, InfoGapCBFShield, LZCBFShield, ModelMismatchWarning, VectorCBFShield
-from shields.monitor import ControlAffineMonitor, LinearMonitor, RobustMonitor
+from shields.monitor import ControlAffineMonitor, LinearMonitor, RobustMonitor, linear_monitor
 
 EPISODES = 10
 
@@ -96,6 +96,7 @@ def test_under_a_fault_every_violating_step_is_flagged_not_certified(fault):
     ("MultiRobotSwap-v0", {}, InfoGapCBFShield),
     ("SafePendulum-v0", {}, CBFShield),
     ("UnicycleObstacles-v0", {}, CBFShield),
+    ("HighwayIntersection-v0", {}, LZCBFShield),  # within the env's declared model_error
 ])
 def test_no_false_alarm_on_the_unfaulted_envs(env_id, kwargs, shield):
     with warnings.catch_warnings():
@@ -184,3 +185,22 @@ def test_the_linear_monitors_plain_float_path_is_the_general_one():
             fast, general = monitor.assess(x, u, next_state), ModelMonitor.assess(monitor, x, u, next_state)
             assert fast[1] == general[1]
             assert fast[0] == general[0] or (np.isinf(fast[0]) and np.isinf(general[0]))
+
+
+def test_an_envs_declared_model_error_widens_the_bound_and_a_bad_one_is_refused():
+    """``model_error(x, u)`` (the env contract) adds to the half-widths; without it the highway's standstill (the
+    double integrator reverses, highway-env stops the ego) is a mismatch, with it the same transition is within."""
+    base = gym.make("HighwayIntersection-v0").unwrapped
+    state, action = np.array([50.0, 0.5]), np.array([-5.0])
+    travel, speed = base._ego_travel(0.5, -5.0)
+    reported = np.array([50.0 + travel, speed])
+    assert linear_monitor(base.model).residual(state, action, reported) > 1e6
+    declared = linear_monitor(base.model, base.model_error)
+    assert declared.residual(state, action, reported) <= 1.0
+    assert "model_error" in declared.description
+    stale = np.array([50.0, 0.5])  # a frozen sensor at speed: still beyond what the env declares
+    assert declared.residual(np.array([50.0, 9.0]), np.array([0.0]), np.array([50.0, 9.0])) > 1.0
+    assert declared.residual(state, action, stale) > 1.0
+    for bad in (lambda x, u: np.array([-1.0, 0.0]), lambda x, u: np.array([np.nan, 0.0]), lambda x, u: np.zeros(3)):
+        with pytest.raises(ValueError, match="model_error must give 2 half-widths"):
+            linear_monitor(base.model, bad).residual(state, action, reported)
