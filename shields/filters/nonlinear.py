@@ -92,7 +92,19 @@ __all__ = ["NONLINEAR_ASSUMPTIONS", "NonlinearCBFFilter", "certify_nonlinear", "
            "needs_nonlinear_filter"]
 
 MAX_ITERATIONS = 8
-"""Linearize-solve-check rounds before a step is flagged infeasible."""
+"""Linearize-solve-check rounds of a step (the search for an action meeting the rows, then its refinement)."""
+SEGMENT_BISECTIONS = 20
+"""Bisections of the segment from the backup action toward the agent's when no linearization reached the rows: the
+boundary point is then within ``2^-20`` of the segment's length."""
+BACKTRACKS = 6
+"""Halvings of a refinement step before it is given up (the rows curve between the linearization and the step)."""
+REFINE_GAIN = 1e-6
+"""A refinement stops once a step brings the action nearer the agent's by less than this (times ``1 + distance``,
+in action units)..."""
+REFINE_STEP = 1e-4
+"""... or moves it by less than this (action units): the next step of the superlinear iteration would be far
+smaller."""
+
 CURVATURE_MARGIN = 1e-6
 """The rows linearized at the agent's action are tightened by this (times ``1 + |target|``, in units of ``h``): the
 rows' curvature between that action and the answer then seldom needs a second round (on the pendulum under
@@ -518,7 +530,9 @@ class NonlinearCBFFilter:
         solver = "none"
         if J is None:
             J = self._jacobian(candidate, arguments)
-        for iteration in range(1, self.max_iterations + 1):
+        iteration = 0
+        while iteration < self.max_iterations:
+            iteration += 1
             u, solved, solver = self._linearized(u_nom, candidate, rows, tighten, J)
             u_exec = self._executed(u)
             executed = u_exec.astype(np.float64)
@@ -526,23 +540,96 @@ class NonlinearCBFFilter:
             if min(new_rows) > min(best_rows):
                 best, best_rows = u_exec, new_rows
             if self._holds(new_rows, targets):
+                secant = self._next_jacobian(J, candidate, rows, executed, new_rows, arguments) if J.shape[1] == 1 \
+                    else None  # one input: the secant through the two evaluations made, free
+                u_exec, new_rows, iteration = self._refine(u_nom, u_exec, new_rows, residuals, iteration, secant)
                 self._remember(u_exec, arguments)
-                return u_exec, self._report(u_nom, executed, True, start, solver, min(new_rows), iteration)
+                return u_exec, self._report(u_nom, u_exec.astype(np.float64), True, start, solver, min(new_rows),
+                                            iteration)
             if not solved:
-                break  # the linearized rows have no solution: the slack QP's answer is the best it can do
+                break  # the rows linearized here have no solution in the bounds: restore feasibility below
             tighten = [extra + max(-r, 0.0) + ROUNDING_MARGIN * (1.0 + abs(target))
                        for extra, r, target in zip(tighten, new_rows, targets)]
             J = self._next_jacobian(J, candidate, rows, executed, new_rows, arguments)
             candidate, rows = executed, new_rows
+        # no linearization reached an action meeting the rows (they curve away from the agent's action): start from
+        # an action that meets them -- the backup's, when it does -- and search from it toward the agent's action
         backup = self._executed(self.qp.backup_action)
         backup_rows = [float(r.real) for r in residuals(backup.astype(np.float64))]
+        if self._holds(backup_rows, targets):
+            edge, edge_rows, used = self._toward(passed, backup, backup_rows, residuals)
+            u_exec, edge_rows, iteration = self._refine(u_nom, edge, edge_rows, residuals, iteration + used)
+            self._remember(u_exec, arguments)
+            return u_exec, self._report(u_nom, u_exec.astype(np.float64), True, start, f"{solver} (restored)",
+                                        min(edge_rows), iteration)
         if min(backup_rows) > min(best_rows):
             best, best_rows = backup, backup_rows
         best_rows = [float(r.real) for r in residuals(best.astype(np.float64))]  # decided on the real step only
         feasible = self._holds(best_rows, targets)
         self._remember(best, arguments)
         return best, self._report(u_nom, best.astype(np.float64), feasible, start, solver if feasible else
-                                  f"{solver} (infeasible)", min(best_rows), self.max_iterations)
+                                  f"{solver} (infeasible)", min(best_rows), iteration)
+
+    def _toward(self, target: np.ndarray, start: np.ndarray, start_rows: list, residuals: StepRows) -> tuple:
+        """``(u, rows, rounds)``: the action furthest from ``start`` toward ``target`` on the segment between them
+        that still meets every row, found by bisection (:data:`SEGMENT_BISECTIONS` evaluations, one round of the
+        iteration budget), each candidate checked as executed."""
+        targets = residuals.targets
+        low, high = 0.0, 1.0
+        best, best_rows = start, start_rows
+        origin, direction = start.astype(np.float64), target.astype(np.float64) - start.astype(np.float64)
+        for _ in range(SEGMENT_BISECTIONS):
+            middle = 0.5 * (low + high)
+            trial = self._executed(origin + middle * direction)
+            rows = [float(r.real) for r in residuals(trial.astype(np.float64))]
+            if self._holds(rows, targets):
+                low, best, best_rows = middle, trial, rows
+            else:
+                high = middle
+        return best, best_rows, 1  # one round of the budget
+
+    def _refine(self, u_nom: np.ndarray, u_exec: np.ndarray, rows: list, residuals: StepRows,
+                iteration: int, secant: np.ndarray | None = None) -> tuple:
+        """``(u, rows, iterations)``: from an action that meets every row, sequential projections of the agent's
+        action onto the rows linearized at the current action, each step backtracked (halved up to
+        :data:`BACKTRACKS` times) until the executed action meets the rows and is nearer the agent's, while the
+        iteration budget lasts and a step gains more than :data:`REFINE_GAIN` or moves more than
+        :data:`REFINE_STEP`. Every accepted action meets the rows on the model's step, so stopping anywhere is
+        safe; this makes the correction minimal (a local minimum of ``|u - u_nom|`` on the rows, not the first
+        action found). The rows' Jacobian is the complex step's at each accepted action (a secant update, tried,
+        needed more rounds on the unicycle and missed the minimum more often), but for one input, where the secant
+        through the last two evaluations is the slope itself (``secant``: the first one). A proposed step shorter
+        than :data:`REFINE_STEP` ends the refinement without evaluating it."""
+        targets, arguments = residuals.targets, residuals.arguments
+        tighten = [CURVATURE_MARGIN * (1.0 + abs(target)) for target in targets]
+        current = u_exec.astype(np.float64)
+        distance = float(np.linalg.norm(current - u_nom))
+        while iteration < self.max_iterations and distance > 0.0:
+            J = secant if secant is not None else self._jacobian(current, arguments)
+            proposal, solved, _ = self._linearized(u_nom, current, rows, tighten, J)
+            if not solved or float(np.abs(proposal - current).max()) <= REFINE_STEP:
+                break
+            iteration += 1
+            step, accepted = proposal - current, False
+            for _ in range(BACKTRACKS):
+                trial = self._executed(current + step)
+                trial_distance = float(np.linalg.norm(trial.astype(np.float64) - u_nom))
+                if trial_distance < distance:
+                    trial_rows = [float(r.real) for r in residuals(trial.astype(np.float64))]
+                    if self._holds(trial_rows, targets):
+                        accepted = True
+                        break
+                step = 0.5 * step
+            if not accepted:
+                break
+            moved = trial.astype(np.float64) - current
+            gain = distance - trial_distance
+            if secant is not None:
+                secant = (np.array(trial_rows) - np.array(rows)).reshape(-1, 1) / float(moved[0])
+            u_exec, current, rows, distance = trial, trial.astype(np.float64), trial_rows, trial_distance
+            if gain <= REFINE_GAIN * (1.0 + distance) or float(np.abs(moved).max()) <= REFINE_STEP:
+                break
+        return u_exec, rows, iteration
 
     @staticmethod
     def _report(u_nom, u_safe, feasible, start, solver, residual, iterations) -> ShieldReport:
