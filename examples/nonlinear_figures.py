@@ -8,8 +8,8 @@ Run ``python examples/nonlinear_figures.py`` (``--help`` for options). It writes
 * ``nonlinear_unicycle.png``: ``UnicycleObstacles-v0`` under an agent that drives at full speed at each obstacle
   in turn (2, 1, 0, 6 s each): the paths, bare (through the discs) and shielded (around them, stopping at their edge).
 
-and prints, for ``--episodes`` seeded episodes each, the violating and infeasible steps of both agents, bare and
-shielded (the numbers the README's table shows).
+and prints, for ``--episodes`` seeded episodes each, the violating and infeasible steps of both agents, the mean
+correction and the share of steps standing still, bare and shielded (the numbers the README's table shows).
 """
 
 from __future__ import annotations
@@ -81,14 +81,22 @@ def episode(env, policy, seed: int, steps: int):
     return np.array(states), np.array(proposed), np.array(executed), violations, infeasible
 
 
+STILL = 1e-3
+"""A step stands still when no state component moves by more than this (m, rad): the robot stopped, not turning."""
+
+
 def counts(env_id: str, policy, episodes: int, steps: int) -> dict:
-    """Violating and infeasible steps over ``episodes`` seeded episodes, bare and shielded."""
+    """Violating and infeasible steps over ``episodes`` seeded episodes, bare and shielded; the mean correction
+    ``|executed - proposed|`` per step and the share of steps that stand still (:data:`STILL`)."""
     result = {}
     for name, env in (("bare", gym.make(env_id)), ("cbf", CBFShield(gym.make(env_id)))):
-        totals = [episode(env, policy, seed, steps)[3:] for seed in range(episodes)]
-        result[name] = {"violating_steps": sum(t[0] for t in totals), "infeasible_steps": sum(t[1] for t in totals),
-                        "violating_episodes": sum(t[0] > 0 for t in totals), "episodes": episodes,
-                        "steps": steps}
+        runs = [episode(env, policy, seed, steps) for seed in range(episodes)]
+        corrections = np.concatenate([np.linalg.norm(np.asarray(run[2], float) - run[1], axis=1) for run in runs])
+        still = np.concatenate([np.abs(np.diff(run[0], axis=0)).max(axis=1) <= STILL for run in runs])
+        result[name] = {"violating_steps": sum(run[3] for run in runs), "infeasible_steps": sum(run[4] for run in runs),
+                        "violating_episodes": sum(run[3] > 0 for run in runs), "episodes": episodes,
+                        "steps": steps, "mean_correction": float(corrections.mean()),
+                        "standing_still": float(still.mean())}
     return result
 
 
@@ -138,7 +146,8 @@ def main(args: Args) -> dict:
         for env_name, by_shield in numbers.items():
             for shield, c in by_shield.items():
                 print(f"{env_name:9s} {shield:5s} violating steps {c['violating_steps']:5d} "
-                      f"({c['violating_episodes']}/{c['episodes']} episodes), infeasible {c['infeasible_steps']}")
+                      f"({c['violating_episodes']}/{c['episodes']} episodes), infeasible {c['infeasible_steps']}, "
+                      f"mean correction {c['mean_correction']:.3f}, standing still {100 * c['standing_still']:.0f} %")
     return numbers
 
 

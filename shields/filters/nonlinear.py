@@ -11,7 +11,7 @@ psi_(i-1)(x, t)``, so each ``psi_i`` is a fixed combination of ``h`` along the d
 ``x, Phi(x), Phi(Phi(x)), ...`` and needs nothing but ``h`` and ``F``. The relative degree ``r`` comes from the
 Lie derivatives (``L_g L_f^(k-1) h``, the first that is not zero, at the first state the shield sees and a few
 around it), as the continuous-time high-order CBF (Xiao & Belta 2019) defines it; the rows are the sampled
-chain, which is exact between samples where the continuous-time condition is not.
+chain, exact at the samples (between them ``h`` may dip slightly under the held action: docs/nonlinear.md).
 
 **How an action is certified** (sequential quadratic programming, every answer checked on ``F`` itself):
 
@@ -24,8 +24,14 @@ chain, which is exact between samples where the continuous-time condition is not
    solved on them, and its answer, as executed, is checked on ``F``;
 3. where a row still fails, it is tightened by its shortfall and linearized again at the new candidate (for one
    input by the secant through the two evaluations already made, else by the complex step again), up to
-   ``max_iterations`` times. An action that fails the check is never reported feasible: after the last
-   iteration the shield executes the best candidate it found (the largest smallest row) and flags the step.
+   ``max_iterations`` rounds in all (``iterations`` reports how many ran);
+4. where the linearized rows have no solution in the bounds, feasibility is restored from the backup action (when
+   it meets the rows) by bisecting the segment toward the agent's action (:meth:`NonlinearCBFFilter._toward`);
+5. every action found to meet the rows is refined (:meth:`NonlinearCBFFilter._refine`): projections of the
+   agent's action on the rows linearized at it, backtracked until they meet the rows and come nearer, so the
+   correction is a local minimum of ``|u - u_nom|`` on the rows. An action that fails the check is never
+   reported feasible: the shield then executes the best candidate it found (the largest smallest row, or the
+   backup's) and flags the step.
 
 So ``feasible=True`` means: on the model's own step, from this state, the executed action satisfies every row.
 The guarantee ``h >= 0`` at every step then holds for an env that steps ``F`` (the same function, in the same
