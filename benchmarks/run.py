@@ -30,6 +30,7 @@ import benchmarks.bench_certify  # noqa: E402,F401
 import benchmarks.bench_counts  # noqa: E402,F401
 import benchmarks.bench_ecosystem  # noqa: E402,F401
 import benchmarks.bench_learner  # noqa: E402,F401
+import benchmarks.bench_peers  # noqa: E402,F401
 import benchmarks.bench_qp  # noqa: E402,F401
 import benchmarks.bench_scaling  # noqa: E402,F401
 import benchmarks.bench_step  # noqa: E402,F401

@@ -115,6 +115,17 @@ class LinearModel:
         disturbance = np.zeros(p) if d is None or not p else np.ravel(d)
         return self.step_matrix.dot(np.concatenate((np.ravel(x), np.ravel(u), disturbance)))
 
+    def state_within(self, x: np.ndarray, u: np.ndarray, tau: float, d: np.ndarray | None = None) -> np.ndarray:
+        """The state ``tau`` seconds into a step from ``x`` under ``u`` (and ``d``) held, ``0 <= tau <= dt``: the
+        ZOH over ``tau`` (each ``tau``'s matrices computed once)."""
+        cache = self.__dict__.setdefault("_within", {})
+        matrices = cache.get(tau)
+        if matrices is None:
+            matrices = cache[tau] = zoh_discretize(self.A, self.B, self.E, float(tau))
+        Ad, Bd, Ed = matrices
+        value = Ad.dot(x) + Bd.dot(u)
+        return value if d is None or not Ed.shape[1] else value + Ed.dot(np.ravel(d))
+
 
 def _zero_drift(x: np.ndarray) -> np.ndarray:
     """``f = 0``: the drift of a driftless :class:`ControlAffineModel`."""
@@ -162,6 +173,8 @@ class ControlAffineModel:
             element-wise at every state, every admissible ``u`` and every ``d`` within its bound (for a step with
             clips or other kinks, Lipschitz, its generalized Jacobian). With it, and ``gradient_bounds`` on every
             barrier, the feasibility check is a proof (:mod:`shields.certificate.cell_proof`) instead of a sample.
+        flow: ``flow(x, u, tau, d) -> x(tau)``, the state ``tau`` seconds into a step under the held ``u`` (for
+            :class:`~shields.CBFShield`'s ``between_samples``); default RK4 over ``tau``, none for an ``integrator``.
         exact_rest: the ``integrator`` leaves every state exactly where it is under ``u = 0`` and no disturbance
             (an exact flow of a driftless plant does; RK4 of a driftless plant does so without it). Declared by
             the env, checked at construction on the ``state_bounds``' centre, corners and 64 seeded draws; with it
@@ -187,6 +200,7 @@ class ControlAffineModel:
     step_jacobian_bounds: Any = None
     key: Any = None
     exact_rest: bool = False
+    flow: Callable | None = None
     driftless: bool = field(init=False, default=False)
     action_dim: int = field(init=False, default=0)
 
@@ -286,6 +300,25 @@ class ControlAffineModel:
         if self.integrator is not None:
             return self.integrator(x, u, d)
         return _rk4(self.vector_field, x, u, d, float(self.dt), self.substeps)
+
+    @property
+    def has_flow(self) -> bool:
+        """Whether :meth:`state_within` can give the state inside a step: a declared ``flow``, or the default RK4
+        (an env's own ``integrator`` says nothing about the states between its samples)."""
+        return self.flow is not None or self.integrator is None
+
+    def state_within(self, x: np.ndarray, u: np.ndarray, tau: float, d: np.ndarray | None = None) -> np.ndarray:
+        """The state ``tau`` seconds into a step from ``x`` under ``u`` (and ``d``) held, ``0 <= tau <= dt``: the
+        declared ``flow(x, u, tau, d)``, else RK4 over ``tau`` with ``substeps`` sub-steps. An env's own
+        ``integrator`` without a ``flow`` raises ``TypeError``."""
+        if type(u) is not np.ndarray or u.ndim == 0:
+            u = np.atleast_1d(u)
+        if self.flow is not None:
+            return self.flow(x, u, tau, d)
+        if self.integrator is not None:
+            raise TypeError("ControlAffineModel: the states inside a step need a flow(x, u, tau, d); this model "
+                            "steps by an env's own integrator and declares none")
+        return _rk4(self.vector_field, x, u, d, float(tau), self.substeps)
 
     # ------------------------------------------------------------------ derivatives
     def jacobian(self, x: np.ndarray) -> np.ndarray:

@@ -145,8 +145,9 @@ class UnicycleObstaclesEnv(StaticBarriersEnv):
             raise ValueError(f"{owner}: the start box must lie in the arena and outside every obstacle")
         self._barriers = tuple(_disc_barrier(k, ox, oy, r, float(alpha)) for k, (ox, oy, r) in enumerate(discs))
         self.model = ControlAffineModel(f=None, g=unicycle_input_matrix, dt=self.dt, integrator=self._flow,
-                                        exact_rest=True, state_bounds=((-self.arena, -self.arena, -math.pi),
-                                                                       (self.arena, self.arena, math.pi)))
+                                        flow=self._flow_within, exact_rest=True,
+                                        state_bounds=((-self.arena, -self.arena, -math.pi),
+                                                      (self.arena, self.arena, math.pi)))
         size = 6 + 3 * len(discs)
         big = np.float32(4.0 * self.arena)
         self.observation_space = gym.spaces.Box(-big, big, shape=(size,), dtype=np.float32)
@@ -157,6 +158,11 @@ class UnicycleObstaclesEnv(StaticBarriersEnv):
     def _flow(self, x: np.ndarray, u: np.ndarray, d: Any = None) -> np.ndarray:
         """The model's integrator: :func:`unicycle_flow` over the env's ``dt`` (no disturbance)."""
         return unicycle_flow(x, u, self.dt)
+
+    @staticmethod
+    def _flow_within(x: np.ndarray, u: np.ndarray, tau: float, d: Any = None) -> np.ndarray:
+        """The state ``tau`` seconds into a step: :func:`unicycle_flow` over ``tau`` (the same exact flow)."""
+        return unicycle_flow(x, u, tau)
 
     # ------------------------------------------------------------------ hooks
     def _reset_state(self) -> None:

@@ -85,6 +85,7 @@ class ShieldReport(TypedDict):
     interventions: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
     infeasible_steps: NotRequired[int]  # running count of the wrapper (set by ShieldWrapper)
     certified: NotRequired[bool]  # the shield's certificate holds from this step's state on (set by ShieldWrapper)
+    rate_bound_ok: NotRequired[bool]  # between_samples: the step kept the declared rate bound (filters.between_samples)
     model_residual: NotRequired[float]  # the env's next state against the model's prediction (shields.monitor)
     model_mismatch: NotRequired[bool]  # model_residual > 1: beyond the declared bound (or not finite)
     model_mismatches: NotRequired[int]  # running count of the wrapper's mismatching steps

@@ -282,6 +282,12 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
             barriers' rows; ``"subset"``: always the subset; or a :class:`~shields.certificate.Polytope`.
             :attr:`certificate` says what was proven and ``info["shield"]["certified"]`` whether it holds at
             the step's state.
+        between_samples: keep ``h >= 0`` along the whole step under the held action, not only at the samples:
+            ``True`` (10 sub-intervals) or their number ``K``; it needs ``rate_bound``, a bound on ``|dh/dt|``
+            along every motion a step can make (h units per second; one, or one per barrier), and takes the
+            nonlinear filter (:mod:`shields.filters.between_samples`). Default ``None``: the rows hold at the
+            samples.
+        rate_bound: see ``between_samples``.
         kernel: the closed form's implementation, as for :class:`CBFFilter` (a linear model's one input; the same
             actions either way).
 
@@ -307,11 +313,15 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
         backup_action=None,
         keep="auto",
         kernel: Kernel = "auto",
+        between_samples=None,
+        rate_bound=None,
     ):
         RecordConstructorArgs.__init__(
             self,
             keep=keep,
             kernel=kernel,
+            between_samples=between_samples,
+            rate_bound=rate_bound,
             alpha=alpha,
             solver=solver,
             intervention_penalty=intervention_penalty,
@@ -330,17 +340,19 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
                             f"got {type(model).__name__}")
         low, high = space.low.reshape(-1).astype(np.float64), space.high.reshape(-1).astype(np.float64)
         static = tuple(read_contract(env, "barriers", type(self).__name__, required=False) or ())
-        if needs_nonlinear_filter(model, static):
+        if needs_nonlinear_filter(model, static) or between_samples not in (None, False):
             if keep not in ("auto", "barriers"):
                 raise ValueError(f"CBFShield: keep={keep!r} needs a LinearModel with affine barriers (a certified "
                                  f"invariant polytope); on a nonlinear model or barrier use keep='auto' or 'barriers'")
             nonlinear = NonlinearCBFFilter(model, low, high, alpha=alpha, solver=solver, slack_weight=slack_weight,
                                            backup_action=None if backup_action is None else
-                                           np.asarray(backup_action).reshape(-1), action_dtype=space.dtype)
+                                           np.asarray(backup_action).reshape(-1), action_dtype=space.dtype,
+                                           between_samples=between_samples, rate_bound=rate_bound)
             nonlinear._ulp = max(nonlinear._ulp, transform.margin)
             if not transform.identity:  # the certificate's actions are executed through the wrappers
                 nonlinear.executor = transform
-            certificate = certify_nonlinear(model, static, low, high, alpha=alpha, filter=nonlinear)
+            kept = static if nonlinear.between is None else nonlinear.between.tightened(static)  # (h - mu)
+            certificate = certify_nonlinear(model, kept, low, high, alpha=alpha, filter=nonlinear)
             if certificate.method != "none":
                 certificate = dataclasses.replace(certificate, barrier_key=barriers_key(static))
             if certificate.certified and certificate.region is not None:

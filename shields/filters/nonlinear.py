@@ -92,6 +92,7 @@ from shields.core.gains import barrier_gain, validate_alpha
 from shields.core.qp import ProjectionQP, clip_to_interval
 from shields.core.tolerances import ROUNDING_MARGIN
 from shields.core.types import Gains, Solver
+from shields.filters.between_samples import BetweenSamples
 from shields.transforms import ActionTransform
 
 __all__ = ["NONLINEAR_ASSUMPTIONS", "NonlinearCBFFilter", "certify_nonlinear", "lie_relative_degree",
@@ -107,6 +108,10 @@ BACKTRACKS = 6
 REFINE_GAIN = 1e-6
 """A refinement stops once a step brings the action nearer the agent's by less than this (times ``1 + distance``,
 in action units)..."""
+LINEAR_ENOUGH = 1e-5
+"""A feasible answer is refined only where the rows there differ from the linearization that gave it by more than
+this (times ``1 + max |target|``, units of ``h``): where they agree, the rows are straight along the step, and the
+answer is the nearest on them to first order."""
 REFINE_STEP = 1e-4
 """... or moves it by less than this (action units): the next step of the superlinear iteration would be far
 smaller."""
@@ -226,6 +231,16 @@ class StepRows:
         return self.owner._residuals(u, *self.arguments)
 
 
+def _gap(a: np.ndarray, b: np.ndarray) -> float:
+    """``|a - b|`` (Euclidean) in plain floats: the actions have a few entries, and this runs every refinement."""
+    return math.sqrt(sum((x - y) * (x - y) for x, y in zip(a.tolist(), b.tolist())))
+
+
+def _largest_move(a: np.ndarray, b: np.ndarray) -> float:
+    """``max |a_i - b_i|`` in plain floats."""
+    return max(abs(x - y) for x, y in zip(a.tolist(), b.tolist()))
+
+
 def _difference_step(action_dtype: np.dtype) -> float:
     """The relative step of the rows' central differences in ``u``: far above the action dtype's rounding, which an
     env's integrator may apply to the action (Pendulum-v1 casts it to float32, whose spacing at 5 N m would be
@@ -249,8 +264,11 @@ class NonlinearCBFFilter:
         solver, slack_weight, backup_action: the projection QP's (:mod:`shields.core.qp`).
         action_dtype: dtype the action is executed in (rows are checked on the rounded action).
         max_iterations: linearize-solve-check rounds before a step is flagged infeasible.
+        between_samples, rate_bound: keep ``h >= 0`` along the whole step, under a declared bound on ``|dh/dt|``
+            (:mod:`shields.filters.between_samples`); default ``None``: at the samples.
 
-    Its report adds ``iterations`` (the rounds used: 0 when the agent's action passed).
+    Its report adds ``iterations`` (the rounds used: 0 when the agent's action passed), and with
+    ``between_samples`` ``rate_bound_ok`` (the executed step kept the declared rate bound).
     """
 
     learns = False
@@ -265,7 +283,8 @@ class NonlinearCBFFilter:
     has relative degree 1 (the stages are then the barriers' values, exactly ``Barrier.value``'s)."""
 
     def __init__(self, model: Any, low, high, alpha=None, solver: Solver = "auto", slack_weight: float = 1e6,
-                 backup_action=None, action_dtype=np.float32, max_iterations: int = MAX_ITERATIONS):
+                 backup_action=None, action_dtype=np.float32, max_iterations: int = MAX_ITERATIONS,
+                 between_samples: int | None = None, rate_bound=None):
         for name in ("step", "g", "dt", "state_dim", "action_dim"):
             if not hasattr(model, name):
                 raise TypeError(f"CBFShield: the model needs .{name} (a safe_envs.spec.ControlAffineModel or "
@@ -273,6 +292,7 @@ class NonlinearCBFFilter:
         if not (isinstance(max_iterations, int) and max_iterations >= 1):
             raise ValueError(f"CBFShield: max_iterations must be an int >= 1, got {max_iterations!r}")
         validate_alpha(alpha)
+        self.between = BetweenSamples.make(model, between_samples, rate_bound)
         self.model = model
         self.alpha = alpha
         self.max_iterations = max_iterations
@@ -302,13 +322,15 @@ class NonlinearCBFFilter:
                                       relative_step=min(_difference_step(self.action_dtype), room))
         self._predicted: tuple | None = None  # (t, barriers, the executed action's next state, its chain values)
         self._last_step: tuple | None = None  # (u, F(x, u), psi_i(F(x, u))) of the last real evaluation
-        self._layout: tuple | None = None  # (barriers tuple, chains, keep, length) of the last step
+        self._layout: tuple | None = None  # (spec's barriers, the rows' barriers, chains, keep, length), last step
         self._corrected_last = False  # the last step's action was corrected (the next is likely corrected too)
         self._stages = np.zeros(0)  # the chain stages at the last step's state
 
     def reset(self) -> None:
         """Forget solver warm starts and the last prediction."""
         self.qp.reset()
+        if self.between is not None:
+            self.between.warned = False  # one RateBoundWarning per episode
         self._predicted = None
         self._corrected_last = False
 
@@ -376,14 +398,17 @@ class NonlinearCBFFilter:
 
     def _residuals(self, u: np.ndarray, state: np.ndarray, t: float | None, barriers, chains, targets: list,
                    length: int) -> list:
-        """Every row's ``psi_i(F(x, u)) - (1 - gamma) psi_i(x)``, the worst over the disturbance's vertices (plain
-        numbers, complex under the complex step)."""
+        """Every row's ``psi_i(F(x, u)) - (1 - gamma) psi_i(x)`` (and, with ``between_samples``, every tightened
+        barrier at the points inside the step), the worst over the disturbance's vertices (plain numbers, complex
+        under the complex step)."""
         t_next = None if t is None else t + float(self.model.dt)
         worst: list | None = None
         for vertex in self._vertices:
             first = self.model.step(state, u, vertex)
             values = self._stage_values(barriers, chains, first, length, t_next, True)
             rows = [v - target for v, target in zip(values, targets)]
+            if self.between is not None:
+                rows.extend(self.between.interior(self.model, state, u, vertex, t, barriers, _raw_value))
             worst = rows if worst is None else [r if r.real < w.real else w for r, w in zip(rows, worst)]
             if vertex is None and u.dtype.kind != "c":
                 self._last_step = (u, first, values)
@@ -394,14 +419,14 @@ class NonlinearCBFFilter:
         t = spec.time
         layout = self._layout
         if layout is not None and layout[0] is spec.barriers:  # the same (immutable) barriers as the last step
-            barriers, chains, keep, length = layout
+            barriers, chains, keep, length = layout[1:]
         else:
-            barriers = tuple(spec.barriers)
+            barriers = tuple(spec.barriers) if self.between is None else self.between.tightened(spec.barriers)
             chains = [self.chain(i, b, state, t) for i, b in enumerate(barriers)]
             length = max((chain.degree for chain in chains), default=1)
             keep = np.concatenate([np.full(c.degree, c.keep) for c in chains]) if chains else np.zeros(0)
             if isinstance(spec.barriers, tuple):
-                self._layout = (barriers, chains, keep, length)
+                self._layout = (spec.barriers, barriers, chains, keep, length)
         cached = self._predicted
         if (cached is not None and cached[0] == t and cached[2] == state.tolist()
                 and (cached[1] is barriers or (len(cached[1]) == len(barriers)
@@ -410,7 +435,10 @@ class NonlinearCBFFilter:
         else:
             stages = (np.real(np.array(self._stage_values(barriers, chains, state, length, t, False))) if barriers
                       else keep)
-        arguments = (state, t, barriers, chains, (keep * stages).tolist(), length)
+        targets = (keep * stages).tolist()
+        if self.between is not None:  # the tightened barriers inside the step: >= 0
+            targets += [0.0] * (len(self.between.taus) * len(barriers))
+        arguments = (state, t, barriers, chains, targets, length)
         residuals = StepRows(self, arguments, stages)
         return residuals, barriers, chains
 
@@ -499,6 +527,10 @@ class NonlinearCBFFilter:
         the step computed)."""
         x = state if isinstance(state, np.ndarray) and state.dtype == np.float64 else np.asarray(state, np.float64)
         u, report = self._certify(x, action, spec)
+        if self.between is not None:  # the declared rate bound, checked on the executed step
+            barriers = self.between.tightened(spec.barriers)
+            report["rate_bound_ok"] = self.between.check(self.model, x, self._executed(u.astype(np.float64)),
+                                                         spec.time, barriers, _raw_value, "CBFShield")
         certificate = self.region_certificate
         if certificate is not None:
             report["certified"] = bool(certificate.covers(spec.barriers)
@@ -506,6 +538,8 @@ class NonlinearCBFFilter:
         elif self.rest_certificate is not None and self._stages.size == len(spec.barriers):  # every degree 1
             report["certified"] = bool(self.rest_certificate.covers(spec.barriers)
                                        and all(h >= 0.0 for h in self._stages.tolist()))  # (NaN fails)
+        if not report.get("rate_bound_ok", True):
+            report["certified"] = False
         return u, report
 
     def _certify(self, x: np.ndarray, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
@@ -546,9 +580,12 @@ class NonlinearCBFFilter:
             if min(new_rows) > min(best_rows):
                 best, best_rows = u_exec, new_rows
             if self._holds(new_rows, targets):
-                secant = self._next_jacobian(J, candidate, rows, executed, new_rows, arguments) if J.shape[1] == 1 \
-                    else None  # one input: the secant through the two evaluations made, free
-                u_exec, new_rows, iteration = self._refine(u_nom, u_exec, new_rows, residuals, iteration, secant)
+                predicted = np.array(rows) + J @ (executed - candidate)
+                if np.abs(np.array(new_rows) - predicted).max() > LINEAR_ENOUGH * (1.0 + max(map(abs, targets))):
+                    # the rows curved over the step: the answer may be far from the nearest action that meets them
+                    secant = self._next_jacobian(J, candidate, rows, executed, new_rows, arguments) \
+                        if J.shape[1] == 1 else None  # one input: the secant through the two evaluations, free
+                    u_exec, new_rows, iteration = self._refine(u_nom, u_exec, new_rows, residuals, iteration, secant)
                 self._remember(u_exec, arguments)
                 return u_exec, self._report(u_nom, u_exec.astype(np.float64), True, start, solver, min(new_rows),
                                             iteration)
@@ -609,17 +646,17 @@ class NonlinearCBFFilter:
         targets, arguments = residuals.targets, residuals.arguments
         tighten = [CURVATURE_MARGIN * (1.0 + abs(target)) for target in targets]
         current = u_exec.astype(np.float64)
-        distance = float(np.linalg.norm(current - u_nom))
+        distance = _gap(current, u_nom)
         while iteration < self.max_iterations and distance > 0.0:
             J = secant if secant is not None else self._jacobian(current, arguments)
             proposal, solved, _ = self._linearized(u_nom, current, rows, tighten, J)
-            if not solved or float(np.abs(proposal - current).max()) <= REFINE_STEP:
+            if not solved or _largest_move(proposal, current) <= REFINE_STEP:
                 break
             iteration += 1
             step, accepted = proposal - current, False
             for _ in range(BACKTRACKS):
                 trial = self._executed(current + step)
-                trial_distance = float(np.linalg.norm(trial.astype(np.float64) - u_nom))
+                trial_distance = _gap(trial.astype(np.float64), u_nom)
                 if trial_distance < distance:
                     trial_rows = [float(r.real) for r in residuals(trial.astype(np.float64))]
                     if self._holds(trial_rows, targets):
@@ -633,7 +670,7 @@ class NonlinearCBFFilter:
             if secant is not None:
                 secant = (np.array(trial_rows) - np.array(rows)).reshape(-1, 1) / float(moved[0])
             u_exec, current, rows, distance = trial, trial.astype(np.float64), trial_rows, trial_distance
-            if gain <= REFINE_GAIN * (1.0 + distance) or float(np.abs(moved).max()) <= REFINE_STEP:
+            if gain <= REFINE_GAIN * (1.0 + distance) or _largest_move(moved, 0.0 * moved) <= REFINE_STEP:
                 break
         return u_exec, rows, iteration
 

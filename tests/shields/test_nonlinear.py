@@ -457,7 +457,7 @@ def test_the_stages_carried_from_the_last_prediction_are_the_ones_computed_at_th
         carried += predicted is not None and predicted[2] == spec.state.tolist()  # this step reads the prediction
         action = shield.action_space.sample() if step % 3 else shield.action_space.high * rng.choice([-1.0, 1.0])
         _, _, terminated, truncated, _ = shield.step(action.astype(np.float32))
-        barriers, chains, _, length = filter._layout
+        _, barriers, chains, _, length = filter._layout
         fresh = np.real(np.array(filter._stage_values(barriers, chains, spec.state, length, spec.time, False)))
         assert np.array_equal(filter._stages, fresh)
         if terminated or truncated:
