@@ -1,4 +1,4 @@
-"""Section 13: the nonlinear shield against its peer, cbfpy (the JAX CBF library; the ``bench`` extra), per call.
+"""Section 14: the nonlinear shield against its peer, cbfpy (the JAX CBF library; the ``bench`` extra), per call.
 
 Three problems, each solved by both on the same states and nominal actions, timed alternately in one process:
 
@@ -146,7 +146,7 @@ def bench_peers(rows: list, repeats: int, inner: int) -> None:
     try:
         import jax
     except ImportError:
-        print("cbfpy is not installed: section 13 is skipped (pip install 'safe-cbf-shields[bench]')", file=sys.stderr)
+        print("cbfpy is not installed: section 14 is skipped (pip install 'safe-cbf-shields[bench]')", file=sys.stderr)
         return
     jax.config.update("jax_enable_x64", True)  # elastiqp runs in float64 only
     for problem in PROBLEMS:
@@ -176,12 +176,12 @@ def bench_peers(rows: list, repeats: int, inner: int) -> None:
                 np.asarray(cbf.safety_filter(zs[k], us[k]))  # to numpy, as an env needs the action
 
             result = compare_timings(ours, peer, repeats, inner)
-            rows.append(Row("13 peers", f"{problem}, {corrected} of {len(states)} states corrected",
+            rows.append(Row("14 peers", f"{problem}, {corrected} of {len(states)} states corrected",
                             "ours: NonlinearCBFFilter.certify (rows on the model's step, refined, checked)",
                             f"cbfpy {backend}: CBF.safety_filter (continuous-time, relaxed, unchecked)",
                             *result, repeats))
 
 
-@section("peers", "the nonlinear shield against cbfpy per call (needs the bench extra)", number=13)
+@section("peers", "the nonlinear shield against cbfpy per call (needs the bench extra)", number=14)
 def run(rows: list, settings: Settings) -> None:
     bench_peers(rows, settings.repeats, settings.inner)

@@ -159,6 +159,24 @@ class ControlAffineMonitor(ModelMonitor):
         high, low = points.max(axis=0), points.min(axis=0)
         return (high + low) / 2, (high - low) / 2
 
+    def assess(self, state: np.ndarray, action: np.ndarray, next_state: np.ndarray) -> tuple[float, bool]:
+        """:meth:`ModelMonitor.assess`; without a disturbance (one prediction, no allowance) the comparisons in
+        plain floats, the same IEEE operations (the shield runs this at every step)."""
+        if self.disturbances != [None]:
+            return super().assess(state, action, next_state)
+        x = state if type(state) is np.ndarray and state.dtype == np.float64 else np.asarray(state, np.float64)
+        u = action if type(action) is np.ndarray and action.dtype == np.float64 else np.asarray(action, np.float64)
+        x = x.reshape(-1)
+        centre = np.asarray(self.model.step(x, u.reshape(-1)), dtype=np.float64).reshape(-1).tolist()
+        start = x.tolist()
+        reported = np.asarray(next_state, dtype=np.float64).reshape(-1).tolist()
+        informative = any(abs(c - s) > MONITOR_TOL * (1.0 + abs(s) + abs(c)) for c, s in zip(centre, start))
+        if len(reported) != len(centre) or not all(map(math.isfinite, reported)):
+            return math.inf, informative
+        residual = max((abs(r - c) / (MONITOR_TOL * (1.0 + abs(r) + abs(c))) for r, c in zip(reported, centre)),
+                       default=0.0)
+        return residual, informative
+
 
 class RobustMonitor(ModelMonitor):
     """The monitor of a prior box ``|[A, B] - [A0, B0]| <= prior_bound``: every model of the box allowed."""

@@ -355,6 +355,12 @@ class CBFShield(ShieldWrapper, RecordConstructorArgs):
             certificate = certify_nonlinear(model, kept, low, high, alpha=alpha, filter=nonlinear)
             if certificate.method != "none":
                 certificate = dataclasses.replace(certificate, barrier_key=barriers_key(static))
+            if nonlinear.between is not None:  # what the between-samples guarantee rests on, in the certificate
+                between = nonlinear.between
+                certificate = dataclasses.replace(certificate, assumptions=(*certificate.assumptions, (
+                    f"between samples: |dh/dt| <= rate_bound ({between.rate_bound}) along every step, h >= 0 at "
+                    f"{between.points + 1} points of each with the margin rate_bound dt / {2 * between.points} "
+                    "(checked on each executed step, not proven)")))
             if certificate.certified and certificate.region is not None:
                 nonlinear.region_certificate = certificate
             elif certificate.certified and certificate.method == "zero-action":

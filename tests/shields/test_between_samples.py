@@ -137,6 +137,7 @@ def test_a_rate_bound_the_step_breaks_is_flagged_not_trusted():
     report.reset(seed=0)
     info = report.step(np.array([1.0, 0.0], dtype=np.float32))[4]["shield"]
     assert info["rate_bound_ok"] is True and info["certified"] is True
+    assert any("rate_bound (1.0)" in assumption for assumption in report.certificate.assumptions)
 
 
 @pytest.mark.parametrize("kwargs, error, match", [

@@ -187,6 +187,26 @@ def test_the_linear_monitors_plain_float_path_is_the_general_one():
             assert fast[0] == general[0] or (np.isinf(fast[0]) and np.isinf(general[0]))
 
 
+@pytest.mark.parametrize("env_id", ["SafePendulum-v0", "UnicycleObstacles-v0"])
+def test_the_control_affine_monitors_plain_float_path_is_the_general_one(env_id):
+    """ControlAffineMonitor.assess without a disturbance, in plain floats, against ModelMonitor.assess in numpy:
+    the same residuals and informative flags, bit for bit, on 2000 draws each."""
+    from shields.monitor import ControlAffineMonitor, ModelMonitor
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = CBFShield(gym.make(env_id)).filter.model
+    monitor, rng = ControlAffineMonitor(model), np.random.default_rng(1)
+    n, m = model.state_dim, model.action_dim
+    for _ in range(2000):
+        x, u = rng.uniform(-1, 1, n) * rng.choice([1e-6, 1.0, 3.0]), rng.uniform(-1, 1, m)
+        for next_state in (model.step(x, u), model.step(x, u) + rng.normal(size=n) * 1e-9, x.copy(),
+                           np.full(n, np.nan)):
+            fast, general = monitor.assess(x, u, next_state), ModelMonitor.assess(monitor, x, u, next_state)
+            assert fast[1] == general[1]
+            assert fast[0] == general[0] or (np.isinf(fast[0]) and np.isinf(general[0]))
+
+
 def test_an_envs_declared_model_error_widens_the_bound_and_a_bad_one_is_refused():
     """``model_error(x, u)`` (the env contract) adds to the half-widths; without it the highway's standstill (the
     double integrator reverses, highway-env stops the ego) is a mismatch, with it the same transition is within."""
