@@ -120,6 +120,26 @@ def grid_best_on_rows(rows, u_nom, low, high, spacing):
     return next((float(np.linalg.norm(u - u_nom)) for u in fine if meets(rows, u)), bound)
 
 
+def corrected_cases(filt, draw_state, spec_of, draw_nominal, count):
+    """``count`` draws ``(rows, u_nom, report)`` of states where every chain stage is non-negative (the set the chains
+    keep: no claim outside it) and the filter corrected the nominal feasibly; each answer is checked to meet the
+    rows."""
+    found = 0
+    while found < count:
+        x = draw_state()
+        spec = spec_of(x)
+        rows, _, _ = filt.rows_at(x, spec)
+        if np.any(rows.stages < 0.0):
+            continue
+        u_nom = draw_nominal().astype(np.float32)
+        filt.reset()
+        u, report = filt.certify(x, u_nom, spec)
+        if report["intervened"] and report["feasible"]:
+            assert meets(rows, u.astype(np.float64))
+            found += 1
+            yield rows, u_nom.astype(np.float64), report
+
+
 def test_the_pendulums_corrections_are_the_grids_smallest():
     """``SafePendulum-v0`` (one input, relative degree 2): 60 corrected states drawn where every chain stage is
     non-negative, the nominal torque random; against the torques of ``[-2, 2]`` 0.001 apart."""
@@ -127,22 +147,11 @@ def test_the_pendulums_corrections_are_the_grids_smallest():
         warnings.simplefilter("ignore")
         env = CBFShield(gym.make("SafePendulum-v0"))
     env.reset(seed=0)
-    filt, rng = env.filter, np.random.default_rng(2)
-    checked = 0
-    while checked < 60:
-        x = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-1.5, 1.5)])
-        spec = replace(env.safety_spec, state=x)
-        rows, _, _ = filt.rows_at(x, spec)
-        if np.any(rows.stages < 0.0):
-            continue  # outside the set the chains keep: no claim there
-        u_nom = rng.uniform(-2.0, 2.0, 1).astype(np.float32)
-        filt.reset()
-        u, report = filt.certify(x, u_nom, spec)
-        if not report["intervened"] or not report["feasible"]:
-            continue
-        checked += 1
-        assert meets(rows, u.astype(np.float64))
-        best = grid_best_on_rows(rows, u_nom.astype(np.float64), [-2.0], [2.0], spacing=1e-3)
+    rng = np.random.default_rng(2)
+    cases = corrected_cases(env.filter, lambda: np.array([rng.uniform(-0.3, 0.3), rng.uniform(-1.5, 1.5)]),
+                            lambda x: replace(env.safety_spec, state=x), lambda: rng.uniform(-2.0, 2.0, 1), 60)
+    for rows, u_nom, report in cases:
+        best = grid_best_on_rows(rows, u_nom, [-2.0], [2.0], spacing=1e-3)
         assert report["correction"] <= best + 1e-3
 
 
@@ -154,24 +163,17 @@ def test_a_user_double_integrator_with_a_disc_gets_the_grids_smallest_correction
                                dt=0.1, state_dim=4)
     disc = Barrier("|p| >= 1", h=lambda x: (x[0] ** 2 + x[1] ** 2) ** 0.5 - 1.0, alpha=2.0)
     filt = NonlinearCBFFilter(model, low=[-1.0, -1.0], high=[1.0, 1.0], alpha=2.0)
-    rng, checked = np.random.default_rng(3), 0
-    while checked < 20:
+    rng = np.random.default_rng(3)
+
+    def state():
         angle = rng.uniform(0, 2 * np.pi)
-        x = np.array([*(rng.uniform(1.05, 1.6) * np.array([math.cos(angle), math.sin(angle)])),
-                      *rng.uniform(-0.8, 0.8, 2)])
-        spec = SafetySpec((disc,), state=x)
-        rows, _, _ = filt.rows_at(x, spec)
-        if np.any(rows.stages < 0.0):
-            continue
-        u_nom = rng.uniform(-1.0, 1.0, 2).astype(np.float32)
-        filt.reset()
-        u, report = filt.certify(x, u_nom, spec)
-        if not report["intervened"] or not report["feasible"]:
-            continue
-        checked += 1
-        assert meets(rows, u.astype(np.float64))
+        return np.array([*(rng.uniform(1.05, 1.6) * np.array([math.cos(angle), math.sin(angle)])),
+                         *rng.uniform(-0.8, 0.8, 2)])
+
+    cases = corrected_cases(filt, state, lambda x: SafetySpec((disc,), state=x), lambda: rng.uniform(-1, 1, 2), 20)
+    for rows, u_nom, report in cases:
         # the grid's spacing, 0.02, puts its best within 0.015 of the true one
-        best = grid_best_on_rows(rows, u_nom.astype(np.float64), [-1.0, -1.0], [1.0, 1.0], spacing=0.02)
+        best = grid_best_on_rows(rows, u_nom, [-1.0, -1.0], [1.0, 1.0], spacing=0.02)
         assert report["correction"] <= best + 0.02
 
 
