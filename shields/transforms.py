@@ -33,7 +33,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import ClipAction, RescaleAction
 
-__all__ = ["ActionTransform", "AffineActionWrapper", "find_action_transform", "map_margin", "require_unwrapped_actions"]
+__all__ = ["ActionTransform", "AffineActionWrapper", "find_action_transform", "map_margin", "require_unwrapped_actions",
+           "vector_base"]
 
 
 class AffineActionWrapper(Protocol):
@@ -189,3 +190,25 @@ def require_unwrapped_actions(vector_space: Any, sub_env_spaces: list, name: str
             raise TypeError(f"{name}: sub-env {index} changes the action below the shield (its unwrapped action "
                             f"space is {space}, the vector env's {vector_space}); shield each sub-env instead, "
                             f"e.g. make_vec_env(lambda: CBFShield(RescaleAction(...)))")
+
+
+def vector_base(env: Any, name: str) -> Any:
+    """The vector env below ``env``'s vector wrappers, which the batched shields read the sub-envs through
+    (``get_attr``, ``call``: ``gymnasium.vector.VectorWrapper`` does not forward them).
+
+    Observation, reward and statistics wrappers below the shield are passed through. A vector wrapper that changes
+    the actions (gymnasium's vector ``RescaleAction``, ``ClipAction``, ``TransformAction``, any
+    ``VectorActionWrapper``, or another shield) would change the action after the shield certified it: a
+    ``TypeError`` naming it says to put it above the shield, where it maps the agent's actions into the env's units
+    before the shield sees them.
+    """
+    from gymnasium.vector import VectorActionWrapper, VectorWrapper
+
+    layer = env
+    while isinstance(layer, VectorWrapper):
+        if isinstance(layer, VectorActionWrapper) or getattr(layer, "replaces_actions", False):
+            raise TypeError(f"{name}: {type(layer).__module__}.{type(layer).__name__} lies below the shield and "
+                            f"would change the actions it certified; put it above the shield instead, e.g. "
+                            f"{type(layer).__name__}({name}(envs), ...)")
+        layer = layer.env
+    return layer

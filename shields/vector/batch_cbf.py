@@ -57,7 +57,7 @@ from shields.core.tolerances import ROUNDING_MARGIN
 from shields.core.types import Kernel, Solver
 from shields.filters.cbf import CBFFilter
 from shields.monitor import BatchMonitor
-from shields.transforms import map_margin, require_unwrapped_actions
+from shields.transforms import map_margin, require_unwrapped_actions, vector_base
 
 __all__ = ["BatchCBFFilter", "NativeBarriers", "VectorCBFShield", "batch_filter"]
 
@@ -536,6 +536,20 @@ class NativeBarriers:
 class VectorCBFShield(gym.vector.VectorWrapper):
     """The CBF shield for a ``gymnasium.vector`` env; ``info["shield"]`` holds arrays over the sub-envs.
 
+    A ``gymnasium.vector.VectorWrapper``: every attribute of the vector env is forwarded (``metadata`` with its
+    ``autoreset_mode``, ``render``, the spaces), so gymnasium's vector wrappers go above it
+    (``RecordEpisodeStatistics``, ``RescaleAction``: the agent's actions are then mapped into the env's units
+    before the shield certifies them). Observation and reward wrappers may go below it; a vector action wrapper
+    below it is a ``TypeError`` naming it (:func:`shields.transforms.vector_base`).
+
+    The info follows gymnasium's vector convention: ``info["shield"]`` (a dict of arrays, one entry per sub-env,
+    :class:`~shields.CBFShield`'s keys) with the mask ``info["_shield"]``, and ``env_reward`` and
+    ``executed_action`` with theirs, as the per-env shield gives them. A sub-env that is reset at the step
+    (next-step autoreset: it ignores the action) has no report: its mask is ``False``. Under same-step autoreset
+    the report of an ending sub-env describes the step that ended it, so it goes in ``info["final_info"]`` (with
+    ``final_info["_shield"]``) beside that step's other infos, and its top-level mask is ``False`` (the
+    top-level info there is the reset's).
+
     Args:
         env: the vector env (every sub-env exposing ``safety`` and a shared linear ``model``).
         alpha, solver, slack_weight, backup_action, keep: as for :class:`~shields.CBFShield`.
@@ -543,23 +557,34 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             (:data:`shields.core.compiled.KERNELS`).
     """
 
+    replaces_actions = True  # another shield above this one would refuse it (its certified action is replaced)
+
     def __init__(self, env, alpha=None, solver: Solver = "auto", slack_weight: float = 1e6, backup_action=None,
                  keep="auto", kernel: Kernel = "auto"):
         super().__init__(env)
+        self._base = base = vector_base(env, "VectorCBFShield")
         space = env.single_action_space
         if not isinstance(space, gym.spaces.Box):
             raise TypeError(f"VectorCBFShield needs a Box action space, got {space}")
-        require_unwrapped_actions(space, [base.action_space for base in env.get_attr("unwrapped")], "VectorCBFShield")
-        self.batch, self.certificate = batch_filter(list(env.get_attr("model")), space, alpha, solver, slack_weight,
-                                                    backup_action, env.get_attr, keep, "VectorCBFShield", kernel)
+        require_unwrapped_actions(space, [sub.action_space for sub in base.get_attr("unwrapped")], "VectorCBFShield")
+        self.batch, self.certificate = batch_filter(list(base.get_attr("model")), space, alpha, solver, slack_weight,
+                                                    backup_action, base.get_attr, keep, "VectorCBFShield", kernel)
         self.action_check = ActionCheck("VectorCBFShield", space, InvalidActionError)
         self.interventions = np.zeros(env.num_envs, dtype=np.int64)
         self.infeasible_steps = np.zeros(env.num_envs, dtype=np.int64)
-        self._next_step_autoreset = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) == \
-            AutoresetMode.NEXT_STEP
+        self._autoreset = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+        self._next_step_autoreset = self._autoreset == AutoresetMode.NEXT_STEP
         self._resetting = np.zeros(env.num_envs, dtype=bool)  # sub-envs the vector env resets at this step
         self._native = NativeBarriers.of(env, self.batch)
-        self.monitor = BatchMonitor(env.get_attr("model")[0], env.num_envs)
+        self.monitor = BatchMonitor(base.get_attr("model")[0], env.num_envs)
+
+    def get_attr(self, name: str):
+        """The vector env's ``get_attr`` (each sub-env's attribute ``name``), through the wrappers below."""
+        return self._base.get_attr(name)
+
+    def call(self, name: str, *args, **kwargs):
+        """The vector env's ``call`` (each sub-env's method ``name``), through the wrappers below."""
+        return self._base.call(name, *args, **kwargs)
 
     def reset(self, *, seed=None, options=None):
         self.batch.reset()
@@ -577,26 +602,49 @@ class VectorCBFShield(gym.vector.VectorWrapper):
             states = self._native.core.states.copy()
             u_safe, report, certified = self._native.certify(u, skip, self.certificate)
         else:
-            specs = self.env.get_attr("safety")  # type: ignore[attr-defined]
+            specs = self._base.get_attr("safety")
             states = np.stack([spec.state for spec in specs])
             u_safe, report = self.batch.certify_batch(states, u, [spec.barriers for spec in specs], skip=skip)
             certified = self.certificate.holds_batch(states, specs)
         space = cast(gym.spaces.Box, self.env.single_action_space)
-        obs, rewards, terminations, truncations, info = self.env.step(u_safe.reshape((len(u_safe), *space.shape)))
+        executed = u_safe.reshape((len(u_safe), *space.shape))
+        obs, rewards, terminations, truncations, info = self.env.step(executed)
         ended = np.asarray(terminations, dtype=bool) | np.asarray(truncations, dtype=bool)
         if self._next_step_autoreset:
             self._resetting = ended
+        same_step = self._autoreset == AutoresetMode.SAME_STEP
         # a transition of the model: not a reset step, and (same-step autoreset) not an ending one, whose next
         # state is already the reset's
-        moved = ~skip if self._next_step_autoreset else ~ended
+        moved = ~skip if not same_step else ~ended
         after = (self._native.core.states if self._native is not None
-                 else np.stack([spec.state for spec in self.env.get_attr("safety")]))  # type: ignore[attr-defined]
+                 else np.stack([spec.state for spec in self._base.get_attr("safety")]))
         residuals, mismatches, certified = self.monitor.update(states, u_safe, after, moved, certified)
         self.interventions += report["intervened"]
         self.infeasible_steps += ~report["feasible"]
+        shield = {**report, "interventions": self.interventions.copy(),
+                  "infeasible_steps": self.infeasible_steps.copy(), "certified": certified,
+                  "model_residual": residuals, "model_mismatch": mismatches,
+                  "model_mismatches": self.monitor.counts.copy()}
+        stepped = ~skip  # the sub-envs that took the action (a next-step reset ignores it)
+        return obs, rewards, terminations, truncations, self._info(info, shield, rewards, executed, stepped, ended,
+                                                                   same_step)
+
+    @staticmethod
+    def _info(info: dict, shield: dict, rewards, executed, stepped, ended, same_step: bool) -> dict:
+        """``info`` with the shield's entries in gymnasium's vector convention (class docstring)."""
         info = dict(info)
-        info["shield"] = {**report, "interventions": self.interventions.copy(),
-                          "infeasible_steps": self.infeasible_steps.copy(), "certified": certified,
-                          "model_residual": residuals, "model_mismatch": mismatches,
-                          "model_mismatches": self.monitor.counts.copy()}
-        return obs, rewards, terminations, truncations, info
+        entries = {"shield": shield, "env_reward": np.asarray(rewards, dtype=np.float64).copy(),
+                   "executed_action": executed}
+        top = stepped & ~ended if same_step else stepped
+        for key, value in entries.items():
+            if key == "env_reward" and key in info:
+                continue  # an inner layer's own (the env's reward before any penalty), as CBFShield keeps it
+            info[key], info[f"_{key}"] = value, top.copy()
+        if same_step and ended.any():  # the ending step's entries, beside its other infos
+            final = dict(info.get("final_info", {}))
+            for key, value in entries.items():
+                final[key] = value
+                final[f"_{key}"] = ended.copy()
+            info["final_info"] = final
+            info["_final_info"] = np.asarray(info.get("_final_info", ended), dtype=bool) | ended
+        return info
