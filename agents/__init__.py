@@ -5,6 +5,8 @@
 * :class:`SafeStableOffPolicyRL`, Algorithm 2 (chapter 3): AR-CBF-shielded data, off-policy iteration (3.36).
 * :class:`BarrierCertifiedController`, Algorithm 3 (chapter 4): LQR nominal through the L-ZCBF shield.
 * :class:`InfoGapSwarmController`, Algorithm 4 (chapter 5): LQR nominals through the info-gap shield.
+* :class:`PPOLagrangian`, the constrained-RL baseline (Ray et al. 2019; PID: Stooke et al. 2020), loaded on first use
+  (it needs SB3 and torch).
 """
 
 from agents.barrier_certified import BarrierCertifiedController
@@ -14,4 +16,17 @@ from agents.safe_off_policy import InsufficientDataError, NotConvergedError, Saf
 from agents.safe_stable_off_policy import SafeStableOffPolicyRL
 
 __all__ = ["BarrierCertifiedController", "InfoGapSwarmController", "LQR", "InsufficientDataError", "NotConvergedError",
-           "SafeBehaviour", "SafeOffPolicyRL", "SafeStableOffPolicyRL"]
+           "PPOLagrangian", "SafeBehaviour", "SafeOffPolicyRL", "SafeStableOffPolicyRL"]
+
+_LAZY = {"PPOLagrangian": "agents.lagrangian", "LagrangeMultiplier": "agents.lagrangian"}
+
+
+def __getattr__(name: str):
+    """The names that need SB3 and torch, imported on first use (``import agents`` loads neither)."""
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'agents' has no attribute {name!r}")
