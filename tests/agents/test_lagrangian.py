@@ -57,9 +57,10 @@ SETTINGS = {"n_steps": 200, "batch_size": 50, "learning_rate": 3e-3, "verbose": 
 
 @pytest.mark.slow
 def test_ppo_chases_the_cost_and_ppo_lagrangian_ends_within_the_budget_near_the_dual_value():
-    """Measured (30k steps each): PPO 48.8 per episode; the PID multiplier settles at 32.3 with lambda 3.36; gradient
-    ascent oscillates (seed 0: 30.7 with lambda 7.4; seeds 1 and 2: 34.5 and 34.1 with 2.94 and 3.02). Tolerances:
-    10 % of the budget on the cost, and lambda within [2, 4.5] (PID) or on average over the seeds [1.5, 6]."""
+    """Measured by this test's settings (30k steps each; PPO 20k): PPO 50.3 per episode; the PID multiplier 33.8 with
+    lambda 2.86; gradient ascent 30.2, 30.3 and 31.8 with lambda 4.00, 2.92 and 3.27 on seeds 0, 1, 2 (it oscillates:
+    single-threaded torch, seed 0 was at lambda 7.4 after 30k steps). Tolerances: 10 % of the budget on the cost,
+    lambda within [2, 4.5] (PID) or on average over the seeds within [1.5, 6]."""
     ppo = PPO("MlpPolicy", Budget(), seed=0, **SETTINGS).learn(20_000)
     assert evaluate(ppo)[0] >= 45.0  # far over the budget
     pid = PPOLagrangian("MlpPolicy", Budget(), cost_limit=BUDGET, pid=(0.1, 0.01, 0.0), seed=0, **SETTINGS)
