@@ -134,7 +134,7 @@ class PPOLagrangian(PPO):
 
     def _setup_model(self) -> None:
         super()._setup_model()
-        size = int(np.prod(self.observation_space.shape))  # type: ignore[arg-type]
+        size = int(np.prod(self.observation_space.shape))
         net_arch = self.policy_kwargs.get("net_arch", None) if self.policy_kwargs else None
         hidden = net_arch.get("vf", [64, 64]) if isinstance(net_arch, dict) else (net_arch or [64, 64])
         layers: list = []

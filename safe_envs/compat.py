@@ -29,7 +29,7 @@ class SafetyGymnasiumAdapter(gym.Wrapper):
     """``step`` returns Safety-Gymnasium's ``(obs, reward, cost, terminated, truncated, info)``, the cost read from
     ``info["cost"]`` (a ``KeyError`` naming it where the env gives none); ``reset`` is Gymnasium's."""
 
-    def step(self, action: Any):  # type: ignore[override]
+    def step(self, action: Any):
         obs, reward, terminated, truncated, info = self.env.step(action)
         if "cost" not in info:
             raise KeyError("SafetyGymnasiumAdapter: the env gives no info['cost'] (the safety cost of the step)")
