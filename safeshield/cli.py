@@ -116,6 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
                          help=f"training steps per run (default by algorithm: {quick})")
     compare.add_argument("--eval-episodes", type=_count, default=10,
                          help="evaluation episodes per trained policy (default: %(default)s)")
+    compare.add_argument("--cost-limit", type=float, default=None, metavar="D",
+                         help="PPOLagrangian's budget of expected cost per episode (the same as --hp cost_limit=D)")
     compare.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE",
                          help="SB3 hyperparameter override, a Python literal (repeatable), "
                               "e.g. --hp learning_rate=1e-4")
@@ -231,6 +233,14 @@ def _compare(args) -> int:
         env_kwargs = parse_assignments(args.env_kwarg, "--env-kwarg")
     except HyperparameterError as error:
         raise UsageError(f"safeshield compare: error: {error}") from None
+    if args.cost_limit is not None:
+        if args.algo != "PPOLagrangian":
+            raise UsageError(f"safeshield compare: error: --cost-limit is PPOLagrangian's budget; --algo is "
+                             f"{args.algo}")
+        if not (math.isfinite(args.cost_limit) and args.cost_limit >= 0):
+            raise UsageError(f"safeshield compare: error: --cost-limit must be a finite number >= 0, got "
+                             f"{args.cost_limit}")
+        hyperparams["cost_limit"] = args.cost_limit
     out = args.out or Path("results") / f"{args.env.split(':')[-1]}-{args.algo}"
     config = CompareConfig(env_id=args.env, algo=args.algo, shields=args.shield, seeds=args.seeds,
                            steps=args.steps, out=out, seed_start=args.seed_start, eval_episodes=args.eval_episodes,

@@ -12,6 +12,8 @@ Choices (measured on 2 cores, see the README):
   and violations are counted per step, the Safety-Gymnasium convention.
 * Budgets: ``quick`` finishes the README's command in a few minutes on 2 cores; ``full`` is the size of
   the study the command prints at the end.
+* ``PPOLagrangian``'s budget is ``cost_limit=5`` per episode unless ``--hp cost_limit=D`` says otherwise (the
+  cost is ``info["cost"]``, 1 per violating step in every env of ours).
 * TD3 gets Gaussian exploration noise of 0.1 of the action bound (SB3's TD3 has none by default);
   ``action_noise_std`` is that fraction.
 """
@@ -36,8 +38,9 @@ __all__ = [
     "validate_hyperparams",
 ]
 
-ALGORITHMS = ("PPO", "SAC", "TD3", "A2C", "DDPG")
-"""The SB3 algorithms ``compare`` trains (``--algo``)."""
+ALGORITHMS = ("PPO", "SAC", "TD3", "A2C", "DDPG", "PPOLagrangian")
+"""The algorithms ``compare`` trains (``--algo``): SB3's, and :class:`agents.PPOLagrangian`, the constrained-RL
+baseline (its budget per episode: ``--hp cost_limit=D``)."""
 
 ENV_KWARGS: dict[str, dict[str, Any]] = {
     "LaneKeeping-v0": {"terminate_on_violation": False},
@@ -46,13 +49,15 @@ ENV_KWARGS: dict[str, dict[str, Any]] = {
 """Env constructor arguments used for training and evaluation, per env id (see the module docstring)."""
 
 STEPS: dict[str, dict[str, int]] = {
-    "quick": {"PPO": 30_000, "A2C": 30_000, "SAC": 6_000, "TD3": 6_000, "DDPG": 6_000},
-    "full": {"PPO": 300_000, "A2C": 300_000, "SAC": 100_000, "TD3": 100_000, "DDPG": 100_000},
+    "quick": {"PPO": 30_000, "A2C": 30_000, "SAC": 6_000, "TD3": 6_000, "DDPG": 6_000, "PPOLagrangian": 30_000},
+    "full": {"PPO": 300_000, "A2C": 300_000, "SAC": 100_000, "TD3": 100_000, "DDPG": 100_000,
+             "PPOLagrangian": 300_000},
 }
 """Training budgets (env steps per run) by size and algorithm."""
 
 HYPERPARAMS: dict[str, dict[str, Any]] = {
     "PPO": {},
+    "PPOLagrangian": {"cost_limit": 5.0},
     "A2C": {},
     "SAC": {"learning_starts": 1_000, "buffer_size": 200_000},
     "TD3": {"learning_starts": 1_000, "buffer_size": 200_000, "action_noise_std": 0.1},
@@ -68,12 +73,43 @@ class HyperparameterError(ValueError):
 
 
 def algorithm_class(name: str):
-    """The SB3 class called ``name`` (one of :data:`ALGORITHMS`)."""
+    """The class called ``name`` (one of :data:`ALGORITHMS`): SB3's, or :class:`agents.PPOLagrangian`."""
     if name not in ALGORITHMS:
         raise HyperparameterError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHMS)}")
+    if name == "PPOLagrangian":
+        from agents.lagrangian import PPOLagrangian
+
+        return PPOLagrangian
     import stable_baselines3
 
     return getattr(stable_baselines3, name)
+
+
+def init_parameter(cls, name: str):
+    """The ``inspect.Parameter`` ``name`` of ``cls``'s constructor, looked up through the bases it passes
+    ``**kwargs`` on to (``PPOLagrangian`` to PPO), or ``None``."""
+    for klass in cls.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        parameters = inspect.signature(klass.__init__).parameters
+        if name in parameters:
+            return parameters[name]
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+            return None
+    return None
+
+
+def _accepted(cls) -> set:
+    """The keyword arguments ``cls`` takes: its own and, where it passes ``**kwargs`` on, its SB3 base's."""
+    accepted: set = set()
+    for klass in cls.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        parameters = inspect.signature(klass.__init__).parameters
+        accepted |= {name for name, p in parameters.items() if p.kind is not inspect.Parameter.VAR_KEYWORD}
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+            break
+    return accepted
 
 
 def default_steps(algo: str, size: str = "quick") -> int:
@@ -109,11 +145,12 @@ def parse_assignments(items, what: str) -> dict[str, Any]:
 def validate_hyperparams(algo: str, hyperparams: dict[str, Any]) -> None:
     """Raise :class:`HyperparameterError` naming any key the SB3 class ``algo`` does not take."""
     cls = algorithm_class(algo)
-    accepted = set(inspect.signature(cls.__init__).parameters) - {"self", "policy", "env", "seed", "verbose"}
+    accepted = _accepted(cls) - {"self", "policy", "env", "seed", "verbose"}
     unknown = sorted(set(hyperparams) - accepted - EXTRA_KEYS)
     if unknown:
         raise HyperparameterError(
-            f"{algo} takes no hyperparameter {', '.join(map(repr, unknown))} (see the {algo} docs of stable-baselines3)"
+            f"{algo} takes no hyperparameter {', '.join(map(repr, unknown))} (see the {algo} docs of stable-baselines3"
+            f"{', and agents.PPOLagrangian' if algo == 'PPOLagrangian' else ''})"
         )
     noise = hyperparams.get("action_noise_std")
     if noise is not None and not (isinstance(noise, (int, float)) and noise >= 0):

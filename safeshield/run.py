@@ -13,7 +13,6 @@ to be safe, or does it lean on the shield?
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import os
 import platform
@@ -114,9 +113,9 @@ def expected_steps(spec: RunSpec) -> int:
 
     if spec.algo in CONTROLLERS:
         return 0
-    from safeshield.hyperparams import algorithm_class
+    from safeshield.hyperparams import algorithm_class, init_parameter
 
-    parameter = inspect.signature(algorithm_class(spec.algo).__init__).parameters.get("n_steps")
+    parameter = init_parameter(algorithm_class(spec.algo), "n_steps")
     if parameter is None:
         return spec.steps
     rollout = int(spec.hyperparams.get("n_steps", parameter.default)) * spec.n_envs

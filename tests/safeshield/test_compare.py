@@ -309,3 +309,17 @@ def test_arrivals_and_violations_by_others_are_recorded_and_older_files_still_re
     assert "eval arrivals" in format_table([{**quiet, "eval_arrivals_mean": 3.0}])
     assert "train crashes" not in format_table([quiet])
     assert "train crashes" in format_table([{**quiet, "train_crashes_mean": 2.0}])
+
+
+def test_ppo_lagrangian_trains_through_compare_beside_the_shields(tmp_path):
+    """``--algo PPOLagrangian`` (its budget by ``--hp cost_limit``): the same sweep files, bare and shielded; bare, the
+    lane's violations raise lambda above 0 (the cost is over a budget of 0), and the shield keeps training at 0."""
+    from agents import PPOLagrangian
+
+    result = compare(tiny_config(tmp_path, algo="PPOLagrangian", seeds=1, workers=1,
+                                 hyperparams={**TINY, "cost_limit": 0.0, "lagrangian_lr": 0.05}))
+    assert not result.failed
+    by_shield = {row["shield"]: row for row in result.summary}
+    assert by_shield["none"]["train_violations_mean"] > 0 and by_shield["cbf"]["train_violations_mean"] == 0
+    bare = PPOLagrangian.load(tmp_path / "runs" / "LaneKeeping-v0__PPOLagrangian__none__seed0" / "model.zip")
+    assert bare.lagrange_multiplier > 0.0 and bare.cost_limit == 0.0
