@@ -258,8 +258,7 @@ class HighwayIntersectionEnv(SafeEnv):
         self._breach_origin: dict = {}  # (serial, zone index) -> ... at the step before its vehicle's breach began
         self._motion: dict = {}  # serial -> (speed, speed bound, breach sentence or None) at this step
         self._motion_before: dict = {}  # ... at the step before
-        self._wrecks: set = set()  # ids of the others' wrecks (crashed without the ego) before this step
-        self._others_wrecks: set = set()  # ... after it
+        self._others_wrecks: set = set()  # ids of the others' wrecks: vehicles that crashed at a step without the ego
         self._newly_crashed: set = set()  # ids of the vehicles that crashed during the last step
         self._ego_before = 0.0  # the ego's speed at the step before (m/s)
         self._ego_speed_limit = math.inf  # the highest speed limit of the ego's route (m/s)
@@ -388,7 +387,7 @@ class HighwayIntersectionEnv(SafeEnv):
             if serial in reasons:
                 continue
             before = self._motion.get(serial)
-            if id(vehicle) in self._wrecks:
+            if id(vehicle) in self._others_wrecks and id(vehicle) not in self._newly_crashed:  # crashed earlier
                 reasons[serial] = (f"vehicle {serial} is a wreck: it crashed into another vehicle at an earlier step, "
                                    "and highway-env drives a wreck straight on, off its lanes")
             elif id(vehicle) in self._newly_crashed:  # crashed in the last step: what it did before the impact
@@ -658,7 +657,7 @@ class HighwayIntersectionEnv(SafeEnv):
         self._committed = set()
         self._breached, self._reasons, self._held_before, self._breach_origin = {}, {}, {}, {}
         self._motion, self._motion_before = {}, {}
-        self._wrecks, self._newly_crashed, self._others_wrecks = set(), set(), set()
+        self._newly_crashed, self._others_wrecks = set(), set()
         self._ego_before = float(self._x[1])
         self._ego_speed_limit = speed_bound(0.0, self._route)
         self._refresh()
@@ -666,7 +665,6 @@ class HighwayIntersectionEnv(SafeEnv):
     def _advance(self, u: np.ndarray) -> float:
         before = self._x[0]
         self._ego_before = float(self._x[1])
-        self._wrecks = set(self._others_wrecks)  # the others' wrecks before this step
         crashed_before = {id(vehicle) for vehicle in self.inner.road.vehicles if vehicle.crashed}
         # float64, so that highway-env executes the command the shield certified, without a float32 rounding
         _, _, terminated, _, _ = self.inner.step(np.array([float(u[0]) / self.params.a_max]))

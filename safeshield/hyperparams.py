@@ -85,31 +85,30 @@ def algorithm_class(name: str):
     return getattr(stable_baselines3, name)
 
 
-def init_parameter(cls, name: str):
-    """The ``inspect.Parameter`` ``name`` of ``cls``'s constructor, looked up through the bases it passes
-    ``**kwargs`` on to (``PPOLagrangian`` to PPO), or ``None``."""
+def _constructor_parameters(cls) -> list:
+    """The parameters of ``cls``'s constructor and of each base's it passes ``**kwargs`` on to (``PPOLagrangian`` to
+    PPO), nearest first."""
+    found = []
     for klass in cls.__mro__:
         if "__init__" not in vars(klass):
             continue
         parameters = inspect.signature(klass.__init__).parameters
-        if name in parameters:
-            return parameters[name]
+        found.append(parameters)
         if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
-            return None
-    return None
+            break
+    return found
+
+
+def init_parameter(cls, name: str):
+    """The ``inspect.Parameter`` ``name`` of ``cls``'s constructor, or of a base's it passes ``**kwargs`` on to;
+    ``None`` where none takes it."""
+    return next((parameters[name] for parameters in _constructor_parameters(cls) if name in parameters), None)
 
 
 def _accepted(cls) -> set:
     """The keyword arguments ``cls`` takes: its own and, where it passes ``**kwargs`` on, its SB3 base's."""
-    accepted: set = set()
-    for klass in cls.__mro__:
-        if "__init__" not in vars(klass):
-            continue
-        parameters = inspect.signature(klass.__init__).parameters
-        accepted |= {name for name, p in parameters.items() if p.kind is not inspect.Parameter.VAR_KEYWORD}
-        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
-            break
-    return accepted
+    return {name for parameters in _constructor_parameters(cls) for name, p in parameters.items()
+            if p.kind is not inspect.Parameter.VAR_KEYWORD}
 
 
 def default_steps(algo: str, size: str = "quick") -> int:

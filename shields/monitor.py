@@ -91,6 +91,18 @@ class ModelMonitor:
         return float(np.max(np.abs(reported - centre) / (widths + tolerance), initial=0.0)), informative
 
 
+def _compared(centre: list, start: list, reported: list, widths: list) -> tuple[float, bool]:
+    """:meth:`ModelMonitor.assess`'s ``(residual, informative)`` in plain floats, one IEEE operation per component
+    as its numpy path (a width of ``0.0`` adds exactly nothing): the fast paths of the monitors that run every
+    step."""
+    informative = any(abs(c - s) > w + MONITOR_TOL * (1.0 + abs(s) + abs(c)) for c, s, w in zip(centre, start, widths))
+    if len(reported) != len(centre) or not all(map(math.isfinite, reported)):
+        return math.inf, informative
+    residual = max((abs(r - c) / (w + MONITOR_TOL * (1.0 + abs(r) + abs(c)))
+                    for r, c, w in zip(reported, centre, widths)), default=0.0)
+    return residual, informative
+
+
 class LinearMonitor(ModelMonitor):
     """The monitor of a :class:`~safe_envs.spec.LinearModel`: ``Ad x + Bd u`` within ``|Ed| disturbance_bound``."""
 
@@ -128,13 +140,7 @@ class LinearMonitor(ModelMonitor):
             widths = self.__dict__.get("_width_list") or self.__dict__.setdefault("_width_list", self.widths.tolist())
         else:
             widths = self._widths(x, u).tolist()
-        informative = any(abs(c - s) > w + MONITOR_TOL * (1.0 + abs(s) + abs(c))
-                          for c, s, w in zip(centre, start, widths))
-        if len(reported) != len(centre) or not all(map(math.isfinite, reported)):
-            return math.inf, informative
-        residual = max((abs(r - c) / (w + MONITOR_TOL * (1.0 + abs(r) + abs(c)))
-                        for r, c, w in zip(reported, centre, widths)), default=0.0)
-        return residual, informative
+        return _compared(centre, start, reported, widths)
 
 
 class ControlAffineMonitor(ModelMonitor):
@@ -170,12 +176,7 @@ class ControlAffineMonitor(ModelMonitor):
         centre = np.asarray(self.model.step(x, u.reshape(-1)), dtype=np.float64).reshape(-1).tolist()
         start = x.tolist()
         reported = np.asarray(next_state, dtype=np.float64).reshape(-1).tolist()
-        informative = any(abs(c - s) > MONITOR_TOL * (1.0 + abs(s) + abs(c)) for c, s in zip(centre, start))
-        if len(reported) != len(centre) or not all(map(math.isfinite, reported)):
-            return math.inf, informative
-        residual = max((abs(r - c) / (MONITOR_TOL * (1.0 + abs(r) + abs(c))) for r, c in zip(reported, centre)),
-                       default=0.0)
-        return residual, informative
+        return _compared(centre, start, reported, [0.0] * len(centre))
 
 
 class RobustMonitor(ModelMonitor):

@@ -108,13 +108,13 @@ BACKTRACKS = 6
 REFINE_GAIN = 1e-6
 """A refinement stops once a step brings the action nearer the agent's by less than this (times ``1 + distance``,
 in action units)..."""
+REFINE_STEP = 1e-4
+"""... or moves it by less than this (action units): the next step of the superlinear iteration would be far
+smaller."""
 LINEAR_ENOUGH = 1e-5
 """A feasible answer is refined only where the rows there differ from the linearization that gave it by more than
 this (times ``1 + max |target|``, units of ``h``): where they agree, the rows are straight along the step, and the
 answer is the nearest on them to first order."""
-REFINE_STEP = 1e-4
-"""... or moves it by less than this (action units): the next step of the superlinear iteration would be far
-smaller."""
 
 CURVATURE_MARGIN = 1e-6
 """The rows linearized at the agent's action are tightened by this (times ``1 + |target|``, in units of ``h``): the
@@ -236,9 +236,9 @@ def _gap(a: np.ndarray, b: np.ndarray) -> float:
     return math.sqrt(sum((x - y) * (x - y) for x, y in zip(a.tolist(), b.tolist())))
 
 
-def _largest_move(a: np.ndarray, b: np.ndarray) -> float:
-    """``max |a_i - b_i|`` in plain floats."""
-    return max(abs(x - y) for x, y in zip(a.tolist(), b.tolist()))
+def _largest(a: np.ndarray) -> float:
+    """``max |a_i|`` in plain floats."""
+    return max(abs(x) for x in a.tolist())
 
 
 def _difference_step(action_dtype: np.dtype) -> float:
@@ -570,9 +570,7 @@ class NonlinearCBFFilter:
         solver = "none"
         if J is None:
             J = self._jacobian(candidate, arguments)
-        iteration = 0
-        while iteration < self.max_iterations:
-            iteration += 1
+        for iteration in range(1, self.max_iterations + 1):  # (max_iterations >= 1: iteration is always bound)
             u, solved, solver = self._linearized(u_nom, candidate, rows, tighten, J)
             u_exec = self._executed(u)
             executed = u_exec.astype(np.float64)
@@ -650,7 +648,7 @@ class NonlinearCBFFilter:
         while iteration < self.max_iterations and distance > 0.0:
             J = secant if secant is not None else self._jacobian(current, arguments)
             proposal, solved, _ = self._linearized(u_nom, current, rows, tighten, J)
-            if not solved or _largest_move(proposal, current) <= REFINE_STEP:
+            if not solved or _largest(proposal - current) <= REFINE_STEP:
                 break
             iteration += 1
             step, accepted = proposal - current, False
@@ -670,7 +668,7 @@ class NonlinearCBFFilter:
             if secant is not None:
                 secant = (np.array(trial_rows) - np.array(rows)).reshape(-1, 1) / float(moved[0])
             u_exec, current, rows, distance = trial, trial.astype(np.float64), trial_rows, trial_distance
-            if gain <= REFINE_GAIN * (1.0 + distance) or _largest_move(moved, 0.0 * moved) <= REFINE_STEP:
+            if gain <= REFINE_GAIN * (1.0 + distance) or _largest(moved) <= REFINE_STEP:
                 break
         return u_exec, rows, iteration
 

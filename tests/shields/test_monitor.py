@@ -136,10 +136,14 @@ def test_a_mismatch_is_held_until_a_step_agrees_again():
     assert flags == [(False, True), (True, False), (False, False), (False, True)]
 
 
+def disturbed_model():
+    """A damped oscillator pushed by a disturbance of at most 0.2 on its velocity."""
+    return LinearModel(A=[[0.0, 1.0], [-1.0, -0.5]], B=[[0.0], [1.0]], E=[[0.0], [1.0]], dt=0.1,
+                       disturbance_bound=[0.2])
+
+
 def test_the_monitors_predict_as_their_models_step():
-    rng = np.random.default_rng(0)
-    model = LinearModel(A=[[0.0, 1.0], [-1.0, -0.5]], B=[[0.0], [1.0]], E=[[0.0], [1.0]], dt=0.1,
-                        disturbance_bound=[0.2])
+    rng, model = np.random.default_rng(0), disturbed_model()
     monitor = LinearMonitor(model)
     for _ in range(50):
         x, u, d = rng.normal(size=2), rng.normal(size=1), rng.uniform(-0.2, 0.2, size=1)
@@ -170,28 +174,32 @@ def test_the_vector_shield_monitors_every_sub_env_and_flags_a_wrong_model():
     assert info["shield"]["model_mismatch"].all() and not info["shield"]["certified"].any()
 
 
-def test_the_linear_monitors_plain_float_path_is_the_general_one():
-    """LinearMonitor.assess in plain floats against ModelMonitor.assess in numpy: the same residuals, bit for bit."""
+def assert_fast_path_is_general(monitor, x, u, next_states):
+    """``monitor.assess`` (its plain-float path) against ``ModelMonitor.assess`` (numpy): the same residual and
+    informative flag, bit for bit."""
     from shields.monitor import ModelMonitor
 
-    rng = np.random.default_rng(0)
-    model = LinearModel(A=[[0.0, 1.0], [-1.0, -0.5]], B=[[0.0], [1.0]], E=[[0.0], [1.0]], dt=0.1,
-                        disturbance_bound=[0.2])
+    for next_state in next_states:
+        fast, general = monitor.assess(x, u, next_state), ModelMonitor.assess(monitor, x, u, next_state)
+        assert fast[1] == general[1]
+        assert fast[0] == general[0] or (np.isinf(fast[0]) and np.isinf(general[0]))
+
+
+def test_the_linear_monitors_plain_float_path_is_the_general_one():
+    """LinearMonitor.assess in plain floats against ModelMonitor.assess in numpy: the same residuals, bit for bit."""
+    rng, model = np.random.default_rng(0), disturbed_model()
     monitor = LinearMonitor(model)
     for _ in range(5000):
         x, u = rng.normal(size=2) * rng.choice([1e-6, 1.0, 1e6]), rng.normal(size=1)
         following = [model.step(x, u, rng.uniform(-0.5, 0.5, 1)), monitor.predict(x, u)[0], np.array([np.nan, 1.0])]
-        for next_state in following:
-            fast, general = monitor.assess(x, u, next_state), ModelMonitor.assess(monitor, x, u, next_state)
-            assert fast[1] == general[1]
-            assert fast[0] == general[0] or (np.isinf(fast[0]) and np.isinf(general[0]))
+        assert_fast_path_is_general(monitor, x, u, following)
 
 
 @pytest.mark.parametrize("env_id", ["SafePendulum-v0", "UnicycleObstacles-v0"])
 def test_the_control_affine_monitors_plain_float_path_is_the_general_one(env_id):
     """ControlAffineMonitor.assess without a disturbance, in plain floats, against ModelMonitor.assess in numpy:
     the same residuals and informative flags, bit for bit, on 2000 draws each."""
-    from shields.monitor import ControlAffineMonitor, ModelMonitor
+    from shields.monitor import ControlAffineMonitor
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -200,11 +208,8 @@ def test_the_control_affine_monitors_plain_float_path_is_the_general_one(env_id)
     n, m = model.state_dim, model.action_dim
     for _ in range(2000):
         x, u = rng.uniform(-1, 1, n) * rng.choice([1e-6, 1.0, 3.0]), rng.uniform(-1, 1, m)
-        for next_state in (model.step(x, u), model.step(x, u) + rng.normal(size=n) * 1e-9, x.copy(),
-                           np.full(n, np.nan)):
-            fast, general = monitor.assess(x, u, next_state), ModelMonitor.assess(monitor, x, u, next_state)
-            assert fast[1] == general[1]
-            assert fast[0] == general[0] or (np.isinf(fast[0]) and np.isinf(general[0]))
+        assert_fast_path_is_general(monitor, x, u, (model.step(x, u), model.step(x, u) + rng.normal(size=n) * 1e-9,
+                                                    x.copy(), np.full(n, np.nan)))
 
 
 def test_an_envs_declared_model_error_widens_the_bound_and_a_bad_one_is_refused():
