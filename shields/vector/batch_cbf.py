@@ -578,6 +578,12 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         self._native = NativeBarriers.of(env, self.batch)
         self.monitor = BatchMonitor(base.get_attr("model")[0], env.num_envs)
 
+    @property
+    def autoreset_mode(self) -> AutoresetMode:
+        """The vector env's autoreset mode (read by torchrl's ``GymWrapper``, which gymnasium's wrappers do not
+        forward as an attribute)."""
+        return self._autoreset
+
     def get_attr(self, name: str):
         """The vector env's ``get_attr`` (each sub-env's attribute ``name``), through the wrappers below."""
         return self._base.get_attr(name)
@@ -587,9 +593,22 @@ class VectorCBFShield(gym.vector.VectorWrapper):
         return self._base.call(name, *args, **kwargs)
 
     def reset(self, *, seed=None, options=None):
-        self.batch.reset()
-        self.monitor.reset()
-        self._resetting[:] = False
+        """Reset every sub-env, or (``options["reset_mask"]``, the ``DISABLED`` autoreset mode's partial reset, as
+        torchrl does it) only those of the mask: their filter state and monitor start again, the others' carry on."""
+        mask = None if options is None else options.get("reset_mask")
+        if mask is None:
+            self.batch.reset()
+            self.monitor.reset()
+            self._resetting[:] = False
+        else:
+            mask = np.asarray(mask)
+            if mask.dtype != bool or mask.shape != (self.num_envs,):
+                raise ValueError(f"VectorCBFShield.reset: options['reset_mask'] must be a bool array of shape "
+                                 f"({self.num_envs},), got {mask.dtype} {mask.shape}")
+            chosen = np.flatnonzero(mask)
+            self.batch.reset_envs(chosen)
+            self.monitor.reset(chosen)
+            self._resetting[chosen] = False
         return self.env.reset(seed=seed, options=options)
 
     def step(self, actions):

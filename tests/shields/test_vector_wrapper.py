@@ -111,3 +111,34 @@ def test_same_step_autoreset_puts_the_ending_steps_report_in_final_info():
         recorded = gym.wrappers.vector.RecordEpisodeStatistics(VectorCBFShield(gym.make_vec(
             ENV, 3, vectorization_mode="sync", vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP})))
     assert recorded.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+
+
+def test_disabled_autoreset_resets_only_the_masked_sub_envs():
+    """torchrl's way: the caller resets ended sub-envs with ``reset_mask``, and only those start again: bit for bit
+    the per-env shields across the partial resets (actions, monitor entries, running counts); a bad mask is an
+    error naming it."""
+    disabled = {"autoreset_mode": AutoresetMode.DISABLED}
+    batched = VectorCBFShield(gym.make_vec(ENV, 3, vectorization_mode="sync", vector_kwargs=disabled))
+    per_env = gym.vector.SyncVectorEnv([lambda: CBFShield(gym.make(ENV))] * 3, **disabled)
+    assert batched.autoreset_mode == AutoresetMode.DISABLED
+    batched.reset(seed=2)
+    per_env.reset(seed=2)
+    rng, partial_resets = np.random.default_rng(0), 0
+    for step in range(600):
+        action = np.where(rng.random((3, 1)) < 0.8, 5.0, rng.uniform(-5, 5, (3, 1))).astype(np.float32)
+        _, _, terminated, truncated, one = batched.step(action)
+        many = per_env.step(action)[4]
+        np.testing.assert_array_equal(one["executed_action"], np.stack(many["executed_action"]))
+        for key in ("model_mismatch", "model_residual", "interventions"):
+            np.testing.assert_array_equal(one["shield"][key], many["shield"][key])
+        assert not one["shield"]["model_mismatch"].any()
+        ended = np.asarray(terminated) | np.asarray(truncated)
+        ended[step % 3] |= step % 97 == 50  # and, now and then, the caller's own reset of one sub-env
+        if ended.any():
+            partial_resets += int(not ended.all())
+            mask = {"reset_mask": ended}
+            batched.reset(options=dict(mask))
+            per_env.reset(options=dict(mask))
+    assert partial_resets > 0
+    with pytest.raises(ValueError, match="reset_mask"):
+        batched.reset(options={"reset_mask": np.ones(2, dtype=bool)})
