@@ -5,8 +5,8 @@
 * :class:`SafeStableOffPolicyRL`, Algorithm 2 (chapter 3): AR-CBF-shielded data, off-policy iteration (3.36).
 * :class:`BarrierCertifiedController`, Algorithm 3 (chapter 4): LQR nominal through the L-ZCBF shield.
 * :class:`InfoGapSwarmController`, Algorithm 4 (chapter 5): LQR nominals through the info-gap shield.
-* :class:`PPOLagrangian`, the constrained-RL baseline (Ray et al. 2019; PID: Stooke et al. 2020), loaded on first use
-  (it needs SB3 and torch).
+* :class:`PPOLagrangian` and :class:`SACLagrangian`, the constrained-RL baselines (Ray et al. 2019; PID: Stooke et
+  al. 2020; Ha et al. 2020), loaded on first use (they need SB3 and torch).
 """
 
 from agents.barrier_certified import BarrierCertifiedController
@@ -16,9 +16,10 @@ from agents.safe_off_policy import InsufficientDataError, NotConvergedError, Saf
 from agents.safe_stable_off_policy import SafeStableOffPolicyRL
 
 __all__ = ["BarrierCertifiedController", "InfoGapSwarmController", "LQR", "InsufficientDataError", "NotConvergedError",
-           "PPOLagrangian", "SafeBehaviour", "SafeOffPolicyRL", "SafeStableOffPolicyRL"]
+           "PPOLagrangian", "SACLagrangian", "SafeBehaviour", "SafeOffPolicyRL", "SafeStableOffPolicyRL"]
 
-_LAZY = {"PPOLagrangian": "agents.lagrangian", "LagrangeMultiplier": "agents.lagrangian"}
+_LAZY = {"PPOLagrangian": "agents.lagrangian", "LagrangeMultiplier": "agents.lagrangian",
+         "SACLagrangian": "agents.sac_lagrangian"}
 
 
 def __getattr__(name: str):
