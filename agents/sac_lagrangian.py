@@ -74,7 +74,7 @@ class CostReplayBuffer(ReplayBuffer):
                            "violation); this env gives none") from None
         super().add(obs, next_obs, action, reward, done, infos)
 
-    def _get_samples(self, batch_inds: np.ndarray, env=None) -> CostReplayBufferSamples:  # type: ignore[override]
+    def _get_samples(self, batch_inds: np.ndarray, env=None) -> CostReplayBufferSamples:
         # SB3's sampling, with the same sub-env indices for the costs
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
         if self.optimize_memory_usage:
@@ -175,7 +175,7 @@ class SACLagrangian(SAC):
         self._update_learning_rate(optimizers)
         losses: dict[str, list[float]] = {"actor": [], "critic": [], "cost_critic": [], "ent_coef": []}
         for gradient_step in range(gradient_steps):
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             discounts = data.discounts if data.discounts is not None else self.gamma
             if self.use_sde:
                 self.actor.reset_noise()
@@ -237,8 +237,8 @@ class SACLagrangian(SAC):
     @staticmethod
     def _regress(critic, data: CostReplayBufferSamples, target: th.Tensor) -> float:
         """One step of a critic pair on its TD target; the loss."""
-        loss = 0.5 * sum(functional.mse_loss(q, target) for q in critic(data.observations, data.actions))
+        loss = 0.5 * th.stack([functional.mse_loss(q, target) for q in critic(data.observations, data.actions)]).sum()
         critic.optimizer.zero_grad()
-        loss.backward()  # type: ignore[union-attr]
+        loss.backward()
         critic.optimizer.step()
-        return float(loss.item())  # type: ignore[union-attr]
+        return float(loss.item())
