@@ -11,6 +11,8 @@
 * :class:`TorchCBFFilter` -- the one-input batched certification on torch tensors (``device=``), for training
   loops on a GPU.
 * :class:`BarrierCost` -- the barrier-augmented reward of chapter 2, (2.10).
+* :class:`SafetyLayerShield` -- the model-free safety layer of Dalal et al. (2018), a baseline: learned rows, no
+  guarantee (``certified`` is always ``False``).
 * :class:`ShieldLoggerCallback` -- logs interventions, infeasibility and violations to SB3's logger.
 * :func:`certify`, :func:`certified_gains` -- where a CBF shield's guarantee holds (:class:`Certificate`).
 
@@ -58,6 +60,9 @@ _MODULES = {
     "LZCBFFilter": "shields.filters.lzcbf",
     "LZCBFShield": "shields.filters.lzcbf",
     "SafetyAwareIdentifier": "shields.filters.lzcbf",
+    "NotFittedError": "shields.filters.safety_layer",
+    "SafetyLayerFilter": "shields.filters.safety_layer",
+    "SafetyLayerShield": "shields.filters.safety_layer",
     "BatchCBFFilter": "shields.vector.batch_cbf",
     "VectorCBFShield": "shields.vector.batch_cbf",
     "TorchCBFFilter": "shields.vector.torch_filter",
@@ -87,7 +92,10 @@ __all__ = [
     "Polytope",
     "ProjectionQP",
     "REPORT_KEYS",
+    "NotFittedError",
     "SafetyAwareIdentifier",
+    "SafetyLayerFilter",
+    "SafetyLayerShield",
     "ShieldError",
     "ShieldLoggerCallback",
     "ShieldReport",
@@ -114,6 +122,7 @@ if TYPE_CHECKING:  # the real classes, for type checkers and IDEs
     from shields.filters.identifier import ExperienceReplayIdentifier
     from shields.filters.infogap import InfoGapCBFShield, InfoGapFilter
     from shields.filters.lzcbf import LZCBFFilter, LZCBFShield, SafetyAwareIdentifier
+    from shields.filters.safety_layer import NotFittedError, SafetyLayerFilter, SafetyLayerShield
     from shields.integrations.callbacks import ShieldLoggerCallback
     from shields.integrations.sb3_vec_env import VecCBFShield
     from shields.monitor import ModelMismatchWarning

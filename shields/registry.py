@@ -7,6 +7,8 @@ unchanged. :func:`check_applicable` tells, without building anything, why a shie
 ``"arcbf"`` is :class:`~shields.ARCBFShield`, which learns the plant from the env's ``model_prior`` on;
 ``"infogap"`` is :class:`~shields.InfoGapCBFShield` (multi-agent envs with distance barriers and measurements).
 ``"lzcbf"`` is :class:`~shields.LZCBFShield` (envs that sense external agents, ``.safety.agents``).
+``"safety-layer"`` is :class:`~shields.SafetyLayerShield` (Dalal et al. 2018: no model, learned rows, pretrained on
+5,000 random steps at construction; it certifies nothing).
 
 Example:
     >>> import gymnasium as gym, safe_envs
@@ -30,6 +32,7 @@ from shields.filters.barrier_cost import BarrierCost
 from shields.filters.cbf import CBFShield
 from shields.filters.infogap import InfoGapCBFShield
 from shields.filters.lzcbf import LZCBFShield
+from shields.filters.safety_layer import SafetyLayerShield
 
 __all__ = ["SHIELDS", "SHIELD_MODES", "ShieldNotApplicableError", "ShieldEntry", "check_applicable", "default_shield",
            "make_shield"]
@@ -85,12 +88,15 @@ class ShieldEntry:
         requirement: ``requirement(env) -> None`` when the shield applies, else the reason it does not.
         filters_actions: whether the shield changes the executed action (``barrier-cost`` only shapes reward).
         summary: one line for ``--help``.
+        certifies: whether its reports can claim a guarantee (``safety-layer``'s never do, so
+            :func:`default_shield` never picks it).
     """
 
     wrap: Callable[..., gym.Env]
     requirement: Callable[[gym.Env], str | None]
     filters_actions: bool
     summary: str
+    certifies: bool = True
 
 
 SHIELDS: dict[str, ShieldEntry] = {
@@ -105,6 +111,10 @@ SHIELDS: dict[str, ShieldEntry] = {
                            "InfoGapCBFShield: distributed multi-agent CBF, info-gap split of alpha_ij (5.27)"),
     "barrier-cost": ShieldEntry(BarrierCost, _requirement(SAFETY), False,
                                 "BarrierCost: reward minus the barrier cost (2.10); actions unchanged"),
+    "safety-layer": ShieldEntry(lambda env, **kwargs: SafetyLayerShield(env, **{"pretrain_steps": 5_000, **kwargs}),
+                                _requirement(SAFETY, BOX_ACTIONS), True,
+                                "SafetyLayerShield: Dalal et al.'s learned safety layer, no model, pretrained on 5,000 "
+                                "random steps; certifies nothing", certifies=False),
 }
 
 
@@ -135,7 +145,7 @@ def default_shield(env: gym.Env) -> str:
     """
     reasons = {}
     for name, entry in SHIELDS.items():
-        if not entry.filters_actions:
+        if not entry.filters_actions or not entry.certifies:
             continue
         reason = entry.requirement(env)
         if reason is None:
