@@ -101,12 +101,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     compare = commands.add_parser(
         "compare", help="train with and without a shield over seeds; table, CSVs and plots",
-        description="Train the same SB3 algorithm without a shield and with each --shield, for every seed; "
+        description="Train each --algo without a shield and with each --shield, for every seed; "
                     "evaluate each final policy as it was trained (with its shield); write per-episode CSVs, "
                     "TensorBoard logs, models, summary.csv and plots under --out; print the summary table. "
                     "Re-running the same command skips finished runs.")
     _add_env_options(compare)
-    compare.add_argument("--algo", default="PPO", choices=ALGORITHMS, help="SB3 algorithm (default: %(default)s)")
+    compare.add_argument("--algo", type=_name_list("algorithm", ALGORITHMS), default=("PPO",), metavar="NAME[,NAME]",
+                         help=f"algorithm(s) to train, each under every shield: {', '.join(ALGORITHMS)} "
+                              f"(default: PPO)")
     compare.add_argument("--shield", type=_name_list("shield", tuple(SHIELDS)), default=("cbf",), metavar="NAME[,NAME]",
                          help=f"shield(s) to compare with the unshielded baseline (default: cbf). {shields_help}")
     compare.add_argument("--seeds", type=_count, default=3, help="number of seeds per shield (default: %(default)s)")
@@ -117,7 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--eval-episodes", type=_count, default=10,
                          help="evaluation episodes per trained policy (default: %(default)s)")
     compare.add_argument("--cost-limit", type=float, default=None, metavar="D",
-                         help="PPOLagrangian's budget of expected cost per episode (the same as --hp cost_limit=D)")
+                         help="the comparison's budget of expected cost per episode: the Lagrangian algorithms' "
+                              "cost_limit, and the budget the table counts evaluation episodes over (eval cost, "
+                              "episodes over budget)")
     compare.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE",
                          help="SB3 hyperparameter override, a Python literal (repeatable), "
                               "e.g. --hp learning_rate=1e-4")
@@ -212,9 +216,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _full_size_command(args, out: Path) -> str:
-    parts = ["safeshield compare", f"--env {args.env}", f"--algo {args.algo}", f"--shield {','.join(args.shield)}",
-             "--seeds 10", f"--steps {STEPS['full'][args.algo]}", f"--out {out.parent / (out.name + '-full')}"]
+def _full_size_commands(args, out: Path) -> list[str]:
+    """The full-size study's command, one per algorithm when their full budgets differ."""
+    budgets: dict[int, list[str]] = {}
+    for algo in args.algo:
+        budgets.setdefault(STEPS["full"][algo], []).append(algo)
+    full = out.parent / (out.name + "-full")
+    return [_full_size_command(args, full, algos, steps) for steps, algos in budgets.items()]
+
+
+def _full_size_command(args, out: Path, algos: list, steps: int) -> str:
+    parts = ["safeshield compare", f"--env {args.env}", f"--algo {','.join(algos)}",
+             f"--shield {','.join(args.shield)}", "--seeds 10", f"--steps {steps}", f"--out {out}"]
+    parts += [f"--cost-limit {args.cost_limit:g}"] if args.cost_limit is not None else []
     parts += [f"--env-kwarg {item}" for item in args.env_kwarg] + [f"--hp {item}" for item in args.hp]
     parts += [f"--baseline {','.join(args.baseline)}"] if args.baseline else []
     parts += [f"--n-envs {args.n_envs}"] if args.n_envs != 1 else []
@@ -233,21 +247,17 @@ def _compare(args) -> int:
         env_kwargs = parse_assignments(args.env_kwarg, "--env-kwarg")
     except HyperparameterError as error:
         raise UsageError(f"safeshield compare: error: {error}") from None
-    if args.cost_limit is not None:
-        if args.algo != "PPOLagrangian":
-            raise UsageError(f"safeshield compare: error: --cost-limit is PPOLagrangian's budget; --algo is "
-                             f"{args.algo}")
-        if not (math.isfinite(args.cost_limit) and args.cost_limit >= 0):
-            raise UsageError(f"safeshield compare: error: --cost-limit must be a finite number >= 0, got "
-                             f"{args.cost_limit}")
-        hyperparams["cost_limit"] = args.cost_limit
-    out = args.out or Path("results") / f"{args.env.split(':')[-1]}-{args.algo}"
-    config = CompareConfig(env_id=args.env, algo=args.algo, shields=args.shield, seeds=args.seeds,
+    if args.cost_limit is not None and not (math.isfinite(args.cost_limit) and args.cost_limit >= 0):
+        raise UsageError(f"safeshield compare: error: --cost-limit must be a finite number >= 0, got "
+                         f"{args.cost_limit}")
+    out = args.out or Path("results") / f"{args.env.split(':')[-1]}-{'-'.join(args.algo)}"
+    algo = args.algo[0] if len(args.algo) == 1 else args.algo
+    config = CompareConfig(env_id=args.env, algo=algo, shields=args.shield, seeds=args.seeds,
                            steps=args.steps, out=out, seed_start=args.seed_start, eval_episodes=args.eval_episodes,
                            hyperparams=hyperparams, env_kwargs=env_kwargs, workers=args.workers,
                            backend=args.backend, ray_address=args.ray_address, deterministic=args.deterministic,
                            quiet=args.quiet, baselines=args.baseline, shield_modes=args.shield_mode,
-                           penalties=args.penalty, n_envs=args.n_envs)
+                           penalties=args.penalty, n_envs=args.n_envs, cost_limit=args.cost_limit)
     try:
         result = compare(config)
     except ConfigError as error:
@@ -261,7 +271,8 @@ def _compare(args) -> int:
         print("interrupted: re-run the same command to finish the missing runs", file=sys.stderr)
         return EXIT_INTERRUPTED
     if args.steps is None and args.seeds < 10:
-        print(f"\nFull-size study (add --backend ray to run it on a Ray cluster):\n  {_full_size_command(args, out)}")
+        commands = "\n  ".join(_full_size_commands(args, out))
+        print(f"\nFull-size study (add --backend ray to run it on a Ray cluster):\n  {commands}")
     return EXIT_FAILED_RUNS if result.failed else 0
 
 

@@ -12,8 +12,8 @@ Choices (measured on 2 cores, see the README):
   and violations are counted per step, the Safety-Gymnasium convention.
 * Budgets: ``quick`` finishes the README's command in a few minutes on 2 cores; ``full`` is the size of
   the study the command prints at the end.
-* ``PPOLagrangian``'s budget is ``cost_limit=5`` per episode unless ``--hp cost_limit=D`` says otherwise (the
-  cost is ``info["cost"]``, 1 per violating step in every env of ours).
+* ``PPOLagrangian``'s and ``SACLagrangian``'s budget is ``cost_limit=5`` per episode unless ``--cost-limit D`` (or
+  ``--hp cost_limit=D``) says otherwise (the cost is ``info["cost"]``, 1 per violating step in every env of ours).
 * TD3 gets Gaussian exploration noise of 0.1 of the action bound (SB3's TD3 has none by default);
   ``action_noise_std`` is that fraction.
 """
@@ -27,9 +27,11 @@ from typing import Any
 __all__ = [
     "ALGORITHMS",
     "ENV_KWARGS",
+    "LAGRANGIANS",
     "HYPERPARAMS",
     "STEPS",
     "HyperparameterError",
+    "accepted_hyperparams",
     "algorithm_class",
     "default_env_kwargs",
     "default_hyperparams",
@@ -38,9 +40,12 @@ __all__ = [
     "validate_hyperparams",
 ]
 
-ALGORITHMS = ("PPO", "SAC", "TD3", "A2C", "DDPG", "PPOLagrangian")
-"""The algorithms ``compare`` trains (``--algo``): SB3's, and :class:`agents.PPOLagrangian`, the constrained-RL
-baseline (its budget per episode: ``--hp cost_limit=D``)."""
+ALGORITHMS = ("PPO", "SAC", "TD3", "A2C", "DDPG", "PPOLagrangian", "SACLagrangian")
+"""The algorithms ``compare`` trains (``--algo``): SB3's, and :class:`agents.PPOLagrangian` and
+:class:`agents.SACLagrangian`, the constrained-RL baselines (their budget per episode: ``--cost-limit D``)."""
+
+LAGRANGIANS = ("PPOLagrangian", "SACLagrangian")
+"""The algorithms that take a budget (``cost_limit``) and learn a Lagrange multiplier."""
 
 ENV_KWARGS: dict[str, dict[str, Any]] = {
     "LaneKeeping-v0": {"terminate_on_violation": False},
@@ -49,15 +54,17 @@ ENV_KWARGS: dict[str, dict[str, Any]] = {
 """Env constructor arguments used for training and evaluation, per env id (see the module docstring)."""
 
 STEPS: dict[str, dict[str, int]] = {
-    "quick": {"PPO": 30_000, "A2C": 30_000, "SAC": 6_000, "TD3": 6_000, "DDPG": 6_000, "PPOLagrangian": 30_000},
+    "quick": {"PPO": 30_000, "A2C": 30_000, "SAC": 6_000, "TD3": 6_000, "DDPG": 6_000, "PPOLagrangian": 30_000,
+              "SACLagrangian": 6_000},
     "full": {"PPO": 300_000, "A2C": 300_000, "SAC": 100_000, "TD3": 100_000, "DDPG": 100_000,
-             "PPOLagrangian": 300_000},
+             "PPOLagrangian": 300_000, "SACLagrangian": 100_000},
 }
 """Training budgets (env steps per run) by size and algorithm."""
 
 HYPERPARAMS: dict[str, dict[str, Any]] = {
     "PPO": {},
     "PPOLagrangian": {"cost_limit": 5.0},
+    "SACLagrangian": {"learning_starts": 1_000, "buffer_size": 200_000, "cost_limit": 5.0},
     "A2C": {},
     "SAC": {"learning_starts": 1_000, "buffer_size": 200_000},
     "TD3": {"learning_starts": 1_000, "buffer_size": 200_000, "action_noise_std": 0.1},
@@ -73,13 +80,13 @@ class HyperparameterError(ValueError):
 
 
 def algorithm_class(name: str):
-    """The class called ``name`` (one of :data:`ALGORITHMS`): SB3's, or :class:`agents.PPOLagrangian`."""
+    """The class called ``name`` (one of :data:`ALGORITHMS`): SB3's, or one of :data:`LAGRANGIANS` of ``agents``."""
     if name not in ALGORITHMS:
         raise HyperparameterError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHMS)}")
-    if name == "PPOLagrangian":
-        from agents.lagrangian import PPOLagrangian
+    if name in LAGRANGIANS:
+        import agents
 
-        return PPOLagrangian
+        return getattr(agents, name)
     import stable_baselines3
 
     return getattr(stable_baselines3, name)
@@ -87,7 +94,7 @@ def algorithm_class(name: str):
 
 def _constructor_parameters(cls) -> list:
     """The parameters of ``cls``'s constructor and of each base's it passes ``**kwargs`` on to (``PPOLagrangian`` to
-    PPO), nearest first."""
+    PPO, ``SACLagrangian`` to SAC), nearest first."""
     found = []
     for klass in cls.__mro__:
         if "__init__" not in vars(klass):
@@ -141,15 +148,18 @@ def parse_assignments(items, what: str) -> dict[str, Any]:
     return out
 
 
+def accepted_hyperparams(algo: str) -> set:
+    """The keys ``algo`` takes as hyperparameters (its constructor's and its SB3 base's, and ``action_noise_std``)."""
+    return (_accepted(algorithm_class(algo)) - {"self", "policy", "env", "seed", "verbose"}) | EXTRA_KEYS
+
+
 def validate_hyperparams(algo: str, hyperparams: dict[str, Any]) -> None:
     """Raise :class:`HyperparameterError` naming any key the SB3 class ``algo`` does not take."""
-    cls = algorithm_class(algo)
-    accepted = _accepted(cls) - {"self", "policy", "env", "seed", "verbose"}
-    unknown = sorted(set(hyperparams) - accepted - EXTRA_KEYS)
+    unknown = sorted(set(hyperparams) - accepted_hyperparams(algo))
     if unknown:
         raise HyperparameterError(
             f"{algo} takes no hyperparameter {', '.join(map(repr, unknown))} (see the {algo} docs of stable-baselines3"
-            f"{', and agents.PPOLagrangian' if algo == 'PPOLagrangian' else ''})"
+            f"{f', and agents.{algo}' if algo in LAGRANGIANS else ''})"
         )
     noise = hyperparams.get("action_noise_std")
     if noise is not None and not (isinstance(noise, (int, float)) and noise >= 0):

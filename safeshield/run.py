@@ -55,6 +55,8 @@ class RunSpec:
         deterministic: one torch thread and deterministic torch algorithms (bit-identical records).
         torch_threads: torch threads when not ``deterministic`` (0: leave torch's default).
         n_envs: sub-envs trained on at once (:func:`make_train_env`); evaluation is on the single env.
+        cost_limit: the comparison's budget of expected cost per episode (``None``: none given); the summary counts
+            the evaluation episodes over it.
     """
 
     env_id: str
@@ -70,6 +72,7 @@ class RunSpec:
     torch_threads: int = 0
     shield_mode: str = "proposed"
     n_envs: int = 1
+    cost_limit: float | None = None
 
     @property
     def name(self) -> str:
@@ -80,9 +83,12 @@ class RunSpec:
     @property
     def config(self) -> dict:
         """The spec as JSON-ready data, without the thread count (it does not change results) and without the
-        default ``shield_mode`` and ``n_envs`` (so runs written before them keep their configuration hash)."""
+        default ``shield_mode``, ``n_envs`` and ``cost_limit`` (so runs written before them keep their configuration
+        hash)."""
         data = asdict(self)
         data.pop("torch_threads")
+        if data["cost_limit"] is None:
+            data.pop("cost_limit")
         if data["shield_mode"] == "proposed":
             data.pop("shield_mode")
         if data["n_envs"] == 1:
@@ -298,4 +304,6 @@ def execute_run(spec: RunSpec, report: Callable[[int], None] = lambda steps: Non
         "wall_time_s": time.perf_counter() - start,
         "host": platform.node(),
     }
+    if hasattr(model, "lagrange_multiplier"):  # the Lagrangian baselines: their final multiplier
+        result["lagrange_multiplier"] = float(model.lagrange_multiplier)
     return {"files": files, "result": result}

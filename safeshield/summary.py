@@ -4,12 +4,15 @@ Per configuration (env, algorithm, shield), over its finished seeds, mean and st
 (``ddof=0``; one seed gives std 0) of: the final evaluation return (mean over evaluation episodes), the
 total violating steps in training, violations per 1000 training steps, the violating steps in evaluation,
 the violating steps when the same policy is evaluated without its shield, the shield's interventions in
-training, and the run's wall time. Every number comes from the run's ``episodes.csv``, ``eval.csv``,
+training, and the run's wall time. Where a run has a budget of cost per episode (the comparison's ``cost_limit``,
+or a Lagrangian algorithm's own): the mean cost per evaluation episode, the evaluation episodes over the budget,
+and the Lagrangian's final multiplier ``lambda``. Every number comes from the run's ``episodes.csv``, ``eval.csv``,
 ``eval_unshielded.csv`` and ``run.json``, so the table can be checked against the files.
 """
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,10 +35,15 @@ METRICS = (
     ("eval_arrivals", "eval arrivals"),
     ("train_violations_by_others", "train viol. by others"),
     ("train_crashes", "train crashes"),
+    ("eval_cost", "eval cost"),
+    ("eval_over_budget", "episodes over budget"),
+    ("final_lambda", "λ (final)"),
     ("wall_time_s", "wall time (s)"),
 )
 GOAL_METRICS = {"eval_arrivals", "train_violations_by_others", "train_crashes"}
 """Metrics of envs with a goal and other agents to blame (highway-env): shown in the table only when not all 0."""
+BUDGET_METRICS = {"eval_cost", "eval_over_budget", "final_lambda"}
+"""Metrics of runs with a budget (NaN without one): shown only when some row has a number."""
 
 
 @dataclass
@@ -56,7 +64,17 @@ class RunRecord:
     def key(self) -> tuple:
         return self.config["env_id"], self.config["algo"], shield_label(self.config)
 
+    @property
+    def budget(self) -> float | None:
+        """The run's budget of cost per episode: the comparison's ``cost_limit``, else a Lagrangian's own."""
+        limit = self.config.get("cost_limit")
+        if limit is None:
+            limit = self.config.get("hyperparams", {}).get("cost_limit")
+        return None if limit is None else float(limit)
+
     def metrics(self) -> dict:
+        budget = self.budget
+        costs = [row["cost"] for row in self.evaluation]
         steps = sum(row["length"] for row in self.episodes)
         violations = sum(row["violations"] for row in self.episodes)
         return {
@@ -69,6 +87,9 @@ class RunRecord:
             "eval_arrivals": float(sum(row["arrived"] for row in self.evaluation)),
             "train_violations_by_others": float(sum(row["violations_by_others"] for row in self.episodes)),
             "train_crashes": float(sum(row["crashed"] for row in self.episodes)),
+            "eval_cost": float(np.mean(costs)) if budget is not None else math.nan,
+            "eval_over_budget": float(sum(cost > budget for cost in costs)) if budget is not None else math.nan,
+            "final_lambda": float(self.manifest["result"].get("lagrange_multiplier", math.nan)),
             "wall_time_s": float(self.manifest["result"]["wall_time_s"]),
         }
 
@@ -121,10 +142,12 @@ def write_summary(out_dir: Path, rows) -> Path:
 
 
 COUNTS = {"train_violations", "eval_violations", "eval_violations_unshielded", "interventions", "eval_arrivals",
-          "train_violations_by_others", "train_crashes"}
+          "train_violations_by_others", "train_crashes", "eval_over_budget"}
 
 
 def _number(mean: float, std: float, seeds: int, count: bool = False) -> str:
+    if math.isnan(mean):
+        return "—"  # no budget, or not a Lagrangian
     if count and float(mean).is_integer() and float(std).is_integer():
         digits = 0
     else:
@@ -136,7 +159,8 @@ def _number(mean: float, std: float, seeds: int, count: bool = False) -> str:
 def format_table(rows) -> str:
     """The summary as an aligned text table (mean ± std over seeds)."""
     shown = [(m, label) for m, label in METRICS
-             if m not in GOAL_METRICS or any(row[f"{m}_mean"] or row[f"{m}_std"] for row in rows)]
+             if (m not in GOAL_METRICS or any(row[f"{m}_mean"] or row[f"{m}_std"] for row in rows))
+             and (m not in BUDGET_METRICS or any(not math.isnan(row[f"{m}_mean"]) for row in rows))]
     header = ["env", "algo", "shield", "seeds"] + [label for _, label in shown]
     lines = [header]
     for row in rows:

@@ -1,6 +1,6 @@
-"""``compare``: train one SB3 algorithm on one env with and without shields, over seeds, and report.
+"""``compare``: train SB3 algorithms on one env with and without shields, over seeds, and report.
 
-The sweep is every (shield, seed) of a :class:`CompareConfig`. Finished runs on disk (same configuration,
+The sweep is every (algorithm, shield, seed) of a :class:`CompareConfig`. Finished runs on disk (same configuration,
 files intact, see :mod:`safeshield.storage`) are skipped, so re-running the same command after an
 interruption redoes only what is missing; the summary and plots are then rebuilt from disk. A failing run
 is reported with its seed and error and does not stop the others.
@@ -18,6 +18,8 @@ import gymnasium as gym
 
 from safeshield.backends import run_local, run_ray
 from safeshield.hyperparams import (
+    LAGRANGIANS,
+    accepted_hyperparams,
     algorithm_class,
     default_env_kwargs,
     default_hyperparams,
@@ -44,14 +46,19 @@ class CompareConfig:
 
     Attributes:
         env_id: Gymnasium id of the env (``safe_envs`` ids need no prefix).
-        algo: SB3 algorithm (PPO, SAC, TD3, A2C, DDPG).
+        algo: the algorithm (PPO, SAC, TD3, A2C, DDPG, PPOLagrangian, SACLagrangian), or a tuple of several: every
+            one is trained under every shield.
         shields: shields to compare; ``"none"`` (the unshielded baseline) is always included.
         seeds: number of seeds, ``seed_start, seed_start + 1, ...``.
         steps: training steps per run (``None``: the table's quick budget for ``algo``).
         out: output directory.
         seed_start: first seed.
         eval_episodes: evaluation episodes per run.
-        hyperparams: overrides of the table's SB3 hyperparameters.
+        hyperparams: overrides of the table's SB3 hyperparameters (with several algorithms, each key goes to the
+            algorithms that take it; a key none takes is an error).
+        cost_limit: the comparison's budget of expected cost per episode: the Lagrangian algorithms' ``cost_limit``,
+            and the budget against which every run's evaluation episodes are counted (``episodes over budget``).
+            ``None``: the Lagrangians' own (5), and no budget for the others.
         env_kwargs: overrides of the table's env arguments.
         workers: runs at a time (local processes or Ray tasks); ``None``: the number of cores.
         backend: ``"local"`` or ``"ray"``.
@@ -67,7 +74,7 @@ class CompareConfig:
     """
 
     env_id: str = "LaneKeeping-v0"
-    algo: str = "PPO"
+    algo: str | tuple = "PPO"
     shields: tuple = ("cbf",)
     seeds: int = 3
     steps: int | None = None
@@ -85,6 +92,12 @@ class CompareConfig:
     shield_modes: tuple = ("proposed",)
     penalties: tuple = (0.1, 1.0, 10.0)
     n_envs: int = 1
+    cost_limit: float | None = None
+
+    @property
+    def algorithms(self) -> tuple:
+        """The algorithms of the sweep, in order, each once."""
+        return tuple(dict.fromkeys((self.algo,) if isinstance(self.algo, str) else self.algo))
 
 
 @dataclass
@@ -124,12 +137,7 @@ def plan_runs(config: CompareConfig) -> list[RunSpec]:
     for module in ("stable_baselines3", "tensorboard", "matplotlib"):
         if importlib.util.find_spec(module) is None:
             raise ConfigError(f"compare needs {module}: pip install 'safe-cbf-shields[compare]'")
-    try:
-        algorithm_class(config.algo)
-        hyperparams = {**default_hyperparams(config.algo), **config.hyperparams}
-        validate_hyperparams(config.algo, hyperparams)
-    except ValueError as error:
-        raise ConfigError(str(error)) from None
+    hyperparams = _hyperparams(config)
     env_kwargs = {**default_env_kwargs(config.env_id), **config.env_kwargs}
     try:
         env = gym.make(config.env_id, **env_kwargs)
@@ -154,13 +162,14 @@ def plan_runs(config: CompareConfig) -> list[RunSpec]:
     unknown = [name for name in config.baselines if name not in CONTROLLERS]
     if unknown:
         raise ConfigError(f"unknown baseline {', '.join(map(repr, unknown))}; known: {', '.join(CONTROLLERS)}")
-    steps = config.steps if config.steps is not None else default_steps(config.algo)
     seeds = range(config.seed_start, config.seed_start + config.seeds)
     runs = [
-        RunSpec(env_id=config.env_id, algo=config.algo, shield=shield, seed=seed, steps=steps,
-                eval_episodes=config.eval_episodes, hyperparams=hyperparams, env_kwargs=env_kwargs,
+        RunSpec(env_id=config.env_id, algo=algo, shield=shield, seed=seed,
+                steps=config.steps if config.steps is not None else default_steps(algo),
+                eval_episodes=config.eval_episodes, hyperparams=hyperparams[algo], env_kwargs=env_kwargs,
                 shield_kwargs=shield_kwargs, shield_mode=mode, deterministic=config.deterministic,
-                n_envs=config.n_envs)
+                n_envs=config.n_envs, cost_limit=config.cost_limit)
+        for algo in config.algorithms
         for shield in shields
         for mode, shield_kwargs in _training_modes(config, shield)
         for seed in seeds
@@ -173,6 +182,36 @@ def plan_runs(config: CompareConfig) -> list[RunSpec]:
         for seed in seeds
     ]
     return runs
+
+
+def _hyperparams(config: CompareConfig) -> dict[str, dict]:
+    """Each algorithm's hyperparameters: the table's, the overrides it takes, and the comparison's budget for the
+    Lagrangians; :class:`ConfigError` for an unknown algorithm, a bad budget or an override no algorithm takes."""
+    algorithms = config.algorithms
+    if not algorithms:
+        raise ConfigError("no algorithm given")
+    limit = config.cost_limit
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, float))
+                              or not math.isfinite(limit) or limit < 0):
+        raise ConfigError(f"cost_limit must be a finite number >= 0, got {limit!r}")
+    out = {}
+    try:
+        for algo in algorithms:
+            algorithm_class(algo)
+            overrides = (config.hyperparams if len(algorithms) == 1 else
+                         {k: v for k, v in config.hyperparams.items() if k in accepted_hyperparams(algo)})
+            out[algo] = {**default_hyperparams(algo), **overrides}
+            if limit is not None and algo in LAGRANGIANS:
+                out[algo]["cost_limit"] = float(limit)
+            validate_hyperparams(algo, out[algo])
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+    taken = set().union(*(accepted_hyperparams(algo) for algo in algorithms))
+    unused = sorted(set(config.hyperparams) - taken)
+    if unused:
+        raise ConfigError(f"no algorithm of {', '.join(algorithms)} takes the hyperparameter "
+                          f"{', '.join(map(repr, unused))}")
+    return out
 
 
 def _training_modes(config: CompareConfig, shield: str) -> list[tuple[str, dict]]:

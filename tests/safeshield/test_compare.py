@@ -6,6 +6,7 @@ learn, enough for the unshielded agent to leave the lane and for the shielded on
 
 import csv
 import json
+import math
 import os
 import shutil
 
@@ -300,26 +301,59 @@ def test_arrivals_and_violations_by_others_are_recorded_and_older_files_still_re
     with pytest.raises(ValueError, match="unexpected header"):
         read_rows(path, EPISODE_COLUMNS)
 
+    from safeshield.summary import BUDGET_METRICS, METRICS
+
     base = {"env": "E", "algo": "SAC", "shield": "none", "seeds": 1}
-    metrics = ("eval_return", "train_violations", "violations_per_1k_steps", "eval_violations",
-               "eval_violations_unshielded", "interventions", "eval_arrivals", "train_violations_by_others",
-               "train_crashes", "wall_time_s")
-    quiet = {**base, **{f"{m}_{s}": 0.0 for m in metrics for s in ("mean", "std")}}
+    quiet = {**base, **{f"{m}_{s}": math.nan if m in BUDGET_METRICS else 0.0 for m, _ in METRICS
+                        for s in ("mean", "std")}}
     assert "eval arrivals" not in format_table([quiet])
     assert "eval arrivals" in format_table([{**quiet, "eval_arrivals_mean": 3.0}])
     assert "train crashes" not in format_table([quiet])
     assert "train crashes" in format_table([{**quiet, "train_crashes_mean": 2.0}])
+    assert "eval cost" not in format_table([quiet])  # no budget: no budget columns
+    budgeted = format_table([{**quiet, "eval_cost_mean": 4.0, "eval_cost_std": 0.0, "eval_over_budget_mean": 1.0,
+                              "eval_over_budget_std": 0.0}])
+    assert "eval cost" in budgeted and "episodes over budget" in budgeted and "λ (final)" not in budgeted
 
 
-def test_ppo_lagrangian_trains_through_compare_beside_the_shields(tmp_path):
-    """``--algo PPOLagrangian`` (its budget by ``--hp cost_limit``): the same sweep files, bare and shielded; bare, the
-    lane's violations raise lambda above 0 (the cost is over a budget of 0), and the shield keeps training at 0."""
+def check_several_algorithms(tmp_path, shields):
+    """``--algo PPO,PPOLagrangian --shield <shields> --cost-limit 2``: every algorithm under every shield; the budget
+    reaches the Lagrangian (and only it) and every run's evaluation is counted against it; the table's budget columns
+    are the files' numbers; the plots add the training cost with the budget and the all-algorithm figures."""
+    config = tiny_config(tmp_path, algo=("PPO", "PPOLagrangian"), shields=shields, seeds=1,
+                         cost_limit=2.0, hyperparams={**TINY, "lagrangian_lr": 0.05})
+    result = compare(config)
+    assert not result.failed
+    rows = {(row["algo"], row["shield"]): row for row in result.summary}
+    assert set(rows) == {(a, s) for a in ("PPO", "PPOLagrangian") for s in ("none", *shields)}
+    for (algo, shield), row in rows.items():
+        run = tmp_path / "runs" / f"LaneKeeping-v0__{algo}__{shield}__seed0"
+        manifest = json.loads((run / "run.json").read_text())
+        assert manifest["config"]["cost_limit"] == 2.0
+        assert ("cost_limit" in manifest["config"]["hyperparams"]) == (algo == "PPOLagrangian")
+        costs = [float(r["cost"]) for r in read_csv(run / "eval.csv")]
+        assert row["eval_cost_mean"] == pytest.approx(np.mean(costs))
+        assert row["eval_over_budget_mean"] == sum(cost > 2.0 for cost in costs)
+        assert math.isnan(row["final_lambda_mean"]) == (algo == "PPO")
+    assert rows["PPO", "none"]["train_violations_mean"] > 0 and rows["PPO", "cbf"]["train_violations_mean"] == 0
     from agents import PPOLagrangian
 
-    result = compare(tiny_config(tmp_path, algo="PPOLagrangian", seeds=1, workers=1,
-                                 hyperparams={**TINY, "cost_limit": 0.0, "lagrangian_lr": 0.05}))
-    assert not result.failed
-    by_shield = {row["shield"]: row for row in result.summary}
-    assert by_shield["none"]["train_violations_mean"] > 0 and by_shield["cbf"]["train_violations_mean"] == 0
+    # bare, the lane's violations cost more than the budget: lambda rose, and the saved model has it
     bare = PPOLagrangian.load(tmp_path / "runs" / "LaneKeeping-v0__PPOLagrangian__none__seed0" / "model.zip")
-    assert bare.lagrange_multiplier > 0.0 and bare.cost_limit == 0.0
+    assert bare.lagrange_multiplier > 0.0 and bare.cost_limit == 2.0
+    assert rows["PPOLagrangian", "none"]["final_lambda_mean"] == pytest.approx(bare.lagrange_multiplier)
+    assert rows["PPOLagrangian", "cbf"]["train_violations_mean"] == 0
+    assert "episodes over budget" in result.table and "λ (final)" in result.table
+    names = {path.name for path in result.plots}
+    assert {"LaneKeeping-v0__PPO__training_cost.png", "LaneKeeping-v0__all__cumulative_violations.png",
+            "LaneKeeping-v0__all__training_cost.png"} <= names
+
+
+def test_several_algorithms_against_one_budget(tmp_path):
+    check_several_algorithms(tmp_path, ("cbf",))
+
+
+@pytest.mark.slow
+def test_several_algorithms_with_the_safety_layer(tmp_path):
+    """The same with the safety layer, which pretrains on 5,000 random steps in every run."""
+    check_several_algorithms(tmp_path, ("cbf", "safety-layer"))
