@@ -9,6 +9,7 @@ import json
 import math
 import os
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -349,6 +350,26 @@ def check_several_algorithms(tmp_path, shields):
             "LaneKeeping-v0__all__training_cost.png"} <= names
 
 
+def test_several_algorithms_are_planned_against_one_budget(tmp_path):
+    """The plan of ``--algo PPO,PPOLagrangian,SAC --cost-limit 2 --hp n_epochs=2``: every algorithm under every
+    shield, each with its own steps; the budget in every run and in the Lagrangian's hyperparameters only; an
+    override goes to the algorithms that take it (PPO's n_epochs, not SAC)."""
+    from safeshield.sweep import plan_runs
+
+    runs = plan_runs(tiny_config(tmp_path, algo=("PPO", "PPOLagrangian", "SAC"), shields=("cbf",), seeds=1,
+                                 steps=None, cost_limit=2.0, hyperparams={"n_epochs": 2}))
+    by_name = {(run.algo, run.shield): run for run in runs}
+    assert set(by_name) == {(a, s) for a in ("PPO", "PPOLagrangian", "SAC") for s in ("none", "cbf")}
+    assert all(run.cost_limit == 2.0 and run.config["cost_limit"] == 2.0 for run in runs)
+    assert by_name["PPOLagrangian", "cbf"].hyperparams["cost_limit"] == 2.0
+    assert "cost_limit" not in by_name["PPO", "cbf"].hyperparams
+    assert "cost_limit" not in by_name["SAC", "none"].hyperparams
+    assert by_name["PPO", "none"].hyperparams["n_epochs"] == 2 and "n_epochs" not in by_name["SAC", "none"].hyperparams
+    assert by_name["SAC", "none"].steps == 6_000 and by_name["PPO", "none"].steps == 30_000
+    assert "cost_limit" not in replace(runs[0], cost_limit=None).config  # runs without a budget keep their hash
+
+
+@pytest.mark.slow
 def test_several_algorithms_against_one_budget(tmp_path):
     check_several_algorithms(tmp_path, ("cbf",))
 
