@@ -132,3 +132,17 @@ def test_viable_set_figure_shows_the_rows_failing_and_the_set_holding(tmp_path):
     assert rows["h"].min() < 0 and not rows["feasible"].all()  # what the figure shows in red
     assert kept["h"].min() >= 0 and kept["feasible"].all() and kept["speed"].max() <= 20.0 + 1e-6
     assert figure(["--out", str(tmp_path)]).stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_baselines_study_runs_and_draws(tmp_path):
+    from examples.baselines_study import Args as StudyArgs
+    from examples.baselines_study import main as study
+
+    figure = tmp_path / "study.png"
+    summaries = study(StudyArgs(out=tmp_path / "runs", figure=figure, envs=("LinearExploration-v0",), seeds=1,
+                                steps=400, quiet=True))
+    rows = {(row["algo"], row["shield"]): row for row in summaries["LinearExploration-v0"]}
+    assert len(rows) == 6 and figure.stat().st_size > 10_000
+    assert rows["PPO", "none"]["train_violations_mean"] > 0 and rows["PPO", "cbf"]["train_violations_mean"] == 0
+    assert rows["PPO", "safety-layer"]["eval_cost_mean"] >= 0 and rows["PPOLagrangian", "none"]["final_lambda_mean"] > 0

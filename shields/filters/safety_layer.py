@@ -96,16 +96,22 @@ class SafetyLayerFilter:
         self._margin = float_margin(self.dtype, self.qp.low, self.qp.high)
         self.network: Any = None  # torch.nn.Sequential once fitted
         self.barrier_count = 0
+        self.barrier_names: tuple = ()
         self.fit_error = math.nan  # the fit's root-mean-square error of h(x'), on its own data
 
     @property
     def fitted(self) -> bool:
         return self.network is not None
 
-    def fit(self, states, actions, h, h_next, epochs: int = 60, batch_size: int = 256, lr: float = 1e-3) -> float:
+    def fit(self, states, actions, h, h_next, names=None, epochs: int = 60, batch_size: int = 256,
+            lr: float = 1e-3) -> float:
         """Fit the rows on transitions ``(x, u) -> x'`` given as ``states (N, n)``, ``actions (N, m)`` and the barrier
         values ``h (N, nb)`` at ``x`` and ``h_next (N, nb)`` at ``x'``; the root-mean-square error of the fitted
-        ``h(x')`` on them (also :attr:`fit_error`)."""
+        ``h(x')`` on them (also :attr:`fit_error`).
+
+        ``names`` names the ``nb`` barriers (default ``"0"``, ``"1"``, ...): the env's barriers are matched by name at
+        each step, so a barrier that is absent at some steps (a vehicle out of sight) is NaN in ``h`` or ``h_next``
+        there and is left out of that transition's fit."""
         import torch
 
         arrays = [np.asarray(a, dtype=np.float64) for a in (states, actions, h, h_next)]
@@ -117,11 +123,19 @@ class SafetyLayerFilter:
         if actions.shape[1] != len(self.qp.low):
             raise ValueError(f"SafetyLayerShield.fit: actions have {actions.shape[1]} components, the bounds "
                              f"{len(self.qp.low)}")
-        if not all(np.isfinite(a).all() for a in (states, actions, h, h_next)):
-            raise ValueError("SafetyLayerShield.fit: the transitions hold NaN or inf")
+        if not (np.isfinite(states).all() and np.isfinite(actions).all()):
+            raise ValueError("SafetyLayerShield.fit: the states or actions hold NaN or inf")
+        if np.isinf(h).any() or np.isinf(h_next).any():
+            raise ValueError("SafetyLayerShield.fit: h or h_next holds inf (NaN marks an absent barrier)")
+        names = tuple(str(i) for i in range(h.shape[1])) if names is None else tuple(names)
+        valid = np.isfinite(h) & np.isfinite(h_next)
+        if len(names) != h.shape[1] or len(set(names)) != len(names) or not valid.any(axis=0).all():
+            raise ValueError(f"SafetyLayerShield.fit: need one distinct name per barrier column ({h.shape[1]}, got "
+                             f"{len(names)}) and, for each, a transition where it is present before and after")
         generator = torch.Generator().manual_seed(self.seed)
         torch.manual_seed(self.seed)
-        self.barrier_count, inputs = h.shape[1], states.shape[1]
+        self.barrier_names, inputs = names, states.shape[1]
+        self.barrier_count = len(names)
         self._mean, self._scale = states.mean(axis=0), states.std(axis=0) + 1e-8
         outputs = self.barrier_count * (len(self.qp.low) + int(self.drift))
         layers: list = []
@@ -132,15 +146,21 @@ class SafetyLayerFilter:
         optimizer = torch.optim.Adam(network.parameters(), lr=lr)
         x = torch.as_tensor((states - self._mean) / self._scale)
         u = torch.as_tensor(actions)
-        change = torch.as_tensor(h_next - h)
+        change = torch.as_tensor(np.where(valid, h_next - h, 0.0))
+        weight = torch.as_tensor(valid.astype(np.float64))
+
+        def mean_square(index) -> Any:
+            error = (self._predicted_change(network, x[index], u[index]) - change[index]) * weight[index]
+            return error.pow(2).sum() / weight[index].sum().clamp(min=1.0)
+
         for _ in range(int(epochs)):
             for index in torch.randperm(count, generator=generator).split(int(batch_size)):
-                loss = (self._predicted_change(network, x[index], u[index]) - change[index]).pow(2).mean()
+                loss = mean_square(index)
                 optimizer.zero_grad()
                 loss.backward()
                 optimizer.step()
         with torch.no_grad():
-            self.fit_error = float((self._predicted_change(network, x, u) - change).pow(2).mean().sqrt())
+            self.fit_error = float(mean_square(torch.arange(count)).sqrt())
         self.network = network
         return self.fit_error
 
@@ -156,22 +176,26 @@ class SafetyLayerFilter:
         g = out[..., :m]
         return (out[..., m] if self.drift else g[..., 0] * 0.0), g
 
-    def rows(self, state, h) -> tuple[np.ndarray, np.ndarray]:
-        """``(G, b)`` of the learned rows ``G u >= b`` at ``state`` with barrier values ``h``."""
+    def rows(self, state, h, names=None) -> tuple[np.ndarray, np.ndarray]:
+        """``(G, b)`` of the learned rows ``G u >= b`` at ``state`` for the barriers ``names`` (default: every fitted
+        one, in order) with values ``h``; a barrier the fit never saw is a ``ValueError`` naming it."""
         import torch
 
         if not self.fitted:
             raise NotFittedError("SafetyLayerShield: its rows are not fitted yet; call pretrain(steps, seed) or "
                                  "fit(states, actions, h, h_next) first")
         h = np.asarray(h, dtype=np.float64).reshape(-1)
-        if len(h) != self.barrier_count:
-            raise ValueError(f"SafetyLayerShield: the state has {len(h)} barriers, the fit had "
-                             f"{self.barrier_count}")
+        names = self.barrier_names if names is None else tuple(names)
+        unknown = [name for name in names if name not in self.barrier_names]
+        if len(h) != len(names) or unknown:
+            raise ValueError(f"SafetyLayerShield: the step's barriers {list(names)} (values {h.tolist()}) are not "
+                             f"those it was fitted on, {list(self.barrier_names)}")
+        columns = [self.barrier_names.index(name) for name in names]
         x = torch.as_tensor(((np.asarray(state, dtype=np.float64) - self._mean) / self._scale).reshape(1, -1))
         with torch.no_grad():
             d, g = self._split(self.network(x))
         margin = self.fit_error if self.margin == "fit" else self.margin
-        return g[0].numpy(), -self.alpha * h - d[0].numpy() + margin
+        return g[0].numpy()[columns], -self.alpha * h - d[0].numpy()[columns] + margin
 
     def certify(self, state, action, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         return self.certify_checked(state, self.action_check(action), spec)
@@ -179,7 +203,8 @@ class SafetyLayerFilter:
     def certify_checked(self, state, action: np.ndarray, spec: SafetySpec) -> tuple[np.ndarray, ShieldReport]:
         start = time.perf_counter()
         u_nominal = action.astype(self.dtype).astype(np.float64)
-        G, b = self.rows(state, spec.values(np.asarray(state, dtype=np.float64)))
+        G, b = self.rows(state, spec.values(np.asarray(state, dtype=np.float64)),
+                         tuple(barrier.name for barrier in spec.barriers))
         u, feasible, solver = verified_action(self.qp, u_nominal, G, b, self._margin, self.dtype)
         u = u.astype(np.float64)
         residual = float((G @ u - b).min()) if len(b) else math.inf
@@ -226,8 +251,9 @@ class SafetyLayerShield(ShieldWrapper):
 
     def pretrain(self, steps: int = 5_000, seed: int = 0, epochs: int = 60) -> float:
         """Fit the rows on ``steps`` transitions of uniformly random actions from the env's resets (seeded from
-        ``seed``, episodes restarted where they end), stepped below the shield; the fit's RMS error. The env is
-        left mid-episode: reset it before use."""
+        ``seed``, episodes restarted where they end), stepped below the shield; the fit's RMS error. Barriers are
+        learned by name, each from the transitions where it is present (the env's set may change, as vehicles come
+        into sight). The env is left mid-episode: reset it before use."""
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 2:
             raise ValueError(f"SafetyLayerShield.pretrain: steps must be an int >= 2, got {steps!r}")
         space = self.env.action_space
@@ -237,18 +263,22 @@ class SafetyLayerShield(ShieldWrapper):
         for _ in range(steps):
             spec = self.safety_spec
             states.append(spec.state)
-            before.append(spec.values())
+            before.append(_by_name(spec))
             action = space.sample()
             actions.append(np.asarray(action, dtype=np.float64).reshape(-1))
             _, _, terminated, truncated, _ = self.env.step(action)
-            after.append(self.safety_spec.values())
-            if len(before[-1]) != len(before[0]) or len(after[-1]) != len(before[0]):
-                raise ValueError(f"SafetyLayerShield: the env's barrier count changes ({len(before[0])}, then "
-                                 f"{len(after[-1])}); the safety layer learns a fixed set of barriers")
+            after.append(_by_name(self.safety_spec))
             if terminated or truncated:
                 self.env.reset()
-        return self.fit(states, actions, before, after, epochs=epochs)
+        names = tuple(dict.fromkeys(name for values in before + after for name in values))
+        h, h_next = ([[values.get(name, math.nan) for name in names] for values in side] for side in (before, after))
+        return self.fit(states, actions, h, h_next, names=names, epochs=epochs)
 
-    def fit(self, states, actions, h, h_next, epochs: int = 60) -> float:
+    def fit(self, states, actions, h, h_next, names=None, epochs: int = 60) -> float:
         """Fit the rows on the user's transitions (:meth:`SafetyLayerFilter.fit`); the fit's RMS error."""
-        return self.layer.fit(states, actions, h, h_next, epochs=epochs)
+        return self.layer.fit(states, actions, h, h_next, names=names, epochs=epochs)
+
+
+def _by_name(spec: SafetySpec) -> dict[str, float]:
+    """The spec's barrier values by barrier name."""
+    return dict(zip((barrier.name for barrier in spec.barriers), spec.values().tolist()))

@@ -135,3 +135,19 @@ def test_fit_from_a_buffer_and_the_registry():
     registered = make_shield("safety-layer", gym.make(ENV), pretrain_steps=300)
     assert isinstance(registered, SafetyLayerShield) and registered.layer.fitted
     assert default_shield(gym.make(ENV)) == "cbf"
+
+
+def test_barriers_are_learned_by_name_where_the_set_changes():
+    """UrbanCrossing-v0's second vehicle is a barrier only while in sight: pretraining learns both by name, each
+    from the steps where it is present; a step's rows are those of its own barriers; an unseen name is an error."""
+    shield = SafetyLayerShield(gym.make("UrbanCrossing-v0"))
+    shield.pretrain(steps=600, seed=0, epochs=5)
+    names = shield.layer.barrier_names
+    assert len(names) == 2
+    G, b = shield.layer.rows(np.zeros(2), [1.0], names=names[1:])
+    assert G.shape == (1, 1) and b.shape == (1,)
+    with pytest.raises(ValueError, match="not those it was fitted on"):
+        shield.layer.rows(np.zeros(2), [1.0], names=("a barrier it never saw",))
+    shield.reset(seed=0)
+    _, _, _, _, info = shield.step(shield.action_space.high)
+    assert info["shield"]["certified"] is False
