@@ -79,8 +79,10 @@ def main(args: Args) -> dict:
         axis.set_title(env_id)
         axis.set_xlabel("training steps")
         axis.grid(alpha=0.3)
-    axes[0][0].set_ylabel(f"violating training steps so far ({args.seeds} seeds: mean and range)")
+    axes[0][0].set_ylabel("violating training steps so far")
     axes[0][0].legend(loc="upper left")
+    figure.suptitle(f"Cumulative training violations, budget {args.cost_limit:g} per episode: mean and range over "
+                    f"{args.seeds} seed{'s' if args.seeds != 1 else ''}")
     save(figure, args.figure)
     return summaries
 
