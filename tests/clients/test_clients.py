@@ -70,9 +70,10 @@ def test_stable_baselines3():
     assert_bare_violates_and_shield_holds(train)
 
 
-def test_skrl():
+def test_skrl(tmp_path):
     pytest.importorskip("skrl", reason="the clients extra: pip install -e '.[clients]'")
     import torch
+    from skrl.agents.torch import ExperimentCfg
     from skrl.agents.torch.ppo import PPO, PPO_CFG
     from skrl.envs.wrappers.torch import wrap_env
     from skrl.memories.torch import RandomMemory
@@ -107,7 +108,10 @@ def test_skrl():
                   "value": Value(env.observation_space, env.action_space, env.device)}
         agent = PPO(models=models, memory=RandomMemory(memory_size=256, num_envs=env.num_envs, device=env.device),
                     observation_space=env.observation_space, action_space=env.action_space, device=env.device,
-                    cfg=PPO_CFG(rollouts=256, learning_epochs=4, mini_batches=4))
+                    cfg=PPO_CFG(rollouts=256, learning_epochs=4, mini_batches=4,
+                                # its TensorBoard log and checkpoints in the test's directory, not the working one
+                                experiment=ExperimentCfg(directory=str(tmp_path), write_interval=0,
+                                                         checkpoint_interval=0)))
         SequentialTrainer(env=env, agents=agent, cfg={"timesteps": STEPS, "headless": True, "disable_progressbar": True,
                                                       "close_environment_at_exit": False}).train()
 
