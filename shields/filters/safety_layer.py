@@ -28,7 +28,7 @@ comparison with the CBF shields, whose rows come from a known model (``docs/base
 Example:
     >>> import gymnasium as gym, safe_envs
     >>> env = SafetyLayerShield(gym.make("LinearExploration-v0"))
-    >>> fit = env.pretrain(steps=2_000, seed=0)
+    >>> fit = env.pretrain(steps=500, seed=0, epochs=10)
     >>> obs, info = env.reset(seed=0)
     >>> obs, reward, terminated, truncated, info = env.step(env.action_space.high)
     >>> info["shield"]["certified"]

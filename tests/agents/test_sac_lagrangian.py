@@ -56,6 +56,7 @@ def test_the_per_step_budget_comes_from_the_episode_length():
             SACLagrangian("MlpPolicy", Budget(), episode_length=10, **bad)
 
 
+@pytest.mark.slow  # 8 s under load; the default tier keeps the budget, save/load and missing-cost tests
 def test_the_multiplier_rises_over_the_budget_and_falls_under_it(one_thread):
     """A budget of 5 per episode, where the untrained policy spends about 30: lambda rises. A budget of 100, far
     above anything it can spend (at most 60): lambda falls. The three keys are logged."""

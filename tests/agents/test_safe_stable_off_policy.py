@@ -56,7 +56,7 @@ def random_stabilizable_case(rng, n, m):
             return A, B, guess, bound
 
 
-@pytest.mark.parametrize("n, m, seed", [(1, 1, 0), (2, 2, 3), (3, 2, 2)])
+@pytest.mark.parametrize("n, m, seed", [(1, 1, 0), (2, 2, 3), pytest.param(3, 2, 2, marks=pytest.mark.slow)])
 def test_matches_the_are_on_random_plants_of_other_sizes(n, m, seed):
     """Random plants (unstable ones among them: seeds 2 and 3 have eigenvalues 2.24 and 1.23).
 

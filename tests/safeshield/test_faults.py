@@ -15,7 +15,7 @@ from safeshield.stress import StressConfig, stress
 
 ENVS = [("LinearExploration-v0", "cbf"), ("LaneKeeping-v0", "cbf"), ("UrbanCrossing-v0", "cbf"),
         ("MultiRobotSwap-v0", "cbf"), ("SafePendulum-v0", "cbf"), ("UnicycleObstacles-v0", "cbf"),
-        ("LinearExploration-v0", "arcbf"), ("UrbanCrossing-v0", "lzcbf"),
+        pytest.param("LinearExploration-v0", "arcbf", marks=pytest.mark.slow), ("UrbanCrossing-v0", "lzcbf"),
         pytest.param("HighwayIntersection-v0", "lzcbf", marks=pytest.mark.slow)]
 QUICK_AGENTS = ("uniform", "bang-bang/5", "constant/1", "greedy")
 

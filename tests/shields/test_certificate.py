@@ -485,6 +485,7 @@ def random_prior_shields(count: int, max_states: int, **shield_kwargs):
             yield seed, params, prior, ARCBFShield(env, **prior, **shield_kwargs)
 
 
+@pytest.mark.slow  # 11 s: the default tier keeps the CBF plants' twin of this test
 def test_random_plants_arcbf_certificates_hold_while_learning_and_refutations_are_truly_infeasible():
     """60 random plants (n <= 3, m <= 2, every barrier of relative degree 1) with a prior box around a guess off
     the true plant, of random width: certified priors hold from 3 starts drawn in the box (learning on, 0

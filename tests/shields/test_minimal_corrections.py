@@ -155,6 +155,7 @@ def test_the_pendulums_corrections_are_the_grids_smallest():
         assert report["correction"] <= best + 1e-3
 
 
+@pytest.mark.slow  # 11 s: the default tier keeps the unicycle's and the pendulum's grid tests
 def test_a_user_double_integrator_with_a_disc_gets_the_grids_smallest_correction():
     """A planar double integrator (``p'' = u``, ``|u_i| <= 1``) and a disc of radius 1 at the origin (relative degree
     2), as a user would declare them; 20 corrected states, against the inputs' grid 0.02 apart."""

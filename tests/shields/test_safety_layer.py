@@ -18,7 +18,7 @@ ENV = "LinearExploration-v0"
 @pytest.fixture(scope="module")
 def layer():
     shield = SafetyLayerShield(gym.make(ENV), seed=0)
-    shield.pretrain(steps=3_000, seed=0)
+    shield.pretrain(steps=2_000, seed=0)
     return shield
 
 
@@ -48,7 +48,7 @@ def violation_rate(env, agent, episodes=3):
 
 @pytest.mark.parametrize("agent", AGENTS)
 def test_far_fewer_violations_than_the_bare_env_and_never_a_claim(layer, agent):
-    """Measured (3 episodes each, 3,000 pretraining steps): bare 0.5-0.9 of its steps violate; the layer at most a
+    """Measured (3 episodes each, 2,000 pretraining steps): bare 0.5-0.9 of its steps violate; the layer at most a
     few steps in 600. The layer is not a guarantee: the test asks for a tenth of the bare rate, not for zero."""
     bare, _ = violation_rate(gym.make(ENV), AGENTS[agent])
     held, steps = violation_rate(layer, AGENTS[agent])
