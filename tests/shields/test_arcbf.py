@@ -65,13 +65,16 @@ def run_episodes(make, policy, seeds, steps=200):
     return violating, infeasible, executed
 
 
-@pytest.mark.parametrize("policy", [pytest.param(bang_bang, marks=pytest.mark.slow), uniform])
-def test_zero_violations_where_the_bare_env_violates(policy):
-    seeds = range(30)
+@pytest.mark.parametrize("policy, episodes", [pytest.param(bang_bang, 30, marks=pytest.mark.slow),
+                                              pytest.param(uniform, 30, marks=pytest.mark.slow), (uniform, 8)])
+def test_zero_violations_where_the_bare_env_violates(policy, episodes):
+    """30 episodes per agent in the slow tier; the default tier's 8 (the bare env violates in all 8) keep it
+    within its time."""
+    seeds = range(episodes)
     bare, _, _ = run_episodes(lambda: HiddenModelEnv(), policy, seeds)
     shielded, infeasible, executed = run_episodes(lambda: ARCBFShield(HiddenModelEnv()), policy, seeds)
-    assert bare >= 25  # of 30 episodes, so the check can fail
-    assert shielded == 0  # of 30 episodes x 200 steps, from the prior bound on
+    assert bare >= 0.8 * episodes  # so the check can fail
+    assert shielded == 0  # of the episodes x 200 steps, from the prior bound on
     assert infeasible == 0
     assert all(np.all(np.abs(u) <= 5.0) and np.all(np.isfinite(u)) for u in executed)
 
