@@ -121,6 +121,10 @@ class StressConfig:
             raise StressError(f"shield {self.shield!r} does not filter actions; stress a filter or 'none'")
         if self.fault is not None and self.fault not in FAULTS:
             raise StressError(f"unknown fault {self.fault!r}; choose from {', '.join(FAULTS)}")
+        if self.fault is not None and not entry.certifies:
+            raise StressError(f"the faults test whether a shield's model monitor flags what fools it; shield "
+                              f"{self.shield!r} reads no model and reports every step certified=False, so run its "
+                              f"battery without a fault")
 
 
 @dataclass

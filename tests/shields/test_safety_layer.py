@@ -111,6 +111,10 @@ def test_bad_use_is_named():
         fresh.fit(np.zeros((4, 2)), np.zeros((3, 1)), np.zeros((4, 4)), np.zeros((4, 4)))
     with pytest.raises(TypeError, match="action wrapper"):
         SafetyLayerShield(gym.wrappers.RescaleAction(gym.make(ENV), -1.0, 1.0))
+    from safeshield.stress import StressConfig, StressError
+
+    with pytest.raises(StressError, match="reads no model"):  # the faults test a model monitor it does not have
+        StressConfig(ENV, shield="safety-layer", fault="wrong-model")
 
 
 def test_fit_from_a_buffer_and_the_registry():
