@@ -30,7 +30,7 @@ def drive(ident, A, B, K, dt, steps, rng, x0):
         yield ident.W.copy(), ident.bound.copy()
 
 
-@pytest.mark.parametrize("n, m, count", [(1, 1, 8), (2, 1, 8), (3, 2, 4)])
+@pytest.mark.parametrize("n, m, count", [(1, 1, 8), (2, 1, 8), pytest.param(3, 2, 4, marks=pytest.mark.slow)])
 def test_bound_is_never_below_the_true_error_and_the_estimate_converges(n, m, count):
     rng = np.random.default_rng(10 * n + m)
     runs, checked, final_errors = 0, 0, []

@@ -178,7 +178,7 @@ def test_a_user_double_integrator_with_a_disc_gets_the_grids_smallest_correction
         assert report["correction"] <= best + 0.02
 
 
-@pytest.mark.parametrize("env_id", ["LinearExploration-v0", "MultiRobotSwap-v0"])
+@pytest.mark.parametrize("env_id", ["LinearExploration-v0", pytest.param("MultiRobotSwap-v0", marks=pytest.mark.slow)])
 def test_the_linear_filters_corrections_are_slsqps(env_id):
     """The linear CBF filter on its own rows ``G u >= b`` at 20 random states of each env (from the env's resets and
     random steps), against scipy's SLSQP started from the box's centre."""

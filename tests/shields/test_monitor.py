@@ -96,7 +96,8 @@ def test_under_a_fault_every_violating_step_is_flagged_not_certified(fault):
     ("MultiRobotSwap-v0", {}, InfoGapCBFShield),
     ("SafePendulum-v0", {}, CBFShield),
     ("UnicycleObstacles-v0", {}, CBFShield),
-    ("HighwayIntersection-v0", {}, LZCBFShield),  # within the env's declared model_error
+    pytest.param("HighwayIntersection-v0", {}, LZCBFShield,  # within the env's declared model_error (slow: 7 s)
+                 marks=pytest.mark.slow),
 ])
 def test_no_false_alarm_on_the_unfaulted_envs(env_id, kwargs, shield):
     with warnings.catch_warnings():
