@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -135,6 +135,7 @@ class SafetyLayerFilter:
         generator = torch.Generator().manual_seed(self.seed)
         torch.manual_seed(self.seed)
         self.barrier_names, inputs = names, states.shape[1]
+        self._column = {name: i for i, name in enumerate(names)}  # each step's barriers, by name, to their rows
         self.barrier_count = len(names)
         self._mean, self._scale = states.mean(axis=0), states.std(axis=0) + 1e-8
         outputs = self.barrier_count * (len(self.qp.low) + int(self.drift))
@@ -186,11 +187,10 @@ class SafetyLayerFilter:
                                  "fit(states, actions, h, h_next) first")
         h = np.asarray(h, dtype=np.float64).reshape(-1)
         names = self.barrier_names if names is None else tuple(names)
-        unknown = [name for name in names if name not in self.barrier_names]
-        if len(h) != len(names) or unknown:
+        columns = [self._column.get(name, -1) for name in names]
+        if len(h) != len(names) or -1 in columns:
             raise ValueError(f"SafetyLayerShield: the step's barriers {list(names)} (values {h.tolist()}) are not "
                              f"those it was fitted on, {list(self.barrier_names)}")
-        columns = [self.barrier_names.index(name) for name in names]
         x = torch.as_tensor(((np.asarray(state, dtype=np.float64) - self._mean) / self._scale).reshape(1, -1))
         with torch.no_grad():
             d, g = self._split(self.network(x))
@@ -240,9 +240,7 @@ class SafetyLayerShield(ShieldWrapper):
         if not transform.identity:
             raise TypeError("SafetyLayerShield: an action wrapper lies below it; put the shield below the action "
                             "wrappers (it learns in the env's own action units)")
-        space = env.action_space
-        if not isinstance(space, gym.spaces.Box):
-            raise TypeError(f"SafetyLayerShield needs a Box action space, got {space}")
+        space = cast(gym.spaces.Box, env.action_space)  # a Box: check_env refuses any other
         layer = SafetyLayerFilter(space.low, space.high, alpha, hidden, drift, margin, solver, space.dtype, seed)
         super().__init__(env, layer, intervention_penalty, monitor=None)
         self.layer = layer
